@@ -1,0 +1,5 @@
+import sys
+
+from hew.cli import main
+
+sys.exit(main())

@@ -1,0 +1,42 @@
+"""Warp initialisation and device selection, shared by every module of hew."""
+
+from __future__ import annotations
+
+import warp as wp
+
+_initialised = False
+
+
+def init_warp() -> None:
+    """Initialise Warp once, quietly (kernels compile lazily, cached under ``WARP_CACHE_PATH``)."""
+    global _initialised
+    if not _initialised:
+        wp.config.quiet = True
+        wp.init()
+        _initialised = True
+
+
+def resolve_device(device: str | wp.context.Device | None = None) -> wp.context.Device:
+    """Return a Warp device: the given one, else CUDA when present, else CPU.
+
+    Raises ValueError naming the available devices when the request cannot be met.
+    """
+    init_warp()
+    if device is None:
+        return wp.get_device("cuda:0" if wp.get_cuda_device_count() > 0 else "cpu")
+    if isinstance(device, wp.context.Device):
+        return device
+    name = str(device)
+    if name == "cuda":
+        name = "cuda:0"
+    try:
+        return wp.get_device(name)
+    except Exception as exc:  # Warp raises a bare RuntimeError for unknown devices
+        available = ", ".join(d.alias for d in wp.get_devices())
+        raise ValueError(f"unknown device {device!r}; available: {available}") from exc
+
+
+def test_devices() -> list[str]:
+    """Devices every test runs on: CPU always, the first CUDA device when present."""
+    init_warp()
+    return ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
