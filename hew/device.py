@@ -16,7 +16,7 @@ def init_warp() -> None:
         _initialised = True
 
 
-def resolve_device(device: str | wp.context.Device | None = None) -> wp.context.Device:
+def resolve_device(device: str | wp.Device | None = None) -> wp.Device:
     """Return a Warp device: the given one, else CUDA when present, else CPU.
 
     Raises ValueError naming the available devices when the request cannot be met.
@@ -24,7 +24,7 @@ def resolve_device(device: str | wp.context.Device | None = None) -> wp.context.
     init_warp()
     if device is None:
         return wp.get_device("cuda:0" if wp.get_cuda_device_count() > 0 else "cpu")
-    if isinstance(device, wp.context.Device):
+    if isinstance(device, wp.Device):
         return device
     name = str(device)
     if name == "cuda":

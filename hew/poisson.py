@@ -1,0 +1,208 @@
+"""Preconditioned conjugate-gradient solve of ``L X = B`` (three columns at once) with a
+tape-recorded adjoint.
+
+``PoissonSolver`` owns the pinned CSR Laplacian and the CG workspace. Its solution buffer
+persists between calls, so each solve warm-starts from the previous one (the Jacobians change
+little per optimisation step); the adjoint solve keeps its own warm start.
+
+Two stopping modes:
+
+* ``tol`` mode (``check_every > 0``): the host reads the residual every ``check_every``
+  iterations and stops at ``rel_residual <= tol`` or ``max_iters``.
+* fixed mode (``check_every == 0``): exactly ``max_iters`` iterations, no host
+  synchronisation, so the solve can be captured in a CUDA graph. Columns that reach ``tol``
+  freeze on the device, so extra iterations cost time but not accuracy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from kernels import arrays as ka
+from kernels import poisson as pk
+
+DTYPES = {
+    "float32": (wp.float32, wp.vec3f, wp.mat33f, np.float32),
+    "float64": (wp.float64, wp.vec3d, wp.mat33d, np.float64),
+}
+
+
+def dtype_types(dtype: str):
+    """(scalar, vec3, mat33, numpy dtype) for "float32" or "float64"."""
+    try:
+        return DTYPES[str(dtype)]
+    except KeyError:
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}") from None
+
+
+def active_tape() -> wp.Tape | None:
+    """The ``wp.Tape`` currently recording (inside ``with tape:``), or None.
+
+    Warp keeps it on its private runtime object; read it in this one place."""
+    from warp._src import context
+
+    return getattr(context.runtime, "tape", None)
+
+
+@dataclass
+class SolveStats:
+    """What the last solve did: iterations run and the worst column's ``||r|| / ||b||``."""
+
+    iterations: int
+    rel_residual: float
+
+
+class PoissonSolver:
+    """CG for ``L X = B`` with L a symmetric positive-definite CSR matrix (a Laplacian with one
+    pinned vertex per connected component).
+
+    Args:
+        offsets, columns, values: the CSR matrix ``[n+1]``, ``[nnz]``, ``[nnz]`` (Warp arrays on
+            the solver's device; ``values`` of the solver's scalar type).
+        tol: relative residual ``||r|| / ||b||`` per column at which a column stops.
+        max_iters: iteration cap (tol mode) or exact count (fixed mode).
+        check_every: host check interval; 0 selects fixed mode (no host synchronisation).
+        warm_start: start each solve from the previous solution (else from zero).
+    """
+
+    def __init__(
+        self,
+        offsets: wp.array,
+        columns: wp.array,
+        values: wp.array,
+        *,
+        dtype: str = "float64",
+        tol: float = 1e-8,
+        max_iters: int = 2000,
+        check_every: int = 10,
+        warm_start: bool = True,
+    ):
+        self.scalar, self.vec3, _, _ = dtype_types(dtype)
+        self.dtype = dtype
+        self.device = offsets.device
+        self.n = offsets.shape[0] - 1
+        self.offsets, self.columns, self.values = offsets, columns, values
+        self.tol = float(tol)
+        self.max_iters = int(max_iters)
+        self.check_every = int(check_every)
+        self.warm_start = bool(warm_start)
+        n, dev = self.n, self.device
+        self.inv_diag = wp.zeros(n, dtype=self.scalar, device=dev)
+        wp.launch(pk.csr_diagonal_inverse, dim=n, inputs=[offsets, columns, values, self.inv_diag],
+                  device=dev, record_tape=False)
+        self._r = wp.zeros(n, dtype=self.vec3, device=dev)
+        self._z = wp.zeros(n, dtype=self.vec3, device=dev)
+        self._p = wp.zeros(n, dtype=self.vec3, device=dev)
+        self._ap = wp.zeros(n, dtype=self.vec3, device=dev)
+        self._bb = wp.zeros(1, dtype=self.vec3, device=dev)
+        self._alloc_history()
+        # Persistent solutions: forward and adjoint keep separate warm starts.
+        self._x = {"forward": wp.zeros(n, dtype=self.vec3, device=dev),
+                   "adjoint": wp.zeros(n, dtype=self.vec3, device=dev)}
+        self.last_stats: dict[str, SolveStats | None] = {"forward": None, "adjoint": None}
+        self._last_k = {"forward": 0, "adjoint": 0}
+
+    def _alloc_history(self) -> None:
+        m = self.max_iters + 1
+        self._rz = wp.zeros(m, dtype=self.vec3, device=self.device)
+        self._pap = wp.zeros(m, dtype=self.vec3, device=self.device)
+        self._rr = wp.zeros(m, dtype=self.vec3, device=self.device)
+
+    def set_iterations(self, max_iters: int | None = None, check_every: int | None = None,
+                       tol: float | None = None) -> None:
+        """Change the stopping rule (reallocates the device history when max_iters grows)."""
+        if tol is not None:
+            self.tol = float(tol)
+        if check_every is not None:
+            self.check_every = int(check_every)
+        if max_iters is not None and int(max_iters) != self.max_iters:
+            self.max_iters = int(max_iters)
+            self._alloc_history()
+
+    def reset_warm_start(self) -> None:
+        for x in self._x.values():
+            x.zero_()
+
+    # -- the solve ---------------------------------------------------------------------------
+
+    def _run(self, b: wp.array, x: wp.array) -> int:
+        """CG on the device from the current contents of ``x``; returns the iterations run."""
+        dev, n = self.device, self.n
+        csr = [self.offsets, self.columns, self.values]
+        tol2 = self.scalar(self.tol * self.tol)
+        self._rz.zero_()
+        self._pap.zero_()
+        self._rr.zero_()
+        self._bb.zero_()
+        wp.launch(pk.cg_init, dim=n, device=dev, record_tape=False,
+                  inputs=[*csr, self.inv_diag, b, x, self._r, self._z, self._p, self._rz,
+                          self._rr, self._bb])
+        k = 0
+        while k < self.max_iters:
+            wp.launch(pk.cg_matvec, dim=n, device=dev, record_tape=False,
+                      inputs=[*csr, self._p, self._ap, self._pap, k])
+            wp.launch(pk.cg_update, dim=n, device=dev, record_tape=False,
+                      inputs=[self.inv_diag, self._p, self._ap, x, self._r, self._z, self._rz,
+                              self._pap, self._rr, self._bb, tol2, k])
+            wp.launch(pk.cg_direction, dim=n, device=dev, record_tape=False,
+                      inputs=[self._z, self._rz, self._p, k])
+            k += 1
+            if self.check_every > 0 and (k % self.check_every == 0 or k == self.max_iters):
+                if self._converged(k):
+                    break
+        return k
+
+    def _converged(self, k: int) -> bool:
+        rr = self._rr.numpy()[k]
+        bb = self._bb.numpy()[0]
+        return bool(np.all(rr <= (self.tol**2) * bb))
+
+    def _rel_residual(self, k: int) -> float:
+        rr = self._rr.numpy()[k].astype(np.float64)
+        bb = self._bb.numpy()[0].astype(np.float64)
+        rel = np.sqrt(rr / np.where(bb > 0, bb, 1.0))
+        return float(np.max(np.where(bb > 0, rel, np.sqrt(rr))))
+
+    def solve(self, b: wp.array, out: wp.array, which: str = "forward") -> wp.array:
+        """Solve ``L out = b`` (``[n]`` vec3 arrays), not taped (``solve_recorded`` is).
+
+        In tol mode the residual is read back and kept in ``last_stats[which]``; in fixed mode
+        nothing is read back (call ``stats(which)`` to read it on demand).
+        """
+        x = self._x[which]
+        if not self.warm_start:
+            x.zero_()
+        k = self._run(b, x)
+        self._last_k[which] = k
+        wp.copy(out, x)
+        if self.check_every > 0:
+            self.last_stats[which] = SolveStats(k, self._rel_residual(k))
+        return out
+
+    def stats(self, which: str = "forward") -> SolveStats:
+        """Iterations and relative residual of the last ``which`` solve (synchronises)."""
+        k = self._last_k[which]
+        return SolveStats(k, self._rel_residual(k))
+
+    def solve_recorded(self, b: wp.array, out: wp.array, tape: wp.Tape | None = None) -> None:
+        """``out = L⁻¹ b`` recorded on ``tape`` (default: the active tape, if any) with the
+        adjoint ``b.grad += L⁻¹ out.grad`` (L is symmetric). Both arrays need ``requires_grad``."""
+        self.solve(b, out, "forward")
+        tape = tape if tape is not None else active_tape()
+        if tape is None:
+            return
+        if b.grad is None or out.grad is None:
+            raise ValueError("solve_recorded needs b and out created with requires_grad=True")
+
+        lam = wp.zeros_like(out, requires_grad=False)
+
+        def adjoint():
+            self.solve(out.grad, lam, "adjoint")
+            wp.launch(ka.accumulate, dim=self.n, inputs=[lam, b.grad], device=self.device,
+                      record_tape=False)
+
+        tape.record_func(adjoint, arrays=[b, out])
+

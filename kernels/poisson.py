@@ -1,0 +1,208 @@
+"""Conjugate-gradient kernels for ``L X = B`` with a scalar CSR matrix L (symmetric positive
+definite after pinning) and three right-hand-side columns solved together (X, B are ``[n]``
+arrays of 3-vectors; the three columns run as three independent CGs in lockstep, each with its
+own step sizes).
+
+Scalars live on the device in per-iteration history arrays (``rz[k]``, ``pap[k]``, ``rr[k]``,
+all 3-vectors, one component per column), so an iteration never reads anything back to the host:
+a fixed number of iterations can be captured in a CUDA graph. A column whose squared residual
+``rr`` has fallen below ``tol2 * bb`` stops moving (its step is zero), so running extra
+iterations is harmless.
+
+These kernels are not meant to be differentiated by the tape: the solve has an explicit adjoint
+(a second solve with the incoming gradient; L is symmetric), see ``hew.deform``.
+
+The pinning and component-mean kernels handle the Laplacian's null space (one constant per
+connected component): one vertex per component is pinned to make L definite, then each
+component's mean is moved to a prescribed centroid. Those two are differentiable on a tape.
+"""
+
+from typing import Any
+
+import warp as wp
+
+
+@wp.func
+def _cw_div_guarded(a: Any, b: Any, active: Any):
+    # Component-wise a / b where b != 0 and the column is still active, else 0.
+    zero = type(a[0])(0.0)
+    r = type(a)()
+    for c in range(3):
+        if b[c] != zero and active[c] != zero:
+            r[c] = a[c] / b[c]
+    return r
+
+
+@wp.kernel
+def csr_pin_rows_cols(
+    offsets: wp.array(dtype=wp.int32),
+    columns: wp.array(dtype=wp.int32),
+    pinned: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=Any),
+):
+    """Replace row and column p of each pinned vertex by the identity's (keeps L symmetric)."""
+    i = wp.tid()
+    for k in range(offsets[i], offsets[i + 1]):
+        j = columns[k]
+        if pinned[i] != 0 or pinned[j] != 0:
+            if i == j:
+                values[k] = type(values[k])(1.0)
+            else:
+                values[k] = type(values[k])(0.0)
+
+
+@wp.kernel
+def csr_diagonal_inverse(
+    offsets: wp.array(dtype=wp.int32),
+    columns: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=Any),
+    inv_diag: wp.array(dtype=Any),
+):
+    """Jacobi preconditioner: inv_diag[i] = 1 / L_ii."""
+    i = wp.tid()
+    for k in range(offsets[i], offsets[i + 1]):
+        if columns[k] == i:
+            inv_diag[i] = type(values[k])(1.0) / values[k]
+
+
+@wp.kernel
+def mask_pinned(b: wp.array(dtype=Any), pinned: wp.array(dtype=wp.int32), out: wp.array(dtype=Any)):
+    """out = b with the pinned rows set to zero (their solution value is fixed at zero)."""
+    i = wp.tid()
+    if pinned[i] != 0:
+        out[i] = type(b[i])()
+    else:
+        out[i] = b[i]
+
+
+@wp.kernel
+def component_sums(
+    x: wp.array(dtype=Any), component: wp.array(dtype=wp.int32), sums: wp.array(dtype=Any)
+):
+    """sums[c] += x[i] over the vertices i of component c (sums must start at zero)."""
+    i = wp.tid()
+    wp.atomic_add(sums, component[i], x[i])
+
+
+@wp.kernel
+def shift_components(
+    x: wp.array(dtype=Any),
+    component: wp.array(dtype=wp.int32),
+    sums: wp.array(dtype=Any),
+    inv_count: wp.array(dtype=Any),
+    centroids: wp.array(dtype=Any),
+    out: wp.array(dtype=Any),
+):
+    """out[i] = x[i] - mean_c(x) + centroids[c]: component c's vertex mean becomes centroids[c]."""
+    i = wp.tid()
+    c = component[i]
+    out[i] = x[i] - sums[c] * inv_count[c] + centroids[c]
+
+
+@wp.kernel
+def cg_init(
+    offsets: wp.array(dtype=wp.int32),
+    columns: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=Any),
+    inv_diag: wp.array(dtype=Any),
+    b: wp.array(dtype=Any),
+    x: wp.array(dtype=Any),
+    r: wp.array(dtype=Any),
+    z: wp.array(dtype=Any),
+    p: wp.array(dtype=Any),
+    rz: wp.array(dtype=Any),
+    rr: wp.array(dtype=Any),
+    bb: wp.array(dtype=Any),
+):
+    """r = b - L x (x is the warm start), z = M⁻¹ r, p = z; rz[0] = r·z, rr[0] = r·r, bb = b·b."""
+    i = wp.tid()
+    ax = type(x[i])()
+    for k in range(offsets[i], offsets[i + 1]):
+        ax += values[k] * x[columns[k]]
+    ri = b[i] - ax
+    zi = inv_diag[i] * ri
+    r[i] = ri
+    z[i] = zi
+    p[i] = zi
+    wp.atomic_add(rz, 0, wp.cw_mul(ri, zi))
+    wp.atomic_add(rr, 0, wp.cw_mul(ri, ri))
+    bi = b[i]
+    wp.atomic_add(bb, 0, wp.cw_mul(bi, bi))
+
+
+@wp.kernel
+def cg_matvec(
+    offsets: wp.array(dtype=wp.int32),
+    columns: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=Any),
+    p: wp.array(dtype=Any),
+    ap: wp.array(dtype=Any),
+    pap: wp.array(dtype=Any),
+    k: int,
+):
+    """ap = L p; pap[k] += p·ap."""
+    i = wp.tid()
+    s = type(p[i])()
+    for e in range(offsets[i], offsets[i + 1]):
+        s += values[e] * p[columns[e]]
+    ap[i] = s
+    wp.atomic_add(pap, k, wp.cw_mul(p[i], s))
+
+
+@wp.kernel
+def cg_update(
+    inv_diag: wp.array(dtype=Any),
+    p: wp.array(dtype=Any),
+    ap: wp.array(dtype=Any),
+    x: wp.array(dtype=Any),
+    r: wp.array(dtype=Any),
+    z: wp.array(dtype=Any),
+    rz: wp.array(dtype=Any),
+    pap: wp.array(dtype=Any),
+    rr: wp.array(dtype=Any),
+    bb: wp.array(dtype=Any),
+    tol2: Any,
+    k: int,
+):
+    """alpha = rz[k] / pap[k] per active column; x += alpha p; r -= alpha ap; z = M⁻¹ r;
+    rz[k+1] = r·z, rr[k+1] = r·r. A column is active while rr[k] > tol2 * bb."""
+    i = wp.tid()
+    one = type(tol2)(1.0)
+    zero = type(tol2)(0.0)
+    res = rr[k]
+    ref = bb[0]
+    active = type(res)()
+    for c in range(3):
+        if res[c] > tol2 * ref[c]:
+            active[c] = one
+        else:
+            active[c] = zero
+    alpha = _cw_div_guarded(rz[k], pap[k], active)
+    xi = x[i] + wp.cw_mul(alpha, p[i])
+    ri = r[i] - wp.cw_mul(alpha, ap[i])
+    zi = inv_diag[i] * ri
+    x[i] = xi
+    r[i] = ri
+    z[i] = zi
+    wp.atomic_add(rz, k + 1, wp.cw_mul(ri, zi))
+    wp.atomic_add(rr, k + 1, wp.cw_mul(ri, ri))
+
+
+@wp.kernel
+def cg_direction(
+    z: wp.array(dtype=Any),
+    rz: wp.array(dtype=Any),
+    p: wp.array(dtype=Any),
+    k: int,
+):
+    """p = z + beta p with beta = rz[k+1] / rz[k] per column."""
+    i = wp.tid()
+    old = rz[k]
+    new = rz[k + 1]
+    beta = type(old)()
+    zero = type(old[0])(0.0)
+    for c in range(3):
+        if old[c] != zero:
+            beta[c] = new[c] / old[c]
+    p[i] = z[i] + wp.cw_mul(beta, p[i])
+
