@@ -1,0 +1,410 @@
+"""Mesh measurement kernels: self-intersection through a BVH, per-face triangle quality.
+
+Self-intersection follows libigl's ``copyleft::cgal::remesh_self_intersections`` with
+``detect_only=True`` case by case, so that the set of faces it reports is the same:
+
+- degenerate (collinear) faces take part in no pair;
+- two faces sharing three corners (duplicates) never intersect;
+- two faces sharing an edge intersect only when they are coplanar and lie on the same side
+  of the shared edge (a fold flat onto itself);
+- two faces sharing one corner intersect when the edge opposite the shared corner in either
+  face meets the other face (they always touch at the corner itself: that does not count);
+- otherwise two closed triangles intersect when any edge of one meets the other (touching
+  counts, as in CGAL's ``do_intersect``).
+
+Corners are "shared" when they have the same index or exactly the same position (libigl
+compares both). CGAL decides with exact predicates; here every predicate is evaluated in
+float64 with Shewchuk's static error bound, and a result inside the bound is taken as zero
+(degenerate). That agrees with the exact answer whenever the exact determinant is zero (true
+coplanarity: flat folds, planar meshes) or clearly away from zero; only determinants within
+about 1e-15 of their magnitude, but not zero, can differ.
+
+Nothing here is differentiable (BVH queries never give gradients to vertices).
+"""
+
+import warp as wp
+
+# Shewchuk, "Adaptive precision floating-point arithmetic and fast robust geometric
+# predicates" (1997): ccwerrboundA = (3 + 16 eps) eps, o3derrboundA = (7 + 56 eps) eps with
+# eps = 2^-53. A determinant whose magnitude is at most bound * permanent has no certain sign.
+_ORIENT2D_BOUND = wp.constant(wp.float64(3.3306690738754716e-16))
+_ORIENT3D_BOUND = wp.constant(wp.float64(7.771561172376103e-16))
+
+
+@wp.func
+def orient3d(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d) -> int:
+    """Sign (-1, 0, 1) of det[a-d; b-d; c-d]: which side of plane (a, b, c) d lies on."""
+    ad = a - d
+    bd = b - d
+    cd = c - d
+    bdxcdy = bd[0] * cd[1]
+    cdxbdy = cd[0] * bd[1]
+    cdxady = cd[0] * ad[1]
+    adxcdy = ad[0] * cd[1]
+    adxbdy = ad[0] * bd[1]
+    bdxady = bd[0] * ad[1]
+    det = ad[2] * (bdxcdy - cdxbdy) + bd[2] * (cdxady - adxcdy) + cd[2] * (adxbdy - bdxady)
+    permanent = (
+        wp.abs(ad[2]) * (wp.abs(bdxcdy) + wp.abs(cdxbdy))
+        + wp.abs(bd[2]) * (wp.abs(cdxady) + wp.abs(adxcdy))
+        + wp.abs(cd[2]) * (wp.abs(adxbdy) + wp.abs(bdxady))
+    )
+    bound = _ORIENT3D_BOUND * permanent
+    if det > bound:
+        return 1
+    if det < -bound:
+        return -1
+    return 0
+
+
+@wp.func
+def orient2d(a: wp.vec2d, b: wp.vec2d, c: wp.vec2d) -> int:
+    """Sign (-1, 0, 1) of the signed area of the 2D triangle (a, b, c)."""
+    left = (a[0] - c[0]) * (b[1] - c[1])
+    right = (a[1] - c[1]) * (b[0] - c[0])
+    det = left - right
+    bound = _ORIENT2D_BOUND * (wp.abs(left) + wp.abs(right))
+    if det > bound:
+        return 1
+    if det < -bound:
+        return -1
+    return 0
+
+
+@wp.func
+def dominant_axis(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d) -> int:
+    """Axis of the largest normal component of triangle (a, b, c): dropping it projects the
+    triangle's plane onto a coordinate plane without collapsing it."""
+    n = wp.cross(b - a, c - a)
+    nx = wp.abs(n[0])
+    ny = wp.abs(n[1])
+    nz = wp.abs(n[2])
+    if nx >= ny and nx >= nz:
+        return 0
+    if ny >= nz:
+        return 1
+    return 2
+
+
+@wp.func
+def project(p: wp.vec3d, axis: int) -> wp.vec2d:
+    """Drop coordinate ``axis`` (keeping cyclic order, so orientation follows the normal)."""
+    if axis == 0:
+        return wp.vec2d(p[1], p[2])
+    if axis == 1:
+        return wp.vec2d(p[2], p[0])
+    return wp.vec2d(p[0], p[1])
+
+
+@wp.func
+def point_in_triangle_2d(p: wp.vec2d, a: wp.vec2d, b: wp.vec2d, c: wp.vec2d) -> bool:
+    """Closed point-in-triangle test (either winding)."""
+    s1 = orient2d(a, b, p)
+    s2 = orient2d(b, c, p)
+    s3 = orient2d(c, a, p)
+    has_neg = s1 < 0 or s2 < 0 or s3 < 0
+    has_pos = s1 > 0 or s2 > 0 or s3 > 0
+    return not (has_neg and has_pos)
+
+
+@wp.func
+def within_box_2d(p: wp.vec2d, a: wp.vec2d, b: wp.vec2d) -> bool:
+    """Whether p lies in the bounding box of a and b (for p collinear with a, b: on the segment)."""
+    return (
+        p[0] >= wp.min(a[0], b[0])
+        and p[0] <= wp.max(a[0], b[0])
+        and p[1] >= wp.min(a[1], b[1])
+        and p[1] <= wp.max(a[1], b[1])
+    )
+
+
+@wp.func
+def segments_intersect_2d(p1: wp.vec2d, p2: wp.vec2d, p3: wp.vec2d, p4: wp.vec2d) -> bool:
+    """Closed segment-segment test in 2D (touching and collinear overlap count)."""
+    d1 = orient2d(p3, p4, p1)
+    d2 = orient2d(p3, p4, p2)
+    d3 = orient2d(p1, p2, p3)
+    d4 = orient2d(p1, p2, p4)
+    if d1 * d2 < 0 and d3 * d4 < 0:
+        return True
+    if d1 == 0 and within_box_2d(p1, p3, p4):
+        return True
+    if d2 == 0 and within_box_2d(p2, p3, p4):
+        return True
+    if d3 == 0 and within_box_2d(p3, p1, p2):
+        return True
+    if d4 == 0 and within_box_2d(p4, p1, p2):
+        return True
+    return False
+
+
+@wp.func
+def segment_meets_triangle(p: wp.vec3d, q: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d) -> bool:
+    """Whether the closed segment pq meets the closed, non-degenerate triangle abc."""
+    sp = orient3d(a, b, c, p)
+    sq = orient3d(a, b, c, q)
+    if sp * sq > 0:
+        return False  # both ends strictly on one side of the plane
+    if sp == 0 and sq == 0:
+        # Coplanar: an end inside the triangle, or the segment crosses one of its edges.
+        axis = dominant_axis(a, b, c)
+        p2 = project(p, axis)
+        q2 = project(q, axis)
+        a2 = project(a, axis)
+        b2 = project(b, axis)
+        c2 = project(c, axis)
+        if point_in_triangle_2d(p2, a2, b2, c2) or point_in_triangle_2d(q2, a2, b2, c2):
+            return True
+        return (
+            segments_intersect_2d(p2, q2, a2, b2)
+            or segments_intersect_2d(p2, q2, b2, c2)
+            or segments_intersect_2d(p2, q2, c2, a2)
+        )
+    # The segment reaches the plane; its line passes through the closed triangle when it
+    # turns the same way (or not at all) around all three edges.
+    s1 = orient3d(p, q, a, b)
+    s2 = orient3d(p, q, b, c)
+    s3 = orient3d(p, q, c, a)
+    has_neg = s1 < 0 or s2 < 0 or s3 < 0
+    has_pos = s1 > 0 or s2 > 0 or s3 > 0
+    return not (has_neg and has_pos)
+
+
+@wp.func
+def triangles_intersect(
+    a0: wp.vec3d, a1: wp.vec3d, a2: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, b2: wp.vec3d
+) -> bool:
+    """Closed triangle-triangle test: two triangles meet iff an edge of one meets the other
+    (the intersection is convex and its extreme points lie on edges; coplanar too)."""
+    return (
+        segment_meets_triangle(a0, a1, b0, b1, b2)
+        or segment_meets_triangle(a1, a2, b0, b1, b2)
+        or segment_meets_triangle(a2, a0, b0, b1, b2)
+        or segment_meets_triangle(b0, b1, a0, a1, a2)
+        or segment_meets_triangle(b1, b2, a0, a1, a2)
+        or segment_meets_triangle(b2, b0, a0, a1, a2)
+    )
+
+
+@wp.func
+def corner(points: wp.array(dtype=wp.vec3d), face: wp.vec3i, i: int) -> wp.vec3d:
+    return points[face[i]]
+
+
+@wp.func
+def same_position(p: wp.vec3d, q: wp.vec3d) -> bool:
+    return p[0] == q[0] and p[1] == q[1] and p[2] == q[2]
+
+
+@wp.func
+def edge_sharing_pair_intersects(
+    points: wp.array(dtype=wp.vec3d),
+    fa: wp.vec3i,
+    fb: wp.vec3i,
+    sa0: int,
+    sb0: int,
+    sa1: int,
+    sb1: int,
+) -> bool:
+    """Faces sharing corners (sa0 of A = sb0 of B) and (sa1 = sb1): libigl's
+    ``double_shared_vertex``. They intersect only when coplanar, folded onto the same side of
+    the shared edge and overlapping."""
+    a2 = 3 - sa0 - sa1
+    b2 = 3 - sb0 - sb1
+    pa0 = corner(points, fa, sa0)
+    pa1 = corner(points, fa, sa1)
+    pa2 = corner(points, fa, a2)
+    pb0 = corner(points, fb, sb0)
+    pb1 = corner(points, fb, sb1)
+    pb2 = corner(points, fb, b2)
+    if orient3d(pb0, pb1, pb2, pa2) != 0:
+        return False
+    axis = dominant_axis(pa0, pa1, pa2)
+    qa0 = project(pa0, axis)
+    qa1 = project(pa1, axis)
+    qa2 = project(pa2, axis)
+    qb0 = project(pb0, axis)
+    qb1 = project(pb1, axis)
+    qb2 = project(pb2, axis)
+    if orient2d(qa0, qa1, qa2) * orient2d(qb0, qb1, qb2) < 0:
+        return False  # the free corners lie on opposite sides of the shared edge
+    if point_in_triangle_2d(qa2, qb0, qb1, qb2) or point_in_triangle_2d(qb2, qa0, qa1, qa2):
+        return True
+    # Edge of A opposite its shared corner sa0 against the edge of B opposite sb1, and the
+    # edge of A opposite sa1 against the edge of B opposite sb0 (the pairs sharing no corner).
+    ea_p = project(corner(points, fa, (sa0 + 1) % 3), axis)
+    ea_q = project(corner(points, fa, (sa0 + 2) % 3), axis)
+    eb_p = project(corner(points, fb, (sb1 + 1) % 3), axis)
+    eb_q = project(corner(points, fb, (sb1 + 2) % 3), axis)
+    if segments_intersect_2d(ea_p, ea_q, eb_p, eb_q):
+        return True
+    ea_p = project(corner(points, fa, (sa1 + 1) % 3), axis)
+    ea_q = project(corner(points, fa, (sa1 + 2) % 3), axis)
+    eb_p = project(corner(points, fb, (sb0 + 1) % 3), axis)
+    eb_q = project(corner(points, fb, (sb0 + 2) % 3), axis)
+    return segments_intersect_2d(ea_p, ea_q, eb_p, eb_q)
+
+
+@wp.func
+def face_pair_intersects(
+    points: wp.array(dtype=wp.vec3d), faces: wp.array(dtype=wp.vec3i), f: int, g: int
+) -> bool:
+    """Whether non-degenerate faces f and g intersect other than where they are joined."""
+    fa = faces[f]
+    fb = faces[g]
+    shared = int(0)  # noqa: UP018 (Warp: a typed, mutable local)
+    sa0 = int(-1)  # noqa: UP018 (Warp: a typed, mutable local)
+    sb0 = int(-1)  # noqa: UP018 (Warp: a typed, mutable local)
+    sa1 = int(-1)  # noqa: UP018 (Warp: a typed, mutable local)
+    sb1 = int(-1)  # noqa: UP018 (Warp: a typed, mutable local)
+    for ea in range(3):
+        for eb in range(3):
+            if fa[ea] == fb[eb] or same_position(corner(points, fa, ea), corner(points, fb, eb)):
+                if shared == 0:
+                    sa0 = ea
+                    sb0 = eb
+                elif shared == 1:
+                    sa1 = ea
+                    sb1 = eb
+                shared += 1
+    if shared >= 3:
+        return False  # duplicate faces (combinatorial or geometric)
+    if shared == 2:
+        return edge_sharing_pair_intersects(points, fa, fb, sa0, sb0, sa1, sb1)
+    pa0 = corner(points, fa, 0)
+    pa1 = corner(points, fa, 1)
+    pa2 = corner(points, fa, 2)
+    pb0 = corner(points, fb, 0)
+    pb1 = corner(points, fb, 1)
+    pb2 = corner(points, fb, 2)
+    if shared == 1:
+        # They touch at the shared corner; anything else is met by an opposite edge.
+        if segment_meets_triangle(
+            corner(points, fa, (sa0 + 1) % 3), corner(points, fa, (sa0 + 2) % 3), pb0, pb1, pb2
+        ):
+            return True
+        return segment_meets_triangle(
+            corner(points, fb, (sb0 + 1) % 3), corner(points, fb, (sb0 + 2) % 3), pa0, pa1, pa2
+        )
+    return triangles_intersect(pa0, pa1, pa2, pb0, pb1, pb2)
+
+
+@wp.kernel
+def face_bounds(
+    points: wp.array(dtype=wp.vec3d),
+    faces: wp.array(dtype=wp.vec3i),
+    pad: wp.float32,
+    lowers: wp.array(dtype=wp.vec3),
+    uppers: wp.array(dtype=wp.vec3),
+):
+    """Per-face float32 bounding boxes [F], grown by ``pad`` so that rounding from float64
+    never drops a touching pair (the exact test decides afterwards)."""
+    f = wp.tid()
+    face = faces[f]
+    p0 = points[face[0]]
+    p1 = points[face[1]]
+    p2 = points[face[2]]
+    lo = wp.min(wp.min(p0, p1), p2)
+    hi = wp.max(wp.max(p0, p1), p2)
+    grow = wp.vec3(pad, pad, pad)
+    lowers[f] = wp.vec3(wp.float32(lo[0]), wp.float32(lo[1]), wp.float32(lo[2])) - grow
+    uppers[f] = wp.vec3(wp.float32(hi[0]), wp.float32(hi[1]), wp.float32(hi[2])) + grow
+
+
+@wp.kernel
+def degenerate_face_mask(
+    points: wp.array(dtype=wp.vec3d),
+    faces: wp.array(dtype=wp.vec3i),
+    degenerate: wp.array(dtype=wp.int32),
+):
+    """degenerate[f] = 1 when face f's corners are collinear (CGAL's ``is_degenerate``):
+    collinear in 3D iff collinear in all three coordinate-plane projections."""
+    f = wp.tid()
+    face = faces[f]
+    p0 = points[face[0]]
+    p1 = points[face[1]]
+    p2 = points[face[2]]
+    flat = int(1)  # noqa: UP018 (Warp: a typed, mutable local)
+    for axis in range(3):
+        if orient2d(project(p0, axis), project(p1, axis), project(p2, axis)) != 0:
+            flat = 0
+    degenerate[f] = wp.int32(flat)
+
+
+@wp.kernel
+def mark_self_intersections(
+    bvh: wp.uint64,
+    points: wp.array(dtype=wp.vec3d),
+    faces: wp.array(dtype=wp.vec3i),
+    lowers: wp.array(dtype=wp.vec3),
+    uppers: wp.array(dtype=wp.vec3),
+    degenerate: wp.array(dtype=wp.int32),
+    face_hit: wp.array(dtype=wp.int32),
+    pair_count: wp.array(dtype=wp.int32),
+):
+    """One thread per face f: test f against every face g > f whose box overlaps f's; mark
+    both faces of an intersecting pair in ``face_hit`` [F] (zeroed by the caller) and count
+    the pair in ``pair_count[0]``."""
+    f = wp.tid()
+    if degenerate[f] != 0:
+        return
+    query = wp.bvh_query_aabb(bvh, lowers[f], uppers[f])
+    g = int(0)  # noqa: UP018 (Warp: a typed, mutable local)
+    while wp.bvh_query_next(query, g):
+        if g > f and degenerate[g] == 0:
+            if face_pair_intersects(points, faces, f, g):
+                # Every writer stores the same 1: the race is benign.
+                face_hit[f] = 1
+                face_hit[g] = 1
+                wp.atomic_add(pair_count, 0, 1)
+
+
+@wp.kernel
+def triangle_quality(
+    points: wp.array(dtype=wp.vec3d),
+    faces: wp.array(dtype=wp.vec3i),
+    area: wp.array(dtype=wp.float64),
+    aspect_ratio: wp.array(dtype=wp.float64),
+):
+    """Per-face area [F] and aspect ratio [F] = R / (2 r) (circumradius over twice the
+    inradius) = a b c (a + b + c) / (16 A^2): 1 for an equilateral triangle, growing without
+    bound as it flattens; +inf for a zero-area face."""
+    f = wp.tid()
+    face = faces[f]
+    p0 = points[face[0]]
+    p1 = points[face[1]]
+    p2 = points[face[2]]
+    a = wp.length(p1 - p2)
+    b = wp.length(p2 - p0)
+    c = wp.length(p0 - p1)
+    double_area = wp.length(wp.cross(p1 - p0, p2 - p0))
+    area[f] = wp.float64(0.5) * double_area
+    if double_area > wp.float64(0.0):
+        # 16 A^2 = 4 (2A)^2
+        aspect_ratio[f] = a * b * c * (a + b + c) / (wp.float64(4.0) * double_area * double_area)
+    else:
+        aspect_ratio[f] = wp.float64(wp.inf)
+
+
+@wp.kernel
+def normal_agreement(
+    points: wp.array(dtype=wp.vec3d),
+    reference_points: wp.array(dtype=wp.vec3d),
+    faces: wp.array(dtype=wp.vec3i),
+    cosine: wp.array(dtype=wp.float64),
+):
+    """Per-face cosine [F] between the face normal on ``points`` and on ``reference_points``
+    (same faces): -1 for a face turned over, 0 where either face has zero area."""
+    f = wp.tid()
+    face = faces[f]
+    n = wp.cross(points[face[1]] - points[face[0]], points[face[2]] - points[face[0]])
+    m = wp.cross(
+        reference_points[face[1]] - reference_points[face[0]],
+        reference_points[face[2]] - reference_points[face[0]],
+    )
+    ln = wp.length(n)
+    lm = wp.length(m)
+    if ln > wp.float64(0.0) and lm > wp.float64(0.0):
+        cosine[f] = wp.dot(n, m) / (ln * lm)
+    else:
+        cosine[f] = wp.float64(0.0)
