@@ -377,3 +377,13 @@ def test_clip_score_errors(tiny_clip, tmp_path):
         scorer.score(torch.rand(1, 16, 16, 3) * 2, "a head")
     with pytest.raises(MetricsInputError, match="prompt"):
         scorer.score(torch.rand(1, 16, 16, 3), " ")
+
+
+def test_builtin_head_matches_libigl(device, rng):
+    from hew.templates import get_template
+
+    head = get_template("makehuman")
+    result = assert_matches_libigl(head.vertices, head.faces, device)
+    assert result.ratio == 0.0  # the template is embedded
+    crumpled = head.vertices + rng.normal(scale=5e-4, size=head.vertices.shape)
+    assert assert_matches_libigl(crumpled, head.faces, device).num_pairs > 0
