@@ -131,8 +131,8 @@ class _DeformFunction(torch.autograd.Function):
         gj = wp.to_torch(jw.grad).clone()
         gw = wp.to_torch(ww.grad).clone() if ww is not None else None
         gt = wp.to_torch(tw.grad).clone()
+        # Zero, not reset: torch may run backward on the same graph again (retain_graph).
         ctx.tape.zero()
-        ctx.tape.reset()
         return None, None, gj, gw, gt
 
 

@@ -137,10 +137,13 @@ class PoissonSolver:
         self._pap.zero_()
         self._rr.zero_()
         self._bb.zero_()
+        wp.launch(pk.squared_norms, dim=n, inputs=[b, self._bb], device=dev, record_tape=False)
         wp.launch(pk.cg_init, dim=n, device=dev, record_tape=False,
-                  inputs=[*csr, self.inv_diag, b, x, self._r, self._z, self._p, self._rz,
-                          self._rr, self._bb])
+                  inputs=[*csr, self.inv_diag, b, self._bb, x, self._r, self._z, self._p,
+                          self._rz, self._rr])
         k = 0
+        if self.check_every > 0 and self._converged(0):
+            return 0  # the warm start already meets the tolerance
         while k < self.max_iters:
             wp.launch(pk.cg_matvec, dim=n, device=dev, record_tape=False,
                       inputs=[*csr, self._p, self._ap, self._pap, k])

@@ -100,25 +100,44 @@ def shift_components(
 
 
 @wp.kernel
+def squared_norms(b: wp.array(dtype=Any), bb: wp.array(dtype=Any)):
+    """bb[0] += b·b per column (bb must start at zero)."""
+    i = wp.tid()
+    bi = b[i]
+    wp.atomic_add(bb, 0, wp.cw_mul(bi, bi))
+
+
+@wp.kernel
 def cg_init(
     offsets: wp.array(dtype=wp.int32),
     columns: wp.array(dtype=wp.int32),
     values: wp.array(dtype=Any),
     inv_diag: wp.array(dtype=Any),
     b: wp.array(dtype=Any),
+    bb: wp.array(dtype=Any),
     x: wp.array(dtype=Any),
     r: wp.array(dtype=Any),
     z: wp.array(dtype=Any),
     p: wp.array(dtype=Any),
     rz: wp.array(dtype=Any),
     rr: wp.array(dtype=Any),
-    bb: wp.array(dtype=Any),
 ):
-    """r = b - L x (x is the warm start), z = M⁻¹ r, p = z; rz[0] = r·z, rr[0] = r·r, bb = b·b."""
+    """r = b - L x (x is the warm start), z = M⁻¹ r, p = z; rz[0] = r·z, rr[0] = r·r.
+
+    Columns with b = 0 (bb from ``squared_norms``) have the exact solution 0: their warm start
+    is dropped so that no stale value leaks through (the adjoint of a zero gradient is zero).
+    """
     i = wp.tid()
+    zero = type(values[0])(0.0)
+    keep = type(x[i])()
+    ref = bb[0]
+    for c in range(3):
+        if ref[c] != zero:
+            keep[c] = type(values[0])(1.0)
     ax = type(x[i])()
     for k in range(offsets[i], offsets[i + 1]):
-        ax += values[k] * x[columns[k]]
+        ax += values[k] * wp.cw_mul(keep, x[columns[k]])
+    x[i] = wp.cw_mul(keep, x[i])
     ri = b[i] - ax
     zi = inv_diag[i] * ri
     r[i] = ri
@@ -126,8 +145,6 @@ def cg_init(
     p[i] = zi
     wp.atomic_add(rz, 0, wp.cw_mul(ri, zi))
     wp.atomic_add(rr, 0, wp.cw_mul(ri, ri))
-    bi = b[i]
-    wp.atomic_add(bb, 0, wp.cw_mul(bi, bi))
 
 
 @wp.kernel
