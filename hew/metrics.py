@@ -31,6 +31,7 @@ __all__ = [
     "import_transformers",
     "load_clip",
     "clip_score",
+    "clip_views",
 ]
 
 
@@ -487,3 +488,93 @@ def clip_score(images, prompt: str, model: str | ClipScorer, device: str | None 
     """
     scorer = model if isinstance(model, ClipScorer) else load_clip(model, device)
     return float(scorer.score(images, prompt).mean())
+
+
+def clip_views(
+    vertices: Any,
+    faces: Any,
+    *,
+    views: int = 20,
+    resolution: int = 512,
+    uv: Any | None = None,
+    uv_faces: Any | None = None,
+    texture: Any | None = None,
+    elevation: float = 10.0,
+    fov: float = 40.0,
+    albedo: float = 0.8,
+    device: str | None = None,
+) -> dict[str, Any]:
+    """Render the views the CLIP score is measured on (the paper's protocol: 20 views, geometry
+    with a uniform albedo and appearance with the texture).
+
+    Cameras orbit the mesh's bounding-box centre (+y up, azimuth 0 looking at +z, as
+    ``hew.cameras``) at ``views`` evenly spaced azimuths and ``elevation`` degrees, framing the
+    bounding sphere in a ``fov``-degree view; a light at each camera, white background.
+    ``vertices [V,3]``, ``faces [F,3]``; ``uv [U,2]`` in the OBJ convention (v = 0 at the
+    bottom of the image) with per-corner ``uv_faces [F,3]``; ``texture [Ht,Wt,3]`` uint8 or
+    float in [0,1].
+
+    Returns ``{"geometry": [views,H,W,3]}`` plus ``"appearance"`` when a texture and UVs are
+    given: float32 torch tensors in [0,1].
+    """
+    import torch
+
+    from hew import cameras as cam
+    from hew import render
+
+    v, f = _mesh_arrays(vertices, faces)
+    if views < 1 or resolution < 8:
+        raise MetricsInputError(f"need views >= 1 and resolution >= 8, got {views}, {resolution}")
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    used = v[np.unique(f)]
+    lo, hi = used.min(0), used.max(0)
+    center = (lo + hi) / 2
+    bound = float(np.linalg.norm(used - center, axis=1).max())
+    if not bound > 0:
+        raise MetricsInputError("the mesh has no extent (all vertices coincide)")
+    radius = bound / math.sin(math.radians(fov) / 2) * 1.05
+    cameras = cam.orbit_cameras(
+        azimuth=np.arange(views) * (360.0 / views),
+        elevation=float(elevation),
+        radius=radius,
+        fov_y=fov,
+        target=center.astype(np.float32),
+        near=max(radius - 1.5 * bound, radius * 1e-3),
+        far=radius + 1.5 * bound,
+        device=device,
+    )
+    verts = torch.as_tensor(v, dtype=torch.float32, device=device)
+    tri = torch.as_tensor(f, dtype=torch.int32, device=device)
+    light = cameras.eye - verts.new_tensor(center)
+    light = light / light.norm(dim=-1, keepdim=True)
+    common = dict(light_dir=light, background=1.0, validate=False)
+    out = {
+        "geometry": render.shade(
+            verts, tri, cameras, resolution, mode="lambertian", albedo=albedo, **common
+        )["image"].clamp(0.0, 1.0)
+    }
+    if texture is not None and uv is not None:
+        uv_np = _numpy(uv).astype(np.float64)
+        uv_f = f if uv_faces is None else _numpy(uv_faces)
+        if uv_np.ndim != 2 or uv_np.shape[1] != 2 or _numpy(uv_f).shape != f.shape:
+            raise MetricsInputError("uv must be [U,2] with uv_faces [F,3] (per-corner UVs)")
+        if uv_f.min() < 0 or uv_f.max() >= len(uv_np):
+            raise MetricsInputError("uv_faces index outside uv")
+        tex = _numpy(texture)
+        if tex.ndim != 3 or tex.shape[2] < 3:
+            raise MetricsInputError(f"texture must be [Ht,Wt,3], got {tex.shape}")
+        tex = tex[..., :3].astype(np.float32) / (255.0 if tex.dtype == np.uint8 else 1.0)
+        uv_img = np.stack([uv_np[:, 0], 1.0 - uv_np[:, 1]], axis=1)  # row 0 = top of the image
+        out["appearance"] = render.shade(
+            verts,
+            tri,
+            cameras,
+            resolution,
+            mode="textured",
+            uv=torch.as_tensor(uv_img, dtype=torch.float32, device=device),
+            uv_tri=torch.as_tensor(uv_f, dtype=torch.int32, device=device),
+            tex=torch.as_tensor(np.ascontiguousarray(tex), device=device),
+            **common,
+        )["image"].clamp(0.0, 1.0)
+    return out

@@ -387,3 +387,74 @@ def test_builtin_head_matches_libigl(device, rng):
     assert result.ratio == 0.0  # the template is embedded
     crumpled = head.vertices + rng.normal(scale=5e-4, size=head.vertices.shape)
     assert assert_matches_libigl(crumpled, head.faces, device).num_pairs > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# hew eval
+
+
+def _eval(capsys, *argv):
+    from hew.cli import main
+
+    code = main(["eval", *map(str, argv)])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_eval_json_and_table(tmp_path, capsys, rng):
+    from hew.templates import HeadTemplate, Landmarks
+
+    T, F = join(sphere(2), sphere(2, center=(1.2, 0.1, 0.05)))
+    lf = rng.choice(len(F), 12, replace=False)
+    bc = rng.dirichlet(np.ones(3), size=12)
+    template = tmp_path / "template.npz"
+    HeadTemplate(
+        name="spheres", vertices=T, faces=F, landmarks=Landmarks(np.arange(12), lf, bc)
+    ).save_npz(template)
+    scale = rng.uniform(1.1, 1.5)
+    mesh = tmp_path / "mesh.ply"
+    trimesh.Trimesh(T * scale, F, process=False).export(mesh)
+
+    code, out, _ = _eval(capsys, mesh, "--template", template, "--json")
+    assert code == 0
+    report = json.loads(out)
+    assert report["schema"] == "hew.eval/1"
+    assert report["mesh"] == {"path": str(mesh), "vertices": len(T), "faces": len(F)}
+    mask, pairs = libigl_self_intersections(T * scale, F)
+    assert report["self_intersection"]["ratio"] == pytest.approx(mask.mean())
+    assert report["self_intersection"]["faces"] == mask.sum()
+    assert report["self_intersection"]["pairs"] == pairs
+    assert set(report["aspect_ratio"]) == {"min", "p05", "median", "mean", "p95", "max"}
+    t = report["template"]
+    assert t["flipped_faces"] == 0
+    assert t["area_ratio"]["median"] == pytest.approx(scale**2)
+    p = metrics.landmark_positions(T, F, lf, bc)
+    d = np.linalg.norm(p * scale - p, axis=1)
+    drift = t["landmark_drift"]
+    assert drift["landmarks"] == 12
+    assert drift["mean"] == pytest.approx(d.mean()) and drift["max"] == pytest.approx(d.max())
+    assert drift["rms_relative"] == pytest.approx(
+        np.sqrt((d**2).mean()) / np.linalg.norm(T.max(0) - T.min(0))
+    )
+    assert report["clip"] is None
+
+    code, out, _ = _eval(capsys, mesh)
+    assert code == 0
+    assert "self-intersection" in out and f"{100 * mask.mean():.2f} %" in out
+
+
+def test_eval_errors(tmp_path, capsys):
+    V, F = sphere(1)
+    mesh = tmp_path / "mesh.ply"
+    trimesh.Trimesh(V, F, process=False).export(mesh)
+    other = tmp_path / "other.ply"
+    trimesh.Trimesh(*sphere(2), process=False).export(other)
+    code, _, err = _eval(capsys, mesh, "--template", other)
+    assert code == 1 and "topology" in err
+    code, _, err = _eval(capsys, mesh, "--prompt", "a head")
+    assert code == 1 and "--clip" in err
+    code, _, err = _eval(capsys, tmp_path / "missing.obj")
+    assert code == 1 and "no mesh file" in err
+    code, _, err = _eval(capsys, mesh, "--prompt", "a head", "--clip", tmp_path / "no-clip")
+    assert code == 1 and "does not exist" in err
+
