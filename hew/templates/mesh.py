@@ -1,8 +1,8 @@
 """Any triangle mesh as a template: OBJ, PLY, OFF, GLB/glTF through trimesh.
 
-The file's vertex order is kept exactly (``process=False``: trimesh neither merges nor
-reorders vertices), so per-vertex data made for the file still lines up; faces that are quads or
-polygons are split into triangles by trimesh. UVs come through as per-corner UVs. The mesh is
+The file's vertex order is kept exactly, so per-vertex data made for the file still lines up:
+OBJ is read by ``hew.io.read_obj`` (per-corner UVs kept, polygons fan-split), the other formats
+by trimesh with ``process=False`` (no merging or reordering; one UV per vertex there). The mesh is
 validated (``hew.validate``); pass ``repair=True`` to drop unreferenced vertices and degenerate
 faces and to re-orient inconsistent faces, with the index maps recorded in ``source_vertex`` /
 ``source_face``.
@@ -92,25 +92,44 @@ def load_mesh_template(
         raise TemplateError(
             f"{path}: unsupported mesh format; use one of {', '.join(MESH_SUFFIXES)}"
         )
-    try:
-        loaded = trimesh.load(str(path), process=False, maintain_order=True)
-    except Exception as exc:  # trimesh raises many types for malformed files
-        raise TemplateError(f"{path}: trimesh could not read it ({exc})") from exc
-    mesh = _as_single_mesh(loaded, path)
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    uv, material = _texture_of(mesh)
+    uv_faces = None
+    if path.suffix.lower() == ".obj":
+        # Our own reader: trimesh would split vertices at UV seams and renumber them.
+        from hew.io import read_image, read_obj
+
+        try:
+            obj = read_obj(path)
+        except (ValueError, IndexError) as exc:
+            raise TemplateError(f"{path}: malformed OBJ ({exc})") from exc
+        vertices, faces, uv, uv_faces = obj["vertices"], obj["faces"], obj["uv"], obj["uv_faces"]
+        material = Material()
+        if obj["texture"] is not None and Path(obj["texture"]).exists():
+            material.texture = read_image(obj["texture"])[..., :3]
+    else:
+        try:
+            loaded = trimesh.load(str(path), process=False, maintain_order=True)
+        except Exception as exc:  # trimesh raises many types for malformed files
+            raise TemplateError(f"{path}: trimesh could not read it ({exc})") from exc
+        mesh = _as_single_mesh(loaded, path)
+        vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        faces = np.asarray(mesh.faces, dtype=np.int64)
+        uv, material = _texture_of(mesh)
+        if uv is not None and len(uv) == len(vertices):
+            uv_faces = faces.copy()  # trimesh gives one UV per vertex
+        else:
+            uv = None
     source_vertex = np.arange(len(vertices))
     source_face = np.arange(len(faces))
     if repair:
         bad = degenerate_faces(vertices, faces)
         faces, kept = remove_faces(faces, bad)
         source_face = source_face[kept]
-        faces, _ = orient_faces_consistently(faces)
+        faces, flipped = orient_faces_consistently(faces)
+        if uv_faces is not None:
+            uv_faces = uv_faces[kept]
+            uv_faces = np.where(flipped[:, None], uv_faces[:, [0, 2, 1]], uv_faces)
         vertices, faces, _, new_to_old = remove_unreferenced_vertices(vertices, faces)
         source_vertex = new_to_old
-        if uv is not None:
-            uv = uv[new_to_old]
     try:
         validate_mesh(vertices, faces)
     except MeshError as exc:
@@ -120,11 +139,6 @@ def load_mesh_template(
             else " (repair=True drops degenerate faces and unreferenced vertices and re-orients)"
         )
         raise MeshError(f"{path}: {exc}{hint}", exc.problems) from exc
-    # trimesh gives UVs per vertex (it splits vertices at UV seams only when processing, which
-    # we turned off, so a seam shows as one UV per vertex); store them per corner.
-    uv_faces = faces.copy() if uv is not None and len(uv) == len(vertices) else None
-    if uv_faces is None:
-        uv = None
     return HeadTemplate(
         name=name or path.stem,
         vertices=vertices,
