@@ -373,21 +373,21 @@ def write_glb(
 
     skin = template.skin if include_skin else None
     if skin is not None:
-        joints = skin.vertex_joints[src]
-        weights = skin.vertex_weights[src]
-        k = joints.shape[1]
-        if k > 4:  # glTF's JOINTS_0/WEIGHTS_0 hold four influences: keep the largest
-            order = np.argsort(-weights, axis=1)[:, :4]
-            joints, weights = (
-                np.take_along_axis(joints, order, 1),
-                np.take_along_axis(weights, order, 1),
-            )
-        elif k < 4:
-            joints = np.pad(joints, ((0, 0), (0, 4 - k)))
-            weights = np.pad(weights, ((0, 0), (0, 4 - k)))
-        weights = np.where(weights > 0, weights, 0.0)
+        # Merge repeated joints of a vertex (glTF forbids duplicates), keep the four largest.
+        nj = len(skin.joint_names)
+        dense = np.zeros((len(src), nj))
+        rows = np.repeat(np.arange(len(src))[:, None], skin.vertex_joints.shape[1], 1)
+        np.add.at(dense, (rows, skin.vertex_joints[src]), np.maximum(skin.vertex_weights[src], 0))
+        if nj < 4:
+            dense = np.pad(dense, ((0, 0), (0, 4 - nj)))
+        joints = np.argsort(-dense, axis=1, kind="stable")[:, :4]
+        weights = np.take_along_axis(dense, joints, 1)
+        if np.any(weights.sum(1) <= 0):
+            raise ExportError("skin: some vertices have no positive joint weight")
         weights = weights / weights.sum(1, keepdims=True)
-        joints = np.where(weights > 0, joints, 0)
+        # argsort gives distinct joints per vertex; padding slots (fewer than 4 joints) point
+        # at joint 0 with weight 0.
+        joints = np.where(joints < nj, joints, 0)
         w32 = weights.astype(np.float32)
         w32[:, 0] += np.float32(1.0) - w32.sum(1)  # sum to 1 in float32 as the validator checks
         jtype = np.uint8 if len(skin.joint_names) < 256 else np.uint16
