@@ -307,5 +307,44 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+@_command("template", "List the built-in templates, or export one with all its attributes.")
+def _add_template(p: argparse.ArgumentParser) -> None:
+    p.add_argument("template", nargs="?", help="built-in name (see --list) or a template file "
+                   "(FLAME .pkl, .npz, .obj, .ply, .off, .glb)")  # fmt: skip
+    p.add_argument("--list", action="store_true", help="list the built-in templates")
+    p.add_argument(
+        "--out",
+        help="output .obj (+ .mtl, texture PNG) or .glb (morph targets, skin); "
+        "<stem>.landmarks.json and <stem>.parts.json are written beside it",
+    )
+    p.add_argument("--landmark-embedding", help="FLAME: MediaPipe landmark embedding .npz")
+    p.set_defaults(run=_run_template)
+
+
+def _run_template(args: argparse.Namespace) -> int:
+    from hew.templates import get_template, list_templates
+
+    if args.list:
+        for name, desc in list_templates().items():
+            print(f"{name:12s} {desc}")
+        return 0
+    if not args.template:
+        raise ValueError("give a template name or path (or --list)")
+    kwargs = {"landmark_embedding": args.landmark_embedding} if args.landmark_embedding else {}
+    template = get_template(args.template, **kwargs)
+    parts = ", ".join(template.part_names) or "none"
+    print(
+        f"{template.name}: {template.num_vertices} vertices, {template.num_faces} triangles, "
+        f"{len(template.blendshapes)} blendshapes, "
+        f"{0 if template.landmarks is None else len(template.landmarks)} landmarks, parts: {parts}"
+    )
+    if args.out:
+        from hew.io import export_template
+
+        for path in export_template(template, args.out):
+            print(f"wrote {path}")
+    return 0
+
+
 if __name__ == "__main__":
     sys.exit(main())
