@@ -1,0 +1,561 @@
+"""Differentiable triangle rasterization kernels: visibility, interpolation, texture, antialias.
+
+Conventions (shared with ``hew.render``, which documents them for users):
+
+- Positions are clip-space ``vec4`` per vertex and view, ``pos[b, v]``; triangles ``vec3i``.
+- Pixel ``(x, y)`` of a ``W x H`` image has its centre at normalised device coordinates
+  ``x_ndc = (2x + 1) / W - 1`` and ``y_ndc = 1 - (2y + 1) / H``: row 0 is the TOP of the image
+  (``y_ndc = +1``), unlike nvdiffrast/OpenGL whose row 0 is at ``y_ndc = -1``.
+- Pixel space (antialias): ``X = (x_ndc + 1) W / 2``, ``Y = (1 - y_ndc) H / 2``; the centre of
+  pixel ``(x, y)`` is ``(x + 0.5, y + 0.5)``.
+- A fragment is kept when ``-1 <= z/w <= 1`` (near and far planes, as OpenGL) and in front of the
+  eye; nearer means smaller ``z/w``.
+- Edge rule: a pixel centre exactly on an edge belongs to the triangle that contains the point
+  displaced infinitesimally towards ``+x_ndc`` (and, for an edge parallel to x, towards
+  ``+y_ndc``, i.e. towards row 0). Edge functions are evaluated from a canonical vertex order so
+  both triangles of a shared edge see bit-identical values: a watertight region is covered
+  exactly once, with no holes and no double coverage.
+- Depth ties (equal quantised depth) go to the lowest triangle index: the visibility key is
+  ``uint64(quantised depth) << 32 | triangle`` reduced with ``atomic_min``, race-free and
+  deterministic.
+- Raster output ``rast[b, y, x] = (u, v, z/w, triangle + 1)``, 0 in all four for background;
+  ``u, v`` are the perspective-correct barycentric weights of the triangle's vertices 0 and 1
+  (vertex 2 has ``1 - u - v``).
+"""
+
+import warp as wp
+
+BACKGROUND_KEY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
+TRIANGLE_MASK = wp.constant(wp.uint64(0xFFFFFFFF))
+# Largest float32 below 2^32: depth in [0, 1] maps into uint32 without overflow.
+DEPTH_SCALE = wp.constant(4294967040.0)
+# Antialias tolerates an edge crossing up to 1/16 pixel outside the pixel pair (as nvdiffrast).
+AA_EPS = wp.constant(0.0625)
+
+WRAP_CLAMP = wp.constant(0)
+WRAP_REPEAT = wp.constant(1)
+
+
+# --------------------------------------------------------------------------------------------
+# Visibility
+
+
+@wp.kernel(enable_backward=False)
+def clear_keys(keys: wp.array3d(dtype=wp.uint64)):
+    """keys[b, y, x] = background. Launch dim (B, H, W)."""
+    b, y, x = wp.tid()
+    keys[b, y, x] = BACKGROUND_KEY
+
+
+@wp.func
+def _lex_less(a: wp.vec3, b: wp.vec3) -> bool:
+    if a[0] != b[0]:
+        return a[0] < b[0]
+    if a[1] != b[1]:
+        return a[1] < b[1]
+    return a[2] < b[2]
+
+
+@wp.func
+def _canonical_edge(a: wp.vec3, b: wp.vec3):
+    """Edge-plane normal a x b computed from the lexicographically smaller endpoint first, and the
+    sign that turns it back into a x b: both triangles of an edge get the same bits."""
+    if _lex_less(b, a):
+        return wp.cross(b, a), -1.0
+    return wp.cross(a, b), 1.0
+
+
+@wp.func
+def _covers(e: float, m: float, n: wp.vec3) -> bool:
+    """Inside test of one edge: m * e > 0, ties broken by the +x (then +y) displacement rule."""
+    if e != 0.0:
+        return m * e > 0.0
+    if n[0] != 0.0:
+        return m * n[0] > 0.0
+    return m * n[1] > 0.0
+
+
+@wp.func
+def _outside_plane(a: float, b: float, c: float) -> bool:
+    return a > 0.0 and b > 0.0 and c > 0.0
+
+
+@wp.kernel(enable_backward=False)
+def rasterize_triangles(
+    pos: wp.array2d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    keys: wp.array3d(dtype=wp.uint64),
+):
+    """Visibility pass, one thread per (view, triangle): scan the triangle's pixel bounding box
+    and atomic_min the packed depth|triangle key of every covered pixel centre.
+
+    Homogeneous (2D-projective) edge functions make triangles that cross the eye plane correct
+    without geometric clipping; such triangles scan the whole image. Launch dim (B, T).
+    """
+    b, t = wp.tid()
+    height = keys.shape[1]
+    width = keys.shape[2]
+    idx = tri[t]
+    p0 = pos[b, idx[0]]
+    p1 = pos[b, idx[1]]
+    p2 = pos[b, idx[2]]
+
+    # Trivial frustum rejection (valid for any sign of w: the triangle is a convex combination).
+    if _outside_plane(p0[0] - p0[3], p1[0] - p1[3], p2[0] - p2[3]):
+        return
+    if _outside_plane(-p0[0] - p0[3], -p1[0] - p1[3], -p2[0] - p2[3]):
+        return
+    if _outside_plane(p0[1] - p0[3], p1[1] - p1[3], p2[1] - p2[3]):
+        return
+    if _outside_plane(-p0[1] - p0[3], -p1[1] - p1[3], -p2[1] - p2[3]):
+        return
+    if _outside_plane(p0[2] - p0[3], p1[2] - p1[3], p2[2] - p2[3]):
+        return
+    if _outside_plane(-p0[2] - p0[3], -p1[2] - p1[3], -p2[2] - p2[3]):
+        return
+    if p0[3] <= 0.0 and p1[3] <= 0.0 and p2[3] <= 0.0:
+        return
+
+    h0 = wp.vec3(p0[0], p0[1], p0[3])
+    h1 = wp.vec3(p1[0], p1[1], p1[3])
+    h2 = wp.vec3(p2[0], p2[1], p2[3])
+    det = wp.dot(h0, wp.cross(h1, h2))
+    if det == 0.0 or not wp.isfinite(det):
+        return
+    sd = wp.sign(det)
+    n0, s0 = _canonical_edge(h1, h2)
+    n1, s1 = _canonical_edge(h2, h0)
+    n2, s2 = _canonical_edge(h0, h1)
+    m0 = s0 * sd
+    m1 = s1 * sd
+    m2 = s2 * sd
+
+    fw = float(width)
+    fh = float(height)
+    x_lo = 0
+    x_hi = width - 1
+    y_lo = 0
+    y_hi = height - 1
+    if p0[3] > 0.0 and p1[3] > 0.0 and p2[3] > 0.0:
+        # Pixel index whose centre is at ndc x: (x + 1) W / 2 - 0.5; one pixel of slack.
+        X0 = (p0[0] / p0[3] + 1.0) * 0.5 * fw - 0.5
+        X1 = (p1[0] / p1[3] + 1.0) * 0.5 * fw - 0.5
+        X2 = (p2[0] / p2[3] + 1.0) * 0.5 * fw - 0.5
+        Y0 = (1.0 - p0[1] / p0[3]) * 0.5 * fh - 0.5
+        Y1 = (1.0 - p1[1] / p1[3]) * 0.5 * fh - 0.5
+        Y2 = (1.0 - p2[1] / p2[3]) * 0.5 * fh - 0.5
+        x_lo = wp.max(x_lo, int(wp.floor(wp.max(wp.min(wp.min(X0, X1), X2), -1.0))))
+        x_hi = wp.min(x_hi, int(wp.ceil(wp.min(wp.max(wp.max(X0, X1), X2), fw))))
+        y_lo = wp.max(y_lo, int(wp.floor(wp.max(wp.min(wp.min(Y0, Y1), Y2), -1.0))))
+        y_hi = wp.min(y_hi, int(wp.ceil(wp.min(wp.max(wp.max(Y0, Y1), Y2), fh))))
+
+    tid = wp.uint64(t)
+    for y in range(y_lo, y_hi + 1):
+        yn = 1.0 - (2.0 * float(y) + 1.0) / fh
+        for x in range(x_lo, x_hi + 1):
+            xn = (2.0 * float(x) + 1.0) / fw - 1.0
+            e0 = xn * n0[0] + yn * n0[1] + n0[2]
+            e1 = xn * n1[0] + yn * n1[1] + n1[2]
+            e2 = xn * n2[0] + yn * n2[1] + n2[2]
+            if _covers(e0, m0, n0) and _covers(e1, m1, n1) and _covers(e2, m2, n2):
+                # lambda_k = E_k / det with E_k = s_k e_k; z/w = sum lambda_k z_k.
+                zw = (s0 * e0 * p0[2] + s1 * e1 * p1[2] + s2 * e2 * p2[2]) / det
+                if zw >= -1.0 and zw <= 1.0:
+                    q = wp.uint32((zw * 0.5 + 0.5) * DEPTH_SCALE)
+                    key = (wp.uint64(q) << wp.uint64(32)) | tid
+                    wp.atomic_min(keys, b, y, x, key)
+
+
+@wp.kernel
+def resolve_pixels(
+    pos: wp.array2d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    keys: wp.array3d(dtype=wp.uint64),
+    rast: wp.array3d(dtype=wp.vec4),
+):
+    """rast[b, y, x] = (u, v, z/w, triangle + 1) of the visible triangle, perspective-correct,
+    zero for background. Differentiable with respect to ``pos``. Launch dim (B, H, W)."""
+    b, y, x = wp.tid()
+    key = keys[b, y, x]
+    out = wp.vec4(0.0)
+    if key != BACKGROUND_KEY:
+        t = wp.int32(key & TRIANGLE_MASK)
+        idx = tri[t]
+        p0 = pos[b, idx[0]]
+        p1 = pos[b, idx[1]]
+        p2 = pos[b, idx[2]]
+        height = rast.shape[1]
+        width = rast.shape[2]
+        pc = wp.vec3(
+            (2.0 * float(x) + 1.0) / float(width) - 1.0,
+            1.0 - (2.0 * float(y) + 1.0) / float(height),
+            1.0,
+        )
+        h0 = wp.vec3(p0[0], p0[1], p0[3])
+        h1 = wp.vec3(p1[0], p1[1], p1[3])
+        h2 = wp.vec3(p2[0], p2[1], p2[3])
+        e0 = wp.dot(pc, wp.cross(h1, h2))
+        e1 = wp.dot(pc, wp.cross(h2, h0))
+        e2 = wp.dot(pc, wp.cross(h0, h1))
+        # The barycentrics of the surface point are lambda / sum(lambda); det cancels.
+        inv = 1.0 / (e0 + e1 + e2)
+        b0 = e0 * inv
+        b1 = e1 * inv
+        b2 = e2 * inv
+        zw = (b0 * p0[2] + b1 * p1[2] + b2 * p2[2]) / (b0 * p0[3] + b1 * p1[3] + b2 * p2[3])
+        out = wp.vec4(b0, b1, zw, float(t + 1))
+    rast[b, y, x] = out
+
+
+# --------------------------------------------------------------------------------------------
+# Interpolation
+
+
+@wp.kernel
+def interpolate_batched(
+    attr: wp.array3d(dtype=float),
+    rast: wp.array3d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    out: wp.array4d(dtype=float),
+):
+    """out[b, y, x, c] = u a0 + v a1 + (1 - u - v) a2 for per-view attributes attr[b, v, c];
+    zero for background. Launch dim (B, H, W, C)."""
+    b, y, x, c = wp.tid()
+    r = rast[b, y, x]
+    t = int(r[3]) - 1
+    value = 0.0
+    if t >= 0:
+        idx = tri[t]
+        value = (
+            r[0] * attr[b, idx[0], c]
+            + r[1] * attr[b, idx[1], c]
+            + (1.0 - r[0] - r[1]) * attr[b, idx[2], c]
+        )
+    out[b, y, x, c] = value
+
+
+@wp.kernel
+def interpolate_shared(
+    attr: wp.array2d(dtype=float),
+    rast: wp.array3d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    out: wp.array4d(dtype=float),
+):
+    """As interpolate_batched for attributes attr[v, c] shared by all views."""
+    b, y, x, c = wp.tid()
+    r = rast[b, y, x]
+    t = int(r[3]) - 1
+    value = 0.0
+    if t >= 0:
+        idx = tri[t]
+        value = (
+            r[0] * attr[idx[0], c] + r[1] * attr[idx[1], c] + (1.0 - r[0] - r[1]) * attr[idx[2], c]
+        )
+    out[b, y, x, c] = value
+
+
+# --------------------------------------------------------------------------------------------
+# Texture
+
+
+@wp.func
+def _texel_index(i: int, n: int, mode: int) -> int:
+    if mode == WRAP_REPEAT:
+        return ((i % n) + n) % n
+    return wp.clamp(i, 0, n - 1)
+
+
+@wp.kernel
+def texture_bilinear(
+    tex: wp.array3d(dtype=float),
+    uv: wp.array4d(dtype=float),
+    mode: int,
+    out: wp.array4d(dtype=float),
+):
+    """Bilinear lookup of a texture tex[row, col, c] at uv[b, y, x, 0:2]; u runs along columns, v
+    along rows, texel (i, j) centred at ((j + 0.5) / W, (i + 0.5) / H). ``mode``: WRAP_CLAMP (edge
+    texels extend outwards) or WRAP_REPEAT (periodic). Differentiable with respect to the texels
+    and to uv. Launch dim (B, H, W, C)."""
+    b, y, x, c = wp.tid()
+    th = tex.shape[0]
+    tw = tex.shape[1]
+    u = uv[b, y, x, 0]
+    v = uv[b, y, x, 1]
+    if mode == WRAP_REPEAT:
+        u = u - wp.floor(u)
+        v = v - wp.floor(v)
+    # Clamping the coordinate keeps the integer conversion defined; outside [-1, n] both taps
+    # land on the edge texel under clamp mode, so the value (and its gradient) is unchanged.
+    fx = wp.clamp(u * float(tw) - 0.5, -1.0, float(tw))
+    fy = wp.clamp(v * float(th) - 0.5, -1.0, float(th))
+    x0f = wp.floor(fx)
+    y0f = wp.floor(fy)
+    ax = fx - x0f
+    ay = fy - y0f
+    ix = int(x0f)
+    iy = int(y0f)
+    c0 = _texel_index(ix, tw, mode)
+    c1 = _texel_index(ix + 1, tw, mode)
+    r0 = _texel_index(iy, th, mode)
+    r1 = _texel_index(iy + 1, th, mode)
+    top = (1.0 - ax) * tex[r0, c0, c] + ax * tex[r0, c1, c]
+    bottom = (1.0 - ax) * tex[r1, c0, c] + ax * tex[r1, c1, c]
+    out[b, y, x, c] = (1.0 - ay) * top + ay * bottom
+
+
+# --------------------------------------------------------------------------------------------
+# Antialias
+
+
+@wp.func
+def _pixel_xy(p: wp.vec4, fw: float, fh: float) -> wp.vec2:
+    return wp.vec2((p[0] / p[3] + 1.0) * 0.5 * fw, (1.0 - p[1] / p[3]) * 0.5 * fh)
+
+
+@wp.func
+def _signed_area(a: wp.vec2, b: wp.vec2, c: wp.vec2) -> float:
+    return (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1])
+
+
+@wp.func
+def _same_sign(a: float, b: float) -> bool:
+    return (a < 0.0) == (b < 0.0)
+
+
+@wp.func
+def _swap_xy(p: wp.vec2, d: int) -> wp.vec2:
+    if d == 1:
+        return wp.vec2(p[1], p[0])
+    return p
+
+
+@wp.func
+def _aa_pair(
+    pos: wp.array2d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    wings: wp.array(dtype=wp.vec3i),
+    rast: wp.array3d(dtype=wp.vec4),
+    b: int,
+    x: int,
+    y: int,
+    d: int,
+):
+    """Analyse the pixel pair (x, y) - (x + 1 - d, y + d) (d = 0: right neighbour, 1: below).
+
+    Returns (alpha, triangle, edge): the pair's pixel 0 gets ``alpha (c1 - c0)`` added when
+    alpha > 0, pixel 1 gets it when alpha < 0; alpha = 0 means no silhouette edge crosses the
+    segment between the two centres. ``edge`` k is the edge opposite vertex k of ``triangle``.
+    """
+    height = rast.shape[1]
+    width = rast.shape[2]
+    x1 = x + 1 - d
+    y1 = y + d
+    alpha = 0.0
+    tsel = -1
+    edge = -1
+    if x1 < width and y1 < height:
+        r0 = rast[b, y, x]
+        r1 = rast[b, y1, x1]
+        t0 = int(r0[3]) - 1
+        t1 = int(r1[3]) - 1
+        if t0 != t1:
+            # The nearer triangle (or the only one) owns the silhouette edge.
+            tsel = t0
+            if t0 < 0 or (t1 >= 0 and r1[2] < r0[2]):
+                tsel = t1
+            ds = 1.0
+            ox = float(x) + 0.5
+            oy = float(y) + 0.5
+            if tsel == t1:
+                ds = -1.0
+                ox = float(x1) + 0.5
+                oy = float(y1) + 0.5
+            idx = tri[tsel]
+            wg = wings[tsel]
+            q0 = pos[b, idx[0]]
+            q1 = pos[b, idx[1]]
+            q2 = pos[b, idx[2]]
+            if q0[3] > 0.0 and q1[3] > 0.0 and q2[3] > 0.0:
+                fw = float(width)
+                fh = float(height)
+                org = wp.vec2(ox, oy)
+                v0 = _pixel_xy(q0, fw, fh) - org
+                v1 = _pixel_xy(q1, fw, fh) - org
+                v2 = _pixel_xy(q2, fw, fh) - org
+                # Opposite (wing) vertices; a boundary edge uses the triangle's own vertex, so
+                # its wing area equals the triangle's and it always counts as silhouette.
+                o0 = v0
+                o1 = v1
+                o2 = v2
+                if wg[0] >= 0:
+                    o0 = _pixel_xy(pos[b, wg[0]], fw, fh) - org
+                if wg[1] >= 0:
+                    o1 = _pixel_xy(pos[b, wg[1]], fw, fh) - org
+                if wg[2] >= 0:
+                    o2 = _pixel_xy(pos[b, wg[2]], fw, fh) - org
+                bb = _signed_area(v0, v1, v2)
+                # Edge k is a silhouette edge when the wing lies on the same side as vertex k.
+                sil0 = _same_sign(_signed_area(o0, v1, v2), bb)
+                sil1 = _same_sign(_signed_area(v0, o1, v2), bb)
+                sil2 = _same_sign(_signed_area(v0, v1, o2), bb)
+                if sil0 or sil1 or sil2:
+                    # Work along +x of a frame where the pair's segment is the x axis.
+                    v0 = _swap_xy(v0, d)
+                    v1 = _swap_xy(v1, d)
+                    v2 = _swap_xy(v2, d)
+                    best = -1.0e30
+                    best_k = -1
+                    for k in range(3):
+                        a = v1
+                        c = v2
+                        if k == 1:
+                            a = v2
+                            c = v0
+                        elif k == 2:
+                            a = v0
+                            c = v1
+                        if (a[1] < 0.0) != (c[1] < 0.0):
+                            dy = c[1] - a[1]
+                            dc = ds * (a[0] * c[1] - a[1] * c[0]) / dy
+                            if dc > best:
+                                best = dc
+                                best_k = k
+                    if best_k >= 0:
+                        a = v1
+                        c = v2
+                        sil = sil0
+                        if best_k == 1:
+                            a = v2
+                            c = v0
+                            sil = sil1
+                        elif best_k == 2:
+                            a = v0
+                            c = v1
+                            sil = sil2
+                        # Edges nearer parallel to the segment are handled by the other pair.
+                        if sil and wp.abs(c[1] - a[1]) >= wp.abs(c[0] - a[0]):
+                            if best > -AA_EPS and best < 1.0 + AA_EPS:
+                                alpha = ds * (0.5 - wp.clamp(best, 0.0, 1.0))
+                                edge = best_k
+    return alpha, tsel, edge
+
+
+@wp.kernel(enable_backward=False)
+def antialias_forward(
+    color: wp.array4d(dtype=float),
+    rast: wp.array3d(dtype=wp.vec4),
+    pos: wp.array2d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    wings: wp.array(dtype=wp.vec3i),
+    out: wp.array4d(dtype=float),
+):
+    """out = color blended across silhouette edges (nvdiffrast's analytic antialias).
+
+    Each pixel gathers the contributions of the four pixel pairs it belongs to, so the result is
+    deterministic and needs no atomics. Launch dim (B, H, W); backward: antialias_backward.
+    """
+    b, y, x = wp.tid()
+    height = rast.shape[1]
+    width = rast.shape[2]
+    channels = color.shape[3]
+    for c in range(channels):
+        out[b, y, x, c] = color[b, y, x, c]
+    for j in range(4):
+        d = j % 2
+        px = x
+        py = y
+        if j >= 2:  # the pair in which this pixel is pixel 1
+            px = x - 1 + d
+            py = y - d
+        if px >= 0 and py >= 0 and px < width and py < height:
+            alpha, tsel, edge = _aa_pair(pos, tri, wings, rast, b, px, py, d)
+            if (alpha > 0.0 and j < 2) or (alpha < 0.0 and j >= 2):
+                qx = px + 1 - d
+                qy = py + d
+                for c in range(channels):
+                    out[b, y, x, c] = out[b, y, x, c] + alpha * (
+                        color[b, qy, qx, c] - color[b, py, px, c]
+                    )
+
+
+@wp.func
+def _pixel_to_clip_grad(p: wp.vec4, g: wp.vec2, fw: float, fh: float) -> wp.vec4:
+    """Chain a pixel-space gradient (dX, dY) to clip space (x, y, z, w)."""
+    iw = 1.0 / p[3]
+    gx = g[0] * 0.5 * fw * iw
+    gy = -g[1] * 0.5 * fh * iw
+    return wp.vec4(gx, gy, 0.0, -(gx * p[0] + gy * p[1]) * iw)
+
+
+@wp.kernel(enable_backward=False)
+def antialias_backward(
+    color: wp.array4d(dtype=float),
+    rast: wp.array3d(dtype=wp.vec4),
+    pos: wp.array2d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    wings: wp.array(dtype=wp.vec3i),
+    grad_out: wp.array4d(dtype=float),
+    grad_color: wp.array4d(dtype=float),
+    grad_pos: wp.array2d(dtype=wp.vec4),
+):
+    """Accumulate d loss / d color and d loss / d pos of antialias_forward. Launch dim (B, H, W);
+    each pixel handles the pairs in which it is pixel 0.
+
+    The crossing point of edge (a, c) with the pair's axis is x_c = (a_x c_y - a_y c_x) / (c_y -
+    a_y) in the swapped frame, alpha = ds / 2 - x_c; the gradient is zero where alpha saturated.
+    """
+    b, y, x = wp.tid()
+    height = rast.shape[1]
+    width = rast.shape[2]
+    channels = color.shape[3]
+    for c in range(channels):
+        wp.atomic_add(grad_color, b, y, x, c, grad_out[b, y, x, c])
+    fw = float(width)
+    fh = float(height)
+    for d in range(2):
+        alpha, tsel, edge = _aa_pair(pos, tri, wings, rast, b, x, y, d)
+        if alpha != 0.0:
+            qx = x + 1 - d
+            qy = y + d
+            tx = x
+            ty = y
+            if alpha < 0.0:
+                tx = qx
+                ty = qy
+            dd = 0.0
+            for c in range(channels):
+                g = grad_out[b, ty, tx, c]
+                dd += g * (color[b, qy, qx, c] - color[b, y, x, c])
+                wp.atomic_add(grad_color, b, qy, qx, c, alpha * g)
+                wp.atomic_add(grad_color, b, y, x, c, -alpha * g)
+            if wp.abs(alpha) < 0.5 and dd != 0.0:
+                idx = tri[tsel]
+                ia = idx[(edge + 1) % 3]
+                ic = idx[(edge + 2) % 3]
+                pa = pos[b, ia]
+                pc = pos[b, ic]
+                # Both centres lie on the frame's axis, so either may serve as the origin.
+                org = wp.vec2(float(x) + 0.5, float(y) + 0.5)
+                a = _swap_xy(_pixel_xy(pa, fw, fh) - org, d)
+                c2 = _swap_xy(_pixel_xy(pc, fw, fh) - org, d)
+                dy = c2[1] - a[1]
+                xc = (a[0] * c2[1] - a[1] * c2[0]) / dy
+                # d loss / d x_c = -dd; derivatives of x_c in the swapped frame.
+                gs = -dd / dy
+                ga = _swap_xy(wp.vec2(gs * c2[1], gs * (xc - c2[0])), d)
+                gc = _swap_xy(wp.vec2(-gs * a[1], gs * (a[0] - xc)), d)
+                wp.atomic_add(grad_pos, b, ia, _pixel_to_clip_grad(pa, ga, fw, fh))
+                wp.atomic_add(grad_pos, b, ic, _pixel_to_clip_grad(pc, gc, fw, fh))
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+
+
+@wp.kernel(enable_backward=False)
+def count_nonfinite_vec4(values: wp.array2d(dtype=wp.vec4), count: wp.array(dtype=wp.int32)):
+    """count[0] += number of entries with a non-finite component. Launch dim values.shape."""
+    i, j = wp.tid()
+    p = values[i, j]
+    if not (wp.isfinite(p[0]) and wp.isfinite(p[1]) and wp.isfinite(p[2]) and wp.isfinite(p[3])):
+        wp.atomic_add(count, 0, 1)

@@ -1,0 +1,686 @@
+"""The rasterizer against independent references: a brute-force float64 ray cast, analytic
+planes and spheres, a numpy bilinear sampler, finite differences, supersampled coverage, and a
+small inverse-rendering problem."""
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+import warp as wp
+
+from hew import render as R
+from hew.cameras import Cameras, look_at, orbit_cameras, perspective
+
+
+def _t(x, device, dtype=torch.float32):
+    return torch.as_tensor(np.array(x), dtype=dtype, device=torch.device(device))
+
+
+def _ray_cast(mvp, verts, faces, height, width):
+    """Nearest hit per pixel centre in float64 (Moller-Trumbore), rays from the near to the far
+    plane (parameter s in [0, 1], which is exactly -1 <= z/w <= 1).
+
+    Returns tri [H, W] (-1 background), weights [H, W, 3] of the hit triangle's vertices, z/w
+    [H, W], the hit parameters of every triangle [H, W, T] (inf on miss) and their weights."""
+    inv = np.linalg.inv(mvp.astype(np.float64))
+    xs = (2.0 * np.arange(width) + 1.0) / width - 1.0
+    ys = 1.0 - (2.0 * np.arange(height) + 1.0) / height
+    yn, xn = np.meshgrid(ys, xs, indexing="ij")
+
+    def unproject(z):
+        p = np.stack([xn, yn, np.full_like(xn, z), np.ones_like(xn)], -1) @ inv.T
+        return p[..., :3] / p[..., 3:]
+
+    o = unproject(-1.0)
+    d = unproject(1.0) - o
+    a, b, c = (verts[faces[:, k]].astype(np.float64) for k in range(3))
+    e1, e2 = b - a, c - a
+    pv = np.cross(d[:, :, None, :], e2[None, None])
+    det = np.einsum("hwtk,tk->hwt", pv, e1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = 1.0 / det
+        tv = o[:, :, None, :] - a[None, None]
+        bu = np.einsum("hwtk,hwtk->hwt", tv, pv) * inv_det
+        qv = np.cross(tv, e1[None, None])
+        bv = np.einsum("hwk,hwtk->hwt", d, qv) * inv_det
+        s = np.einsum("tk,hwtk->hwt", e2, qv) * inv_det
+    weights = np.stack([1.0 - bu - bv, bu, bv], -1)
+    hit = (np.abs(det) > 1e-14) & (weights.min(-1) >= 0) & (s >= 0) & (s <= 1)
+    s = np.where(hit, s, np.inf)
+    tri = np.where(np.isfinite(s.min(-1)), s.argmin(-1), -1)
+    point = o + s.min(-1, initial=np.inf)[..., None].clip(max=1e9) * d
+    clip = np.concatenate([point, np.ones_like(point[..., :1])], -1) @ mvp.astype(np.float64).T
+    zw = clip[..., 2] / clip[..., 3]
+    w_hit = np.take_along_axis(weights, np.maximum(tri, 0)[..., None, None], 2)[:, :, 0]
+    return tri, w_hit, zw, s, weights
+
+
+def _camera(rng, radius=4.0, aspect=1.0, near=1.0, far=10.0):
+    return orbit_cameras(
+        rng.uniform(-180, 180),
+        rng.uniform(-40, 40),
+        radius,
+        rng.uniform(35, 55),
+        aspect=aspect,
+        near=near,
+        far=far,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Visibility
+
+
+@pytest.mark.parametrize("trial", range(3))
+def test_visibility_matches_ray_cast(device, rng, trial):
+    h, w = 36, 44
+    n_tri = 16
+    verts = rng.uniform(-1, 1, (3 * n_tri, 3))
+    # Triangles of varied size around the origin, some interpenetrating.
+    centres = rng.uniform(-0.7, 0.7, (n_tri, 1, 3))
+    verts = (centres + rng.uniform(0.5, 1.2, (n_tri, 1, 1)) * verts.reshape(n_tri, 3, 3)).reshape(
+        -1, 3
+    )
+    faces = np.arange(3 * n_tri).reshape(n_tri, 3)
+    cam = _camera(rng, radius=3.5, aspect=w / h)
+    pos = cam.clip_positions(_t(verts, "cpu")).to(device)
+    rast = R.rasterize(pos, _t(faces, device, torch.int32), (h, w)).cpu().numpy()[0]
+    tri_ref, w_ref, zw_ref, s_all, w_all = _ray_cast(
+        cam.view_projection[0].numpy(), verts, faces, h, w
+    )
+
+    tri_k = rast[..., 3].astype(int) - 1
+    mismatch = np.argwhere(tri_k != tri_ref)
+    for y, x in mismatch:
+        # Only float-level ties may differ: a pixel centre within 1e-5 (barycentric) of an
+        # edge of either triangle, or two hits at equal depth.
+        near_edge = [
+            abs(w_all[y, x, t].min()) < 1e-5 for t in (tri_k[y, x], tri_ref[y, x]) if t >= 0
+        ]
+        depth_tie = (
+            tri_k[y, x] >= 0
+            and tri_ref[y, x] >= 0
+            and abs(s_all[y, x, tri_k[y, x]] - s_all[y, x, tri_ref[y, x]]) < 1e-5
+        )
+        assert any(near_edge) or depth_tie, (
+            f"pixel ({x}, {y}): kernel {tri_k[y, x]}, ray cast {tri_ref[y, x]}"
+        )
+    assert len(mismatch) <= 3
+    covered = (tri_k == tri_ref) & (tri_ref >= 0)
+    assert covered.sum() > 0.1 * h * w  # the scene is actually in view
+    np.testing.assert_allclose(rast[..., 0][covered], w_ref[..., 0][covered], atol=2e-4)
+    np.testing.assert_allclose(rast[..., 1][covered], w_ref[..., 1][covered], atol=2e-4)
+    np.testing.assert_allclose(rast[..., 2][covered], zw_ref[covered], atol=2e-5)
+    assert np.all(rast[tri_k < 0] == 0)
+
+
+def test_near_plane_and_behind_eye(device, rng):
+    """Triangles crossing the near plane and the eye plane are clipped per pixel."""
+    h, w = 32, 32
+    view = look_at(torch.tensor([[0.0, 0.0, 2.0]]), torch.zeros(1, 3))
+    proj = perspective(60.0, 1.0, near=1.0, far=10.0)
+    cam = Cameras(view, proj, torch.tensor([[0.0, 0.0, 2.0]]))
+    verts = np.array(
+        [
+            [-3.0, -1.0, -3.0],
+            [3.0, -1.1, -3.0],
+            [0.3, -0.6, 5.0],  # reaches behind the eye
+            [-1.0, 0.2, 1.5],
+            [1.5, 1.0, 0.5],
+            [0.5, -1.0, 1.2],  # crosses the near plane
+        ]
+    ) + 0.01 * rng.standard_normal((6, 3))
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    pos = cam.clip_positions(_t(verts, "cpu")).to(device)
+    rast = R.rasterize(pos, _t(faces, device, torch.int32), (h, w)).cpu().numpy()[0]
+    tri_ref, _, zw_ref, s_all, w_all = _ray_cast(cam.view_projection[0].numpy(), verts, faces, h, w)
+    tri_k = rast[..., 3].astype(int) - 1
+    bad = tri_k != tri_ref
+    assert (tri_ref == 0).sum() > 50 and (tri_ref == 1).sum() > 20 and (tri_ref < 0).sum() > 20
+    for y, x in np.argwhere(bad):
+        assert any(abs(w_all[y, x, t].min()) < 1e-5 for t in (0, 1)) or abs(zw_ref[y, x]) > 0.9999
+    assert bad.sum() <= 2
+
+
+def _grid_mesh(rng, n=4, lo=-7, step=4, scale=16.0):
+    """Clip-space quads split along random diagonals, random winding; vertex coordinates are
+    multiples of 1/16 placed so that edges and vertices fall exactly on pixel centres of a
+    16 x 16 image."""
+    coords = (lo + step * np.arange(n + 1)) / scale
+    gx, gy = np.meshgrid(coords, coords)
+    verts = np.stack([gx.ravel(), gy.ravel()], -1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    faces = []
+    for i in range(n):
+        for j in range(n):
+            a, b, c, d = idx[i, j], idx[i, j + 1], idx[i + 1, j], idx[i + 1, j + 1]
+            pair = [[a, b, d], [a, d, c]] if rng.random() < 0.5 else [[a, b, c], [b, d, c]]
+            for f in pair:
+                faces.append(f[::-1] if rng.random() < 0.5 else f)
+    return verts, np.array(faces)
+
+
+def _coverage_count_exact(verts2d, faces, h, w):
+    """Number of triangles covering each pixel centre under the documented edge rule, exact in
+    float64 for these dyadic inputs: inside where every barycentric is > 0, or = 0 on an edge
+    whose inside lies towards +x (towards +y for edges parallel to x)."""
+    xs = (2.0 * np.arange(w) + 1.0) / w - 1.0
+    ys = 1.0 - (2.0 * np.arange(h) + 1.0) / h
+    yn, xn = np.meshgrid(ys, xs, indexing="ij")
+    count = np.zeros((h, w), int)
+    owner = np.full((h, w), -1)
+    for t, f in enumerate(faces):
+        p = verts2d[f]
+        d1, d2 = p[1] - p[0], p[2] - p[0]
+        area = d1[0] * d2[1] - d1[1] * d2[0]
+        inside = np.ones((h, w), bool)
+        for k in range(3):
+            a, b = p[(k + 1) % 3], p[(k + 2) % 3]
+            e = ((b[0] - a[0]) * (yn - a[1]) - (b[1] - a[1]) * (xn - a[0])) * np.sign(area)
+            # Gradient of the (positive-inside) edge function: points into the triangle.
+            gx, gy = -(b[1] - a[1]) * np.sign(area), (b[0] - a[0]) * np.sign(area)
+            tie = gx > 0 or (gx == 0 and gy > 0)
+            inside &= (e > 0) | ((e == 0) & tie)
+        count += inside
+        owner[inside] = t
+    return count, owner
+
+
+def test_shared_edges_watertight(device, rng):
+    h = w = 16
+    verts, faces = _grid_mesh(rng)
+    count, owner = _coverage_count_exact(verts, faces, h, w)
+    xs = (2.0 * np.arange(w) + 1.0) / w - 1.0
+    lo, hi = verts.min(), verts.max()
+    centre_in = (
+        (xs[None, :] >= lo)
+        & (xs[None, :] <= hi)
+        & (xs[::-1][:, None] >= lo)
+        & (xs[::-1][:, None] <= hi)
+    )
+    on_lines = np.abs(((xs * 16 + 7) / 4) % 1) < 1e-12  # centres exactly on grid lines
+    assert on_lines.sum() >= 4  # the construction does put centres on edges
+    # The rule itself covers every interior pixel exactly once; boundary ownership follows it.
+    interior = centre_in & (xs[None, :] < hi) & (xs[::-1][:, None] < hi)
+    assert np.all(count[interior] == 1)
+    assert np.all(count <= 1)
+    for order in (1.0, -1.0):  # depth increasing, then decreasing with the triangle id
+        z = order * np.linspace(-0.5, 0.5, len(faces))
+        # Per-face vertices so each triangle gets its own depth (the edges stay identical).
+        fv = verts[faces.reshape(-1)]
+        pos = np.concatenate([fv, np.repeat(z, 3)[:, None], np.ones((len(fv), 1))], 1)
+        rast = (
+            R.rasterize(
+                _t(pos[None], device),
+                _t(np.arange(len(fv)).reshape(-1, 3), device, torch.int32),
+                (h, w),
+            )
+            .cpu()
+            .numpy()[0]
+        )
+        np.testing.assert_array_equal(rast[..., 3].astype(int) - 1, owner)
+
+
+# --------------------------------------------------------------------------------------------
+# Interpolation
+
+
+def test_interpolate_plane_is_perspective_correct(device, rng):
+    h, w = 40, 48
+    n = rng.standard_normal(3)
+    n /= np.linalg.norm(n)
+    if n[2] < 0:
+        n = -n
+    e1 = np.cross(n, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    verts = np.array([-3 * e1 - 3 * e2, 3 * e1 - 3 * e2, 3 * e1 + 3 * e2, -3 * e1 + 3 * e2])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    cam = orbit_cameras(
+        rng.uniform(-30, 30), rng.uniform(-30, 30), 5.0, 40.0, aspect=w / h, near=1.0, far=20.0
+    )
+    pos = cam.clip_positions(_t(verts, "cpu")).to(device)
+    tri = _t(faces, device, torch.int32)
+    rast = R.rasterize(pos, tri, (h, w))
+    xyz = R.interpolate(_t(verts, device), rast, tri).cpu().numpy()[0]
+    covered = rast[0, ..., 3].cpu().numpy() > 0
+    # Analytic: the ray through each pixel centre meets the plane n . x = 0.
+    mvp = cam.view_projection[0].numpy().astype(np.float64)
+    inv = np.linalg.inv(mvp)
+    xs = (2.0 * np.arange(w) + 1.0) / w - 1.0
+    ys = 1.0 - (2.0 * np.arange(h) + 1.0) / h
+    yn, xn = np.meshgrid(ys, xs, indexing="ij")
+    a = np.stack([xn, yn, -np.ones_like(xn), np.ones_like(xn)], -1) @ inv.T
+    b = np.stack([xn, yn, np.ones_like(xn), np.ones_like(xn)], -1) @ inv.T
+    a, b = a[..., :3] / a[..., 3:], b[..., :3] / b[..., 3:]
+    s = -(a @ n) / ((b - a) @ n)
+    hit = a + s[..., None] * (b - a)
+    assert covered.mean() > 0.5
+    np.testing.assert_allclose(xyz[covered], hit[covered], atol=2e-4)
+    clip = np.concatenate([hit, np.ones_like(hit[..., :1])], -1) @ mvp.T
+    np.testing.assert_allclose(
+        rast[0, ..., 2].cpu().numpy()[covered], (clip[..., 2] / clip[..., 3])[covered], atol=1e-5
+    )
+
+
+def test_interpolate_sphere_normals(device, rng):
+    h = w = 48
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    centre = rng.uniform(-0.2, 0.2, 3)
+    verts = sphere.vertices + centre
+    cam = orbit_cameras(rng.uniform(-180, 180), rng.uniform(-30, 30), 4.0, 40.0, target=centre)
+    pos = cam.clip_positions(_t(verts, "cpu")).to(device)
+    tri = _t(sphere.faces, device, torch.int32)
+    rast = R.rasterize(pos, tri, (h, w))
+    # Shared [V, C] and per-view [B, V, C] attributes give the same images.
+    nrm = R.interpolate(_t(sphere.vertex_normals, device), rast, tri)
+    nrm_b = R.interpolate(_t(sphere.vertex_normals[None], device), rast, tri)
+    torch.testing.assert_close(nrm, nrm_b)
+    origins, dirs = cam.pixel_rays(h, w)
+    o = origins[0].numpy().astype(np.float64) - centre
+    d = dirs[0].numpy().astype(np.float64)
+    bq = (o * d).sum(-1)
+    disc = bq**2 - ((o * o).sum(-1) - 1.0)
+    covered = rast[0, ..., 3].cpu().numpy() > 0
+    assert np.all(disc[covered] > -1e-3)  # the inscribed polyhedron lies inside the sphere
+    t_hit = -bq - np.sqrt(np.maximum(disc, 0))
+    n_ref = o + t_hit[..., None] * d
+    n_k = nrm[0].cpu().numpy()
+    n_k /= np.linalg.norm(n_k, axis=-1, keepdims=True).clip(1e-12)
+    cos = (n_k * n_ref).sum(-1)[covered & (disc > 0.05)]
+    assert cos.min() > 0.998
+    # Background pixels miss the sphere.
+    assert np.all(disc[~covered] < 0.05)
+
+
+# --------------------------------------------------------------------------------------------
+# Gradients
+
+
+def _fd(f, x, idx, eps):
+    x0 = x.clone()
+    xp, xm = x0.clone(), x0.clone()
+    xp.view(-1)[idx] += eps
+    xm.view(-1)[idx] -= eps
+    return (f(xp) - f(xm)) / (2 * eps)
+
+
+def _patch(rng, n=4):
+    """A bumpy grid mesh in clip space spanning beyond the image, so every pixel is interior."""
+    g = np.linspace(-1.4, 1.4, n + 1)
+    gx, gy = np.meshgrid(g, g)
+    v = np.stack([gx.ravel(), gy.ravel()], -1) + 0.08 * rng.standard_normal(((n + 1) ** 2, 2))
+    wgt = rng.uniform(1.5, 2.5, (n + 1) ** 2)
+    z = rng.uniform(-0.5, 0.5, (n + 1) ** 2)
+    pos = np.concatenate([v * wgt[:, None], (z * wgt)[:, None], wgt[:, None]], 1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[:-1, 1:].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[1:, 1:].ravel(),
+    )
+    return pos, np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+
+
+def test_interpolate_gradients_match_finite_differences(device, rng):
+    h, w = 20, 24
+    pos_np, faces = _patch(rng)
+    tri = _t(faces, device, torch.int32)
+    attr = _t(rng.standard_normal((len(pos_np), 3)), device)
+    wts = _t(rng.standard_normal((1, h, w, 3)), device)
+    wz = _t(rng.standard_normal((1, h, w)), device)
+
+    def loss(p, a):
+        rast = R.rasterize(p, tri, (h, w))
+        out = R.interpolate(a, rast, tri)
+        return (out.double() * wts).sum() + (rast[..., 2].double() * wz).sum()
+
+    pos = _t(pos_np[None], device).requires_grad_(True)
+    a = attr.clone().requires_grad_(True)
+    loss(pos, a).backward()
+    ids0 = R.rasterize(pos.detach(), tri, (h, w))[..., 3]
+    checked = 0
+    for idx in rng.permutation(pos.numel()):
+        # Attributes are continuous across shared edges but kinked: compare only where no
+        # pixel centre changes triangle within the step.
+        eps = 1e-3
+        p_pm = [pos.detach().clone() for _ in range(2)]
+        p_pm[0].view(-1)[idx] += eps
+        p_pm[1].view(-1)[idx] -= eps
+        if any(not torch.equal(R.rasterize(q, tri, (h, w))[..., 3], ids0) for q in p_pm):
+            continue
+        fd = _fd(lambda p: loss(p, attr), pos.detach(), int(idx), eps).item()
+        g = pos.grad.view(-1)[idx].item()
+        assert abs(fd - g) < 1e-2 * max(1.0, abs(fd)), (idx, fd, g)
+        checked += 1
+        if checked == 10:
+            break
+    assert checked == 10
+    for idx in rng.choice(a.numel(), 6, replace=False):
+        fd = _fd(lambda x: loss(pos.detach(), x), attr, int(idx), 1e-1).item()
+        assert abs(fd - a.grad.view(-1)[idx].item()) < 1e-3 * max(1.0, abs(fd))
+
+
+def _bilinear_ref(tex, uv, mode):
+    th, tw, _ = tex.shape
+    u, v = uv[..., 0].astype(np.float64), uv[..., 1].astype(np.float64)
+    x, y = u * tw - 0.5, v * th - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    ax, ay = (x - x0)[..., None], (y - y0)[..., None]
+
+    def fix(i, n):
+        return np.mod(i, n) if mode == "wrap" else np.clip(i, 0, n - 1)
+
+    c0, c1, r0, r1 = fix(x0, tw), fix(x0 + 1, tw), fix(y0, th), fix(y0 + 1, th)
+    return (1 - ay) * ((1 - ax) * tex[r0, c0] + ax * tex[r0, c1]) + ay * (
+        (1 - ax) * tex[r1, c0] + ax * tex[r1, c1]
+    )
+
+
+@pytest.mark.parametrize("mode", ["wrap", "clamp"])
+def test_texture_matches_reference_and_gradients(device, rng, mode):
+    th, tw = 6, 8
+    tex = _t(rng.uniform(0, 1, (th, tw, 3)), device)
+    # Keep samples away from texel-centre kinks so finite differences are smooth.
+    cells = rng.integers(-tw, 2 * tw, (1, 5, 4, 2))
+    frac = rng.uniform(0.15, 0.85, (1, 5, 4, 2))
+    uv_np = (cells + 0.5 + frac) / np.array([tw, th])
+    uv = _t(uv_np, device)
+    out = R.texture(tex, uv, mode)
+    expect = _bilinear_ref(tex.cpu().numpy(), uv_np, mode)
+    np.testing.assert_allclose(out.cpu().numpy(), expect, atol=2e-5)
+    if mode == "wrap":
+        torch.testing.assert_close(R.texture(tex, uv + 1.0, mode), out, atol=2e-5, rtol=0)
+    wts = _t(rng.standard_normal(out.shape), device)
+    t_ = tex.clone().requires_grad_(True)
+    u_ = uv.clone().requires_grad_(True)
+    (R.texture(t_, u_, mode) * wts).sum().backward()
+
+    def loss(tt, uu):
+        return (R.texture(tt, uu, mode).double() * wts).sum()
+
+    for idx in rng.choice(uv.numel(), 8, replace=False):
+        fd = _fd(lambda x: loss(tex, x), uv, int(idx), 1e-4).item()
+        assert abs(fd - u_.grad.view(-1)[idx].item()) < 2e-2 * max(1.0, abs(fd))
+    for idx in rng.choice(tex.numel(), 8, replace=False):
+        fd = _fd(lambda x: loss(x, uv), tex, int(idx), 1e-1).item()
+        assert abs(fd - t_.grad.view(-1)[idx].item()) < 1e-3 * max(1.0, abs(fd))
+
+
+def _sphere_clip(rng, device, h, w, subdiv=2, batch=1):
+    sphere = trimesh.creation.icosphere(subdivisions=subdiv)
+    cam = orbit_cameras(
+        rng.uniform(-180, 180, batch), rng.uniform(-30, 30, batch), 3.2, 40.0, aspect=w / h
+    )
+    pos = cam.clip_positions(_t(sphere.vertices, "cpu")).to(device)
+    return sphere, pos, _t(sphere.faces, device, torch.int32)
+
+
+def test_antialias_gradients_match_finite_differences(device, rng):
+    h, w = 24, 28
+    sphere, pos0, tri = _sphere_clip(rng, device, h, w, subdiv=1)
+    wings = R.edge_wings(tri)
+    colors = _t(rng.uniform(0, 1, (len(sphere.vertices), 3)), device)
+    wts = _t(rng.standard_normal((1, h, w, 3)), device)
+
+    def forward(p, c):
+        rast = R.rasterize(p, tri, (h, w))
+        img = R.interpolate(c, rast, tri)
+        return R.antialias(img, rast, p, tri, wings), rast
+
+    pos = pos0.clone().requires_grad_(True)
+    col = colors.clone().requires_grad_(True)
+    out, _ = forward(pos, col)
+    (out * wts).sum().backward()
+    # Silhouette vertices: the gradient is nonzero in x or y.
+    g = pos.grad[0].cpu().numpy()
+    assert np.abs(g[:, :2]).max() > 0
+    eps = 1e-4
+    checked = 0
+    for idx in rng.permutation(pos.numel()):
+        v, k = divmod(int(idx), 4)
+        if k == 2:
+            continue
+        pp, pm = pos0.clone(), pos0.clone()
+        pp.view(-1)[idx] += eps
+        pm.view(-1)[idx] -= eps
+        op, rp = forward(pp, colors)
+        om, rm = forward(pm, colors)
+        if not torch.equal(rp[..., 3], rm[..., 3]):
+            continue  # a pixel centre changed triangle: not differentiable there
+        fd = (((op.double() - om.double()) * wts).sum() / (2 * eps)).item()
+        gk = pos.grad.view(-1)[idx].item()
+        assert abs(fd - gk) < 2e-2 * max(0.5, abs(fd)), (v, k, fd, gk)
+        checked += abs(gk) > 1e-2
+        if checked >= 8:
+            break
+    assert checked >= 4
+    # Colour gradients are linear: exact.
+    for idx in rng.choice(colors.numel(), 5, replace=False):
+        fd = _fd(lambda c: (forward(pos0, c)[0].double() * wts).sum(), colors, int(idx), 0.1).item()
+        assert abs(fd - col.grad.view(-1)[idx].item()) < 1e-3 * max(1.0, abs(fd))
+
+
+def _supersampled_coverage(pos, tri, h, w, s=16):
+    fine = R.rasterize(pos, tri, (h * s, w * s))
+    return (fine[..., 3] > 0).double().reshape(pos.shape[0], h, s, w, s).mean((2, 4))
+
+
+def test_antialias_silhouette_matches_supersampled_coverage(device, rng):
+    """d(antialiased coverage)/d(edge vertex) against finite differences of the exact coverage
+    (16 x 16 supersampling) of a single triangle."""
+    h = w = 24
+    verts = np.array([[-0.6, -0.5], [0.7, -0.3], [-0.1, 0.75]]) + 0.05 * rng.standard_normal((3, 2))
+    wgt = rng.uniform(1.0, 2.0, 3)
+    pos0 = _t(
+        np.concatenate([verts * wgt[:, None], np.zeros((3, 1)), wgt[:, None]], 1)[None], device
+    )
+    tri = _t([[0, 1, 2]], device, torch.int32)
+    wings = R.edge_wings(tri)
+    yy, xx = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    ramp = _t((1.0 + 0.8 * xx / w - 0.5 * yy / h)[None], device, torch.float64)
+
+    def aa_cov(p):
+        rast = R.rasterize(p, tri, (h, w))
+        return R.antialias(R.coverage(rast), rast, p, tri, wings)[..., 0]
+
+    ss = _supersampled_coverage(pos0, tri, h, w)
+    aa = aa_cov(pos0).double()
+    # The antialiased coverage approximates the true area coverage per pixel and in total.
+    assert abs(aa.sum().item() - ss.sum().item()) < 0.01 * ss.sum().item()
+    assert (aa - ss).abs().mean().item() < 0.02
+    pos = pos0.clone().requires_grad_(True)
+    (aa_cov(pos).double() * ramp).sum().backward()
+    fd, g = [], []
+    for v in range(3):
+        for k in (0, 1, 3):
+            idx = v * 4 + k
+            eps = 0.02 * pos0[0, v, 3].item()  # about 0.25 px
+            fd.append(
+                _fd(
+                    lambda p: (_supersampled_coverage(p, tri, h, w) * ramp).sum(), pos0, idx, eps
+                ).item()
+            )
+            g.append(pos.grad.view(-1)[idx].item())
+    fd, g = np.array(fd), np.array(g)
+    # The analytic antialias is a first-order model of coverage (one crossing per pixel pair):
+    # its gradient agrees with exact coverage to a few percent, not to rounding.
+    assert np.linalg.norm(g - fd) < 0.1 * np.linalg.norm(fd), (fd, g)
+    assert np.abs(g - fd).max() < 0.15 * np.abs(fd).max(), (fd, g)
+
+
+def test_edge_wings(rng):
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    f = sphere.faces
+    wings = R.edge_wings(f)
+    assert wings.dtype == np.int32 and np.all(wings >= 0)
+    for t in rng.choice(len(f), 10, replace=False):
+        for k in range(3):
+            a, b = f[t, (k + 1) % 3], f[t, (k + 2) % 3]
+            o = wings[t, k]
+            nb = [s for s in range(len(f)) if s != t and {a, b} <= set(f[s])]
+            assert len(nb) == 1 and o in f[nb[0]] and o not in (a, b)
+    np.testing.assert_array_equal(R.edge_wings(np.array([[0, 1, 2]])), -1)
+    tw = R.edge_wings(torch.as_tensor(f, dtype=torch.int32))
+    assert torch.is_tensor(tw) and np.array_equal(tw.numpy(), wings)
+
+
+# --------------------------------------------------------------------------------------------
+# Warp-array API and capture
+
+
+def _chain_torch(pos, tri, wings, attr, h, w):
+    rast = R.rasterize(pos, tri, (h, w))
+    img = R.interpolate(attr, rast, tri)
+    return R.antialias(img, rast, pos, tri, wings)
+
+
+def test_renderer_tape_matches_torch(device, rng):
+    h, w = 20, 24
+    sphere, pos_t, tri = _sphere_clip(rng, device, h, w, subdiv=1, batch=2)
+    attr_np = rng.uniform(0, 1, (len(sphere.vertices), 2)).astype(np.float32)
+    wts_np = rng.standard_normal((2, h, w, 2)).astype(np.float32)
+    wings = R.edge_wings(tri)
+    p = pos_t.clone().requires_grad_(True)
+    a = _t(attr_np, device).requires_grad_(True)
+    out_t = _chain_torch(p, tri, wings, a, h, w)
+    (out_t * _t(wts_np, device)).sum().backward()
+
+    rend = R.Renderer(sphere.faces, len(sphere.vertices), h, w, batch=2, device=device)
+    pos_w = wp.array(pos_t.detach().cpu().numpy(), dtype=wp.vec4, device=device, requires_grad=True)
+    attr_w = wp.array(attr_np, dtype=float, device=device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        rast = rend.rasterize(pos_w)
+        img = rend.interpolate(attr_w, rast)
+        out = rend.antialias(img, rast, pos_w)
+    np.testing.assert_allclose(out.numpy(), out_t.detach().cpu().numpy(), atol=1e-6)
+    tape.backward(grads={out: wp.array(wts_np, dtype=float, device=device)})
+    np.testing.assert_allclose(pos_w.grad.numpy(), p.grad.cpu().numpy(), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(attr_w.grad.numpy(), a.grad.cpu().numpy(), rtol=1e-4, atol=1e-4)
+
+
+def test_renderer_graph_capture(device, rng):
+    if not device.startswith("cuda"):
+        pytest.skip("CUDA graph capture needs a GPU")
+    h, w = 64, 64
+    sphere, pos_t, tri = _sphere_clip(rng, device, h, w, subdiv=3, batch=4)
+    rend = R.Renderer(sphere.faces, len(sphere.vertices), h, w, batch=4, device=device)
+    pos_w = wp.from_torch(pos_t.contiguous(), dtype=wp.vec4, requires_grad=True)
+    attr = wp.array(
+        sphere.vertex_normals.astype(np.float32), dtype=float, device=device, requires_grad=True
+    )
+    seed = wp.array(
+        rng.standard_normal((4, h, w, 3)).astype(np.float32), dtype=float, device=device
+    )
+    tape = wp.Tape()
+
+    def step():
+        tape.reset()
+        with tape:
+            rast = rend.rasterize(pos_w, validate=False)
+            out = rend.antialias(rend.interpolate(attr, rast), rast, pos_w)
+        tape.zero()
+        tape.backward(grads={out: seed})
+        return out
+
+    out = step()
+    eager_out, eager_grad = out.numpy().copy(), pos_w.grad.numpy().copy()
+    with wp.ScopedCapture(device=device) as cap:
+        step()
+    pos_w.grad.zero_()
+    out.zero_()
+    wp.capture_launch(cap.graph)
+    np.testing.assert_allclose(out.numpy(), eager_out, atol=1e-6)
+    np.testing.assert_allclose(pos_w.grad.numpy(), eager_grad, rtol=1e-4, atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------
+# Inverse rendering
+
+
+def test_inverse_rendering_recovers_translation_and_scale(rng):
+    h = w = 32
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    base = torch.as_tensor(sphere.vertices, dtype=torch.float32)
+    tri = torch.as_tensor(sphere.faces, dtype=torch.int32)
+    wings = R.edge_wings(tri)
+    cams = orbit_cameras([0.0, 90.0, 200.0, 30.0], [0.0, 20.0, -10.0, 60.0], 4.0, 40.0)
+    t_true = torch.as_tensor(rng.uniform(-0.3, 0.3, 3), dtype=torch.float32)
+    s_true = float(rng.uniform(0.7, 1.2))
+
+    def render(t, s):
+        v = base * s + t
+        pos = cams.clip_positions(v)
+        rast = R.rasterize(pos, tri, (h, w), validate=False)
+        mask = R.antialias(R.coverage(rast), rast, pos, tri, wings, validate=False)
+        nrm = R.interpolate(R.vertex_normals(v, tri), rast, tri)
+        nimg = R.antialias(
+            R.normal_image(nrm, R.coverage(rast), cams.view), rast, pos, tri, wings, validate=False
+        )
+        return mask, nimg
+
+    with torch.no_grad():
+        m_ref, n_ref = render(t_true, s_true)
+    t = torch.zeros(3, requires_grad=True)
+    log_s = torch.zeros(1, requires_grad=True)
+    opt = torch.optim.Adam([t, log_s], lr=0.03)
+    for _ in range(150):
+        opt.zero_grad()
+        m, n = render(t, log_s.exp())
+        loss = ((m - m_ref) ** 2).mean() + ((n - n_ref) ** 2).mean()
+        loss.backward()
+        opt.step()
+    assert (t.detach() - t_true).abs().max().item() < 0.03, (t, t_true)
+    assert abs(log_s.exp().item() - s_true) < 0.03, (log_s.exp(), s_true)
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input
+
+
+def test_bad_input_raises_clear_errors(device):
+    dev = torch.device(device)
+    pos = torch.rand(1, 4, 4, device=dev) + torch.tensor([0, 0, 0, 1.0], device=dev)
+    tri = torch.tensor([[0, 1, 2], [1, 2, 3]], dtype=torch.int32, device=dev)
+    with pytest.raises(R.RenderInputError, match="empty mesh"):
+        R.rasterize(pos, tri[:0], (8, 8))
+    with pytest.raises(R.RenderInputError, match="empty mesh"):
+        R.rasterize(pos[:, :0], tri, (8, 8))
+    with pytest.raises(R.RenderInputError, match=r"\[0, 4\)"):
+        R.rasterize(pos, tri + 1, (8, 8))
+    with pytest.raises(R.RenderInputError, match=r"\[0, 4\)"):
+        R.rasterize(pos, tri - 1, (8, 8))
+    for bad in (float("nan"), float("inf")):
+        p = pos.clone()
+        p[0, 2, 1] = bad
+        with pytest.raises(R.RenderInputError, match="non-finite"):
+            R.rasterize(p, tri, (8, 8))
+    for res in ((0, 8), (8, 0), (-1, 4)):
+        with pytest.raises(R.RenderInputError, match="image size"):
+            R.rasterize(pos, tri, res)
+    with pytest.raises(R.RenderInputError, match="float32"):
+        R.rasterize(pos.double(), tri, (8, 8))
+    with pytest.raises(R.RenderInputError, match="int32"):
+        R.rasterize(pos, tri.long(), (8, 8))
+    with pytest.raises(R.RenderInputError, match=r"\[B, V, 4\]"):
+        R.rasterize(pos[0], tri, (8, 8))
+    rast = R.rasterize(pos, tri, (8, 8))
+    with pytest.raises(R.RenderInputError, match="attr"):
+        R.interpolate(torch.rand(1, 4, 2, 3, device=dev), rast, tri)
+    with pytest.raises(R.RenderInputError, match="color"):
+        R.antialias(torch.rand(1, 4, 8, 3, device=dev), rast, pos, tri)
+    with pytest.raises(R.RenderInputError, match="mode"):
+        R.texture(torch.rand(4, 4, 3, device=dev), torch.rand(1, 8, 8, 2, device=dev), "mirror")
+    with pytest.raises(ValueError, match=r"\[0, 4\)"):
+        R.Renderer(np.array([[0, 1, 4]]), 4, 8, 8, device=device)
+    with pytest.raises(ValueError, match="empty mesh"):
+        R.Renderer(np.zeros((0, 3), int), 4, 8, 8, device=device)
+    with pytest.raises(ValueError, match="image size"):
+        R.Renderer(np.array([[0, 1, 2]]), 4, 0, 8, device=device)
+    rend = R.Renderer(np.array([[0, 1, 2]]), 4, 8, 8, device=device)
+    p = pos.clone()
+    p[0, 0, 3] = float("nan")
+    with pytest.raises(R.RenderInputError, match="non-finite"):
+        rend.rasterize(wp.from_torch(p.contiguous(), dtype=wp.vec4))
