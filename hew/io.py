@@ -385,9 +385,9 @@ def write_glb(
         if np.any(weights.sum(1) <= 0):
             raise ExportError("skin: some vertices have no positive joint weight")
         weights = weights / weights.sum(1, keepdims=True)
-        # argsort gives distinct joints per vertex; padding slots (fewer than 4 joints) point
-        # at joint 0 with weight 0.
-        joints = np.where(joints < nj, joints, 0)
+        # argsort gives distinct joints per vertex; zero-weight slots point at joint 0 (the
+        # validator's convention for unused influences).
+        joints = np.where((joints < nj) & (weights > 0), joints, 0)
         w32 = weights.astype(np.float32)
         w32[:, 0] += np.float32(1.0) - w32.sum(1)  # sum to 1 in float32 as the validator checks
         jtype = np.uint8 if len(skin.joint_names) < 256 else np.uint16
