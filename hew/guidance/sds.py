@@ -1,0 +1,780 @@
+"""Score distillation (SDS) with a Stable Diffusion 1.5-family model and ControlNetMediaPipeFace.
+
+The renderer's images are resized to the model's resolution, encoded by the VAE (with gradient),
+noised to a random timestep ``t``, denoised by the ControlNet-conditioned UNet with
+classifier-free guidance, and the residual ``w(t) (eps_hat - eps)`` is handed back as the gradient
+of the latents through the surrogate loss ``0.5 ||z - sg(z - grad)||^2 / B`` (DreamFusion;
+threestudio's and TADA's formulation). Weights come through diffusers from a hub id or a local
+directory; when they cannot be reached, loading fails at once with ``GuidanceUnavailable``, whose
+message names the models and how to point hew at a local copy.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import importlib.util
+import math
+import os
+import socket
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlparse
+
+import torch
+import torch.nn.functional as F
+
+DEFAULT_BASE_MODEL = "SG161222/Realistic_Vision_V5.1_noVAE"
+DEFAULT_VAE = "stabilityai/sd-vae-ft-mse"
+DEFAULT_CONTROLNET = "CrucibleAI/ControlNetMediaPipeFace"
+DEFAULT_CONTROLNET_SUBFOLDER = "diffusion_sd15"
+DEFAULT_NEGATIVE_PROMPT = "unrealistic, blurry, low quality, saturated, low contrast"
+
+# Environment variables that override the default model sources (a hub id or a local directory).
+ENV_BASE_MODEL = "HEW_SD_MODEL"
+ENV_VAE = "HEW_SD_VAE"
+ENV_CONTROLNET = "HEW_CONTROLNET"
+
+# View-dependent prompt suffixes, indexed by ``view_direction``.
+VIEW_SUFFIXES = ("front view", "side view", "back view", "overhead view")
+FRONT, SIDE, BACK, OVERHEAD = range(4)
+
+ANNEAL_SCHEDULES = ("none", "linear", "sqrt")
+WEIGHTINGS = ("sds", "sqrt_alpha", "uniform")
+
+
+class GuidanceUnavailable(RuntimeError):
+    """The diffusion model's weights (or the libraries to run it) cannot be loaded here."""
+
+
+class GuidanceInputError(ValueError):
+    """Images, conditions, cameras or settings given to the guidance are malformed."""
+
+
+# --------------------------------------------------------------------------------------------
+# Model sources
+
+
+def _env_or(name: str, default: str | None) -> str | None:
+    value = os.environ.get(name)
+    if value is None:
+        return default
+    return None if value.strip().lower() in ("", "none") else value
+
+
+@dataclass
+class GuidanceModels:
+    """Where the diffusion components come from: each a hub id or a local directory.
+
+    ``base`` holds ``unet/``, ``text_encoder/``, ``tokenizer/``, ``scheduler/`` (and ``vae/``,
+    used when ``vae`` is None); ``vae`` is a separate VAE (its files at ``vae_subfolder``, default
+    the root); ``controlnet`` the ControlNet (files at ``controlnet_subfolder``; None: plain SDS
+    without ControlNet). A local directory holding the files at its root also works when the
+    subfolder does not exist in it. Defaults come from ``HEW_SD_MODEL``, ``HEW_SD_VAE`` and
+    ``HEW_CONTROLNET`` when set ("none" disables the separate VAE or the ControlNet), else the
+    paper's models. ``local_files_only`` never touches the network (``HF_HUB_OFFLINE=1`` does the
+    same); ``cache_dir`` overrides the Hugging Face cache.
+    """
+
+    base: str = field(default_factory=lambda: _env_or(ENV_BASE_MODEL, DEFAULT_BASE_MODEL))
+    vae: str | None = field(default_factory=lambda: _env_or(ENV_VAE, DEFAULT_VAE))
+    vae_subfolder: str | None = None
+    controlnet: str | None = field(
+        default_factory=lambda: _env_or(ENV_CONTROLNET, DEFAULT_CONTROLNET)
+    )
+    controlnet_subfolder: str | None = DEFAULT_CONTROLNET_SUBFOLDER
+    cache_dir: str | None = None
+    local_files_only: bool = False
+
+    def describe(self) -> str:
+        """One line per component: what hew will load and from where."""
+        vae = self.vae if self.vae else f"{self.base} (subfolder vae)"
+        if self.vae and self.vae_subfolder:
+            vae += f" (subfolder {self.vae_subfolder})"
+        if self.controlnet is None:
+            controlnet = "none"
+        else:
+            controlnet = self.controlnet
+            if self.controlnet_subfolder:
+                controlnet += f" (subfolder {self.controlnet_subfolder})"
+        return (
+            f"  base model  {self.base}  (unet/, text_encoder/, tokenizer/, scheduler/)\n"
+            f"  VAE         {vae}\n"
+            f"  ControlNet  {controlnet}"
+        )
+
+
+def _hub_offline(models: GuidanceModels) -> bool:
+    flag = os.environ.get("HF_HUB_OFFLINE", "").strip().lower()
+    return models.local_files_only or flag in ("1", "true", "yes", "on")
+
+
+def _hub_reachable(timeout: float = 3.0) -> bool:
+    """A quick TCP probe of the hub endpoint, so that an unreachable hub fails in seconds rather
+    than after huggingface_hub's retries (minutes over six components)."""
+    endpoint = os.environ.get("HF_ENDPOINT", "https://huggingface.co")
+    url = urlparse(endpoint)
+    host = url.hostname or "huggingface.co"
+    port = url.port or (80 if url.scheme == "http" else 443)
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def _looks_like_path(source: str) -> bool:
+    # hub ids are "name" or "owner/name"; anything else names a directory
+    return source.startswith(("/", ".", "~")) or "\\" in source or source.count("/") > 1
+
+
+def _unavailable_message(
+    what: str, source: str, subfolder: str | None, tried: list[str], models: GuidanceModels
+) -> str:
+    where = f"'{source}'" + (f" (subfolder '{subfolder}')" if subfolder else "")
+    lines = [f"Stable Diffusion guidance is unavailable: could not load the {what} from {where}."]
+    if tried:
+        lines.append("Tried:")
+        lines.extend(f"  - {t}" for t in tried)
+    lines.append("hew's guidance needs these weights (diffusers format):")
+    lines.append(models.describe())
+    lines.append(
+        "No download is possible here (offline, or the hub is unreachable). To use a local copy:\n"
+        "  1. on a machine with internet, download each model, e.g.\n"
+        f"     hf download {DEFAULT_BASE_MODEL} --local-dir MODELS/rv51\n"
+        f"     hf download {DEFAULT_VAE} --local-dir MODELS/sd-vae-ft-mse\n"
+        f"     hf download {DEFAULT_CONTROLNET} --include '{DEFAULT_CONTROLNET_SUBFOLDER}/*' "
+        "--local-dir MODELS/ControlNetMediaPipeFace\n"
+        "     and copy MODELS here;\n"
+        f"  2. point hew at it: set {ENV_BASE_MODEL}=MODELS/rv51 {ENV_VAE}=MODELS/sd-vae-ft-mse "
+        f"{ENV_CONTROLNET}=MODELS/ControlNetMediaPipeFace\n"
+        "     (or pass GuidanceModels(base=..., vae=..., controlnet=...) in Python).\n"
+        "  Or copy a Hugging Face cache that holds them (HF_HOME) and set HF_HUB_OFFLINE=1."
+    )
+    return "\n".join(lines)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}"[:300]
+
+
+def _import_diffusion_libraries() -> tuple[Any, Any]:
+    """Import diffusers and transformers, or raise GuidanceUnavailable saying what to install."""
+    try:
+        _keep_transformers_off_hew_kernels()
+        diffusers = importlib.import_module("diffusers")
+        transformers = importlib.import_module("transformers")
+    except ImportError as exc:
+        raise GuidanceUnavailable(
+            f"Stable Diffusion guidance needs diffusers and transformers ({_first_line(exc)}); "
+            "install them with `pip install diffusers transformers accelerate safetensors`."
+        ) from exc
+    return diffusers, transformers
+
+
+def _keep_transformers_off_hew_kernels() -> None:
+    """transformers 5 depends on the Hugging Face ``kernels`` package and imports it when its
+    metadata is installed. hew's own top-level ``kernels`` package (Warp kernels) shadows it on
+    ``sys.path`` when running from the repository, and transformers then fails to import with
+    "cannot import name ... from 'kernels'". Hub kernels are optional there, so switch them off
+    before transformers imports its integrations; nothing changes when no clash exists."""
+    spec = importlib.util.find_spec("kernels")
+    if spec is None or spec.origin is None:
+        return
+    try:
+        dist = importlib.metadata.distribution("kernels")
+        hf_origin = Path(str(dist.locate_file("kernels/__init__.py"))).resolve()
+    except importlib.metadata.PackageNotFoundError:
+        return  # transformers finds no version for hew's package and leaves it alone
+    if Path(spec.origin).resolve() == hf_origin:
+        return
+    if "transformers.integrations.hub_kernels" in sys.modules:
+        return  # already imported: it worked or failed before we could help
+    import_utils = importlib.import_module("transformers.utils.import_utils")
+    utils = importlib.import_module("transformers.utils")
+
+    def is_kernels_available(*args, **kwargs) -> bool:
+        return False
+
+    import_utils.is_kernels_available = is_kernels_available
+    utils.is_kernels_available = is_kernels_available
+
+
+def _from_pretrained(
+    cls,
+    what: str,
+    source: str,
+    subfolder: str | None,
+    variants: tuple[str | None, ...],
+    models: GuidanceModels,
+    dtype: torch.dtype | None,
+    extra: dict[str, Any] | None = None,
+    check: Callable[[Any], str | None] | None = None,
+):
+    """Load one component, trying the local copy (or cache) first and the hub second.
+    ``check`` returns why a loaded object is unusable (None when it is fine)."""
+    tried: list[str] = []
+    local_dir = os.path.isdir(os.path.expanduser(source))
+    if local_dir:
+        source = os.path.expanduser(source)
+        if subfolder and not os.path.isdir(os.path.join(source, subfolder)):
+            if os.path.isfile(os.path.join(source, "config.json")):
+                tried.append(f"no subfolder '{subfolder}' in {source}: using its root")
+                subfolder = None
+    elif _looks_like_path(source):
+        raise GuidanceUnavailable(
+            _unavailable_message(what, source, subfolder, [f"no directory {source}"], models)
+        )
+    modes = [True] if (local_dir or _hub_offline(models)) else [True, False]
+    for local_only in modes:
+        if not local_only and not _hub_reachable():
+            tried.append("hub: not reachable from this machine")
+            break
+        for variant in variants:
+            kwargs: dict[str, Any] = {"local_files_only": local_only, **(extra or {})}
+            if subfolder:
+                kwargs["subfolder"] = subfolder
+            if models.cache_dir is not None:
+                kwargs["cache_dir"] = models.cache_dir
+            if variant is not None:
+                kwargs["variant"] = variant
+            if dtype is not None:
+                kwargs["dtype"] = dtype
+            place = "local files" if local_only else "hub"
+            try:
+                loaded = cls.from_pretrained(source, **kwargs)
+            except Exception as exc:  # noqa: BLE001 - every failure becomes one clear message
+                tried.append(f"{place}, variant {variant or 'default'}: {_first_line(exc)}")
+                continue
+            problem = check(loaded) if check is not None else None
+            if problem is None:
+                return loaded
+            tried.append(f"{place}, variant {variant or 'default'}: {problem}")
+    raise GuidanceUnavailable(_unavailable_message(what, source, subfolder, tried, models))
+
+
+def _check_tokenizer(tokenizer) -> str | None:
+    # transformers 5 builds an empty tokenizer, without error, when its files are missing; a
+    # byte-level BPE needs at least its 256 byte symbols.
+    if len(tokenizer) < 256:
+        return f"only {len(tokenizer)} tokens: its vocab.json / merges.txt are missing"
+    return None
+
+
+def load_components(
+    models: GuidanceModels | None = None, dtype: torch.dtype = torch.float32
+) -> dict[str, Any]:
+    """Load unet, vae, text_encoder, tokenizer, scheduler and controlnet (None when
+    ``models.controlnet`` is None) on the CPU in ``dtype``. Raises GuidanceUnavailable, having
+    loaded nothing usable, when any of them cannot be had."""
+    models = models or GuidanceModels()
+    diffusers, transformers = _import_diffusion_libraries()
+    base = models.base
+    parts: dict[str, Any] = {}
+    parts["tokenizer"] = _from_pretrained(
+        transformers.CLIPTokenizer, "tokenizer", base, "tokenizer", (None,), models, None,
+        check=_check_tokenizer,
+    )  # fmt: skip
+    parts["scheduler"] = _from_pretrained(
+        diffusers.DDPMScheduler, "scheduler", base, "scheduler", (None,), models, None
+    )
+    # transformers >= 5 "kernelizes" models by default, fetching replacement layers from the hub
+    # at run time: never wanted here (offline, frozen encoder run once per prompt).
+    version = tuple(int(p) for p in transformers.__version__.split(".")[:2] if p.isdigit())
+    text_extra = {"use_kernels": False} if version >= (4, 54) else {}
+    parts["text_encoder"] = _from_pretrained(
+        transformers.CLIPTextModel, "text encoder", base, "text_encoder", (None, "fp16"), models,
+        dtype, text_extra,
+    )  # fmt: skip
+    parts["unet"] = _from_pretrained(
+        diffusers.UNet2DConditionModel, "UNet", base, "unet", (None, "fp16"), models, dtype
+    )
+    if models.vae:
+        vae_source, vae_subfolder = models.vae, models.vae_subfolder
+    else:
+        vae_source, vae_subfolder = base, "vae"
+    parts["vae"] = _from_pretrained(
+        diffusers.AutoencoderKL, "VAE", vae_source, vae_subfolder, (None, "fp16"), models, dtype
+    )
+    parts["controlnet"] = None
+    if models.controlnet is not None:
+        # The SD 1.5 MediaPipe-face ControlNet ships only fp16 safetensors: try that variant first.
+        parts["controlnet"] = _from_pretrained(
+            diffusers.ControlNetModel, "ControlNet", models.controlnet,
+            models.controlnet_subfolder, ("fp16", None), models, dtype,
+        )  # fmt: skip
+    return parts
+
+
+# --------------------------------------------------------------------------------------------
+# Schedules and weights
+
+
+@dataclass
+class SDSConfig:
+    """Settings of the score distillation.
+
+    guidance_scale: classifier-free guidance scale (100 for SDS, DreamFusion and TADA).
+    conditioning_scale: the ControlNet residual scale.
+    min_step_percent, max_step_percent: t ~ U[min, max] * num_train_timesteps.
+    anneal: "none" keeps that range; "linear" / "sqrt" lower its upper bound from
+        max_step_percent to anneal_end_max_percent as step / total_steps (or its square root)
+        goes from 0 to 1 (coarse structure first, detail later).
+    weighting: w(t) = 1 - alpha_bar ("sds", DreamFusion), sqrt(alpha_bar) (1 - alpha_bar)
+        ("sqrt_alpha", TADA and Fantasia3D), or 1 ("uniform").
+    grad_clip: clamp each entry of the latent gradient to [-grad_clip, grad_clip] (None: off);
+        non-finite entries are always replaced by 0 first.
+    view_prompts: append "front view" / "side view" / "back view" / "overhead view".
+    resolution: render size fed to the VAE (None: the UNet's sample_size times the VAE's scale).
+    sample_posterior: sample the VAE posterior (True, as threestudio) or take its mean.
+    dtype: "float16" / "float32" (None: float16 on CUDA, float32 on CPU).
+    channels_last, compile: speed options for CUDA (torch.compile of UNet and ControlNet).
+    seed: seed of the guidance's own random generator (timesteps, noise, posterior samples).
+    """
+
+    guidance_scale: float = 100.0
+    conditioning_scale: float = 1.0
+    min_step_percent: float = 0.02
+    max_step_percent: float = 0.98
+    anneal: str = "none"
+    anneal_end_max_percent: float = 0.5
+    weighting: str = "sds"
+    grad_clip: float | None = None
+    view_prompts: bool = True
+    resolution: int | None = None
+    sample_posterior: bool = True
+    dtype: str | None = None
+    channels_last: bool = False
+    compile: bool = False
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise GuidanceInputError naming the first bad setting."""
+        if not 0.0 <= self.min_step_percent <= self.max_step_percent <= 1.0:
+            raise GuidanceInputError(
+                "need 0 <= min_step_percent <= max_step_percent <= 1, got "
+                f"{self.min_step_percent} and {self.max_step_percent}"
+            )
+        if self.anneal not in ANNEAL_SCHEDULES:
+            raise GuidanceInputError(
+                f"anneal must be one of {ANNEAL_SCHEDULES}, got {self.anneal!r}"
+            )
+        if self.anneal != "none" and not (
+            self.min_step_percent <= self.anneal_end_max_percent <= self.max_step_percent
+        ):
+            raise GuidanceInputError(
+                "anneal_end_max_percent must lie in [min_step_percent, max_step_percent], got "
+                f"{self.anneal_end_max_percent}"
+            )
+        if self.weighting not in WEIGHTINGS:
+            raise GuidanceInputError(
+                f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}"
+            )
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise GuidanceInputError(f"grad_clip must be positive or None, got {self.grad_clip}")
+        if self.guidance_scale < 0 or self.conditioning_scale < 0:
+            raise GuidanceInputError("guidance_scale and conditioning_scale must be >= 0")
+        if self.dtype not in (None, "float16", "float32", "bfloat16"):
+            raise GuidanceInputError(
+                f"dtype must be float16, float32, bfloat16 or None: {self.dtype}"
+            )
+        if self.resolution is not None and self.resolution < 8:
+            raise GuidanceInputError(f"resolution must be at least 8, got {self.resolution}")
+
+
+def timestep_bounds(config: SDSConfig, step: int, total_steps: int) -> tuple[float, float]:
+    """The annealed range ``(low, high)`` of t as fractions of the training timesteps at
+    ``step`` of ``total_steps`` (see SDSConfig.anneal)."""
+    if total_steps < 1 or not 0 <= step <= total_steps:
+        raise GuidanceInputError(
+            f"need 0 <= step <= total_steps, total_steps >= 1: {step}, {total_steps}"
+        )
+    low, high = config.min_step_percent, config.max_step_percent
+    progress = step / total_steps
+    if config.anneal == "linear":
+        high = high - (high - config.anneal_end_max_percent) * progress
+    elif config.anneal == "sqrt":
+        high = high - (high - config.anneal_end_max_percent) * math.sqrt(progress)
+    return low, high
+
+
+def sds_weight(alphas_cumprod_t: torch.Tensor, weighting: str) -> torch.Tensor:
+    """w(t) from alpha_bar_t [B]: see SDSConfig.weighting."""
+    if weighting == "sds":
+        return 1.0 - alphas_cumprod_t
+    if weighting == "sqrt_alpha":
+        return alphas_cumprod_t.sqrt() * (1.0 - alphas_cumprod_t)
+    if weighting == "uniform":
+        return torch.ones_like(alphas_cumprod_t)
+    raise GuidanceInputError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+
+
+def view_direction(azimuth: torch.Tensor, elevation: torch.Tensor) -> torch.Tensor:
+    """Index into VIEW_SUFFIXES for each camera.
+
+    azimuth [B] degrees, 0 looking at the face from the front, +-180 from behind; elevation [B]
+    degrees, positive above the head. Overhead above 60 degrees elevation; else front for
+    |azimuth| < 45, back for |azimuth| > 135, side between. Returns [B] int64.
+    """
+    az = torch.remainder(azimuth.float() + 180.0, 360.0) - 180.0  # (-180, 180]
+    view = torch.full_like(az, SIDE, dtype=torch.int64)
+    view = torch.where(az.abs() < 45.0, torch.full_like(view, FRONT), view)
+    view = torch.where(az.abs() > 135.0, torch.full_like(view, BACK), view)
+    return torch.where(elevation.float() > 60.0, torch.full_like(view, OVERHEAD), view)
+
+
+def view_prompt(prompt: str, view: int) -> str:
+    """``prompt`` with the suffix of view index ``view``: "a goblin, front view"."""
+    return f"{prompt}, {VIEW_SUFFIXES[view]}"
+
+
+# --------------------------------------------------------------------------------------------
+# The guidance
+
+
+def _default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+class SDSGuidance:
+    """Score distillation from a ControlNet-conditioned Stable Diffusion model.
+
+    Build it with ``SDSGuidance.from_pretrained(GuidanceModels(...), SDSConfig(...))`` (or from
+    components already in memory), give it a prompt with ``set_prompt``, then call it on each
+    batch of renders::
+
+        loss, info = guidance(images, condition, azimuth, elevation, step, total_steps)
+        (lambda_sds * loss).backward()  # d loss / d images is the SDS gradient
+
+    Text embeddings are computed once per prompt (all four view suffixes and the negative
+    prompt); the networks are frozen and run without autograd except the VAE encoder.
+    """
+
+    def __init__(
+        self,
+        unet,
+        vae,
+        scheduler,
+        controlnet=None,
+        text_encoder=None,
+        tokenizer=None,
+        config: SDSConfig | None = None,
+        device: str | torch.device | None = None,
+    ) -> None:
+        self.config = config or SDSConfig()
+        self.config.validate()
+        self.device = torch.device(device) if device is not None else _default_device()
+        if self.config.dtype is not None:
+            self.dtype = getattr(torch, self.config.dtype)
+        else:
+            self.dtype = torch.float16 if self.device.type == "cuda" else torch.float32
+        self.unet, self.vae, self.controlnet = unet, vae, controlnet
+        self.text_encoder, self.tokenizer = text_encoder, tokenizer
+        for module in (unet, vae, controlnet, text_encoder):
+            if module is not None:
+                module.requires_grad_(False)
+                module.eval()
+                if module.dtype != self.dtype:
+                    module.to(dtype=self.dtype)
+                module.to(self.device)
+        if self.config.channels_last:
+            for module in (unet, vae, controlnet):
+                if module is not None:
+                    module.to(memory_format=torch.channels_last)
+        self.scheduler = scheduler
+        self.num_train_timesteps = int(scheduler.config.num_train_timesteps)
+        self.prediction_type = getattr(scheduler.config, "prediction_type", "epsilon")
+        if self.prediction_type not in ("epsilon", "v_prediction", "sample"):
+            raise GuidanceInputError(f"unsupported prediction_type {self.prediction_type!r}")
+        self.alphas_cumprod = scheduler.alphas_cumprod.to(self.device, torch.float32)
+        self.vae_scale = 2 ** (len(vae.config.block_out_channels) - 1)
+        self.resolution = int(self.config.resolution or unet.config.sample_size * self.vae_scale)
+        if self.resolution % self.vae_scale:
+            raise GuidanceInputError(
+                f"resolution {self.resolution} must be a multiple of the VAE's scale "
+                f"{self.vae_scale}"
+            )
+        self.scaling_factor = float(vae.config.scaling_factor)
+        self.shift_factor = float(getattr(vae.config, "shift_factor", None) or 0.0)
+        self.generator = torch.Generator(device=self.device).manual_seed(int(self.config.seed))
+        self._unet_forward, self._controlnet_forward = unet, controlnet
+        if self.config.compile:
+            self._unet_forward = torch.compile(unet)
+            if controlnet is not None:
+                self._controlnet_forward = torch.compile(controlnet)
+        self.prompt: str | None = None
+        self.negative_prompt: str | None = None
+        self._view_embeddings: torch.Tensor | None = None  # [V, L, D], V = 4 or 1
+        self._negative_embeddings: torch.Tensor | None = None  # [1, L, D]
+        self._embedding_cache: dict[str, torch.Tensor] = {}
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        models: GuidanceModels | None = None,
+        config: SDSConfig | None = None,
+        device: str | torch.device | None = None,
+    ) -> SDSGuidance:
+        """Load every component (see GuidanceModels) and build the guidance. Raises
+        GuidanceUnavailable before anything is moved to the device when weights are missing."""
+        config = config or SDSConfig()
+        config.validate()
+        device = torch.device(device) if device is not None else _default_device()
+        if config.dtype is not None:
+            dtype = getattr(torch, config.dtype)
+        else:
+            dtype = torch.float16 if device.type == "cuda" else torch.float32
+        parts = load_components(models, dtype)
+        return cls(config=config, device=device, **parts)
+
+    # ---- prompts
+
+    @torch.no_grad()
+    def encode_text(self, texts: list[str]) -> torch.Tensor:
+        """CLIP text embeddings [len(texts), L, D] (last hidden state, as SD 1.5 uses)."""
+        if self.text_encoder is None or self.tokenizer is None:
+            raise GuidanceInputError(
+                "this guidance has no text encoder: give embeddings with set_text_embeddings"
+            )
+        missing = [t for t in texts if t not in self._embedding_cache]
+        if missing:
+            tokens = self.tokenizer(
+                missing,
+                padding="max_length",
+                max_length=self.tokenizer.model_max_length,
+                truncation=True,
+                return_tensors="pt",
+            )
+            hidden = self.text_encoder(tokens.input_ids.to(self.device))[0]
+            for text, emb in zip(missing, hidden, strict=True):
+                self._embedding_cache[text] = emb.to(self.dtype)
+        return torch.stack([self._embedding_cache[t] for t in texts])
+
+    def set_prompt(self, prompt: str, negative_prompt: str = DEFAULT_NEGATIVE_PROMPT) -> None:
+        """Encode ``prompt`` (with each view suffix when config.view_prompts) and the negative
+        prompt once; later calls reuse the embeddings."""
+        if not isinstance(prompt, str) or not prompt.strip():
+            raise GuidanceInputError("the prompt must be a non-empty string")
+        if self.config.view_prompts:
+            texts = [view_prompt(prompt, v) for v in range(len(VIEW_SUFFIXES))]
+        else:
+            texts = [prompt]
+        self._view_embeddings = self.encode_text(texts)
+        self._negative_embeddings = self.encode_text([negative_prompt or ""])
+        self.prompt, self.negative_prompt = prompt, negative_prompt
+
+    def set_text_embeddings(self, view_embeddings: torch.Tensor, negative: torch.Tensor) -> None:
+        """Give text embeddings directly: view_embeddings [4, L, D] (one per VIEW_SUFFIXES entry)
+        or [1, L, D] (one for every view); negative [1, L, D] (or [L, D])."""
+        if negative.ndim == 2:
+            negative = negative[None]
+        if view_embeddings.ndim != 3 or view_embeddings.shape[0] not in (1, len(VIEW_SUFFIXES)):
+            raise GuidanceInputError(
+                "view_embeddings must be [4, L, D] or [1, L, D], got "
+                f"{tuple(view_embeddings.shape)}"
+            )
+        if negative.shape != (1, *view_embeddings.shape[1:]):
+            raise GuidanceInputError(
+                f"negative must be [1, L, D] = [1, {view_embeddings.shape[1]}, "
+                f"{view_embeddings.shape[2]}], got {tuple(negative.shape)}"
+            )
+        self._view_embeddings = view_embeddings.to(self.device, self.dtype)
+        self._negative_embeddings = negative.to(self.device, self.dtype)
+        self.prompt, self.negative_prompt = None, None
+
+    def text_embeddings(self, azimuth: torch.Tensor, elevation: torch.Tensor) -> torch.Tensor:
+        """Conditional embeddings per camera [B, L, D], picked by view direction."""
+        if self._view_embeddings is None:
+            raise GuidanceInputError("no prompt: call set_prompt (or set_text_embeddings) first")
+        if self._view_embeddings.shape[0] == 1:
+            return self._view_embeddings.expand(azimuth.shape[0], -1, -1)
+        return self._view_embeddings[view_direction(azimuth, elevation)]
+
+    # ---- the pieces of one step
+
+    def sample_timesteps(self, batch: int, step: int, total_steps: int) -> torch.Tensor:
+        """Integer timesteps [B] drawn uniformly from the annealed range."""
+        low, high = timestep_bounds(self.config, step, total_steps)
+        t_low = int(round(low * (self.num_train_timesteps - 1)))
+        t_high = max(t_low, int(round(high * (self.num_train_timesteps - 1))))
+        return torch.randint(
+            t_low, t_high + 1, (batch,), generator=self.generator, device=self.device
+        )
+
+    def encode_images(self, images: torch.Tensor) -> torch.Tensor:
+        """Latents [B, 4, R/s, R/s] float32 of images [B, H, W, 3] in [0, 1], with gradient."""
+        x = images.permute(0, 3, 1, 2)
+        if x.shape[-2:] != (self.resolution, self.resolution):
+            x = F.interpolate(
+                x, (self.resolution, self.resolution), mode="bilinear", align_corners=False
+            )
+        x = (x * 2.0 - 1.0).to(self.device, self.dtype)
+        posterior = self.vae.encode(x).latent_dist
+        z = (
+            posterior.sample(generator=self.generator)
+            if self.config.sample_posterior
+            else posterior.mean
+        )
+        return (z.float() - self.shift_factor) * self.scaling_factor
+
+    def prepare_condition(self, condition: torch.Tensor) -> torch.Tensor:
+        """ControlNet input [B, 3, R, R] in [0, 1] from condition images [B, H, W, 3] in [0, 1]
+        (nearest resize: lines keep their colours; draw at R to keep their thickness)."""
+        c = condition.permute(0, 3, 1, 2).float()
+        if c.shape[-2:] != (self.resolution, self.resolution):
+            c = F.interpolate(c, (self.resolution, self.resolution), mode="nearest-exact")
+        return c.to(self.device, self.dtype)
+
+    @torch.no_grad()
+    def predict_noise(
+        self,
+        latents_noisy: torch.Tensor,
+        timesteps: torch.Tensor,
+        text: torch.Tensor,
+        condition: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Classifier-free guided noise estimate eps_hat [B, 4, h, w] float32.
+
+        latents_noisy [B, 4, h, w]; timesteps [B] int; text [B, L, D] conditional embeddings;
+        condition [B, 3, R, R] ControlNet input (None: no ControlNet). The unconditional half
+        uses the negative prompt; the ControlNet residuals apply to both halves (as diffusers'
+        pipeline does without guess mode).
+        """
+        batch = latents_noisy.shape[0]
+        x = torch.cat([latents_noisy, latents_noisy]).to(self.dtype)
+        t = torch.cat([timesteps, timesteps])
+        emb = torch.cat([text, self._negative_embeddings.expand(batch, -1, -1)])
+        extra: dict[str, Any] = {}
+        if condition is not None and self.controlnet is not None:
+            down, mid = self._controlnet_forward(
+                x,
+                t,
+                encoder_hidden_states=emb,
+                controlnet_cond=torch.cat([condition, condition]),
+                conditioning_scale=float(self.config.conditioning_scale),
+                return_dict=False,
+            )
+            extra = {"down_block_additional_residuals": down, "mid_block_additional_residual": mid}
+        out = self._unet_forward(x, t, encoder_hidden_states=emb, return_dict=False, **extra)[0]
+        out = out.float()
+        if self.prediction_type != "epsilon":
+            ab = self.alphas_cumprod[t].view(-1, 1, 1, 1)
+            xt = x.float()
+            if self.prediction_type == "v_prediction":
+                out = ab.sqrt() * out + (1.0 - ab).sqrt() * xt
+            else:  # "sample": the network predicts x0
+                out = (xt - ab.sqrt() * out) / (1.0 - ab).sqrt()
+        cond, uncond = out.chunk(2)
+        return uncond + self.config.guidance_scale * (cond - uncond)
+
+    # ---- one SDS step
+
+    def _check(self, images, condition, azimuth, elevation):
+        if not isinstance(images, torch.Tensor) or images.ndim != 4 or images.shape[-1] != 3:
+            shape = tuple(images.shape) if isinstance(images, torch.Tensor) else type(images)
+            raise GuidanceInputError(f"images must be a [B, H, W, 3] tensor, got {shape}")
+        if not torch.is_floating_point(images):
+            raise GuidanceInputError(f"images must be floating point in [0, 1], got {images.dtype}")
+        batch = images.shape[0]
+        if condition is not None:
+            if (
+                not isinstance(condition, torch.Tensor)
+                or condition.ndim != 4
+                or condition.shape[0] != batch
+                or condition.shape[-1] != 3
+            ):
+                shape = tuple(condition.shape) if isinstance(condition, torch.Tensor) else condition
+                raise GuidanceInputError(f"condition must be [B={batch}, H, W, 3], got {shape}")
+        cams = []
+        for name, value in (("azimuth", azimuth), ("elevation", elevation)):
+            value = torch.as_tensor(value, dtype=torch.float32, device=self.device)
+            if value.ndim == 0:
+                value = value.expand(batch)
+            if value.shape != (batch,):
+                raise GuidanceInputError(
+                    f"{name} must be [B={batch}] degrees, got {tuple(value.shape)}"
+                )
+            cams.append(value)
+        return cams
+
+    def __call__(
+        self,
+        images: torch.Tensor,
+        condition: torch.Tensor | None,
+        azimuth: torch.Tensor,
+        elevation: torch.Tensor,
+        step: int,
+        total_steps: int,
+        *,
+        timesteps: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, Any]]:
+        """One score-distillation step.
+
+        images [B, H, W, 3] float in [0, 1] (the renders, with autograd to the mesh/texture);
+        condition [B, H', W', 3] in [0, 1] (draw_mediapipe_face; None: no ControlNet);
+        azimuth, elevation [B] degrees (view_direction's convention); step of total_steps drives
+        the timestep annealing. ``timesteps`` [B] and ``noise`` (latent-shaped) override the
+        random draws (tests, reproductions).
+
+        Returns ``(loss, info)``: loss a float32 scalar whose gradient w.r.t. the latents is
+        ``grad / B`` with ``grad = clip(nan_to_num(w(t) (eps_hat - eps)))`` (so w.r.t. images,
+        that pulled back through the VAE encoder); its value is ``0.5 ||grad||^2 / B`` and
+        carries no meaning beyond that. info holds detached tensors: timesteps [B], weights [B],
+        views [B], grad_norm, grad_mean, grad_abs_max, nonfinite (count replaced by 0).
+        """
+        azimuth, elevation = self._check(images, condition, azimuth, elevation)
+        timestep_bounds(self.config, step, total_steps)  # reject a bad step before any work
+        batch = images.shape[0]
+        text = self.text_embeddings(azimuth, elevation)
+        latents = self.encode_images(images)
+        if timesteps is None:
+            timesteps = self.sample_timesteps(batch, step, total_steps)
+        else:
+            timesteps = torch.as_tensor(timesteps)
+            if timesteps.shape != (batch,):
+                raise GuidanceInputError(
+                    f"timesteps must be [B={batch}], got {tuple(timesteps.shape)}"
+                )
+            timesteps = timesteps.to(self.device, torch.int64)
+            if bool(((timesteps < 0) | (timesteps >= self.num_train_timesteps)).any()):
+                raise GuidanceInputError(
+                    f"timesteps must lie in [0, {self.num_train_timesteps - 1}], got "
+                    f"{timesteps.tolist()}"
+                )
+        if noise is None:
+            noise = torch.randn(
+                latents.shape, generator=self.generator, device=self.device, dtype=torch.float32
+            )
+        elif noise.shape != latents.shape:
+            raise GuidanceInputError(
+                f"noise must be {tuple(latents.shape)}, got {tuple(noise.shape)}"
+            )
+        noise = noise.to(self.device, torch.float32)
+        ab = self.alphas_cumprod[timesteps].view(-1, 1, 1, 1)
+        with torch.no_grad():
+            noisy = ab.sqrt() * latents.detach() + (1.0 - ab).sqrt() * noise
+            cond = self.prepare_condition(condition) if condition is not None else None
+            eps_hat = self.predict_noise(noisy, timesteps, text, cond)
+            weight = sds_weight(ab.view(-1), self.config.weighting)
+            grad = weight.view(-1, 1, 1, 1) * (eps_hat - noise)
+            finite = torch.isfinite(grad)
+            grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
+            if self.config.grad_clip is not None:
+                grad = grad.clamp(-self.config.grad_clip, self.config.grad_clip)
+        target = (latents - grad).detach()
+        loss = 0.5 * F.mse_loss(latents, target, reduction="sum") / batch
+        info = {
+            "timesteps": timesteps.detach(),
+            "weights": weight.detach(),
+            "views": view_direction(azimuth, elevation),
+            "grad_norm": grad.norm(),
+            "grad_mean": grad.mean(),
+            "grad_abs_max": grad.abs().max(),
+            "nonfinite": (~finite).sum(),
+        }
+        return loss, info

@@ -1,0 +1,542 @@
+"""Guidance: the MediaPipe-face condition image and score distillation through diffusers.
+
+The diffusion models are tiny random diffusers / transformers models built here, saved to a
+temporary directory in the layout of the real weights (base model with subfolders, a separate
+VAE, the ControlNet in ``diffusion_sd15`` as fp16-variant files) and loaded through the same
+``SDSGuidance.from_pretrained`` path as real weights.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from hew.guidance import (
+    CONTOUR_GROUPS,
+    VIEW_SUFFIXES,
+    ConditionInputError,
+    GuidanceInputError,
+    GuidanceModels,
+    GuidanceUnavailable,
+    SDSConfig,
+    SDSGuidance,
+    draw_mediapipe_face,
+    draw_mediapipe_face_labels,
+    landmark_visibility_from_depth,
+    palette,
+    pupil_positions,
+    sds_weight,
+    timestep_bounds,
+    view_direction,
+    view_prompt,
+)
+from hew.guidance import condition as cond_mod
+from hew.guidance import sds as sds_mod
+
+# --------------------------------------------------------------------------------------------
+# The condition image
+
+
+def brute_force_labels(landmarks, visible, height, width, thickness=2.0, pupil_size=4):
+    """Reference drawer: every pixel against every connection in drawing order (numpy, float64),
+    then the pupil squares."""
+    lm = np.asarray(landmarks, dtype=np.float64)
+    vis = np.asarray(visible, dtype=bool)
+    labels = np.zeros((height, width), dtype=np.int64)
+    yy, xx = np.mgrid[0:height, 0:width]
+    cx, cy = xx + 0.5, yy + 0.5
+
+    def shown(i):
+        x, y = lm[i]
+        return vis[i] and 0 <= x <= width and 0 <= y <= height
+
+    def centre(i):
+        x, y = lm[i]
+        return min(np.floor(x), width - 1) + 0.5, min(np.floor(y), height - 1) + 0.5
+
+    r2 = (thickness / 2) ** 2
+    for g, (_, connections, _) in enumerate(CONTOUR_GROUPS):
+        for i, j in connections:
+            if not (shown(i) and shown(j)):
+                continue
+            (ax, ay), (bx, by) = centre(i), centre(j)
+            dx, dy = bx - ax, by - ay
+            u = ((cx - ax) * dx + (cy - ay) * dy) / max(dx * dx + dy * dy, 1e-12)
+            u = np.clip(u, 0, 1)
+            d2 = (cx - ax - u * dx) ** 2 + (cy - ay - u * dy) ** 2
+            labels[d2 <= r2 + 1e-6] = g + 1
+    if lm.shape[0] >= 478:
+        pupils = [(lm[468], vis[468]), (lm[473], vis[473])]
+    else:
+        pupils = []
+        for eye in (cond_mod.RIGHT_EYE, cond_mod.LEFT_EYE):
+            ids = sorted({i for e in eye for i in e})
+            pupils.append((lm[ids].mean(0), vis[ids].mean() >= 0.5))
+    half = pupil_size // 2
+    for k, (p, v) in enumerate(pupils):
+        if not (v and 0 <= p[0] <= width and 0 <= p[1] <= height):
+            continue
+        x, y = int(np.floor(p[0])), int(np.floor(p[1]))
+        labels[max(y - half, 0) : max(y + half, 0), max(x - half, 0) : max(x + half, 0)] = (
+            len(CONTOUR_GROUPS) + 1 + k
+        )
+    return labels
+
+
+def group_boxes_landmarks(rng, n, size):
+    """Landmarks with each contour group inside its own box (so no group's lines reach
+    another's landmarks), the rest anywhere; a few fall outside the image."""
+    lm = rng.uniform(0, size, (n, 2))
+    cells = 3
+    cell = size / cells
+    for g, (_, connections, _) in enumerate(CONTOUR_GROUPS):
+        ids = sorted({i for e in connections for i in e})
+        r, c = divmod(g, cells)
+        lo = np.array([c * cell + 4, r * cell + 4])
+        lm[ids] = lo + rng.uniform(0, cell - 8, (len(ids), 2))
+    return lm
+
+
+@pytest.mark.parametrize("num_landmarks", [468, 478])
+def test_condition_matches_brute_force(device, rng, num_landmarks):
+    size = 72
+    batch = 3
+    lms = np.stack([group_boxes_landmarks(rng, num_landmarks, size) for _ in range(batch)])
+    lms[0, :20] = rng.uniform(-10, size + 10, (20, 2))  # some off the image
+    visible = rng.uniform(size=(batch, num_landmarks)) > 0.2
+    visible[1] = True
+    landmarks = torch.tensor(lms, dtype=torch.float32, device=device)
+    mask = torch.tensor(visible, device=device)
+    for thickness, max_patch in ((2.0, 1 << 24), (3.0, 4096)):  # 4096 forces segment chunks
+        labels = draw_mediapipe_face_labels(
+            landmarks, mask, size, size, thickness=thickness, max_patch_elements=max_patch
+        )
+        assert (
+            labels.shape == (batch, size, size) and labels.device.type == torch.device(device).type
+        )
+        for b in range(batch):
+            ref = brute_force_labels(lms[b], visible[b], size, size, thickness)
+            np.testing.assert_array_equal(labels[b].cpu().numpy(), ref)
+
+
+def test_condition_colours_at_landmark_pixels(device, rng):
+    size = 96
+    lm = group_boxes_landmarks(rng, 478, size)
+    # the pupils in the two free cells of the 3 x 3 grid of group boxes
+    lm[cond_mod.RIGHT_PUPIL] = (size / 6 + rng.uniform(-5, 5), 5 * size / 6)
+    lm[cond_mod.LEFT_PUPIL] = (size / 2 + rng.uniform(-5, 5), 5 * size / 6)
+    image = draw_mediapipe_face(torch.tensor(lm[None], device=device), None, size, size)
+    assert image.shape == (1, size, size, 3) and image.dtype == torch.float32
+    rgb = (image[0].cpu().numpy() * 255).round().astype(int)
+    pupil_rows = {}
+    for k, idx in enumerate((cond_mod.RIGHT_PUPIL, cond_mod.LEFT_PUPIL)):
+        x, y = np.floor(lm[idx]).astype(int)
+        expected = (cond_mod.RIGHT_PUPIL_RGB, cond_mod.LEFT_PUPIL_RGB)[k]
+        assert (rgb[y - 2 : y + 2, x - 2 : x + 2] == expected).all()
+        pupil_rows[k] = (x, y)
+    checked = 0
+    for _, connections, colour in CONTOUR_GROUPS:
+        for i in sorted({i for e in connections for i in e}):
+            x, y = np.floor(lm[i]).astype(int)
+            if any(abs(x - px) <= 2 and abs(y - py) <= 2 for px, py in pupil_rows.values()):
+                continue  # under a pupil square, drawn last
+            assert tuple(rgb[y, x]) == colour, (i, tuple(rgb[y, x]), colour)
+            checked += 1
+    assert checked == sum(len({i for e in c for i in e}) for _, c, _ in CONTOUR_GROUPS)
+    # only the palette's colours appear, and the background is black
+    colours = {tuple(c) for c in rgb.reshape(-1, 3)}
+    assert colours <= {tuple(c) for c in palette().tolist()}
+    assert (0, 0, 0) in colours
+
+
+def test_condition_hidden_landmarks_are_left_out(device, rng):
+    size = 64
+    lm = torch.tensor(group_boxes_landmarks(rng, 468, size)[None], device=device)
+    none_visible = torch.zeros(1, 468, dtype=torch.bool, device=device)
+    assert draw_mediapipe_face(lm, none_visible, size, size).abs().max() == 0
+    # hide the face oval: its colour disappears, the others stay
+    visible = torch.ones(1, 468, dtype=torch.bool, device=device)
+    oval = sorted({i for e in cond_mod.FACE_OVAL for i in e})
+    visible[0, oval] = False
+    labels = draw_mediapipe_face_labels(lm, visible, size, size)
+    present = set(torch.unique(labels).tolist())
+    assert 1 not in present and {2, 3, 4, 5, 6} <= present
+
+
+def test_pupils_from_eye_contours(rng):
+    lm = torch.tensor(rng.uniform(0, 50, (2, 468, 2)), dtype=torch.float32)
+    vis = torch.ones(2, 468, dtype=torch.bool)
+    right_ids = sorted({i for e in cond_mod.RIGHT_EYE for i in e})
+    vis[1, right_ids[: len(right_ids) // 2 + 1]] = False  # most of the right eye hidden
+    pos, shown = pupil_positions(lm, vis)
+    torch.testing.assert_close(pos[:, 0], lm[:, right_ids].mean(1))
+    assert shown.tolist() == [[True, True], [False, True]]
+
+
+def test_condition_rejects_bad_input():
+    with pytest.raises(ConditionInputError, match="468"):
+        draw_mediapipe_face(torch.zeros(1, 100, 2), None)
+    with pytest.raises(ConditionInputError, match=r"\[B, N, 2\]"):
+        draw_mediapipe_face(torch.zeros(468, 2), None)
+    with pytest.raises(ConditionInputError, match="visible"):
+        draw_mediapipe_face(torch.zeros(2, 468, 2), torch.ones(1, 468, dtype=torch.bool))
+
+
+def test_landmark_visibility_from_depth(device, rng):
+    batch, height, width, n = 2, 16, 20, 50
+    buffer = torch.tensor(rng.uniform(1, 2, (batch, height, width)), device=device)
+    buffer[:, :, :3] = float("inf")  # background
+    px = torch.tensor(rng.uniform(-2, width + 2, (batch, n, 2)), device=device)
+    px[..., 1] = px[..., 1] * height / width
+    col = px[..., 0].floor().clamp(0, width - 1).long()
+    row = px[..., 1].floor().clamp(0, height - 1).long()
+    surface = buffer[torch.arange(batch, device=device)[:, None], row, col]
+    in_front = torch.tensor(rng.uniform(size=(batch, n)) > 0.5, device=device)
+    depth = torch.where(in_front, surface - 0.001, surface + 0.5)
+    depth = torch.where(torch.isinf(depth), torch.full_like(depth, 1.5), depth)
+    visible = landmark_visibility_from_depth(px, depth, buffer, tolerance=0.01)
+    inside = (px[..., 0] >= 0) & (px[..., 0] <= width) & (px[..., 1] >= 0) & (px[..., 1] <= height)
+    expected = inside & (in_front | torch.isinf(surface))
+    assert torch.equal(visible, expected)
+
+
+# --------------------------------------------------------------------------------------------
+# Schedules, weights and view prompts
+
+
+def test_view_direction_and_prompts():
+    az = torch.tensor([0.0, 44.0, -44.0, 46.0, 90.0, -134.0, 136.0, 180.0, -180.0, 360.0, 0.0])
+    el = torch.tensor([0.0, 10.0, -10.0, 0.0, 30.0, 0.0, 0.0, 0.0, 0.0, 0.0, 61.0])
+    names = [VIEW_SUFFIXES[v] for v in view_direction(az, el).tolist()]
+    assert names == [
+        "front view", "front view", "front view", "side view", "side view", "side view",
+        "back view", "back view", "back view", "front view", "overhead view",
+    ]  # fmt: skip
+    assert view_prompt("a goblin", 2) == "a goblin, back view"
+
+
+def test_timestep_bounds_anneal():
+    cfg = SDSConfig(min_step_percent=0.02, max_step_percent=0.98, anneal="linear")
+    assert timestep_bounds(cfg, 0, 100) == (0.02, 0.98)
+    assert timestep_bounds(cfg, 100, 100) == pytest.approx((0.02, 0.5))
+    assert timestep_bounds(cfg, 50, 100)[1] == pytest.approx(0.74)
+    cfg.anneal = "sqrt"
+    assert timestep_bounds(cfg, 25, 100)[1] == pytest.approx(0.98 - 0.48 * 0.5)
+    cfg.anneal = "none"
+    assert timestep_bounds(cfg, 100, 100) == (0.02, 0.98)
+    with pytest.raises(GuidanceInputError):
+        timestep_bounds(cfg, 101, 100)
+    with pytest.raises(GuidanceInputError, match="anneal"):
+        SDSConfig(anneal="cosine").validate()
+    with pytest.raises(GuidanceInputError, match="min_step_percent"):
+        SDSConfig(min_step_percent=0.9, max_step_percent=0.1).validate()
+
+
+def test_sds_weights():
+    ab = torch.tensor([0.1, 0.5, 0.9])
+    torch.testing.assert_close(sds_weight(ab, "sds"), 1 - ab)
+    torch.testing.assert_close(sds_weight(ab, "sqrt_alpha"), ab.sqrt() * (1 - ab))
+    torch.testing.assert_close(sds_weight(ab, "uniform"), torch.ones(3))
+
+
+# --------------------------------------------------------------------------------------------
+# Tiny diffusers models on disk
+
+
+def bytes_to_unicode() -> list[str]:
+    """CLIP's (GPT-2's) byte-to-printable-character table, in byte order."""
+    bs = [*range(ord("!"), ord("~") + 1), *range(ord("¡"), ord("¬") + 1)]
+    bs += list(range(ord("®"), ord("ÿ") + 1))
+    cs = bs[:]
+    extra = 0
+    for b in range(256):
+        if b not in bs:
+            bs.append(b)
+            cs.append(256 + extra)
+            extra += 1
+    return [chr(c) for c in cs]
+
+
+def write_tiny_clip_tokenizer(folder) -> int:
+    """A CLIP BPE tokenizer over single bytes plus a few merges; returns the vocabulary size."""
+    folder.mkdir(parents=True)
+    chars = bytes_to_unicode()
+    merges = [("a", "n</w>"), ("t", "h"), ("th", "e</w>"), ("o", "n</w>"), ("v", "i")]
+    vocab: dict[str, int] = {}
+    for token in chars + [c + "</w>" for c in chars] + [a + b for a, b in merges]:
+        vocab[token] = len(vocab)
+    vocab["<|startoftext|>"] = len(vocab)
+    vocab["<|endoftext|>"] = len(vocab)
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n" + "".join(f"{a} {b}\n" for a, b in merges))
+    config = {
+        "tokenizer_class": "CLIPTokenizer",
+        "model_max_length": 77,
+        "bos_token": "<|startoftext|>",
+        "eos_token": "<|endoftext|>",
+        "unk_token": "<|endoftext|>",
+        "pad_token": "<|endoftext|>",
+    }
+    (folder / "tokenizer_config.json").write_text(json.dumps(config))
+    return len(vocab)
+
+
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory):
+    """Paths of tiny random SD-like models laid out like the real ones."""
+    diffusers, transformers = sds_mod._import_diffusion_libraries()
+    root = tmp_path_factory.mktemp("tiny_sd")
+    torch.manual_seed(1234)
+    vocab_size = write_tiny_clip_tokenizer(root / "base" / "tokenizer")
+    text_config = transformers.CLIPTextConfig(
+        hidden_size=32, intermediate_size=37, num_attention_heads=4, num_hidden_layers=2,
+        vocab_size=vocab_size, max_position_embeddings=77, bos_token_id=vocab_size - 2,
+        eos_token_id=vocab_size - 1, pad_token_id=vocab_size - 1,
+    )  # fmt: skip
+    transformers.CLIPTextModel(text_config).save_pretrained(root / "base" / "text_encoder")
+    blocks = {"block_out_channels": (32, 64), "layers_per_block": 1, "norm_num_groups": 32}
+    unet = diffusers.UNet2DConditionModel(
+        sample_size=16, in_channels=4, out_channels=4, cross_attention_dim=32,
+        attention_head_dim=4, down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
+        up_block_types=("CrossAttnUpBlock2D", "UpBlock2D"), **blocks,
+    )  # fmt: skip
+    unet.save_pretrained(root / "base" / "unet")
+    diffusers.DDIMScheduler(
+        num_train_timesteps=1000, beta_start=0.00085, beta_end=0.012,
+        beta_schedule="scaled_linear", clip_sample=False, set_alpha_to_one=False,
+    ).save_pretrained(root / "base" / "scheduler")  # fmt: skip
+    # a VAE of scale 2 to match the ControlNet's two-stage conditioning embedding
+    diffusers.AutoencoderKL(
+        in_channels=3, out_channels=3, latent_channels=4, sample_size=32,
+        down_block_types=("DownEncoderBlock2D",) * 2, up_block_types=("UpDecoderBlock2D",) * 2,
+        **blocks,
+    ).save_pretrained(root / "vae")  # fmt: skip
+    controlnet = diffusers.ControlNetModel(
+        in_channels=4, cross_attention_dim=32, attention_head_dim=4,
+        down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
+        conditioning_embedding_out_channels=(16, 32), **blocks,
+    )  # fmt: skip
+    # A fresh ControlNet's output convolutions are zero (it starts as a no-op); give them weights,
+    # as a trained one has, so that the condition reaches the UNet.
+    with torch.no_grad():
+        for param in controlnet.parameters():
+            if not param.any():
+                param.normal_(0.0, 0.2)
+    controlnet.save_pretrained(root / "controlnet" / "diffusion_sd15", variant="fp16")
+    return {
+        "base": str(root / "base"),
+        "vae": str(root / "vae"),
+        "controlnet": str(root / "controlnet"),
+    }
+
+
+def tiny_guidance(tiny_models, device, **config) -> SDSGuidance:
+    models = GuidanceModels(
+        base=tiny_models["base"], vae=tiny_models["vae"], controlnet=tiny_models["controlnet"]
+    )
+    return SDSGuidance.from_pretrained(models, SDSConfig(**config), device=device)
+
+
+def random_condition(rng, batch, size, device):
+    lms = np.stack([group_boxes_landmarks(rng, 478, size) for _ in range(batch)])
+    return draw_mediapipe_face(torch.tensor(lms, device=device), None, size, size)
+
+
+def reference_sds_image_grad(g: SDSGuidance, images, condition, prompt, negative, az, el, t, noise):
+    """SDS written out from the definitions, with the networks called directly: returns the
+    gradient w.r.t. images of sum(z * sg(w (eps_hat - eps))) / B and the latent gradient."""
+    batch = images.shape[0]
+    texts = [view_prompt(prompt, v) for v in view_direction(az, el).tolist()]
+    tok = g.tokenizer(texts + [negative] * batch, padding="max_length", max_length=77,
+                      truncation=True, return_tensors="pt")  # fmt: skip
+    with torch.no_grad():
+        emb = g.text_encoder(tok.input_ids.to(g.device))[0]
+    x = images.detach().clone().requires_grad_(True)
+    size = g.resolution
+    xr = torch.nn.functional.interpolate(x.permute(0, 3, 1, 2), (size, size), mode="bilinear")
+    z = (
+        g.vae.encode((2 * xr - 1).to(g.dtype)).latent_dist.mean.float()
+        * g.vae.config.scaling_factor
+    )
+    ab = g.scheduler.alphas_cumprod.to(g.device)[t].float().view(-1, 1, 1, 1)
+    zt = (ab.sqrt() * z + (1 - ab).sqrt() * noise).detach()
+    c = torch.nn.functional.interpolate(condition.permute(0, 3, 1, 2), (size, size), mode="nearest")
+    with torch.no_grad():
+        zin = torch.cat([zt, zt]).to(g.dtype)
+        tin = torch.cat([t, t])
+        cond_in = torch.cat([emb[:batch], emb[batch:]])
+        cc = torch.cat([c, c]).to(g.dtype)
+        down, mid = g.controlnet(zin, tin, encoder_hidden_states=cond_in, controlnet_cond=cc,
+                                 return_dict=False)  # fmt: skip
+        eps = g.unet(zin, tin, encoder_hidden_states=cond_in, down_block_additional_residuals=down,
+                     mid_block_additional_residual=mid).sample.float()  # fmt: skip
+    eps_c, eps_u = eps[:batch], eps[batch:]
+    eps_hat = eps_u + g.config.guidance_scale * (eps_c - eps_u)
+    grad = (1 - ab) * (eps_hat - noise)
+    (z * grad).sum().div(batch).backward()
+    return x.grad, grad / batch
+
+
+def test_sds_step_matches_reference(tiny_models, device, rng):
+    g = tiny_guidance(tiny_models, device, guidance_scale=7.5, sample_posterior=False)
+    assert g.resolution == 32 and g.controlnet is not None
+    assert g.dtype == (torch.float16 if torch.device(device).type == "cuda" else torch.float32)
+    prompt, negative = "a goblin", "blurry"
+    g.set_prompt(prompt, negative)
+    batch = 3
+    images = torch.tensor(rng.uniform(size=(batch, 48, 48, 3)), dtype=torch.float32, device=device)
+    images.requires_grad_(True)
+    condition = random_condition(rng, batch, 32, device)
+    az = torch.tensor([10.0, 170.0, 80.0])
+    el = torch.tensor([0.0, 5.0, 20.0])
+    t = torch.tensor([50, 500, 950], device=device)
+    noise = torch.tensor(
+        rng.standard_normal((batch, 4, 16, 16)), dtype=torch.float32, device=device
+    )
+    loss, info = g(images, condition, az, el, step=3, total_steps=10, timesteps=t, noise=noise)
+    loss.backward()
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert torch.isfinite(images.grad).all() and images.grad.abs().max() > 0
+    assert info["views"].tolist() == [0, 2, 1] and info["timesteps"].tolist() == [50, 500, 950]
+    ref_grad, ref_latent_grad = reference_sds_image_grad(
+        g, images, condition, prompt, negative, az, el, t, noise
+    )
+    tol = 1e-4 if g.dtype == torch.float32 else 2e-2
+    scale = ref_grad.abs().max()
+    torch.testing.assert_close(images.grad / scale, ref_grad / scale, atol=tol, rtol=tol)
+    # the surrogate loss is 0.5 ||grad||^2 / B of the latent gradient
+    latent_grad = ref_latent_grad * batch
+    torch.testing.assert_close(
+        loss, 0.5 * latent_grad.pow(2).sum() / batch, rtol=10 * tol, atol=0.0
+    )
+    # zero-mean-ish: the mean of the latent gradient is small against its spread
+    rms = info["grad_norm"] / latent_grad.numel() ** 0.5
+    assert abs(float(info["grad_mean"])) < 0.25 * float(rms)
+
+
+def test_sds_random_draws_annealing_and_prompt_cache(tiny_models, device, rng):
+    g = tiny_guidance(tiny_models, device, anneal="linear", anneal_end_max_percent=0.3, seed=7)
+    calls = []
+    g.text_encoder.register_forward_hook(lambda *args: calls.append(1))
+    g.set_prompt("an old wizard")
+    assert len(calls) == 2  # the four view prompts in one batch, the negative prompt in another
+    images = torch.rand(2, 32, 32, 3, device=device, requires_grad=True)
+    condition = random_condition(rng, 2, 32, device)
+    seen = []
+    for step in (0, 10, 20):
+        loss, info = g(images, condition, torch.tensor([0.0, 90.0]), torch.zeros(2), step, 20)
+        loss.backward()
+        seen.append(info["timesteps"])
+        assert torch.isfinite(images.grad).all()
+    assert len(calls) == 2  # embeddings were computed once
+    high_at_end = round(0.3 * 999)
+    assert (seen[-1] <= high_at_end).all() and (seen[-1] >= round(0.02 * 999)).all()
+    # the same seed gives the same draws
+    g2 = tiny_guidance(tiny_models, device, anneal="linear", anneal_end_max_percent=0.3, seed=7)
+    g2.set_prompt("an old wizard")
+    _, info2 = g2(images, condition, torch.tensor([0.0, 90.0]), torch.zeros(2), 0, 20)
+    assert torch.equal(info2["timesteps"], seen[0])
+
+
+def test_sds_condition_drives_controlnet_and_none_skips_it(tiny_models, device, rng):
+    g = tiny_guidance(tiny_models, device, sample_posterior=False)
+    g.set_prompt("a face")
+    images = torch.rand(1, 32, 32, 3, device=device)
+    t = torch.tensor([400], device=device)
+    noise = torch.randn(1, 4, 16, 16, device=device)
+    args = (torch.zeros(1), torch.zeros(1), 0, 1)
+    grads = []
+    for c in (random_condition(rng, 1, 32, device), random_condition(rng, 1, 32, device), None):
+        x = images.clone().requires_grad_(True)
+        loss, _ = g(x, c, *args, timesteps=t, noise=noise)
+        loss.backward()
+        grads.append(x.grad)
+    assert not torch.allclose(grads[0], grads[1])
+    assert not torch.allclose(grads[0], grads[2]) and torch.isfinite(grads[2]).all()
+
+
+def test_sds_nan_to_num_and_clipping(tiny_models, device, rng):
+    g = tiny_guidance(tiny_models, device, grad_clip=0.05)
+    g.set_prompt("a goblin")
+    unet = g._unet_forward
+
+    def poisoned(*args, **kwargs):
+        out = unet(*args, **kwargs)
+        sample = out[0].clone()
+        sample[..., :3, :] = float("nan")
+        sample[..., 3:5, :] = float("inf")
+        return (sample,)
+
+    g._unet_forward = poisoned
+    images = torch.rand(2, 32, 32, 3, device=device, requires_grad=True)
+    loss, info = g(
+        images, random_condition(rng, 2, 32, device), torch.zeros(2), torch.zeros(2), 0, 1
+    )
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(images.grad).all()
+    assert int(info["nonfinite"]) == 2 * 4 * 5 * 16
+    assert float(info["grad_abs_max"]) <= 0.05 + 1e-6
+
+    def all_nan(*args, **kwargs):
+        return (torch.full_like(unet(*args, **kwargs)[0], float("nan")),)
+
+    g._unet_forward = all_nan
+    images.grad = None
+    loss, info = g(images, None, torch.zeros(2), torch.zeros(2), 0, 1)
+    loss.backward()
+    assert loss.item() == 0.0 and images.grad.abs().max() == 0
+
+
+def test_sds_rejects_bad_input(tiny_models):
+    g = tiny_guidance(tiny_models, "cpu")
+    images = torch.rand(2, 32, 32, 3)
+    with pytest.raises(GuidanceInputError, match="set_prompt"):
+        g(images, None, torch.zeros(2), torch.zeros(2), 0, 1)
+    g.set_prompt("a goblin")
+    with pytest.raises(GuidanceInputError, match=r"\[B, H, W, 3\]"):
+        g(images.permute(0, 3, 1, 2), None, torch.zeros(2), torch.zeros(2), 0, 1)
+    with pytest.raises(GuidanceInputError, match="condition"):
+        g(images, torch.rand(1, 32, 32, 3), torch.zeros(2), torch.zeros(2), 0, 1)
+    with pytest.raises(GuidanceInputError, match="azimuth"):
+        g(images, None, torch.zeros(3), torch.zeros(2), 0, 1)
+    with pytest.raises(GuidanceInputError, match="step"):
+        g(images, None, torch.zeros(2), torch.zeros(2), 5, 1)
+    with pytest.raises(GuidanceInputError, match="prompt"):
+        g.set_prompt("  ")
+
+
+def test_local_copy_through_environment(tiny_models, monkeypatch):
+    """The message's instructions work: HEW_* variables pointing at local directories (the
+    ControlNet directory given either with or without its diffusion_sd15 subfolder)."""
+    monkeypatch.setenv("HEW_SD_MODEL", tiny_models["base"])
+    monkeypatch.setenv("HEW_SD_VAE", tiny_models["vae"])
+    for controlnet in (tiny_models["controlnet"], tiny_models["controlnet"] + "/diffusion_sd15"):
+        monkeypatch.setenv("HEW_CONTROLNET", controlnet)
+        g = SDSGuidance.from_pretrained(device="cpu")
+        assert g.controlnet is not None and g.resolution == 32
+    monkeypatch.setenv("HEW_CONTROLNET", "none")
+    assert SDSGuidance.from_pretrained(device="cpu").controlnet is None
+
+
+def test_offline_message_names_models(monkeypatch, tmp_path):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    for name in ("HEW_SD_MODEL", "HEW_SD_VAE", "HEW_CONTROLNET"):
+        monkeypatch.delenv(name, raising=False)
+    start = time.perf_counter()
+    with pytest.raises(GuidanceUnavailable) as err:
+        SDSGuidance.from_pretrained(GuidanceModels(cache_dir=str(tmp_path)), device="cpu")
+    assert time.perf_counter() - start < 30  # no network retries
+    message = str(err.value)
+    for needed in (
+        "SG161222/Realistic_Vision_V5.1_noVAE", "stabilityai/sd-vae-ft-mse",
+        "CrucibleAI/ControlNetMediaPipeFace", "diffusion_sd15", "HEW_SD_MODEL", "HF_HUB_OFFLINE",
+        "local copy",
+    ):  # fmt: skip
+        assert needed in message, needed
+    assert isinstance(err.value, RuntimeError)
+    with pytest.raises(GuidanceUnavailable, match="no directory"):
+        SDSGuidance.from_pretrained(GuidanceModels(base=str(tmp_path / "missing" / "rv51")))
