@@ -132,9 +132,9 @@ def rasterize_triangles(
 
     fw = float(width)
     fh = float(height)
-    x_lo = 0
+    x_lo = wp.int32(0)
     x_hi = width - 1
-    y_lo = 0
+    y_lo = wp.int32(0)
     y_hi = height - 1
     if p0[3] > 0.0 and p1[3] > 0.0 and p2[3] > 0.0:
         # Pixel index whose centre is at ndc x: (x + 1) W / 2 - 0.5; one pixel of slack.
@@ -223,7 +223,7 @@ def interpolate_batched(
     b, y, x, c = wp.tid()
     r = rast[b, y, x]
     t = int(r[3]) - 1
-    value = 0.0
+    value = wp.float32(0.0)
     if t >= 0:
         idx = tri[t]
         value = (
@@ -245,7 +245,7 @@ def interpolate_shared(
     b, y, x, c = wp.tid()
     r = rast[b, y, x]
     t = int(r[3]) - 1
-    value = 0.0
+    value = wp.float32(0.0)
     if t >= 0:
         idx = tri[t]
         value = (
@@ -350,9 +350,9 @@ def _aa_pair(
     width = rast.shape[2]
     x1 = x + 1 - d
     y1 = y + d
-    alpha = 0.0
-    tsel = -1
-    edge = -1
+    alpha = wp.float32(0.0)
+    tsel = wp.int32(-1)
+    edge = wp.int32(-1)
     if x1 < width and y1 < height:
         r0 = rast[b, y, x]
         r1 = rast[b, y1, x1]
@@ -403,8 +403,8 @@ def _aa_pair(
                     v0 = _swap_xy(v0, d)
                     v1 = _swap_xy(v1, d)
                     v2 = _swap_xy(v2, d)
-                    best = -1.0e30
-                    best_k = -1
+                    best = wp.float32(-1.0e30)
+                    best_k = wp.int32(-1)
                     for k in range(3):
                         a = v1
                         c = v2
@@ -522,7 +522,7 @@ def antialias_backward(
             if alpha < 0.0:
                 tx = qx
                 ty = qy
-            dd = 0.0
+            dd = wp.float32(0.0)
             for c in range(channels):
                 g = grad_out[b, ty, tx, c]
                 dd += g * (color[b, qy, qx, c] - color[b, y, x, c])
