@@ -44,7 +44,7 @@ __all__ = [
     "read_base_mesh",
 ]
 
-BUILDER_VERSION = 1
+BUILDER_VERSION = 2
 DECIMETRE = 0.1
 SKIN_JOINTS = ["neck01", "neck02", "neck03", "head", "jaw"]
 # Part map colours (body_parts_segmentation.yaml) kept for the head.
@@ -302,11 +302,11 @@ def _part_labels(
     for name in ("lips", "ears", "eyelids", "face"):
         image = _read_image(data / "mpfb2" / "textures" / f"mpfb_{name}.jpg")[..., 0]
         region[name] = _sample_uv(image[..., None], centre_uv)[:, 0] >= 128
-    # The nose: vertices that MakeHuman's nose targets move by at least 1 mm in some target.
+    # The nose: vertices that MakeHuman's nose targets move by at least 2.5 mm in some target.
     moved = np.zeros(len(base["vertices"]), dtype=bool)
     for path in sorted((data / "mpfb2" / "targets" / "nose").glob("*.target*")):
         idx, off = _read_target(path)
-        moved[idx[np.linalg.norm(off, axis=1) * DECIMETRE >= 1e-3]] = True
+        moved[idx[np.linalg.norm(off, axis=1) * DECIMETRE >= 2.5e-3]] = True
     nose = moved[base["quads"][quad_ids]].all(1)
     # Neck versus scalp: the dominant joint of the quad's vertices in the folded skin.
     row = np.full(len(base["vertices"]), -1, dtype=np.int64)
