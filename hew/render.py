@@ -618,6 +618,23 @@ class Renderer:
                 raise RenderInputError(f"pos has {n} vertices with non-finite coordinates")
 
     # ops -----------------------------------------------------------------------------------
+    def project(self, vertices: wp.array, mvp: wp.array, name: str = "pos") -> wp.array:
+        """World vertices array(vec3) [V] (or array2d(vec3) [B, V]) and world-to-clip matrices
+        array(mat44) [B] (``Cameras.view_projection``) -> clip positions array2d(vec4) [B, V],
+        differentiable with respect to both."""
+        if vertices.dtype != wp.vec3 or vertices.ndim not in (1, 2):
+            raise RenderInputError("vertices must be a Warp array of vec3, [V] or [B, V]")
+        if vertices.shape[-1] != self.num_vertices:
+            raise RenderInputError(
+                f"vertices has {vertices.shape[-1]} entries, renderer has {self.num_vertices}"
+            )
+        if mvp.dtype != wp.mat44 or tuple(mvp.shape) != (self.batch,):
+            raise RenderInputError(f"mvp must be a Warp array of {self.batch} mat44")
+        pos = self._buffer(name, (self.batch, self.num_vertices), wp.vec4)
+        kernel = K.project_vertices if vertices.ndim == 1 else K.project_vertices_batched
+        wp.launch(kernel, pos.shape, inputs=[vertices, mvp], outputs=[pos], device=self.device)
+        return pos
+
     def rasterize(self, pos: wp.array, validate: bool = True, name: str = "rast") -> wp.array:
         """pos: array2d(vec4) [B, V] clip space -> rast array3d(vec4) [B, H, W] of
         (u, v, z/w, triangle_id + 1). ``validate`` checks finiteness (reads back one int)."""

@@ -37,6 +37,34 @@ WRAP_REPEAT = wp.constant(1)
 
 
 # --------------------------------------------------------------------------------------------
+# Projection
+
+
+@wp.kernel
+def project_vertices(
+    vertices: wp.array(dtype=wp.vec3),
+    mvp: wp.array(dtype=wp.mat44),
+    pos: wp.array2d(dtype=wp.vec4),
+):
+    """pos[b, v] = mvp[b] (vertices[v], 1): world to clip for every view. Launch dim (B, V)."""
+    b, v = wp.tid()
+    p = vertices[v]
+    pos[b, v] = mvp[b] * wp.vec4(p[0], p[1], p[2], 1.0)
+
+
+@wp.kernel
+def project_vertices_batched(
+    vertices: wp.array2d(dtype=wp.vec3),
+    mvp: wp.array(dtype=wp.mat44),
+    pos: wp.array2d(dtype=wp.vec4),
+):
+    """As project_vertices for per-view vertices[b, v]."""
+    b, v = wp.tid()
+    p = vertices[b, v]
+    pos[b, v] = mvp[b] * wp.vec4(p[0], p[1], p[2], 1.0)
+
+
+# --------------------------------------------------------------------------------------------
 # Visibility
 
 

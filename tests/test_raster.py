@@ -537,28 +537,40 @@ def _chain_torch(pos, tri, wings, attr, h, w):
 
 
 def test_renderer_tape_matches_torch(device, rng):
+    """The Warp-array path (project, rasterize, interpolate, antialias on a wp.Tape) gives the
+    torch path's images and gradients, vertex gradients included."""
     h, w = 20, 24
-    sphere, pos_t, tri = _sphere_clip(rng, device, h, w, subdiv=1, batch=2)
-    attr_np = rng.uniform(0, 1, (len(sphere.vertices), 2)).astype(np.float32)
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    cams = orbit_cameras(
+        rng.uniform(-180, 180, 2), rng.uniform(-30, 30, 2), 3.2, 40.0, aspect=w / h
+    )
+    verts_np = (sphere.vertices + 0.05 * rng.standard_normal(sphere.vertices.shape)).astype(
+        np.float32
+    )
+    attr_np = rng.uniform(0, 1, (len(verts_np), 2)).astype(np.float32)
     wts_np = rng.standard_normal((2, h, w, 2)).astype(np.float32)
+    tri = _t(sphere.faces, device, torch.int32)
     wings = R.edge_wings(tri)
-    p = pos_t.clone().requires_grad_(True)
+    v = _t(verts_np, device).requires_grad_(True)
     a = _t(attr_np, device).requires_grad_(True)
-    out_t = _chain_torch(p, tri, wings, a, h, w)
+    out_t = _chain_torch(cams.to(device).clip_positions(v), tri, wings, a, h, w)
     (out_t * _t(wts_np, device)).sum().backward()
 
-    rend = R.Renderer(sphere.faces, len(sphere.vertices), h, w, batch=2, device=device)
-    pos_w = wp.array(pos_t.detach().cpu().numpy(), dtype=wp.vec4, device=device, requires_grad=True)
+    rend = R.Renderer(sphere.faces, len(verts_np), h, w, batch=2, device=device)
+    verts_w = wp.array(verts_np, dtype=wp.vec3, device=device, requires_grad=True)
+    mvp = wp.array(cams.view_projection.numpy(), dtype=wp.mat44, device=device)
     attr_w = wp.array(attr_np, dtype=float, device=device, requires_grad=True)
     tape = wp.Tape()
     with tape:
+        pos_w = rend.project(verts_w, mvp)
         rast = rend.rasterize(pos_w)
         img = rend.interpolate(attr_w, rast)
         out = rend.antialias(img, rast, pos_w)
-    np.testing.assert_allclose(out.numpy(), out_t.detach().cpu().numpy(), atol=1e-6)
+    np.testing.assert_allclose(out.numpy(), out_t.detach().cpu().numpy(), atol=1e-5)
     tape.backward(grads={out: wp.array(wts_np, dtype=float, device=device)})
-    np.testing.assert_allclose(pos_w.grad.numpy(), p.grad.cpu().numpy(), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(verts_w.grad.numpy(), v.grad.cpu().numpy(), rtol=1e-3, atol=1e-3)
     np.testing.assert_allclose(attr_w.grad.numpy(), a.grad.cpu().numpy(), rtol=1e-4, atol=1e-4)
+    assert np.abs(verts_w.grad.numpy()).max() > 0.1
 
 
 def test_renderer_graph_capture(device, rng):
