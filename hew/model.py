@@ -13,7 +13,7 @@ import warp.sparse as wps
 from scipy.sparse.csgraph import connected_components
 
 from hew.device import resolve_device
-from hew.poisson import PoissonSolver, dtype_types
+from hew.poisson import CholeskySolver, PoissonSolver, dtype_types
 from kernels import jacobian as jk
 from kernels import poisson as pk
 
@@ -46,6 +46,10 @@ class DeformModel:
             components allowed, each solved with its own constraint).
         device: Warp device (default: CUDA when present, else CPU).
         dtype: "float64" or "float32" for every operator and the solve.
+        solver: "cg" (Warp conjugate gradients: any device, warm-started, CUDA-graph
+            capturable in fixed-iteration mode), "cholesky" (prefactored CHOLMOD through
+            cholespy: exact, fastest on the CPU, synchronises on CUDA), or "auto" (cholesky on
+            the CPU, cg on CUDA).
         tol, max_iters, check_every: CG stopping rule (see ``hew.poisson.PoissonSolver``).
 
     Attributes:
@@ -68,6 +72,7 @@ class DeformModel:
         tol: float | None = None,
         max_iters: int = 5000,
         check_every: int = 10,
+        solver: str = "auto",
     ):
         from hew.validate import validate_mesh
 
@@ -111,10 +116,18 @@ class DeformModel:
 
         self.laplacian = self._assemble_laplacian()
         offsets, columns, values = self._pinned_csr()
-        if tol is None:
-            tol = 1e-10 if dtype == "float64" else 1e-6
-        self.solver = PoissonSolver(offsets, columns, values, dtype=dtype, tol=tol,
-                                    max_iters=max_iters, check_every=check_every)
+        if solver == "auto":
+            solver = "cg" if self.device.is_cuda else "cholesky"
+        if solver == "cholesky":
+            self.solver = CholeskySolver(offsets, columns, values, dtype=dtype)
+        elif solver == "cg":
+            if tol is None:
+                tol = 1e-10 if dtype == "float64" else 1e-6
+            self.solver = PoissonSolver(offsets, columns, values, dtype=dtype, tol=tol,
+                                        max_iters=max_iters, check_every=check_every)
+        else:
+            raise ValueError(f"solver must be 'auto', 'cg' or 'cholesky', got {solver!r}")
+        self.solver_method = solver
 
     # -- operators ---------------------------------------------------------------------------
 
@@ -131,18 +144,22 @@ class DeformModel:
 
     def _pinned_csr(self) -> tuple[wp.array, wp.array, wp.array]:
         lap = self.laplacian
-        nnz = lap.nnz
         offsets = wp.clone(lap.offsets[: self.num_vertices + 1])
+        nnz = self._nnz()
         columns = wp.clone(lap.columns[:nnz])
         values = wp.clone(lap.values[:nnz])
         wp.launch(pk.csr_pin_rows_cols, dim=self.num_vertices, device=self.device,
                   inputs=[offsets, columns, self.pinned, values])
         return offsets, columns, values
 
+    def _nnz(self) -> int:
+        # BsrMatrix.nnz is the triplet capacity; the merged count is the last row offset.
+        return int(self.laplacian.offsets.numpy()[self.num_vertices])
+
     def laplacian_scipy(self) -> sp.csr_matrix:
         """The unpinned cotangent Laplacian ``L = ∇ᵀ A ∇`` as scipy CSR (``[V, V]``)."""
         lap = self.laplacian
-        nnz = lap.nnz
+        nnz = self._nnz()
         n = self.num_vertices
         return sp.csr_matrix(
             (lap.values.numpy()[:nnz].astype(np.float64), lap.columns.numpy()[:nnz],

@@ -16,6 +16,7 @@ Two stopping modes:
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,7 +56,37 @@ class SolveStats:
     rel_residual: float
 
 
-class PoissonSolver:
+class _TapedSolve(ABC):
+    """The tape adjoint shared by every solver: ``solve`` + a recorded backward solve."""
+
+    n: int
+    device: wp.Device
+
+    @abstractmethod
+    def solve(self, b: wp.array, out: wp.array, which: str = "forward") -> wp.array: ...
+
+    def solve_recorded(self, b: wp.array, out: wp.array, tape: wp.Tape | None = None) -> None:
+        """``out = L⁻¹ b`` recorded on ``tape`` (default: the active tape, if any) with the
+        adjoint ``b.grad += L⁻¹ out.grad`` (L is symmetric). Both arrays need ``requires_grad``."""
+        self.solve(b, out, "forward")
+        tape = tape if tape is not None else active_tape()
+        if tape is None:
+            return
+        if b.grad is None or out.grad is None:
+            raise ValueError("solve_recorded needs b and out created with requires_grad=True")
+
+        lam = wp.zeros_like(out, requires_grad=False)
+
+        def adjoint():
+            self.solve(out.grad, lam, "adjoint")
+            wp.launch(ka.accumulate, dim=self.n, inputs=[lam, b.grad], device=self.device,
+                      record_tape=False)
+
+        tape.record_func(adjoint, arrays=[b, out])
+
+
+
+class PoissonSolver(_TapedSolve):
     """CG for ``L X = B`` with L a symmetric positive-definite CSR matrix (a Laplacian with one
     pinned vertex per connected component).
 
@@ -190,22 +221,53 @@ class PoissonSolver:
         k = self._last_k[which]
         return SolveStats(k, self._rel_residual(k))
 
-    def solve_recorded(self, b: wp.array, out: wp.array, tape: wp.Tape | None = None) -> None:
-        """``out = L⁻¹ b`` recorded on ``tape`` (default: the active tape, if any) with the
-        adjoint ``b.grad += L⁻¹ out.grad`` (L is symmetric). Both arrays need ``requires_grad``."""
-        self.solve(b, out, "forward")
-        tape = tape if tape is not None else active_tape()
-        if tape is None:
-            return
-        if b.grad is None or out.grad is None:
-            raise ValueError("solve_recorded needs b and out created with requires_grad=True")
 
-        lam = wp.zeros_like(out, requires_grad=False)
+class CholeskySolver(_TapedSolve):
+    """Prefactored sparse Cholesky (CHOLMOD through ``cholespy``) of the same pinned matrix,
+    with the same interface as ``PoissonSolver``. The factorisation happens once; each solve is
+    two triangular solves. On the CPU it is much faster than CG (see bench/poisson.py); on CUDA
+    it synchronises, so it cannot be captured in a CUDA graph.
+    """
 
-        def adjoint():
-            self.solve(out.grad, lam, "adjoint")
-            wp.launch(ka.accumulate, dim=self.n, inputs=[lam, b.grad], device=self.device,
-                      record_tape=False)
+    def __init__(self, offsets: wp.array, columns: wp.array, values: wp.array, *,
+                 dtype: str = "float64"):
+        import torch
+        from cholespy import CholeskySolverD, CholeskySolverF, MatrixType
 
-        tape.record_func(adjoint, arrays=[b, out])
+        self.scalar, self.vec3, _, _ = dtype_types(dtype)
+        self.dtype = dtype
+        self.device = offsets.device
+        self.n = offsets.shape[0] - 1
+        self.offsets, self.columns, self.values = offsets, columns, values
+        tdev = wp.device_to_torch(self.device)
+        off = wp.to_torch(offsets).long()
+        rows = torch.repeat_interleave(torch.arange(self.n, device=tdev), off[1:] - off[:-1])
+        cls = CholeskySolverD if dtype == "float64" else CholeskySolverF
+        self._factor = cls(self.n, rows.int(), wp.to_torch(columns), wp.to_torch(values),
+                           MatrixType.COO)
+        self.last_stats: dict[str, SolveStats | None] = {"forward": None, "adjoint": None}
+        self._last = {}
 
+    def solve(self, b: wp.array, out: wp.array, which: str = "forward") -> wp.array:
+        """Solve ``L out = b`` (``[n]`` vec3 arrays), not taped (``solve_recorded`` is)."""
+        import torch
+
+        bt = wp.to_torch(b, requires_grad=False)
+        xt = wp.to_torch(out, requires_grad=False)
+        with torch.no_grad():
+            self._factor.solve(bt.detach(), xt.detach())
+        self._last[which] = (b, out)
+        self.last_stats[which] = SolveStats(0, float("nan"))
+        return out
+
+    def stats(self, which: str = "forward") -> SolveStats:
+        """Relative residual of the last ``which`` solve, computed on the host (synchronises)."""
+        import scipy.sparse as sp
+
+        b, x = self._last[which]
+        A = sp.csr_matrix((self.values.numpy().astype(np.float64), self.columns.numpy(),
+                           self.offsets.numpy()), shape=(self.n, self.n))
+        bn = b.numpy().astype(np.float64)
+        r = np.linalg.norm(A @ x.numpy().astype(np.float64) - bn, axis=0)
+        nb = np.linalg.norm(bn, axis=0)
+        return SolveStats(0, float(np.max(np.where(nb > 0, r / np.where(nb > 0, nb, 1), r))))

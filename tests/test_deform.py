@@ -82,11 +82,15 @@ def test_operators_equal_libigl(device, rng, kind):
     np.testing.assert_allclose(b.numpy(), ref, atol=1e-10 * abs(ref).max())
 
 
+SOLVERS = ["cg", "cholesky"]
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("kind", MESHES)
 @pytest.mark.parametrize("dtype,tol", [("float64", 1e-8), ("float32", 1e-4)])
-def test_target_jacobians_reproduce_target(device, rng, kind, dtype, tol):
+def test_target_jacobians_reproduce_target(device, rng, kind, dtype, tol, solver):
     V, F = MESHES[kind](rng)
-    model = DeformModel(V, F, device=device, dtype=dtype)
+    model = DeformModel(V, F, device=device, dtype=dtype, solver=solver)
     # A target of the same topology: scaled, rotated, moved per component, plus noise.
     R = np.linalg.qr(rng.standard_normal((3, 3)))[0]
     T = (V * rng.uniform(0.7, 1.6, 3)) @ R.T + rng.standard_normal(3)
@@ -94,7 +98,7 @@ def test_target_jacobians_reproduce_target(device, rng, kind, dtype, tol):
     T = T + 0.5 * rng.standard_normal((model.num_components, 3))[model.component_of_vertex]
     X = model.solve(model.jacobians(T), model.component_centroids(T))
     assert np.linalg.norm(X - T) / np.linalg.norm(T) <= tol
-    assert model.solver.last_stats["forward"].rel_residual <= model.solver.tol
+    assert model.solver.stats().rel_residual <= (1e-10 if dtype == "float64" else 1e-4)
 
 
 def _scipy_constrained_solve(V, F, H, comp, centroids):
@@ -112,10 +116,11 @@ def _scipy_constrained_solve(V, F, H, comp, centroids):
     return sol[: len(V)]
 
 
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("kind", ["closed", "multi"])
-def test_solve_equals_scipy_direct(device, rng, kind):
+def test_solve_equals_scipy_direct(device, rng, kind, solver):
     V, F = MESHES[kind](rng)
-    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-12)
+    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-12, solver=solver)
     H = model.jacobians(V) + 0.3 * rng.standard_normal((len(F), 3, 3))  # not a gradient field
     c = rng.standard_normal((model.num_components, 3))
     X = model.solve(H, c)
@@ -126,7 +131,7 @@ def test_solve_equals_scipy_direct(device, rng, kind):
 def test_warm_start_cuts_iterations(device, rng):
     V, F = _closed(rng)
     # An optimisation step changes H a little: the previous solution is a good start.
-    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-6)
+    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-6, solver="cg")
     H = model.jacobians(V) * rng.uniform(0.8, 1.2, (len(F), 3, 1))
     model.solve(H)
     cold = model.solver.last_stats["forward"].iterations
@@ -137,12 +142,12 @@ def test_warm_start_cuts_iterations(device, rng):
 
 def test_fixed_iteration_mode_matches_tolerance_mode(device, rng):
     V, F = _closed(rng)
-    ref_model = DeformModel(V, F, device=device, dtype="float64")
+    ref_model = DeformModel(V, F, device=device, dtype="float64", solver="cg")
     H = ref_model.jacobians(V) + 0.2 * rng.standard_normal((len(F), 3, 3))
     ref = ref_model.solve(H)
     iters = ref_model.solver.last_stats["forward"].iterations
     model = DeformModel(V, F, device=device, dtype="float64", check_every=0,
-                        max_iters=iters + 50)
+                        max_iters=iters + 50, solver="cg")
     X = model.solve(H)
     assert model.solver.last_stats["forward"] is None  # nothing was read back
     assert model.solver.stats().rel_residual <= 1e-10  # extra iterations froze harmlessly
@@ -173,9 +178,10 @@ def test_kernel_gradients_warp_gradcheck(device, rng):
                                    model.face_grads, model.double_area], outputs=[b], **kw)
 
 
-def test_tape_gradient_of_loss_wrt_w_matches_finite_differences(device, rng):
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_tape_gradient_of_loss_wrt_w_matches_finite_differences(device, rng, solver):
     V, F = _multi(rng)
-    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-13)
+    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-13, solver=solver)
     dev = model.device
     J = model.jacobians(V)
     W = rng.uniform(0.7, 1.3, (len(F), 3))
@@ -207,10 +213,11 @@ def test_tape_gradient_of_loss_wrt_w_matches_finite_differences(device, rng):
     np.testing.assert_allclose(t.grad.numpy(), expect, atol=1e-9)
 
 
-def test_torch_gradcheck_through_bridge(device, rng):
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_torch_gradcheck_through_bridge(device, rng, solver):
     m = trimesh.creation.icosphere(0)
     V = m.vertices * rng.uniform(0.8, 1.2, 3)
-    model = DeformModel(V, m.faces, device=device, dtype="float64", tol=1e-14)
+    model = DeformModel(V, m.faces, device=device, dtype="float64", tol=1e-14, solver=solver)
     tdev = wp.device_to_torch(model.device)
     kw = {"dtype": torch.float64, "device": tdev}
     j = torch.tensor(model.jacobians(V) + 0.1 * rng.standard_normal((len(m.faces), 3, 3)), **kw)
@@ -288,3 +295,5 @@ def test_bad_solver_arguments(rng):
         DeformationState(model, "bogus")
     with pytest.raises(ValueError, match="dtype"):
         DeformModel(V, F, device="cpu", dtype="float16")
+    with pytest.raises(ValueError, match="solver"):
+        DeformModel(V, F, device="cpu", solver="lu")
