@@ -696,3 +696,84 @@ def test_bad_input_raises_clear_errors(device):
     p[0, 0, 3] = float("nan")
     with pytest.raises(R.RenderInputError, match="non-finite"):
         rend.rasterize(wp.from_torch(p.contiguous(), dtype=wp.vec4))
+
+
+# --------------------------------------------------------------------------------------------
+# Texture on the tape and shading helpers
+
+
+def test_renderer_texture_on_tape_matches_torch(device, rng):
+    tex = rng.uniform(0, 1, (5, 7, 3)).astype(np.float32)
+    uv = rng.uniform(-1, 2, (2, 4, 6, 2)).astype(np.float32)
+    seed = rng.standard_normal((2, 4, 6, 3)).astype(np.float32)
+    rend = R.Renderer(np.array([[0, 1, 2]]), 3, 4, 6, batch=2, device=device)
+    for mode in ("clamp", "wrap"):
+        tw = wp.array(tex, dtype=float, device=device, requires_grad=True)
+        uw = wp.array(uv, dtype=float, device=device, requires_grad=True)
+        tape = wp.Tape()
+        with tape:
+            out = rend.texture(tw, uw, mode)
+        tape.backward(grads={out: wp.array(seed, dtype=float, device=device)})
+        tt = _t(tex, device).requires_grad_(True)
+        ut = _t(uv, device).requires_grad_(True)
+        o = R.texture(tt, ut, mode)
+        (o * _t(seed, device)).sum().backward()
+        np.testing.assert_allclose(out.numpy(), o.detach().cpu().numpy(), atol=1e-6)
+        np.testing.assert_allclose(tw.grad.numpy(), tt.grad.cpu().numpy(), atol=1e-5)
+        np.testing.assert_allclose(uw.grad.numpy(), ut.grad.cpu().numpy(), atol=1e-4)
+
+
+def test_shading_helpers(rng):
+    l = torch.nn.functional.normalize(
+        torch.as_tensor(rng.standard_normal((2, 3)), dtype=torch.float32), dim=-1
+    )
+    n = torch.stack([l, -l], 1)[:, :, None, :]  # [B=2, H=2, W=1, 3]: facing and away
+    shaded = R.lambertian(n, l, albedo=[0.5, 1.0, 0.2], ambient=0.25, diffuse=0.75)
+    torch.testing.assert_close(shaded[:, 0, 0], torch.tensor([0.5, 1.0, 0.2]).expand(2, 3))
+    torch.testing.assert_close(shaded[:, 1, 0], 0.25 * torch.tensor([0.5, 1.0, 0.2]).expand(2, 3))
+    fg = torch.rand(2, 3, 3, 3)
+    mask = torch.zeros(2, 3, 3, 1)
+    mask[:, 1] = 1.0
+    out = R.composite(fg, mask, "white")
+    torch.testing.assert_close(out[:, 1], fg[:, 1])
+    assert torch.all(out[:, 0] == 1.0)
+    rnd = R.composite(fg, mask, "random", rng=3)
+    assert torch.all(rnd[:, 0] == rnd[:, 0, :1, :])  # one colour per view
+    with pytest.raises(R.RenderInputError, match="background"):
+        R.composite(fg, mask, "grey")
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    vn = R.vertex_normals(
+        torch.as_tensor(sphere.vertices, dtype=torch.float32), torch.as_tensor(sphere.faces)
+    )
+    assert (vn * torch.as_tensor(sphere.vertices, dtype=torch.float32)).sum(-1).min() > 0.999
+    cams = orbit_cameras(rng.uniform(-180, 180, 16), rng.uniform(-30, 30, 16), 3.0, 40.0)
+    d = R.random_light_directions(cams, rng, max_angle=30.0)
+    to_cam = torch.nn.functional.normalize(cams.eye, dim=-1)
+    torch.testing.assert_close(d.norm(dim=-1), torch.ones(16))
+    assert (d * to_cam).sum(-1).min() >= np.cos(np.deg2rad(30.0)) - 1e-5
+
+
+@pytest.mark.parametrize("mode", ["normal_world", "normal_camera", "lambertian", "textured"])
+def test_shade_modes(rng, mode):
+    h = w = 24
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v = torch.as_tensor(sphere.vertices, dtype=torch.float32).requires_grad_(True)
+    tri = torch.as_tensor(sphere.faces, dtype=torch.int32)
+    cams = orbit_cameras([0.0, 120.0], [10.0, -20.0], 3.0, 40.0)
+    uv = torch.as_tensor(rng.uniform(0, 1, (len(sphere.vertices), 2)), dtype=torch.float32)
+    tex = torch.rand(8, 8, 3, requires_grad=True)
+    out = R.shade(
+        v, tri, cams, (h, w), mode=mode, uv=uv, tex=tex, background=(0.1, 0.2, 0.3), rng=1
+    )
+    img, mask = out["image"], out["mask"]
+    assert img.shape == (2, h, w, 3) and mask.shape == (2, h, w, 1)
+    assert 0.0 <= mask.min() and mask.max() <= 1.0 + 1e-6 and 0.2 < mask.mean() < 0.8
+    bg = mask[..., 0] == 0
+    torch.testing.assert_close(img[bg], torch.tensor([0.1, 0.2, 0.3]).expand(int(bg.sum()), 3))
+    if mode == "normal_camera":
+        # Facing the camera: the centre pixel's camera-space normal is +z.
+        torch.testing.assert_close(img[:, h // 2, w // 2, 2], torch.ones(2), atol=0.03, rtol=0)
+    img.sum().backward()
+    assert v.grad.abs().max() > 0
+    if mode == "textured":
+        assert tex.grad.abs().max() > 0
