@@ -12,7 +12,9 @@ Times are medians over ``--repeats`` iterations in milliseconds, each iteration 
 - ``graph``: the same iteration captured once in a CUDA graph (``wp.ScopedCapture``) and
   replayed with ``wp.capture_launch`` (CUDA only);
 - ``torch``: the torch API (``rasterize``/``interpolate``/``antialias`` autograd functions and
-  ``Cameras.clip_positions``) forward and ``loss.backward()``, when torch can use the device.
+  ``Cameras.clip_positions``) forward and ``loss.backward()``, when torch can use the device;
+- ``bridge``: the same through ``hew.render.TorchRenderer`` (torch tensors in and out of one
+  taped Warp chain, replayed from two CUDA graphs on CUDA).
 
 The first iteration (kernel compile, buffer allocation) is not timed. On CPU the default sizes
 are small (``--quick`` sizes) so the run takes a minute or two; pass sizes to override.
@@ -129,7 +131,7 @@ def bench_torch(device, verts, faces, cams, res, repeats) -> dict:
 
     dev = "cpu" if device.is_cpu else f"cuda:{device.ordinal}"
     if dev != "cpu" and not torch.cuda.is_available():
-        return {"torch_ms": None}
+        return {"torch_ms": None, "bridge_ms": None}
     tdev = torch.device(dev)
     v = torch.as_tensor(verts, device=tdev).requires_grad_(True)
     tri = torch.as_tensor(faces, device=tdev)
@@ -143,21 +145,29 @@ def bench_torch(device, verts, faces, cams, res, repeats) -> dict:
         out = R.antialias(R.interpolate(normals, rast, tri), rast, pos, tri, wings, validate=False)
         out.sum().backward()
 
-    step()
+    bridge = R.TorchRenderer(
+        faces, len(verts), res, res, len(cams), 3, device=device, validate=False
+    )
+    mvp = cams.view_projection.contiguous()
 
-    def timed():
-        if tdev.type == "cuda":
-            torch.cuda.synchronize(tdev)
-        step()
-        if tdev.type == "cuda":
-            torch.cuda.synchronize(tdev)
+    def bridge_step():
+        img, _ = bridge(v, mvp, normals)
+        img.sum().backward()
 
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        timed()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return {"torch_ms": statistics.median(times)}
+    def median_ms(fn):
+        fn()  # warm-up (and, for the bridge on CUDA, graph capture)
+        times = []
+        for _ in range(repeats):
+            if tdev.type == "cuda":
+                torch.cuda.synchronize(tdev)
+            t0 = time.perf_counter()
+            fn()
+            if tdev.type == "cuda":
+                torch.cuda.synchronize(tdev)
+            times.append((time.perf_counter() - t0) * 1e3)
+        return statistics.median(times)
+
+    return {"torch_ms": median_ms(step), "bridge_ms": median_ms(bridge_step)}
 
 
 def main() -> None:
@@ -183,7 +193,8 @@ def main() -> None:
     rows = []
     header = (
         f"{'res':>5} {'B':>2} {'tris':>7} {'cover':>5} {'fwd':>8} {'fwd+bwd':>8} "
-        f"{'graph':>8} {'graph/it':>8} {'torch':>8}   (ms, {device.alias}: {device.name})"
+        f"{'graph':>8} {'graph/it':>8} {'torch':>8} {'bridge':>8}"
+        f"   (ms, {device.alias}: {device.name})"
     )
     print(header)
     for res in resolutions:
@@ -199,7 +210,7 @@ def main() -> None:
                 print(
                     f"{res:5d} {b:2d} {row['triangles']:7d} {row['coverage']:5.2f} {fmt('fwd_ms')} "
                     f"{fmt('fwd_bwd_ms')} {fmt('graph_ms')} {fmt('graph_throughput_ms')} "
-                    f"{fmt('torch_ms')}",
+                    f"{fmt('torch_ms')} {fmt('bridge_ms')}",
                     flush=True,
                 )
     if args.json:

@@ -54,6 +54,7 @@ __all__ = [
     "antialias",
     "coverage",
     "Renderer",
+    "TorchRenderer",
     "vertex_normals",
     "normal_image",
     "lambertian",
@@ -720,6 +721,150 @@ class Renderer:
 
             tape.record_func(backward, [a for a in (color, pos, out) if a.grad is not None])
         return out
+
+
+# --------------------------------------------------------------------------------------------
+# torch front end of a whole taped chain (CUDA graphs)
+
+
+class _TapedChainFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, vertices, mvp, attr, owner):
+        ctx.owner = owner
+        return owner._forward(vertices, mvp, attr)
+
+    @staticmethod
+    def backward(ctx, grad_image, grad_rast):
+        return (*ctx.owner._backward(grad_image), None)
+
+
+class TorchRenderer:
+    """torch front end of one fixed chain, project -> rasterize -> interpolate -> antialias,
+    recorded on a single ``wp.Tape``: world vertices [V, 3], world-to-clip matrices [B, 4, 4]
+    (``Cameras.view_projection``) and vertex attributes [V, C] in, the antialiased attribute
+    image [B, H, W, C] and rast [B, H, W, 4] out, differentiable with respect to all three
+    inputs.
+
+    On CUDA with ``graphs=True`` the first call runs eagerly and captures the forward and the
+    backward as two CUDA graphs, which later calls replay on torch's current stream: one graph
+    launch each way and no host synchronisation (with ``validate=False``). Inputs are copied
+    into persistent Warp buffers (a few hundred kB); the outputs are zero-copy views
+    (``wp.to_torch``) of the renderer's buffers, overwritten by the next call: clone them to
+    keep them longer. Append a column of ones to ``attr`` for an antialiased opacity channel.
+    """
+
+    def __init__(
+        self,
+        triangles,
+        num_vertices: int,
+        height: int,
+        width: int,
+        batch: int,
+        channels: int,
+        device: str | wp.Device | None = None,
+        graphs: bool = True,
+        validate: bool = True,
+    ):
+        r = Renderer(triangles, num_vertices, height, width, batch, device)
+        if channels <= 0:
+            raise RenderInputError(f"channels must be positive, got {channels}")
+        self.renderer = r
+        self.channels = int(channels)
+        self.validate = validate
+        dev = r.device
+        self.vertices = wp.zeros(r.num_vertices, dtype=wp.vec3, device=dev, requires_grad=True)
+        self.mvp = wp.zeros(r.batch, dtype=wp.mat44, device=dev, requires_grad=True)
+        self.attr = wp.zeros(
+            (r.num_vertices, channels), dtype=float, device=dev, requires_grad=True
+        )
+        self.seed = wp.zeros((r.batch, r.height, r.width, channels), dtype=float, device=dev)
+        self._vertices_t = wp.to_torch(self.vertices, requires_grad=False)
+        self._mvp_t = wp.to_torch(self.mvp, requires_grad=False)
+        self._attr_t = wp.to_torch(self.attr, requires_grad=False)
+        self._seed_t = wp.to_torch(self.seed, requires_grad=False)
+        self.tape = wp.Tape()
+        self.use_graphs = bool(graphs) and dev.is_cuda
+        self._graphs: dict[str, object] = {}
+        self._out = None
+        self._rast = None
+
+    def __call__(
+        self, vertices: torch.Tensor, mvp: torch.Tensor, attr: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """vertices [V, 3], mvp [B, 4, 4], attr [V, C] float32 on the renderer's device ->
+        (image [B, H, W, C], rast [B, H, W, 4])."""
+        r = self.renderer
+        expect = {
+            "vertices": (vertices, (r.num_vertices, 3)),
+            "mvp": (mvp, (r.batch, 4, 4)),
+            "attr": (attr, (r.num_vertices, self.channels)),
+        }
+        for name, (t, shape) in expect.items():
+            if not torch.is_tensor(t) or t.dtype != torch.float32 or tuple(t.shape) != shape:
+                raise RenderInputError(
+                    f"{name} must be a float32 tensor of shape {shape}, got "
+                    f"{getattr(t, 'dtype', type(t))} {tuple(getattr(t, 'shape', ()))}"
+                )
+            if t.device != self._vertices_t.device:
+                raise RenderInputError(f"{name} is on {t.device}, renderer on {r.device}")
+            if self.validate and not _capturing(t) and not bool(torch.isfinite(t).all()):
+                raise RenderInputError(f"{name} has non-finite values")
+        return _TapedChainFn.apply(vertices, mvp, attr, self)
+
+    def _scope(self):
+        if self.renderer.device.is_cuda:
+            return wp.ScopedStream(wp.stream_from_torch(self._vertices_t.device), sync_enter=False)
+        return contextlib.nullcontext()
+
+    def _chain(self):
+        r = self.renderer
+        pos = r.project(self.vertices, self.mvp)
+        rast = r.rasterize(pos, validate=False)
+        return r.antialias(r.interpolate(self.attr, rast), rast, pos), rast
+
+    def _back_chain(self):
+        self.tape.zero()
+        self._out.grad.assign(self.seed)
+        self.tape.backward()
+
+    def _replay_or_run(self, name: str, run) -> None:
+        graph = self._graphs.get(name)
+        if graph is not None:
+            wp.capture_launch(graph, stream=wp.stream_from_torch(self._vertices_t.device))
+            return
+        with self._scope():
+            run(eager=True)
+        if self.use_graphs:
+            # Capture on Warp's own stream (torch's default stream cannot be captured); the
+            # replays above go to torch's stream.
+            with wp.ScopedCapture(device=self.renderer.device) as capture:
+                run(eager=False)
+            self._graphs[name] = capture.graph
+
+    def _forward(self, vertices, mvp, attr):
+        self._vertices_t.copy_(vertices.detach())
+        self._mvp_t.copy_(mvp.detach())
+        self._attr_t.copy_(attr.detach())
+
+        def run(eager: bool):
+            if eager:  # record the tape once; graph replays reuse its buffers
+                self.tape.reset()
+                with self.tape:
+                    self._out, self._rast = self._chain()
+            else:
+                self._chain()
+
+        self._replay_or_run("forward", run)
+        return wp.to_torch(self._out, requires_grad=False), wp.to_torch(
+            self._rast, requires_grad=False
+        )
+
+    def _backward(self, grad_image):
+        self._seed_t.copy_(grad_image)
+        self._replay_or_run("backward", lambda eager: self._back_chain())
+        grads = (self.vertices.grad, self.mvp.grad, self.attr.grad)
+        # Clone: torch may keep a returned tensor as a leaf's .grad, and ours get zeroed.
+        return tuple(wp.to_torch(g, requires_grad=False).clone() for g in grads)
 
 
 # --------------------------------------------------------------------------------------------

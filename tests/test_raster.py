@@ -777,3 +777,40 @@ def test_shade_modes(rng, mode):
     assert v.grad.abs().max() > 0
     if mode == "textured":
         assert tex.grad.abs().max() > 0
+
+
+def test_torch_renderer_matches_torch_ops(device, rng):
+    """The taped-chain bridge (graphs replayed on CUDA) gives the per-op torch results, twice
+    in a row (the second call replays, and must not accumulate stale gradients)."""
+    h, w = 20, 24
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    tri = _t(sphere.faces, device, torch.int32)
+    wings = R.edge_wings(tri)
+    tr = R.TorchRenderer(
+        sphere.faces, len(sphere.vertices), h, w, batch=2, channels=3, device=device
+    )
+    for _ in range(2):
+        cams = orbit_cameras(
+            rng.uniform(-180, 180, 2), rng.uniform(-30, 30, 2), 3.2, 40.0, aspect=w / h
+        ).to(device)
+        verts = _t(sphere.vertices + 0.05 * rng.standard_normal(sphere.vertices.shape), device)
+        attr = _t(np.c_[rng.uniform(0, 1, (len(verts), 2)), np.ones(len(verts))], device)
+        wts = _t(rng.standard_normal((2, h, w, 3)), device)
+        grads = []
+        for path in ("bridge", "ops"):
+            v = verts.clone().requires_grad_(True)
+            a = attr.clone().requires_grad_(True)
+            m = cams.view_projection.clone().requires_grad_(True)
+            if path == "bridge":
+                img, rast = tr(v, m, a)
+                img = img.clone()
+            else:
+                pos = torch.einsum("vj,bij->bvi", torch.cat([v, torch.ones_like(v[:, :1])], 1), m)
+                rast = R.rasterize(pos, tri, (h, w))
+                img = R.antialias(R.interpolate(a, rast, tri), rast, pos, tri, wings)
+            (img * wts).sum().backward()
+            grads.append((img.detach(), rast[..., 3].clone(), v.grad, a.grad, m.grad))
+        for x, y in zip(*grads, strict=True):
+            torch.testing.assert_close(x, y, rtol=1e-3, atol=1e-3)
+    with pytest.raises(R.RenderInputError, match="vertices"):
+        tr(verts[:-1], m, a)
