@@ -1,7 +1,7 @@
 """Rasterizer benchmark: project + rasterize + interpolate (vertex normals) + antialias, forward
 and backward, on procedural sphere meshes.
 
-    python bench/raster.py [--device cpu|cuda] [--quick] [--json out.json]
+    python bench/raster.py [--device cpu|cuda] [--quick] [--json out.json] [--nvdiffrast]
                            [--resolutions 512 1024] [--views 1 4] [--triangles 6400 10000 100000]
 
 Times are medians over ``--repeats`` iterations in milliseconds, each iteration synchronised:
@@ -14,7 +14,10 @@ Times are medians over ``--repeats`` iterations in milliseconds, each iteration 
 - ``torch``: the torch API (``rasterize``/``interpolate``/``antialias`` autograd functions and
   ``Cameras.clip_positions``) forward and ``loss.backward()``, when torch can use the device;
 - ``bridge``: the same through ``hew.render.TorchRenderer`` (torch tensors in and out of one
-  taped Warp chain, replayed from two CUDA graphs on CUDA).
+  taped Warp chain, replayed from two CUDA graphs on CUDA);
+- ``nvdr`` (``--nvdiffrast``, CUDA): the same chain through nvdiffrast when it is importable
+  (built from its public source for the measurement; nothing of it is part of hew), and
+  ``same_tri``, the fraction of pixels where both rasterizers pick the same triangle.
 
 The first iteration (kernel compile, buffer allocation) is not timed. On CPU the default sizes
 are small (``--quick`` sizes) so the run takes a minute or two; pass sizes to override.
@@ -65,7 +68,14 @@ def _median_ms(fn, repeats: int, device) -> float:
 
 
 def bench_case(
-    device, res: int, views: int, faces_target: int, repeats: int, graph: bool, use_torch: bool
+    device,
+    res: int,
+    views: int,
+    faces_target: int,
+    repeats: int,
+    graph: bool,
+    use_torch: bool,
+    nvdiffrast: bool = False,
 ) -> dict:
     verts, faces = sphere(faces_target)
     cams = orbit_cameras(np.linspace(0, 360, views, endpoint=False), 10.0, 3.0, 45.0)
@@ -120,11 +130,11 @@ def bench_case(
         wp.synchronize_device(device)
         row["graph_throughput_ms"] = (time.perf_counter() - t0) * 1e3 / n
     if use_torch:
-        row.update(bench_torch(device, verts, faces, cams, res, repeats))
+        row.update(bench_torch(device, verts, faces, cams, res, repeats, nvdiffrast))
     return row
 
 
-def bench_torch(device, verts, faces, cams, res, repeats) -> dict:
+def bench_torch(device, verts, faces, cams, res, repeats, nvdiffrast=False) -> dict:
     import torch
 
     from hew import render as R
@@ -167,7 +177,40 @@ def bench_torch(device, verts, faces, cams, res, repeats) -> dict:
             times.append((time.perf_counter() - t0) * 1e3)
         return statistics.median(times)
 
-    return {"torch_ms": median_ms(step), "bridge_ms": median_ms(bridge_step)}
+    result = {"torch_ms": median_ms(step), "bridge_ms": median_ms(bridge_step)}
+    if nvdiffrast and tdev.type == "cuda":
+        result.update(bench_nvdiffrast(v, tri, cams, normals, res, median_ms))
+    return result
+
+
+def bench_nvdiffrast(v, tri, cams, normals, res, median_ms) -> dict:
+    """The same chain through nvdiffrast, if it is importable (build it from its public source
+    for the measurement; hew neither ships nor builds it). Also the fraction of pixels where
+    both rasterizers see the same triangle (nvdiffrast's rows flipped to hew's convention)."""
+    try:
+        import nvdiffrast.torch as dr
+    except ImportError as exc:
+        return {"nvdiffrast_ms": None, "nvdiffrast_note": f"not importable: {exc}"}
+    import torch
+
+    from hew import render as R
+
+    glctx = dr.RasterizeCudaContext(device=v.device)
+    topo = dr.antialias_construct_topology_hash(tri)
+
+    def step():
+        pos = cams.clip_positions(v)
+        rast, _ = dr.rasterize(glctx, pos, tri, (res, res))
+        out, _ = dr.interpolate(normals, rast, tri)
+        dr.antialias(out, rast, pos, tri, topology_hash=topo).sum().backward()
+
+    ms = median_ms(step)
+    with torch.no_grad():
+        pos = cams.clip_positions(v)
+        ids_dr = torch.flip(dr.rasterize(glctx, pos, tri, (res, res))[0][..., 3], dims=[1])
+        ids_hew = R.rasterize(pos, tri, (res, res), validate=False)[..., 3]
+        agree = (ids_dr == ids_hew).float().mean().item()
+    return {"nvdiffrast_ms": ms, "nvdiffrast_same_triangle": agree}
 
 
 def main() -> None:
@@ -180,6 +223,11 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="small images (the CPU default)")
     parser.add_argument("--no-graph", action="store_true", help="skip CUDA-graph capture")
     parser.add_argument("--no-torch", action="store_true", help="skip the torch-API timing")
+    parser.add_argument(
+        "--nvdiffrast",
+        action="store_true",
+        help="also time nvdiffrast (CUDA) when it is importable",
+    )
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
 
@@ -194,13 +242,23 @@ def main() -> None:
     header = (
         f"{'res':>5} {'B':>2} {'tris':>7} {'cover':>5} {'fwd':>8} {'fwd+bwd':>8} "
         f"{'graph':>8} {'graph/it':>8} {'torch':>8} {'bridge':>8}"
-        f"   (ms, {device.alias}: {device.name})"
+        + (f" {'nvdr':>8} {'same_tri':>8}" if args.nvdiffrast else "")
+        + f"   (ms, {device.alias}: {device.name})"
     )
     print(header)
     for res in resolutions:
         for b in views:
             for t in triangles:
-                row = bench_case(device, res, b, t, repeats, not args.no_graph, not args.no_torch)
+                row = bench_case(
+                    device,
+                    res,
+                    b,
+                    t,
+                    repeats,
+                    not args.no_graph,
+                    not args.no_torch,
+                    args.nvdiffrast,
+                )
                 rows.append(row)
 
                 def fmt(key, row=row):
@@ -210,7 +268,12 @@ def main() -> None:
                 print(
                     f"{res:5d} {b:2d} {row['triangles']:7d} {row['coverage']:5.2f} {fmt('fwd_ms')} "
                     f"{fmt('fwd_bwd_ms')} {fmt('graph_ms')} {fmt('graph_throughput_ms')} "
-                    f"{fmt('torch_ms')} {fmt('bridge_ms')}",
+                    f"{fmt('torch_ms')} {fmt('bridge_ms')}"
+                    + (
+                        f" {fmt('nvdiffrast_ms')} {fmt('nvdiffrast_same_triangle')}"
+                        if args.nvdiffrast
+                        else ""
+                    ),
                     flush=True,
                 )
     if args.json:
