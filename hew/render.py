@@ -10,11 +10,15 @@ usable two ways:
 - Warp: :class:`Renderer` owns preallocated output buffers for one image size and batch and
   records its launches on the active ``wp.Tape``, so a whole iteration (forward and
   ``tape.backward``) can be captured in a CUDA graph (``wp.ScopedCapture``).
+- torch over one tape: :class:`TorchRenderer` runs project -> rasterize -> interpolate ->
+  antialias as one ``torch.autograd.Function`` around a ``wp.Tape``, with zero-copy torch
+  outputs, and on CUDA replays the forward and the backward from two CUDA graphs (the fast
+  path for a training loop).
 
 No host synchronisation happens inside the op chain on CUDA once the input checks are off:
-``validate=False`` (the checks read a flag back from the GPU; they are skipped automatically
+``validate=False`` (the checks read data back from the GPU; they are skipped automatically
 while a CUDA graph is being captured) and, for :func:`antialias`, precomputed ``wings`` from
-:func:`edge_wings`.
+:func:`edge_wings`. Nothing is sized from data: all shapes come from the inputs' metadata.
 
 Conventions:
 
@@ -30,7 +34,9 @@ Conventions:
 - Texture coordinates: u along columns, v along rows (v = 0 is row 0), texel centres at
   ``(j + 0.5)/W, (i + 0.5)/H``; no flip is applied (as nvdiffrast).
 - All triangles are drawn (no back-face culling); antialias needs a welded mesh (duplicated
-  vertices make every edge a silhouette).
+  vertices make every edge a silhouette). Triangles crossing the eye plane are handled by
+  homogeneous rasterization (no geometric clipping) but scan the whole image.
+- Texture filtering is bilinear only (no mip-maps; nvdiffrast's ``rast_db`` is not produced).
 """
 
 from __future__ import annotations
@@ -742,8 +748,8 @@ class TorchRenderer:
     """torch front end of one fixed chain, project -> rasterize -> interpolate -> antialias,
     recorded on a single ``wp.Tape``: world vertices [V, 3], world-to-clip matrices [B, 4, 4]
     (``Cameras.view_projection``) and vertex attributes [V, C] in, the antialiased attribute
-    image [B, H, W, C] and rast [B, H, W, 4] out, differentiable with respect to all three
-    inputs.
+    image [B, H, W, C] and rast [B, H, W, 4] out, differentiable with respect to the vertices
+    and the attributes (and the matrices with ``mvp_grad=True``).
 
     On CUDA with ``graphs=True`` the first call runs eagerly and captures the forward and the
     backward as two CUDA graphs, which later calls replay on torch's current stream: one graph
@@ -764,6 +770,7 @@ class TorchRenderer:
         device: str | wp.Device | None = None,
         graphs: bool = True,
         validate: bool = True,
+        mvp_grad: bool = False,
     ):
         r = Renderer(triangles, num_vertices, height, width, batch, device)
         if channels <= 0:
@@ -773,7 +780,8 @@ class TorchRenderer:
         self.validate = validate
         dev = r.device
         self.vertices = wp.zeros(r.num_vertices, dtype=wp.vec3, device=dev, requires_grad=True)
-        self.mvp = wp.zeros(r.batch, dtype=wp.mat44, device=dev, requires_grad=True)
+        # Camera gradients are opt-in: every vertex adds into its view's 16 matrix entries.
+        self.mvp = wp.zeros(r.batch, dtype=wp.mat44, device=dev, requires_grad=mvp_grad)
         self.attr = wp.zeros(
             (r.num_vertices, channels), dtype=float, device=dev, requires_grad=True
         )
@@ -864,7 +872,9 @@ class TorchRenderer:
         self._replay_or_run("backward", lambda eager: self._back_chain())
         grads = (self.vertices.grad, self.mvp.grad, self.attr.grad)
         # Clone: torch may keep a returned tensor as a leaf's .grad, and ours get zeroed.
-        return tuple(wp.to_torch(g, requires_grad=False).clone() for g in grads)
+        return tuple(
+            None if g is None else wp.to_torch(g, requires_grad=False).clone() for g in grads
+        )
 
 
 # --------------------------------------------------------------------------------------------

@@ -787,7 +787,7 @@ def test_torch_renderer_matches_torch_ops(device, rng):
     tri = _t(sphere.faces, device, torch.int32)
     wings = R.edge_wings(tri)
     tr = R.TorchRenderer(
-        sphere.faces, len(sphere.vertices), h, w, batch=2, channels=3, device=device
+        sphere.faces, len(sphere.vertices), h, w, batch=2, channels=3, device=device, mvp_grad=True
     )
     for _ in range(2):
         cams = orbit_cameras(
@@ -814,3 +814,9 @@ def test_torch_renderer_matches_torch_ops(device, rng):
             torch.testing.assert_close(x, y, rtol=1e-3, atol=1e-3)
     with pytest.raises(R.RenderInputError, match="vertices"):
         tr(verts[:-1], m, a)
+    # Camera gradients are opt-in.
+    tr0 = R.TorchRenderer(sphere.faces, len(verts), h, w, batch=2, channels=3, device=device)
+    m = cams.view_projection.clone().requires_grad_(True)
+    v = verts.clone().requires_grad_(True)
+    tr0(v, m, attr)[0].sum().backward()
+    assert m.grad is None and v.grad.abs().max() > 0
