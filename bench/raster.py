@@ -152,7 +152,9 @@ def bench_torch(device, verts, faces, cams, res, repeats, nvdiffrast=False) -> d
     def step():
         pos = cams.clip_positions(v)
         rast = R.rasterize(pos, tri, (res, res), validate=False)
-        out = R.antialias(R.interpolate(normals, rast, tri), rast, pos, tri, wings, validate=False)
+        out = R.antialias(
+            R.interpolate(normals, rast, tri, validate=False), rast, pos, tri, wings, validate=False
+        )
         out.sum().backward()
 
     bridge = R.TorchRenderer(

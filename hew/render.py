@@ -148,6 +148,16 @@ def _check_rast(rast: torch.Tensor, batch: int | None = None) -> None:
         raise RenderInputError(f"rast has {rast.shape[0]} views, expected {batch}")
 
 
+def _check_rast_ids(rast: torch.Tensor, tri: torch.Tensor, validate: bool) -> None:
+    if validate and not _capturing(rast):
+        top = int(rast[..., 3].max())
+        if top > tri.shape[0]:
+            raise RenderInputError(
+                f"rast refers to triangle {top - 1} but tri has {tri.shape[0]} rows: "
+                "pass the triangles that were rasterized"
+            )
+
+
 def _check_image(name: str, img: torch.Tensor, rast: torch.Tensor) -> None:
     if not torch.is_tensor(img) or img.dtype != torch.float32 or img.ndim != 4:
         raise RenderInputError(f"{name} must be a float32 tensor [B, H, W, C]")
@@ -341,13 +351,17 @@ class _InterpolateFn(torch.autograd.Function):
         return grad_attr, grad_rast, None
 
 
-def interpolate(attr: torch.Tensor, rast: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
+def interpolate(
+    attr: torch.Tensor, rast: torch.Tensor, tri: torch.Tensor, validate: bool = True
+) -> torch.Tensor:
     """Interpolate vertex attributes to pixels: out = u a0 + v a1 + (1 - u - v) a2, zero on
     background.
 
     attr: float32 [V, C] (shared by all views) or [B, V, C]; rast: [B, H, W, 4]; tri: int32
-    [T, 3] (the one given to :func:`rasterize`). Returns float32 [B, H, W, C], differentiable
-    with respect to ``attr`` and, through ``rast``, the vertex positions.
+    [T, 3] with one row per rasterized triangle (the one given to :func:`rasterize`, or a
+    parallel index buffer such as UV faces). Returns float32 [B, H, W, C], differentiable with
+    respect to ``attr`` and, through ``rast``, the vertex positions. ``validate`` checks that
+    ``tri`` indexes ``attr`` and covers rast's triangle ids (a host synchronisation on CUDA).
     """
     _check_rast(rast)
     if not torch.is_tensor(attr) or attr.dtype != torch.float32 or attr.ndim not in (2, 3):
@@ -363,6 +377,8 @@ def interpolate(attr: torch.Tensor, rast: torch.Tensor, tri: torch.Tensor) -> to
         raise RenderInputError(f"tri must be int32 [T, 3], got {tri.dtype} {tuple(tri.shape)}")
     if attr.device != rast.device or tri.device != rast.device:
         raise RenderInputError("attr, rast and tri must be on one device")
+    _check_tri(tri, attr.shape[-2], attr.device, validate)
+    _check_rast_ids(rast, tri, validate)
     return _InterpolateFn.apply(attr.contiguous(), rast.contiguous(), tri.contiguous())
 
 
@@ -501,6 +517,7 @@ def antialias(
     _check_image("color", color, rast)
     _check_pos(pos, validate)
     _check_tri(tri, pos.shape[1], pos.device, validate)
+    _check_rast_ids(rast, tri, validate)
     if wings is None:
         wings = edge_wings(tri)
     if wings.dtype != torch.int32 or tuple(wings.shape) != tuple(tri.shape):
@@ -1031,7 +1048,7 @@ def shade(
         wings = edge_wings(tri)
     if normals is None:
         normals = vertex_normals(vertices, tri)
-    n_img = interpolate(normals.contiguous(), rast, tri)
+    n_img = interpolate(normals.contiguous(), rast, tri, validate=validate)
     mask = antialias(coverage(rast), rast, pos, tri, wings, validate=False)
     if mode in ("normal_world", "normal_camera"):
         view = cameras.view if mode == "normal_camera" else None
@@ -1046,7 +1063,9 @@ def shade(
         if mode == "textured":
             if tex is None or uv is None:
                 raise RenderInputError("mode 'textured' needs tex [Ht, Wt, 3] and uv [Vt, 2]")
-            uv_img = interpolate(uv.contiguous(), rast, tri if uv_tri is None else uv_tri)
+            uv_img = interpolate(
+                uv.contiguous(), rast, tri if uv_tri is None else uv_tri, validate=validate
+            )
             alb = texture(tex, uv_img, mode="wrap")
         color = lambertian(n_img, light_dir, alb, ambient, 1.0 - ambient)
     else:

@@ -681,6 +681,12 @@ def test_bad_input_raises_clear_errors(device):
     rast = R.rasterize(pos, tri, (8, 8))
     with pytest.raises(R.RenderInputError, match="attr"):
         R.interpolate(torch.rand(1, 4, 2, 3, device=dev), rast, tri)
+    with pytest.raises(R.RenderInputError, match=r"\[0, 3\)"):
+        R.interpolate(torch.rand(3, 2, device=dev), rast, tri)  # tri indexes vertex 3
+    with pytest.raises(R.RenderInputError, match="rows"):
+        fake = torch.zeros_like(rast)
+        fake[0, 0, 0, 3] = 2.0  # shows triangle 1
+        R.interpolate(torch.rand(4, 2, device=dev), fake, tri[:1])
     with pytest.raises(R.RenderInputError, match="color"):
         R.antialias(torch.rand(1, 4, 8, 3, device=dev), rast, pos, tri)
     with pytest.raises(R.RenderInputError, match="mode"):
