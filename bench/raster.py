@@ -76,10 +76,11 @@ def bench_case(
     graph: bool,
     use_torch: bool,
     nvdiffrast: bool = False,
+    splits: int = 1,
 ) -> dict:
     verts, faces = sphere(faces_target)
     cams = orbit_cameras(np.linspace(0, 360, views, endpoint=False), 10.0, 3.0, 45.0)
-    rend = Renderer(faces, len(verts), res, res, batch=views, device=device)
+    rend = Renderer(faces, len(verts), res, res, batch=views, device=device, raster_splits=splits)
     v_w = wp.array(verts, dtype=wp.vec3, device=device, requires_grad=True)
     normals = wp.array(
         trimesh.Trimesh(verts, faces, process=False).vertex_normals.astype(np.float32),
@@ -230,6 +231,12 @@ def main() -> None:
         action="store_true",
         help="also time nvdiffrast (CUDA) when it is importable",
     )
+    parser.add_argument(
+        "--splits",
+        type=int,
+        default=1,
+        help="threads per triangle in the visibility pass (Renderer.raster_splits)",
+    )
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
 
@@ -260,6 +267,7 @@ def main() -> None:
                     not args.no_graph,
                     not args.no_torch,
                     args.nvdiffrast,
+                    args.splits,
                 )
                 rows.append(row)
 
@@ -284,6 +292,7 @@ def main() -> None:
             "device_name": device.name,
             "warp": wp.__version__,
             "repeats": repeats,
+            "raster_splits": args.splits,
         }
         args.json.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
         print(f"wrote {args.json}")

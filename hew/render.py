@@ -235,13 +235,13 @@ def _w(t: torch.Tensor | None, dtype=None):
     return wp.from_torch(t, dtype=dtype, requires_grad=False)
 
 
-def _launch_rasterize(pos, tri, keys, rast, device, record_tape: bool = True):
+def _launch_rasterize(pos, tri, keys, rast, device, record_tape: bool = True, splits: int = 1):
     b, h, w = keys.shape
     wp.launch(K.clear_keys, (b, h, w), inputs=[keys], device=device, record_tape=False)
     wp.launch(
         K.rasterize_triangles,
-        (b, tri.shape[0]),
-        inputs=[pos, tri, keys],
+        (b, tri.shape[0], splits),
+        inputs=[pos, tri, keys, splits],
         device=device,
         record_tape=False,
     )
@@ -549,7 +549,8 @@ class Renderer:
 
     triangles: int [T, 3] (numpy, torch or Warp vec3i), validated once here against
     ``num_vertices``; the antialias wings are computed once here. ``batch``, ``height``,
-    ``width`` fix the image stack [B, H, W].
+    ``width`` fix the image stack [B, H, W]. ``raster_splits`` threads share each triangle's
+    visibility scan (interleaved rows): raise it when triangles cover many pixels.
 
     Each op writes into a buffer kept under ``name`` and returns it (a Warp array with
     ``requires_grad=True``): a later call with the same name overwrites it, so give results that
@@ -567,6 +568,7 @@ class Renderer:
         width: int,
         batch: int = 1,
         device: str | wp.Device | None = None,
+        raster_splits: int = 1,
     ):
         from hew.device import resolve_device
 
@@ -574,6 +576,9 @@ class Renderer:
         self.height, self.width = _resolution((height, width))
         if batch <= 0:
             raise RenderInputError(f"batch must be positive, got {batch}")
+        if raster_splits <= 0:
+            raise RenderInputError(f"raster_splits must be positive, got {raster_splits}")
+        self.raster_splits = int(raster_splits)
         self.batch = int(batch)
         if isinstance(triangles, wp.array):
             tri_np = triangles.numpy().reshape(-1, 3)
@@ -601,6 +606,8 @@ class Renderer:
         self.wings = wp.array(edge_wings(tri_np), dtype=wp.vec3i, device=self.device)
         self._buffers: dict[tuple, wp.array] = {}
         self._flag = wp.zeros(1, dtype=wp.int32, device=self.device)
+        # Uploads ran on Warp's stream; later work may run on torch's: settle them once here.
+        wp.synchronize_device(self.device)
 
     # buffers -------------------------------------------------------------------------------
     def _buffer(self, name: str, shape: tuple, dtype, requires_grad: bool = True) -> wp.array:
@@ -666,7 +673,7 @@ class Renderer:
         shape = (self.batch, self.height, self.width)
         keys = self._buffer(name + "/keys", shape, wp.uint64, requires_grad=False)
         rast = self._buffer(name, shape, wp.vec4)
-        _launch_rasterize(pos, self.tri, keys, rast, self.device)
+        _launch_rasterize(pos, self.tri, keys, rast, self.device, splits=self.raster_splits)
         return rast
 
     def interpolate(self, attr: wp.array, rast: wp.array, name: str = "interpolate") -> wp.array:
@@ -788,8 +795,9 @@ class TorchRenderer:
         graphs: bool = True,
         validate: bool = True,
         mvp_grad: bool = False,
+        raster_splits: int = 1,
     ):
-        r = Renderer(triangles, num_vertices, height, width, batch, device)
+        r = Renderer(triangles, num_vertices, height, width, batch, device, raster_splits)
         if channels <= 0:
             raise RenderInputError(f"channels must be positive, got {channels}")
         self.renderer = r
@@ -812,6 +820,7 @@ class TorchRenderer:
         self._graphs: dict[str, object] = {}
         self._out = None
         self._rast = None
+        wp.synchronize_device(dev)  # the zero-fills ran on Warp's stream, the calls use torch's
 
     def __call__(
         self, vertices: torch.Tensor, mvp: torch.Tensor, attr: torch.Tensor

@@ -113,14 +113,16 @@ def rasterize_triangles(
     pos: wp.array2d(dtype=wp.vec4),
     tri: wp.array(dtype=wp.vec3i),
     keys: wp.array3d(dtype=wp.uint64),
+    splits: int,
 ):
-    """Visibility pass, one thread per (view, triangle): scan the triangle's pixel bounding box
-    and atomic_min the packed depth|triangle key of every covered pixel centre.
+    """Visibility pass, ``splits`` threads per (view, triangle), each scanning every
+    ``splits``-th row of the triangle's pixel bounding box and atomic_min-ing the packed
+    depth|triangle key of every covered pixel centre (more splits balance large triangles).
 
     Homogeneous (2D-projective) edge functions make triangles that cross the eye plane correct
-    without geometric clipping; such triangles scan the whole image. Launch dim (B, T).
+    without geometric clipping; such triangles scan the whole image. Launch dim (B, T, splits).
     """
-    b, t = wp.tid()
+    b, t, s = wp.tid()
     height = keys.shape[1]
     width = keys.shape[2]
     idx = tri[t]
@@ -178,7 +180,7 @@ def rasterize_triangles(
         y_hi = wp.min(y_hi, int(wp.ceil(wp.min(wp.max(wp.max(Y0, Y1), Y2), fh))))
 
     tid = wp.uint64(t)
-    for y in range(y_lo, y_hi + 1):
+    for y in range(y_lo + s, y_hi + 1, splits):
         yn = 1.0 - (2.0 * float(y) + 1.0) / fh
         for x in range(x_lo, x_hi + 1):
             xn = (2.0 * float(x) + 1.0) / fw - 1.0

@@ -90,6 +90,10 @@ def test_visibility_matches_ray_cast(device, rng, trial):
     )
 
     tri_k = rast[..., 3].astype(int) - 1
+    # Several threads per triangle (interleaved rows) give the same visibility.
+    rend = R.Renderer(faces, len(verts), h, w, device=device, raster_splits=trial + 2)
+    split = rend.rasterize(wp.from_torch(pos.contiguous(), dtype=wp.vec4)).numpy()[0]
+    np.testing.assert_array_equal(split, rast)
     mismatch = np.argwhere(tri_k != tri_ref)
     for y, x in mismatch:
         # Only float-level ties may differ: a pixel centre within 1e-5 (barycentric) of an
@@ -623,29 +627,31 @@ def test_inverse_rendering_recovers_translation_and_scale(rng):
     s_true = float(rng.uniform(0.7, 1.2))
 
     def render(t, s):
+        # Normal image (camera space) and silhouette in one antialiased stack.
         v = base * s + t
         pos = cams.clip_positions(v)
         rast = R.rasterize(pos, tri, (h, w), validate=False)
-        mask = R.antialias(R.coverage(rast), rast, pos, tri, wings, validate=False)
-        nrm = R.interpolate(R.vertex_normals(v, tri), rast, tri)
-        nimg = R.antialias(
-            R.normal_image(nrm, R.coverage(rast), cams.view), rast, pos, tri, wings, validate=False
-        )
-        return mask, nimg
+        cov = R.coverage(rast)
+        nrm = R.interpolate(R.vertex_normals(v, tri), rast, tri, validate=False)
+        img = torch.cat([R.normal_image(nrm, cov, cams.view), cov], -1)
+        return R.antialias(img, rast, pos, tri, wings, validate=False)
 
     with torch.no_grad():
-        m_ref, n_ref = render(t_true, s_true)
+        ref = render(t_true, s_true)
     t = torch.zeros(3, requires_grad=True)
     log_s = torch.zeros(1, requires_grad=True)
-    opt = torch.optim.Adam([t, log_s], lr=0.03)
-    for _ in range(150):
+    opt = torch.optim.Adam([t, log_s], lr=0.06)
+    iters = 60
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iters)
+    for _ in range(iters):
         opt.zero_grad()
-        m, n = render(t, log_s.exp())
-        loss = ((m - m_ref) ** 2).mean() + ((n - n_ref) ** 2).mean()
+        loss = ((render(t, log_s.exp()) - ref) ** 2).mean()
         loss.backward()
         opt.step()
-    assert (t.detach() - t_true).abs().max().item() < 0.03, (t, t_true)
-    assert abs(log_s.exp().item() - s_true) < 0.03, (log_s.exp(), s_true)
+        sched.step()
+    # The start is up to 0.3 off in each translation component and up to 30% in scale.
+    assert (t.detach() - t_true).abs().max().item() < 0.02, (t, t_true)
+    assert abs(log_s.exp().item() - s_true) < 0.02, (log_s.exp(), s_true)
 
 
 # --------------------------------------------------------------------------------------------
