@@ -1058,7 +1058,6 @@ def shade(
     if normals is None:
         normals = vertex_normals(vertices, tri)
     n_img = interpolate(normals.contiguous(), rast, tri, validate=validate)
-    mask = antialias(coverage(rast), rast, pos, tri, wings, validate=False)
     if mode in ("normal_world", "normal_camera"):
         view = cameras.view if mode == "normal_camera" else None
         nrm = n_img / n_img.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -1079,8 +1078,11 @@ def shade(
         color = lambertian(n_img, light_dir, alb, ambient, 1.0 - ambient)
     else:
         raise RenderInputError(f"unknown shading mode {mode!r}")
-    # Antialias the shaded colour so silhouettes carry coverage gradients, then composite.
-    color = antialias(color * coverage(rast), rast, pos, tri, wings, validate=False)
+    # Antialias the premultiplied colour and the coverage together (one pass) so silhouettes
+    # carry coverage gradients, then composite over the background.
+    cov = coverage(rast)
+    both = antialias(torch.cat([color * cov, cov], -1), rast, pos, tri, wings, validate=False)
+    color, mask = both[..., :-1], both[..., -1:]
     image = color + (1.0 - mask) * _background(background, color, rng)
     return {"image": image, "mask": mask, "rast": rast, "normals": n_img}
 
