@@ -560,8 +560,15 @@ def antialias_backward(
                 wp.atomic_add(grad_color, b, y, x, c, -alpha * g)
             if wp.abs(alpha) < 0.5 and dd != 0.0:
                 idx = tri[tsel]
-                ia = idx[(edge + 1) % 3]
-                ic = idx[(edge + 2) % 3]
+                # Edge k runs from vertex k+1 to k+2 (branches keep idx out of local memory).
+                ia = idx[1]
+                ic = idx[2]
+                if edge == 1:
+                    ia = idx[2]
+                    ic = idx[0]
+                elif edge == 2:
+                    ia = idx[0]
+                    ic = idx[1]
                 pa = pos[b, ia]
                 pc = pos[b, ic]
                 # Both centres lie on the frame's axis, so either may serve as the origin.
