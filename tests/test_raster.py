@@ -584,6 +584,7 @@ def test_renderer_graph_capture(device, rng):
     sphere, pos_t, tri = _sphere_clip(rng, device, h, w, subdiv=3, batch=4)
     rend = R.Renderer(sphere.faces, len(sphere.vertices), h, w, batch=4, device=device)
     pos_w = wp.from_torch(pos_t.contiguous(), dtype=wp.vec4, requires_grad=True)
+    torch.cuda.synchronize()  # torch filled pos and its gradient on its own stream
     attr = wp.array(
         sphere.vertex_normals.astype(np.float32), dtype=float, device=device, requires_grad=True
     )
