@@ -49,23 +49,42 @@ def timed(fn, repeats: int, sync) -> float:
     return statistics.median(times)
 
 
-def bench_size(nv: int, device: str, dtype: str, tol: float, repeats: int, rng) -> list[dict]:
+def bench_size(nv: int, device: str, dtype: str, tol: float, repeats: int, rng,
+               preconditioners: list[str]) -> list[dict]:
     V, F = sphere(nv, rng)
-    model = DeformModel(V, F, device=device, dtype=dtype, tol=tol, max_iters=20000)
-    dev = model.device
-    sync = wp.synchronize_device if dev.is_cuda else (lambda *a: None)
+    rows = []
+    model = None
+    for pre in preconditioners:
+        model = DeformModel(V, F, device=device, dtype=dtype, tol=tol, max_iters=20000,
+                            solver="cg", preconditioner=pre)
+        rows.extend(bench_cg(model, V, F, repeats, rng, pre))
+    b0, b1 = _rhs(model, V, F, np.random.default_rng(1))
+    rows.extend(cholesky_rows(model, b0, b1, repeats, model.device))
+    return rows
+
+
+def _rhs(model, V, F, rng):
     J = model.jacobians(V)
     H0 = J + 0.1 * rng.standard_normal(J.shape)
     H1 = H0 * (1 + 1e-3 * rng.standard_normal((len(F), 3, 1)))
-    b0 = divergence(model, model.to_mat33(H0))
-    b1 = divergence(model, model.to_mat33(H1))
+    return divergence(model, model.to_mat33(H0)), divergence(model, model.to_mat33(H1))
+
+
+def bench_cg(model, V, F, repeats: int, rng, pre: str) -> list[dict]:
+    dev = model.device
+    sync = wp.synchronize_device if dev.is_cuda else (lambda *a: None)
+    b0, b1 = _rhs(model, V, F, np.random.default_rng(1))
     out = wp.zeros_like(b0)
+    out_adj = wp.zeros_like(b0)  # separate, so each solve's residual can be checked after
     s = model.solver
     rows = []
 
-    def row(name, ms, iters, res, extra=None):
-        r = {"vertices": len(V), "faces": len(F), "device": str(dev), "dtype": dtype,
-             "method": name, "ms": ms, "iterations": iters, "rel_residual": res}
+    def row(name, ms, iters, res=None, extra=None):
+        # The true residual ||b - L x|| / ||b|| in float64, worst of forward and adjoint.
+        if res is None:
+            res = max(s.true_residual(w) for w in ("forward", "adjoint") if w in s._last)
+        r = {"vertices": len(V), "faces": len(F), "device": str(dev), "dtype": model.dtype,
+             "method": f"{name} [{pre}]", "ms": ms, "iterations": iters, "rel_residual": res}
         r.update(extra or {})
         rows.append(r)
 
@@ -76,7 +95,7 @@ def bench_size(nv: int, device: str, dtype: str, tol: float, repeats: int, rng) 
 
     ms = timed(cold, repeats, sync)
     st = s.last_stats["forward"]
-    row("cg cold", ms, st.iterations, st.rel_residual)
+    row("cg cold", ms, st.iterations, s.true_residual())
 
     # Warm: alternate between two nearby right-hand sides, each solve starting from the other's
     # solution (what an optimisation step sees).
@@ -89,25 +108,23 @@ def bench_size(nv: int, device: str, dtype: str, tol: float, repeats: int, rng) 
     ms = timed(warm, repeats, sync)
     st = s.last_stats["forward"]
     warm_iters = st.iterations
-    row("cg warm", ms, warm_iters, st.rel_residual)
+    row("cg warm", ms, warm_iters, s.true_residual())
 
     def warm_fwd_adj():
         state["flip"] = not state["flip"]
         s.solve(b1 if state["flip"] else b0, out, "forward")
-        s.solve(b0 if state["flip"] else b1, out, "adjoint")
+        s.solve(b0 if state["flip"] else b1, out_adj, "adjoint")
 
     ms = timed(warm_fwd_adj, repeats, sync)
-    row("cg warm fwd+adj", ms, s.last_stats["forward"].iterations,
-        max(s.last_stats["forward"].rel_residual, s.last_stats["adjoint"].rel_residual))
+    row("cg warm fwd+adj", ms, s.last_stats["forward"].iterations)
 
     # Fixed iterations, no host synchronisation (the count the warm solve needed, rounded up).
-    fixed = max(10, int(np.ceil(warm_iters / 10.0) * 10))
+    fixed = max(2, warm_iters)
     s.set_iterations(max_iters=fixed, check_every=0)
     ms = timed(warm, repeats, sync)
-    row("cg fixed", ms, fixed, s.stats().rel_residual)
+    row("cg fixed", ms, fixed, s.true_residual())
     ms = timed(warm_fwd_adj, repeats, sync)
-    row("cg fixed fwd+adj", ms, fixed,
-        max(s.stats("forward").rel_residual, s.stats("adjoint").rel_residual))
+    row("cg fixed fwd+adj", ms, fixed)
 
     if dev.is_cuda:
         # One graph with the forward and the adjoint solve of the fixed mode.
@@ -115,15 +132,12 @@ def bench_size(nv: int, device: str, dtype: str, tol: float, repeats: int, rng) 
             s.solve(b1, out, "forward")
         with wp.ScopedCapture(device=dev) as cap_fa:
             s.solve(b1, out, "forward")
-            s.solve(b0, out, "adjoint")
+            s.solve(b0, out_adj, "adjoint")
         ms = timed(lambda: wp.capture_launch(cap_f.graph), repeats, sync)
-        row("cg fixed graph", ms, fixed, s.stats().rel_residual)
+        row("cg fixed graph", ms, fixed, s.true_residual())
         ms = timed(lambda: wp.capture_launch(cap_fa.graph), repeats, sync)
-        row("cg fixed graph fwd+adj", ms, fixed,
-            max(s.stats("forward").rel_residual, s.stats("adjoint").rel_residual))
+        row("cg fixed graph fwd+adj", ms, fixed)
     s.set_iterations(max_iters=20000, check_every=10)
-
-    rows.extend(cholesky_rows(model, b0, b1, repeats, dev))
     return rows
 
 
@@ -178,19 +192,25 @@ def main(argv=None) -> int:
     p.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 100000])
     p.add_argument("--tol", type=float, default=1e-6)
     p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--preconditioners", nargs="+", default=None,
+                   help="default: jacobi, plus inverse on CUDA for meshes up to 20k vertices")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     wp.config.quiet = True
     rng = np.random.default_rng(0)
     rows = []
     for nv in args.sizes:
-        rows.extend(bench_size(nv, args.device, args.dtype, args.tol, args.repeats, rng))
+        pre = args.preconditioners
+        if pre is None:
+            pre = ["jacobi"] + (["inverse"] if args.device.startswith("cuda") and nv <= 20000
+                                else [])
+        rows.extend(bench_size(nv, args.device, args.dtype, args.tol, args.repeats, rng, pre))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
-    print(f"\n{'V':>7} {'method':<24} {'ms':>9} {'iters':>6} {'rel.res':>9}  "
+    print(f"\n{'V':>7} {'method':<34} {'ms':>9} {'iters':>6} {'rel.res':>9}  "
           f"device={rows[0]['device']} dtype={args.dtype} tol={args.tol}")
     for r in rows:
-        print(f"{r['vertices']:>7} {r['method']:<24} {r['ms']:>9.3f} {r['iterations']:>6} "
+        print(f"{r['vertices']:>7} {r['method']:<34} {r['ms']:>9.3f} {r['iterations']:>6} "
               f"{r['rel_residual']:>9.1e}")
     return 0
 

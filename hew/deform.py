@@ -37,7 +37,7 @@ def jacobians(model: DeformModel, x: wp.array, out: wp.array | None = None) -> w
         out = wp.zeros(model.num_faces, dtype=model.mat33, device=model.device,
                        requires_grad=x.requires_grad)
     wp.launch(jk.face_jacobians, dim=model.num_faces, device=model.device,
-              inputs=[x, model.faces, model.face_grads, out])
+              inputs=[x, model.faces, model.face_grads], outputs=[out])
     return out
 
 
@@ -48,7 +48,7 @@ def vector_field(model: DeformModel, j: wp.array, w: wp.array | None, mode: str)
         return j
     h = wp.zeros(model.num_faces, dtype=model.mat33, device=model.device, requires_grad=True)
     kernel = {"jw": jk.scale_rows_anisotropic, "s": jk.scale_isotropic}[mode]
-    wp.launch(kernel, dim=model.num_faces, inputs=[j, w, h], device=model.device)
+    wp.launch(kernel, dim=model.num_faces, inputs=[j, w], outputs=[h], device=model.device)
     return h
 
 
@@ -56,7 +56,7 @@ def divergence(model: DeformModel, h: wp.array) -> wp.array:
     """``∇ᵀ A H`` for ``h [F] mat33`` -> ``[V] vec3`` (tape-recorded)."""
     b = wp.zeros(model.num_vertices, dtype=model.vec3, device=model.device, requires_grad=True)
     wp.launch(jk.face_divergence, dim=model.num_faces, device=model.device,
-              inputs=[h, model.faces, model.face_grads, model.double_area, b])
+              inputs=[h, model.faces, model.face_grads, model.double_area], outputs=[b])
     return b
 
 
@@ -66,14 +66,16 @@ def poisson_vertices(model: DeformModel, h: wp.array, centroids: wp.array) -> wp
     dev, n = model.device, model.num_vertices
     b = divergence(model, h)
     b_pinned = wp.zeros_like(b, requires_grad=True)
-    wp.launch(pk.mask_pinned, dim=n, inputs=[b, model.pinned, b_pinned], device=dev)
+    wp.launch(pk.mask_pinned, dim=n, inputs=[b, model.pinned], outputs=[b_pinned], device=dev)
     x0 = wp.zeros_like(b, requires_grad=True)
     model.solver.solve_recorded(b_pinned, x0)
     sums = wp.zeros(model.num_components, dtype=model.vec3, device=dev, requires_grad=True)
-    wp.launch(pk.component_sums, dim=n, inputs=[x0, model.component, sums], device=dev)
+    wp.launch(pk.component_sums, dim=n, inputs=[x0, model.component], outputs=[sums],
+              device=dev)
     x = wp.zeros_like(b, requires_grad=True)
     wp.launch(pk.shift_components, dim=n, device=dev,
-              inputs=[x0, model.component, sums, model.inv_component_count, centroids, x])
+              inputs=[x0, model.component, sums, model.inv_component_count, centroids],
+              outputs=[x])
     return x
 
 
@@ -90,7 +92,7 @@ def deform_vertices(
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if mode == "displacement":
         x = wp.zeros(model.num_vertices, dtype=model.vec3, device=model.device, requires_grad=True)
-        wp.launch(ka.add_arrays, dim=model.num_vertices, inputs=[model.rest, j, x],
+        wp.launch(ka.add_arrays, dim=model.num_vertices, inputs=[model.rest, j], outputs=[x],
                   device=model.device)
         return x
     return poisson_vertices(model, vector_field(model, j, w, mode), centroids)

@@ -50,6 +50,8 @@ class DeformModel:
             capturable in fixed-iteration mode), "cholesky" (prefactored CHOLMOD through
             cholespy: exact, fastest on the CPU, synchronises on CUDA), or "auto" (cholesky on
             the CPU, cg on CUDA).
+        preconditioner: CG preconditioner, "jacobi", "inverse" (dense exact inverse: one or
+            two iterations, memory ``V²``) or "auto" (inverse on CUDA up to 512 MB).
         tol, max_iters, check_every: CG stopping rule (see ``hew.poisson.PoissonSolver``).
 
     Attributes:
@@ -71,8 +73,9 @@ class DeformModel:
         dtype: str = "float64",
         tol: float | None = None,
         max_iters: int = 5000,
-        check_every: int = 10,
+        check_every: int | None = None,
         solver: str = "auto",
+        preconditioner: str = "auto",
     ):
         from hew.validate import validate_mesh
 
@@ -124,7 +127,8 @@ class DeformModel:
             if tol is None:
                 tol = 1e-10 if dtype == "float64" else 1e-6
             self.solver = PoissonSolver(offsets, columns, values, dtype=dtype, tol=tol,
-                                        max_iters=max_iters, check_every=check_every)
+                                        max_iters=max_iters, check_every=check_every,
+                                        preconditioner=preconditioner)
         else:
             raise ValueError(f"solver must be 'auto', 'cg' or 'cholesky', got {solver!r}")
         self.solver_method = solver

@@ -62,8 +62,26 @@ class _TapedSolve(ABC):
     n: int
     device: wp.Device
 
+    values: wp.array
+    columns: wp.array
+    offsets: wp.array
+    _last: dict
+
     @abstractmethod
     def solve(self, b: wp.array, out: wp.array, which: str = "forward") -> wp.array: ...
+
+    def true_residual(self, which: str = "forward") -> float:
+        """Worst column's ``||b - L x|| / ||b||`` of the last ``which`` solve, recomputed in
+        float64 on the host (synchronises; for tests and benchmarks)."""
+        import scipy.sparse as sp
+
+        b, x = self._last[which]
+        A = sp.csr_matrix((self.values.numpy().astype(np.float64), self.columns.numpy(),
+                           self.offsets.numpy()), shape=(self.n, self.n))
+        bn = b.numpy().astype(np.float64)
+        r = np.linalg.norm(A @ x.numpy().astype(np.float64) - bn, axis=0)
+        nb = np.linalg.norm(bn, axis=0)
+        return float(np.max(np.where(nb > 0, r / np.where(nb > 0, nb, 1), r)))
 
     def solve_recorded(self, b: wp.array, out: wp.array, tape: wp.Tape | None = None) -> None:
         """``out = L⁻¹ b`` recorded on ``tape`` (default: the active tape, if any) with the
@@ -95,8 +113,14 @@ class PoissonSolver(_TapedSolve):
             the solver's device; ``values`` of the solver's scalar type).
         tol: relative residual ``||r|| / ||b||`` per column at which a column stops.
         max_iters: iteration cap (tol mode) or exact count (fixed mode).
-        check_every: host check interval; 0 selects fixed mode (no host synchronisation).
+        check_every: host check interval; 0 selects fixed mode (no host synchronisation);
+            None: 10 with Jacobi, 1 with the inverse preconditioner.
         warm_start: start each solve from the previous solution (else from zero).
+        preconditioner: "jacobi" (diagonal), "inverse" (the exact dense inverse, precomputed
+            in float64: CG then converges in one or two iterations, i.e. iterative refinement;
+            ``n² x 4/8`` bytes of memory, so only for meshes up to ~10-20k vertices on a GPU),
+            or "auto" ("inverse" on CUDA when it takes at most ``inverse_max_bytes``, else
+            "jacobi").
     """
 
     def __init__(
@@ -108,8 +132,10 @@ class PoissonSolver(_TapedSolve):
         dtype: str = "float64",
         tol: float = 1e-8,
         max_iters: int = 2000,
-        check_every: int = 10,
+        check_every: int | None = None,
         warm_start: bool = True,
+        preconditioner: str = "jacobi",
+        inverse_max_bytes: int = 512 * 2**20,
     ):
         self.scalar, self.vec3, _, _ = dtype_types(dtype)
         self.dtype = dtype
@@ -118,12 +144,25 @@ class PoissonSolver(_TapedSolve):
         self.offsets, self.columns, self.values = offsets, columns, values
         self.tol = float(tol)
         self.max_iters = int(max_iters)
-        self.check_every = int(check_every)
         self.warm_start = bool(warm_start)
         n, dev = self.n, self.device
         self.inv_diag = wp.zeros(n, dtype=self.scalar, device=dev)
         wp.launch(pk.csr_diagonal_inverse, dim=n, inputs=[offsets, columns, values, self.inv_diag],
                   device=dev, record_tape=False)
+        itemsize = 8 if dtype == "float64" else 4
+        if preconditioner == "auto":
+            fits = n * n * itemsize <= inverse_max_bytes
+            preconditioner = "inverse" if dev.is_cuda and fits else "jacobi"
+        if preconditioner not in ("jacobi", "inverse"):
+            raise ValueError(f"preconditioner must be 'jacobi', 'inverse' or 'auto', "
+                             f"got {preconditioner!r}")
+        self.preconditioner = preconditioner
+        self._minv = self._dense_inverse() if preconditioner == "inverse" else None
+        # With the exact inverse one or two iterations suffice: check after each.
+        if check_every is None:
+            check_every = 1 if preconditioner == "inverse" else 10
+        self.check_every = int(check_every)
+        self._chunk = 128
         self._r = wp.zeros(n, dtype=self.vec3, device=dev)
         self._z = wp.zeros(n, dtype=self.vec3, device=dev)
         self._p = wp.zeros(n, dtype=self.vec3, device=dev)
@@ -135,6 +174,31 @@ class PoissonSolver(_TapedSolve):
                    "adjoint": wp.zeros(n, dtype=self.vec3, device=dev)}
         self.last_stats: dict[str, SolveStats | None] = {"forward": None, "adjoint": None}
         self._last_k = {"forward": 0, "adjoint": 0}
+        self._last = {}
+
+    def _dense_inverse(self) -> wp.array:
+        """L⁻¹ as a flat ``[n*n]`` array, computed in float64 by a Cholesky factorisation on
+        the solver's device (torch), stored in the solver's dtype."""
+        import torch
+
+        tdev = wp.device_to_torch(self.device)
+        off = wp.to_torch(self.offsets).long()
+        rows = torch.repeat_interleave(torch.arange(self.n, device=tdev), off[1:] - off[:-1])
+        dense = torch.zeros(self.n, self.n, dtype=torch.float64, device=tdev)
+        dense[rows, wp.to_torch(self.columns).long()] = wp.to_torch(self.values).double()
+        inv = torch.cholesky_inverse(torch.linalg.cholesky(dense))
+        del dense
+        inv = inv.to(torch.float64 if self.dtype == "float64" else torch.float32).reshape(-1)
+        return wp.from_torch(inv.contiguous(), dtype=self.scalar)
+
+    def _apply_inverse(self, k: int, first: bool) -> None:
+        dev, n = self.device, self.n
+        self._z.zero_()
+        wp.launch(pk.dense_symmetric_matvec, dim=(n, (n + self._chunk - 1) // self._chunk),
+                  inputs=[self._minv, self._r, n, self._chunk, self._z], device=dev,
+                  record_tape=False)
+        wp.launch(pk.preconditioned_dot, dim=n, device=dev, record_tape=False,
+                  inputs=[self._r, self._z, self._p, self._rz, k, 1 if first else 0])
 
     def _alloc_history(self) -> None:
         m = self.max_iters + 1
@@ -169,9 +233,12 @@ class PoissonSolver(_TapedSolve):
         self._rr.zero_()
         self._bb.zero_()
         wp.launch(pk.squared_norms, dim=n, inputs=[b, self._bb], device=dev, record_tape=False)
+        jacobi = 1 if self._minv is None else 0
         wp.launch(pk.cg_init, dim=n, device=dev, record_tape=False,
                   inputs=[*csr, self.inv_diag, b, self._bb, x, self._r, self._z, self._p,
-                          self._rz, self._rr])
+                          self._rz, self._rr, jacobi])
+        if not jacobi:
+            self._apply_inverse(0, first=True)
         k = 0
         if self.check_every > 0 and self._converged(0):
             return 0  # the warm start already meets the tolerance
@@ -180,7 +247,9 @@ class PoissonSolver(_TapedSolve):
                       inputs=[*csr, self._p, self._ap, self._pap, k])
             wp.launch(pk.cg_update, dim=n, device=dev, record_tape=False,
                       inputs=[self.inv_diag, self._p, self._ap, x, self._r, self._z, self._rz,
-                              self._pap, self._rr, self._bb, tol2, k])
+                              self._pap, self._rr, self._bb, tol2, k, jacobi])
+            if not jacobi:
+                self._apply_inverse(k + 1, first=False)
             wp.launch(pk.cg_direction, dim=n, device=dev, record_tape=False,
                       inputs=[self._z, self._rz, self._p, k])
             k += 1
@@ -211,6 +280,7 @@ class PoissonSolver(_TapedSolve):
             x.zero_()
         k = self._run(b, x)
         self._last_k[which] = k
+        self._last[which] = (b, out)
         wp.copy(out, x)
         if self.check_every > 0:
             self.last_stats[which] = SolveStats(k, self._rel_residual(k))
@@ -261,13 +331,5 @@ class CholeskySolver(_TapedSolve):
         return out
 
     def stats(self, which: str = "forward") -> SolveStats:
-        """Relative residual of the last ``which`` solve, computed on the host (synchronises)."""
-        import scipy.sparse as sp
-
-        b, x = self._last[which]
-        A = sp.csr_matrix((self.values.numpy().astype(np.float64), self.columns.numpy(),
-                           self.offsets.numpy()), shape=(self.n, self.n))
-        bn = b.numpy().astype(np.float64)
-        r = np.linalg.norm(A @ x.numpy().astype(np.float64) - bn, axis=0)
-        nb = np.linalg.norm(bn, axis=0)
-        return SolveStats(0, float(np.max(np.where(nb > 0, r / np.where(nb > 0, nb, 1), r))))
+        """Relative residual of the last ``which`` solve (host, float64; synchronises)."""
+        return SolveStats(0, self.true_residual(which))

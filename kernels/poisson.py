@@ -121,8 +121,11 @@ def cg_init(
     p: wp.array(dtype=Any),
     rz: wp.array(dtype=Any),
     rr: wp.array(dtype=Any),
+    jacobi: int,
 ):
     """r = b - L x (x is the warm start), z = M⁻¹ r, p = z; rz[0] = r·z, rr[0] = r·r.
+    With ``jacobi == 0`` the preconditioner is applied by separate kernels
+    (``dense_symmetric_matvec`` then ``preconditioned_dot``) and z, p, rz are left to them.
 
     Columns with b = 0 (bb from ``squared_norms``) have the exact solution 0: their warm start
     is dropped so that no stale value leaks through (the adjoint of a zero gradient is zero).
@@ -139,12 +142,13 @@ def cg_init(
         ax += values[k] * wp.cw_mul(keep, x[columns[k]])
     x[i] = wp.cw_mul(keep, x[i])
     ri = b[i] - ax
-    zi = inv_diag[i] * ri
     r[i] = ri
-    z[i] = zi
-    p[i] = zi
-    wp.atomic_add(rz, 0, wp.cw_mul(ri, zi))
     wp.atomic_add(rr, 0, wp.cw_mul(ri, ri))
+    if jacobi != 0:
+        zi = inv_diag[i] * ri
+        z[i] = zi
+        p[i] = zi
+        wp.atomic_add(rz, 0, wp.cw_mul(ri, zi))
 
 
 @wp.kernel
@@ -180,6 +184,7 @@ def cg_update(
     bb: wp.array(dtype=Any),
     tol2: Any,
     k: int,
+    jacobi: int,
 ):
     """alpha = rz[k] / pap[k] per active column; x += alpha p; r -= alpha ap; z = M⁻¹ r;
     rz[k+1] = r·z, rr[k+1] = r·r. A column is active while rr[k] > tol2 * bb."""
@@ -197,12 +202,13 @@ def cg_update(
     alpha = _cw_div_guarded(rz[k], pap[k], active)
     xi = x[i] + wp.cw_mul(alpha, p[i])
     ri = r[i] - wp.cw_mul(alpha, ap[i])
-    zi = inv_diag[i] * ri
     x[i] = xi
     r[i] = ri
-    z[i] = zi
-    wp.atomic_add(rz, k + 1, wp.cw_mul(ri, zi))
     wp.atomic_add(rr, k + 1, wp.cw_mul(ri, ri))
+    if jacobi != 0:
+        zi = inv_diag[i] * ri
+        z[i] = zi
+        wp.atomic_add(rz, k + 1, wp.cw_mul(ri, zi))
 
 
 @wp.kernel
@@ -223,3 +229,39 @@ def cg_direction(
             beta[c] = new[c] / old[c]
     p[i] = z[i] + wp.cw_mul(beta, p[i])
 
+
+
+@wp.kernel
+def dense_symmetric_matvec(
+    m: wp.array(dtype=Any),
+    r: wp.array(dtype=Any),
+    n: int,
+    chunk: int,
+    z: wp.array(dtype=Any),
+):
+    """z[i] += sum_j M[j, i] r[j] over the j of this thread's chunk (M symmetric, ``[n*n]``
+    row-major; reading M[j, i] makes neighbouring threads read neighbouring addresses).
+    Launch with dim (n, ceil(n / chunk)); z must start at zero."""
+    i, c = wp.tid()
+    j0 = c * chunk
+    j1 = wp.min(j0 + chunk, n)
+    s = type(z[i])()
+    for j in range(j0, j1):
+        s += m[j * n + i] * r[j]
+    wp.atomic_add(z, i, s)
+
+
+@wp.kernel
+def preconditioned_dot(
+    r: wp.array(dtype=Any),
+    z: wp.array(dtype=Any),
+    p: wp.array(dtype=Any),
+    rz: wp.array(dtype=Any),
+    k: int,
+    set_direction: int,
+):
+    """rz[k] += r·z (per column); with ``set_direction`` also p = z (the first direction)."""
+    i = wp.tid()
+    wp.atomic_add(rz, k, wp.cw_mul(r[i], z[i]))
+    if set_direction != 0:
+        p[i] = z[i]

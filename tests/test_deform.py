@@ -82,7 +82,13 @@ def test_operators_equal_libigl(device, rng, kind):
     np.testing.assert_allclose(b.numpy(), ref, atol=1e-10 * abs(ref).max())
 
 
-SOLVERS = ["cg", "cholesky"]
+SOLVERS = ["cg", "cg-inverse", "cholesky"]
+
+
+def _solver_kw(solver: str) -> dict:
+    if solver == "cg-inverse":
+        return {"solver": "cg", "preconditioner": "inverse"}
+    return {"solver": solver, "preconditioner": "jacobi"}
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -90,7 +96,7 @@ SOLVERS = ["cg", "cholesky"]
 @pytest.mark.parametrize("dtype,tol", [("float64", 1e-8), ("float32", 1e-4)])
 def test_target_jacobians_reproduce_target(device, rng, kind, dtype, tol, solver):
     V, F = MESHES[kind](rng)
-    model = DeformModel(V, F, device=device, dtype=dtype, solver=solver)
+    model = DeformModel(V, F, device=device, dtype=dtype, **_solver_kw(solver))
     # A target of the same topology: scaled, rotated, moved per component, plus noise.
     R = np.linalg.qr(rng.standard_normal((3, 3)))[0]
     T = (V * rng.uniform(0.7, 1.6, 3)) @ R.T + rng.standard_normal(3)
@@ -120,7 +126,7 @@ def _scipy_constrained_solve(V, F, H, comp, centroids):
 @pytest.mark.parametrize("kind", ["closed", "multi"])
 def test_solve_equals_scipy_direct(device, rng, kind, solver):
     V, F = MESHES[kind](rng)
-    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-12, solver=solver)
+    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-12, **_solver_kw(solver))
     H = model.jacobians(V) + 0.3 * rng.standard_normal((len(F), 3, 3))  # not a gradient field
     c = rng.standard_normal((model.num_components, 3))
     X = model.solve(H, c)
@@ -131,7 +137,8 @@ def test_solve_equals_scipy_direct(device, rng, kind, solver):
 def test_warm_start_cuts_iterations(device, rng):
     V, F = _closed(rng)
     # An optimisation step changes H a little: the previous solution is a good start.
-    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-6, solver="cg")
+    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-6, solver="cg",
+                        preconditioner="jacobi")
     H = model.jacobians(V) * rng.uniform(0.8, 1.2, (len(F), 3, 1))
     model.solve(H)
     cold = model.solver.last_stats["forward"].iterations
@@ -142,12 +149,13 @@ def test_warm_start_cuts_iterations(device, rng):
 
 def test_fixed_iteration_mode_matches_tolerance_mode(device, rng):
     V, F = _closed(rng)
-    ref_model = DeformModel(V, F, device=device, dtype="float64", solver="cg")
+    ref_model = DeformModel(V, F, device=device, dtype="float64", solver="cg",
+                            preconditioner="jacobi")
     H = ref_model.jacobians(V) + 0.2 * rng.standard_normal((len(F), 3, 3))
     ref = ref_model.solve(H)
     iters = ref_model.solver.last_stats["forward"].iterations
     model = DeformModel(V, F, device=device, dtype="float64", check_every=0,
-                        max_iters=iters + 50, solver="cg")
+                        max_iters=iters + 50, solver="cg", preconditioner="jacobi")
     X = model.solve(H)
     assert model.solver.last_stats["forward"] is None  # nothing was read back
     assert model.solver.stats().rel_residual <= 1e-10  # extra iterations froze harmlessly
@@ -181,7 +189,7 @@ def test_kernel_gradients_warp_gradcheck(device, rng):
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_tape_gradient_of_loss_wrt_w_matches_finite_differences(device, rng, solver):
     V, F = _multi(rng)
-    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-13, solver=solver)
+    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-13, **_solver_kw(solver))
     dev = model.device
     J = model.jacobians(V)
     W = rng.uniform(0.7, 1.3, (len(F), 3))
@@ -217,7 +225,8 @@ def test_tape_gradient_of_loss_wrt_w_matches_finite_differences(device, rng, sol
 def test_torch_gradcheck_through_bridge(device, rng, solver):
     m = trimesh.creation.icosphere(0)
     V = m.vertices * rng.uniform(0.8, 1.2, 3)
-    model = DeformModel(V, m.faces, device=device, dtype="float64", tol=1e-14, solver=solver)
+    model = DeformModel(V, m.faces, device=device, dtype="float64", tol=1e-14,
+                        **_solver_kw(solver))
     tdev = wp.device_to_torch(model.device)
     kw = {"dtype": torch.float64, "device": tdev}
     j = torch.tensor(model.jacobians(V) + 0.1 * rng.standard_normal((len(m.faces), 3, 3)), **kw)
