@@ -106,7 +106,7 @@ def test_mirror_faces_and_symmetrize_deformation_make_a_symmetric_mesh(rng):
     for mode in ("jw", "j", "s", "displacement"):
         state = DeformationState(model, mode)
         p = state.parameters()
-        for key, t in p.items():
+        for t in p.values():
             t.add_(torch.as_tensor(0.1 * rng.normal(size=tuple(t.shape)), dtype=t.dtype))
         before = float(L.symmetry_loss(state.vertices(), mirror))
         assert before > 1e-5
