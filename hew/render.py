@@ -175,12 +175,13 @@ def _check_image(name: str, img: torch.Tensor, rast: torch.Tensor) -> None:
 
 
 def edge_wings(tri: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
-    """Opposite ("wing") vertex across each triangle edge: wings[t, k] is the vertex of the
-    other triangle on edge k of t (the edge opposite vertex k, from vertex k+1 to k+2), or -1
-    for boundary and non-manifold edges (always silhouette candidates).
+    """Edge adjacency for antialias, int32 [T, 6] (nvdiffrast's topology hash, as a table).
 
-    tri: int [T, 3]. Returns int32 [T, 3], torch on tri's device when given torch. Computed on
-    the host once per topology (nvdiffrast's topology hash); pass it to :func:`antialias`.
+    For edge k of triangle t (the edge opposite vertex k, from vertex k+1 to k+2):
+    ``wings[t, k]`` is the opposite ("wing") vertex of the other triangle on that edge and
+    ``wings[t, 3 + k]`` that triangle; both -1 for boundary and non-manifold edges (always
+    silhouette candidates). tri: int [T, 3]. Returns torch on tri's device when given torch.
+    Computed on the host once per topology; pass it to :func:`antialias`.
     """
     as_torch = torch.is_tensor(tri)
     device = tri.device if as_torch else None
@@ -197,14 +198,15 @@ def edge_wings(tri: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
     # Runs of equal keys: an edge shared by exactly two triangles gets the other's vertex.
     starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
     counts = np.diff(np.r_[starts, ks.size])
-    wings = np.full(3 * n, -1, np.int64)
+    wing = np.full(3 * n, -1, np.int64)
+    other = np.full(3 * n, -1, np.int64)
     pair = starts[counts == 2]
     e0, e1 = order[pair], order[pair + 1]
     opposite = t.reshape(-1)  # edge k of t is opposite vertex t[k]: same flat index
-    wings[e0] = opposite[e1]
-    wings[e1] = opposite[e0]
-    wings = wings.reshape(n, 3).astype(np.int32)
-    return torch.from_numpy(wings).to(device) if as_torch else wings
+    wing[e0], wing[e1] = opposite[e1], opposite[e0]
+    other[e0], other[e1] = e1 // 3, e0 // 3
+    table = np.concatenate([wing.reshape(n, 3), other.reshape(n, 3)], 1).astype(np.int32)
+    return torch.from_numpy(table).to(device) if as_torch else table
 
 
 # --------------------------------------------------------------------------------------------
@@ -448,7 +450,7 @@ def texture(tex: torch.Tensor, uv: torch.Tensor, mode: str = "wrap") -> torch.Te
 
 class _AntialiasFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, color, rast, pos, tri, wings):
+    def forward(ctx, color, rast, pos, tri, wings, max_walk):
         b, h, w, _ = color.shape
         out = torch.empty_like(color)
         with _scope(color):
@@ -460,13 +462,15 @@ class _AntialiasFn(torch.autograd.Function):
                     _w(rast, wp.vec4),
                     _w(pos, wp.vec4),
                     _w(tri, wp.vec3i),
-                    _w(wings, wp.vec3i),
+                    _w(wings),
+                    max_walk,
                 ],
                 outputs=[_w(out)],
                 device=_wp_device(color),
                 record_tape=False,
             )
         ctx.save_for_backward(color, rast, pos, tri, wings)
+        ctx.max_walk = max_walk
         return out
 
     @staticmethod
@@ -484,7 +488,8 @@ class _AntialiasFn(torch.autograd.Function):
                     _w(rast, wp.vec4),
                     _w(pos, wp.vec4),
                     _w(tri, wp.vec3i),
-                    _w(wings, wp.vec3i),
+                    _w(wings),
+                    ctx.max_walk,
                     _w(grad_out.contiguous()),
                     _w(grad_color),
                     _w(grad_pos, wp.vec4),
@@ -492,7 +497,10 @@ class _AntialiasFn(torch.autograd.Function):
                 device=_wp_device(color),
                 record_tape=False,
             )
-        return grad_color, None, grad_pos, None, None
+        return grad_color, None, grad_pos, None, None, None
+
+
+DEFAULT_AA_WALK = 8
 
 
 def antialias(
@@ -502,14 +510,21 @@ def antialias(
     tri: torch.Tensor,
     wings: torch.Tensor | None = None,
     validate: bool = True,
+    max_walk: int = DEFAULT_AA_WALK,
 ) -> torch.Tensor:
     """Analytic silhouette antialiasing (nvdiffrast's): where neighbouring pixels show
-    different triangles, the silhouette edge of the nearer one that crosses the segment between
-    the two pixel centres at fraction d blends one pixel towards the other by |0.5 - d|, which
-    sends coverage gradients to the edge's two vertices.
+    different triangles, the silhouette edge that crosses the segment between the two pixel
+    centres at fraction d blends one pixel towards the other by |0.5 - d|, which sends coverage
+    gradients to the edge's two vertices.
+
+    nvdiffrast only tests the edges of the nearer pixel's own triangle; here the segment is
+    followed into neighbouring triangles (up to ``max_walk`` of them) until it leaves the
+    surface, so silhouettes made of triangles that cover no pixel centre (small, or
+    foreshortened at the limb of a smooth closed mesh) are found too. ``max_walk=0``
+    reproduces nvdiffrast.
 
     color: float32 [B, H, W, C]; rast: [B, H, W, 4] from :func:`rasterize`; pos: [B, V, 4] and
-    tri: int32 [T, 3] as rasterized; wings: int32 [T, 3] from :func:`edge_wings` (computed on
+    tri: int32 [T, 3] as rasterized; wings: int32 [T, 6] from :func:`edge_wings` (computed on
     the host here when None, which synchronises; precompute it once per topology). Returns
     float32 [B, H, W, C], differentiable with respect to ``color`` and ``pos``.
     """
@@ -520,8 +535,10 @@ def antialias(
     _check_rast_ids(rast, tri, validate)
     if wings is None:
         wings = edge_wings(tri)
-    if wings.dtype != torch.int32 or tuple(wings.shape) != tuple(tri.shape):
-        raise RenderInputError(f"wings must be int32 {tuple(tri.shape)} from edge_wings(tri)")
+    if wings.dtype != torch.int32 or tuple(wings.shape) != (tri.shape[0], 6):
+        raise RenderInputError(f"wings must be int32 [{tri.shape[0]}, 6] from edge_wings(tri)")
+    if max_walk < 0:
+        raise RenderInputError(f"max_walk must be >= 0, got {max_walk}")
     if color.device != pos.device or rast.device != pos.device or wings.device != pos.device:
         raise RenderInputError("color, rast, pos, tri and wings must be on one device")
     return _AntialiasFn.apply(
@@ -530,6 +547,7 @@ def antialias(
         pos.contiguous(),
         tri.contiguous(),
         wings.contiguous(),
+        int(max_walk),
     )
 
 
@@ -551,6 +569,7 @@ class Renderer:
     ``num_vertices``; the antialias wings are computed once here. ``batch``, ``height``,
     ``width`` fix the image stack [B, H, W]. ``raster_splits`` threads share each triangle's
     visibility scan (interleaved rows): raise it when triangles cover many pixels.
+    ``antialias_walk`` is :func:`antialias`'s ``max_walk``.
 
     Each op writes into a buffer kept under ``name`` and returns it (a Warp array with
     ``requires_grad=True``): a later call with the same name overwrites it, so give results that
@@ -569,6 +588,7 @@ class Renderer:
         batch: int = 1,
         device: str | wp.Device | None = None,
         raster_splits: int = 1,
+        antialias_walk: int = DEFAULT_AA_WALK,
     ):
         from hew.device import resolve_device
 
@@ -579,6 +599,9 @@ class Renderer:
         if raster_splits <= 0:
             raise RenderInputError(f"raster_splits must be positive, got {raster_splits}")
         self.raster_splits = int(raster_splits)
+        if antialias_walk < 0:
+            raise RenderInputError(f"antialias_walk must be >= 0, got {antialias_walk}")
+        self.antialias_walk = int(antialias_walk)
         self.batch = int(batch)
         if isinstance(triangles, wp.array):
             tri_np = triangles.numpy().reshape(-1, 3)
@@ -603,7 +626,7 @@ class Renderer:
         self.num_vertices = int(num_vertices)
         self.num_triangles = tri_np.shape[0]
         self.tri = wp.array(tri_np.astype(np.int32), dtype=wp.vec3i, device=self.device)
-        self.wings = wp.array(edge_wings(tri_np), dtype=wp.vec3i, device=self.device)
+        self.wings = wp.array(edge_wings(tri_np), dtype=wp.int32, device=self.device)
         self._buffers: dict[tuple, wp.array] = {}
         self._flag = wp.zeros(1, dtype=wp.int32, device=self.device)
         # Uploads ran on Warp's stream; later work may run on torch's: settle them once here.
@@ -725,7 +748,7 @@ class Renderer:
                 f"{self.width}, C], got {tuple(color.shape)}"
             )
         out = self._buffer(name, color.shape, wp.float32)
-        inputs = [color, rast, pos, self.tri, self.wings]
+        inputs = [color, rast, pos, self.tri, self.wings, self.antialias_walk]
         wp.launch(
             K.antialias_forward,
             color.shape[:3],
@@ -796,8 +819,11 @@ class TorchRenderer:
         validate: bool = True,
         mvp_grad: bool = False,
         raster_splits: int = 1,
+        antialias_walk: int = DEFAULT_AA_WALK,
     ):
-        r = Renderer(triangles, num_vertices, height, width, batch, device, raster_splits)
+        r = Renderer(
+            triangles, num_vertices, height, width, batch, device, raster_splits, antialias_walk
+        )
         if channels <= 0:
             raise RenderInputError(f"channels must be positive, got {channels}")
         self.renderer = r

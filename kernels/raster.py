@@ -360,21 +360,110 @@ def _swap_xy(p: wp.vec2, d: int) -> wp.vec2:
 
 
 @wp.func
+def _tri_frame(
+    pos: wp.array2d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    b: int,
+    t: int,
+    org: wp.vec2,
+    fw: float,
+    fh: float,
+    d: int,
+):
+    """Pixel-space vertices of triangle t relative to ``org``, x/y swapped for vertical pairs
+    (so the pair's segment runs along +x); ok is False when a vertex is not in front of the eye."""
+    idx = tri[t]
+    q0 = pos[b, idx[0]]
+    q1 = pos[b, idx[1]]
+    q2 = pos[b, idx[2]]
+    ok = q0[3] > 0.0 and q1[3] > 0.0 and q2[3] > 0.0
+    v0 = _swap_xy(_pixel_xy(q0, fw, fh) - org, d)
+    v1 = _swap_xy(_pixel_xy(q1, fw, fh) - org, d)
+    v2 = _swap_xy(_pixel_xy(q2, fw, fh) - org, d)
+    return v0, v1, v2, ok
+
+
+@wp.func
+def _edge_ends(v0: wp.vec2, v1: wp.vec2, v2: wp.vec2, k: int):
+    """Endpoints of edge k (opposite vertex k: from vertex k+1 to vertex k+2)."""
+    if k == 1:
+        return v2, v0
+    if k == 2:
+        return v0, v1
+    return v1, v2
+
+
+@wp.func
+def _exit_edge(v0: wp.vec2, v1: wp.vec2, v2: wp.vec2, ds: float, skip: int):
+    """The edge where the ray from the origin along ds * x leaves the triangle: of the edges
+    crossing the x axis (other than ``skip``), the one with the farthest crossing ``ds * x_c``.
+    Returns (edge, crossing); edge -1 if none crosses."""
+    best = wp.float32(-1.0e30)
+    best_k = wp.int32(-1)
+    for k in range(3):
+        if k != skip:
+            a, c = _edge_ends(v0, v1, v2, k)
+            if (a[1] < 0.0) != (c[1] < 0.0):
+                dc = ds * (a[0] * c[1] - a[1] * c[0]) / (c[1] - a[1])
+                if dc > best:
+                    best = dc
+                    best_k = k
+    return best_k, best
+
+
+@wp.func
+def _is_silhouette(
+    pos: wp.array2d(dtype=wp.vec4),
+    wings: wp.array2d(dtype=wp.int32),
+    b: int,
+    t: int,
+    k: int,
+    v0: wp.vec2,
+    v1: wp.vec2,
+    v2: wp.vec2,
+    org: wp.vec2,
+    fw: float,
+    fh: float,
+    d: int,
+) -> bool:
+    """Edge k of t is a silhouette edge when it has no wing (boundary or non-manifold) or the
+    wing vertex lies on the same side of the edge as vertex k (the neighbour folds back)."""
+    o = wings[t, k]
+    if o < 0:
+        return True
+    w = _swap_xy(_pixel_xy(pos[b, o], fw, fh) - org, d)
+    bb = _signed_area(v0, v1, v2)
+    if k == 0:
+        return _same_sign(_signed_area(w, v1, v2), bb)
+    if k == 1:
+        return _same_sign(_signed_area(v0, w, v2), bb)
+    return _same_sign(_signed_area(v0, v1, w), bb)
+
+
+@wp.func
 def _aa_pair(
     pos: wp.array2d(dtype=wp.vec4),
     tri: wp.array(dtype=wp.vec3i),
-    wings: wp.array(dtype=wp.vec3i),
+    wings: wp.array2d(dtype=wp.int32),
     rast: wp.array3d(dtype=wp.vec4),
     b: int,
     x: int,
     y: int,
     d: int,
+    max_walk: int,
 ):
     """Analyse the pixel pair (x, y) - (x + 1 - d, y + d) (d = 0: right neighbour, 1: below).
 
     Returns (alpha, triangle, edge): the pair's pixel 0 gets ``alpha (c1 - c0)`` added when
     alpha > 0, pixel 1 gets it when alpha < 0; alpha = 0 means no silhouette edge crosses the
     segment between the two centres. ``edge`` k is the edge opposite vertex k of ``triangle``.
+
+    As nvdiffrast: the nearer of the two pixels' triangles is followed from its pixel centre
+    towards the other centre; where it is left through a silhouette edge (nearly perpendicular
+    to the segment, |dy| >= |dx|), alpha = +-(0.5 - crossing). Beyond nvdiffrast, when it is
+    left through an interior edge the walk continues into the neighbouring triangle, up to
+    ``max_walk`` triangles, so silhouettes of triangles that cover no pixel centre (small or
+    foreshortened at the limb) still blend and receive gradients; max_walk = 0 is nvdiffrast.
     """
     height = rast.shape[1]
     width = rast.shape[2]
@@ -390,83 +479,39 @@ def _aa_pair(
         t1 = int(r1[3]) - 1
         if t0 != t1:
             # The nearer triangle (or the only one) owns the silhouette edge.
-            tsel = t0
+            cur = t0
             if t0 < 0 or (t1 >= 0 and r1[2] < r0[2]):
-                tsel = t1
+                cur = t1
             ds = 1.0
-            ox = float(x) + 0.5
-            oy = float(y) + 0.5
-            if tsel == t1:
+            org = wp.vec2(float(x) + 0.5, float(y) + 0.5)
+            if cur == t1:
                 ds = -1.0
-                ox = float(x1) + 0.5
-                oy = float(y1) + 0.5
-            idx = tri[tsel]
-            wg = wings[tsel]
-            q0 = pos[b, idx[0]]
-            q1 = pos[b, idx[1]]
-            q2 = pos[b, idx[2]]
-            if q0[3] > 0.0 and q1[3] > 0.0 and q2[3] > 0.0:
-                fw = float(width)
-                fh = float(height)
-                org = wp.vec2(ox, oy)
-                v0 = _pixel_xy(q0, fw, fh) - org
-                v1 = _pixel_xy(q1, fw, fh) - org
-                v2 = _pixel_xy(q2, fw, fh) - org
-                # Opposite (wing) vertices; a boundary edge uses the triangle's own vertex, so
-                # its wing area equals the triangle's and it always counts as silhouette.
-                o0 = v0
-                o1 = v1
-                o2 = v2
-                if wg[0] >= 0:
-                    o0 = _pixel_xy(pos[b, wg[0]], fw, fh) - org
-                if wg[1] >= 0:
-                    o1 = _pixel_xy(pos[b, wg[1]], fw, fh) - org
-                if wg[2] >= 0:
-                    o2 = _pixel_xy(pos[b, wg[2]], fw, fh) - org
-                bb = _signed_area(v0, v1, v2)
-                # Edge k is a silhouette edge when the wing lies on the same side as vertex k.
-                sil0 = _same_sign(_signed_area(o0, v1, v2), bb)
-                sil1 = _same_sign(_signed_area(v0, o1, v2), bb)
-                sil2 = _same_sign(_signed_area(v0, v1, o2), bb)
-                if sil0 or sil1 or sil2:
-                    # Work along +x of a frame where the pair's segment is the x axis.
-                    v0 = _swap_xy(v0, d)
-                    v1 = _swap_xy(v1, d)
-                    v2 = _swap_xy(v2, d)
-                    best = wp.float32(-1.0e30)
-                    best_k = wp.int32(-1)
-                    for k in range(3):
-                        a = v1
-                        c = v2
-                        if k == 1:
-                            a = v2
-                            c = v0
-                        elif k == 2:
-                            a = v0
-                            c = v1
-                        if (a[1] < 0.0) != (c[1] < 0.0):
-                            dy = c[1] - a[1]
-                            dc = ds * (a[0] * c[1] - a[1] * c[0]) / dy
-                            if dc > best:
-                                best = dc
-                                best_k = k
-                    if best_k >= 0:
-                        a = v1
-                        c = v2
-                        sil = sil0
-                        if best_k == 1:
-                            a = v2
-                            c = v0
-                            sil = sil1
-                        elif best_k == 2:
-                            a = v0
-                            c = v1
-                            sil = sil2
-                        # Edges nearer parallel to the segment are handled by the other pair.
-                        if sil and wp.abs(c[1] - a[1]) >= wp.abs(c[0] - a[0]):
-                            if best > -AA_EPS and best < 1.0 + AA_EPS:
-                                alpha = ds * (0.5 - wp.clamp(best, 0.0, 1.0))
-                                edge = best_k
+                org = wp.vec2(float(x1) + 0.5, float(y1) + 0.5)
+            fw = float(width)
+            fh = float(height)
+            v0, v1, v2, ok = _tri_frame(pos, tri, b, cur, org, fw, fh, d)
+            k, dc = _exit_edge(v0, v1, v2, ds, -1)
+            step = wp.int32(0)
+            while ok and k >= 0 and dc < 1.0 + AA_EPS:
+                if _is_silhouette(pos, wings, b, cur, k, v0, v1, v2, org, fw, fh, d):
+                    a, c = _edge_ends(v0, v1, v2, k)
+                    # Edges nearer parallel to the segment are handled by the other pair.
+                    if wp.abs(c[1] - a[1]) >= wp.abs(c[0] - a[0]) and dc > -AA_EPS:
+                        alpha = ds * (0.5 - wp.clamp(dc, 0.0, 1.0))
+                        tsel = cur
+                        edge = k
+                    break
+                nb = wings[cur, 3 + k]
+                if nb < 0 or step >= max_walk:
+                    break
+                skip = wp.int32(-1)
+                for j in range(3):
+                    if wings[nb, 3 + j] == cur:
+                        skip = j
+                cur = nb
+                v0, v1, v2, ok = _tri_frame(pos, tri, b, cur, org, fw, fh, d)
+                k, dc = _exit_edge(v0, v1, v2, ds, skip)
+                step += 1
     return alpha, tsel, edge
 
 
@@ -476,10 +521,13 @@ def antialias_forward(
     rast: wp.array3d(dtype=wp.vec4),
     pos: wp.array2d(dtype=wp.vec4),
     tri: wp.array(dtype=wp.vec3i),
-    wings: wp.array(dtype=wp.vec3i),
+    wings: wp.array2d(dtype=wp.int32),
+    max_walk: int,
     out: wp.array4d(dtype=float),
 ):
-    """out = color blended across silhouette edges (nvdiffrast's analytic antialias).
+    """out = color blended across silhouette edges (nvdiffrast's analytic antialias, with the
+    walk across neighbouring triangles of ``_aa_pair``). wings[t] = (wing vertex of edges 0-2,
+    neighbour triangle across edges 0-2), -1 where none.
 
     Each pixel gathers the contributions of the four pixel pairs it belongs to, so the result is
     deterministic and needs no atomics. Launch dim (B, H, W); backward: antialias_backward.
@@ -498,7 +546,7 @@ def antialias_forward(
             px = x - 1 + d
             py = y - d
         if px >= 0 and py >= 0 and px < width and py < height:
-            alpha, tsel, edge = _aa_pair(pos, tri, wings, rast, b, px, py, d)
+            alpha, tsel, edge = _aa_pair(pos, tri, wings, rast, b, px, py, d, max_walk)
             if (alpha > 0.0 and j < 2) or (alpha < 0.0 and j >= 2):
                 qx = px + 1 - d
                 qy = py + d
@@ -523,7 +571,8 @@ def antialias_backward(
     rast: wp.array3d(dtype=wp.vec4),
     pos: wp.array2d(dtype=wp.vec4),
     tri: wp.array(dtype=wp.vec3i),
-    wings: wp.array(dtype=wp.vec3i),
+    wings: wp.array2d(dtype=wp.int32),
+    max_walk: int,
     grad_out: wp.array4d(dtype=float),
     grad_color: wp.array4d(dtype=float),
     grad_pos: wp.array2d(dtype=wp.vec4),
@@ -543,7 +592,7 @@ def antialias_backward(
     fw = float(width)
     fh = float(height)
     for d in range(2):
-        alpha, tsel, edge = _aa_pair(pos, tri, wings, rast, b, x, y, d)
+        alpha, tsel, edge = _aa_pair(pos, tri, wings, rast, b, x, y, d, max_walk)
         if alpha != 0.0:
             qx = x + 1 - d
             qy = y + d

@@ -514,18 +514,64 @@ def test_antialias_silhouette_matches_supersampled_coverage(device, rng):
     assert np.abs(g - fd).max() < 0.15 * np.abs(fd).max(), (fd, g)
 
 
+def test_antialias_closed_mesh_silhouette_gradients(device, rng):
+    """On a smooth closed mesh the silhouette edges often belong to triangles that cover no
+    pixel centre (foreshortened at the limb): the walk across neighbouring triangles still
+    finds them. d(antialiased coverage)/d(translation, scale) against finite differences of
+    the exact (supersampled) coverage; nvdiffrast's rule (max_walk=0) recovers only a fraction."""
+    h = w = 40
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    base = _t(sphere.vertices, device)
+    tri = _t(sphere.faces, device, torch.int32)
+    wings = R.edge_wings(tri)
+    cams = orbit_cameras(rng.uniform(-180, 180, 2), rng.uniform(-30, 30, 2), 4.0, 40.0).to(device)
+    yy, xx = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    ramp = _t((1.0 + 0.8 * xx / w - 0.5 * yy / h)[None], device, torch.float64)
+    p0 = _t([*rng.uniform(-0.2, 0.2, 3), rng.uniform(0.8, 1.0)], device)
+
+    def clip(p):
+        return cams.clip_positions(base * p[3] + p[:3])
+
+    def grad(walk):
+        p = p0.clone().requires_grad_(True)
+        pos = clip(p)
+        rast = R.rasterize(pos, tri, (h, w))
+        cov = R.antialias(R.coverage(rast), rast, pos, tri, wings, max_walk=walk)
+        (cov[..., 0].double() * ramp).sum().backward()
+        err = (cov[..., 0].double() - _supersampled_coverage(clip(p0), tri, h, w)).abs().mean()
+        return p.grad.cpu().numpy(), err.item()
+
+    fd = np.array(
+        [
+            _fd(
+                lambda p: (_supersampled_coverage(clip(p), tri, h, w) * ramp).sum(), p0, i, 0.01
+            ).item()
+            for i in range(4)
+        ]
+    )
+    g, err = grad(R.DEFAULT_AA_WALK)
+    assert np.linalg.norm(g - fd) < 0.1 * np.linalg.norm(fd), (fd, g)
+    assert err < 0.004
+    g0, err0 = grad(0)
+    assert abs(g0[3]) < 0.5 * abs(fd[3]) and err0 > err
+
+
 def test_edge_wings(rng):
     sphere = trimesh.creation.icosphere(subdivisions=1)
     f = sphere.faces
     wings = R.edge_wings(f)
-    assert wings.dtype == np.int32 and np.all(wings >= 0)
+    assert wings.dtype == np.int32 and wings.shape == (len(f), 6) and np.all(wings >= 0)
     for t in rng.choice(len(f), 10, replace=False):
         for k in range(3):
             a, b = f[t, (k + 1) % 3], f[t, (k + 2) % 3]
-            o = wings[t, k]
             nb = [s for s in range(len(f)) if s != t and {a, b} <= set(f[s])]
-            assert len(nb) == 1 and o in f[nb[0]] and o not in (a, b)
+            assert len(nb) == 1 and wings[t, 3 + k] == nb[0]
+            o = wings[t, k]
+            assert o in f[nb[0]] and o not in (a, b)
     np.testing.assert_array_equal(R.edge_wings(np.array([[0, 1, 2]])), -1)
+    # A non-manifold edge (three triangles) has no wing.
+    fan = R.edge_wings(np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]]))
+    assert np.all(fan[:, 2] == -1) and np.all(fan[:, 5] == -1)
     tw = R.edge_wings(torch.as_tensor(f, dtype=torch.int32))
     assert torch.is_tensor(tw) and np.array_equal(tw.numpy(), wings)
 
