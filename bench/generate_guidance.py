@@ -5,6 +5,8 @@ downloaded), run through ``hew.guidance.SDSGuidance`` for 1 and 4 views.
     python bench/generate_guidance.py [--device cuda] [--views 1 4] [--variants ...] [--json F]
     python bench/generate_guidance.py --size tiny --device cpu   # a quick check that it runs
 
+(Full size on a CPU takes minutes a step: it is meant for a GPU.)
+
 One step = draw the MediaPipe-face condition from projected landmarks, resize the renders to
 512, VAE encode with gradient, ControlNet + UNet with classifier-free guidance (batch 2B),
 the SDS surrogate loss and its backward to the images. Variants:

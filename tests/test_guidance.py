@@ -533,10 +533,29 @@ def test_offline_message_names_models(monkeypatch, tmp_path):
     message = str(err.value)
     for needed in (
         "SG161222/Realistic_Vision_V5.1_noVAE", "stabilityai/sd-vae-ft-mse",
-        "CrucibleAI/ControlNetMediaPipeFace", "diffusion_sd15", "HEW_SD_MODEL", "HF_HUB_OFFLINE",
-        "local copy",
+        "CrucibleAI/ControlNetMediaPipeFace", "diffusion_sd15", "HEW_SD_MODEL", "HEW_SD_VAE",
+        "HEW_CONTROLNET", "local copy", "HEW_ALLOW_DOWNLOAD",
     ):  # fmt: skip
         assert needed in message, needed
     assert isinstance(err.value, RuntimeError)
     with pytest.raises(GuidanceUnavailable, match="no directory"):
         SDSGuidance.from_pretrained(GuidanceModels(base=str(tmp_path / "missing" / "rv51")))
+
+
+def test_downloads_only_when_allowed(monkeypatch, tmp_path):
+    """No network at run time unless HEW_ALLOW_DOWNLOAD=1; then an unreachable hub is reported
+    at once (no retries) in the same message."""
+    for name in ("HEW_SD_MODEL", "HEW_SD_VAE", "HEW_CONTROLNET", "HF_HUB_OFFLINE"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.delenv("HEW_ALLOW_DOWNLOAD", raising=False)
+    assert GuidanceModels().local_files_only
+    probes = []
+    monkeypatch.setattr(sds_mod, "_hub_reachable", lambda *a: probes.append(1) or False)
+    with pytest.raises(GuidanceUnavailable):
+        SDSGuidance.from_pretrained(GuidanceModels(cache_dir=str(tmp_path)), device="cpu")
+    assert probes == []  # never asked the network
+    monkeypatch.setenv("HEW_ALLOW_DOWNLOAD", "1")
+    assert not GuidanceModels().local_files_only
+    with pytest.raises(GuidanceUnavailable, match="hub: not reachable"):
+        SDSGuidance.from_pretrained(GuidanceModels(cache_dir=str(tmp_path)), device="cpu")
+    assert probes == [1]

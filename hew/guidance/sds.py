@@ -37,6 +37,7 @@ DEFAULT_NEGATIVE_PROMPT = "unrealistic, blurry, low quality, saturated, low cont
 ENV_BASE_MODEL = "HEW_SD_MODEL"
 ENV_VAE = "HEW_SD_VAE"
 ENV_CONTROLNET = "HEW_CONTROLNET"
+ENV_ALLOW_DOWNLOAD = "HEW_ALLOW_DOWNLOAD"  # "1": fetch missing weights from the hub
 
 # View-dependent prompt suffixes, indexed by ``view_direction``.
 VIEW_SUFFIXES = ("front view", "side view", "back view", "overhead view")
@@ -75,8 +76,10 @@ class GuidanceModels:
     without ControlNet). A local directory holding the files at its root also works when the
     subfolder does not exist in it. Defaults come from ``HEW_SD_MODEL``, ``HEW_SD_VAE`` and
     ``HEW_CONTROLNET`` when set ("none" disables the separate VAE or the ControlNet), else the
-    paper's models. ``local_files_only`` never touches the network (``HF_HUB_OFFLINE=1`` does the
-    same); ``cache_dir`` overrides the Hugging Face cache.
+    paper's models. With ``local_files_only`` (the default: hew uses no network at run time)
+    only local directories and the Hugging Face cache are read; ``local_files_only=False``, or
+    ``HEW_ALLOW_DOWNLOAD=1``, lets missing weights download from the hub (``HF_HUB_OFFLINE=1``
+    forbids it again). ``cache_dir`` overrides the Hugging Face cache.
     """
 
     base: str = field(default_factory=lambda: _env_or(ENV_BASE_MODEL, DEFAULT_BASE_MODEL))
@@ -87,7 +90,11 @@ class GuidanceModels:
     )
     controlnet_subfolder: str | None = DEFAULT_CONTROLNET_SUBFOLDER
     cache_dir: str | None = None
-    local_files_only: bool = False
+    local_files_only: bool = field(
+        default_factory=lambda: (
+            os.environ.get(ENV_ALLOW_DOWNLOAD, "").strip().lower() not in ("1", "true", "yes", "on")
+        )
+    )
 
     def describe(self) -> str:
         """One line per component: what hew will load and from where."""
@@ -142,7 +149,7 @@ def _unavailable_message(
     lines.append("hew's guidance needs these weights (diffusers format):")
     lines.append(models.describe())
     lines.append(
-        "No download is possible here (offline, or the hub is unreachable). To use a local copy:\n"
+        "hew reads local copies only (no network at run time). To use a local copy:\n"
         "  1. on a machine with internet, download each model, e.g.\n"
         f"     hf download {DEFAULT_BASE_MODEL} --local-dir MODELS/rv51\n"
         f"     hf download {DEFAULT_VAE} --local-dir MODELS/sd-vae-ft-mse\n"
@@ -152,7 +159,9 @@ def _unavailable_message(
         f"  2. point hew at it: set {ENV_BASE_MODEL}=MODELS/rv51 {ENV_VAE}=MODELS/sd-vae-ft-mse "
         f"{ENV_CONTROLNET}=MODELS/ControlNetMediaPipeFace\n"
         "     (or pass GuidanceModels(base=..., vae=..., controlnet=...) in Python).\n"
-        "  Or copy a Hugging Face cache that holds them (HF_HOME) and set HF_HUB_OFFLINE=1."
+        "  Or copy a Hugging Face cache that holds them (HF_HOME) here. Where the hub is "
+        f"reachable, {ENV_ALLOW_DOWNLOAD}=1 (GuidanceModels(local_files_only=False)) lets hew "
+        "download them into that cache instead."
     )
     return "\n".join(lines)
 
