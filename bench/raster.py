@@ -77,10 +77,20 @@ def bench_case(
     use_torch: bool,
     nvdiffrast: bool = False,
     splits: int = 1,
+    walk: int = 8,
 ) -> dict:
     verts, faces = sphere(faces_target)
     cams = orbit_cameras(np.linspace(0, 360, views, endpoint=False), 10.0, 3.0, 45.0)
-    rend = Renderer(faces, len(verts), res, res, batch=views, device=device, raster_splits=splits)
+    rend = Renderer(
+        faces,
+        len(verts),
+        res,
+        res,
+        batch=views,
+        device=device,
+        raster_splits=splits,
+        antialias_walk=walk,
+    )
     v_w = wp.array(verts, dtype=wp.vec3, device=device, requires_grad=True)
     normals = wp.array(
         trimesh.Trimesh(verts, faces, process=False).vertex_normals.astype(np.float32),
@@ -131,11 +141,11 @@ def bench_case(
         wp.synchronize_device(device)
         row["graph_throughput_ms"] = (time.perf_counter() - t0) * 1e3 / n
     if use_torch:
-        row.update(bench_torch(device, verts, faces, cams, res, repeats, nvdiffrast))
+        row.update(bench_torch(device, verts, faces, cams, res, repeats, nvdiffrast, walk))
     return row
 
 
-def bench_torch(device, verts, faces, cams, res, repeats, nvdiffrast=False) -> dict:
+def bench_torch(device, verts, faces, cams, res, repeats, nvdiffrast=False, walk=8) -> dict:
     import torch
 
     from hew import render as R
@@ -153,13 +163,20 @@ def bench_torch(device, verts, faces, cams, res, repeats, nvdiffrast=False) -> d
     def step():
         pos = cams.clip_positions(v)
         rast = R.rasterize(pos, tri, (res, res), validate=False)
-        out = R.antialias(
-            R.interpolate(normals, rast, tri, validate=False), rast, pos, tri, wings, validate=False
-        )
+        img = R.interpolate(normals, rast, tri, validate=False)
+        out = R.antialias(img, rast, pos, tri, wings, validate=False, max_walk=walk)
         out.sum().backward()
 
     bridge = R.TorchRenderer(
-        faces, len(verts), res, res, len(cams), 3, device=device, validate=False
+        faces,
+        len(verts),
+        res,
+        res,
+        len(cams),
+        3,
+        device=device,
+        validate=False,
+        antialias_walk=walk,
     )
     mvp = cams.view_projection.contiguous()
 
@@ -237,6 +254,12 @@ def main() -> None:
         default=1,
         help="threads per triangle in the visibility pass (Renderer.raster_splits)",
     )
+    parser.add_argument(
+        "--aa-walk",
+        type=int,
+        default=8,
+        help="antialias walk length (Renderer.antialias_walk; 0 = nvdiffrast's rule)",
+    )
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
 
@@ -268,6 +291,7 @@ def main() -> None:
                     not args.no_torch,
                     args.nvdiffrast,
                     args.splits,
+                    args.aa_walk,
                 )
                 rows.append(row)
 
@@ -293,6 +317,7 @@ def main() -> None:
             "warp": wp.__version__,
             "repeats": repeats,
             "raster_splits": args.splits,
+            "antialias_walk": args.aa_walk,
         }
         args.json.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
         print(f"wrote {args.json}")
