@@ -559,3 +559,22 @@ def test_downloads_only_when_allowed(monkeypatch, tmp_path):
     with pytest.raises(GuidanceUnavailable, match="hub: not reachable"):
         SDSGuidance.from_pretrained(GuidanceModels(cache_dir=str(tmp_path)), device="cpu")
     assert probes == [1]
+
+
+def test_text_embeddings_per_view_and_without_view_prompts(tiny_models):
+    g = tiny_guidance(tiny_models, "cpu")
+    views = torch.arange(4.0)[:, None, None].expand(4, 77, 32).clone()
+    g.set_text_embeddings(views, torch.full((77, 32), -1.0))
+    az, el = torch.tensor([0.0, 90.0, 180.0, 0.0]), torch.tensor([0.0, 0.0, 0.0, 80.0])
+    picked = g.text_embeddings(az, el)[:, 0, 0]
+    assert picked.tolist() == [0.0, 1.0, 2.0, 3.0]
+    with pytest.raises(GuidanceInputError, match="negative"):
+        g.set_text_embeddings(views, torch.zeros(1, 10, 32))
+    plain = tiny_guidance(tiny_models, "cpu", view_prompts=False)
+    plain.set_prompt("a goblin")
+    assert plain.text_embeddings(az, el).shape == (4, 77, 32)
+    assert set(plain._embedding_cache) == {"a goblin", sds_mod.DEFAULT_NEGATIVE_PROMPT}
+    g.set_prompt("a goblin")
+    assert {view_prompt("a goblin", v) for v in range(4)} <= set(g._embedding_cache)
+    torch.testing.assert_close(g.text_embeddings(az[:1], el[:1])[0], g.encode_text(
+        [view_prompt("a goblin", 0)])[0])  # fmt: skip

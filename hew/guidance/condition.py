@@ -181,7 +181,7 @@ def draw_mediapipe_face_labels(
         raise ConditionInputError(f"thickness must be positive, got {thickness}")
     device = landmarks.device
     batch = landmarks.shape[0]
-    pts = landmarks.float()
+    pts = landmarks.detach().float()  # a drawing: no gradient flows through it
     edges_np, colour_np = _segment_table()
     edges = torch.from_numpy(edges_np).to(device)
     shown = visible & _in_image(pts, height, width)
