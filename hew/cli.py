@@ -346,5 +346,138 @@ def _run_template(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- hew fit / hew demo ---------------------------------------------------------------------
+
+
+def _add_fit_options(p: argparse.ArgumentParser, steps: int) -> None:
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--force", action="store_true", help="overwrite a finished run in --out")
+    p.add_argument("--steps", type=int, default=steps, help=f"optimisation steps ({steps})")
+    p.add_argument("--mode", default="jw", choices=["jw", "s", "j", "displacement"],
+                   help="deformation: H = W J (jw, default), isotropic S, J only, or the "
+                   "vertex-displacement baseline")
+    p.add_argument("--resolution", type=int, default=128, help="render size (128)")
+    p.add_argument("--views-per-step", type=int, default=4, help="cameras per step (4)")
+    p.add_argument("--lr-j", type=float, default=0.003, help="Adam lr of J (0.003)")
+    p.add_argument("--lr-w", type=float, default=0.005, help="Adam lr of W or S (0.005)")
+    for name, default, text in (
+        ("silhouette", 1.0, "silhouette"), ("normal", 0.5, "normal image"),
+        ("depth", 0.0, "depth"), ("landmark", 0.0, "landmark (L_lmk)"),
+        ("contour", 0.0, "evolving contour (L_op)"), ("symmetry", 0.0, "symmetry"),
+        ("chamfer", 0.0, "3D chamfer (mesh targets)"),
+    ):
+        p.add_argument(f"--{name}", type=float, default=default,
+                       help=f"weight of the {text} term ({default:g})")
+    p.add_argument("--symmetrize", action="store_true",
+                   help="project J, W and centroids onto their mirror-symmetric part each step")
+    p.add_argument("--no-turntable", action="store_true", help="skip turntable.gif")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", help="cpu or cuda (default: cuda when present)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _fit_config(args: argparse.Namespace):
+    from hew.fit import FitConfig
+
+    return FitConfig(mode=args.mode, steps=args.steps, views_per_step=args.views_per_step,
+                     resolution=args.resolution, lr_j=args.lr_j, lr_w=args.lr_w,
+                     silhouette=args.silhouette, normal=args.normal, depth=args.depth,
+                     landmark=args.landmark, contour=args.contour, symmetry=args.symmetry,
+                     chamfer=args.chamfer, symmetrize=args.symmetrize, seed=args.seed,
+                     device=args.device)
+
+
+def _print_fit_summary(metrics: dict, out: str) -> None:
+    rows = []
+    si = metrics.get("self_intersection", {})
+    rows.append(f"self-intersection  {100 * si.get('ratio', 0):.2f} %")
+    c = metrics.get("chamfer")
+    if c:
+        rows.append(f"chamfer / height   {100 * c['relative']:.3f} %  (template: "
+                    f"{100 * c['template_relative']:.3f} %)")
+        rows.append(f"normal consistency {metrics['normal_consistency']:.4f}")
+    if "silhouette_iou" in metrics:
+        rows.append(f"silhouette IoU     {metrics['silhouette_iou']:.4f}")
+    e = metrics.get("landmark_error")
+    if e:
+        rows.append(f"landmark error     {100 * e['mean_relative']:.2f} % of the head height "
+                    f"(template: {100 * e['template_mean_relative']:.2f} %)")
+    t = metrics.get("timings", {})
+    if "total_seconds" in t:
+        rows.append(f"wall time          {t['total_seconds']:.1f} s")
+    print("\n".join(rows))
+    print(f"wrote {out}/avatar.obj, avatar.glb, landmarks.json, metrics.json, preview.png, ...")
+
+
+@_command("fit", "Fit the template to a target mesh (any topology) or to posed images.")
+def _add_fit(p: argparse.ArgumentParser) -> None:
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--target", metavar="MESH", help="target mesh (.obj, .ply, .off, .stl, .glb)")
+    src.add_argument("--target-images", metavar="DIR",
+                     help="directory with cameras.json and masks (README.md: 'Fitting')")
+    p.add_argument("--template", default="makehuman", help="template name or file (makehuman)")
+    p.add_argument("--target-landmarks", metavar="JSON",
+                   help='{"ids": [MediaPipe ids], "positions": [[x, y, z], ...]} in the '
+                   "target's frame: landmark alignment, and L_lmk's reference with --landmark")
+    p.add_argument("--no-align", action="store_true",
+                   help="the target is already in the template's frame")
+    _add_fit_options(p, 300)
+    p.set_defaults(run=_run_fit)
+
+
+def _run_fit(args: argparse.Namespace) -> int:
+    import json
+    import time
+    from pathlib import Path
+
+    import warp as wp
+
+    from hew import fit
+    from hew.templates import get_template
+
+    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    start = time.perf_counter()
+    out = Path(args.out)
+    if (out / "metrics.json").exists() and not args.force:
+        raise ValueError(f"{out} already holds a finished fit (metrics.json); pass --force")
+    cfg = _fit_config(args)
+    template = get_template(args.template)
+    target = landmarks = None
+    if args.target:
+        mesh = _load_eval_mesh(args.target)
+        landmarks = None
+        if args.target_landmarks:
+            landmarks = json.loads(Path(args.target_landmarks).read_text())
+        result = fit.fit_mesh(template, mesh["vertices"], mesh["faces"], cfg,
+                              target_landmarks=landmarks, align=not args.no_align,
+                              progress=not args.quiet)
+        target = (mesh["vertices"], mesh["faces"])
+    else:
+        result = fit.fit_images(template, args.target_images, cfg, progress=not args.quiet)
+    metrics = fit.write_fit_outputs(result, template, out, config=cfg, target=target,
+                                    true_landmarks=landmarks, turntable=not args.no_turntable,
+                                    force=args.force, started=start)
+    _print_fit_summary(metrics, str(out))
+    return 0
+
+
+@_command("demo", "Offline demo: fit the built-in head to a built-in character (no downloads).")
+def _add_demo(p: argparse.ArgumentParser) -> None:
+    _add_fit_options(p, 200)
+    p.set_defaults(run=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    import warp as wp
+
+    from hew.demo import run_demo
+
+    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    metrics = run_demo(args.out, _fit_config(args), progress=not args.quiet, force=args.force,
+                       turntable=not args.no_turntable)
+    _print_fit_summary(metrics, args.out)
+    return 0
+
+
 if __name__ == "__main__":
     sys.exit(main())
