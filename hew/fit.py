@@ -506,6 +506,7 @@ def fit_views(
     target_points: np.ndarray | None = None,
     model=None,
     gradient_hook: Callable[[int, dict], None] | None = None,
+    extra_loss: Callable[[int, dict, object], torch.Tensor] | None = None,
     progress: bool = True,
 ) -> FitResult:
     """Deform ``template`` (a ``HeadTemplate``) to match ``reference`` views (template frame).
@@ -514,7 +515,9 @@ def fit_views(
     those landmarks onto the target's; without them the landmark term (if weighted) holds the
     template's landmarks. target_points [N, 3]: surface samples of the target for the chamfer
     term. gradient_hook(step, parameters) runs after backward and before the optimiser step
-    (the ablation adds noise there). Returns a FitResult."""
+    (the ablation adds noise there). extra_loss(step, rendered, cameras) adds a term computed
+    from this step's render (``hew.losses.render_geometry``'s dict; ``bench/ablation.py`` adds
+    SDS-like image-space noise through it). Returns a FitResult."""
     from hew.deform import DeformationState
     from hew.model import DeformModel
     from hew.render import edge_wings
@@ -605,6 +608,8 @@ def fit_views(
         if chamfer_target is not None:
             pts = L.surface_points(verts, template.faces, sample_faces, sample_bary)
             terms["chamfer"] = cfg.chamfer * L.chamfer_loss(pts, chamfer_target) / (diag * diag)
+        if extra_loss is not None:
+            terms["extra"] = extra_loss(step, out, cams)
         loss = sum(terms.values())
         if not torch.isfinite(loss):
             raise FitError(f"the loss became non-finite at step {step} ({_fmt(terms)}); lower "
@@ -964,7 +969,7 @@ def align_to_images(template, target: dict, steps: int = 150, progress: bool = T
         loss = L.silhouette_loss(out["mask"], ref.mask)
         loss.backward()
         opt.step()
-        loss_value = float(loss)
+        loss_value = float(loss.detach())
         if bar is not None:
             bar.set_postfix_str(f"silhouette={loss_value:.4g}", refresh=False)
             bar.update(1)
