@@ -42,8 +42,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--views-per-step", type=int, default=4)
     ap.add_argument("--lr-j", type=float, default=0.003)
     ap.add_argument("--lr-w", type=float, default=0.005)
-    ap.add_argument("--lr-offsets", type=float, default=0.001,
-                    help="displacement lr, relative to the bounding-box diagonal (0.001)")
+    ap.add_argument("--lr-offsets", type=float, default=0.0005,
+                    help="displacement lr, relative to the bounding-box diagonal (0.0005)")
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
     ap.add_argument("--seed", type=int, default=0)

@@ -463,8 +463,11 @@ def _run_fit(args: argparse.Namespace) -> int:
 
 @_command("demo", "Offline demo: fit the built-in head to a built-in character (no downloads).")
 def _add_demo(p: argparse.ArgumentParser) -> None:
-    _add_fit_options(p, 200)
-    p.set_defaults(run=_run_demo)
+    _add_fit_options(p, 150)
+    # The character is symmetric: projecting onto the symmetric part halves the noise.
+    p.add_argument("--no-symmetrize", dest="symmetrize", action="store_false",
+                   help="do not symmetrize (the demo symmetrizes by default)")
+    p.set_defaults(run=_run_demo, symmetrize=True)
 
 
 def _run_demo(args: argparse.Namespace) -> int:
