@@ -22,9 +22,9 @@ import torch
 import warp as wp
 
 from hew.model import DeformModel
-from kernels import arrays as ka
-from kernels import jacobian as jk
-from kernels import poisson as pk
+from hew_kernels import arrays as ka
+from hew_kernels import jacobian as jk
+from hew_kernels import poisson as pk
 
 MODES = ("jw", "s", "j", "displacement")
 """``jw``: H = diag(w) J (the paper's full anisotropic W); ``s``: H = s J (isotropic scalar

@@ -14,8 +14,8 @@ from scipy.sparse.csgraph import connected_components
 
 from hew.device import resolve_device
 from hew.poisson import CholeskySolver, PoissonSolver, dtype_types
-from kernels import jacobian as jk
-from kernels import poisson as pk
+from hew_kernels import jacobian as jk
+from hew_kernels import poisson as pk
 
 
 def mesh_components(num_vertices: int, faces: np.ndarray) -> tuple[int, np.ndarray]:

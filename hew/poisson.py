@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from kernels import arrays as ka
-from kernels import poisson as pk
+from hew_kernels import arrays as ka
+from hew_kernels import poisson as pk
 
 DTYPES = {
     "float32": (wp.float32, wp.vec3f, wp.mat33f, np.float32),

@@ -49,7 +49,7 @@ import torch
 import warp as wp
 
 from hew.device import init_warp
-from kernels import raster as K
+from hew_kernels import raster as K
 
 __all__ = [
     "RenderInputError",

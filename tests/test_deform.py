@@ -14,7 +14,7 @@ import warp.autograd
 from hew.deform import DeformationState, deform_vertices, deform_vertices_torch, jacobians
 from hew.model import DeformModel
 from hew.validate import MeshError
-from kernels import jacobian as jk
+from hew_kernels import jacobian as jk
 
 
 def _closed(rng):
