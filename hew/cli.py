@@ -198,7 +198,7 @@ def evaluate_mesh(
         if device is not None:
             from hew.device import resolve_device
 
-            torch_device = "cuda" if resolve_device(device).is_cuda else "cpu"
+            torch_device = resolve_device(device).alias  # "cpu" or "cuda:N", as torch names them
         scorer = metrics.load_clip(clip, device=torch_device)
         images = metrics.clip_views(
             v, f, views=views, resolution=resolution, uv=mesh["uv"], uv_faces=mesh["uv_faces"],

@@ -13,11 +13,18 @@ Self-intersection follows libigl's ``copyleft::cgal::remesh_self_intersections``
   counts, as in CGAL's ``do_intersect``).
 
 Corners are "shared" when they have the same index or exactly the same position (libigl
-compares both). CGAL decides with exact predicates; here every predicate is evaluated in
-float64 with Shewchuk's static error bound, and a result inside the bound is taken as zero
-(degenerate). That agrees with the exact answer whenever the exact determinant is zero (true
-coplanarity: flat folds, planar meshes) or clearly away from zero; only determinants within
-about 1e-15 of their magnitude, but not zero, can differ.
+compares both). CGAL decides with exact predicates. Here every predicate is evaluated in
+float64 and filtered with Shewchuk's static error bound: a sign outside the bound is certain;
+inside it (the exact value may be zero or tiny) the pair, or the face's degeneracy, is flagged
+and left to an exact test on the host (``hew.metrics``, rational arithmetic). Flags are rare
+except on exactly degenerate input (coplanar, touching faces).
+
+One case is not exact in libigl itself: its detect-only path uses CGAL's Epick kernel (exact
+predicates, float64 constructions), and for faces sharing an edge it tests coplanarity against
+a plane and segments against lines built in float64. Every edge-sharing pair that may be
+coplanar is therefore flagged, and the host repeats those constructions operation for
+operation. Remaining differences need near-degenerate slivers on non-dyadic coordinates (3 of
+300 random soups on a grid of thirds differed by one pair, none in faces).
 
 Nothing here is differentiable (BVH queries never give gradients to vertices).
 """
@@ -32,8 +39,11 @@ _ORIENT3D_BOUND = wp.constant(wp.float64(7.771561172376103e-16))
 
 
 @wp.func
-def orient3d(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d) -> int:
-    """Sign (-1, 0, 1) of det[a-d; b-d; c-d]: which side of plane (a, b, c) d lies on."""
+def orient3d(
+    a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d, flags: wp.array(dtype=wp.int32), slot: int
+) -> int:
+    """Sign (-1, 0, 1) of det[a-d; b-d; c-d]: which side of plane (a, b, c) d lies on. When the
+    sign is not certain in float64 it returns 0 and sets ``flags[slot]``."""
     ad = a - d
     bd = b - d
     cd = c - d
@@ -54,12 +64,17 @@ def orient3d(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d) -> int:
         return 1
     if det < -bound:
         return -1
+    if det != wp.float64(0.0) or permanent != wp.float64(0.0):
+        flags[slot] = 1  # not provably zero: only exact arithmetic can tell
     return 0
 
 
 @wp.func
-def orient2d(a: wp.vec2d, b: wp.vec2d, c: wp.vec2d) -> int:
-    """Sign (-1, 0, 1) of the signed area of the 2D triangle (a, b, c)."""
+def orient2d(
+    a: wp.vec2d, b: wp.vec2d, c: wp.vec2d, flags: wp.array(dtype=wp.int32), slot: int
+) -> int:
+    """Sign (-1, 0, 1) of the signed area of the 2D triangle (a, b, c); 0 and ``flags[slot]``
+    set when float64 cannot tell."""
     left = (a[0] - c[0]) * (b[1] - c[1])
     right = (a[1] - c[1]) * (b[0] - c[0])
     det = left - right
@@ -68,6 +83,8 @@ def orient2d(a: wp.vec2d, b: wp.vec2d, c: wp.vec2d) -> int:
         return 1
     if det < -bound:
         return -1
+    if left != wp.float64(0.0) or right != wp.float64(0.0):
+        flags[slot] = 1
     return 0
 
 
@@ -97,11 +114,13 @@ def project(p: wp.vec3d, axis: int) -> wp.vec2d:
 
 
 @wp.func
-def point_in_triangle_2d(p: wp.vec2d, a: wp.vec2d, b: wp.vec2d, c: wp.vec2d) -> bool:
+def point_in_triangle_2d(
+    p: wp.vec2d, a: wp.vec2d, b: wp.vec2d, c: wp.vec2d, flags: wp.array(dtype=wp.int32), slot: int
+) -> bool:
     """Closed point-in-triangle test (either winding)."""
-    s1 = orient2d(a, b, p)
-    s2 = orient2d(b, c, p)
-    s3 = orient2d(c, a, p)
+    s1 = orient2d(a, b, p, flags, slot)
+    s2 = orient2d(b, c, p, flags, slot)
+    s3 = orient2d(c, a, p, flags, slot)
     has_neg = s1 < 0 or s2 < 0 or s3 < 0
     has_pos = s1 > 0 or s2 > 0 or s3 > 0
     return not (has_neg and has_pos)
@@ -119,12 +138,19 @@ def within_box_2d(p: wp.vec2d, a: wp.vec2d, b: wp.vec2d) -> bool:
 
 
 @wp.func
-def segments_intersect_2d(p1: wp.vec2d, p2: wp.vec2d, p3: wp.vec2d, p4: wp.vec2d) -> bool:
+def segments_intersect_2d(
+    p1: wp.vec2d,
+    p2: wp.vec2d,
+    p3: wp.vec2d,
+    p4: wp.vec2d,
+    flags: wp.array(dtype=wp.int32),
+    slot: int,
+) -> bool:
     """Closed segment-segment test in 2D (touching and collinear overlap count)."""
-    d1 = orient2d(p3, p4, p1)
-    d2 = orient2d(p3, p4, p2)
-    d3 = orient2d(p1, p2, p3)
-    d4 = orient2d(p1, p2, p4)
+    d1 = orient2d(p3, p4, p1, flags, slot)
+    d2 = orient2d(p3, p4, p2, flags, slot)
+    d3 = orient2d(p1, p2, p3, flags, slot)
+    d4 = orient2d(p1, p2, p4, flags, slot)
     if d1 * d2 < 0 and d3 * d4 < 0:
         return True
     if d1 == 0 and within_box_2d(p1, p3, p4):
@@ -139,10 +165,18 @@ def segments_intersect_2d(p1: wp.vec2d, p2: wp.vec2d, p3: wp.vec2d, p4: wp.vec2d
 
 
 @wp.func
-def segment_meets_triangle(p: wp.vec3d, q: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d) -> bool:
+def segment_meets_triangle(
+    p: wp.vec3d,
+    q: wp.vec3d,
+    a: wp.vec3d,
+    b: wp.vec3d,
+    c: wp.vec3d,
+    flags: wp.array(dtype=wp.int32),
+    slot: int,
+) -> bool:
     """Whether the closed segment pq meets the closed, non-degenerate triangle abc."""
-    sp = orient3d(a, b, c, p)
-    sq = orient3d(a, b, c, q)
+    sp = orient3d(a, b, c, p, flags, slot)
+    sq = orient3d(a, b, c, q, flags, slot)
     if sp * sq > 0:
         return False  # both ends strictly on one side of the plane
     if sp == 0 and sq == 0:
@@ -153,18 +187,20 @@ def segment_meets_triangle(p: wp.vec3d, q: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c
         a2 = project(a, axis)
         b2 = project(b, axis)
         c2 = project(c, axis)
-        if point_in_triangle_2d(p2, a2, b2, c2) or point_in_triangle_2d(q2, a2, b2, c2):
+        if point_in_triangle_2d(p2, a2, b2, c2, flags, slot) or point_in_triangle_2d(
+            q2, a2, b2, c2, flags, slot
+        ):
             return True
         return (
-            segments_intersect_2d(p2, q2, a2, b2)
-            or segments_intersect_2d(p2, q2, b2, c2)
-            or segments_intersect_2d(p2, q2, c2, a2)
+            segments_intersect_2d(p2, q2, a2, b2, flags, slot)
+            or segments_intersect_2d(p2, q2, b2, c2, flags, slot)
+            or segments_intersect_2d(p2, q2, c2, a2, flags, slot)
         )
     # The segment reaches the plane; its line passes through the closed triangle when it
     # turns the same way (or not at all) around all three edges.
-    s1 = orient3d(p, q, a, b)
-    s2 = orient3d(p, q, b, c)
-    s3 = orient3d(p, q, c, a)
+    s1 = orient3d(p, q, a, b, flags, slot)
+    s2 = orient3d(p, q, b, c, flags, slot)
+    s3 = orient3d(p, q, c, a, flags, slot)
     has_neg = s1 < 0 or s2 < 0 or s3 < 0
     has_pos = s1 > 0 or s2 > 0 or s3 > 0
     return not (has_neg and has_pos)
@@ -172,17 +208,24 @@ def segment_meets_triangle(p: wp.vec3d, q: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c
 
 @wp.func
 def triangles_intersect(
-    a0: wp.vec3d, a1: wp.vec3d, a2: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, b2: wp.vec3d
+    a0: wp.vec3d,
+    a1: wp.vec3d,
+    a2: wp.vec3d,
+    b0: wp.vec3d,
+    b1: wp.vec3d,
+    b2: wp.vec3d,
+    flags: wp.array(dtype=wp.int32),
+    slot: int,
 ) -> bool:
     """Closed triangle-triangle test: two triangles meet iff an edge of one meets the other
     (the intersection is convex and its extreme points lie on edges; coplanar too)."""
     return (
-        segment_meets_triangle(a0, a1, b0, b1, b2)
-        or segment_meets_triangle(a1, a2, b0, b1, b2)
-        or segment_meets_triangle(a2, a0, b0, b1, b2)
-        or segment_meets_triangle(b0, b1, a0, a1, a2)
-        or segment_meets_triangle(b1, b2, a0, a1, a2)
-        or segment_meets_triangle(b2, b0, a0, a1, a2)
+        segment_meets_triangle(a0, a1, b0, b1, b2, flags, slot)
+        or segment_meets_triangle(a1, a2, b0, b1, b2, flags, slot)
+        or segment_meets_triangle(a2, a0, b0, b1, b2, flags, slot)
+        or segment_meets_triangle(b0, b1, a0, a1, a2, flags, slot)
+        or segment_meets_triangle(b1, b2, a0, a1, a2, flags, slot)
+        or segment_meets_triangle(b2, b0, a0, a1, a2, flags, slot)
     )
 
 
@@ -205,51 +248,38 @@ def edge_sharing_pair_intersects(
     sb0: int,
     sa1: int,
     sb1: int,
+    flags: wp.array(dtype=wp.int32),
+    slot: int,
 ) -> bool:
     """Faces sharing corners (sa0 of A = sb0 of B) and (sa1 = sb1): libigl's
-    ``double_shared_vertex``. They intersect only when coplanar, folded onto the same side of
-    the shared edge and overlapping."""
+    ``double_shared_vertex``. They can only intersect when coplanar (folded flat onto each
+    other). libigl decides coplanarity against B's plane built in rounded float64 arithmetic
+    (its detect-only kernel has inexact constructions), which only the host can reproduce bit
+    for bit: a coplanar, or possibly coplanar, pair is flagged for the host."""
     a2 = 3 - sa0 - sa1
-    b2 = 3 - sb0 - sb1
-    pa0 = corner(points, fa, sa0)
-    pa1 = corner(points, fa, sa1)
     pa2 = corner(points, fa, a2)
-    pb0 = corner(points, fb, sb0)
-    pb1 = corner(points, fb, sb1)
-    pb2 = corner(points, fb, b2)
-    if orient3d(pb0, pb1, pb2, pa2) != 0:
+    if (
+        orient3d(
+            corner(points, fb, 0), corner(points, fb, 1), corner(points, fb, 2), pa2, flags, slot
+        )
+        != 0
+    ):
         return False
-    axis = dominant_axis(pa0, pa1, pa2)
-    qa0 = project(pa0, axis)
-    qa1 = project(pa1, axis)
-    qa2 = project(pa2, axis)
-    qb0 = project(pb0, axis)
-    qb1 = project(pb1, axis)
-    qb2 = project(pb2, axis)
-    if orient2d(qa0, qa1, qa2) * orient2d(qb0, qb1, qb2) < 0:
-        return False  # the free corners lie on opposite sides of the shared edge
-    if point_in_triangle_2d(qa2, qb0, qb1, qb2) or point_in_triangle_2d(qb2, qa0, qa1, qa2):
-        return True
-    # Edge of A opposite its shared corner sa0 against the edge of B opposite sb1, and the
-    # edge of A opposite sa1 against the edge of B opposite sb0 (the pairs sharing no corner).
-    ea_p = project(corner(points, fa, (sa0 + 1) % 3), axis)
-    ea_q = project(corner(points, fa, (sa0 + 2) % 3), axis)
-    eb_p = project(corner(points, fb, (sb1 + 1) % 3), axis)
-    eb_q = project(corner(points, fb, (sb1 + 2) % 3), axis)
-    if segments_intersect_2d(ea_p, ea_q, eb_p, eb_q):
-        return True
-    ea_p = project(corner(points, fa, (sa1 + 1) % 3), axis)
-    ea_q = project(corner(points, fa, (sa1 + 2) % 3), axis)
-    eb_p = project(corner(points, fb, (sb0 + 1) % 3), axis)
-    eb_q = project(corner(points, fb, (sb0 + 2) % 3), axis)
-    return segments_intersect_2d(ea_p, ea_q, eb_p, eb_q)
+    flags[slot] = 1
+    return False
 
 
 @wp.func
 def face_pair_intersects(
-    points: wp.array(dtype=wp.vec3d), faces: wp.array(dtype=wp.vec3i), f: int, g: int
+    points: wp.array(dtype=wp.vec3d),
+    faces: wp.array(dtype=wp.vec3i),
+    f: int,
+    g: int,
+    flags: wp.array(dtype=wp.int32),
+    slot: int,
 ) -> bool:
-    """Whether non-degenerate faces f and g intersect other than where they are joined."""
+    """Whether non-degenerate faces f and g intersect other than where they are joined (the
+    answer is only valid while ``flags[slot]`` stays 0)."""
     fa = faces[f]
     fb = faces[g]
     shared = int(0)  # noqa: UP018 (Warp: a typed, mutable local)
@@ -270,7 +300,7 @@ def face_pair_intersects(
     if shared >= 3:
         return False  # duplicate faces (combinatorial or geometric)
     if shared == 2:
-        return edge_sharing_pair_intersects(points, fa, fb, sa0, sb0, sa1, sb1)
+        return edge_sharing_pair_intersects(points, fa, fb, sa0, sb0, sa1, sb1, flags, slot)
     pa0 = corner(points, fa, 0)
     pa1 = corner(points, fa, 1)
     pa2 = corner(points, fa, 2)
@@ -279,14 +309,14 @@ def face_pair_intersects(
     pb2 = corner(points, fb, 2)
     if shared == 1:
         # They touch at the shared corner; anything else is met by an opposite edge.
-        if segment_meets_triangle(
-            corner(points, fa, (sa0 + 1) % 3), corner(points, fa, (sa0 + 2) % 3), pb0, pb1, pb2
-        ):
+        ea_p = corner(points, fa, (sa0 + 1) % 3)
+        ea_q = corner(points, fa, (sa0 + 2) % 3)
+        if segment_meets_triangle(ea_p, ea_q, pb0, pb1, pb2, flags, slot):
             return True
-        return segment_meets_triangle(
-            corner(points, fb, (sb0 + 1) % 3), corner(points, fb, (sb0 + 2) % 3), pa0, pa1, pa2
-        )
-    return triangles_intersect(pa0, pa1, pa2, pb0, pb1, pb2)
+        eb_p = corner(points, fb, (sb0 + 1) % 3)
+        eb_q = corner(points, fb, (sb0 + 2) % 3)
+        return segment_meets_triangle(eb_p, eb_q, pa0, pa1, pa2, flags, slot)
+    return triangles_intersect(pa0, pa1, pa2, pb0, pb1, pb2, flags, slot)
 
 
 @wp.kernel
@@ -315,19 +345,24 @@ def face_bounds(
 def degenerate_face_mask(
     points: wp.array(dtype=wp.vec3d),
     faces: wp.array(dtype=wp.vec3i),
+    uncertain: wp.array(dtype=wp.int32),
     degenerate: wp.array(dtype=wp.int32),
 ):
     """degenerate[f] = 1 when face f's corners are collinear (CGAL's ``is_degenerate``):
-    collinear in 3D iff collinear in all three coordinate-plane projections."""
+    collinear in 3D iff collinear in all three coordinate-plane projections. 2 where float64
+    cannot tell (an exact test on the host decides). ``uncertain`` [F] is scratch."""
     f = wp.tid()
     face = faces[f]
     p0 = points[face[0]]
     p1 = points[face[1]]
     p2 = points[face[2]]
+    uncertain[f] = 0
     flat = int(1)  # noqa: UP018 (Warp: a typed, mutable local)
     for axis in range(3):
-        if orient2d(project(p0, axis), project(p1, axis), project(p2, axis)) != 0:
+        if orient2d(project(p0, axis), project(p1, axis), project(p2, axis), uncertain, f) != 0:
             flat = 0
+    if flat == 1 and uncertain[f] != 0:
+        flat = 2
     degenerate[f] = wp.int32(flat)
 
 
@@ -339,12 +374,18 @@ def mark_self_intersections(
     lowers: wp.array(dtype=wp.vec3),
     uppers: wp.array(dtype=wp.vec3),
     degenerate: wp.array(dtype=wp.int32),
+    uncertain: wp.array(dtype=wp.int32),
     face_hit: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
+    uncertain_pairs: wp.array(dtype=wp.vec2i),
+    uncertain_count: wp.array(dtype=wp.int32),
 ):
     """One thread per face f: test f against every face g > f whose box overlaps f's; mark
     both faces of an intersecting pair in ``face_hit`` [F] (zeroed by the caller) and count
-    the pair in ``pair_count[0]``."""
+    the pair in ``pair_count[0]``. Pairs that float64 cannot decide are not marked but listed
+    in ``uncertain_pairs`` (``uncertain_count[0]`` of them, which may exceed its length: then
+    run again with more room) for an exact test. ``degenerate`` must hold only 0 and 1;
+    ``uncertain`` [F] is scratch."""
     f = wp.tid()
     if degenerate[f] != 0:
         return
@@ -352,7 +393,13 @@ def mark_self_intersections(
     g = int(0)  # noqa: UP018 (Warp: a typed, mutable local)
     while wp.bvh_query_next(query, g):
         if g > f and degenerate[g] == 0:
-            if face_pair_intersects(points, faces, f, g):
+            uncertain[f] = 0
+            hit = face_pair_intersects(points, faces, f, g, uncertain, f)
+            if uncertain[f] != 0:
+                k = wp.atomic_add(uncertain_count, 0, 1)
+                if k < uncertain_pairs.shape[0]:
+                    uncertain_pairs[k] = wp.vec2i(f, g)
+            elif hit:
                 # Every writer stores the same 1: the race is benign.
                 face_hit[f] = 1
                 face_hit[g] = 1

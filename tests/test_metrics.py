@@ -161,6 +161,12 @@ def test_random_meshes_match_libigl(device, rng):
     V[:, 2] = 0.0
     V[:, :2] += rng.uniform(-0.2, 0.2, size=(len(V), 2))
     assert_matches_libigl(V, np.asarray(g.faces), device)
+    # The same, rotated: coplanar in the reals but not in floating point, so float64 predicates
+    # cannot decide and the exact fallback (which repeats libigl's rounded plane) must.
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
+    assert_matches_libigl(V @ R.T, np.asarray(g.faces), device)
 
 
 def test_self_intersection_accepts_torch_and_float32(device):
@@ -458,3 +464,46 @@ def test_eval_errors(tmp_path, capsys):
     code, _, err = _eval(capsys, mesh, "--prompt", "a head", "--clip", tmp_path / "no-clip")
     assert code == 1 and "does not exist" in err
 
+
+def test_eval_builtin_head_with_clip(tmp_path, capsys, tiny_clip, rng):
+    from hew.io import write_obj
+    from hew.templates import get_template
+
+    head = get_template("makehuman")
+    deformed = head.vertices + rng.normal(scale=1e-4, size=head.vertices.shape)
+    mesh = tmp_path / "avatar.obj"
+    write_obj(head, mesh, vertices=deformed)
+    directory = tiny_clip[0]
+    code, out, err = _eval(
+        capsys, mesh, "--template", "makehuman", "--prompt", "a bald head", "--clip", directory,
+        "--views", 3, "--resolution", 32, "--device", "cpu", "--json",
+    )  # fmt: skip
+    assert code == 0, err
+    report = json.loads(out)
+    assert report["template"]["source"] == "makehuman"
+    expected_si = libigl_self_intersections(deformed, head.faces)[0].mean()
+    assert report["self_intersection"]["ratio"] == pytest.approx(expected_si)
+    drift = report["template"]["landmark_drift"]
+    if head.landmarks is not None:
+        assert drift["landmarks"] > 0 and 0 < drift["mean"] < 1e-3
+    # The CLIP numbers are the scorer's on the protocol's renders of this mesh.
+    c = report["clip"]
+    assert c["views"] == 3 and c["appearance"] is not None
+    images = metrics.clip_views(
+        deformed, head.faces, views=3, resolution=32, uv=head.uv, uv_faces=head.uv_faces,
+        texture=head.material.texture, device="cpu",
+    )  # fmt: skip
+    assert images["geometry"].shape == (3, 32, 32, 3)
+    scorer = metrics.load_clip(str(directory), device="cpu")
+    assert c["geometry"] == pytest.approx(
+        float(scorer.score(images["geometry"], "a bald head").mean()), abs=1e-4
+    )
+    assert c["appearance"] == pytest.approx(
+        float(scorer.score(images["appearance"], "a bald head").mean()), abs=1e-4
+    )
+    # Geometry views are grey (uniform albedo); appearance views carry the texture's colour.
+    geo, app = images["geometry"], images["appearance"]
+    fg = geo.min(-1).values < 0.99
+    assert fg.any()
+    assert (geo[..., 0] - geo[..., 2]).abs()[fg].max() < 1e-5
+    assert (app[..., 0] - app[..., 2]).abs()[fg].mean() > 0.02
