@@ -107,16 +107,6 @@ def _same_topology(vertices: np.ndarray, template_vertices: Any) -> np.ndarray:
     return np.ascontiguousarray(t, dtype=np.float64)
 
 
-def _quality_kernels():
-    """hew's Warp kernels (kernels/quality.py), installed as ``hew_kernels``; before that
-    rename they were the top-level package ``kernels``."""
-    try:
-        from hew_kernels import quality
-    except ImportError:
-        from kernels import quality
-    return quality
-
-
 def _warp_mesh(vertices: np.ndarray, faces: np.ndarray, device):
     import warp as wp
 
@@ -149,12 +139,12 @@ def self_intersections(vertices: Any, faces: Any, device=None) -> SelfIntersecti
     """Find the faces [F,3] of ``vertices [V,3]`` that take part in a self-intersection.
 
     Pairs of faces joined at an edge or a corner only count where they meet elsewhere (see
-    ``kernels/quality.py``); the result equals libigl's
+    ``hew_kernels.quality``); the result equals libigl's
     ``igl.copyleft.cgal.remesh_self_intersections(V, F, detect_only=True)``: faces =
     ``unique(IF)``, pairs = ``len(IF)``. Candidate pairs come from a Warp BVH over face boxes;
     the few that float64 predicates cannot decide are settled exactly here.
     """
-    quality = _quality_kernels()
+    from hew_kernels import quality
 
     v, f = _mesh_arrays(vertices, faces)
     wp, dev, points, tris = _warp_mesh(v, f, device)
@@ -215,7 +205,7 @@ def self_intersections(vertices: Any, faces: Any, device=None) -> SelfIntersecti
     )
 
 
-# Exact fallback: the kernels' predicates (kernels.quality) in rational arithmetic, for the
+# Exact fallback: the kernels' predicates (hew_kernels.quality) in rational arithmetic, for the
 # pairs whose float64 signs were not certain. Same case analysis, so the same answer as CGAL.
 
 
@@ -438,7 +428,7 @@ def self_intersection_ratio(vertices: Any, faces: Any, device=None) -> float:
 
 
 def _quality_arrays(v: np.ndarray, f: np.ndarray, device) -> tuple[np.ndarray, np.ndarray]:
-    quality = _quality_kernels()
+    from hew_kernels import quality
 
     wp, dev, points, tris = _warp_mesh(v, f, device)
     area = wp.empty(len(f), dtype=wp.float64, device=dev)
@@ -465,7 +455,7 @@ def aspect_ratios(vertices: Any, faces: Any, device=None) -> np.ndarray:
 def normal_cosines(vertices: Any, faces: Any, template_vertices: Any, device=None) -> np.ndarray:
     """Per-face cosine [F] between the normals of each face on ``vertices`` and on
     ``template_vertices`` (same faces); 0 where either face has zero area."""
-    quality = _quality_kernels()
+    from hew_kernels import quality
 
     v, f = _mesh_arrays(vertices, faces)
     t = _same_topology(v, template_vertices)
@@ -662,10 +652,11 @@ def _no_hub_kernels(*args, **kwargs) -> bool:
 
 
 def import_transformers():
-    """Import and return ``transformers``, keeping it from mistaking hew's ``kernels`` package
-    for Hugging Face's ``kernels`` (a dependency of transformers 5): both are imported as
-    ``kernels``, and transformers' hub-kernel integration imports names from ours and fails.
-    hew never uses hub kernels, so transformers is told they are not installed."""
+    """Import and return ``transformers``, keeping it from mistaking a ``kernels`` package that
+    is not Hugging Face's (the checkout's kernels/ folder, when it is importable from the
+    working directory) for Hugging Face's ``kernels``, a dependency of transformers 5 whose
+    names its hub-kernel integration imports. hew never uses hub kernels, so in that case
+    transformers is told they are not installed; otherwise nothing is changed."""
     import importlib
     import importlib.util
     import sys
