@@ -3,7 +3,7 @@
 The chain, for every mode:
 
     H = W J        (per face; ``mode`` picks W: anisotropic diag, isotropic scalar, or none)
-    B = ∇ᵀ A H     (area-weighted divergence; kernels.jacobian.face_divergence)
+    B = ∇ᵀ A H     (area-weighted divergence; hew_kernels.jacobian.face_divergence)
     X0 = L⁻¹ B     (pinned CG solve with its adjoint; hew.poisson)
     X = X0 - mean_c(X0) + t_c   (each component's vertex mean placed at its centroid t_c)
 

@@ -1,6 +1,6 @@
 """Differentiable rasterization: cameras in, images out.
 
-Four ops with nvdiffrast's tensor contracts, written as Warp kernels (``kernels.raster``) and
+Four ops with nvdiffrast's tensor contracts, written as Warp kernels (``hew_kernels.raster``) and
 usable two ways:
 
 - torch: :func:`rasterize`, :func:`interpolate`, :func:`texture`, :func:`antialias` take and

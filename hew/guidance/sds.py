@@ -17,10 +17,8 @@ import importlib.util
 import math
 import os
 import socket
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
@@ -174,7 +172,6 @@ def _first_line(exc: BaseException) -> str:
 def _import_diffusion_libraries() -> tuple[Any, Any]:
     """Import diffusers and transformers, or raise GuidanceUnavailable saying what to install."""
     try:
-        _keep_transformers_off_hew_kernels()
         diffusers = importlib.import_module("diffusers")
         transformers = importlib.import_module("transformers")
     except ImportError as exc:
@@ -183,34 +180,6 @@ def _import_diffusion_libraries() -> tuple[Any, Any]:
             "install them with `pip install diffusers transformers accelerate safetensors`."
         ) from exc
     return diffusers, transformers
-
-
-def _keep_transformers_off_hew_kernels() -> None:
-    """transformers 5 depends on the Hugging Face ``kernels`` package and imports it when its
-    metadata is installed. hew's own top-level ``kernels`` package (Warp kernels) shadows it on
-    ``sys.path`` when running from the repository, and transformers then fails to import with
-    "cannot import name ... from 'kernels'". Hub kernels are optional there, so switch them off
-    before transformers imports its integrations; nothing changes when no clash exists."""
-    spec = importlib.util.find_spec("kernels")
-    if spec is None or spec.origin is None:
-        return
-    try:
-        dist = importlib.metadata.distribution("kernels")
-        hf_origin = Path(str(dist.locate_file("kernels/__init__.py"))).resolve()
-    except importlib.metadata.PackageNotFoundError:
-        return  # transformers finds no version for hew's package and leaves it alone
-    if Path(spec.origin).resolve() == hf_origin:
-        return
-    if "transformers.integrations.hub_kernels" in sys.modules:
-        return  # already imported: it worked or failed before we could help
-    import_utils = importlib.import_module("transformers.utils.import_utils")
-    utils = importlib.import_module("transformers.utils")
-
-    def is_kernels_available(*args, **kwargs) -> bool:
-        return False
-
-    import_utils.is_kernels_available = is_kernels_available
-    utils.is_kernels_available = is_kernels_available
 
 
 def _from_pretrained(
