@@ -196,7 +196,6 @@ def main(argv=None) -> int:
                    help="default: jacobi, plus inverse on CUDA for meshes up to 20k vertices")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
-    wp.config.quiet = True
     rng = np.random.default_rng(0)
     rows = []
     for nv in args.sizes:

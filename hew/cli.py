@@ -267,11 +267,6 @@ def format_eval_table(report: dict) -> str:
 def _run_eval(args: argparse.Namespace) -> int:
     import json
 
-    import warp as wp
-
-    # Warp 1.19 logs module loads at INFO on stdout (wp.config.quiet is gone): keep the
-    # report, JSON above all, the only thing printed there.
-    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
     report = evaluate_mesh(
         args.mesh, args.template, args.prompt, args.clip, args.views, args.resolution,
         args.device,
@@ -296,6 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    import hew.device  # noqa: F401  (sets Warp's log level before any kernel module loads)
     if args.command is None:
         parser.print_help()
         return 2

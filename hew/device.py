@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
+import os
+
 import warp as wp
 
 _initialised = False
 
+# Warp logs its start-up banner and every module load at INFO on stdout, which would bury a
+# command's own output (JSON above all). Keep warnings; HEW_WARP_VERBOSE=1 restores the log.
+if os.environ.get("HEW_WARP_VERBOSE", "") in ("", "0"):
+    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+
 
 def init_warp() -> None:
-    """Initialise Warp once, quietly (kernels compile lazily, cached under ``WARP_CACHE_PATH``)."""
+    """Initialise Warp once (kernels compile lazily, cached under ``WARP_CACHE_PATH``)."""
     global _initialised
     if not _initialised:
-        wp.config.quiet = True
         wp.init()
         _initialised = True
 
