@@ -45,6 +45,17 @@ import numpy as np
 import torch
 
 from hew import losses as L
+from hew.outputs import (
+    avatar_template,
+    check_output_dir,
+    format_terms,
+    progress_bar,
+    render_turntable,
+    shaded_views,
+    write_avatar,
+    write_config,
+    write_metrics,
+)
 
 __all__ = [
     "FitError",
@@ -639,15 +650,11 @@ def _wp_alias(dev: torch.device) -> str:
 
 
 def _fmt(terms: dict) -> str:
-    return " ".join(f"{k}={float(v):.4g}" for k, v in terms.items())
+    return format_terms(terms)
 
 
 def _progress(total: int, enabled: bool, desc: str):
-    if not enabled:
-        return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=total, desc=desc, unit="step", dynamic_ncols=True)
+    return progress_bar(total, enabled, desc)
 
 
 def _landmark_pairs(template, target_landmarks: dict | None):
@@ -1080,45 +1087,8 @@ def _silhouette_iou(template, vertices: np.ndarray, reference: ReferenceViews) -
     return float(torch.cat(ious).mean())
 
 
-def avatar_template(template, vertices: np.ndarray, name: str = "avatar",
-                    blendshapes: bool = True):
-    """The fitted avatar as a HeadTemplate: new vertices, blendshapes carried over by
-    deformation transfer, skin joints moved with the surface (each joint by the skin-weighted
-    mean displacement of its vertices)."""
-    v = np.asarray(vertices, np.float64)
-    shapes = None
-    if blendshapes and template.blendshapes:
-        from hew.templates import transfer_blendshapes
-
-        shapes = transfer_blendshapes(template, v)
-    avatar = template.with_vertices(v, name=name, blendshapes=shapes)
-    if template.skin is not None:
-        skin = template.skin
-        disp = v - template.vertices
-        nj = len(skin.joint_names)
-        wsum = np.zeros(nj)
-        moved = np.zeros((nj, 3))
-        for k in range(skin.vertex_joints.shape[1]):
-            np.add.at(wsum, skin.vertex_joints[:, k], skin.vertex_weights[:, k])
-            np.add.at(moved, skin.vertex_joints[:, k], skin.vertex_weights[:, k, None] * disp)
-        joints = skin.joint_positions + moved / np.maximum(wsum, 1e-12)[:, None]
-        avatar.skin = dataclasses.replace(skin, joint_positions=joints)
-    return avatar
-
-
-@torch.no_grad()
 def _shaded(vertices: np.ndarray, faces: np.ndarray, cams, resolution: int) -> np.ndarray:
-    from hew import render
-
-    dev = cams.device
-    v = torch.as_tensor(vertices, dtype=torch.float32, device=dev)
-    f = torch.as_tensor(np.asarray(faces), dtype=torch.int32, device=dev)
-    light = torch.nn.functional.normalize(cams.eye - v.mean(0), dim=-1)
-    up = torch.tensor([0.0, 1.0, 0.0], device=dev)
-    light = torch.nn.functional.normalize(light + 0.5 * up, dim=-1)
-    out = render.shade(v, f, cams, resolution, mode="lambertian", albedo=0.8, light_dir=light,
-                       background=1.0)
-    return out["image"].clamp(0, 1).cpu().numpy()
+    return shaded_views(vertices, faces, cams, resolution)
 
 
 def render_preview(template, vertices: np.ndarray, target: tuple | None, path: Path,
@@ -1148,30 +1118,6 @@ def render_preview(template, vertices: np.ndarray, target: tuple | None, path: P
     return path
 
 
-def render_turntable(vertices: np.ndarray, faces: np.ndarray, path: Path, frames: int = 36,
-                     resolution: int = 256, fps: int = 12) -> Path:
-    """An animated GIF of the mesh turning once (uniform albedo, light from the camera side)."""
-    from PIL import Image
-
-    from hew.cameras import orbit_cameras
-
-    v = np.asarray(vertices, np.float64)
-    lo, hi = v.min(0), v.max(0)
-    center = 0.5 * (lo + hi)
-    dist = 0.5 * float(np.linalg.norm(hi - lo)) / math.sin(math.radians(15.0)) * 1.05
-    az = np.linspace(0.0, 360.0, frames, endpoint=False)
-    images = []
-    for start in range(0, frames, 8):
-        cams = orbit_cameras(az[start:start + 8], 10.0, dist, 30.0, center.astype(np.float32),
-                             near=dist * 0.2, far=dist * 4)
-        images.append(_shaded(v, faces, cams, resolution))
-    frames_u8 = [Image.fromarray(np.round(255 * im).astype(np.uint8))
-                 for im in np.concatenate(images)]
-    frames_u8[0].save(path, save_all=True, append_images=frames_u8[1:],
-                      duration=int(1000 / fps), loop=0)
-    return path
-
-
 def write_fit_outputs(result: FitResult, template, out: str | Path, *,
                       config: FitConfig | None = None, target: tuple | None = None,
                       true_landmarks: dict | None = None, turntable: bool = True,
@@ -1180,21 +1126,10 @@ def write_fit_outputs(result: FitResult, template, out: str | Path, *,
     """Write the avatar and its reports into ``out`` (see the module notes) and return the
     metrics dict (also written to ``metrics.json``). Refuses to overwrite a finished run
     (``metrics.json`` present) unless ``force``."""
-    from hew.io import write_glb, write_landmarks_json, write_obj, write_parts_json
-
-    out = Path(out)
-    if (out / "metrics.json").exists() and not force:
-        raise FitError(f"{out} already holds a finished fit (metrics.json); pass --force to "
-                       "overwrite it or choose another --out")
+    out = check_output_dir(out, force, "fit", FitError)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    avatar = avatar_template(template, result.vertices)
-    write_obj(avatar, out / "avatar.obj", texture_name="albedo.png")
-    write_glb(avatar, out / "avatar.glb")
-    if avatar.landmarks is not None:
-        write_landmarks_json(avatar, out / "landmarks.json")
-    if avatar.part_of_face is not None:
-        write_parts_json(avatar, out / "parts.json")
+    write_avatar(avatar_template(template, result.vertices), out)
     export_seconds = time.perf_counter() - t0
     t0 = time.perf_counter()
     m = fit_metrics(template, result.vertices, target=target, reference=result.reference,
@@ -1220,10 +1155,6 @@ def write_fit_outputs(result: FitResult, template, out: str | Path, *,
     if started is not None:
         m["timings"]["total_seconds"] = time.perf_counter() - started
     if config is not None:
-        import yaml
-
-        (out / "config.yaml").write_text(yaml.safe_dump(config.to_json(), sort_keys=False))
-    from hew.cli import _json_safe
-
-    (out / "metrics.json").write_text(json.dumps(_json_safe(m), indent=2))
+        write_config(out, config.to_json())
+    write_metrics(out, m)
     return m
