@@ -154,7 +154,6 @@ def self_intersections(vertices: Any, faces: Any, device=None) -> SelfIntersecti
     pad = float(np.abs(used).max()) * 1e-6 + 1e-30
     lowers = wp.empty(nf, dtype=wp.vec3, device=dev)
     uppers = wp.empty(nf, dtype=wp.vec3, device=dev)
-    scratch = wp.zeros(nf, dtype=wp.int32, device=dev)
     degenerate = wp.zeros(nf, dtype=wp.int32, device=dev)
     face_hit = wp.zeros(nf, dtype=wp.int32, device=dev)
     pair_count = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -164,7 +163,7 @@ def self_intersections(vertices: Any, faces: Any, device=None) -> SelfIntersecti
     wp.launch(
         quality.degenerate_face_mask,
         nf,
-        inputs=[points, tris, scratch],
+        inputs=[points, tris],
         outputs=[degenerate],
         device=dev,
     )
@@ -182,7 +181,7 @@ def self_intersections(vertices: Any, faces: Any, device=None) -> SelfIntersecti
         wp.launch(
             quality.mark_self_intersections,
             nf,
-            inputs=[bvh.id, points, tris, lowers, uppers, degenerate, scratch],
+            inputs=[bvh.id, points, tris, lowers, uppers, degenerate],
             outputs=[face_hit, pair_count, uncertain_pairs, uncertain_count],
             device=dev,
         )

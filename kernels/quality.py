@@ -14,17 +14,19 @@ Self-intersection follows libigl's ``copyleft::cgal::remesh_self_intersections``
 
 Corners are "shared" when they have the same index or exactly the same position (libigl
 compares both). CGAL decides with exact predicates. Here every predicate is evaluated in
-float64 and filtered with Shewchuk's static error bound: a sign outside the bound is certain;
-inside it (the exact value may be zero or tiny) the pair, or the face's degeneracy, is flagged
-and left to an exact test on the host (``hew.metrics``, rational arithmetic). Flags are rare
-except on exactly degenerate input (coplanar, touching faces).
+float64 and filtered with Shewchuk's static error bound: a sign outside the bound is certain.
+Inside it (the exact value may be zero or tiny) a test whose answer depends on that sign says
+UNKNOWN, and the pair (or the face's degeneracy) goes to an exact test on the host
+(``hew.metrics``, rational arithmetic). That is rare except on exactly degenerate input
+(coplanar touching faces, highly regular meshes).
 
 One case is not exact in libigl itself: its detect-only path uses CGAL's Epick kernel (exact
 predicates, float64 constructions), and for faces sharing an edge it tests coplanarity against
-a plane and segments against lines built in float64. Every edge-sharing pair that may be
-coplanar is therefore flagged, and the host repeats those constructions operation for
-operation. Remaining differences need near-degenerate slivers on non-dyadic coordinates (3 of
-300 random soups on a grid of thirds differed by one pair, none in faces).
+a plane, and segments against lines, built in float64. An edge-sharing pair that may be
+coplanar, and whose free corners are not certainly on opposite sides of the edge, therefore
+goes to the host, which repeats those constructions operation for operation. Differences that
+remain need near-degenerate slivers on non-dyadic coordinates (3 of 300 random soups on a grid
+of thirds differed by one pair, none in faces).
 
 Nothing here is differentiable (BVH queries never give gradients to vertices).
 """
@@ -38,12 +40,16 @@ _ORIENT2D_BOUND = wp.constant(wp.float64(3.3306690738754716e-16))
 _ORIENT3D_BOUND = wp.constant(wp.float64(7.771561172376103e-16))
 
 
+# Three-valued answers: a test that depends on a sign float64 cannot certify says UNKNOWN.
+NO = wp.constant(0)
+YES = wp.constant(1)
+UNKNOWN = wp.constant(2)
+
+
 @wp.func
-def orient3d(
-    a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d, flags: wp.array(dtype=wp.int32), slot: int
-) -> int:
-    """Sign (-1, 0, 1) of det[a-d; b-d; c-d]: which side of plane (a, b, c) d lies on. When the
-    sign is not certain in float64 it returns 0 and sets ``flags[slot]``."""
+def orient3d(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, d: wp.vec3d) -> wp.vec2i:
+    """(sign, unsure) of det[a-d; b-d; c-d]: which side of plane (a, b, c) d lies on. The sign
+    is certain unless ``unsure`` is 1 (then it reads 0: the exact value may be 0 or tiny)."""
     ad = a - d
     bd = b - d
     cd = c - d
@@ -61,31 +67,51 @@ def orient3d(
     )
     bound = _ORIENT3D_BOUND * permanent
     if det > bound:
-        return 1
+        return wp.vec2i(1, 0)
     if det < -bound:
-        return -1
-    if det != wp.float64(0.0) or permanent != wp.float64(0.0):
-        flags[slot] = 1  # not provably zero: only exact arithmetic can tell
-    return 0
+        return wp.vec2i(-1, 0)
+    if permanent == wp.float64(0.0):
+        return wp.vec2i(0, 0)  # every term is exactly zero
+    return wp.vec2i(0, 1)
 
 
 @wp.func
-def orient2d(
-    a: wp.vec2d, b: wp.vec2d, c: wp.vec2d, flags: wp.array(dtype=wp.int32), slot: int
-) -> int:
-    """Sign (-1, 0, 1) of the signed area of the 2D triangle (a, b, c); 0 and ``flags[slot]``
-    set when float64 cannot tell."""
+def orient2d(a: wp.vec2d, b: wp.vec2d, c: wp.vec2d) -> wp.vec2i:
+    """(sign, unsure) of the signed area of the 2D triangle (a, b, c), as ``orient3d``."""
     left = (a[0] - c[0]) * (b[1] - c[1])
     right = (a[1] - c[1]) * (b[0] - c[0])
     det = left - right
     bound = _ORIENT2D_BOUND * (wp.abs(left) + wp.abs(right))
     if det > bound:
-        return 1
+        return wp.vec2i(1, 0)
     if det < -bound:
-        return -1
-    if left != wp.float64(0.0) or right != wp.float64(0.0):
-        flags[slot] = 1
-    return 0
+        return wp.vec2i(-1, 0)
+    if left == wp.float64(0.0) and right == wp.float64(0.0):
+        return wp.vec2i(0, 0)
+    return wp.vec2i(0, 1)
+
+
+@wp.func
+def either(x: int, y: int) -> int:
+    """Three-valued OR."""
+    if x == YES or y == YES:
+        return YES
+    if x == UNKNOWN or y == UNKNOWN:
+        return UNKNOWN
+    return NO
+
+
+@wp.func
+def signs_disagree(s1: wp.vec2i, s2: wp.vec2i, s3: wp.vec2i) -> bool:
+    """Whether two of three signs are certainly opposite (+ and -)."""
+    pos = (s1[0] > 0) or (s2[0] > 0) or (s3[0] > 0)
+    neg = (s1[0] < 0) or (s2[0] < 0) or (s3[0] < 0)
+    return pos and neg
+
+
+@wp.func
+def any_unsure(s1: wp.vec2i, s2: wp.vec2i, s3: wp.vec2i) -> bool:
+    return s1[1] != 0 or s2[1] != 0 or s3[1] != 0
 
 
 @wp.func
@@ -114,16 +140,16 @@ def project(p: wp.vec3d, axis: int) -> wp.vec2d:
 
 
 @wp.func
-def point_in_triangle_2d(
-    p: wp.vec2d, a: wp.vec2d, b: wp.vec2d, c: wp.vec2d, flags: wp.array(dtype=wp.int32), slot: int
-) -> bool:
-    """Closed point-in-triangle test (either winding)."""
-    s1 = orient2d(a, b, p, flags, slot)
-    s2 = orient2d(b, c, p, flags, slot)
-    s3 = orient2d(c, a, p, flags, slot)
-    has_neg = s1 < 0 or s2 < 0 or s3 < 0
-    has_pos = s1 > 0 or s2 > 0 or s3 > 0
-    return not (has_neg and has_pos)
+def point_in_triangle_2d(p: wp.vec2d, a: wp.vec2d, b: wp.vec2d, c: wp.vec2d) -> int:
+    """Closed point-in-triangle test (either winding), three-valued."""
+    s1 = orient2d(a, b, p)
+    s2 = orient2d(b, c, p)
+    s3 = orient2d(c, a, p)
+    if signs_disagree(s1, s2, s3):
+        return NO
+    if any_unsure(s1, s2, s3):
+        return UNKNOWN
+    return YES
 
 
 @wp.func
@@ -138,48 +164,47 @@ def within_box_2d(p: wp.vec2d, a: wp.vec2d, b: wp.vec2d) -> bool:
 
 
 @wp.func
-def segments_intersect_2d(
-    p1: wp.vec2d,
-    p2: wp.vec2d,
-    p3: wp.vec2d,
-    p4: wp.vec2d,
-    flags: wp.array(dtype=wp.int32),
-    slot: int,
-) -> bool:
-    """Closed segment-segment test in 2D (touching and collinear overlap count)."""
-    d1 = orient2d(p3, p4, p1, flags, slot)
-    d2 = orient2d(p3, p4, p2, flags, slot)
-    d3 = orient2d(p1, p2, p3, flags, slot)
-    d4 = orient2d(p1, p2, p4, flags, slot)
-    if d1 * d2 < 0 and d3 * d4 < 0:
-        return True
-    if d1 == 0 and within_box_2d(p1, p3, p4):
-        return True
-    if d2 == 0 and within_box_2d(p2, p3, p4):
-        return True
-    if d3 == 0 and within_box_2d(p3, p1, p2):
-        return True
-    if d4 == 0 and within_box_2d(p4, p1, p2):
-        return True
-    return False
+def segments_intersect_2d(p1: wp.vec2d, p2: wp.vec2d, p3: wp.vec2d, p4: wp.vec2d) -> int:
+    """Closed segment-segment test in 2D (touching and collinear overlap count), three-valued."""
+    d1 = orient2d(p3, p4, p1)
+    d2 = orient2d(p3, p4, p2)
+    d3 = orient2d(p1, p2, p3)
+    d4 = orient2d(p1, p2, p4)
+    if d1[0] * d2[0] > 0 or d3[0] * d4[0] > 0:
+        return NO  # both ends certainly on one side of the other segment's line
+    if d1[1] != 0 or d2[1] != 0 or d3[1] != 0 or d4[1] != 0:
+        return UNKNOWN
+    if d1[0] * d2[0] < 0 and d3[0] * d4[0] < 0:
+        return YES
+    if d1[0] == 0 and within_box_2d(p1, p3, p4):
+        return YES
+    if d2[0] == 0 and within_box_2d(p2, p3, p4):
+        return YES
+    if d3[0] == 0 and within_box_2d(p3, p1, p2):
+        return YES
+    if d4[0] == 0 and within_box_2d(p4, p1, p2):
+        return YES
+    return NO
 
 
 @wp.func
-def segment_meets_triangle(
-    p: wp.vec3d,
-    q: wp.vec3d,
-    a: wp.vec3d,
-    b: wp.vec3d,
-    c: wp.vec3d,
-    flags: wp.array(dtype=wp.int32),
-    slot: int,
-) -> bool:
+def segment_meets_triangle(p: wp.vec3d, q: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d) -> int:
     """Whether the closed segment pq meets the closed, non-degenerate triangle abc."""
-    sp = orient3d(a, b, c, p, flags, slot)
-    sq = orient3d(a, b, c, q, flags, slot)
-    if sp * sq > 0:
-        return False  # both ends strictly on one side of the plane
-    if sp == 0 and sq == 0:
+    sp = orient3d(a, b, c, p)
+    sq = orient3d(a, b, c, q)
+    if sp[0] * sq[0] > 0:
+        return NO  # both ends strictly on one side of the plane
+    # The segment may reach the plane; its line passes through the closed triangle when it
+    # turns the same way (or not at all) around all three edges. Two certainly opposite turns
+    # mean the line misses, whatever the ends' uncertain signs were.
+    s1 = orient3d(p, q, a, b)
+    s2 = orient3d(p, q, b, c)
+    s3 = orient3d(p, q, c, a)
+    if signs_disagree(s1, s2, s3):
+        return NO
+    if sp[1] != 0 or sq[1] != 0:
+        return UNKNOWN
+    if sp[0] == 0 and sq[0] == 0:
         # Coplanar: an end inside the triangle, or the segment crosses one of its edges.
         axis = dominant_axis(a, b, c)
         p2 = project(p, axis)
@@ -187,46 +212,31 @@ def segment_meets_triangle(
         a2 = project(a, axis)
         b2 = project(b, axis)
         c2 = project(c, axis)
-        if point_in_triangle_2d(p2, a2, b2, c2, flags, slot) or point_in_triangle_2d(
-            q2, a2, b2, c2, flags, slot
-        ):
-            return True
-        return (
-            segments_intersect_2d(p2, q2, a2, b2, flags, slot)
-            or segments_intersect_2d(p2, q2, b2, c2, flags, slot)
-            or segments_intersect_2d(p2, q2, c2, a2, flags, slot)
-        )
-    # The segment reaches the plane; its line passes through the closed triangle when it
-    # turns the same way (or not at all) around all three edges.
-    s1 = orient3d(p, q, a, b, flags, slot)
-    s2 = orient3d(p, q, b, c, flags, slot)
-    s3 = orient3d(p, q, c, a, flags, slot)
-    has_neg = s1 < 0 or s2 < 0 or s3 < 0
-    has_pos = s1 > 0 or s2 > 0 or s3 > 0
-    return not (has_neg and has_pos)
+        r = either(point_in_triangle_2d(p2, a2, b2, c2), point_in_triangle_2d(q2, a2, b2, c2))
+        r = either(r, segments_intersect_2d(p2, q2, a2, b2))
+        r = either(r, segments_intersect_2d(p2, q2, b2, c2))
+        return either(r, segments_intersect_2d(p2, q2, c2, a2))
+    if any_unsure(s1, s2, s3):
+        return UNKNOWN
+    return YES
 
 
 @wp.func
 def triangles_intersect(
-    a0: wp.vec3d,
-    a1: wp.vec3d,
-    a2: wp.vec3d,
-    b0: wp.vec3d,
-    b1: wp.vec3d,
-    b2: wp.vec3d,
-    flags: wp.array(dtype=wp.int32),
-    slot: int,
-) -> bool:
+    a0: wp.vec3d, a1: wp.vec3d, a2: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, b2: wp.vec3d
+) -> int:
     """Closed triangle-triangle test: two triangles meet iff an edge of one meets the other
     (the intersection is convex and its extreme points lie on edges; coplanar too)."""
-    return (
-        segment_meets_triangle(a0, a1, b0, b1, b2, flags, slot)
-        or segment_meets_triangle(a1, a2, b0, b1, b2, flags, slot)
-        or segment_meets_triangle(a2, a0, b0, b1, b2, flags, slot)
-        or segment_meets_triangle(b0, b1, a0, a1, a2, flags, slot)
-        or segment_meets_triangle(b1, b2, a0, a1, a2, flags, slot)
-        or segment_meets_triangle(b2, b0, a0, a1, a2, flags, slot)
-    )
+    r = segment_meets_triangle(a0, a1, b0, b1, b2)
+    if r == YES:
+        return YES
+    r = either(r, segment_meets_triangle(a1, a2, b0, b1, b2))
+    r = either(r, segment_meets_triangle(a2, a0, b0, b1, b2))
+    if r == YES:
+        return YES
+    r = either(r, segment_meets_triangle(b0, b1, a0, a1, a2))
+    r = either(r, segment_meets_triangle(b1, b2, a0, a1, a2))
+    return either(r, segment_meets_triangle(b2, b0, a0, a1, a2))
 
 
 @wp.func
@@ -240,6 +250,19 @@ def same_position(p: wp.vec3d, q: wp.vec3d) -> bool:
 
 
 @wp.func
+def coplanar_orientation(p: wp.vec3d, q: wp.vec3d, r: wp.vec3d) -> wp.vec2i:
+    """CGAL's ``coplanar_orientation(p, q, r)``: the orientation of (p, q, r) seen in the xy
+    plane, or in yz where that is collinear, else in xz; (sign, unsure)."""
+    o = orient2d(wp.vec2d(p[0], p[1]), wp.vec2d(q[0], q[1]), wp.vec2d(r[0], r[1]))
+    if o[0] != 0 or o[1] != 0:
+        return o
+    o = orient2d(wp.vec2d(p[1], p[2]), wp.vec2d(q[1], q[2]), wp.vec2d(r[1], r[2]))
+    if o[0] != 0 or o[1] != 0:
+        return o
+    return orient2d(wp.vec2d(p[0], p[2]), wp.vec2d(q[0], q[2]), wp.vec2d(r[0], r[2]))
+
+
+@wp.func
 def edge_sharing_pair_intersects(
     points: wp.array(dtype=wp.vec3d),
     fa: wp.vec3i,
@@ -248,38 +271,34 @@ def edge_sharing_pair_intersects(
     sb0: int,
     sa1: int,
     sb1: int,
-    flags: wp.array(dtype=wp.int32),
-    slot: int,
-) -> bool:
+) -> int:
     """Faces sharing corners (sa0 of A = sb0 of B) and (sa1 = sb1): libigl's
-    ``double_shared_vertex``. They can only intersect when coplanar (folded flat onto each
-    other). libigl decides coplanarity against B's plane built in rounded float64 arithmetic
-    (its detect-only kernel has inexact constructions), which only the host can reproduce bit
-    for bit: a coplanar, or possibly coplanar, pair is flagged for the host."""
+    ``double_shared_vertex``. They can only intersect when coplanar and on the same side of the
+    shared edge (folded flat onto each other). libigl decides coplanarity against B's plane
+    built in rounded float64 arithmetic (its detect-only kernel has inexact constructions),
+    which only the host reproduces bit for bit: a possibly coplanar pair whose free corners are
+    not certainly on opposite sides of the edge is UNKNOWN."""
     a2 = 3 - sa0 - sa1
+    b2 = 3 - sb0 - sb1
     pa2 = corner(points, fa, a2)
-    if (
-        orient3d(
-            corner(points, fb, 0), corner(points, fb, 1), corner(points, fb, 2), pa2, flags, slot
-        )
-        != 0
-    ):
-        return False
-    flags[slot] = 1
-    return False
+    o = orient3d(corner(points, fb, 0), corner(points, fb, 1), corner(points, fb, 2), pa2)
+    if o[0] != 0:
+        return NO
+    side_a = coplanar_orientation(corner(points, fa, sa0), corner(points, fa, sa1), pa2)
+    side_b = coplanar_orientation(
+        corner(points, fb, sb0), corner(points, fb, sb1), corner(points, fb, b2)
+    )
+    if side_a[0] * side_b[0] < 0:
+        return NO  # opposite sides: no intersection, whatever libigl's plane test says
+    return UNKNOWN
 
 
 @wp.func
 def face_pair_intersects(
-    points: wp.array(dtype=wp.vec3d),
-    faces: wp.array(dtype=wp.vec3i),
-    f: int,
-    g: int,
-    flags: wp.array(dtype=wp.int32),
-    slot: int,
-) -> bool:
-    """Whether non-degenerate faces f and g intersect other than where they are joined (the
-    answer is only valid while ``flags[slot]`` stays 0)."""
+    points: wp.array(dtype=wp.vec3d), faces: wp.array(dtype=wp.vec3i), f: int, g: int
+) -> int:
+    """Whether non-degenerate faces f and g intersect other than where they are joined:
+    YES, NO or UNKNOWN (float64 cannot tell; the host decides exactly)."""
     fa = faces[f]
     fb = faces[g]
     shared = int(0)  # noqa: UP018 (Warp: a typed, mutable local)
@@ -298,9 +317,9 @@ def face_pair_intersects(
                     sb1 = eb
                 shared += 1
     if shared >= 3:
-        return False  # duplicate faces (combinatorial or geometric)
+        return NO  # duplicate faces (combinatorial or geometric)
     if shared == 2:
-        return edge_sharing_pair_intersects(points, fa, fb, sa0, sb0, sa1, sb1, flags, slot)
+        return edge_sharing_pair_intersects(points, fa, fb, sa0, sb0, sa1, sb1)
     pa0 = corner(points, fa, 0)
     pa1 = corner(points, fa, 1)
     pa2 = corner(points, fa, 2)
@@ -311,12 +330,13 @@ def face_pair_intersects(
         # They touch at the shared corner; anything else is met by an opposite edge.
         ea_p = corner(points, fa, (sa0 + 1) % 3)
         ea_q = corner(points, fa, (sa0 + 2) % 3)
-        if segment_meets_triangle(ea_p, ea_q, pb0, pb1, pb2, flags, slot):
-            return True
+        r = segment_meets_triangle(ea_p, ea_q, pb0, pb1, pb2)
+        if r == YES:
+            return YES
         eb_p = corner(points, fb, (sb0 + 1) % 3)
         eb_q = corner(points, fb, (sb0 + 2) % 3)
-        return segment_meets_triangle(eb_p, eb_q, pa0, pa1, pa2, flags, slot)
-    return triangles_intersect(pa0, pa1, pa2, pb0, pb1, pb2, flags, slot)
+        return either(r, segment_meets_triangle(eb_p, eb_q, pa0, pa1, pa2))
+    return triangles_intersect(pa0, pa1, pa2, pb0, pb1, pb2)
 
 
 @wp.kernel
@@ -345,24 +365,23 @@ def face_bounds(
 def degenerate_face_mask(
     points: wp.array(dtype=wp.vec3d),
     faces: wp.array(dtype=wp.vec3i),
-    uncertain: wp.array(dtype=wp.int32),
     degenerate: wp.array(dtype=wp.int32),
 ):
     """degenerate[f] = 1 when face f's corners are collinear (CGAL's ``is_degenerate``):
     collinear in 3D iff collinear in all three coordinate-plane projections. 2 where float64
-    cannot tell (an exact test on the host decides). ``uncertain`` [F] is scratch."""
+    cannot tell (an exact test on the host decides)."""
     f = wp.tid()
     face = faces[f]
     p0 = points[face[0]]
     p1 = points[face[1]]
     p2 = points[face[2]]
-    uncertain[f] = 0
     flat = int(1)  # noqa: UP018 (Warp: a typed, mutable local)
     for axis in range(3):
-        if orient2d(project(p0, axis), project(p1, axis), project(p2, axis), uncertain, f) != 0:
+        o = orient2d(project(p0, axis), project(p1, axis), project(p2, axis))
+        if o[0] != 0:
             flat = 0
-    if flat == 1 and uncertain[f] != 0:
-        flat = 2
+        elif o[1] != 0 and flat == 1:
+            flat = 2
     degenerate[f] = wp.int32(flat)
 
 
@@ -374,7 +393,6 @@ def mark_self_intersections(
     lowers: wp.array(dtype=wp.vec3),
     uppers: wp.array(dtype=wp.vec3),
     degenerate: wp.array(dtype=wp.int32),
-    uncertain: wp.array(dtype=wp.int32),
     face_hit: wp.array(dtype=wp.int32),
     pair_count: wp.array(dtype=wp.int32),
     uncertain_pairs: wp.array(dtype=wp.vec2i),
@@ -384,8 +402,7 @@ def mark_self_intersections(
     both faces of an intersecting pair in ``face_hit`` [F] (zeroed by the caller) and count
     the pair in ``pair_count[0]``. Pairs that float64 cannot decide are not marked but listed
     in ``uncertain_pairs`` (``uncertain_count[0]`` of them, which may exceed its length: then
-    run again with more room) for an exact test. ``degenerate`` must hold only 0 and 1;
-    ``uncertain`` [F] is scratch."""
+    run again with more room) for an exact test. ``degenerate`` must hold only 0 and 1."""
     f = wp.tid()
     if degenerate[f] != 0:
         return
@@ -393,13 +410,12 @@ def mark_self_intersections(
     g = int(0)  # noqa: UP018 (Warp: a typed, mutable local)
     while wp.bvh_query_next(query, g):
         if g > f and degenerate[g] == 0:
-            uncertain[f] = 0
-            hit = face_pair_intersects(points, faces, f, g, uncertain, f)
-            if uncertain[f] != 0:
+            r = face_pair_intersects(points, faces, f, g)
+            if r == UNKNOWN:
                 k = wp.atomic_add(uncertain_count, 0, 1)
                 if k < uncertain_pairs.shape[0]:
                     uncertain_pairs[k] = wp.vec2i(f, g)
-            elif hit:
+            elif r == YES:
                 # Every writer stores the same 1: the race is benign.
                 face_hit[f] = 1
                 face_hit[g] = 1
