@@ -425,6 +425,18 @@ def test_eval_json_and_table(tmp_path, capsys, rng):
     assert code == 0
     report = json.loads(out)
     assert report["schema"] == "hew.eval/1"
+    # The documented keys (hew.cli.EVAL_JSON_DOC) are a contract: nothing more, nothing less.
+    assert set(report) == {
+        "schema", "mesh", "self_intersection", "aspect_ratio", "degenerate_faces", "template",
+        "clip",
+    }  # fmt: skip
+    assert set(report["self_intersection"]) == {"ratio", "faces", "pairs", "degenerate_faces"}
+    assert set(report["template"]) == {
+        "source", "flipped_faces", "flipped_ratio", "area_ratio", "aspect_ratio", "landmark_drift",
+    }  # fmt: skip
+    assert set(report["template"]["landmark_drift"]) == {
+        "landmarks", "mean", "rms", "max", "mean_relative", "rms_relative", "max_relative",
+    }  # fmt: skip
     assert report["mesh"] == {"path": str(mesh), "vertices": len(T), "faces": len(F)}
     mask, pairs = libigl_self_intersections(T * scale, F)
     assert report["self_intersection"]["ratio"] == pytest.approx(mask.mean())
@@ -488,6 +500,7 @@ def test_eval_builtin_head_with_clip(tmp_path, capsys, tiny_clip, rng):
         assert drift["landmarks"] > 0 and 0 < drift["mean"] < 1e-3
     # The CLIP numbers are the scorer's on the protocol's renders of this mesh.
     c = report["clip"]
+    assert set(c) == {"model", "prompt", "views", "resolution", "geometry", "appearance"}
     assert c["views"] == 3 and c["appearance"] is not None
     images = metrics.clip_views(
         deformed, head.faces, views=3, resolution=32, uv=head.uv, uv_faces=head.uv_faces,
