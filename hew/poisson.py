@@ -194,7 +194,7 @@ class PoissonSolver(_TapedSolve):
     def _apply_inverse(self, k: int, first: bool) -> None:
         dev, n = self.device, self.n
         self._z.zero_()
-        wp.launch(pk.dense_symmetric_matvec, dim=(n, (n + self._chunk - 1) // self._chunk),
+        wp.launch(pk.dense_symmetric_matvec, dim=((n + self._chunk - 1) // self._chunk, n),
                   inputs=[self._minv, self._r, n, self._chunk, self._z], device=dev,
                   record_tape=False)
         wp.launch(pk.preconditioned_dot, dim=n, device=dev, record_tape=False,

@@ -241,8 +241,9 @@ def dense_symmetric_matvec(
 ):
     """z[i] += sum_j M[j, i] r[j] over the j of this thread's chunk (M symmetric, ``[n*n]``
     row-major; reading M[j, i] makes neighbouring threads read neighbouring addresses).
-    Launch with dim (n, ceil(n / chunk)); z must start at zero."""
-    i, c = wp.tid()
+    Launch with dim (ceil(n / chunk), n): the last launch dimension varies fastest across
+    threads, so i must be last for the reads to coalesce. z must start at zero."""
+    c, i = wp.tid()
     j0 = c * chunk
     j1 = wp.min(j0 + chunk, n)
     s = type(z[i])()
