@@ -646,33 +646,16 @@ class ClipScorer:
         return (100.0 * (img @ txt.T).squeeze(-1)).clamp(min=0.0).cpu()
 
 
-def _no_hub_kernels(*args, **kwargs) -> bool:
-    return False
-
-
 def import_transformers():
-    """Import and return ``transformers``, keeping it from mistaking a ``kernels`` package that
-    is not Hugging Face's (the checkout's kernels/ folder, when it is importable from the
-    working directory) for Hugging Face's ``kernels``, a dependency of transformers 5 whose
-    names its hub-kernel integration imports. hew never uses hub kernels, so in that case
-    transformers is told they are not installed; otherwise nothing is changed."""
+    """Import and return ``transformers``, or raise ClipWeightsUnavailable saying how to get it."""
     import importlib
-    import importlib.util
-    import sys
 
-    if importlib.util.find_spec("kernels") is None:
+    try:
         return importlib.import_module("transformers")
-    loaded = sys.modules.get("kernels") or importlib.import_module("kernels")
-    if not hasattr(loaded, "get_kernel"):  # ours, not Hugging Face's
-        try:
-            import_utils = importlib.import_module("transformers.utils.import_utils")
-        except ImportError as exc:
-            raise ClipWeightsUnavailable(
-                "the CLIP score needs the transformers package: pip install transformers"
-            ) from exc
-        import_utils.is_kernels_available = _no_hub_kernels
-        importlib.import_module("transformers.utils").is_kernels_available = _no_hub_kernels
-    return importlib.import_module("transformers")
+    except ImportError as exc:
+        raise ClipWeightsUnavailable(
+            "the CLIP score needs the transformers package: pip install transformers"
+        ) from exc
 
 
 def load_clip(model: str, device: str | None = None, local_files_only: bool = True) -> ClipScorer:
