@@ -10,31 +10,11 @@ import numpy as np
 import scipy.sparse as sp
 import warp as wp
 import warp.sparse as wps
-from scipy.sparse.csgraph import connected_components
 
 from hew.device import resolve_device
 from hew.poisson import CholeskySolver, PoissonSolver, dtype_types
 from hew_kernels import jacobian as jk
 from hew_kernels import poisson as pk
-
-
-def mesh_components(num_vertices: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
-    """Connected components of a triangle mesh through shared vertices.
-
-    Returns ``(count, component [V] int32)``; components are numbered by their lowest vertex.
-    """
-    f = np.asarray(faces, dtype=np.int64)
-    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
-    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-    adj = sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(num_vertices, num_vertices))
-    count, labels = connected_components(adj, directed=False)
-    # Renumber so component ids follow the order of each component's first vertex.
-    first = np.full(count, num_vertices, dtype=np.int64)
-    np.minimum.at(first, labels, np.arange(num_vertices))
-    order = np.argsort(first)
-    remap = np.empty(count, dtype=np.int32)
-    remap[order] = np.arange(count, dtype=np.int32)
-    return int(count), remap[labels].astype(np.int32)
 
 
 class DeformModel:
@@ -81,7 +61,7 @@ class DeformModel:
 
         vertices = np.asarray(vertices)
         faces = np.asarray(faces)
-        validate_mesh(vertices, faces, allow_boundary=True)
+        report = validate_mesh(vertices, faces, allow_boundary=True)
         self.device = resolve_device(device)
         self.dtype = dtype
         self.scalar, self.vec3, self.mat33, self.np_dtype = dtype_types(dtype)
@@ -98,7 +78,8 @@ class DeformModel:
         wp.launch(jk.face_hat_gradients, dim=self.num_faces, device=dev,
                   inputs=[self.rest, self.faces, self.face_grads, self.double_area])
 
-        count, comp = mesh_components(self.num_vertices, self.faces_np)
+        # Components as validation found them (scipy numbers them by their lowest vertex).
+        count, comp = report.num_components, report.component_of_vertex.astype(np.int32)
         self.num_components = count
         self.component_of_vertex = comp
         first = np.full(count, self.num_vertices, dtype=np.int64)
