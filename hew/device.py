@@ -42,7 +42,7 @@ def resolve_device(device: str | wp.Device | None = None) -> wp.Device:
         raise ValueError(f"unknown device {device!r}; available: {available}") from exc
 
 
-def test_devices() -> list[str]:
+def devices_to_test() -> list[str]:
     """Devices every test runs on: CPU always, the first CUDA device when present."""
     init_warp()
     return ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])

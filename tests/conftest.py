@@ -6,12 +6,12 @@ import zlib
 import numpy as np
 import pytest
 
-from hew.device import test_devices
+from hew.device import devices_to_test
 
 
 def pytest_generate_tests(metafunc):
     if "device" in metafunc.fixturenames:
-        metafunc.parametrize("device", test_devices())
+        metafunc.parametrize("device", devices_to_test())
 
 
 @pytest.fixture
