@@ -478,5 +478,159 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- hew generate / hew edit / hew texture ---------------------------------------------------
+
+
+def _add_generate_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by generate, edit and texture; each overrides the config (file or
+    preset) only when given."""
+    p.add_argument("--out", help="output directory")
+    p.add_argument("--config", metavar="YAML", help="a config file (GenerateConfig fields)")
+    p.add_argument("--preset", help="defaults: paper (20,000 steps), quick (3,000), edit, texture")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config field (YAML value; sds_config.X / models.X reach "
+                   "the guidance settings), e.g. --set lr_j=0.02 "
+                   "--set sds_config.guidance_scale=50")
+    p.add_argument("--steps", type=int, help="iterations")
+    p.add_argument("--mode", choices=["jw", "s", "j", "displacement"],
+                   help="deformation: H = W J (jw), isotropic S, J only, vertex displacement")
+    p.add_argument("--resolution", type=int, help="render size (512)")
+    p.add_argument("--views-per-step", type=int, help="cameras per iteration (1)")
+    p.add_argument("--texture-size", type=int, help="albedo map size (1024)")
+    p.add_argument("--negative-prompt", help="negative prompt")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--preview-every", type=int, help="preview grid every N steps")
+    p.add_argument("--checkpoint-every", type=int, help="checkpoint every N steps")
+    p.add_argument("--sd-model", help="Stable Diffusion 1.5-family model: hub id or directory")
+    p.add_argument("--vae", help="VAE: hub id or directory ('none': the base model's)")
+    p.add_argument("--controlnet", help="ControlNetMediaPipeFace: hub id or directory")
+    p.add_argument("--device", help="cpu or cuda (default: cuda when present)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its "
+                   "newest checkpoint")
+    p.add_argument("--force", action="store_true", help="overwrite a finished run in --out")
+    p.add_argument("--no-turntable", action="store_true", help="skip turntable.gif")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _generate_config(args: argparse.Namespace, preset: str, **fixed):
+    from hew.pipeline import GenerateConfig
+
+    flags = {"steps": args.steps, "mode": args.mode, "resolution": args.resolution,
+             "views_per_step": args.views_per_step, "texture_size": args.texture_size,
+             "negative_prompt": args.negative_prompt, "seed": args.seed,
+             "preview_every": args.preview_every, "checkpoint_every": args.checkpoint_every,
+             "device": args.device}
+    flags = {k: v for k, v in flags.items() if v is not None}
+    if args.no_turntable:
+        flags["turntable"] = False
+    flags.update(fixed)
+    if args.config:
+        if args.preset:
+            flags["preset"] = args.preset
+        cfg = GenerateConfig.from_yaml(args.config, **flags)
+    else:
+        cfg = GenerateConfig.from_preset(args.preset or preset, **flags)
+    models = dict(cfg.models)
+    for key, value in (("base", args.sd_model), ("vae", args.vae),
+                       ("controlnet", args.controlnet)):
+        if value is not None:
+            models[key] = None if value.lower() == "none" and key != "base" else value
+    cfg.models = models
+    return cfg.with_overrides(args.overrides) if args.overrides else cfg
+
+
+def _print_generate_summary(metrics: dict, out) -> None:
+    si = metrics["self_intersection"]
+    rows = [f"self-intersection  {100 * si['ratio']:.2f} %  (template "
+            f"{100 * si['template_ratio']:.2f} %)"]
+    d = metrics.get("landmark_drift")
+    if d:
+        rows.append(f"landmark drift     {100 * d['mean_relative']:.2f} % of the bounding-box "
+                    "diagonal (mean)")
+    t = metrics["timings"]
+    rows.append(f"iterations         {metrics['steps']}  ({t['iteration_ms']:.1f} ms each: "
+                f"guidance {t['guidance_ms_per_iteration']:.1f}, engine "
+                f"{t['engine_ms_per_iteration']:.1f})")
+    print("\n".join(rows))
+    print(f"wrote {out}/avatar.obj, avatar.glb, albedo.png, landmarks.json, metrics.json, "
+          "previews/, ...")
+
+
+def _default_out(base: str, suffix: str) -> str:
+    from hew.pipeline import _slug
+
+    return f"{base.rstrip('/')}_{_slug(suffix)}"
+
+
+@_command("generate", "Text to avatar: deform the template into PROMPT's head and paint it.")
+def _add_generate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("prompt", nargs="?", help='what to make, e.g. "a goblin" (omit with --resume)')
+    p.add_argument("--template", help="template name or file (makehuman)")
+    p.add_argument("--parts", help="only deform (and paint) these parts, e.g. nose,ears")
+    _add_generate_options(p)
+    p.set_defaults(run=_run_generate)
+
+
+def _run_generate(args: argparse.Namespace) -> int:
+    from hew.pipeline import _slug, generate
+
+    fixed = {"template": args.template} if args.template else {}
+    if args.parts:
+        fixed["parts"] = args.parts
+    if args.prompt:
+        fixed["prompt"] = args.prompt
+    cfg = _generate_config(args, "paper", **fixed)
+    if not args.prompt and not args.resume:
+        raise ValueError('give a prompt, e.g. hew generate "a goblin" --out goblin')
+    out = args.out or f"avatars/{_slug(args.prompt or 'avatar')}"
+    metrics = generate(args.prompt, out, cfg, resume=args.resume, force=args.force,
+                       progress=not args.quiet)
+    _print_generate_summary(metrics, out)
+    return 0
+
+
+@_command("edit", "Local geometry edit: re-optimise H only on the chosen parts of an avatar.")
+def _add_edit(p: argparse.ArgumentParser) -> None:
+    p.add_argument("avatar", metavar="AVATAR_DIR", help="a directory written by hew generate")
+    p.add_argument("--prompt", required=True, help="the edit, e.g. \"a goblin with a long nose\"")
+    p.add_argument("--parts", required=True, help="comma-separated parts, e.g. nose,ears")
+    _add_generate_options(p)
+    p.set_defaults(run=_run_edit)
+
+
+def _run_edit(args: argparse.Namespace) -> int:
+    from hew.pipeline import edit
+
+    cfg = _generate_config(args, "edit")
+    out = args.out or _default_out(args.avatar, "edit " + args.parts)
+    metrics = edit(args.avatar, args.prompt, args.parts, out, cfg, resume=args.resume,
+                   force=args.force, progress=not args.quiet)
+    _print_generate_summary(metrics, out)
+    return 0
+
+
+@_command("texture", "Texture only: repaint an avatar's albedo map (optionally in some parts).")
+def _add_texture(p: argparse.ArgumentParser) -> None:
+    p.add_argument("avatar", metavar="AVATAR_DIR", help="a directory written by hew generate")
+    p.add_argument("--prompt", required=True, help="what the texture should show")
+    p.add_argument("--parts", help="only repaint these parts' texels, e.g. lips,eyes")
+    p.add_argument("--from-scratch", action="store_true",
+                   help="start from a grey map instead of the avatar's albedo")
+    _add_generate_options(p)
+    p.set_defaults(run=_run_texture)
+
+
+def _run_texture(args: argparse.Namespace) -> int:
+    from hew.pipeline import retexture
+
+    cfg = _generate_config(args, "texture")
+    out = args.out or _default_out(args.avatar, "texture " + (args.parts or "all"))
+    metrics = retexture(args.avatar, args.prompt, out, cfg, parts=args.parts,
+                        from_scratch=args.from_scratch, resume=args.resume, force=args.force,
+                        progress=not args.quiet)
+    _print_generate_summary(metrics, out)
+    return 0
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,1098 @@
+"""Text-to-avatar generation (HeadEvolver, sections 3.2 and 4.1): deform a template through its
+per-face vector field ``H = W J`` and paint an albedo map, guided by score distillation from a
+ControlNet-conditioned Stable Diffusion model; local geometry edits and texture-only edits.
+
+One iteration (:meth:`AvatarPipeline.step`) is either a *geometry* step or a *texture* step
+(:meth:`AvatarPipeline.stage_of` says which):
+
+- cameras sampled around the head (azimuth, sin-uniform elevation, field of view, distance
+  relative to the framing distance, a small jitter of the look-at point) and a light near each
+  camera;
+- geometry: ``H`` -> Poisson solve -> vertices -> a camera-space normal render or a Lambertian
+  render with a uniform albedo (chosen per step with ``normal_probability``); texture: the fixed
+  mesh rendered with the albedo map ``sigmoid(logits)`` under the same light;
+- the ControlNet condition per view: the current mesh's landmarks projected with that view's
+  camera, drawn as MediaPipe's face annotation, landmarks hidden by the head left out (a
+  landmark is hidden when the rendered depth at its pixel is nearer than it);
+- SDS on the renders, then the regularizers of geometry steps: ``λ_lmk L_lmk`` (landmarks
+  against the start shape's), ``λ_op L_op`` (opacity against a reference mesh refreshed from
+  the current one every ``contour_refresh`` steps);
+- NaN/Inf check of the losses and gradients (the run stops with the last good state saved),
+  Adam (J lr 0.01, W lr 0.015 by default; texture its own Adam), then symmetry through the
+  template's mirror map (``hew.losses.symmetrize_deformation``) and, for edits, the frozen
+  faces or texels put back exactly.
+
+The SDS gradient reaches the renders through the guidance (VAE encoder) and then the engine
+(rasterizer, Poisson solve) through one extra vector-Jacobian product, which splits the time of
+the two exactly and costs nothing.
+
+:meth:`AvatarPipeline.run` adds the tool around it: a progress bar with the loss terms and it/s,
+preview grids every ``preview_every`` steps, checkpoints every ``checkpoint_every`` steps
+(``resume`` continues exactly: parameters, optimiser moments, every random generator, the
+contour reference, the step), and the outputs (``hew.outputs``): ``avatar.obj`` / ``.mtl`` /
+``albedo.png``, ``avatar.glb`` (morph targets transferred), ``landmarks.json``, ``parts.json``,
+``config.yaml``, ``metrics.json``, ``previews/``, ``turntable.gif``, and beside them
+``avatar_state.pt`` + ``template.npz``, from which ``edit`` and ``texture`` start.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hew import losses as L
+from hew import outputs
+
+__all__ = [
+    "GenerateError",
+    "NonFiniteLossError",
+    "GenerateConfig",
+    "PRESETS",
+    "AvatarPipeline",
+    "load_guidance",
+    "load_avatar",
+    "generate",
+    "edit",
+    "retexture",
+    "project_landmarks",
+    "landmark_condition",
+    "uv_region_mask",
+]
+
+CHECKPOINT_FORMAT = "hew.generate/1"
+STATE_FILE = "avatar_state.pt"
+TEMPLATE_FILE = "template.npz"
+CHECKPOINT_DIR = "checkpoints"
+NUM_CONDITION_LANDMARKS = 478  # MediaPipe's refined face mesh: the pupils are 468 and 473
+
+
+class GenerateError(ValueError):
+    """A generation setting or input that cannot be used (the message says which and why)."""
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss or a gradient became NaN/Inf; the last good state was saved."""
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+
+
+@dataclass
+class GenerateConfig:
+    """Every setting of a generate / edit / texture run (``config.yaml`` holds one).
+
+    What and where: ``prompt``, ``negative_prompt``, ``template`` (name or file), ``stage``
+    ("generate", "edit", "texture"; set by the command), ``parts`` (edit: the faces whose H is
+    optimised; texture: the region of the albedo map that may change; None: all).
+
+    Schedule: ``steps`` iterations; geometry steps while ``step < geometry_until * steps``,
+    texture steps from ``texture_from * steps``; where both hold the steps alternate (even
+    geometry, odd texture). The paper's 20,000 iterations are the default; ``preset="quick"``
+    gives a shorter run (``PRESETS``).
+
+    Deformation: ``mode`` "jw" (H = W J, the paper's), "s" (isotropic), "j" (J only) or
+    "displacement" (per-vertex offsets, the baseline); Adam learning rates ``lr_j`` (0.01),
+    ``lr_w`` (0.015, W or S), ``lr_centroid`` (relative to the head's bounding-box diagonal; 0
+    keeps the head in place), ``lr_offsets`` (displacement, relative to the diagonal).
+    Loss weights: ``sds`` (λ1 = 1), ``landmark`` (λ2 = 200), ``contour`` (λ3 = 250, its reference
+    refreshed every ``contour_refresh`` = 300 steps); ``symmetrize`` projects J, W and the
+    centroids onto their mirror-symmetric part every iteration.
+
+    Renders: ``resolution`` (512; the paper used 1024), ``views_per_step``, ``normal_probability``
+    (geometry steps: normal render, else uniform-albedo shading with ``albedo``), ``ambient``
+    and ``texture_ambient`` (Lambertian ambient term of geometry and texture steps),
+    ``background``. Cameras: ``azimuth_range``, ``elevation_range`` (degrees), ``fov_range``,
+    ``distance_range`` (times the distance at which the head's bounding sphere fills the field
+    of view), ``target_jitter`` (relative to the diagonal), ``light_angle`` (degrees from the
+    camera direction).
+
+    Texture: ``texture_size`` (1024), ``lr_texture`` (Adam on the logits), ``texture_init``
+    ("gray", or "template" for the template's own albedo).
+
+    Guidance: ``sds_config`` (``hew.guidance.SDSConfig`` fields, e.g. guidance_scale) and
+    ``models`` (``hew.guidance.GuidanceModels`` fields: base, vae, controlnet, ...).
+
+    Running: ``preview_every``, ``preview_resolution``, ``checkpoint_every``,
+    ``keep_checkpoints``, ``turntable`` (+ ``turntable_frames``, ``turntable_resolution``),
+    ``seed``, ``device``, ``profile`` (synchronise the GPU around each phase so that the
+    guidance / engine split in metrics.json is exact; slower).
+    """
+
+    prompt: str = ""
+    negative_prompt: str | None = None
+    template: str = "makehuman"
+    stage: str = "generate"
+    parts: list[str] | None = None
+    preset: str = "paper"
+    steps: int = 20000
+    geometry_until: float = 1.0
+    texture_from: float = 0.5
+    mode: str = "jw"
+    lr_j: float = 0.01
+    lr_w: float = 0.015
+    lr_centroid: float = 0.0
+    lr_offsets: float = 0.0005
+    sds: float = 1.0
+    landmark: float = 200.0
+    contour: float = 250.0
+    contour_refresh: int = 300
+    symmetrize: bool = True
+    resolution: int = 512
+    views_per_step: int = 1
+    normal_probability: float = 0.5
+    albedo: float = 0.8
+    ambient: float = 0.3
+    texture_ambient: float = 0.5
+    background: float = 1.0
+    azimuth_range: tuple[float, float] = (-180.0, 180.0)
+    elevation_range: tuple[float, float] = (-10.0, 35.0)
+    fov_range: tuple[float, float] = (30.0, 45.0)
+    distance_range: tuple[float, float] = (1.0, 1.2)
+    target_jitter: float = 0.02
+    light_angle: float = 45.0
+    texture_size: int = 1024
+    lr_texture: float = 0.01
+    texture_init: str = "gray"
+    sds_config: dict = field(default_factory=dict)
+    models: dict = field(default_factory=dict)
+    preview_every: int = 500
+    preview_resolution: int = 256
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 2
+    turntable: bool = True
+    turntable_frames: int = 36
+    turntable_resolution: int = 256
+    seed: int = 0
+    device: str | None = None
+    profile: bool = False
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise GenerateError naming the first bad setting."""
+        from hew.deform import MODES
+
+        if self.mode not in MODES:
+            raise GenerateError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.stage not in ("generate", "edit", "texture"):
+            raise GenerateError(f"stage must be generate, edit or texture, got {self.stage!r}")
+        if self.preset not in PRESETS:
+            raise GenerateError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        if self.texture_init not in ("gray", "template"):
+            raise GenerateError(f"texture_init must be 'gray' or 'template', got "
+                                f"{self.texture_init!r}")
+        for name in ("steps", "views_per_step", "resolution", "contour_refresh", "texture_size",
+                     "preview_every", "preview_resolution", "checkpoint_every",
+                     "keep_checkpoints", "turntable_frames", "turntable_resolution"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+                raise GenerateError(f"{name} must be a positive integer, got {value!r}")
+        for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "lr_texture", "sds",
+                     "landmark", "contour", "target_jitter", "light_angle"):
+            value = float(getattr(self, name))
+            if not math.isfinite(value) or value < 0:
+                raise GenerateError(f"{name} must be a finite number >= 0, got {value}")
+        for name in ("geometry_until", "texture_from", "normal_probability", "albedo",
+                     "ambient", "texture_ambient", "background"):
+            value = float(getattr(self, name))
+            if not 0.0 <= value <= 1.0:
+                raise GenerateError(f"{name} must lie in [0, 1], got {value}")
+        for name in ("azimuth_range", "elevation_range", "fov_range", "distance_range"):
+            pair = getattr(self, name)
+            if len(pair) != 2 or not all(math.isfinite(float(x)) for x in pair) or \
+                    float(pair[0]) > float(pair[1]):
+                raise GenerateError(f"{name} must be a (low, high) pair, got {pair!r}")
+            setattr(self, name, (float(pair[0]), float(pair[1])))
+        if not (0.0 < self.fov_range[0] and self.fov_range[1] < 180.0):
+            raise GenerateError(f"fov_range must lie in (0, 180), got {self.fov_range}")
+        if self.distance_range[0] <= 0:
+            raise GenerateError(f"distance_range must be positive, got {self.distance_range}")
+        geo, tex = self.geometry_until > 0, self.texture_from < 1
+        if not geo and not tex:
+            raise GenerateError("geometry_until = 0 and texture_from = 1: nothing to optimise")
+        if geo and tex and self.geometry_until < self.texture_from:
+            raise GenerateError(
+                f"the steps between geometry_until ({self.geometry_until}) and texture_from "
+                f"({self.texture_from}) would optimise nothing: let the stages meet or overlap")
+        if self.parts is not None:
+            if isinstance(self.parts, str):
+                self.parts = [p.strip() for p in self.parts.split(",") if p.strip()]
+            self.parts = [str(p) for p in self.parts]
+            if not self.parts:
+                raise GenerateError("parts is empty: name at least one part, or leave it unset")
+        for name in ("sds_config", "models"):
+            if not isinstance(getattr(self, name), dict):
+                raise GenerateError(f"{name} must be a mapping, got {getattr(self, name)!r}")
+
+    # ---- (de)serialisation and overrides
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else copy.deepcopy(v))
+                for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> GenerateConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise GenerateError(f"unknown config keys {unknown}; known keys: {sorted(known)}")
+        return cls(**data)
+
+    @classmethod
+    def from_preset(cls, preset: str = "paper", **overrides) -> GenerateConfig:
+        """Defaults of ``preset`` (``PRESETS``), then ``overrides``."""
+        if preset not in PRESETS:
+            raise GenerateError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        return cls.from_dict({**PRESETS[preset], "preset": preset, **overrides})
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, **overrides) -> GenerateConfig:
+        """A config file (a mapping of the fields; its ``preset`` supplies the defaults of the
+        fields it does not set), then ``overrides``."""
+        import yaml
+
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no config file at {path}")
+        data = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(data, dict):
+            raise GenerateError(f"{path}: a config file must hold a mapping of settings")
+        merged = {**data, **overrides}
+        return cls.from_preset(merged.pop("preset", "paper"), **merged)
+
+    def with_overrides(self, assignments: list[str]) -> GenerateConfig:
+        """A copy with ``KEY=VALUE`` assignments applied (values parsed as YAML; dotted keys
+        reach into ``sds_config`` and ``models``, e.g. ``sds_config.guidance_scale=50``)."""
+        import yaml
+
+        data = self.to_dict()
+        for item in assignments:
+            if "=" not in item:
+                raise GenerateError(f"override {item!r} must look like KEY=VALUE")
+            key, text = item.split("=", 1)
+            value = yaml.safe_load(text) if text.strip() else None
+            head, _, rest = key.strip().partition(".")
+            if head not in data:
+                raise GenerateError(f"unknown config key {head!r} in {item!r}")
+            if rest:
+                if not isinstance(data[head], dict):
+                    raise GenerateError(f"{head} is not a mapping: cannot set {key}")
+                data[head][rest] = value
+            else:
+                data[head] = value
+        return GenerateConfig.from_dict(data)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "quick": {"steps": 3000, "preview_every": 250, "checkpoint_every": 500,
+              "contour_refresh": 300},
+    "edit": {"steps": 4000, "stage": "edit", "geometry_until": 1.0, "texture_from": 1.0,
+             "preview_every": 500, "checkpoint_every": 1000},
+    "texture": {"steps": 4000, "stage": "texture", "geometry_until": 0.0, "texture_from": 0.0,
+                "preview_every": 500, "checkpoint_every": 1000},
+}
+"""Named defaults: "paper" (20,000 iterations, 512 px), "quick" (3,000 iterations), "edit"
+(geometry only, on the chosen parts) and "texture" (texture only)."""
+
+
+def load_guidance(config: GenerateConfig, device=None):
+    """``hew.guidance.SDSGuidance`` from ``config.models`` / ``config.sds_config`` (seeded with
+    ``config.seed``), with the prompt set. Raises ``GuidanceUnavailable`` (nothing loaded,
+    nothing written) when the weights cannot be had."""
+    from hew.guidance import DEFAULT_NEGATIVE_PROMPT, GuidanceModels, SDSConfig, SDSGuidance
+
+    if not config.prompt or not config.prompt.strip():
+        raise GenerateError("a prompt is needed, e.g. hew generate \"a goblin\"")
+    try:
+        models = GuidanceModels(**config.models)
+        sds_cfg = SDSConfig(**{"seed": config.seed, **config.sds_config})
+    except TypeError as exc:
+        raise GenerateError(f"bad models / sds_config setting: {exc}") from exc
+    guidance = SDSGuidance.from_pretrained(models, sds_cfg, device=_torch_device(
+        config.device if device is None else device))
+    negative = DEFAULT_NEGATIVE_PROMPT if config.negative_prompt is None \
+        else config.negative_prompt
+    guidance.set_prompt(config.prompt, negative)
+    return guidance
+
+
+def _torch_device(device) -> torch.device:
+    from hew.device import resolve_device
+
+    return torch.device(resolve_device(device).alias)
+
+
+# --------------------------------------------------------------------------------------------
+# The condition image and region masks
+
+
+def project_landmarks(points: torch.Tensor, cameras, height: int, width: int
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel coordinates [B, L, 2] (``Cameras.project``'s convention) and the distance along
+    each camera's viewing axis [B, L] of world points [L, 3]."""
+    pixels = cameras.project(points, height, width)
+    view = cameras.view.to(points.dtype)
+    cam = torch.einsum("bij,lj->bli", view[:, :3, :3], points) + view[:, None, :3, 3]
+    return pixels, -cam[..., 2]
+
+
+def _linear_depth(rast: torch.Tensor, cameras) -> torch.Tensor:
+    """Distance along the viewing axis [B, H, W] of the nearest surface from a raster's
+    z/w (OpenGL perspective: d = P[2,3] / (z_ndc + P[2,2])); +inf on the background."""
+    a = cameras.projection[:, 2, 2].view(-1, 1, 1)
+    b = cameras.projection[:, 2, 3].view(-1, 1, 1)
+    depth = b / (rast[..., 2] + a)
+    return torch.where(rast[..., 3] > 0, depth, torch.full_like(depth, math.inf))
+
+
+@torch.no_grad()
+def landmark_condition(template, vertices: torch.Tensor, cameras, rast: torch.Tensor,
+                       size: int, tolerance: float, landmark_ids=None, landmark_weights=None,
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The ControlNetMediaPipeFace condition of each view.
+
+    template: a HeadTemplate with MediaPipe landmarks; vertices [V, 3] (the current mesh);
+    cameras: B views; rast [B, H, W, 4] the mesh rendered at those cameras (for visibility);
+    size: the condition's resolution (the guidance's); tolerance: how far behind the rendered
+    surface a landmark may lie and still count as visible (world units).
+    Returns ``(images [B, size, size, 3], pixels [B, 478, 2] at size, visible [B, 478])``:
+    ids the template lacks are not visible.
+    """
+    from hew.guidance import draw_mediapipe_face, landmark_visibility_from_depth
+
+    if landmark_ids is None:
+        landmark_ids, landmark_weights = template.landmarks.vertex_weights(template.faces)
+    dev = vertices.device
+    ids = torch.as_tensor(np.asarray(landmark_ids), device=dev)
+    wts = torch.as_tensor(np.asarray(landmark_weights), dtype=vertices.dtype, device=dev)
+    points = L.landmark_points(vertices, ids, wts)
+    h, w = rast.shape[1:3]
+    px_render, depth = project_landmarks(points, cameras, h, w)
+    visible_l = landmark_visibility_from_depth(px_render, depth, _linear_depth(rast, cameras),
+                                               tolerance)
+    px, _ = project_landmarks(points, cameras, size, size)
+    batch = len(cameras)
+    rows = torch.as_tensor(template.landmarks.ids.astype(np.int64), device=dev)
+    keep = rows < NUM_CONDITION_LANDMARKS
+    full = torch.zeros(batch, NUM_CONDITION_LANDMARKS, 2, device=dev)
+    shown = torch.zeros(batch, NUM_CONDITION_LANDMARKS, dtype=torch.bool, device=dev)
+    full[:, rows[keep]] = px[:, keep].float()
+    shown[:, rows[keep]] = visible_l[:, keep]
+    return draw_mediapipe_face(full, shown, size, size), full, shown
+
+
+@torch.no_grad()
+def uv_region_mask(template, faces: np.ndarray, size: int, dilate: int = 2,
+                   device=None) -> torch.Tensor:
+    """Texels [size, size, 1] float (1 inside) of the albedo map that the UV triangles of
+    ``faces`` (a bool [F] mask or face indices) cover, grown by ``dilate`` texels so bilinear
+    lookups at the region's edge stay inside."""
+    from hew import render
+
+    if template.uv is None:
+        raise GenerateError(f"template {template.name!r} has no UVs: it cannot be textured")
+    faces = np.asarray(faces)
+    sel = np.flatnonzero(faces) if faces.dtype == bool else faces.astype(np.int64)
+    uv = torch.as_tensor(template.uv, dtype=torch.float32, device=device)
+    # texel (i, j) has its centre at uv ((j + .5) / W, (i + .5) / H); the rasterizer's pixel
+    # (j, i) at ndc ((2j + 1) / W - 1, 1 - (2i + 1) / H): x = 2u - 1, y = 1 - 2v.
+    pos = torch.stack([2 * uv[:, 0] - 1, 1 - 2 * uv[:, 1], torch.zeros_like(uv[:, 0]),
+                       torch.ones_like(uv[:, 0])], dim=-1)[None].contiguous()
+    tri = torch.as_tensor(template.uv_faces[sel], dtype=torch.int32, device=device)
+    mask = render.coverage(render.rasterize(pos, tri, size))[0]
+    if dilate > 0:
+        k = 2 * dilate + 1
+        mask = torch.nn.functional.max_pool2d(mask.permute(2, 0, 1)[None], k, 1, dilate)[0]
+        mask = mask.permute(1, 2, 0)
+    return mask.contiguous()
+
+
+# --------------------------------------------------------------------------------------------
+# The pipeline
+
+
+def _logit(x: torch.Tensor) -> torch.Tensor:
+    x = x.clamp(1e-3, 1 - 1e-3)
+    return torch.log(x) - torch.log1p(-x)
+
+
+class AvatarPipeline:
+    """The optimisation of one avatar (see the module notes).
+
+    template: a ``HeadTemplate`` (landmarks give the condition and L_lmk; a mirror map gives
+    symmetry; UVs give the texture); guidance: an ``SDSGuidance`` with its prompt set (or any
+    callable with its signature); config: a ``GenerateConfig``.
+    start: where the deformation starts, {"j", "w", "centroids" | "offsets", "texture"
+    (logits)} tensors (``load_avatar``'s state; default the template itself and the
+    config's texture init); the landmark and contour references are taken from that start.
+    """
+
+    def __init__(self, template, guidance, config: GenerateConfig, *,
+                 start: dict | None = None, model=None):
+        from hew.deform import DeformationState
+        from hew.model import DeformModel
+        from hew.render import edge_wings
+
+        self.template, self.guidance, self.config = template, guidance, config
+        cfg = config
+        self.device = _torch_device(cfg.device)
+        dev = self.device
+        self.geometry_enabled = cfg.geometry_until > 0
+        self.texture_enabled = cfg.texture_from < 1.0
+        if self.texture_enabled and template.uv is None:
+            raise GenerateError(
+                f"template {template.name!r} has no UVs, so no albedo map: set texture_from: 1.0 "
+                "(geometry only) or use a template with UVs")
+        if template.landmarks is None or not np.any(template.landmarks.ids < 478):
+            raise GenerateError(f"template {template.name!r} has no MediaPipe landmarks: the "
+                                "ControlNet condition and L_lmk need them")
+        if model is None:
+            model = DeformModel(template.vertices, template.faces,
+                                device="cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}",
+                                dtype="float32")
+        self.model = model
+        start = start or {}
+        kw = {"device": dev, "dtype": torch.float32}
+        take = {k: start[k].to(**kw).clone() for k in ("j", "w", "centroids", "offsets")
+                if start.get(k) is not None}
+        if "mode" in start and start["mode"] != cfg.mode:
+            raise GenerateError(f"the avatar was made with mode {start['mode']!r}; an edit must "
+                                f"keep it (got {cfg.mode!r})")
+        self.state = DeformationState(model, cfg.mode, **take)
+        self.faces = torch.as_tensor(template.faces, dtype=torch.int32, device=dev)
+        self.wings = edge_wings(self.faces)
+        v0 = template.vertices
+        self.diag = float(np.linalg.norm(v0.max(0) - v0.min(0)))
+        self.center = 0.5 * (v0.min(0) + v0.max(0))
+        self.radius = 0.5 * self.diag
+
+        with torch.no_grad():
+            start_vertices = self.state.vertices().float()
+        self.lm_ids, self.lm_weights = template.landmarks.vertex_weights(template.faces)
+        self.landmarks = L.LandmarkRegularizer(
+            template, reference=L.landmark_points(
+                start_vertices, torch.as_tensor(self.lm_ids, device=dev),
+                torch.as_tensor(self.lm_weights, dtype=torch.float32, device=dev)
+            ).cpu().numpy(), device=dev)
+        self.contour = L.EvolvingContour(start_vertices, self.faces, cfg.contour_refresh)
+
+        # Symmetry through the template's mirror map (faces for J/W, vertices for offsets).
+        self.face_mirror = None
+        if cfg.symmetrize and template.mirror is not None:
+            self.mirror_center = float(np.mean(
+                0.5 * (v0[:, 0] + v0[template.mirror, 0])[template.mirror >= 0]))
+            self.face_mirror = (template.mirror if cfg.mode == "displacement"
+                                else L.mirror_faces(template.faces, template.mirror))
+
+        # Edits: the faces (or vertices) whose parameters may change.
+        self.frozen = None
+        self.texture_region = None
+        if cfg.parts is not None:
+            part_faces = template.part_mask(cfg.parts)
+            if not part_faces.any():
+                raise GenerateError(f"parts {cfg.parts} have no faces on {template.name!r}")
+            if cfg.stage == "edit" or (cfg.stage == "generate" and self.geometry_enabled):
+                if cfg.mode == "displacement":
+                    free = np.zeros(template.num_vertices, bool)
+                    free[np.unique(template.faces[part_faces])] = True
+                else:
+                    free = part_faces
+                self.free = torch.as_tensor(free, device=dev)
+                self.frozen = {k: v.detach().clone() for k, v in self._geometry_params().items()}
+            if self.texture_enabled and cfg.stage != "edit":
+                self.texture_region = uv_region_mask(template, part_faces, cfg.texture_size,
+                                                     device=dev)
+
+        self.texture_logits = None
+        if self.texture_enabled or start.get("texture") is not None:
+            self.texture_logits = self._initial_texture(start.get("texture"))
+        self.texture_start = (None if self.texture_logits is None
+                              else self.texture_logits.detach().clone())
+
+        self.geometry_optimizer = self._geometry_optimizer() if self.geometry_enabled else None
+        self.texture_optimizer = None
+        if self.texture_enabled:
+            self.texture_logits.requires_grad_(True)
+            self.texture_optimizer = torch.optim.Adam([self.texture_logits], lr=cfg.lr_texture)
+
+        self.rng = np.random.default_rng(cfg.seed)
+        self.step_index = 0
+        self.history: list[dict] = []
+        self.elapsed = 0.0
+        self.timing = {"guidance": 0.0, "engine": 0.0, "steps": 0}
+        self._fixed_vertices: torch.Tensor | None = None
+
+    # ---- parameters
+
+    def _geometry_params(self) -> dict[str, torch.Tensor]:
+        p = self.state.parameters()
+        if self.config.lr_centroid <= 0 or self.frozen is not None:
+            p.pop("centroids", None)  # the head stays where it is (and an edit moves nothing)
+        return p
+
+    def _geometry_optimizer(self) -> torch.optim.Adam:
+        cfg = self.config
+        p = self._geometry_params()
+        groups = []
+        if cfg.mode == "displacement":
+            groups.append({"params": [p["offsets"]], "lr": cfg.lr_offsets * self.diag})
+        else:
+            groups.append({"params": [p["j"]], "lr": cfg.lr_j})
+            if "w" in p:
+                groups.append({"params": [p["w"]], "lr": cfg.lr_w})
+            if "centroids" in p:
+                groups.append({"params": [p["centroids"]], "lr": cfg.lr_centroid * self.diag})
+        for g in groups:
+            for t in g["params"]:
+                t.requires_grad_(True)
+        return torch.optim.Adam(groups)
+
+    def _initial_texture(self, logits: torch.Tensor | None) -> torch.Tensor:
+        cfg, dev, size = self.config, self.device, self.config.texture_size
+        if logits is not None:
+            t = logits.to(dev, torch.float32)
+            if t.shape[:2] != (size, size):
+                t = torch.nn.functional.interpolate(t.permute(2, 0, 1)[None], (size, size),
+                                                    mode="bilinear", align_corners=False)
+                t = t[0].permute(1, 2, 0)
+            return t.contiguous().clone()
+        tex = self.template.material.texture
+        if cfg.texture_init == "template" and tex is not None:
+            t = torch.as_tensor(np.asarray(tex), device=dev)
+            t = (t.float() / 255.0 if t.dtype == torch.uint8 else t.float())[..., :3]
+            t = torch.nn.functional.interpolate(t.permute(2, 0, 1)[None], (size, size),
+                                                mode="area")[0].permute(1, 2, 0)
+            return _logit(t).contiguous()
+        return torch.zeros(size, size, 3, device=dev)  # sigmoid(0) = 0.5: a mid grey
+
+    def albedo(self) -> torch.Tensor | None:
+        """The albedo map [T, T, 3] in [0, 1] (None without a texture)."""
+        return None if self.texture_logits is None else torch.sigmoid(self.texture_logits)
+
+    def vertices(self) -> torch.Tensor:
+        """The current vertices [V, 3] (no gradient)."""
+        with torch.no_grad():
+            return self.state.vertices().float()
+
+    # ---- schedule and cameras
+
+    def stage_of(self, step: int) -> str:
+        """"geometry" or "texture": which parameters ``step`` optimises."""
+        n = self.config.steps
+        geo = self.geometry_enabled and step < self.config.geometry_until * n
+        tex = self.texture_enabled and step >= self.config.texture_from * n
+        if geo and tex:
+            return "geometry" if step % 2 == 0 else "texture"
+        if tex:
+            return "texture"
+        if geo:
+            return "geometry"
+        raise GenerateError(f"step {step} optimises nothing: check geometry_until and "
+                            "texture_from")
+
+    def sample_cameras(self, batch: int):
+        """``batch`` cameras around the head (see GenerateConfig's camera fields)."""
+        from hew.cameras import sample_orbit_cameras
+
+        cfg = self.config
+        fov = self.rng.uniform(*cfg.fov_range)
+        fit = self.radius / math.sin(math.radians(fov) * 0.5)
+        r0, r1 = (fit * cfg.distance_range[0], fit * cfg.distance_range[1])
+        return sample_orbit_cameras(
+            batch, self.rng, cfg.azimuth_range, cfg.elevation_range, (r0, r1), (fov, fov),
+            target=tuple(self.center), target_jitter=cfg.target_jitter * self.diag,
+            near=max(r0 - 2 * self.radius, 1e-3 * r0) * 0.5, far=(r1 + 2 * self.radius) * 2,
+            device=self.device)
+
+    def condition(self, vertices: torch.Tensor, cameras, rast: torch.Tensor) -> torch.Tensor:
+        """The ControlNet condition [B, R, R, 3] at the guidance's resolution R."""
+        size = int(getattr(self.guidance, "resolution", rast.shape[1]))
+        h = rast.shape[1]
+        fov = float(cameras.fov_y.max()) if cameras.fov_y is not None else 45.0
+        dist = float(torch.linalg.norm(cameras.eye - cameras.eye.new_tensor(self.center),
+                                       dim=-1).max())
+        pixel = 2.0 * dist * math.tan(math.radians(fov) * 0.5) / h
+        tolerance = 0.01 * self.diag + 2.0 * pixel
+        return landmark_condition(self.template, vertices, cameras, rast, size, tolerance,
+                                  self.lm_ids, self.lm_weights)[0]
+
+    # ---- one iteration
+
+    def _sync(self) -> None:
+        if self.config.profile and self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def step(self) -> dict:
+        """One iteration; returns its loss terms (floats) and ``"stage"``."""
+        from hew import render
+
+        cfg = self.config
+        step = self.step_index
+        stage = self.stage_of(step)
+        geometry = stage == "geometry"
+        t_start = time.perf_counter()
+        cams = self.sample_cameras(cfg.views_per_step)
+        light = render.random_light_directions(cams, self.rng, cfg.light_angle)
+        if geometry:
+            self.geometry_optimizer.zero_grad(set_to_none=True)
+            verts = self.state.vertices().float()
+            self._fixed_vertices = None
+            if self.rng.random() < cfg.normal_probability:
+                out = render.shade(verts, self.faces, cams, cfg.resolution, "normal_camera",
+                                   self.wings, background=cfg.background, validate=False)
+            else:
+                out = render.shade(verts, self.faces, cams, cfg.resolution, "lambertian",
+                                   self.wings, albedo=cfg.albedo, light_dir=light,
+                                   ambient=cfg.ambient, background=cfg.background,
+                                   validate=False)
+        else:
+            self.texture_optimizer.zero_grad(set_to_none=True)
+            if self._fixed_vertices is None:
+                self._fixed_vertices = self.vertices()
+            verts = self._fixed_vertices
+            out = render.shade(verts, self.faces, cams, cfg.resolution, "textured", self.wings,
+                               uv=self._uv(), uv_tri=self._uv_faces(), tex=self.albedo(),
+                               light_dir=light, ambient=cfg.texture_ambient,
+                               background=cfg.background, validate=False)
+        images = out["image"]
+        condition = self.condition(verts.detach(), cams, out["rast"])
+        self._sync()
+        t_guidance = time.perf_counter()
+        leaf = images.detach().requires_grad_(True)
+        sds, info = self.guidance(leaf, condition, cams.azimuth, cams.elevation, step, cfg.steps)
+        (cfg.sds * sds).backward()
+        self._sync()
+        t_engine = time.perf_counter()
+        terms = {"sds": sds.detach()}
+        total = (images * leaf.grad).sum()  # the SDS gradient, pulled back through the engine
+        if geometry:
+            if cfg.landmark > 0:
+                terms["landmark"] = cfg.landmark * self.landmarks(verts)
+            if cfg.contour > 0:
+                terms["contour"] = cfg.contour * self.contour.loss(
+                    out["mask"], cams, cfg.resolution, step, verts)
+            for k in ("landmark", "contour"):
+                if k in terms:
+                    total = total + terms[k]
+        total.backward()
+        params = self._geometry_params() if geometry else {"texture": self.texture_logits}
+        checks = [torch.isfinite(v).all() for v in terms.values()]
+        checks += [torch.isfinite(p.grad).all() for p in params.values() if p.grad is not None]
+        # one read-back per step: the terms, the finiteness check, the SDS diagnostics
+        extra = [torch.as_tensor(info[k], device=self.device).reshape(-1)[0].float()
+                 for k in ("grad_norm", "timesteps") if k in info]
+        values = torch.stack([*(v.detach().float() for v in terms.values()),
+                              torch.stack(checks).all().float(), *extra]).tolist()
+        record = dict(zip(terms, values[:len(terms)], strict=True))
+        finite = values[len(terms)]
+        for k, value in zip([k for k in ("grad_norm", "timesteps") if k in info],
+                            values[len(terms) + 1:], strict=True):
+            record["grad_norm" if k == "grad_norm" else "t"] = value
+        if finite < 1.0:
+            raise NonFiniteLossError(
+                f"the loss or a gradient became NaN/Inf at step {step} ({stage}: "
+                f"{outputs.format_terms(record)})")
+        if geometry:
+            if self.frozen is not None:
+                for p in params.values():
+                    if p.grad is not None:
+                        p.grad[~self.free] = 0
+            self.geometry_optimizer.step()
+            with torch.no_grad():
+                if self.face_mirror is not None:
+                    L.symmetrize_deformation(self.state, self.face_mirror, 0, self.mirror_center)
+                if self.frozen is not None:
+                    for name, p in params.items():
+                        p[~self.free] = self.frozen[name][~self.free]
+        else:
+            if self.texture_region is not None:
+                self.texture_logits.grad.mul_(self.texture_region)
+            self.texture_optimizer.step()
+            if self.texture_region is not None:
+                with torch.no_grad():
+                    keep = self.texture_region <= 0
+                    self.texture_logits[keep.expand_as(self.texture_logits)] = \
+                        self.texture_start[keep.expand_as(self.texture_start)]
+        self._sync()
+        t_end = time.perf_counter()
+        self.timing["guidance"] += t_engine - t_guidance
+        self.timing["engine"] += (t_guidance - t_start) + (t_end - t_engine)
+        self.timing["steps"] += 1
+        record["stage"] = stage
+        self.history.append(record)
+        self.step_index += 1
+        return record
+
+    def _uv(self) -> torch.Tensor:
+        if not hasattr(self, "_uv_t"):
+            self._uv_t = torch.as_tensor(self.template.uv, dtype=torch.float32,
+                                         device=self.device)
+            self._uv_faces_t = torch.as_tensor(self.template.uv_faces, dtype=torch.int32,
+                                               device=self.device)
+        return self._uv_t
+
+    def _uv_faces(self) -> torch.Tensor:
+        self._uv()
+        return self._uv_faces_t
+
+    # ---- checkpoints
+
+    def state_dict(self) -> dict:
+        """Everything the run needs to continue exactly (see ``load_state_dict``)."""
+        params = {k: v.detach().clone() for k, v in self.state.parameters().items()}
+        if self.texture_logits is not None:
+            params["texture"] = self.texture_logits.detach().clone()
+        rng: dict[str, Any] = {"numpy": self.rng.bit_generator.state,
+                               "torch": torch.get_rng_state()}
+        gen = getattr(self.guidance, "generator", None)
+        if isinstance(gen, torch.Generator):
+            rng["guidance"] = gen.get_state()
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "step": self.step_index,
+            "config": self.config.to_dict(),
+            "mode": self.config.mode,
+            "params": params,
+            "optimizers": {
+                "geometry": None if self.geometry_optimizer is None
+                else self.geometry_optimizer.state_dict(),
+                "texture": None if self.texture_optimizer is None
+                else self.texture_optimizer.state_dict(),
+            },
+            "contour": {"reference": self.contour.reference.detach().clone(),
+                        "refreshed_at": self.contour.refreshed_at},
+            "landmark_reference": self.landmarks.reference.detach().clone(),
+            "frozen": None if self.frozen is None else dict(self.frozen),
+            "texture_start": self.texture_start,
+            "rng": rng,
+            "history": self.history,
+            "elapsed": self.elapsed,
+            "timing": dict(self.timing),
+        }
+
+    @torch.no_grad()
+    def load_state_dict(self, data: dict) -> None:
+        """Continue from ``state_dict()``'s output (a checkpoint)."""
+        if data.get("format") != CHECKPOINT_FORMAT:
+            raise GenerateError(f"not a hew generation checkpoint (format "
+                                f"{data.get('format')!r})")
+        if data["mode"] != self.config.mode:
+            raise GenerateError(f"the checkpoint has mode {data['mode']!r}, this run "
+                                f"{self.config.mode!r}")
+        for k, v in self.state.parameters().items():
+            v.copy_(data["params"][k].to(v.device))
+        if self.texture_logits is not None and "texture" in data["params"]:
+            self.texture_logits.copy_(data["params"]["texture"].to(self.device))
+        if data["optimizers"]["geometry"] is not None and self.geometry_optimizer is not None:
+            self.geometry_optimizer.load_state_dict(data["optimizers"]["geometry"])
+        if data["optimizers"]["texture"] is not None and self.texture_optimizer is not None:
+            self.texture_optimizer.load_state_dict(data["optimizers"]["texture"])
+        self.contour.reference = data["contour"]["reference"].to(self.device)
+        self.contour.refreshed_at = int(data["contour"]["refreshed_at"])
+        self.landmarks.reference = data["landmark_reference"].to(self.device)
+        if data.get("frozen") is not None:
+            self.frozen = {k: v.to(self.device) for k, v in data["frozen"].items()}
+        if data.get("texture_start") is not None:
+            self.texture_start = data["texture_start"].to(self.device)
+        self.rng.bit_generator.state = data["rng"]["numpy"]
+        torch.set_rng_state(data["rng"]["torch"].cpu())
+        gen = getattr(self.guidance, "generator", None)
+        if "guidance" in data["rng"] and isinstance(gen, torch.Generator):
+            gen.set_state(data["rng"]["guidance"].cpu())  # generator states live on the host
+        if "cuda" in data["rng"] and self.device.type == "cuda":
+            torch.cuda.set_rng_state(data["rng"]["cuda"].cpu(), self.device)
+        self.step_index = int(data["step"])
+        self.history = list(data["history"])
+        self.elapsed = float(data["elapsed"])
+        self.timing = dict(data["timing"])
+        self._fixed_vertices = None
+
+    def save_checkpoint(self, out: str | Path) -> Path:
+        """``out/checkpoints/step_NNNNNN.pt`` (older ones beyond ``keep_checkpoints`` go)."""
+        folder = Path(out) / CHECKPOINT_DIR
+        path = outputs.save_checkpoint(folder / f"step_{self.step_index:06d}.pt",
+                                       self.state_dict())
+        for old in sorted(folder.glob("step_*.pt"))[:-self.config.keep_checkpoints]:
+            old.unlink()
+        return path
+
+    # ---- previews
+
+    @torch.no_grad()
+    def preview(self, resolution: int | None = None) -> np.ndarray:
+        """A grid [rows * R, 4 R, 3]: normals, uniform-albedo shading, textured (when there is
+        a texture) and the ControlNet condition, from the front, three-quarter, side and back."""
+        from hew import render
+
+        res = resolution or self.config.preview_resolution
+        verts = self.vertices()
+        cams = outputs.framing_cameras(verts.cpu().numpy(), [0.0, 40.0, 90.0, 180.0],
+                                       device=self.device)
+        v_np = verts.cpu().numpy()
+        normals = render.shade(verts, self.faces, cams, res, "normal_camera", self.wings,
+                               background=1.0)
+        rows = [normals["image"].clamp(0, 1).cpu().numpy(),
+                outputs.shaded_views(v_np, self.template.faces, cams, res)]
+        if self.texture_logits is not None:
+            rows.append(outputs.shaded_views(v_np, self.template.faces, cams, res,
+                                             uv=self.template.uv, uv_faces=self.template.uv_faces,
+                                             texture=self.albedo().cpu().numpy()))
+        cond = self.condition(verts, cams, normals["rast"])
+        if cond.shape[1] != res:
+            cond = torch.nn.functional.interpolate(cond.permute(0, 3, 1, 2), (res, res),
+                                                   mode="nearest").permute(0, 2, 3, 1)
+        rows.append(cond.cpu().numpy())
+        return outputs.image_grid(rows)
+
+    # ---- the run
+
+    def run(self, out: str | Path, *, resume: bool = False, force: bool = False,
+            progress: bool = True, callback: Callable[[int, dict, AvatarPipeline], None]
+            | None = None) -> dict:
+        """Optimise to ``config.steps`` and write every output into ``out``; returns the
+        metrics. ``resume`` continues from the newest checkpoint in ``out/checkpoints``.
+        A finished run (metrics.json) is not overwritten without ``force``; neither is a run in
+        progress (checkpoints) without ``resume`` or ``force``. ``callback(step, record,
+        pipeline)`` runs after every iteration (and its checkpoint)."""
+        from hew.io import write_image
+
+        cfg = self.config
+        out = outputs.check_output_dir(out, force, f"{cfg.stage} run", GenerateError)
+        folder = out / CHECKPOINT_DIR
+        existing = sorted(folder.glob("step_*.pt")) if folder.exists() else []
+        if resume:
+            if not existing:
+                raise GenerateError(f"nothing to resume in {out}: no {CHECKPOINT_DIR}/step_*.pt")
+            self.load_state_dict(outputs.load_checkpoint(existing[-1]))
+        elif existing and not force:
+            raise GenerateError(f"{out} holds a run in progress ({existing[-1].name}); pass "
+                                "--resume to continue it or --force to start over")
+        elif force and folder.exists():
+            for old in existing:
+                old.unlink()
+        (out / "previews").mkdir(parents=True, exist_ok=True)
+        outputs.write_config(out, cfg.to_dict())
+        bar = outputs.progress_bar(cfg.steps, progress, cfg.stage, initial=self.step_index)
+        started = time.perf_counter() - self.elapsed
+        try:
+            while self.step_index < cfg.steps:
+                record = self.step()
+                self.elapsed = time.perf_counter() - started
+                if bar is not None:
+                    shown = {k: v for k, v in record.items() if k not in ("stage", "t")}
+                    bar.set_postfix_str(f"{record['stage'][:3]} "
+                                        f"{outputs.format_terms(shown)}", refresh=False)
+                    bar.update(1)
+                n = self.step_index
+                if n % cfg.preview_every == 0 and n < cfg.steps:
+                    write_image(out / "previews" / f"step_{n:06d}.png", self.preview())
+                if n % cfg.checkpoint_every == 0 and n < cfg.steps:
+                    self.save_checkpoint(out)
+                if callback is not None:
+                    callback(n, record, self)
+        except NonFiniteLossError as exc:
+            path = self.save_checkpoint(out)
+            raise NonFiniteLossError(
+                f"{exc}. The last good state (step {self.step_index}) is saved in {path}; "
+                "lower the learning rates (lr_j, lr_w, lr_texture) or sds_config.grad_clip and "
+                "run again with --resume") from exc
+        except KeyboardInterrupt:
+            path = self.save_checkpoint(out)
+            print(f"\ninterrupted: state saved in {path}; continue with --resume")
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+        return self.write_outputs(out)
+
+    def write_outputs(self, out: str | Path) -> dict:
+        """The avatar files, previews, turntable, state for edits, config and metrics."""
+        from hew import metrics as M
+        from hew.io import write_image
+
+        cfg, out = self.config, Path(out)
+        t0 = time.perf_counter()
+        v = self.vertices().double().cpu().numpy()
+        albedo = self.albedo()
+        texture = None if albedo is None else \
+            np.round(albedo.detach().cpu().numpy() * 255).astype(np.uint8)
+        avatar = outputs.avatar_template(self.template, v, texture=texture)
+        outputs.write_avatar(avatar, out)
+        self.template.save_npz(out / TEMPLATE_FILE)
+        outputs.save_checkpoint(out / STATE_FILE, {
+            "format": CHECKPOINT_FORMAT, "mode": cfg.mode,
+            "params": {k: t.detach().cpu().clone() for k, t in self.state.parameters().items()},
+            "texture": None if self.texture_logits is None
+            else self.texture_logits.detach().cpu().clone(),
+            "config": cfg.to_dict()})
+        export_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        write_image(out / "previews" / "final.png", self.preview())
+        if cfg.turntable:
+            outputs.render_turntable(v, self.template.faces, out / "turntable.gif",
+                                     cfg.turntable_frames, cfg.turntable_resolution,
+                                     uv=self.template.uv if texture is not None else None,
+                                     uv_faces=self.template.uv_faces, texture=texture,
+                                     device=self.device)
+        preview_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        f = self.template.faces
+        si = M.self_intersections(v, f)
+        tv = self.template.vertices
+        m: dict[str, Any] = {
+            "prompt": cfg.prompt, "stage": cfg.stage, "template": self.template.name,
+            "mode": cfg.mode, "steps": self.step_index, "parts": cfg.parts,
+            "vertices": int(len(v)), "faces": int(len(f)),
+            "self_intersection": {"ratio": si.ratio, "faces": int(si.face_mask.sum()),
+                                  "pairs": si.num_pairs,
+                                  "template_ratio": M.self_intersection_ratio(tv, f)},
+            "flipped_faces": int(M.flipped_faces(v, f, tv).sum()),
+        }
+        on = self.template.landmarks.faces >= 0
+        if on.any():
+            d = M.landmark_drift(v, f, tv, self.template.landmarks.faces[on],
+                                 self.template.landmarks.barycentric[on])
+            m["landmark_drift"] = {k: d[k] for k in ("mean", "rms", "max", "mean_relative",
+                                                     "max_relative")}
+        m["final_losses"] = _final_losses(self.history)
+        steps = max(self.timing["steps"], 1)
+        m["timings"] = {
+            "optimisation_seconds": self.elapsed,
+            "iteration_ms": 1e3 * self.elapsed / max(self.step_index, 1),
+            "guidance_ms_per_iteration": 1e3 * self.timing["guidance"] / steps,
+            "engine_ms_per_iteration": 1e3 * self.timing["engine"] / steps,
+            "split_synchronized": bool(cfg.profile or self.device.type == "cpu"),
+            "export_seconds": export_s, "preview_seconds": preview_s,
+            "metrics_seconds": time.perf_counter() - t0,
+        }
+        m["device"] = str(self.device)
+        outputs.write_config(out, cfg.to_dict())
+        outputs.write_metrics(out, m)
+        return m
+
+
+def _final_losses(history: list[dict], window: int = 50) -> dict:
+    """Per stage, the mean of each loss term over the last ``window`` steps of that stage."""
+    out: dict = {}
+    for stage in ("geometry", "texture"):
+        rows = [r for r in history if r.get("stage") == stage][-window:]
+        if rows:
+            keys = [k for k in rows[-1] if k not in ("stage", "t")]
+            out[stage] = {k: float(np.mean([r[k] for r in rows if k in r])) for k in keys}
+            out[stage]["steps_averaged"] = len(rows)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Commands as functions
+
+
+def load_avatar(avatar_dir: str | Path) -> tuple[Any, dict, dict]:
+    """An avatar written by generate / edit / texture: ``(template, start, config)`` with the
+    source template (``template.npz``), the start state for ``AvatarPipeline`` ({"mode", "j",
+    "w", "centroids" | "offsets", "texture"}) and the run's config as a dict."""
+    from hew.templates import HeadTemplate
+
+    d = Path(avatar_dir)
+    if not (d / STATE_FILE).exists() or not (d / TEMPLATE_FILE).exists():
+        raise GenerateError(f"{d} is not an avatar written by hew generate (it needs "
+                            f"{STATE_FILE} and {TEMPLATE_FILE})")
+    data = outputs.load_checkpoint(d / STATE_FILE)
+    if data.get("format") != CHECKPOINT_FORMAT:
+        raise GenerateError(f"{d / STATE_FILE}: not a hew avatar state")
+    start = {"mode": data["mode"], **data["params"], "texture": data.get("texture")}
+    return HeadTemplate.load_npz(d / TEMPLATE_FILE), start, data["config"]
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:40] or "edit"
+
+
+def generate(prompt: str, out: str | Path, config: GenerateConfig | None = None, *,
+             template=None, guidance=None, resume: bool = False, force: bool = False,
+             progress: bool = True, callback=None) -> dict:
+    """``hew generate``: a new avatar for ``prompt`` from ``config.template`` (or
+    ``template``, a HeadTemplate). The guidance loads first, so a missing model fails before
+    anything is written. Returns the metrics."""
+    from hew.templates import get_template
+
+    cfg = config or GenerateConfig()
+    if resume:
+        cfg = _resumed_config(out, cfg)
+        if prompt and prompt != cfg.prompt:
+            raise GenerateError(f"the run in {out} is for {cfg.prompt!r}, not {prompt!r}: "
+                                "resume it with its own prompt or start a new --out")
+    elif prompt:
+        cfg = dataclasses.replace(cfg, prompt=prompt)
+    outputs.check_output_dir(out, force, "generate run", GenerateError)
+    guidance = guidance or load_guidance(cfg)
+    template = template if template is not None else get_template(cfg.template)
+    pipe = AvatarPipeline(template, guidance, cfg)
+    return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
+
+
+def _resumed_config(out, cfg: GenerateConfig) -> GenerateConfig:
+    """A resumed run keeps the settings it started with (config.yaml in ``out``)."""
+    path = Path(out) / "config.yaml"
+    if not path.exists():
+        raise GenerateError(f"nothing to resume in {out}: no config.yaml")
+    saved = GenerateConfig.from_yaml(path)
+    saved.device = cfg.device if cfg.device is not None else saved.device
+    return saved
+
+
+def edit(avatar_dir: str | Path, prompt: str, parts: list[str] | str, out: str | Path,
+         config: GenerateConfig | None = None, *, guidance=None, resume: bool = False,
+         force: bool = False, progress: bool = True, callback=None) -> dict:
+    """``hew edit``: re-optimise H only on the faces of ``parts`` of an avatar, for
+    ``prompt`` (geometry only; the texture is kept). Returns the metrics."""
+    template, start, saved = load_avatar(avatar_dir)
+    cfg = config or GenerateConfig.from_preset("edit")
+    if resume:
+        cfg = _resumed_config(out, cfg)
+    else:
+        cfg = dataclasses.replace(cfg, stage="edit", prompt=prompt, parts=parts,
+                                  mode=saved["mode"], template=saved["template"],
+                                  texture_from=1.0, geometry_until=1.0)
+    outputs.check_output_dir(out, force, "edit run", GenerateError)
+    guidance = guidance or load_guidance(cfg)
+    pipe = AvatarPipeline(template, guidance, cfg, start=start)
+    return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
+
+
+def retexture(avatar_dir: str | Path, prompt: str, out: str | Path,
+              config: GenerateConfig | None = None, *, parts: list[str] | str | None = None,
+              from_scratch: bool = False, guidance=None, resume: bool = False,
+              force: bool = False, progress: bool = True, callback=None) -> dict:
+    """``hew texture``: optimise only the albedo map of an avatar (geometry fixed) for
+    ``prompt``, only inside ``parts`` when given. ``from_scratch`` starts from the config's
+    texture init instead of the avatar's albedo. Returns the metrics."""
+    template, start, saved = load_avatar(avatar_dir)
+    cfg = config or GenerateConfig.from_preset("texture")
+    if resume:
+        cfg = _resumed_config(out, cfg)
+    else:
+        cfg = dataclasses.replace(cfg, stage="texture", prompt=prompt, parts=parts,
+                                  mode=saved["mode"], template=saved["template"],
+                                  texture_from=0.0, geometry_until=0.0)
+    if from_scratch:
+        start = {**start, "texture": None}
+    outputs.check_output_dir(out, force, "texture run", GenerateError)
+    guidance = guidance or load_guidance(cfg)
+    pipe = AvatarPipeline(template, guidance, cfg, start=start)
+    return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
