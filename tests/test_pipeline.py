@@ -1,0 +1,350 @@
+"""hew.pipeline and the generate / edit / texture commands, offline: tiny random diffusers models
+written to disk (tests/tiny_models.py) and loaded through the real code path, the built-in
+MakeHuman head rendered at 48 px, a few iterations per run."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from tiny_models import build_tiny_models
+
+from hew import pipeline as P
+from hew.guidance import CONTOUR_GROUPS, GuidanceUnavailable, palette
+from hew.guidance import condition as cond_mod
+from hew.templates import get_template
+
+SMALL = {"resolution": 48, "texture_size": 32, "preview_resolution": 32, "turntable_frames": 2,
+         "turntable_resolution": 32, "preview_every": 1000, "checkpoint_every": 1000,
+         "device": "cpu", "texture_from": 0.5}
+
+
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory):
+    return build_tiny_models(tmp_path_factory.mktemp("tiny_sd"))
+
+
+@pytest.fixture(scope="module")
+def template():
+    return get_template("makehuman")
+
+
+def model_flags(models) -> list[str]:
+    return ["--sd-model", models["base"], "--vae", models["vae"], "--controlnet",
+            models["controlnet"]]
+
+
+def small_config(models, **overrides) -> P.GenerateConfig:
+    return P.GenerateConfig.from_preset("quick", prompt="a goblin", models=dict(models),
+                                        **{**SMALL, **overrides})
+
+
+def small_flags(steps: int) -> list[str]:
+    return ["--steps", str(steps), "--resolution", "48", "--texture-size", "32", "--device",
+            "cpu", "--quiet", "--set", "preview_resolution=32", "--set", "turntable_frames=2",
+            "--set", "turntable_resolution=32"]
+
+
+@pytest.fixture(scope="module")
+def generated(tiny_models, tmp_path_factory):
+    """`hew generate` run for 4 iterations (geometry, geometry, geometry, texture)."""
+    from hew.cli import main
+
+    out = tmp_path_factory.mktemp("gen") / "goblin"
+    args = ["generate", "a goblin", "--out", str(out), *model_flags(tiny_models),
+            *small_flags(4), "--preview-every", "2", "--checkpoint-every", "2"]
+    assert main(args) == 0
+    return out, args
+
+
+# --------------------------------------------------------------------------------------------
+# generate, edit, texture end to end
+
+
+def test_generate_writes_every_output(generated, template):
+    from hew.io import glb_accessor, read_glb, read_image, read_obj
+
+    out, args = generated
+    for name in ("avatar.obj", "avatar.mtl", "albedo.png", "avatar.glb", "landmarks.json",
+                 "parts.json", "config.yaml", "metrics.json", "turntable.gif",
+                 "previews/step_000002.png", "previews/final.png", "checkpoints/step_000002.pt",
+                 P.STATE_FILE, P.TEMPLATE_FILE):
+        assert (out / name).exists(), name
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["steps"] == 4 and m["prompt"] == "a goblin"
+    assert 0.0 <= m["self_intersection"]["ratio"] < 0.05
+    assert m["landmark_drift"]["mean"] >= 0.0
+    assert set(m["final_losses"]) == {"geometry", "texture"}
+    assert {"sds", "landmark", "contour"} <= set(m["final_losses"]["geometry"])
+    for key in ("iteration_ms", "guidance_ms_per_iteration", "engine_ms_per_iteration"):
+        assert m["timings"][key] > 0
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["steps"] == 4 and cfg["resolution"] == 48 and cfg["prompt"] == "a goblin"
+    assert P.GenerateConfig.from_dict(cfg).to_dict() == cfg
+    # the avatar keeps the template's topology, UVs, landmarks and morph targets
+    mesh = read_obj(out / "avatar.obj")
+    assert mesh["vertices"].shape == template.vertices.shape
+    np.testing.assert_array_equal(mesh["faces"], template.faces)
+    assert read_image(out / "albedo.png").shape[:2] == (32, 32)
+    gltf, blob = read_glb(out / "avatar.glb")
+    prim = gltf["meshes"][0]["primitives"][0]
+    assert len(prim["targets"]) == len(template.blendshapes)
+    assert glb_accessor(gltf, blob, prim["targets"][0]["POSITION"]).shape[1] == 3
+    lm = json.loads((out / "landmarks.json").read_text())
+    assert len(lm["ids"]) == len(template.landmarks)
+    # a finished run is not overwritten without --force
+    from hew.cli import main
+
+    assert main(args) == 1
+
+
+def _vector_field(avatar_dir) -> np.ndarray:
+    _, start, _ = P.load_avatar(avatar_dir)
+    return (start["w"][:, :, None] * start["j"]).numpy()
+
+
+def test_edit_changes_only_the_chosen_parts(generated, tiny_models, template, tmp_path):
+    from hew.cli import main
+
+    src, _ = generated
+    out = tmp_path / "long_nose"
+    args = ["edit", str(src), "--prompt", "a goblin with a long nose", "--parts", "nose,ears",
+            "--out", str(out), *model_flags(tiny_models), *small_flags(2),
+            "--set", "lr_j=0.05", "--set", "lr_w=0.05"]
+    assert main(args) == 0
+    for name in ("avatar.obj", "albedo.png", "avatar.glb", "metrics.json", "previews/final.png"):
+        assert (out / name).exists(), name
+    before, after = _vector_field(src), _vector_field(out)
+    inside = template.part_mask(["nose", "ears"])
+    np.testing.assert_array_equal(after[~inside], before[~inside])
+    changed = np.abs(after - before).reshape(len(inside), -1).max(1) > 1e-6
+    assert changed[inside].mean() > 0.5
+    # the texture is kept
+    _, s0, _ = P.load_avatar(src)
+    _, s1, _ = P.load_avatar(out)
+    assert torch.equal(s0["texture"], s1["texture"])
+    assert json.loads((out / "metrics.json").read_text())["parts"] == ["nose", "ears"]
+
+
+def test_texture_only_in_a_region(generated, tiny_models, template, tmp_path):
+    from hew.cli import main
+
+    src, _ = generated
+    out = tmp_path / "red_lips"
+    args = ["texture", str(src), "--prompt", "a goblin with red lips", "--parts", "lips",
+            "--out", str(out), *model_flags(tiny_models), *small_flags(2),
+            "--set", "lr_texture=0.2"]
+    assert main(args) == 0
+    _, s0, _ = P.load_avatar(src)
+    _, s1, _ = P.load_avatar(out)
+    for k in ("j", "w", "centroids"):  # geometry fixed
+        assert torch.equal(s0[k], s1[k]), k
+    region = P.uv_region_mask(template, template.part_mask("lips"), 32)[..., 0].bool()
+    assert 0 < int(region.sum()) < region.numel() // 2
+    diff = (s1["texture"] - s0["texture"]).abs().amax(-1)
+    assert float(diff[~region].max()) == 0.0
+    assert float(diff[region].max()) > 1e-3
+    from hew.io import read_obj
+
+    np.testing.assert_array_equal(read_obj(out / "avatar.obj")["vertices"],
+                                  read_obj(src / "avatar.obj")["vertices"])
+
+
+# --------------------------------------------------------------------------------------------
+# Gradients, resume, NaN stop
+
+
+def test_gradients_reach_j_w_and_texture(tiny_models, template):
+    cfg = small_config(tiny_models, steps=2, normal_probability=0.0)
+    pipe = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+    assert pipe.stage_of(0) == "geometry" and pipe.stage_of(1) == "texture"
+    j0 = pipe.state.j.detach().clone()
+    record = pipe.step()
+    assert record["stage"] == "geometry" and math.isfinite(record["sds"])
+    for name in ("j", "w"):
+        g = getattr(pipe.state, name).grad
+        assert g is not None and torch.isfinite(g).all() and float(g.abs().max()) > 0, name
+    assert not torch.equal(pipe.state.j.detach(), j0)
+    t0 = pipe.texture_logits.detach().clone()
+    record = pipe.step()
+    assert record["stage"] == "texture"
+    g = pipe.texture_logits.grad
+    assert torch.isfinite(g).all() and float(g.abs().max()) > 0
+    assert not torch.equal(pipe.texture_logits.detach(), t0)
+
+
+def test_resume_continues_exactly(tiny_models, template, tmp_path):
+    """Interrupted after step 2 (its checkpoint written) and resumed in a new pipeline with a
+    new guidance: the same parameters, texture and history as one run straight through."""
+    cfg = small_config(tiny_models, steps=4, checkpoint_every=2, turntable=False)
+    straight = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+    straight.run(tmp_path / "a", progress=False)
+
+    class Interrupt(Exception):
+        pass
+
+    def stop(step, record, pipe):
+        if step == 2:
+            raise Interrupt
+
+    first = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+    with pytest.raises(Interrupt):
+        first.run(tmp_path / "b", progress=False, callback=stop)
+    assert not (tmp_path / "b" / "metrics.json").exists()
+    with pytest.raises(P.GenerateError, match="resume"):
+        P.AvatarPipeline(template, P.load_guidance(cfg), cfg).run(tmp_path / "b",
+                                                                   progress=False)
+    resumed = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+    resumed.run(tmp_path / "b", resume=True, progress=False)
+    a, b = straight.state_dict(), resumed.state_dict()
+    assert a["step"] == b["step"] == 4
+    for k in a["params"]:
+        assert torch.equal(a["params"][k], b["params"][k]), k
+    assert [r["stage"] for r in a["history"]] == ["geometry"] * 3 + ["texture"]
+    assert [{k: v for k, v in r.items()} for r in a["history"]] == b["history"]
+    assert torch.equal(a["contour"]["reference"], b["contour"]["reference"])
+
+
+def test_nan_stops_with_the_last_good_state(tiny_models, template, tmp_path):
+    cfg = small_config(tiny_models, steps=5, turntable=False)
+    guidance = P.load_guidance(cfg)
+
+    def poisoned(images, condition, azimuth, elevation, step, total):
+        loss, info = guidance(images, condition, azimuth, elevation, step, total)
+        return (loss * math.nan if step == 2 else loss), info
+
+    poisoned.resolution = guidance.resolution
+    poisoned.generator = guidance.generator
+    pipe = P.AvatarPipeline(template, poisoned, cfg)
+    with pytest.raises(P.NonFiniteLossError, match="step 2"):
+        pipe.run(tmp_path, progress=False)
+    assert not (tmp_path / "metrics.json").exists()
+    saved = sorted((tmp_path / P.CHECKPOINT_DIR).glob("step_*.pt"))
+    assert [p.name for p in saved] == ["step_000002.pt"]
+    data = torch.load(saved[0], weights_only=True)
+    assert data["step"] == 2 and len(data["history"]) == 2
+    for k, v in pipe.state.parameters().items():  # the failed step changed nothing
+        assert torch.isfinite(v).all() and torch.equal(data["params"][k], v.detach()), k
+
+
+# --------------------------------------------------------------------------------------------
+# The ControlNet condition
+
+
+def _first_group(mediapipe_id: int) -> int:
+    for g, (_, connections, _) in enumerate(CONTOUR_GROUPS):
+        if any(mediapipe_id in e for e in connections):
+            return g
+    return -1
+
+
+def _ray_visible(template, eye: np.ndarray, points: np.ndarray, tol: float) -> np.ndarray:
+    """Independent visibility: the first hit of the ray from the eye to each point (libigl's
+    ray-mesh intersection) is not nearer than the point."""
+    import igl
+
+    out = np.zeros(len(points), bool)
+    v, f = template.vertices, template.faces.astype(np.int64)
+    for i, p in enumerate(points):
+        d = p - eye
+        dist = np.linalg.norm(d)
+        hits = igl.ray_mesh_intersect(eye.astype(np.float64), (d / dist).astype(np.float64), v, f)
+        first = min((h[1] for h in hits), default=math.inf) if hits else math.inf
+        out[i] = first >= dist - tol
+    return out
+
+
+@pytest.mark.parametrize("azimuth", [0.0, 35.0, 180.0])
+def test_condition_colours_and_hidden_landmarks(template, azimuth):
+    from hew import render
+    from hew.outputs import framing_cameras
+
+    size = 256
+    verts = torch.as_tensor(template.vertices, dtype=torch.float32)
+    faces = torch.as_tensor(template.faces, dtype=torch.int32)
+    cams = framing_cameras(template.vertices, [azimuth], elevation=5.0)
+    rast = render.rasterize(cams.clip_positions(verts), faces, size)
+    diag = float(np.linalg.norm(np.ptp(template.vertices, axis=0)))
+    image, pixels, visible = P.landmark_condition(template, verts, cams, rast, size,
+                                                  tolerance=0.01 * diag)
+    assert image.shape == (1, size, size, 3) and pixels.shape == (1, 478, 2)
+    rgb = (image[0].numpy() * 255).round().astype(int)
+    assert {tuple(c) for c in rgb.reshape(-1, 3)} <= {tuple(c) for c in palette().tolist()}
+    # visibility agrees with ray casting against the mesh
+    rows = template.landmarks.ids
+    on_surface = template.landmarks.faces >= 0
+    ids = rows[on_surface]
+    points = template.landmark_positions()[on_surface]
+    reference = _ray_visible(template, cams.eye[0].numpy().astype(np.float64), points,
+                             0.01 * diag)
+    got = visible[0, torch.as_tensor(ids.astype(np.int64))].numpy()
+    assert (got == reference).mean() > 0.95, (got == reference).mean()
+    if azimuth == 180.0:  # from behind: at most a few face-oval points at the silhouette
+        assert got.mean() < 0.05
+        drawn = {tuple(c) for c in rgb.reshape(-1, 3)}
+        assert drawn <= {(0, 0, 0), CONTOUR_GROUPS[0][2]}
+        return
+    assert got.mean() > 0.6
+    # each drawn landmark's pixel holds its group's colour (or a group drawn later over it)
+    pupils = pixels[0, [cond_mod.RIGHT_PUPIL, cond_mod.LEFT_PUPIL]].numpy()
+    shown = visible[0].numpy()
+    exact = checked = 0
+    for i in ids[got]:
+        g = _first_group(int(i))
+        if g < 0 or not any(shown[a] and shown[b] for a, b in CONTOUR_GROUPS[g][1]
+                            if i in (a, b)):
+            continue  # no line of its group reaches it (the other end is hidden)
+        x, y = np.floor(pixels[0, i].numpy()).astype(int)
+        if np.abs(pupils - [x, y]).max(1).min() <= 3:
+            continue  # under a pupil square, drawn last
+        colour = tuple(rgb[y, x])
+        allowed = {c for _, _, c in CONTOUR_GROUPS[g:]}
+        assert colour in allowed, (int(i), colour)
+        exact += colour == CONTOUR_GROUPS[g][2]
+        checked += 1
+    assert checked > 50 and exact / checked > 0.9, (exact, checked)
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration and the offline message
+
+
+def test_config_yaml_overrides_and_errors(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump({"preset": "quick", "prompt": "an elf", "lr_j": 0.02,
+                                    "sds_config": {"guidance_scale": 50}}))
+    cfg = P.GenerateConfig.from_yaml(path, seed=3)
+    assert (cfg.steps, cfg.lr_j, cfg.seed, cfg.prompt) == (3000, 0.02, 3, "an elf")
+    cfg = cfg.with_overrides(["sds_config.anneal=linear", "azimuth_range=[-90, 90]",
+                              "parts=nose,ears"])
+    assert cfg.sds_config == {"guidance_scale": 50, "anneal": "linear"}
+    assert cfg.azimuth_range == (-90.0, 90.0) and cfg.parts == ["nose", "ears"]
+    assert P.GenerateConfig.from_preset("paper").steps == 20000
+    for bad, words in ((["lr_j=-1"], "lr_j"), (["bogus=1"], "unknown"), (["steps"], "KEY=VALUE"),
+                       (["mode=xyz"], "mode"), (["geometry_until=0.2"], "optimise nothing"),
+                       (["fov_range=[50, 10]"], "fov_range")):
+        with pytest.raises(P.GenerateError, match=words):
+            cfg.with_overrides(bad)
+
+
+def test_offline_message_and_nothing_written(monkeypatch, tmp_path, capsys):
+    from hew.cli import main
+
+    for name in ("HEW_SD_MODEL", "HEW_SD_VAE", "HEW_CONTROLNET", "HEW_ALLOW_DOWNLOAD"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty_cache"))
+    out = tmp_path / "goblin"
+    with pytest.raises(GuidanceUnavailable):
+        P.generate("a goblin", out, P.GenerateConfig.from_preset("quick", device="cpu"))
+    assert main(["generate", "a goblin", "--out", str(out), "--device", "cpu", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "hew generate: error:" in err
+    for needed in ("SG161222/Realistic_Vision_V5.1_noVAE", "CrucibleAI/ControlNetMediaPipeFace",
+                   "HEW_SD_MODEL", "local copy"):
+        assert needed in err, needed
+    assert not out.exists()
