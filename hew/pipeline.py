@@ -611,20 +611,23 @@ class AvatarPipeline:
         fov = self.rng.uniform(*cfg.fov_range)
         fit = self.radius / math.sin(math.radians(fov) * 0.5)
         r0, r1 = (fit * cfg.distance_range[0], fit * cfg.distance_range[1])
+        # built on the host (so the lights below need no read-back from the GPU), then moved
         return sample_orbit_cameras(
             batch, self.rng, cfg.azimuth_range, cfg.elevation_range, (r0, r1), (fov, fov),
             target=tuple(self.center), target_jitter=cfg.target_jitter * self.diag,
             near=max(r0 - 2 * self.radius, 1e-3 * r0) * 0.5, far=(r1 + 2 * self.radius) * 2,
-            device=self.device)
+            device="cpu")
 
     def condition(self, vertices: torch.Tensor, cameras, rast: torch.Tensor) -> torch.Tensor:
         """The ControlNet condition [B, R, R, 3] at the guidance's resolution R."""
+        cfg = self.config
         size = int(getattr(self.guidance, "resolution", rast.shape[1]))
-        h = rast.shape[1]
-        fov = float(cameras.fov_y.max()) if cameras.fov_y is not None else 45.0
-        dist = float(torch.linalg.norm(cameras.eye - cameras.eye.new_tensor(self.center),
-                                       dim=-1).max())
-        pixel = 2.0 * dist * math.tan(math.radians(fov) * 0.5) / h
+        # Visibility tolerance: 1 % of the head plus two pixel footprints at the farthest
+        # camera the settings allow (from the settings, so nothing is read back from the GPU).
+        fov_lo, fov_hi = cfg.fov_range
+        dist = self.radius / math.sin(math.radians(min(fov_lo, 30.0)) * 0.5) * max(
+            cfg.distance_range[1], 1.05)
+        pixel = 2.0 * dist * math.tan(math.radians(max(fov_hi, 30.0)) * 0.5) / rast.shape[1]
         tolerance = 0.01 * self.diag + 2.0 * pixel
         return landmark_condition(self.template, vertices, cameras, rast, size, tolerance,
                                   self.lm_ids, self.lm_weights)[0]
@@ -646,6 +649,7 @@ class AvatarPipeline:
         t_start = time.perf_counter()
         cams = self.sample_cameras(cfg.views_per_step)
         light = render.random_light_directions(cams, self.rng, cfg.light_angle)
+        cams, light = cams.to(self.device), light.to(self.device)
         if geometry:
             self.geometry_optimizer.zero_grad(set_to_none=True)
             verts = self.state.vertices().float()

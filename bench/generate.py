@@ -1,0 +1,169 @@
+"""Cost of one text-to-avatar iteration (``hew.pipeline.AvatarPipeline.step``) with
+SD 1.5-architecture UNet, ControlNet and VAE at random init (the arithmetic of Realistic Vision
+5.1 + ControlNetMediaPipeFace; nothing is downloaded) on the built-in MakeHuman head.
+
+    python bench/generate.py [--device cuda] [--variants eager channels_last compile]
+    python bench/generate.py --size tiny --device cpu --steps 3 --warmup 1   # does it run
+
+One geometry iteration = sample cameras -> Poisson solve (H = W J) -> render (normals or a
+uniform albedo) -> the MediaPipe-face condition from the projected landmarks -> SDS (VAE encode
+with gradient, ControlNet + UNet with classifier-free guidance, backward through the encoder)
+-> the engine's backward (rasterizer, Poisson adjoint) with L_lmk and L_op (which renders the
+contour reference) -> NaN check, Adam, symmetry. A texture iteration renders the fixed mesh
+with the albedo map instead and steps the texture's Adam.
+
+Columns (milliseconds, medians over ``--steps`` iterations after ``--warmup``):
+  geo_ms / tex_ms     a geometry / texture iteration, synchronised only at its end (throughput)
+  guidance_ms         the SDS call and its backward to the images (synchronised phases)
+  engine_ms           everything else: cameras, solve, render, condition, regularizers, the
+                      engine's backward, optimiser, symmetry (synchronised phases)
+  20k_min             20,000 iterations at the default schedule (the first half geometry, then
+                      geometry and texture alternating) in minutes
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from generate_guidance import build_models, sync  # noqa: E402
+
+from hew.guidance import SDSConfig, SDSGuidance  # noqa: E402
+from hew.guidance.sds import _import_diffusion_libraries  # noqa: E402
+from hew.pipeline import AvatarPipeline, GenerateConfig  # noqa: E402
+from hew.templates import get_template  # noqa: E402
+
+VARIANTS = ("eager", "channels_last", "compile", "compile_cl")
+
+
+def time_steps(pipe: AvatarPipeline, first_step: int, stride: int, count: int, device,
+               profile: bool) -> dict:
+    """Median ms of ``count`` iterations starting at ``first_step`` every ``stride`` steps;
+    with ``profile`` the guidance / engine split of each."""
+    pipe.config.profile = profile
+    totals, guidance, engine = [], [], []
+    for k in range(count):
+        pipe.step_index = first_step + k * stride
+        g0, e0 = pipe.timing["guidance"], pipe.timing["engine"]
+        sync(device)
+        t = time.perf_counter()
+        pipe.step()
+        sync(device)
+        totals.append(1e3 * (time.perf_counter() - t))
+        guidance.append(1e3 * (pipe.timing["guidance"] - g0))
+        engine.append(1e3 * (pipe.timing["engine"] - e0))
+    out = {"ms": statistics.median(totals)}
+    if profile:
+        out.update(guidance_ms=statistics.median(guidance), engine_ms=statistics.median(engine))
+    return out
+
+
+def measure(variant: str, parts, template, args, device, dtype) -> dict:
+    unet, controlnet, vae, scheduler, dim = parts
+    channels_last = variant in ("channels_last", "compile_cl")
+    memory_format = torch.channels_last if channels_last else torch.contiguous_format
+    for m in (unet, controlnet, vae):
+        m.to(memory_format=memory_format)
+    torch._dynamo.reset()
+    sds = SDSConfig(dtype=str(dtype).removeprefix("torch."), channels_last=channels_last,
+                    compile=variant.startswith("compile"))
+    guidance = SDSGuidance(unet, vae, scheduler, controlnet, config=sds, device=device)
+    emb = torch.randn(4, 77, dim, generator=torch.Generator().manual_seed(1))
+    guidance.set_text_embeddings(emb, torch.randn(1, 77, dim,
+                                                  generator=torch.Generator().manual_seed(2)))
+    cfg = GenerateConfig(prompt="a goblin", resolution=args.resolution,
+                         views_per_step=args.views, texture_size=args.texture_size,
+                         device=str(device), steps=20000)
+    pipe = AvatarPipeline(template, guidance, cfg)
+    row: dict = {"variant": variant, "views": args.views, "resolution": args.resolution}
+    try:
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        t0 = time.perf_counter()
+        time_steps(pipe, 0, 1, args.warmup, device, False)  # geometry warm-up (compiles)
+        time_steps(pipe, 10001, 2, args.warmup, device, False)  # texture warm-up
+        row["warmup_s"] = round(time.perf_counter() - t0, 1)
+        geo = time_steps(pipe, 100, 1, args.steps, device, False)
+        tex = time_steps(pipe, 10001, 2, args.steps, device, False)
+        geo_p = time_steps(pipe, 200, 1, args.steps, device, True)
+        tex_p = time_steps(pipe, 12001, 2, args.steps, device, True)
+        row.update(geo_ms=round(geo["ms"], 2), tex_ms=round(tex["ms"], 2),
+                   geo_guidance_ms=round(geo_p["guidance_ms"], 2),
+                   geo_engine_ms=round(geo_p["engine_ms"], 2),
+                   tex_guidance_ms=round(tex_p["guidance_ms"], 2),
+                   tex_engine_ms=round(tex_p["engine_ms"], 2))
+        n = cfg.steps
+        geo_steps = n * cfg.texture_from + n * (1 - cfg.texture_from) / 2
+        tex_steps = n - geo_steps
+        row["20k_min"] = round((geo_steps * geo["ms"] + tex_steps * tex["ms"]) / 6e4, 1)
+        if device.type == "cuda":
+            row["peak_gib"] = round(torch.cuda.max_memory_allocated(device) / 2**30, 2)
+    except Exception as exc:  # noqa: BLE001 - report the failure in the table, keep going
+        row["error"] = f"{type(exc).__name__}: {str(exc)[:300]}"
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--size", choices=("full", "tiny"), default="full")
+    ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=["eager", "channels_last",
+                                                                        "compile"])
+    ap.add_argument("--resolution", type=int, default=512, help="render size (512)")
+    ap.add_argument("--views", type=int, default=1, help="views per iteration (1)")
+    ap.add_argument("--texture-size", type=int, default=1024)
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=20, help="timed iterations per column")
+    ap.add_argument("--json", default="generate.json")
+    args = ap.parse_args()
+
+    device = torch.device(args.device)
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda:0")
+    dtype = torch.float16 if device.type == "cuda" else torch.float32
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+        torch.backends.cudnn.benchmark = True
+    diffusers, _ = _import_diffusion_libraries()
+    diffusers.utils.logging.set_verbosity_error()
+    template = get_template("makehuman")
+    t0 = time.perf_counter()
+    parts = build_models(args.size, device, dtype)
+    env = {
+        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "torch": torch.__version__, "diffusers": diffusers.__version__, "dtype": str(dtype),
+        "size": args.size, "template": f"{template.name} ({template.num_vertices} vertices, "
+        f"{template.num_faces} faces)", "texture_size": args.texture_size,
+        "build_s": round(time.perf_counter() - t0, 1),
+    }
+    print(json.dumps(env))
+    rows = []
+    for variant in args.variants:
+        row = measure(variant, parts, template, args, device, dtype)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    header = ["variant", "geo_ms", "tex_ms", "geo_guidance_ms", "geo_engine_ms",
+              "tex_guidance_ms", "tex_engine_ms", "20k_min", "peak_gib", "warmup_s"]
+    print()
+    print(" ".join(f"{h:>15}" for h in header))
+    for row in rows:
+        if "error" in row:
+            print(f"{row['variant']:>15}  error: {row['error'][:100]}")
+            continue
+        print(" ".join(f"{row.get(h, '-')!s:>15}" for h in header))
+    Path(args.json).write_text(json.dumps({"env": env, "rows": rows}, indent=2))
+    print(f"\nwrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
