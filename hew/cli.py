@@ -632,5 +632,90 @@ def _run_texture(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- hew bench -------------------------------------------------------------------------------
+
+BENCH_JSON_DOC = """\
+Stages (keys of stages_ms, in order): jacobians (H = W J), divergence, poisson_forward,
+raster (vertex normals, projection, rasterize, interpolate, antialias), regularizers (guidance
+stand-in, opacity, landmark, symmetry), regularizers_backward, raster_backward,
+poisson_adjoint, divergence_backward, jacobians_backward. Times in milliseconds, medians over
+--repeats; stages are synchronised before and after, iterations only at the end.
+
+JSON keys (schema "hew.bench/1"):
+  schema        "hew.bench/1"
+  device        {name, alias, warp, torch}
+  mesh          {template, vertices, faces, components}
+  config        the settings run (hew.bench.BenchConfig fields)
+  stages        the stage names, in order
+  hew           {solver, setup_ms, stages_ms {stage: ms}, stages_total_ms, iteration_ms (one
+                tape, eager), graph_ms (one CUDA graph; null without CUDA), graph_throughput_ms
+                (back-to-back replays), poisson_rel_residual, loss {guidance, opacity,
+                landmark, symmetry, total}}; on CUDA also graph_matches_eager
+                {vertices_rel_diff, grad_w_rel_diff}
+  reference     null (--no-reference) or {rasterizer, rasterizer_note (null, or why
+                nvdiffrast was not used), solver, setup_ms, factor_ms, stages_ms,
+                stages_total_ms, iteration_ms, loss}
+  comparison    null or {hew_timing ("graph_ms" or "iteration_ms"), speedup (reference
+                iteration_ms / that hew time), vertices_max_abs_diff, vertices_max_rel_diff
+                (over the mesh size), grad_w_rel_diff (|g_hew - g_ref| / |g_ref| of d loss / d W),
+                loss_rel_diff, same_rasterizer}
+  goals         {graph_ms_max 1.5, speedup_min 3.0, graph_ms_met, speedup_met} (null: not
+                measured here)
+"""
+
+
+@_command("bench", "Time one geometry iteration per stage and as one CUDA graph, beside a "
+          "TextDeformer-style reference.")
+def _add_bench(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = BENCH_JSON_DOC
+    p.add_argument("--device", help="cuda or cpu (default: cuda when present)")
+    p.add_argument("--json", action="store_true", help="print JSON (keys below)")
+    p.add_argument("--out", metavar="FILE", help="also write the JSON report to FILE")
+    p.add_argument("--quick", action="store_true",
+                   help="small images, few repeats (the default on CPU)")
+    p.add_argument("--template", default="makehuman", help="template name or file (makehuman)")
+    p.add_argument("--views", type=int, help="views rendered per iteration (4)")
+    p.add_argument("--resolution", type=int, help="image size (512; quick: 96)")
+    p.add_argument("--repeats", type=int, help="timed repeats (50; quick: 3)")
+    p.add_argument("--warmup", type=int, help="untimed iterations first (3; quick: 1)")
+    p.add_argument("--solver", choices=["auto", "cg", "cholesky"],
+                   help="hew's Poisson solver (auto: cg on CUDA, cholesky on CPU)")
+    p.add_argument("--cg-iterations", type=int, help="fixed CG iterations (2)")
+    p.add_argument("--preconditioner", choices=["auto", "inverse", "jacobi"],
+                   help="CG preconditioner (auto: the dense inverse on CUDA)")
+    p.add_argument("--antialias-walk", type=int, help="antialias max_walk (8; 0 = nvdiffrast's)")
+    p.add_argument("--no-reference", action="store_true", help="time hew only")
+    p.add_argument("--no-nvdiffrast", action="store_true",
+                   help="reference rasterizes with hew's torch ops even when nvdiffrast imports")
+    p.add_argument("--seed", type=int, help="seed of W's noise and the guidance gradient (0)")
+    p.set_defaults(run=_run_bench)
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from hew.bench import BenchConfig, format_table, run_bench
+    from hew.device import resolve_device
+
+    device = resolve_device(args.device)
+    quick = args.quick or device.is_cpu
+    flags = {"template": args.template, "views": args.views, "resolution": args.resolution,
+             "repeats": args.repeats, "warmup": args.warmup, "solver": args.solver,
+             "cg_iterations": args.cg_iterations, "preconditioner": args.preconditioner,
+             "antialias_walk": args.antialias_walk, "seed": args.seed}
+    flags = {k: v for k, v in flags.items() if v is not None}
+    flags["reference"] = not args.no_reference
+    flags["nvdiffrast"] = not args.no_nvdiffrast
+    cfg = BenchConfig.quick(**flags) if quick else BenchConfig(**flags)
+    report = run_bench(cfg, device, log=lambda line: print(line, file=sys.stderr, flush=True))
+    text = json.dumps(report, indent=2)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    print(text if args.json else format_table(report))
+    return 0
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,131 @@
+"""``hew bench``: the quick CPU run and its JSON contract, and the cross-check that hew's
+iteration (Warp tapes; on CUDA one graph) and the TextDeformer-style reference (eager torch,
+igl.grad, cholespy) compute the same vertices, loss and d loss / d W. Not a timing test."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from hew import bench
+from hew.cli import main
+
+
+def _bench_cli(capsys, *args):
+    code = main(["bench", *map(str, args)])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_quick_cpu_json_has_the_documented_keys(capsys):
+    code, out, err = _bench_cli(capsys, "--device", "cpu", "--quick", "--json",
+                                "--resolution", 48, "--repeats", 1, "--warmup", 0)
+    assert code == 0, err
+    report = json.loads(out)
+    # The documented keys (hew.cli.BENCH_JSON_DOC) are a contract: nothing more, nothing less.
+    assert set(report) == {"schema", "device", "mesh", "config", "stages", "hew", "reference",
+                           "comparison", "goals"}
+    assert report["schema"] == "hew.bench/1"
+    assert set(report["device"]) == {"name", "alias", "warp", "torch"}
+    assert report["mesh"] == {"template": "makehuman", "vertices": 4200, "faces": 8356,
+                              "components": 1}
+    assert report["stages"] == list(bench.STAGES)
+    assert report["config"]["resolution"] == 48 and report["config"]["views"] == 4
+    h, r, c = report["hew"], report["reference"], report["comparison"]
+    assert set(h) == {"solver", "setup_ms", "stages_ms", "stages_total_ms", "iteration_ms",
+                      "graph_ms", "graph_throughput_ms", "poisson_rel_residual", "loss"}
+    assert set(r) == {"rasterizer", "rasterizer_note", "solver", "setup_ms", "factor_ms",
+                      "stages_ms", "stages_total_ms", "iteration_ms", "loss"}
+    assert set(c) == {"hew_timing", "speedup", "vertices_max_abs_diff",
+                      "vertices_max_rel_diff", "grad_w_rel_diff", "loss_rel_diff",
+                      "same_rasterizer"}
+    assert set(report["goals"]) == {"graph_ms_max", "speedup_min", "graph_ms_met",
+                                    "speedup_met"}
+    for side in (h, r):
+        assert list(side["stages_ms"]) == list(bench.STAGES)
+        assert all(v > 0 for v in side["stages_ms"].values())
+        assert side["iteration_ms"] > 0
+        assert set(side["loss"]) == {"guidance", "opacity", "landmark", "symmetry", "total"}
+    # No CUDA here: no graph, and the reference says plainly that it did not use nvdiffrast.
+    assert h["graph_ms"] is None and report["goals"]["graph_ms_met"] is None
+    assert r["rasterizer"] == "hew.render torch ops" and "nvdiffrast" in r["rasterizer_note"]
+    assert c["hew_timing"] == "iteration_ms" and c["same_rasterizer"] is True
+    # The cross-check on the built-in head (cholespy on both sides on the CPU).
+    assert c["vertices_max_rel_diff"] < 1e-5
+    assert c["grad_w_rel_diff"] < 1e-2
+    assert c["loss_rel_diff"] < 1e-3
+    assert h["poisson_rel_residual"] < 1e-4
+    # The table names every stage and the rasterizer note.
+    table = bench.format_table(report)
+    for name in bench.STAGES:
+        assert bench.STAGE_LABELS[name] in table
+    assert "nvdiffrast needs CUDA" in table and "speedup" in table
+
+
+def _mirrored_spheres(rng):
+    """Two icospheres mirrored across x = 0 (two components, an exact mirror map), with
+    landmarks on random faces: a small template for the CG cross-check."""
+    from hew.templates import HeadTemplate, Landmarks
+
+    s = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    a = np.asarray(s.vertices) * [1.0, 1.2, 0.9] + [0.7, 0.05, 0.0]
+    fa = np.asarray(s.faces)
+    b = a * [-1.0, 1.0, 1.0]
+    fb = fa[:, [0, 2, 1]] + len(a)  # reflection flips the winding: flip it back
+    v = np.vstack([a, b])
+    f = np.vstack([fa, fb]).astype(np.int32)
+    n = len(a)
+    mirror = np.concatenate([np.arange(n) + n, np.arange(n)])
+    lf = rng.choice(len(f), 24, replace=False)
+    bary = rng.dirichlet(np.ones(3), size=24)
+    return HeadTemplate(name="spheres", vertices=v, faces=f, mirror=mirror,
+                        landmarks=Landmarks(np.arange(24), lf, bary))
+
+
+def test_cg_iteration_matches_reference(device, rng):
+    """The engine's CG path (dense-inverse preconditioner, fixed iterations, tape adjoint;
+    on CUDA the captured graph) against the reference, term by term."""
+    template = _mirrored_spheres(rng)
+    cfg = bench.BenchConfig.quick(resolution=40, repeats=1, warmup=0, solver="cg",
+                                  preconditioner="inverse", cg_iterations=2, w_noise=0.1,
+                                  seed=int(rng.integers(1 << 30)), nvdiffrast=False)
+    report = bench.run_bench(cfg, device, template=template)
+    h, c = report["hew"], report["comparison"]
+    assert report["mesh"]["components"] == 2
+    assert h["solver"].startswith("cg, 2 fixed iterations [inverse]")
+    assert h["poisson_rel_residual"] < 1e-4
+    for term, value in report["reference"]["loss"].items():
+        assert h["loss"][term] == pytest.approx(value, rel=2e-3, abs=1e-9), term
+    assert report["reference"]["loss"]["symmetry"] > 0  # W's noise breaks the mirror symmetry
+    assert c["vertices_max_rel_diff"] < 1e-5
+    assert c["grad_w_rel_diff"] < 1e-2
+    if device.startswith("cuda"):
+        assert h["graph_ms"] > 0
+        assert h["graph_matches_eager"]["vertices_rel_diff"] < 1e-5
+        assert h["graph_matches_eager"]["grad_w_rel_diff"] < 1e-3
+
+
+def test_staged_tapes_and_one_tape_agree(rng):
+    """Per-stage tapes (how stages are timed) give the gradient of the single tape."""
+    import torch
+
+    template = _mirrored_spheres(rng)
+    cfg = bench.BenchConfig.quick(resolution=32, w_noise=0.1)
+    problem = bench.build_problem(template, cfg, torch.device("cpu"))
+    it = bench.HewIteration(problem, bench.wp.get_device("cpu"), solver="cholesky")
+    it.iteration()
+    one_tape = it.grad_w()
+    timer: dict = {}
+    it.run_staged(timer)
+    assert list(timer) == list(bench.STAGES)
+    staged = it.grad_w()
+    assert np.abs(one_tape).max() > 0
+    np.testing.assert_allclose(staged, one_tape, rtol=1e-5, atol=1e-7 * np.abs(one_tape).max())
+
+
+def test_bad_settings_are_reported(capsys):
+    with pytest.raises(bench.BenchError, match="resolution must be positive"):
+        bench.run_bench(bench.BenchConfig(resolution=0), "cpu")
+    code, _, err = _bench_cli(capsys, "--device", "cpu", "--repeats", 0)
+    assert code == 1 and "repeats must be positive" in err
