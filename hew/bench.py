@@ -784,7 +784,7 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
     say(f"problem: {template.name}, {cfg.views} views at {cfg.resolution}²")
     problem = build_problem(template, cfg, tdev)
 
-    say("hew: set-up (operators, dense inverse, renderer)")
+    say("hew: set-up (operators, solver, renderer)")
     t0 = time.perf_counter()
     hew = HewIteration(problem, dev, cfg.solver, cfg.cg_iterations, cfg.preconditioner,
                        cfg.antialias_walk)
