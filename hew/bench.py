@@ -765,7 +765,7 @@ def _torch_device(device) -> torch.device:
 
 def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
               log: Callable[[str], None] | None = None) -> dict:
-    """Run the benchmark and return the report (keys in ``REPORT_KEYS``; see ``hew bench -h``).
+    """Run the benchmark and return the report (keys: ``hew.cli.BENCH_JSON_DOC``, ``hew bench -h``).
 
     ``template``: a ``HeadTemplate`` (default: ``get_template(cfg.template)``); ``log``: called
     with a line per phase (progress on stderr in the CLI).
