@@ -886,9 +886,11 @@ class AvatarPipeline:
         elif existing and not force:
             raise GenerateError(f"{out} holds a run in progress ({existing[-1].name}); pass "
                                 "--resume to continue it or --force to start over")
-        elif force and folder.exists():
+        elif force:
             for old in existing:
                 old.unlink()
+            # the old run's marker goes now: an interrupted new run must not look finished
+            (out / outputs.FINISHED_MARKER).unlink(missing_ok=True)
         (out / "previews").mkdir(parents=True, exist_ok=True)
         outputs.write_config(out, cfg.to_dict())
         bar = outputs.progress_bar(cfg.steps, progress, cfg.stage, initial=self.step_index)
@@ -966,6 +968,7 @@ class AvatarPipeline:
                                   "pairs": si.num_pairs,
                                   "template_ratio": M.self_intersection_ratio(tv, f)},
             "flipped_faces": int(M.flipped_faces(v, f, tv).sum()),
+            "symmetrized": self.face_mirror is not None,
         }
         on = self.template.landmarks.faces >= 0
         if on.any():
