@@ -19,6 +19,10 @@ Columns (milliseconds, medians over ``--steps`` iterations after ``--warmup``):
                       engine's backward, optimiser, symmetry (synchronised phases)
   20k_min             20,000 iterations at the default schedule (the first half geometry, then
                       geometry and texture alternating) in minutes
+
+Variants: eager (fp16 on CUDA, diffusers' SDPA attention), channels_last, compile
+(torch.compile of UNet and ControlNet), compile_cl (both), compile_graphs (torch.compile
+mode="reduce-overhead": CUDA graphs).
 """
 
 from __future__ import annotations
@@ -42,7 +46,21 @@ from hew.guidance.sds import _import_diffusion_libraries  # noqa: E402
 from hew.pipeline import AvatarPipeline, GenerateConfig  # noqa: E402
 from hew.templates import get_template  # noqa: E402
 
-VARIANTS = ("eager", "channels_last", "compile", "compile_cl")
+VARIANTS = ("eager", "channels_last", "compile", "compile_cl", "compile_graphs")
+
+
+class _GraphStepGuidance:
+    """The guidance with ``cudagraph_mark_step_begin`` before each call (the previous step's
+    graph outputs are dead by then), keeping the attributes the pipeline reads."""
+
+    def __init__(self, guidance):
+        self.inner = guidance
+        self.resolution = guidance.resolution
+        self.generator = guidance.generator
+
+    def __call__(self, *args, **kwargs):
+        torch.compiler.cudagraph_mark_step_begin()
+        return self.inner(*args, **kwargs)
 
 
 def time_steps(pipe: AvatarPipeline, first_step: int, stride: int, count: int, device,
@@ -80,6 +98,11 @@ def measure(variant: str, parts, template, args, device, dtype) -> dict:
     emb = torch.randn(4, 77, dim, generator=torch.Generator().manual_seed(1))
     guidance.set_text_embeddings(emb, torch.randn(1, 77, dim,
                                                   generator=torch.Generator().manual_seed(2)))
+    if variant == "compile_graphs":
+        # torch.compile(mode="reduce-overhead"): UNet and ControlNet replayed as CUDA graphs
+        guidance._unet_forward = torch.compile(unet, mode="reduce-overhead")
+        guidance._controlnet_forward = torch.compile(controlnet, mode="reduce-overhead")
+        guidance = _GraphStepGuidance(guidance)
     cfg = GenerateConfig(prompt="a goblin", resolution=args.resolution,
                          views_per_step=args.views, texture_size=args.texture_size,
                          device=str(device), steps=20000)

@@ -376,8 +376,8 @@ def landmark_condition(template, vertices: torch.Tensor, cameras, rast: torch.Te
     if landmark_ids is None:
         landmark_ids, landmark_weights = template.landmarks.vertex_weights(template.faces)
     dev = vertices.device
-    ids = torch.as_tensor(np.asarray(landmark_ids), device=dev)
-    wts = torch.as_tensor(np.asarray(landmark_weights), dtype=vertices.dtype, device=dev)
+    ids = torch.as_tensor(landmark_ids, device=dev)
+    wts = torch.as_tensor(landmark_weights, dtype=vertices.dtype, device=dev)
     points = L.landmark_points(vertices, ids, wts)
     h, w = rast.shape[1:3]
     px_render, depth = project_landmarks(points, cameras, h, w)
@@ -481,12 +481,12 @@ class AvatarPipeline:
 
         with torch.no_grad():
             start_vertices = self.state.vertices().float()
-        self.lm_ids, self.lm_weights = template.landmarks.vertex_weights(template.faces)
+        ids, wts = template.landmarks.vertex_weights(template.faces)
+        self.lm_ids = torch.as_tensor(ids, device=dev)  # on the device once: no per-step copy
+        self.lm_weights = torch.as_tensor(wts, dtype=torch.float32, device=dev)
         self.landmarks = L.LandmarkRegularizer(
-            template, reference=L.landmark_points(
-                start_vertices, torch.as_tensor(self.lm_ids, device=dev),
-                torch.as_tensor(self.lm_weights, dtype=torch.float32, device=dev)
-            ).cpu().numpy(), device=dev)
+            template, reference=L.landmark_points(start_vertices, self.lm_ids, self.lm_weights
+                                                  ).cpu().numpy(), device=dev)
         self.contour = L.EvolvingContour(start_vertices, self.faces, cfg.contour_refresh)
 
         # Symmetry through the template's mirror map (faces for J/W, vertices for offsets).
