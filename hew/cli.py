@@ -484,7 +484,8 @@ def _run_demo(args: argparse.Namespace) -> int:
 def _add_generate_options(p: argparse.ArgumentParser) -> None:
     """Options shared by generate, edit and texture; each overrides the config (file or
     preset) only when given."""
-    p.add_argument("--out", help="output directory")
+    p.add_argument("--out", help="output directory (default: avatars/<prompt> for generate, "
+                   "AVATAR_DIR_edit_<parts> / AVATAR_DIR_texture_<parts> for edit / texture)")
     p.add_argument("--config", metavar="YAML", help="a config file (GenerateConfig fields)")
     p.add_argument("--preset", help="defaults: paper (20,000 steps), quick (3,000), edit, texture")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
