@@ -32,6 +32,8 @@ class DeformModel:
             the CPU, cg on CUDA).
         preconditioner: CG preconditioner, "jacobi", "inverse" (dense exact inverse: one or
             two iterations, memory ``V²``) or "auto" (inverse on CUDA up to 512 MB).
+        With ``solver="auto"``: CG with the dense inverse on CUDA when it takes at most
+        ``INVERSE_MAX_BYTES``, else the prefactored Cholesky (always on the CPU).
         tol, max_iters, check_every: CG stopping rule (see ``hew.poisson.PoissonSolver``).
 
     Attributes:
@@ -43,6 +45,8 @@ class DeformModel:
             ``[C]`` (the lowest vertex of each component, pinned inside the solve).
         centroids: ``[C, 3]`` per-component vertex means of the template (numpy).
     """
+
+    INVERSE_MAX_BYTES = 512 * 2**20  # largest dense inverse "auto" builds
 
     def __init__(
         self,
@@ -101,7 +105,13 @@ class DeformModel:
         self.laplacian = self._assemble_laplacian()
         offsets, columns, values = self._pinned_csr()
         if solver == "auto":
-            solver = "cg" if self.device.is_cuda else "cholesky"
+            # CG with the dense exact inverse where it fits (fastest, capturable); else the
+            # prefactored Cholesky: Jacobi CG needs hundreds of iterations on these systems.
+            itemsize = 8 if dtype == "float64" else 4
+            fits = self.num_vertices**2 * itemsize <= self.INVERSE_MAX_BYTES
+            solver = "cg" if self.device.is_cuda and fits else "cholesky"
+            if solver == "cg" and preconditioner == "auto":
+                preconditioner = "inverse"
         if solver == "cholesky":
             self.solver = CholeskySolver(offsets, columns, values, dtype=dtype)
         elif solver == "cg":
