@@ -46,3 +46,10 @@ def devices_to_test() -> list[str]:
     """Devices every test runs on: CPU always, the first CUDA device when present."""
     init_warp()
     return ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+
+
+def torch_device(device=None):
+    """The torch device matching ``resolve_device(device)`` (e.g. ``torch.device("cuda:0")``)."""
+    import torch
+
+    return torch.device(resolve_device(device).alias)

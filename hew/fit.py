@@ -45,6 +45,7 @@ import numpy as np
 import torch
 
 from hew import losses as L
+from hew.device import torch_device
 from hew.outputs import (
     avatar_template,
     check_output_dir,
@@ -501,12 +502,6 @@ class FitResult:
     reference: ReferenceViews | None = None
 
 
-def _torch_device(device) -> torch.device:
-    from hew.device import resolve_device
-
-    return torch.device(resolve_device(device).alias)
-
-
 def fit_views(
     template,
     reference: ReferenceViews,
@@ -709,7 +704,7 @@ def fit_mesh(
                                            target_landmarks=lm_target, rng=cfg.seed)
     aligned = alignment.apply(tv)
     lm_aligned = None if lm_target is None else alignment.apply(lm_target)
-    dev = _torch_device(cfg.device)
+    dev = torch_device(cfg.device)
     cams = head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, cfg.seed,
                         cfg.elevation_range, cfg.azimuth_range, cfg.fov, device=dev)
     reference = render_reference_views(aligned, tf, cams, cfg.resolution, depth=cfg.depth > 0)
@@ -787,7 +782,7 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
     if convention not in ("opencv", "opengl"):
         raise FitError(f"{spec_path}: convention must be 'opencv' or 'opengl', got {convention!r}")
     flip = np.diag([1.0, -1.0, -1.0, 1.0]) if convention == "opencv" else np.eye(4)
-    dev = _torch_device(device)
+    dev = torch_device(device)
     masks, normals, depths, view_m, proj_m, eyes, names = [], [], [], [], [], [], []
     size = None
     for i, v in enumerate(views):

@@ -52,6 +52,7 @@ import torch
 
 from hew import losses as L
 from hew import outputs
+from hew.device import torch_device
 
 __all__ = [
     "GenerateError",
@@ -321,18 +322,12 @@ def load_guidance(config: GenerateConfig, device=None):
         sds_cfg = SDSConfig(**{"seed": config.seed, **config.sds_config})
     except TypeError as exc:
         raise GenerateError(f"bad models / sds_config setting: {exc}") from exc
-    guidance = SDSGuidance.from_pretrained(models, sds_cfg, device=_torch_device(
+    guidance = SDSGuidance.from_pretrained(models, sds_cfg, device=torch_device(
         config.device if device is None else device))
     negative = DEFAULT_NEGATIVE_PROMPT if config.negative_prompt is None \
         else config.negative_prompt
     guidance.set_prompt(config.prompt, negative)
     return guidance
-
-
-def _torch_device(device) -> torch.device:
-    from hew.device import resolve_device
-
-    return torch.device(resolve_device(device).alias)
 
 
 # --------------------------------------------------------------------------------------------
@@ -448,7 +443,7 @@ class AvatarPipeline:
 
         self.template, self.guidance, self.config = template, guidance, config
         cfg = config
-        self.device = _torch_device(cfg.device)
+        self.device = torch_device(cfg.device)
         dev = self.device
         self.geometry_enabled = cfg.geometry_until > 0
         self.texture_enabled = cfg.texture_from < 1.0
