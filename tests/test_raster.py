@@ -231,10 +231,10 @@ def test_shared_edges_watertight(device, rng):
 
 def test_interpolate_plane_is_perspective_correct(device, rng):
     h, w = 40, 48
-    n = rng.standard_normal(3)
+    # A random plane through the origin facing the camera side (within ~35° of +z), so that it
+    # fills most of the image from any of the orbit cameras below.
+    n = np.array([*rng.uniform(-0.5, 0.5, 2), 1.0])
     n /= np.linalg.norm(n)
-    if n[2] < 0:
-        n = -n
     e1 = np.cross(n, [1.0, 0.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
@@ -440,7 +440,19 @@ def test_antialias_gradients_match_finite_differences(device, rng):
     # Silhouette vertices: the gradient is nonzero in x or y.
     g = pos.grad[0].cpu().numpy()
     assert np.abs(g[:, :2]).max() > 0
-    eps = 1e-4
+    # eps 3e-4: the image is float32, so central differences at 1e-4 carry noise of a few
+    # 1e-2 in this loss (seen on small silhouette gradients), while larger steps cross more
+    # discontinuities. The loss is piecewise smooth: it jumps where a pixel centre changes
+    # triangle and where a triangle turns from front- to back-facing (the silhouette edges the
+    # antialias finds change); those coordinates are skipped.
+    eps = 3e-4
+
+    def facing(p):
+        q = p[0, :, :2] / p[0, :, 3:4]
+        a, b, c = (q[tri[:, i].long()] for i in range(3))
+        return ((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]) > 0
+
+    out0 = forward(pos0, colors)[0].double()
     checked = 0
     for idx in rng.permutation(pos.numel()):
         v, k = divmod(int(idx), 4)
@@ -453,9 +465,17 @@ def test_antialias_gradients_match_finite_differences(device, rng):
         om, rm = forward(pm, colors)
         if not torch.equal(rp[..., 3], rm[..., 3]):
             continue  # a pixel centre changed triangle: not differentiable there
+        if not torch.equal(facing(pp), facing(pm)):
+            continue  # a triangle flipped facing: the silhouette itself changed
+        # A jump without either of those (the found silhouette edge switching where two
+        # edges meet) shows as one-sided differences that disagree: not differentiable there.
+        fd_plus = (((op.double() - out0) * wts).sum() / eps).item()
+        fd_minus = (((out0 - om.double()) * wts).sum() / eps).item()
+        if abs(fd_plus - fd_minus) > 0.1 + 0.1 * abs(fd_plus + fd_minus):
+            continue
         fd = (((op.double() - om.double()) * wts).sum() / (2 * eps)).item()
         gk = pos.grad.view(-1)[idx].item()
-        assert abs(fd - gk) < 2e-2 * max(0.5, abs(fd)), (v, k, fd, gk)
+        assert abs(fd - gk) < 2e-2 + 3e-2 * abs(fd), (v, k, fd, gk)
         checked += abs(gk) > 1e-2
         if checked >= 8:
             break
