@@ -283,7 +283,10 @@ def test_landmark_drift(rng):
     drift = metrics.landmark_drift(V, F, T, lf, bc)
     d = np.linalg.norm(metrics.landmark_positions(V, F, lf, bc) - expected, axis=1)
     np.testing.assert_allclose(drift["per_landmark"], d, rtol=1e-12)
-    assert drift["max"] == pytest.approx(np.linalg.norm(shift + 0.5))
+    # The first landmark's whole face moved by shift + 0.5 (other landmarks move by shift, or
+    # partly more where their face shares corners, so any of them can be the largest).
+    assert d[0] == pytest.approx(np.linalg.norm(shift + 0.5))
+    assert drift["max"] == pytest.approx(d.max())
     assert drift["rms"] == pytest.approx(np.sqrt(np.mean(d**2)))
     assert drift["mean_relative"] == pytest.approx(d.mean() / np.linalg.norm(T.max(0) - T.min(0)))
     with pytest.raises(MetricsInputError, match="sum to 1"):
