@@ -11,9 +11,12 @@ Pipeline:
    - otherwise: moment initialisation (centroids, the ratio of RMS radii for the scale) with 48
      rotation candidates (the 24 proper rotations between the two principal-axis frames, to cover
      the sign and order ambiguity of PCA, and the 24 axis-aligned rotations, for files saved
-     z-up or facing another axis), each refined by a few iterations of ICP; the best residual
-     wins and is refined to convergence. The ICP is symmetric (closest points both ways, pairs
-     beyond 2.5x the median distance dropped) with a similarity Umeyama step per iteration.
+     z-up or facing another axis), each refined by a few iterations of ICP; the lowest untrimmed
+     symmetric mean distance wins (the trimmed residual cannot tell near-symmetric flips apart)
+     and is refined to convergence. The ICP is symmetric (closest points both ways, pairs
+     beyond 2.5x the median distance dropped) with a similarity Umeyama step per iteration;
+     the last stage is point-to-plane Gauss-Newton on exact closest points (point-to-point
+     converges only linearly and stalls where the surfaces slide).
    - image targets: :func:`align_to_images` places the template in the cameras' world by
      triangulating the mask centroids (translation), the mask extents (scale) and the up/front
      hints (rotation), then refines scale, rotation and translation on the silhouettes by
@@ -163,6 +166,19 @@ def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None =
     return Similarity(scale, rot, mu_d - scale * rot @ mu_s)
 
 
+def _signed_permutations() -> list[np.ndarray]:
+    """The 48 matrices that permute and flip the coordinate axes (proper and improper)."""
+    import itertools
+
+    mats = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[np.arange(3), perm] = signs
+            mats.append(m)
+    return mats
+
+
 def _proper_signed_permutations() -> list[np.ndarray]:
     """The 24 rotation matrices that permute and flip the coordinate axes."""
     import itertools
@@ -233,6 +249,56 @@ def icp_similarity(moving: np.ndarray, fixed: np.ndarray, init: Similarity,
             break
         prev = rms
     _, _, d = pairs(t)
+    return t, float(np.sqrt(np.mean(d * d)))
+
+
+def _icp_point_to_plane(moving: np.ndarray, fixed: np.ndarray, init: Similarity,
+                        moving_mesh: tuple, fixed_mesh: tuple, iterations: int = 150,
+                        trim: float = 2.5, tol: float = 1e-10) -> tuple[Similarity, float]:
+    """Refine ``init`` (mapping ``moving`` samples [N, 3] of ``moving_mesh`` onto ``fixed``
+    samples [M, 3] of ``fixed_mesh``) by symmetric point-to-plane Gauss-Newton: exact closest
+    points both ways, pairs farther than ``trim`` times the median distance dropped, each step
+    the linearised least-squares update of scale, rotation and translation. Returns the
+    transform and the RMS closest-point distance over the kept pairs (in fixed units)."""
+    import igl
+
+    gv, gf = (np.asarray(a) for a in moving_mesh)
+    tv, tf = (np.asarray(a) for a in fixed_mesh)
+    fixed_normals = igl.per_face_normals(tv, tf, np.ones(3) / np.sqrt(3))
+    moving_normals = igl.per_face_normals(gv, gf, np.ones(3) / np.sqrt(3))
+    size = float(np.ptp(fixed, axis=0).max())
+
+    def pairs(t: Similarity):
+        y1 = t.apply(moving)  # moved points, matched to the fixed surface
+        d1, face1, c1 = _closest_points(y1, tv, tf)
+        d2, face2, y2 = _closest_points(fixed, t.apply(gv), gf)  # fixed matched to moved
+        y = np.concatenate([y1, y2])
+        c = np.concatenate([c1, fixed])
+        n = np.concatenate([fixed_normals[face1], t.apply_directions(moving_normals[face2])])
+        d = np.concatenate([d1, d2])
+        keep = d <= trim * max(np.median(d), 1e-300)
+        return y[keep], c[keep], n[keep], d[keep]
+
+    t = init
+    for _ in range(iterations):
+        y, c, n, _ = pairs(t)
+        mu = y.mean(0)
+        yc = y - mu  # linearise about the centroid: better conditioned
+        # residual (y' - c).n with y' = mu + (1 + ds)(yc + w x yc) + dt, to first order
+        a = np.column_stack([(yc * n).sum(1), np.cross(yc, n), n])
+        b = -((y - c) * n).sum(1)
+        x = np.linalg.lstsq(a, b, rcond=None)[0]
+        ds, w, dt = x[0], x[1:4], x[4:]
+        angle = float(np.linalg.norm(w))
+        rot = np.eye(3)
+        if angle > 0:
+            k = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / angle
+            rot = np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
+        step = Similarity(1.0 + ds, rot, mu + dt - (1.0 + ds) * rot @ mu)
+        t = step.compose(t)
+        if angle + abs(ds) + float(np.linalg.norm(dt)) / size <= tol:
+            break
+    _, _, _, d = pairs(t)
     return t, float(np.sqrt(np.mean(d * d)))
 
 
@@ -318,23 +384,40 @@ def align_similarity(template_vertices: np.ndarray, template_faces: np.ndarray,
     mu_f, e_f, r_f = frame(fixed)
     mu_m, e_m, r_m = frame(moving)
     scale = r_f / r_m
-    rotations = [e_f @ p @ e_m.T for p in _proper_signed_permutations()]
-    rotations = [r if np.linalg.det(r) > 0 else r @ np.diag([1, 1, -1]) for r in rotations]
+    # Every rotation taking the target's principal axes onto the template's: e_f P e_m^T over
+    # the 48 signed permutations P, keeping the 24 proper ones (eigh's bases may be
+    # left-handed, so P's own determinant does not decide; flipping a world axis instead
+    # would break the axis correspondence).
+    rotations = [r for r in (e_f @ p @ e_m.T for p in _signed_permutations())
+                 if np.linalg.det(r) > 0]
     rotations += _proper_signed_permutations()
     # A few cheap ICP iterations on a subsample rank the candidates; the best few are refined
     # to convergence (a single short run can stop in a neighbouring basin).
     sub_f, sub_m = fixed[: samples // 3], moving[: samples // 3]
+    # Candidates are ranked by the untrimmed symmetric mean distance: the ICP's own trimmed
+    # residual drops exactly the pairs that tell a near-symmetric shape's flipped poses apart
+    # (a 180-degree turn of an ellipsoid with bumps fits the ellipsoid and trims the bumps).
+    from scipy.spatial import cKDTree
+
+    trees = {len(sub_f): cKDTree(sub_f), len(fixed): cKDTree(fixed)}
+
+    def score(t: Similarity, mov: np.ndarray, fix: np.ndarray) -> float:
+        moved = t.apply(mov)
+        return float(trees[len(fix)].query(moved)[0].mean()
+                     + cKDTree(moved).query(fix)[0].mean())
+
     ranked = []
     for rot in rotations:
         init = Similarity(scale, rot, mu_f - scale * rot @ mu_m)
-        ranked.append(icp_similarity(sub_m, sub_f, init, candidates_iterations))
+        t0, _ = icp_similarity(sub_m, sub_f, init, candidates_iterations)
+        ranked.append((t0, score(t0, sub_m, sub_f)))
     ranked.sort(key=lambda pair: pair[1])
-    refined = [icp_similarity(moving, fixed, t0, iterations // 2) for t0, _ in ranked[:refine]]
-    t, _ = min(refined, key=lambda pair: pair[1])
-    # Last, exact closest points on both surfaces (no sampling noise in the estimate).
-    # Point-to-point ICP converges linearly: this stage takes most of the iterations.
-    t, rms = icp_similarity(moving, fixed, t, final_iterations, tol=1e-9,
-                            moving_mesh=(gv, gf), fixed_mesh=(tv, tf))
+    refined = [icp_similarity(moving, fixed, t0, iterations // 2)[0] for t0, _ in ranked[:refine]]
+    t = min(refined, key=lambda t1: score(t1, moving, fixed))
+    # Last, exact closest points on both surfaces (no sampling noise in the estimate), by
+    # point-to-plane Gauss-Newton: point-to-point ICP converges only linearly and stalls
+    # where the surfaces can slide along each other (degrees off after 150 iterations).
+    t, rms = _icp_point_to_plane(moving, fixed, t, (gv, gf), (tv, tf), final_iterations)
     return t, {"method": "moments+icp", "rms": rms, "candidates": len(rotations)}
 
 
