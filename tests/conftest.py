@@ -3,10 +3,17 @@
 import os
 import zlib
 
-import numpy as np
-import pytest
+# One BLAS/OpenMP thread: reductions then sum in a fixed order, so runs are bitwise
+# reproducible (the resume test compares a resumed run with a straight one bit for bit; with
+# several threads some CPU kernels sum in a varying order, and Adam turns last-bit differences
+# of near-zero gradients into full steps). Set before numpy and torch are imported.
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from hew.device import devices_to_test
+import numpy as np  # noqa: E402 (after the thread settings)
+import pytest  # noqa: E402
+
+from hew.device import devices_to_test  # noqa: E402
 
 
 def pytest_generate_tests(metafunc):

@@ -202,23 +202,11 @@ def test_resume_continues_exactly(tiny_models, template, tmp_path):
     resumed.run(tmp_path / "b", resume=True, progress=False)
     a, b = straight.state_dict(), resumed.state_dict()
     assert a["step"] == b["step"] == 4
-    # Same state up to floating-point summation order: bitwise equality held in most runs
-    # but not all on this CPU (some runs differed in the last bits, with every
-    # random state restored), so compare at a tolerance far below any optimisation step.
     for k in a["params"]:
-        torch.testing.assert_close(a["params"][k], b["params"][k], rtol=1e-5, atol=1e-6,
-                                   msg=k)
+        assert torch.equal(a["params"][k], b["params"][k]), k
     assert [r["stage"] for r in a["history"]] == ["geometry"] * 3 + ["texture"]
-    assert len(a["history"]) == len(b["history"])
-    for ra, rb in zip(a["history"], b["history"], strict=True):
-        assert ra.keys() == rb.keys()
-        for key, va in ra.items():
-            if isinstance(va, float):
-                assert va == pytest.approx(rb[key], rel=1e-4, abs=1e-7), key
-            elif key not in ("elapsed", "seconds", "time"):
-                assert va == rb[key], key
-    torch.testing.assert_close(a["contour"]["reference"], b["contour"]["reference"],
-                               rtol=1e-5, atol=1e-6)
+    assert [{k: v for k, v in r.items()} for r in a["history"]] == b["history"]
+    assert torch.equal(a["contour"]["reference"], b["contour"]["reference"])
 
 
 def test_nan_stops_with_the_last_good_state(tiny_models, template, tmp_path):
