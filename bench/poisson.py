@@ -119,7 +119,7 @@ def bench_cg(model, V, F, repeats: int, rng, pre: str) -> list[dict]:
     row("cg warm fwd+adj", ms, s.last_stats["forward"].iterations)
 
     # Fixed iterations, no host synchronisation (the count the warm solve needed, rounded up).
-    fixed = max(2, warm_iters)
+    fixed = max(1, warm_iters)
     s.set_iterations(max_iters=fixed, check_every=0)
     ms = timed(warm, repeats, sync)
     row("cg fixed", ms, fixed, s.true_residual())

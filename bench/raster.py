@@ -38,6 +38,7 @@ import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hew.bench import kernel_times_us  # noqa: E402
 from hew.cameras import orbit_cameras  # noqa: E402
 from hew.device import resolve_device  # noqa: E402
 from hew.render import Renderer  # noqa: E402
@@ -78,6 +79,7 @@ def bench_case(
     nvdiffrast: bool = False,
     splits: int = 1,
     walk: int = 8,
+    profile: bool = False,
 ) -> dict:
     verts, faces = sphere(faces_target)
     cams = orbit_cameras(np.linspace(0, 360, views, endpoint=False), 10.0, 3.0, 45.0)
@@ -128,6 +130,8 @@ def bench_case(
             (rend.rasterize(rend.project(v_w, mvp), validate=False).numpy()[..., 3] > 0).mean()
         ),
     }
+    if profile and device.is_cuda:
+        row["kernels_us"] = kernel_times_us(forward_backward, repeats)
     if graph and device.is_cuda:
         with wp.ScopedCapture(device=device) as capture:
             forward_backward()
@@ -260,6 +264,9 @@ def main() -> None:
         default=8,
         help="antialias walk length (Renderer.antialias_walk; 0 = nvdiffrast's rule)",
     )
+    parser.add_argument(
+        "--profile", action="store_true", help="also time every kernel of fwd+bwd (CUDA)"
+    )
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
 
@@ -292,6 +299,7 @@ def main() -> None:
                     args.nvdiffrast,
                     args.splits,
                     args.aa_walk,
+                    args.profile,
                 )
                 rows.append(row)
 
@@ -310,6 +318,8 @@ def main() -> None:
                     ),
                     flush=True,
                 )
+                for name, us in sorted(row.get("kernels_us", {}).items(), key=lambda kv: -kv[1]):
+                    print(f"        {us:9.1f} us  {name}")
     if args.json:
         meta = {
             "device": device.alias,

@@ -91,7 +91,7 @@ class BenchConfig:
     repeats: int = 50
     warmup: int = 3
     solver: str = "auto"
-    cg_iterations: int = 2
+    cg_iterations: int = 1  # one refinement step with the dense inverse; raise it for Jacobi
     preconditioner: str = "auto"
     antialias_walk: int = 8
     landmark_weight: float = 200.0
@@ -265,7 +265,7 @@ class HewIteration:
     """
 
     def __init__(self, problem: BenchProblem, device, solver: str = "auto",
-                 cg_iterations: int = 2, preconditioner: str = "auto", antialias_walk: int = 8):
+                 cg_iterations: int = 1, preconditioner: str = "auto", antialias_walk: int = 8):
         from hew.model import DeformModel
         from hew.render import Renderer
 
@@ -737,6 +737,23 @@ def _median_ms(fn: Callable[[], None], sync: Callable[[], None], repeats: int) -
     return statistics.median(times)
 
 
+def kernel_times_us(fn: Callable[[], None], repeats: int = 10) -> dict[str, float]:
+    """GPU time of every kernel ``fn`` launches (Warp's CUDA event timing; CUDA only), in
+    microseconds: per kernel name, the median over ``repeats`` calls of its summed launches.
+    The events serialise launches a little, so the sum exceeds a graph replay's time."""
+    per_call: list[dict[str, float]] = []
+    for _ in range(max(1, min(repeats, 10))):
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+        fn()
+        totals: dict[str, float] = {}
+        for r in wp.timing_end():
+            name = r.name.split("(")[0].strip()
+            totals[name] = totals.get(name, 0.0) + r.elapsed * 1e3
+        per_call.append(totals)
+    names = sorted({k for t in per_call for k in t})
+    return {k: statistics.median(t.get(k, 0.0) for t in per_call) for k in names}
+
+
 def _staged_medians(run_staged, repeats: int) -> dict[str, float]:
     timer: dict[str, list[float]] = {}
     for _ in range(repeats):
@@ -803,6 +820,7 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
     hew_stages = _staged_medians(hew.run_staged, cfg.repeats)
     say(f"hew: {cfg.repeats} whole iterations (one tape)")
     hew_iteration = _median_ms(hew.iteration, sync, cfg.repeats)
+    kernels_us = kernel_times_us(hew.iteration, cfg.repeats) if dev.is_cuda else None
     graph_ms = graph_throughput_ms = None
     if hew.capturable:
         say("hew: capturing the iteration as one CUDA graph")
@@ -839,6 +857,7 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
             "iteration_ms": hew_iteration,
             "graph_ms": graph_ms,
             "graph_throughput_ms": graph_throughput_ms,
+            "kernels_us": kernels_us,
             "poisson_rel_residual": residual,
             "loss": hew_loss,
         },

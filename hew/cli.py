@@ -650,7 +650,8 @@ JSON keys (schema "hew.bench/1"):
   stages        the stage names, in order
   hew           {solver, setup_ms, stages_ms {stage: ms}, stages_total_ms, iteration_ms (one
                 tape, eager), graph_ms (one CUDA graph; null without CUDA), graph_throughput_ms
-                (back-to-back replays), poisson_rel_residual, loss {guidance, opacity,
+                (back-to-back replays), kernels_us ({kernel: GPU us per iteration}; null
+                without CUDA), poisson_rel_residual, loss {guidance, opacity,
                 landmark, symmetry, total}}; on CUDA also graph_matches_eager
                 {vertices_rel_diff, grad_w_rel_diff}
   reference     null (--no-reference) or {rasterizer, rasterizer_note (null, or why
@@ -682,7 +683,8 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, help="untimed iterations first (3; quick: 1)")
     p.add_argument("--solver", choices=["auto", "cg", "cholesky"],
                    help="hew's Poisson solver (auto: cg on CUDA, cholesky on CPU)")
-    p.add_argument("--cg-iterations", type=int, help="fixed CG iterations (2)")
+    p.add_argument("--cg-iterations", type=int,
+                   help="fixed solver iterations (1: a refinement step with the dense inverse)")
     p.add_argument("--preconditioner", choices=["auto", "inverse", "jacobi"],
                    help="CG preconditioner (auto: the dense inverse on CUDA)")
     p.add_argument("--antialias-walk", type=int, help="antialias max_walk (8; 0 = nvdiffrast's)")

@@ -1,7 +1,8 @@
-"""Preconditioned conjugate-gradient solve of ``L X = B`` (three columns at once) with a
-tape-recorded adjoint.
+"""Iterative solve of ``L X = B`` (three columns at once) with a tape-recorded adjoint:
+Jacobi-preconditioned conjugate gradients, or, where the dense inverse fits (small meshes on a
+GPU), iterative refinement with it.
 
-``PoissonSolver`` owns the pinned CSR Laplacian and the CG workspace. Its solution buffer
+``PoissonSolver`` owns the pinned CSR Laplacian and the solver workspace. Its solution buffer
 persists between calls, so each solve warm-starts from the previous one (the Jacobians change
 little per optimisation step); the adjoint solve keeps its own warm start.
 
@@ -10,8 +11,9 @@ Two stopping modes:
 * ``tol`` mode (``check_every > 0``): the host reads the residual every ``check_every``
   iterations and stops at ``rel_residual <= tol`` or ``max_iters``.
 * fixed mode (``check_every == 0``): exactly ``max_iters`` iterations, no host
-  synchronisation, so the solve can be captured in a CUDA graph. Columns that reach ``tol``
-  freeze on the device, so extra iterations cost time but not accuracy.
+  synchronisation, so the solve can be captured in a CUDA graph. CG columns that reach ``tol``
+  freeze on the device and refinement steps only refine, so extra iterations cost time but not
+  accuracy.
 """
 
 from __future__ import annotations
@@ -116,9 +118,10 @@ class PoissonSolver(_TapedSolve):
         check_every: host check interval; 0 selects fixed mode (no host synchronisation);
             None: 10 with Jacobi, 1 with the inverse preconditioner.
         warm_start: start each solve from the previous solution (else from zero).
-        preconditioner: "jacobi" (diagonal), "inverse" (the exact dense inverse, precomputed
-            in float64: CG then converges in one or two iterations, i.e. iterative refinement;
-            ``n² x 4/8`` bytes of memory, so only for meshes up to ~10-20k vertices on a GPU),
+        preconditioner: "jacobi" (CG with the diagonal), "inverse" (the exact dense inverse,
+            precomputed in float64, applied as iterative refinement ``x += L⁻¹ (b - L x)``: one
+            step from a warm start; ``n² x 4/8`` bytes of memory, so only for meshes up to
+            ~10-20k vertices on a GPU),
             or "auto" ("inverse" on CUDA when it takes at most ``inverse_max_bytes``, else
             "jacobi").
     """
@@ -158,11 +161,11 @@ class PoissonSolver(_TapedSolve):
                              f"got {preconditioner!r}")
         self.preconditioner = preconditioner
         self._minv = self._dense_inverse() if preconditioner == "inverse" else None
-        # With the exact inverse one or two iterations suffice: check after each.
+        # With the exact inverse one or two steps suffice: check after each.
         if check_every is None:
             check_every = 1 if preconditioner == "inverse" else 10
         self.check_every = int(check_every)
-        self._chunk = 128
+        self._chunk = 64  # rows of M per thread of dense_symmetric_matvec (see bench/poisson.py)
         self._r = wp.zeros(n, dtype=self.vec3, device=dev)
         self._z = wp.zeros(n, dtype=self.vec3, device=dev)
         self._p = wp.zeros(n, dtype=self.vec3, device=dev)
@@ -177,28 +180,26 @@ class PoissonSolver(_TapedSolve):
         self._last = {}
 
     def _dense_inverse(self) -> wp.array:
-        """L⁻¹ as a flat ``[n*n]`` array, computed in float64 by a Cholesky factorisation on
-        the solver's device (torch), stored in the solver's dtype."""
+        """L⁻¹ computed in float64 by a Cholesky factorisation on the solver's device (torch),
+        stored in the solver's dtype as ``[n, ceil(n / 4)]`` 4-vectors (row-major, the last
+        entry of each row zero-padded) for ``dense_symmetric_matvec``."""
         import torch
 
         tdev = wp.device_to_torch(self.device)
+        n = self.n
         off = wp.to_torch(self.offsets).long()
-        rows = torch.repeat_interleave(torch.arange(self.n, device=tdev), off[1:] - off[:-1])
-        dense = torch.zeros(self.n, self.n, dtype=torch.float64, device=tdev)
+        rows = torch.repeat_interleave(torch.arange(n, device=tdev), off[1:] - off[:-1])
+        dense = torch.zeros(n, n, dtype=torch.float64, device=tdev)
         dense[rows, wp.to_torch(self.columns).long()] = wp.to_torch(self.values).double()
         inv = torch.cholesky_inverse(torch.linalg.cholesky(dense))
         del dense
-        inv = inv.to(torch.float64 if self.dtype == "float64" else torch.float32).reshape(-1)
-        return wp.from_torch(inv.contiguous(), dtype=self.scalar)
-
-    def _apply_inverse(self, k: int, first: bool) -> None:
-        dev, n = self.device, self.n
-        self._z.zero_()
-        wp.launch(pk.dense_symmetric_matvec, dim=((n + self._chunk - 1) // self._chunk, n),
-                  inputs=[self._minv, self._r, n, self._chunk, self._z], device=dev,
-                  record_tape=False)
-        wp.launch(pk.preconditioned_dot, dim=n, device=dev, record_tape=False,
-                  inputs=[self._r, self._z, self._p, self._rz, k, 1 if first else 0])
+        n4 = (n + 3) // 4
+        tdt = torch.float64 if self.dtype == "float64" else torch.float32
+        padded = torch.zeros(n, 4 * n4, dtype=tdt, device=tdev)
+        padded[:, :n] = inv
+        del inv
+        vec4 = wp.vec4d if self.dtype == "float64" else wp.vec4f
+        return wp.from_torch(padded.reshape(n, n4, 4).contiguous(), dtype=vec4)
 
     def _alloc_history(self) -> None:
         m = self.max_iters + 1
@@ -224,21 +225,43 @@ class PoissonSolver(_TapedSolve):
     # -- the solve ---------------------------------------------------------------------------
 
     def _run(self, b: wp.array, x: wp.array) -> int:
-        """CG on the device from the current contents of ``x``; returns the iterations run."""
-        dev, n = self.device, self.n
-        csr = [self.offsets, self.columns, self.values]
-        tol2 = self.scalar(self.tol * self.tol)
+        """Solve on the device from the current contents of ``x``; returns the iterations run
+        (``rr[k]`` then holds the squared residual of the result)."""
         self._rz.zero_()
         self._pap.zero_()
         self._rr.zero_()
         self._bb.zero_()
-        wp.launch(pk.squared_norms, dim=n, inputs=[b, self._bb], device=dev, record_tape=False)
-        jacobi = 1 if self._minv is None else 0
+        wp.launch(pk.squared_norms, dim=self.n, inputs=[b, self._bb], device=self.device,
+                  record_tape=False)
+        if self._minv is not None:
+            return self._run_refinement(b, x)
+        return self._run_cg(b, x)
+
+    def _run_refinement(self, b: wp.array, x: wp.array) -> int:
+        """Iterative refinement with the dense inverse: ``x += M (b - L x)``. Each step
+        multiplies the error by ``I - M L``, whose size is the rounding of M (about
+        ``cond(L) eps``): one step from a warm start, a few from zero."""
+        dev, n = self.device, self.n
+        csr = [self.offsets, self.columns, self.values]
+        grid = ((n + self._chunk - 1) // self._chunk, self._minv.shape[1])
+        k = 0
+        while True:
+            wp.launch(pk.residual, dim=n, device=dev, record_tape=False,
+                      inputs=[*csr, b, self._bb, x, self._r, self._rr, k])
+            if k == self.max_iters or (self.check_every > 0 and self._converged(k)):
+                return k
+            wp.launch(pk.dense_symmetric_matvec, dim=grid, device=dev, record_tape=False,
+                      inputs=[self._minv, self._r, self._chunk, x])
+            k += 1
+
+    def _run_cg(self, b: wp.array, x: wp.array) -> int:
+        """Jacobi-preconditioned CG from the current contents of ``x``."""
+        dev, n = self.device, self.n
+        csr = [self.offsets, self.columns, self.values]
+        tol2 = self.scalar(self.tol * self.tol)
         wp.launch(pk.cg_init, dim=n, device=dev, record_tape=False,
                   inputs=[*csr, self.inv_diag, b, self._bb, x, self._r, self._z, self._p,
-                          self._rz, self._rr, jacobi])
-        if not jacobi:
-            self._apply_inverse(0, first=True)
+                          self._rz, self._rr])
         k = 0
         if self.check_every > 0 and self._converged(0):
             return 0  # the warm start already meets the tolerance
@@ -247,9 +270,7 @@ class PoissonSolver(_TapedSolve):
                       inputs=[*csr, self._p, self._ap, self._pap, k])
             wp.launch(pk.cg_update, dim=n, device=dev, record_tape=False,
                       inputs=[self.inv_diag, self._p, self._ap, x, self._r, self._z, self._rz,
-                              self._pap, self._rr, self._bb, tol2, k, jacobi])
-            if not jacobi:
-                self._apply_inverse(k + 1, first=False)
+                              self._pap, self._rr, self._bb, tol2, k])
             wp.launch(pk.cg_direction, dim=n, device=dev, record_tape=False,
                       inputs=[self._z, self._rz, self._p, k])
             k += 1

@@ -237,7 +237,7 @@ def _w(t: torch.Tensor | None, dtype=None):
     return wp.from_torch(t, dtype=dtype, requires_grad=False)
 
 
-def _launch_rasterize(pos, tri, keys, rast, device, record_tape: bool = True, splits: int = 1):
+def _launch_rasterize(pos, tri, keys, rast, device, splits: int = 1):
     b, h, w = keys.shape
     wp.launch(K.clear_keys, (b, h, w), inputs=[keys], device=device, record_tape=False)
     wp.launch(
@@ -253,7 +253,42 @@ def _launch_rasterize(pos, tri, keys, rast, device, record_tape: bool = True, sp
         inputs=[pos, tri, keys],
         outputs=[rast],
         device=device,
-        record_tape=record_tape,
+        record_tape=False,
+    )
+
+
+# Pixels per thread in the backward kernels (see resolve_pixels_backward): long enough to span
+# a triangle's row of pixels at 512-1024 px, short enough to keep every SM busy.
+BACKWARD_RUN = 16
+
+
+def _launch_resolve_backward(pos, tri, rast, grad_rast, grad_pos, device):
+    """grad_pos += d loss / d pos of resolve_pixels (rasterize's differentiable part)."""
+    b, h, w = rast.shape
+    wp.launch(
+        K.resolve_pixels_backward,
+        (b, h, (w + BACKWARD_RUN - 1) // BACKWARD_RUN),
+        inputs=[pos, tri, rast, grad_rast, BACKWARD_RUN, grad_pos],
+        device=device,
+        record_tape=False,
+    )
+
+
+def _as_batched(a: wp.array) -> wp.array:
+    """A [V, C] attribute array (or its gradient) as a [1, V, C] view."""
+    return a.reshape((1, *a.shape)) if a.ndim == 2 else a
+
+
+def _launch_interpolate_backward(attr, rast, tri, grad_out, grad_attr, grad_rast, device):
+    """grad_attr += d loss / d attr, grad_rast += d loss / d (u, v) of interpolate."""
+    b, h, w = rast.shape
+    wp.launch(
+        K.interpolate_backward,
+        (b, h, (w + BACKWARD_RUN - 1) // BACKWARD_RUN, attr.shape[-1]),
+        inputs=[_as_batched(attr), rast, tri, grad_out, BACKWARD_RUN],
+        outputs=[_as_batched(grad_attr), grad_rast],
+        device=device,
+        record_tape=False,
     )
 
 
@@ -271,7 +306,6 @@ class _RasterizeFn(torch.autograd.Function):
                 _w(keys, wp.uint64),
                 _w(rast, wp.vec4),
                 dev,
-                record_tape=False,
             )
         ctx.save_for_backward(pos, tri, keys, rast)
         ctx.mark_non_differentiable(keys)
@@ -281,18 +315,14 @@ class _RasterizeFn(torch.autograd.Function):
     def backward(ctx, grad_rast):
         pos, tri, keys, rast = ctx.saved_tensors
         grad_pos = torch.zeros_like(pos)
-        dev = _wp_device(pos)
-        b, h, w = keys.shape
         with _scope(pos):
-            wp.launch(
-                K.resolve_pixels,
-                (b, h, w),
-                inputs=[_w(pos, wp.vec4), _w(tri, wp.vec3i), _w(keys, wp.uint64)],
-                outputs=[_w(rast, wp.vec4)],
-                adj_inputs=[_w(grad_pos, wp.vec4), None, None],
-                adj_outputs=[_w(grad_rast.contiguous(), wp.vec4)],
-                adjoint=True,
-                device=dev,
+            _launch_resolve_backward(
+                _w(pos, wp.vec4),
+                _w(tri, wp.vec3i),
+                _w(rast, wp.vec4),
+                _w(grad_rast.contiguous(), wp.vec4),
+                _w(grad_pos, wp.vec4),
+                _wp_device(pos),
             )
         return grad_pos, None, None, None
 
@@ -335,20 +365,17 @@ class _InterpolateFn(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         attr, rast, tri, out = ctx.saved_tensors
-        b, h, w, c = out.shape
         grad_attr = torch.zeros_like(attr)
         grad_rast = torch.zeros_like(rast)
-        kernel = K.interpolate_batched if attr.ndim == 3 else K.interpolate_shared
         with _scope(attr):
-            wp.launch(
-                kernel,
-                (b, h, w, c),
-                inputs=[_w(attr), _w(rast, wp.vec4), _w(tri, wp.vec3i)],
-                outputs=[_w(out)],
-                adj_inputs=[_w(grad_attr), _w(grad_rast, wp.vec4), None],
-                adj_outputs=[_w(grad_out.contiguous())],
-                adjoint=True,
-                device=_wp_device(attr),
+            _launch_interpolate_backward(
+                _w(attr),
+                _w(rast, wp.vec4),
+                _w(tri, wp.vec3i),
+                _w(grad_out.contiguous()),
+                _w(grad_attr),
+                _w(grad_rast, wp.vec4),
+                _wp_device(attr),
             )
         return grad_attr, grad_rast, None
 
@@ -697,6 +724,14 @@ class Renderer:
         keys = self._buffer(name + "/keys", shape, wp.uint64, requires_grad=False)
         rast = self._buffer(name, shape, wp.vec4)
         _launch_rasterize(pos, self.tri, keys, rast, self.device, splits=self.raster_splits)
+        tape = _active_tape()
+        if tape is not None and pos.grad is not None:
+            tri, device = self.tri, self.device
+
+            def backward():
+                _launch_resolve_backward(pos, tri, rast, rast.grad, pos.grad, device)
+
+            tape.record_func(backward, [pos, rast])
         return rast
 
     def interpolate(self, attr: wp.array, rast: wp.array, name: str = "interpolate") -> wp.array:
@@ -713,8 +748,25 @@ class Renderer:
         out = self._buffer(name, (self.batch, self.height, self.width, c), wp.float32)
         kernel = K.interpolate_batched if attr.ndim == 3 else K.interpolate_shared
         wp.launch(
-            kernel, out.shape, inputs=[attr, rast, self.tri], outputs=[out], device=self.device
+            kernel,
+            out.shape,
+            inputs=[attr, rast, self.tri],
+            outputs=[out],
+            device=self.device,
+            record_tape=False,
         )
+        tape = _active_tape()
+        if tape is not None and (attr.grad is not None or rast.grad is not None):
+            grad_attr = self._scratch_grad(attr, name + "/attr")
+            grad_rast = self._scratch_grad(rast, name + "/rast")
+            tri, device = self.tri, self.device
+
+            def backward():
+                _launch_interpolate_backward(
+                    attr, rast, tri, out.grad, grad_attr, grad_rast, device
+                )
+
+            tape.record_func(backward, [a for a in (attr, rast, out) if a.grad is not None])
         return out
 
     def texture(

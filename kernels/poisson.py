@@ -9,6 +9,10 @@ a fixed number of iterations can be captured in a CUDA graph. A column whose squ
 ``rr`` has fallen below ``tol2 * bb`` stops moving (its step is zero), so running extra
 iterations is harmless.
 
+With the dense inverse M of L (small meshes on a GPU) the solve is iterative refinement instead,
+``x += M (b - L x)``: two kernels per step (``residual``, ``dense_symmetric_matvec``), and one
+step from a warm start is usually enough.
+
 These kernels are not meant to be differentiated by the tape: the solve has an explicit adjoint
 (a second solve with the incoming gradient; L is symmetric), see ``hew.deform``.
 
@@ -121,11 +125,8 @@ def cg_init(
     p: wp.array(dtype=Any),
     rz: wp.array(dtype=Any),
     rr: wp.array(dtype=Any),
-    jacobi: int,
 ):
-    """r = b - L x (x is the warm start), z = M⁻¹ r, p = z; rz[0] = r·z, rr[0] = r·r.
-    With ``jacobi == 0`` the preconditioner is applied by separate kernels
-    (``dense_symmetric_matvec`` then ``preconditioned_dot``) and z, p, rz are left to them.
+    """r = b - L x (x is the warm start), z = D⁻¹ r (Jacobi), p = z; rz[0] = r·z, rr[0] = r·r.
 
     Columns with b = 0 (bb from ``squared_norms``) have the exact solution 0: their warm start
     is dropped so that no stale value leaks through (the adjoint of a zero gradient is zero).
@@ -144,11 +145,10 @@ def cg_init(
     ri = b[i] - ax
     r[i] = ri
     wp.atomic_add(rr, 0, wp.cw_mul(ri, ri))
-    if jacobi != 0:
-        zi = inv_diag[i] * ri
-        z[i] = zi
-        p[i] = zi
-        wp.atomic_add(rz, 0, wp.cw_mul(ri, zi))
+    zi = inv_diag[i] * ri
+    z[i] = zi
+    p[i] = zi
+    wp.atomic_add(rz, 0, wp.cw_mul(ri, zi))
 
 
 @wp.kernel
@@ -184,9 +184,8 @@ def cg_update(
     bb: wp.array(dtype=Any),
     tol2: Any,
     k: int,
-    jacobi: int,
 ):
-    """alpha = rz[k] / pap[k] per active column; x += alpha p; r -= alpha ap; z = M⁻¹ r;
+    """alpha = rz[k] / pap[k] per active column; x += alpha p; r -= alpha ap; z = D⁻¹ r;
     rz[k+1] = r·z, rr[k+1] = r·r. A column is active while rr[k] > tol2 * bb."""
     i = wp.tid()
     one = type(tol2)(1.0)
@@ -205,10 +204,9 @@ def cg_update(
     x[i] = xi
     r[i] = ri
     wp.atomic_add(rr, k + 1, wp.cw_mul(ri, ri))
-    if jacobi != 0:
-        zi = inv_diag[i] * ri
-        z[i] = zi
-        wp.atomic_add(rz, k + 1, wp.cw_mul(ri, zi))
+    zi = inv_diag[i] * ri
+    z[i] = zi
+    wp.atomic_add(rz, k + 1, wp.cw_mul(ri, zi))
 
 
 @wp.kernel
@@ -232,37 +230,72 @@ def cg_direction(
 
 
 @wp.kernel
-def dense_symmetric_matvec(
-    m: wp.array(dtype=Any),
+def residual(
+    offsets: wp.array(dtype=wp.int32),
+    columns: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=Any),
+    b: wp.array(dtype=Any),
+    bb: wp.array(dtype=Any),
+    x: wp.array(dtype=Any),
     r: wp.array(dtype=Any),
-    n: int,
-    chunk: int,
-    z: wp.array(dtype=Any),
+    rr: wp.array(dtype=Any),
+    k: int,
 ):
-    """z[i] += sum_j M[j, i] r[j] over the j of this thread's chunk (M symmetric, ``[n*n]``
-    row-major; reading M[j, i] makes neighbouring threads read neighbouring addresses).
-    Launch with dim (ceil(n / chunk), n): the last launch dimension varies fastest across
-    threads, so i must be last for the reads to coalesce. z must start at zero."""
-    c, i = wp.tid()
-    j0 = c * chunk
-    j1 = wp.min(j0 + chunk, n)
-    s = type(z[i])()
-    for j in range(j0, j1):
-        s += m[j * n + i] * r[j]
-    wp.atomic_add(z, i, s)
+    """r = b - L x; rr[k] += r·r per column (rr[k] must start at zero).
+
+    Columns with b = 0 (bb from ``squared_norms``) have the exact solution 0: their x is
+    zeroed, so a stale warm start cannot leak through. Reading x[j] masked makes the write to
+    x[i] race-free (every reader sees the same masked value)."""
+    i = wp.tid()
+    zero = type(values[0])(0.0)
+    keep = type(x[i])()
+    ref = bb[0]
+    for c in range(3):
+        if ref[c] != zero:
+            keep[c] = type(values[0])(1.0)
+    ax = type(x[i])()
+    for e in range(offsets[i], offsets[i + 1]):
+        ax += values[e] * wp.cw_mul(keep, x[columns[e]])
+    x[i] = wp.cw_mul(keep, x[i])
+    ri = b[i] - ax
+    r[i] = ri
+    wp.atomic_add(rr, k, wp.cw_mul(ri, ri))
 
 
 @wp.kernel
-def preconditioned_dot(
+def dense_symmetric_matvec(
+    m: wp.array2d(dtype=Any),
     r: wp.array(dtype=Any),
+    chunk: int,
     z: wp.array(dtype=Any),
-    p: wp.array(dtype=Any),
-    rz: wp.array(dtype=Any),
-    k: int,
-    set_direction: int,
 ):
-    """rz[k] += r·z (per column); with ``set_direction`` also p = z (the first direction)."""
-    i = wp.tid()
-    wp.atomic_add(rz, k, wp.cw_mul(r[i], z[i]))
-    if set_direction != 0:
-        p[i] = z[i]
+    """z += M r for a symmetric ``[n, n]`` matrix M stored as ``[n, ceil(n / 4)]`` 4-vectors
+    (row j holds M[j, 4g : 4g + 4] in entry g, zero-padded).
+
+    Thread (c, g) sums M[j, 4g + q] r[j] over the rows j of chunk c (M symmetric, so this is
+    row 4g + q of M r) and adds the four results to z with atomics. g varies fastest across
+    threads, so a warp reads 32 consecutive 16-byte entries of one row: coalesced, four
+    values per load. Launch dim (ceil(n / chunk), ceil(n / 4))."""
+    c, g = wp.tid()
+    n = r.shape[0]
+    j0 = c * chunk
+    j1 = wp.min(j0 + chunk, n)
+    s0 = type(z[0])()
+    s1 = type(z[0])()
+    s2 = type(z[0])()
+    s3 = type(z[0])()
+    for j in range(j0, j1):
+        w = m[j, g]
+        rj = r[j]
+        s0 += w[0] * rj
+        s1 += w[1] * rj
+        s2 += w[2] * rj
+        s3 += w[3] * rj
+    i = 4 * g
+    wp.atomic_add(z, i, s0)
+    if i + 1 < n:
+        wp.atomic_add(z, i + 1, s1)
+    if i + 2 < n:
+        wp.atomic_add(z, i + 2, s2)
+    if i + 3 < n:
+        wp.atomic_add(z, i + 3, s3)

@@ -237,6 +237,105 @@ def resolve_pixels(
     rast[b, y, x] = out
 
 
+@wp.func
+def _resolve_adjoint(
+    x: int, y: int, fw: float, fh: float, p0: wp.vec4, p1: wp.vec4, p2: wp.vec4, g: wp.vec4
+):
+    """Gradients of resolve_pixels' (u, v, z/w) at pixel (x, y) with respect to the clip
+    positions of the triangle's vertices, given the incoming gradient g (the id, g[3], has
+    none). The barycentrics are b_k = e_k / sum(e), e_k = pc · (h_{k+1} x h_{k+2}),
+    z/w = sum b_k z_k / sum b_k w_k."""
+    pc = wp.vec3((2.0 * float(x) + 1.0) / fw - 1.0, 1.0 - (2.0 * float(y) + 1.0) / fh, 1.0)
+    h0 = wp.vec3(p0[0], p0[1], p0[3])
+    h1 = wp.vec3(p1[0], p1[1], p1[3])
+    h2 = wp.vec3(p2[0], p2[1], p2[3])
+    e0 = wp.dot(pc, wp.cross(h1, h2))
+    e1 = wp.dot(pc, wp.cross(h2, h0))
+    e2 = wp.dot(pc, wp.cross(h0, h1))
+    inv = 1.0 / (e0 + e1 + e2)
+    b0 = e0 * inv
+    b1 = e1 * inv
+    b2 = e2 * inv
+    inv_d = 1.0 / (b0 * p0[3] + b1 * p1[3] + b2 * p2[3])
+    zw = (b0 * p0[2] + b1 * p1[2] + b2 * p2[2]) * inv_d
+    gz = g[2] * inv_d
+    gb0 = g[0] + gz * (p0[2] - zw * p0[3])
+    gb1 = g[1] + gz * (p1[2] - zw * p1[3])
+    gb2 = gz * (p2[2] - zw * p2[3])
+    mean = gb0 * b0 + gb1 * b1 + gb2 * b2
+    ge0 = (gb0 - mean) * inv
+    ge1 = (gb1 - mean) * inv
+    ge2 = (gb2 - mean) * inv
+    gh0 = ge1 * wp.cross(pc, h2) + ge2 * wp.cross(h1, pc)
+    gh1 = ge0 * wp.cross(h2, pc) + ge2 * wp.cross(pc, h0)
+    gh2 = ge0 * wp.cross(pc, h1) + ge1 * wp.cross(h0, pc)
+    # z/w also depends on z_k and w_k directly.
+    q0 = wp.vec4(gh0[0], gh0[1], gz * b0, gh0[2] - gz * zw * b0)
+    q1 = wp.vec4(gh1[0], gh1[1], gz * b1, gh1[2] - gz * zw * b1)
+    q2 = wp.vec4(gh2[0], gh2[1], gz * b2, gh2[2] - gz * zw * b2)
+    return q0, q1, q2
+
+
+@wp.func
+def _flush_vertex_grads(
+    grad_pos: wp.array2d(dtype=wp.vec4), b: int, idx: wp.vec3i, g0: wp.vec4, g1: wp.vec4,
+    g2: wp.vec4
+):
+    wp.atomic_add(grad_pos, b, idx[0], g0)
+    wp.atomic_add(grad_pos, b, idx[1], g1)
+    wp.atomic_add(grad_pos, b, idx[2], g2)
+
+
+@wp.kernel(enable_backward=False)
+def resolve_pixels_backward(
+    pos: wp.array2d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    rast: wp.array3d(dtype=wp.vec4),
+    grad_rast: wp.array3d(dtype=wp.vec4),
+    run: int,
+    grad_pos: wp.array2d(dtype=wp.vec4),
+):
+    """grad_pos += d loss / d pos of resolve_pixels, given grad_rast.
+
+    Thread (b, y, s) walks pixels [s run, (s + 1) run) of row y and sums the gradients of
+    consecutive pixels that show the same triangle before adding them to its vertices: one
+    atomic add per vertex per run of a triangle instead of one per pixel. Per-pixel atomics
+    pile up on the few vertices of a head that thousands of pixels share and serialise; this
+    divides that traffic by about the number of pixels a triangle spans in a row.
+    Launch dim (B, H, ceil(W / run)).
+    """
+    b, y, s = wp.tid()
+    height = rast.shape[1]
+    width = rast.shape[2]
+    fw = float(width)
+    fh = float(height)
+    cur = wp.int32(-1)
+    g0 = wp.vec4(0.0)
+    g1 = wp.vec4(0.0)
+    g2 = wp.vec4(0.0)
+    for x in range(s * run, wp.min(s * run + run, width)):
+        r = rast[b, y, x]
+        t = int(r[3]) - 1
+        if t != cur:
+            if cur >= 0:
+                _flush_vertex_grads(grad_pos, b, tri[cur], g0, g1, g2)
+            cur = t
+            g0 = wp.vec4(0.0)
+            g1 = wp.vec4(0.0)
+            g2 = wp.vec4(0.0)
+        g = grad_rast[b, y, x]
+        if t >= 0 and (g[0] != 0.0 or g[1] != 0.0 or g[2] != 0.0):
+            idx = tri[t]
+            q0, q1, q2 = _resolve_adjoint(
+                x, y, fw, fh, pos[b, idx[0]], pos[b, idx[1]], pos[b, idx[2]], g
+            )
+            g0 += q0
+            g1 += q1
+            g2 += q2
+    if cur >= 0:
+        _flush_vertex_grads(grad_pos, b, tri[cur], g0, g1, g2)
+
+
 # --------------------------------------------------------------------------------------------
 # Interpolation
 
@@ -282,6 +381,63 @@ def interpolate_shared(
             r[0] * attr[idx[0], c] + r[1] * attr[idx[1], c] + (1.0 - r[0] - r[1]) * attr[idx[2], c]
         )
     out[b, y, x, c] = value
+
+
+@wp.kernel(enable_backward=False)
+def interpolate_backward(
+    attr: wp.array3d(dtype=float),
+    rast: wp.array3d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    grad_out: wp.array4d(dtype=float),
+    run: int,
+    grad_attr: wp.array3d(dtype=float),
+    grad_rast: wp.array3d(dtype=wp.vec4),
+):
+    """Adjoint of interpolate_batched (attr [B, V, C]) and of interpolate_shared (pass the
+    shared attr [V, C] and its gradient as [1, V, C] views): grad_attr += d loss / d attr,
+    grad_rast[..., :2] += d loss / d (u, v).
+
+    As resolve_pixels_backward, thread (b, y, s, c) walks a run of ``run`` pixels of row y and
+    adds each triangle's summed attribute gradient to its vertices once per run (the per-pixel
+    atomics of an automatic adjoint serialise on shared vertices: on attributes shared by all
+    views, every view's pixels add to the same few entries). Launch dim
+    (B, H, ceil(W / run), C).
+    """
+    b, y, s, c = wp.tid()
+    width = rast.shape[2]
+    ab = wp.min(b, attr.shape[0] - 1)
+    cur = wp.int32(-1)
+    a0 = wp.float32(0.0)
+    a1 = wp.float32(0.0)
+    a2 = wp.float32(0.0)
+    for x in range(s * run, wp.min(s * run + run, width)):
+        r = rast[b, y, x]
+        t = int(r[3]) - 1
+        if t != cur:
+            if cur >= 0:
+                idx = tri[cur]
+                wp.atomic_add(grad_attr, ab, idx[0], c, a0)
+                wp.atomic_add(grad_attr, ab, idx[1], c, a1)
+                wp.atomic_add(grad_attr, ab, idx[2], c, a2)
+            cur = t
+            a0 = wp.float32(0.0)
+            a1 = wp.float32(0.0)
+            a2 = wp.float32(0.0)
+        go = grad_out[b, y, x, c]
+        if t >= 0 and go != 0.0:
+            idx = tri[t]
+            a0 += r[0] * go
+            a1 += r[1] * go
+            a2 += (1.0 - r[0] - r[1]) * go
+            v2 = attr[ab, idx[2], c]
+            du = go * (attr[ab, idx[0], c] - v2)
+            dv = go * (attr[ab, idx[1], c] - v2)
+            wp.atomic_add(grad_rast, b, y, x, wp.vec4(du, dv, 0.0, 0.0))
+    if cur >= 0:
+        idx = tri[cur]
+        wp.atomic_add(grad_attr, ab, idx[0], c, a0)
+        wp.atomic_add(grad_attr, ab, idx[1], c, a1)
+        wp.atomic_add(grad_attr, ab, idx[2], c, a2)
 
 
 # --------------------------------------------------------------------------------------------

@@ -366,6 +366,56 @@ def test_interpolate_gradients_match_finite_differences(device, rng):
         assert abs(fd - a.grad.view(-1)[idx].item()) < 1e-3 * max(1.0, abs(fd))
 
 
+@pytest.mark.parametrize("batched", [False, True])
+def test_run_aggregated_adjoints_match_warp_autodiff(device, rng, batched):
+    """The hand-written backward kernels (resolve_pixels_backward, interpolate_backward: runs of
+    pixels summed before the atomics) equal Warp's automatic adjoints of the forward kernels on
+    random meshes, views, attributes and incoming gradients."""
+    from hew_kernels import raster as K
+
+    b, h, w, c = 2, 23, 37, 3  # W not a multiple of the run length
+    sphere, pos_t, tri_t = _sphere_clip(rng, device, h, w, subdiv=2, batch=b)
+    dev = R._wp_device(pos_t)
+    rast_t = R.rasterize(pos_t, tri_t, (h, w))
+    nv = pos_t.shape[1]
+    attr_np = rng.standard_normal((b, nv, c) if batched else (nv, c))
+    attr_t = _t(attr_np, device)
+    g_rast = _t(rng.standard_normal((b, h, w, 4)), device)
+    g_out = _t(rng.standard_normal((b, h, w, c)), device)
+    keys = wp.empty((b, h, w), dtype=wp.uint64, device=dev)
+    with R._scope(pos_t):
+        wpos = R._w(pos_t, wp.vec4)
+        wtri = R._w(tri_t, wp.vec3i)
+        wrast = R._w(rast_t, wp.vec4)
+        wp.launch(K.clear_keys, (b, h, w), inputs=[keys], device=dev)
+        wp.launch(K.rasterize_triangles, (b, tri_t.shape[0], 1), inputs=[wpos, wtri, keys, 1],
+                  device=dev)
+        # Reference: Warp's generated adjoints (one atomic per pixel).
+        ref_pos = torch.zeros_like(pos_t)
+        wp.launch(K.resolve_pixels, (b, h, w), inputs=[wpos, wtri, keys],
+                  outputs=[wp.zeros_like(wrast)], adj_inputs=[R._w(ref_pos, wp.vec4), None, None],
+                  adj_outputs=[R._w(g_rast, wp.vec4)], adjoint=True, device=dev)
+        ref_attr = torch.zeros_like(attr_t)
+        ref_rast = torch.zeros_like(rast_t)
+        kernel = K.interpolate_batched if batched else K.interpolate_shared
+        wp.launch(kernel, (b, h, w, c), inputs=[R._w(attr_t), wrast, wtri],
+                  outputs=[wp.zeros((b, h, w, c), dtype=float, device=dev)],
+                  adj_inputs=[R._w(ref_attr), R._w(ref_rast, wp.vec4), None],
+                  adj_outputs=[R._w(g_out)], adjoint=True, device=dev)
+        new_pos = torch.zeros_like(pos_t)
+        R._launch_resolve_backward(wpos, wtri, wrast, R._w(g_rast, wp.vec4),
+                                   R._w(new_pos, wp.vec4), dev)
+        new_attr = torch.zeros_like(attr_t)
+        new_rast = torch.zeros_like(rast_t)
+        R._launch_interpolate_backward(R._w(attr_t), wrast, wtri, R._w(g_out), R._w(new_attr),
+                                       R._w(new_rast, wp.vec4), dev)
+    wp.synchronize_device(dev)
+    assert (rast_t[..., 3] > 0).float().mean() > 0.2  # the sphere covers the image
+    for new, ref in ((new_pos, ref_pos), (new_attr, ref_attr), (new_rast, ref_rast)):
+        assert ref.abs().max() > 0
+        torch.testing.assert_close(new, ref, rtol=2e-4, atol=2e-4 * ref.abs().max().item())
+
+
 def _bilinear_ref(tex, uv, mode):
     th, tw, _ = tex.shape
     u, v = uv[..., 0].astype(np.float64), uv[..., 1].astype(np.float64)
