@@ -50,13 +50,19 @@ def timed(fn, repeats: int, sync) -> float:
 
 
 def bench_size(nv: int, device: str, dtype: str, tol: float, repeats: int, rng,
-               preconditioners: list[str]) -> list[dict]:
+               preconditioners: list[str], dense_chunks: list[int] | None = None) -> list[dict]:
     V, F = sphere(nv, rng)
     rows = []
     model = None
     for pre in preconditioners:
         model = DeformModel(V, F, device=device, dtype=dtype, tol=tol, max_iters=20000,
                             solver="cg", preconditioner=pre)
+        if pre == "inverse" and dense_chunks:
+            for chunk in dense_chunks:
+                model.solver.dense_chunk = chunk
+                model.solver.reset_warm_start()
+                rows.extend(bench_cg(model, V, F, repeats, rng, f"{pre}, chunk {chunk}"))
+            continue
         rows.extend(bench_cg(model, V, F, repeats, rng, pre))
     b0, b1 = _rhs(model, V, F, np.random.default_rng(1))
     rows.extend(cholesky_rows(model, b0, b1, repeats, model.device))
@@ -194,6 +200,8 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--preconditioners", nargs="+", default=None,
                    help="default: jacobi, plus inverse on CUDA for meshes up to 20k vertices")
+    p.add_argument("--dense-chunks", type=int, nargs="+",
+                   help="rows of the dense inverse per thread to try (PoissonSolver.dense_chunk)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     rng = np.random.default_rng(0)
@@ -203,7 +211,8 @@ def main(argv=None) -> int:
         if pre is None:
             pre = ["jacobi"] + (["inverse"] if args.device.startswith("cuda") and nv <= 20000
                                 else [])
-        rows.extend(bench_size(nv, args.device, args.dtype, args.tol, args.repeats, rng, pre))
+        rows.extend(bench_size(nv, args.device, args.dtype, args.tol, args.repeats, rng, pre,
+                               args.dense_chunks))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     print(f"\n{'V':>7} {'method':<34} {'ms':>9} {'iters':>6} {'rel.res':>9}  "

@@ -165,7 +165,8 @@ class PoissonSolver(_TapedSolve):
         if check_every is None:
             check_every = 1 if preconditioner == "inverse" else 10
         self.check_every = int(check_every)
-        self._chunk = 64  # rows of M per thread of dense_symmetric_matvec (see bench/poisson.py)
+        # Rows of M per thread of dense_symmetric_matvec (tuned on an H100: bench/poisson.py).
+        self.dense_chunk = 64
         self._r = wp.zeros(n, dtype=self.vec3, device=dev)
         self._z = wp.zeros(n, dtype=self.vec3, device=dev)
         self._p = wp.zeros(n, dtype=self.vec3, device=dev)
@@ -243,15 +244,25 @@ class PoissonSolver(_TapedSolve):
         ``cond(L) eps``): one step from a warm start, a few from zero."""
         dev, n = self.device, self.n
         csr = [self.offsets, self.columns, self.values]
-        grid = ((n + self._chunk - 1) // self._chunk, self._minv.shape[1])
+        grid = ((n + self.dense_chunk - 1) // self.dense_chunk, self._minv.shape[1])
         k = 0
+        previous = np.inf
         while True:
             wp.launch(pk.residual, dim=n, device=dev, record_tape=False,
                       inputs=[*csr, b, self._bb, x, self._r, self._rr, k])
-            if k == self.max_iters or (self.check_every > 0 and self._converged(k)):
+            if k == self.max_iters:
                 return k
+            if self.check_every > 0:
+                if self._converged(k):
+                    return k
+                # Stop where rounding (float32: about cond(L) eps) keeps the residual from
+                # halving: further steps cannot reach a tolerance below that level.
+                rel = self._rel_residual(k)
+                if rel > 0.5 * previous:
+                    return k
+                previous = rel
             wp.launch(pk.dense_symmetric_matvec, dim=grid, device=dev, record_tape=False,
-                      inputs=[self._minv, self._r, self._chunk, x])
+                      inputs=[self._minv, self._r, self.dense_chunk, x])
             k += 1
 
     def _run_cg(self, b: wp.array, x: wp.array) -> int:
