@@ -34,7 +34,8 @@ def test_quick_cpu_json_has_the_documented_keys(capsys):
     assert report["config"]["resolution"] == 48 and report["config"]["views"] == 4
     h, r, c = report["hew"], report["reference"], report["comparison"]
     assert set(h) == {"solver", "setup_ms", "stages_ms", "stages_total_ms", "iteration_ms",
-                      "graph_ms", "graph_throughput_ms", "poisson_rel_residual", "loss"}
+                      "graph_ms", "graph_throughput_ms", "kernels_us", "poisson_rel_residual",
+                      "loss"}
     assert set(r) == {"rasterizer", "rasterizer_note", "solver", "setup_ms", "factor_ms",
                       "stages_ms", "stages_total_ms", "iteration_ms", "loss"}
     assert set(c) == {"hew_timing", "speedup", "vertices_max_abs_diff",
