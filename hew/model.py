@@ -30,8 +30,9 @@ class DeformModel:
             capturable in fixed-iteration mode), "cholesky" (prefactored CHOLMOD through
             cholespy: exact, fastest on the CPU, synchronises on CUDA), or "auto" (cholesky on
             the CPU, cg on CUDA).
-        preconditioner: CG preconditioner, "jacobi", "inverse" (dense exact inverse: one or
-            two iterations, memory ``V²``) or "auto" (inverse on CUDA up to 512 MB).
+        preconditioner: "jacobi" (CG), "inverse" (refinement with the dense exact inverse,
+            kept in float64: one step from a warm start, memory ``8 V²`` bytes) or "auto"
+            (inverse on CUDA up to 512 MB).
         With ``solver="auto"``: CG with the dense inverse on CUDA when it takes at most
         ``INVERSE_MAX_BYTES``, else the prefactored Cholesky (always on the CPU).
         tol, max_iters, check_every: CG stopping rule (see ``hew.poisson.PoissonSolver``).
@@ -107,8 +108,7 @@ class DeformModel:
         if solver == "auto":
             # CG with the dense exact inverse where it fits (fastest, capturable); else the
             # prefactored Cholesky: Jacobi CG needs hundreds of iterations on these systems.
-            itemsize = 8 if dtype == "float64" else 4
-            fits = self.num_vertices**2 * itemsize <= self.INVERSE_MAX_BYTES
+            fits = self.num_vertices**2 * 8 <= self.INVERSE_MAX_BYTES  # kept in float64
             solver = "cg" if self.device.is_cuda and fits else "cholesky"
             if solver == "cg" and preconditioner == "auto":
                 preconditioner = "inverse"

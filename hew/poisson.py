@@ -121,9 +121,13 @@ class PoissonSolver(_TapedSolve):
         preconditioner: "jacobi" (CG with the diagonal), "inverse" (the exact dense inverse,
             precomputed in float64, applied as iterative refinement ``x += L⁻¹ (b - L x)``: one
             step from a warm start; ``n² x 4/8`` bytes of memory, so only for meshes up to
-            ~10-20k vertices on a GPU),
+            ~8k vertices on a GPU),
             or "auto" ("inverse" on CUDA when it takes at most ``inverse_max_bytes``, else
             "jacobi").
+        inverse_dtype: storage of the dense inverse. "float64" (default) even for float32
+            solves: a float32 inverse limits refinement to about 1e-4 relative residual on a 5k
+            vertex Laplacian (its rounding times cond(L)); in float64 one step reaches float32's
+            own rounding level, at twice the memory and bandwidth. "float32" halves both.
     """
 
     def __init__(
@@ -139,6 +143,7 @@ class PoissonSolver(_TapedSolve):
         warm_start: bool = True,
         preconditioner: str = "jacobi",
         inverse_max_bytes: int = 512 * 2**20,
+        inverse_dtype: str = "float64",
     ):
         self.scalar, self.vec3, _, _ = dtype_types(dtype)
         self.dtype = dtype
@@ -152,7 +157,9 @@ class PoissonSolver(_TapedSolve):
         self.inv_diag = wp.zeros(n, dtype=self.scalar, device=dev)
         wp.launch(pk.csr_diagonal_inverse, dim=n, inputs=[offsets, columns, values, self.inv_diag],
                   device=dev, record_tape=False)
-        itemsize = 8 if dtype == "float64" else 4
+        dtype_types(inverse_dtype)
+        self.inverse_dtype = inverse_dtype
+        itemsize = 8 if inverse_dtype == "float64" else 4
         if preconditioner == "auto":
             fits = n * n * itemsize <= inverse_max_bytes
             preconditioner = "inverse" if dev.is_cuda and fits else "jacobi"
@@ -169,6 +176,7 @@ class PoissonSolver(_TapedSolve):
         self.dense_chunk = 64
         self._r = wp.zeros(n, dtype=self.vec3, device=dev)
         self._z = wp.zeros(n, dtype=self.vec3, device=dev)
+        self._zd = wp.zeros(n if self._minv is not None else 0, dtype=wp.vec3d, device=dev)
         self._p = wp.zeros(n, dtype=self.vec3, device=dev)
         self._ap = wp.zeros(n, dtype=self.vec3, device=dev)
         self._bb = wp.zeros(1, dtype=self.vec3, device=dev)
@@ -182,7 +190,7 @@ class PoissonSolver(_TapedSolve):
 
     def _dense_inverse(self) -> wp.array:
         """L⁻¹ computed in float64 by a Cholesky factorisation on the solver's device (torch),
-        stored in the solver's dtype as ``[n, ceil(n / 4)]`` 4-vectors (row-major, the last
+        stored in ``inverse_dtype`` as ``[n, ceil(n / 4)]`` 4-vectors (row-major, the last
         entry of each row zero-padded) for ``dense_symmetric_matvec``."""
         import torch
 
@@ -195,11 +203,11 @@ class PoissonSolver(_TapedSolve):
         inv = torch.cholesky_inverse(torch.linalg.cholesky(dense))
         del dense
         n4 = (n + 3) // 4
-        tdt = torch.float64 if self.dtype == "float64" else torch.float32
+        tdt = torch.float64 if self.inverse_dtype == "float64" else torch.float32
         padded = torch.zeros(n, 4 * n4, dtype=tdt, device=tdev)
         padded[:, :n] = inv
         del inv
-        vec4 = wp.vec4d if self.dtype == "float64" else wp.vec4f
+        vec4 = wp.vec4d if self.inverse_dtype == "float64" else wp.vec4f
         return wp.from_torch(padded.reshape(n, n4, 4).contiguous(), dtype=vec4)
 
     def _alloc_history(self) -> None:
@@ -261,8 +269,13 @@ class PoissonSolver(_TapedSolve):
                 if rel > 0.5 * previous:
                     return k
                 previous = rel
+            # The correction is summed in float64 in its own buffer: the chunks' partial sums
+            # cancel heavily, and adding them to x directly would round each at |x|'s scale.
+            self._zd.zero_()
             wp.launch(pk.dense_symmetric_matvec, dim=grid, device=dev, record_tape=False,
-                      inputs=[self._minv, self._r, self.dense_chunk, x])
+                      inputs=[self._minv, self._r, self.dense_chunk, self._zd])
+            wp.launch(pk.add_correction, dim=n, device=dev, record_tape=False,
+                      inputs=[self._zd, x])
             k += 1
 
     def _run_cg(self, b: wp.array, x: wp.array) -> int:

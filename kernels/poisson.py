@@ -10,8 +10,8 @@ a fixed number of iterations can be captured in a CUDA graph. A column whose squ
 iterations is harmless.
 
 With the dense inverse M of L (small meshes on a GPU) the solve is iterative refinement instead,
-``x += M (b - L x)``: two kernels per step (``residual``, ``dense_symmetric_matvec``), and one
-step from a warm start is usually enough.
+``x += M (b - L x)`` (``residual``, ``dense_symmetric_matvec``, ``add_correction``; residual and
+correction summed in float64), and one step from a warm start is usually enough.
 
 These kernels are not meant to be differentiated by the tape: the solve has an explicit adjoint
 (a second solve with the incoming gradient; L is symmetric), see ``hew.deform``.
@@ -253,11 +253,13 @@ def residual(
     for c in range(3):
         if ref[c] != zero:
             keep[c] = type(values[0])(1.0)
-    ax = type(x[i])()
+    # Accumulated in float64 whatever the solver's dtype: in float32 the sum's cancellation
+    # (b is small against |L| |x|) would otherwise set the refinement's accuracy.
+    ax = wp.vec3d()
     for e in range(offsets[i], offsets[i + 1]):
-        ax += values[e] * wp.cw_mul(keep, x[columns[e]])
+        ax += wp.float64(values[e]) * wp.vec3d(wp.cw_mul(keep, x[columns[e]]))
     x[i] = wp.cw_mul(keep, x[i])
-    ri = b[i] - ax
+    ri = type(x[i])(wp.vec3d(b[i]) - ax)
     r[i] = ri
     wp.atomic_add(rr, k, wp.cw_mul(ri, ri))
 
@@ -270,32 +272,39 @@ def dense_symmetric_matvec(
     z: wp.array(dtype=Any),
 ):
     """z += M r for a symmetric ``[n, n]`` matrix M stored as ``[n, ceil(n / 4)]`` 4-vectors
-    (row j holds M[j, 4g : 4g + 4] in entry g, zero-padded).
+    (row j holds M[j, 4g : 4g + 4] in entry g, zero-padded), summed in float64.
 
     Thread (c, g) sums M[j, 4g + q] r[j] over the rows j of chunk c (M symmetric, so this is
     row 4g + q of M r) and adds the four results to z with atomics. g varies fastest across
-    threads, so a warp reads 32 consecutive 16-byte entries of one row: coalesced, four
-    values per load. Launch dim (ceil(n / chunk), ceil(n / 4))."""
+    threads, so a warp reads 32 consecutive 4-vectors of one row: coalesced, four values per
+    load. Launch dim (ceil(n / chunk), ceil(n / 4))."""
     c, g = wp.tid()
     n = r.shape[0]
     j0 = c * chunk
     j1 = wp.min(j0 + chunk, n)
-    s0 = type(z[0])()
-    s1 = type(z[0])()
-    s2 = type(z[0])()
-    s3 = type(z[0])()
+    s0 = wp.vec3d()
+    s1 = wp.vec3d()
+    s2 = wp.vec3d()
+    s3 = wp.vec3d()
     for j in range(j0, j1):
         w = m[j, g]
-        rj = r[j]
-        s0 += w[0] * rj
-        s1 += w[1] * rj
-        s2 += w[2] * rj
-        s3 += w[3] * rj
+        rj = wp.vec3d(r[j])
+        s0 += wp.float64(w[0]) * rj
+        s1 += wp.float64(w[1]) * rj
+        s2 += wp.float64(w[2]) * rj
+        s3 += wp.float64(w[3]) * rj
     i = 4 * g
-    wp.atomic_add(z, i, s0)
+    wp.atomic_add(z, i, type(z[0])(s0))
     if i + 1 < n:
-        wp.atomic_add(z, i + 1, s1)
+        wp.atomic_add(z, i + 1, type(z[0])(s1))
     if i + 2 < n:
-        wp.atomic_add(z, i + 2, s2)
+        wp.atomic_add(z, i + 2, type(z[0])(s2))
     if i + 3 < n:
-        wp.atomic_add(z, i + 3, s3)
+        wp.atomic_add(z, i + 3, type(z[0])(s3))
+
+
+@wp.kernel
+def add_correction(z: wp.array(dtype=wp.vec3d), x: wp.array(dtype=Any)):
+    """x += z (z in float64, x in the solver's dtype)."""
+    i = wp.tid()
+    x[i] = x[i] + type(x[i])(z[i])
