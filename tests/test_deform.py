@@ -107,6 +107,33 @@ def test_target_jacobians_reproduce_target(device, rng, kind, dtype, tol, solver
     assert model.solver.stats().rel_residual <= (1e-10 if dtype == "float64" else 1e-4)
 
 
+def test_float32_refinement_reaches_rounding_level_in_one_step(device, rng):
+    """One refinement step from zero with the float64 inverse (residual and correction summed
+    in float64) leaves a float32 solution as good as the exact solution rounded to float32."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from hew.deform import divergence
+
+    m = trimesh.creation.icosphere(3)
+    V = m.vertices * rng.uniform(0.8, 1.3, 3) + 0.01 * rng.standard_normal(m.vertices.shape)
+    model = DeformModel(V, m.faces, device=device, dtype="float32", solver="cg",
+                        preconditioner="inverse")
+    s = model.solver
+    s.set_iterations(max_iters=1, check_every=0)
+    H = model.jacobians(V) + 0.1 * rng.standard_normal((len(m.faces), 3, 3))
+    b = divergence(model, model.to_mat33(H))
+    x = wp.zeros_like(b)
+    s.reset_warm_start()
+    s.solve(b, x)
+    A = sp.csr_matrix((s.values.numpy().astype(np.float64), s.columns.numpy(), s.offsets.numpy()),
+                      shape=(s.n, s.n))
+    bn = b.numpy().astype(np.float64)
+    exact32 = spla.spsolve(A.tocsc(), bn).astype(np.float32).astype(np.float64)
+    floor = np.max(np.linalg.norm(A @ exact32 - bn, axis=0) / np.linalg.norm(bn, axis=0))
+    assert s.true_residual() <= 2.0 * floor, (s.true_residual(), floor)
+
+
 def _scipy_constrained_solve(V, F, H, comp, centroids):
     """The same system solved directly: min sum_f |f| ||∇_f X - H_f||² subject to each
     component's vertex mean = centroid, via the bordered (KKT) system."""
