@@ -124,8 +124,10 @@ def bench_cg(model, V, F, repeats: int, rng, pre: str) -> list[dict]:
     ms = timed(warm_fwd_adj, repeats, sync)
     row("cg warm fwd+adj", ms, s.last_stats["forward"].iterations)
 
-    # Fixed iterations, no host synchronisation (the count the warm solve needed, rounded up).
-    fixed = max(1, warm_iters)
+    # Fixed iterations, no host synchronisation (CG: the count the warm solve needed).
+    # (Refinement needs one step from a warm start; tol mode's extra step only detects that
+    # the residual stopped halving.)
+    fixed = 1 if pre.startswith("inverse") else max(1, warm_iters)
     s.set_iterations(max_iters=fixed, check_every=0)
     ms = timed(warm, repeats, sync)
     row("cg fixed", ms, fixed, s.true_residual())
