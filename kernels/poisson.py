@@ -111,6 +111,35 @@ def squared_norms(b: wp.array(dtype=Any), bb: wp.array(dtype=Any)):
     wp.atomic_add(bb, 0, wp.cw_mul(bi, bi))
 
 
+@wp.func
+def _warm_residual(
+    offsets: wp.array(dtype=wp.int32),
+    columns: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=Any),
+    b: wp.array(dtype=Any),
+    bb: wp.array(dtype=Any),
+    x: wp.array(dtype=Any),
+    i: int,
+    acc: Any,
+):
+    """Row i of r = b - L x, summed in the type of ``acc`` (a zero 3-vector), returned in x's.
+
+    Columns with b = 0 (bb from ``squared_norms``) have the exact solution 0: their x is
+    zeroed, so a stale warm start cannot leak through (the adjoint of a zero gradient is zero).
+    Reading x[j] masked makes the write to x[i] race-free (every reader sees the same value)."""
+    zero = type(values[0])(0.0)
+    keep = type(x[i])()
+    ref = bb[0]
+    for c in range(3):
+        if ref[c] != zero:
+            keep[c] = type(values[0])(1.0)
+    ax = acc
+    for e in range(offsets[i], offsets[i + 1]):
+        ax += type(acc[0])(values[e]) * type(acc)(wp.cw_mul(keep, x[columns[e]]))
+    x[i] = wp.cw_mul(keep, x[i])
+    return type(x[i])(type(acc)(b[i]) - ax)
+
+
 @wp.kernel
 def cg_init(
     offsets: wp.array(dtype=wp.int32),
@@ -126,23 +155,10 @@ def cg_init(
     rz: wp.array(dtype=Any),
     rr: wp.array(dtype=Any),
 ):
-    """r = b - L x (x is the warm start), z = D⁻¹ r (Jacobi), p = z; rz[0] = r·z, rr[0] = r·r.
-
-    Columns with b = 0 (bb from ``squared_norms``) have the exact solution 0: their warm start
-    is dropped so that no stale value leaks through (the adjoint of a zero gradient is zero).
-    """
+    """r = b - L x (x is the warm start; see _warm_residual), z = D⁻¹ r (Jacobi), p = z;
+    rz[0] = r·z, rr[0] = r·r."""
     i = wp.tid()
-    zero = type(values[0])(0.0)
-    keep = type(x[i])()
-    ref = bb[0]
-    for c in range(3):
-        if ref[c] != zero:
-            keep[c] = type(values[0])(1.0)
-    ax = type(x[i])()
-    for k in range(offsets[i], offsets[i + 1]):
-        ax += values[k] * wp.cw_mul(keep, x[columns[k]])
-    x[i] = wp.cw_mul(keep, x[i])
-    ri = b[i] - ax
+    ri = _warm_residual(offsets, columns, values, b, bb, x, i, type(x[0])())
     r[i] = ri
     wp.atomic_add(rr, 0, wp.cw_mul(ri, ri))
     zi = inv_diag[i] * ri
@@ -241,25 +257,12 @@ def residual(
     rr: wp.array(dtype=Any),
     k: int,
 ):
-    """r = b - L x; rr[k] += r·r per column (rr[k] must start at zero).
-
-    Columns with b = 0 (bb from ``squared_norms``) have the exact solution 0: their x is
-    zeroed, so a stale warm start cannot leak through. Reading x[j] masked makes the write to
-    x[i] race-free (every reader sees the same masked value)."""
+    """r = b - L x (as cg_init, zero columns dropped); rr[k] += r·r per column (rr[k] must
+    start at zero)."""
     i = wp.tid()
-    zero = type(values[0])(0.0)
-    keep = type(x[i])()
-    ref = bb[0]
-    for c in range(3):
-        if ref[c] != zero:
-            keep[c] = type(values[0])(1.0)
-    # Accumulated in float64 whatever the solver's dtype: in float32 the sum's cancellation
-    # (b is small against |L| |x|) would otherwise set the refinement's accuracy.
-    ax = wp.vec3d()
-    for e in range(offsets[i], offsets[i + 1]):
-        ax += wp.float64(values[e]) * wp.vec3d(wp.cw_mul(keep, x[columns[e]]))
-    x[i] = wp.cw_mul(keep, x[i])
-    ri = type(x[i])(wp.vec3d(b[i]) - ax)
+    # Summed in float64 whatever the solver's dtype: in float32 the sum's cancellation (b is
+    # small against |L| |x|) would otherwise set the refinement's accuracy.
+    ri = _warm_residual(offsets, columns, values, b, bb, x, i, wp.vec3d())
     r[i] = ri
     wp.atomic_add(rr, k, wp.cw_mul(ri, ri))
 

@@ -196,6 +196,26 @@ def rasterize_triangles(
                     wp.atomic_min(keys, b, y, x, key)
 
 
+@wp.func
+def _pixel_barycentrics(
+    x: int, y: int, fw: float, fh: float, p0: wp.vec4, p1: wp.vec4, p2: wp.vec4
+):
+    """Perspective-correct barycentrics at the centre of pixel (x, y) of a fw x fh image.
+
+    Returns (pc, h0, h1, h2, b, inv): the pixel's ray pc = (x_ndc, y_ndc, 1), the 2D-homogeneous
+    vertices h_k = (x, y, w)_k, b_k = e_k / sum(e) with e_k = pc · (h_{k+1} x h_{k+2}) (the
+    determinant cancels), and inv = 1 / sum(e)."""
+    pc = wp.vec3((2.0 * float(x) + 1.0) / fw - 1.0, 1.0 - (2.0 * float(y) + 1.0) / fh, 1.0)
+    h0 = wp.vec3(p0[0], p0[1], p0[3])
+    h1 = wp.vec3(p1[0], p1[1], p1[3])
+    h2 = wp.vec3(p2[0], p2[1], p2[3])
+    e = wp.vec3(
+        wp.dot(pc, wp.cross(h1, h2)), wp.dot(pc, wp.cross(h2, h0)), wp.dot(pc, wp.cross(h0, h1))
+    )
+    inv = 1.0 / (e[0] + e[1] + e[2])
+    return pc, h0, h1, h2, e * inv, inv
+
+
 @wp.kernel
 def resolve_pixels(
     pos: wp.array2d(dtype=wp.vec4),
@@ -214,24 +234,12 @@ def resolve_pixels(
         p0 = pos[b, idx[0]]
         p1 = pos[b, idx[1]]
         p2 = pos[b, idx[2]]
-        height = rast.shape[1]
-        width = rast.shape[2]
-        pc = wp.vec3(
-            (2.0 * float(x) + 1.0) / float(width) - 1.0,
-            1.0 - (2.0 * float(y) + 1.0) / float(height),
-            1.0,
+        pc, h0, h1, h2, bc, inv = _pixel_barycentrics(
+            x, y, float(rast.shape[2]), float(rast.shape[1]), p0, p1, p2
         )
-        h0 = wp.vec3(p0[0], p0[1], p0[3])
-        h1 = wp.vec3(p1[0], p1[1], p1[3])
-        h2 = wp.vec3(p2[0], p2[1], p2[3])
-        e0 = wp.dot(pc, wp.cross(h1, h2))
-        e1 = wp.dot(pc, wp.cross(h2, h0))
-        e2 = wp.dot(pc, wp.cross(h0, h1))
-        # The barycentrics of the surface point are lambda / sum(lambda); det cancels.
-        inv = 1.0 / (e0 + e1 + e2)
-        b0 = e0 * inv
-        b1 = e1 * inv
-        b2 = e2 * inv
+        b0 = bc[0]
+        b1 = bc[1]
+        b2 = bc[2]
         zw = (b0 * p0[2] + b1 * p1[2] + b2 * p2[2]) / (b0 * p0[3] + b1 * p1[3] + b2 * p2[3])
         out = wp.vec4(b0, b1, zw, float(t + 1))
     rast[b, y, x] = out
@@ -243,19 +251,11 @@ def _resolve_adjoint(
 ):
     """Gradients of resolve_pixels' (u, v, z/w) at pixel (x, y) with respect to the clip
     positions of the triangle's vertices, given the incoming gradient g (the id, g[3], has
-    none). The barycentrics are b_k = e_k / sum(e), e_k = pc · (h_{k+1} x h_{k+2}),
-    z/w = sum b_k z_k / sum b_k w_k."""
-    pc = wp.vec3((2.0 * float(x) + 1.0) / fw - 1.0, 1.0 - (2.0 * float(y) + 1.0) / fh, 1.0)
-    h0 = wp.vec3(p0[0], p0[1], p0[3])
-    h1 = wp.vec3(p1[0], p1[1], p1[3])
-    h2 = wp.vec3(p2[0], p2[1], p2[3])
-    e0 = wp.dot(pc, wp.cross(h1, h2))
-    e1 = wp.dot(pc, wp.cross(h2, h0))
-    e2 = wp.dot(pc, wp.cross(h0, h1))
-    inv = 1.0 / (e0 + e1 + e2)
-    b0 = e0 * inv
-    b1 = e1 * inv
-    b2 = e2 * inv
+    none). With b, e from _pixel_barycentrics, z/w = sum b_k z_k / sum b_k w_k."""
+    pc, h0, h1, h2, bc, inv = _pixel_barycentrics(x, y, fw, fh, p0, p1, p2)
+    b0 = bc[0]
+    b1 = bc[1]
+    b2 = bc[2]
     inv_d = 1.0 / (b0 * p0[3] + b1 * p1[3] + b2 * p2[3])
     zw = (b0 * p0[2] + b1 * p1[2] + b2 * p2[2]) * inv_d
     gz = g[2] * inv_d

@@ -185,7 +185,7 @@ def test_resume_continues_exactly(tiny_models, template, tmp_path):
     straight.run(tmp_path / "a", progress=False)
 
     class Interrupt(Exception):
-        pass
+        """Stands in for a crash after step 2's checkpoint."""
 
     def stop(step, record, pipe):
         if step == 2:
