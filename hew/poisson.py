@@ -236,8 +236,6 @@ class PoissonSolver(_TapedSolve):
     def _run(self, b: wp.array, x: wp.array) -> int:
         """Solve on the device from the current contents of ``x``; returns the iterations run
         (``rr[k]`` then holds the squared residual of the result)."""
-        self._rz.zero_()
-        self._pap.zero_()
         self._rr.zero_()
         self._bb.zero_()
         wp.launch(pk.squared_norms, dim=self.n, inputs=[b, self._bb], device=self.device,
@@ -283,6 +281,8 @@ class PoissonSolver(_TapedSolve):
         dev, n = self.device, self.n
         csr = [self.offsets, self.columns, self.values]
         tol2 = self.scalar(self.tol * self.tol)
+        self._rz.zero_()
+        self._pap.zero_()
         wp.launch(pk.cg_init, dim=n, device=dev, record_tape=False,
                   inputs=[*csr, self.inv_diag, b, self._bb, x, self._r, self._z, self._p,
                           self._rz, self._rr])
