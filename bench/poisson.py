@@ -55,8 +55,12 @@ def bench_size(nv: int, device: str, dtype: str, tol: float, repeats: int, rng,
     rows = []
     model = None
     for pre in preconditioners:
-        model = DeformModel(V, F, device=device, dtype=dtype, tol=tol, max_iters=20000,
-                            solver="cg", preconditioner=pre)
+        try:
+            model = DeformModel(V, F, device=device, dtype=dtype, tol=tol, max_iters=20000,
+                                solver="cg", preconditioner=pre)
+        except ValueError as exc:  # a dense inverse that does not fit: say so, go on
+            print(f"{len(V)} vertices, {pre}: skipped ({exc})", file=sys.stderr)
+            continue
         if pre == "inverse" and dense_chunks:
             for chunk in dense_chunks:
                 model.solver.dense_chunk = chunk
@@ -64,6 +68,9 @@ def bench_size(nv: int, device: str, dtype: str, tol: float, repeats: int, rng,
                 rows.extend(bench_cg(model, V, F, repeats, rng, f"{pre}, chunk {chunk}"))
             continue
         rows.extend(bench_cg(model, V, F, repeats, rng, pre))
+    if model is None:
+        model = DeformModel(V, F, device=device, dtype=dtype, solver="cg",
+                            preconditioner="jacobi")
     b0, b1 = _rhs(model, V, F, np.random.default_rng(1))
     rows.extend(cholesky_rows(model, b0, b1, repeats, model.device))
     return rows

@@ -581,7 +581,8 @@ class ReferenceIteration:
         self.centroids = torch.as_tensor(p.centroids, **kw)
         self.J = torch.as_tensor(p.jacobians, **kw).contiguous()
         self.w = torch.as_tensor(p.w, **kw).requires_grad_(True)
-        self.tri = torch.as_tensor(f, dtype=torch.int32, device=dev)
+        # nvdiffrast requires contiguous int32 triangles (f may be a strided view)
+        self.tri = torch.as_tensor(f, dtype=torch.int32, device=dev).contiguous()
         self.mvp = torch.as_tensor(p.view_projection, **kw)
         self.guidance = torch.as_tensor(p.guidance, **kw)
         self.reference_opacity = torch.as_tensor(p.reference_opacity, **kw)[..., None]

@@ -27,6 +27,10 @@ import warp as wp
 from hew_kernels import arrays as ka
 from hew_kernels import poisson as pk
 
+# Threads per block of the kernels that sum over all rows (``block_atomic_add``): their launch
+# is padded to a multiple of it.
+REDUCE_BLOCK = 256
+
 DTYPES = {
     "float32": (wp.float32, wp.vec3f, wp.mat33f, np.float32),
     "float64": (wp.float64, wp.vec3d, wp.mat33d, np.float64),
@@ -196,6 +200,16 @@ class PoissonSolver(_TapedSolve):
 
         tdev = wp.device_to_torch(self.device)
         n = self.n
+        # The matrix, its factor and the inverse are n x n float64 at once: refuse before
+        # allocating rather than fail (or swap) half-way.
+        need = 3 * n * n * 8
+        free = _free_memory_bytes(tdev)
+        if free is not None and need > free:
+            raise ValueError(
+                f"preconditioner='inverse' needs a dense {n} x {n} inverse: about "
+                f"{need / 2**30:.1f} GiB to build, {free / 2**30:.1f} GiB free on {tdev}; use "
+                f"preconditioner='jacobi' (or 'auto', which builds the inverse only where it "
+                f"fits) for a mesh of this size")
         off = wp.to_torch(self.offsets).long()
         rows = torch.repeat_interleave(torch.arange(n, device=tdev), off[1:] - off[:-1])
         dense = torch.zeros(n, n, dtype=torch.float64, device=tdev)
@@ -233,13 +247,19 @@ class PoissonSolver(_TapedSolve):
 
     # -- the solve ---------------------------------------------------------------------------
 
+    def _launch_reduced(self, kernel, inputs: list) -> None:
+        """Launch a kernel that sums over rows with ``block_atomic_add``: one thread per row,
+        the grid padded to whole blocks (the spare threads add zero)."""
+        dim = -(-self.n // REDUCE_BLOCK) * REDUCE_BLOCK
+        wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, block_dim=REDUCE_BLOCK,
+                  record_tape=False)
+
     def _run(self, b: wp.array, x: wp.array) -> int:
         """Solve on the device from the current contents of ``x``; returns the iterations run
         (``rr[k]`` then holds the squared residual of the result)."""
         self._rr.zero_()
         self._bb.zero_()
-        wp.launch(pk.squared_norms, dim=self.n, inputs=[b, self._bb], device=self.device,
-                  record_tape=False)
+        self._launch_reduced(pk.squared_norms, [b, self._bb])
         if self._minv is not None:
             return self._run_refinement(b, x)
         return self._run_cg(b, x)
@@ -254,8 +274,7 @@ class PoissonSolver(_TapedSolve):
         k = 0
         previous = np.inf
         while True:
-            wp.launch(pk.residual, dim=n, device=dev, record_tape=False,
-                      inputs=[*csr, b, self._bb, x, self._r, self._rr, k])
+            self._launch_reduced(pk.residual, [*csr, b, self._bb, x, self._r, self._rr, k])
             if k == self.max_iters:
                 return k
             if self.check_every > 0:
@@ -283,18 +302,16 @@ class PoissonSolver(_TapedSolve):
         tol2 = self.scalar(self.tol * self.tol)
         self._rz.zero_()
         self._pap.zero_()
-        wp.launch(pk.cg_init, dim=n, device=dev, record_tape=False,
-                  inputs=[*csr, self.inv_diag, b, self._bb, x, self._r, self._z, self._p,
-                          self._rz, self._rr])
+        self._launch_reduced(pk.cg_init, [*csr, self.inv_diag, b, self._bb, x, self._r,
+                                          self._z, self._p, self._rz, self._rr])
         k = 0
         if self.check_every > 0 and self._converged(0):
             return 0  # the warm start already meets the tolerance
         while k < self.max_iters:
-            wp.launch(pk.cg_matvec, dim=n, device=dev, record_tape=False,
-                      inputs=[*csr, self._p, self._ap, self._pap, k])
-            wp.launch(pk.cg_update, dim=n, device=dev, record_tape=False,
-                      inputs=[self.inv_diag, self._p, self._ap, x, self._r, self._z, self._rz,
-                              self._pap, self._rr, self._bb, tol2, k])
+            self._launch_reduced(pk.cg_matvec, [*csr, self._p, self._ap, self._pap, k])
+            self._launch_reduced(pk.cg_update, [self.inv_diag, self._p, self._ap, x, self._r,
+                                                self._z, self._rz, self._pap, self._rr,
+                                                self._bb, tol2, k])
             wp.launch(pk.cg_direction, dim=n, device=dev, record_tape=False,
                       inputs=[self._z, self._rz, self._p, k])
             k += 1
@@ -378,3 +395,19 @@ class CholeskySolver(_TapedSolve):
     def stats(self, which: str = "forward") -> SolveStats:
         """Relative residual of the last ``which`` solve (host, float64; synchronises)."""
         return SolveStats(0, self.true_residual(which))
+
+
+def _free_memory_bytes(device) -> int | None:
+    """Free memory of a torch device in bytes (CUDA: the driver's count; CPU: available
+    physical memory), or None where it cannot be told."""
+    import os
+
+    import torch
+
+    device = torch.device(device)
+    if device.type == "cuda":
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None

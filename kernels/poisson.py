@@ -37,6 +37,20 @@ def _cw_div_guarded(a: Any, b: Any, active: Any):
     return r
 
 
+@wp.func
+def block_atomic_add(dest: wp.array(dtype=Any), k: int, value: Any, lane: int):
+    """dest[k] += the sum of ``value`` over the thread block: one atomic per block, not one per
+    thread (atomics to one address serialise; n of them cost more than the kernel's own work).
+
+    Every thread of the block must call it (threads past the end pass a zero value), so kernels
+    that use it are launched with ``dim`` padded to a multiple of ``block_dim``; ``lane`` is
+    ``wp.tid() % wp.block_dim()``. On the CPU a block is one thread, which reduces to the plain
+    atomic."""
+    s = wp.tile_sum(wp.tile(value, preserve_type=True))
+    if lane == 0:
+        wp.atomic_add(dest, k, s[0])
+
+
 @wp.kernel
 def csr_pin_rows_cols(
     offsets: wp.array(dtype=wp.int32),
@@ -105,10 +119,12 @@ def shift_components(
 
 @wp.kernel
 def squared_norms(b: wp.array(dtype=Any), bb: wp.array(dtype=Any)):
-    """bb[0] += b·b per column (bb must start at zero)."""
+    """bb[0] += b·b per column (bb must start at zero). Padded launch (block_atomic_add)."""
     i = wp.tid()
-    bi = b[i]
-    wp.atomic_add(bb, 0, wp.cw_mul(bi, bi))
+    bi = type(b[0])()
+    if i < b.shape[0]:
+        bi = b[i]
+    block_atomic_add(bb, 0, wp.cw_mul(bi, bi), i % wp.block_dim())
 
 
 @wp.func
@@ -156,15 +172,19 @@ def cg_init(
     rr: wp.array(dtype=Any),
 ):
     """r = b - L x (x is the warm start; see _warm_residual), z = D⁻¹ r (Jacobi), p = z;
-    rz[0] = r·z, rr[0] = r·r."""
+    rz[0] = r·z, rr[0] = r·r. Padded launch (block_atomic_add)."""
     i = wp.tid()
-    ri = _warm_residual(offsets, columns, values, b, bb, x, i, type(x[0])())
-    r[i] = ri
-    wp.atomic_add(rr, 0, wp.cw_mul(ri, ri))
-    zi = inv_diag[i] * ri
-    z[i] = zi
-    p[i] = zi
-    wp.atomic_add(rz, 0, wp.cw_mul(ri, zi))
+    ri = type(x[0])()
+    zi = type(x[0])()
+    if i < x.shape[0]:
+        ri = _warm_residual(offsets, columns, values, b, bb, x, i, type(x[0])())
+        r[i] = ri
+        zi = inv_diag[i] * ri
+        z[i] = zi
+        p[i] = zi
+    lane = i % wp.block_dim()
+    block_atomic_add(rr, 0, wp.cw_mul(ri, ri), lane)
+    block_atomic_add(rz, 0, wp.cw_mul(ri, zi), lane)
 
 
 @wp.kernel
@@ -177,13 +197,16 @@ def cg_matvec(
     pap: wp.array(dtype=Any),
     k: int,
 ):
-    """ap = L p; pap[k] += p·ap."""
+    """ap = L p; pap[k] += p·ap. Padded launch (block_atomic_add)."""
     i = wp.tid()
-    s = type(p[i])()
-    for e in range(offsets[i], offsets[i + 1]):
-        s += values[e] * p[columns[e]]
-    ap[i] = s
-    wp.atomic_add(pap, k, wp.cw_mul(p[i], s))
+    s = type(p[0])()
+    pi = type(p[0])()
+    if i < p.shape[0]:
+        pi = p[i]
+        for e in range(offsets[i], offsets[i + 1]):
+            s += values[e] * p[columns[e]]
+        ap[i] = s
+    block_atomic_add(pap, k, wp.cw_mul(pi, s), i % wp.block_dim())
 
 
 @wp.kernel
@@ -202,7 +225,8 @@ def cg_update(
     k: int,
 ):
     """alpha = rz[k] / pap[k] per active column; x += alpha p; r -= alpha ap; z = D⁻¹ r;
-    rz[k+1] = r·z, rr[k+1] = r·r. A column is active while rr[k] > tol2 * bb."""
+    rz[k+1] = r·z, rr[k+1] = r·r. A column is active while rr[k] > tol2 * bb. Padded launch
+    (block_atomic_add)."""
     i = wp.tid()
     one = type(tol2)(1.0)
     zero = type(tol2)(0.0)
@@ -215,14 +239,17 @@ def cg_update(
         else:
             active[c] = zero
     alpha = _cw_div_guarded(rz[k], pap[k], active)
-    xi = x[i] + wp.cw_mul(alpha, p[i])
-    ri = r[i] - wp.cw_mul(alpha, ap[i])
-    x[i] = xi
-    r[i] = ri
-    wp.atomic_add(rr, k + 1, wp.cw_mul(ri, ri))
-    zi = inv_diag[i] * ri
-    z[i] = zi
-    wp.atomic_add(rz, k + 1, wp.cw_mul(ri, zi))
+    ri = type(res)()
+    zi = type(res)()
+    if i < x.shape[0]:
+        x[i] = x[i] + wp.cw_mul(alpha, p[i])
+        ri = r[i] - wp.cw_mul(alpha, ap[i])
+        r[i] = ri
+        zi = inv_diag[i] * ri
+        z[i] = zi
+    lane = i % wp.block_dim()
+    block_atomic_add(rr, k + 1, wp.cw_mul(ri, ri), lane)
+    block_atomic_add(rz, k + 1, wp.cw_mul(ri, zi), lane)
 
 
 @wp.kernel
@@ -258,13 +285,15 @@ def residual(
     k: int,
 ):
     """r = b - L x (as cg_init, zero columns dropped); rr[k] += r·r per column (rr[k] must
-    start at zero)."""
+    start at zero). Padded launch (block_atomic_add)."""
     i = wp.tid()
     # Summed in float64 whatever the solver's dtype: in float32 the sum's cancellation (b is
     # small against |L| |x|) would otherwise set the refinement's accuracy.
-    ri = _warm_residual(offsets, columns, values, b, bb, x, i, wp.vec3d())
-    r[i] = ri
-    wp.atomic_add(rr, k, wp.cw_mul(ri, ri))
+    ri = type(r[0])()
+    if i < x.shape[0]:
+        ri = _warm_residual(offsets, columns, values, b, bb, x, i, wp.vec3d())
+        r[i] = ri
+    block_atomic_add(rr, k, wp.cw_mul(ri, ri), i % wp.block_dim())
 
 
 @wp.kernel

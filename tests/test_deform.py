@@ -333,3 +333,17 @@ def test_bad_solver_arguments(rng):
         DeformModel(V, F, device="cpu", dtype="float16")
     with pytest.raises(ValueError, match="solver"):
         DeformModel(V, F, device="cpu", solver="lu")
+
+
+def test_inverse_too_big_for_memory_is_refused_before_allocating(rng, monkeypatch):
+    """An explicit dense inverse that cannot fit is refused with what it needs and what to use
+    instead (at 100k vertices it would be 240 GB), not an out-of-memory crash half-way."""
+    import hew.poisson
+
+    V, F = _closed(rng)
+    n = len(V)
+    monkeypatch.setattr(hew.poisson, "_free_memory_bytes", lambda device: 3 * n * n * 8 - 1)
+    with pytest.raises(ValueError, match=r"dense .* inverse.*preconditioner='jacobi'"):
+        DeformModel(V, F, device="cpu", solver="cg", preconditioner="inverse")
+    monkeypatch.setattr(hew.poisson, "_free_memory_bytes", lambda device: 3 * n * n * 8)
+    DeformModel(V, F, device="cpu", solver="cg", preconditioner="inverse")
