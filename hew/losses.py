@@ -189,8 +189,9 @@ class EvolvingContour:
     def reference_opacity(self, cameras, resolution) -> torch.Tensor:
         """The reference mesh's antialiased opacity [B, H, W, 1] at ``cameras`` (no gradient)."""
         with torch.no_grad():
+            # the reference is a copy of a mesh that passed the step's finiteness check
             return render_geometry(self.reference, self.faces, cameras, resolution,
-                                   wings=self.wings)["mask"]
+                                   wings=self.wings, validate=False)["mask"]
 
     def loss(self, opacity: torch.Tensor, cameras, resolution, step: int,
              current_vertices: torch.Tensor) -> torch.Tensor:
@@ -315,12 +316,15 @@ def depth_loss(depth: torch.Tensor, target_depth: torch.Tensor,
 
 
 def render_geometry(vertices: torch.Tensor, faces: torch.Tensor, cameras, resolution,
-                    wings: torch.Tensor | None = None, depth: bool = False) -> dict:
+                    wings: torch.Tensor | None = None, depth: bool = False,
+                    validate: bool = True) -> dict:
     """Render what the reference losses compare: "mask" [B, H, W, 1] (antialiased opacity with
     silhouette gradients), "coverage" [B, H, W, 1] (hard), "normals" [B, H, W, 3] (unit world
     normals, zero on background) and with ``depth`` "depth" [B, H, W, 1] (distance along each
     camera's viewing axis, zero on background). Differentiable with respect to ``vertices``
-    [V, 3]; ``faces`` int32 [F, 3]."""
+    [V, 3]; ``faces`` int32 [F, 3]. ``validate=False`` skips the rasterizer's data checks
+    (finite positions, index range), each a read-back from the GPU: for hot loops over
+    inputs already checked."""
     from hew import render
 
     v = vertices.float()
@@ -328,16 +332,17 @@ def render_geometry(vertices: torch.Tensor, faces: torch.Tensor, cameras, resolu
     if wings is None:
         wings = render.edge_wings(tri)
     pos = cameras.clip_positions(v)
-    rast = render.rasterize(pos, tri, resolution)
+    rast = render.rasterize(pos, tri, resolution, validate=validate)
     cov = render.coverage(rast)
     mask = render.antialias(cov, rast, pos, tri, wings, validate=False)
-    n = render.interpolate(render.vertex_normals(v, tri).contiguous(), rast, tri)
+    n = render.interpolate(render.vertex_normals(v, tri).contiguous(), rast, tri,
+                           validate=validate)
     n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12) * cov
     out = {"mask": mask, "coverage": cov, "normals": n, "rast": rast}
     if depth:
         view = cameras.view.to(v.dtype)
         z = -(torch.einsum("bij,vj->bvi", view[:, :3, :3], v) + view[:, None, :3, 3])[..., 2:3]
-        out["depth"] = render.interpolate(z.contiguous(), rast, tri)
+        out["depth"] = render.interpolate(z.contiguous(), rast, tri, validate=validate)
     return out
 
 
