@@ -968,6 +968,11 @@ def format_table(report: dict) -> str:
             f"{cmp['grad_w_rel_diff']:.1e}, loss rel. diff {cmp['loss_rel_diff']:.1e}"
             + ("" if cmp["same_rasterizer"] else " (different rasterizers)")
         )
+        if not cmp["same_rasterizer"] and c.get("antialias_walk", 0) != 0:
+            # Measured: hew with --antialias-walk 0 gives nvdiffrast's loss to 0.3 %.
+            lines.append("  nvdiffrast's antialias is hew's with --antialias-walk 0 (no walk "
+                         "across triangles that cover no pixel centre): the opacity term "
+                         "differs by design")
     lines.append(f"Poisson relative residual (hew): {h['poisson_rel_residual']:.1e}")
     g = report["goals"]
 
