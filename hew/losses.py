@@ -90,7 +90,9 @@ def landmark_points(
     if vertex_ids.shape != weights.shape or vertex_ids.ndim != 2:
         raise LossInputError(f"vertex_ids {tuple(vertex_ids.shape)} and weights "
                              f"{tuple(weights.shape)} must both be [L, K]")
-    gathered = vertices[..., vertex_ids.long(), :]  # [..., L, K, 3]
+    ids = vertex_ids.long()
+    # index_select: its backward is an index_add (see hew.render.vertex_normals)
+    gathered = vertices.index_select(-2, ids.reshape(-1)).unflatten(-2, ids.shape)  # [..., L, K, 3]
     return (gathered * weights.to(vertices.dtype)[..., None]).sum(-2)
 
 

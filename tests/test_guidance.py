@@ -497,3 +497,28 @@ def test_text_embeddings_per_view_and_without_view_prompts(tiny_models):
     assert {view_prompt("a goblin", v) for v in range(4)} <= set(g._embedding_cache)
     torch.testing.assert_close(g.text_embeddings(az[:1], el[:1])[0], g.encode_text(
         [view_prompt("a goblin", 0)])[0])  # fmt: skip
+
+
+def test_vae_math_attention_matches_sdpa(tiny_models, device, rng):
+    """The VAE's attention as plain matmuls (the default, see SDSConfig) gives SDPA's latents
+    and image gradient."""
+    from diffusers.models.attention_processor import AttnProcessor, AttnProcessor2_0
+
+    g = tiny_guidance(tiny_models, device, sample_posterior=False)
+    processors = list(g.vae.attn_processors.values())
+    assert processors and all(isinstance(p, AttnProcessor) for p in processors)
+    images = torch.tensor(rng.uniform(size=(2, 32, 32, 3)), dtype=torch.float32, device=device)
+    probe = torch.tensor(rng.standard_normal((2, 4, 16, 16)), dtype=torch.float32, device=device)
+
+    def encode_and_grad():
+        x = images.clone().requires_grad_(True)
+        z = g.encode_images(x)
+        (z * probe).sum().backward()
+        return z.detach(), x.grad
+
+    z_math, grad_math = encode_and_grad()
+    g.vae.set_attn_processor(AttnProcessor2_0())
+    z_sdpa, grad_sdpa = encode_and_grad()
+    tol = 1e-5 if g.dtype == torch.float32 else 1e-2
+    torch.testing.assert_close(z_math, z_sdpa, atol=tol, rtol=tol)
+    torch.testing.assert_close(grad_math, grad_sdpa, atol=tol * grad_sdpa.abs().max(), rtol=tol)

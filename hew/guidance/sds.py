@@ -311,6 +311,11 @@ class SDSConfig:
     sample_posterior: sample the VAE posterior (True, as threestudio) or take its mean.
     dtype: "float16" / "float32" (None: float16 on CUDA, float32 on CPU).
     channels_last, compile: speed options for CUDA (torch.compile of UNet and ControlNet).
+    vae_math_attention: run the VAE's attention (one head of width 512 over every latent
+        pixel) as plain matmuls + softmax instead of scaled_dot_product_attention: flash
+        attention does not take that head width, and the memory-efficient kernel SDPA falls
+        back to spent 6.2 ms per step on its backward alone on an H100 (SD 1.5 VAE, 512²),
+        while the matmuls' score matrix is only [4096, 4096] per view.
     seed: seed of the guidance's own random generator (timesteps, noise, posterior samples).
     """
 
@@ -328,6 +333,7 @@ class SDSConfig:
     dtype: str | None = None
     channels_last: bool = False
     compile: bool = False
+    vae_math_attention: bool = True
     seed: int = 0
 
     def validate(self) -> None:
@@ -459,6 +465,10 @@ class SDSGuidance:
                 if module.dtype != self.dtype:
                     module.to(dtype=self.dtype)
                 module.to(self.device)
+        if self.config.vae_math_attention and hasattr(vae, "set_attn_processor"):
+            from diffusers.models.attention_processor import AttnProcessor
+
+            vae.set_attn_processor(AttnProcessor())
         if self.config.channels_last:
             for module in (unet, vae, controlnet):
                 if module is not None:
