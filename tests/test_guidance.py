@@ -522,3 +522,42 @@ def test_vae_math_attention_matches_sdpa(tiny_models, device, rng):
     tol = 1e-5 if g.dtype == torch.float32 else 1e-2
     torch.testing.assert_close(z_math, z_sdpa, atol=tol, rtol=tol)
     torch.testing.assert_close(grad_math, grad_sdpa, atol=tol * grad_sdpa.abs().max(), rtol=tol)
+
+
+def test_cuda_graphs_match_eager(tiny_models, device, rng):
+    """With cuda_graphs the noise prediction and the VAE encoder replay captured graphs (on
+    CUDA; the CPU ignores the flag): same loss and image gradient as eager, for two calls with
+    different images (the replays read the new inputs)."""
+    eager = tiny_guidance(tiny_models, device, guidance_scale=7.5)
+    graphs = tiny_guidance(tiny_models, device, guidance_scale=7.5, cuda_graphs=True)
+    emb = torch.tensor(rng.standard_normal((1, 77, 32)), dtype=torch.float32)
+    neg = torch.tensor(rng.standard_normal((1, 77, 32)), dtype=torch.float32)
+    for g in (eager, graphs):
+        g.set_text_embeddings(emb, neg)
+    batch = 2
+    condition = random_condition(rng, batch, 32, device)
+    t = torch.tensor([100, 700], device=device)
+    for _ in range(2):
+        images = torch.tensor(rng.uniform(size=(batch, 32, 32, 3)), dtype=torch.float32,
+                              device=device)
+        noise = torch.tensor(rng.standard_normal((batch, 4, 16, 16)), dtype=torch.float32,
+                             device=device)
+        results = []
+        for g in (eager, graphs):
+            g.generator.manual_seed(5)  # the same posterior sample
+            x = images.clone().requires_grad_(True)
+            loss, _ = g(x, condition, torch.tensor([0.0, 90.0]), torch.zeros(2), step=1,
+                        total_steps=10, timesteps=t, noise=noise)
+            loss.backward()
+            results.append((loss.detach(), x.grad))
+        tol = 1e-5 if eager.dtype == torch.float32 else 2e-2
+        torch.testing.assert_close(results[1][0], results[0][0], rtol=tol, atol=0.0)
+        scale = results[0][1].abs().max()
+        torch.testing.assert_close(results[1][1] / scale, results[0][1] / scale, atol=tol,
+                                   rtol=tol)
+    if torch.device(device).type == "cuda":
+        assert {k[0] for k in graphs._graphs} == {"noise", "vae"}
+    else:
+        assert not graphs._graphs
+    with pytest.raises(GuidanceInputError, match="cuda_graphs and compile"):
+        SDSConfig(cuda_graphs=True, compile=True).validate()

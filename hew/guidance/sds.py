@@ -316,6 +316,11 @@ class SDSConfig:
         attention does not take that head width, and the memory-efficient kernel SDPA falls
         back to spent 6.2 ms per step on its backward alone on an H100 (SD 1.5 VAE, 512²),
         while the matmuls' score matrix is only [4096, 4096] per view.
+    cuda_graphs: on CUDA, replay the ControlNet + UNet noise prediction and the VAE encoder
+        (forward and backward) as CUDA graphs, one per input shape, captured on first use: an
+        eager step issues a few thousand small kernels from Python and the GPU waits on them.
+        Not with ``compile`` (use torch.compile(mode="reduce-overhead") for that); ignored on
+        the CPU.
     seed: seed of the guidance's own random generator (timesteps, noise, posterior samples).
     """
 
@@ -334,6 +339,7 @@ class SDSConfig:
     channels_last: bool = False
     compile: bool = False
     vae_math_attention: bool = True
+    cuda_graphs: bool = False
     seed: int = 0
 
     def validate(self) -> None:
@@ -368,6 +374,10 @@ class SDSConfig:
             )
         if self.resolution is not None and self.resolution < 8:
             raise GuidanceInputError(f"resolution must be at least 8, got {self.resolution}")
+        if self.cuda_graphs and self.compile:
+            raise GuidanceInputError(
+                "cuda_graphs and compile do not combine: pick one (torch.compile with "
+                "mode='reduce-overhead' captures graphs of its own)")
 
 
 def timestep_bounds(config: SDSConfig, step: int, total_steps: int) -> tuple[float, float]:
@@ -422,6 +432,37 @@ def view_prompt(prompt: str, view: int) -> str:
 
 def _default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+class CapturedCall:
+    """``fn(*args)`` captured once as a CUDA graph on static copies of its tensor arguments
+    (None passes through); calling copies new arguments of the same shapes and dtypes in,
+    replays, and returns the static output. The output is overwritten by the next call: use
+    or copy it first. Capture under the caller's grad mode (e.g. ``torch.no_grad``)."""
+
+    def __init__(self, fn: Callable[..., torch.Tensor], args: tuple, warmup: int = 2) -> None:
+        self.static = tuple(None if a is None else a.detach().clone() for a in args)
+        # warm up on a side stream (lazy initialisation, cuDNN autotuning) before capturing
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(warmup):
+                fn(*self.static)
+        torch.cuda.current_stream().wait_stream(side)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self.output = fn(*self.static)
+
+    def __call__(self, *args) -> torch.Tensor:
+        for static, a in zip(self.static, args, strict=True):
+            if static is not None:
+                static.copy_(a)
+        self.graph.replay()
+        return self.output
+
+
+def _graph_key(args: tuple) -> tuple:
+    return tuple(None if a is None else (tuple(a.shape), a.dtype) for a in args)
 
 
 class SDSGuidance:
@@ -494,6 +535,7 @@ class SDSGuidance:
             self._unet_forward = torch.compile(unet)
             if controlnet is not None:
                 self._controlnet_forward = torch.compile(controlnet)
+        self._graphs: dict[tuple, Any] = {}  # cuda_graphs: captured calls per input shape
         self.prompt: str | None = None
         self.negative_prompt: str | None = None
         self._view_embeddings: torch.Tensor | None = None  # [V, L, D], V = 4 or 1
@@ -601,13 +643,34 @@ class SDSGuidance:
                 x, (self.resolution, self.resolution), mode="bilinear", align_corners=False
             )
         x = (x * 2.0 - 1.0).to(self.device, self.dtype)
-        posterior = self.vae.encode(x).latent_dist
-        z = (
-            posterior.sample(generator=self.generator)
-            if self.config.sample_posterior
-            else posterior.mean
-        )
+        mean, std = self._vae_moments(x)
+        z = mean
+        if self.config.sample_posterior:
+            # as DiagonalGaussianDistribution.sample, with the guidance's generator
+            z = mean + std * torch.randn(mean.shape, generator=self.generator,
+                                         device=mean.device, dtype=mean.dtype)
         return (z.float() - self.shift_factor) * self.scaling_factor
+
+    def _encoder_moments(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        posterior = self.vae.encode(x).latent_dist
+        return posterior.mean, posterior.std
+
+    def _vae_moments(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The VAE posterior's mean and std [B, 4, h, w] of x [B, 3, R, R] in [-1, 1]; with
+        ``cuda_graphs`` through graphs of the encoder's forward and backward."""
+        # graphed only where a backward follows (the SDS step); a no-grad encode stays eager
+        if not (self._use_graphs() and x.requires_grad and torch.is_grad_enabled()):
+            return self._encoder_moments(x)
+        key = ("vae", *_graph_key((x,)))
+        fn = self._graphs.get(key)
+        if fn is None:
+            sample = x.detach().clone().requires_grad_(True)
+            fn = torch.cuda.make_graphed_callables(self._encoder_moments, (sample,))
+            self._graphs[key] = fn
+        return fn(x)
+
+    def _use_graphs(self) -> bool:
+        return self.config.cuda_graphs and self.device.type == "cuda"
 
     def prepare_condition(self, condition: torch.Tensor) -> torch.Tensor:
         """ControlNet input [B, 3, R, R] in [0, 1] from condition images [B, H, W, 3] in [0, 1]
@@ -636,19 +699,18 @@ class SDSGuidance:
         x = torch.cat([latents_noisy, latents_noisy]).to(self.dtype)
         t = torch.cat([timesteps, timesteps])
         emb = torch.cat([text, self._negative_embeddings.expand(batch, -1, -1)])
-        extra: dict[str, Any] = {}
+        cond = None
         if condition is not None and self.controlnet is not None:
-            down, mid = self._controlnet_forward(
-                x,
-                t,
-                encoder_hidden_states=emb,
-                controlnet_cond=torch.cat([condition, condition]),
-                conditioning_scale=float(self.config.conditioning_scale),
-                return_dict=False,
-            )
-            extra = {"down_block_additional_residuals": down, "mid_block_additional_residual": mid}
-        out = self._unet_forward(x, t, encoder_hidden_states=emb, return_dict=False, **extra)[0]
-        out = out.float()
+            cond = torch.cat([condition, condition])
+        args = (x, t, emb, cond)
+        if self._use_graphs():
+            key = ("noise", *_graph_key(args))
+            fn = self._graphs.get(key)
+            if fn is None:
+                fn = self._graphs[key] = CapturedCall(self._networks, args)
+            out = fn(*args).float()  # read before the next replay overwrites it
+        else:
+            out = self._networks(*args).float()
         if self.prediction_type != "epsilon":
             ab = self.alphas_cumprod[t].view(-1, 1, 1, 1)
             xt = x.float()
@@ -658,6 +720,22 @@ class SDSGuidance:
                 out = (xt - ab.sqrt() * out) / (1.0 - ab).sqrt()
         cond, uncond = out.chunk(2)
         return uncond + self.config.guidance_scale * (cond - uncond)
+
+    def _networks(self, x: torch.Tensor, t: torch.Tensor, emb: torch.Tensor,
+                  cond: torch.Tensor | None) -> torch.Tensor:
+        """ControlNet (when ``cond`` is given) and UNet on the doubled batch: raw output."""
+        extra: dict[str, Any] = {}
+        if cond is not None:
+            down, mid = self._controlnet_forward(
+                x,
+                t,
+                encoder_hidden_states=emb,
+                controlnet_cond=cond,
+                conditioning_scale=float(self.config.conditioning_scale),
+                return_dict=False,
+            )
+            extra = {"down_block_additional_residuals": down, "mid_block_additional_residual": mid}
+        return self._unet_forward(x, t, encoder_hidden_states=emb, return_dict=False, **extra)[0]
 
     # ---- one SDS step
 
