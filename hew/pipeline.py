@@ -45,7 +45,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -53,6 +53,9 @@ import torch
 from hew import losses as L
 from hew import outputs
 from hew.device import torch_device
+
+if TYPE_CHECKING:
+    from hew.model import DeformModel
 
 __all__ = [
     "GenerateError",
@@ -424,6 +427,18 @@ def _logit(x: torch.Tensor) -> torch.Tensor:
     return torch.log(x) - torch.log1p(-x)
 
 
+def use_one_refinement_step(model: DeformModel) -> bool:
+    """Where ``model`` solves by refinement with the dense inverse, make every solve one step
+    from its warm start with no stopping test: that step reaches float32 rounding
+    (tests/test_deform.py), and the test reads the residual back from the GPU, stalling the
+    step twice per solve. Returns whether it changed the solver."""
+    solver = getattr(model, "solver", None)
+    if getattr(solver, "preconditioner", None) != "inverse":
+        return False
+    solver.set_iterations(max_iters=1, check_every=0)
+    return True
+
+
 class AvatarPipeline:
     """The optimisation of one avatar (see the module notes).
 
@@ -458,6 +473,7 @@ class AvatarPipeline:
             model = DeformModel(template.vertices, template.faces,
                                 device="cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}",
                                 dtype="float32")
+            use_one_refinement_step(model)
         self.model = model
         start = start or {}
         kw = {"device": dev, "dtype": torch.float32}

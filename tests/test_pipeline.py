@@ -348,3 +348,39 @@ def test_offline_message_and_nothing_written(monkeypatch, tmp_path, capsys):
                    "HEW_SD_MODEL", "local copy"):
         assert needed in err, needed
     assert not out.exists()
+
+
+def test_one_refinement_step_matches_tolerance_mode(device, rng):
+    """The generate loop's solver setting (one refinement step from the warm start, no
+    read-back) gives the tolerance-mode vertices to float32 rounding along a run of small
+    updates of W; a Jacobi or Cholesky model is left as it is."""
+    import trimesh
+
+    from hew.deform import DeformationState
+    from hew.model import DeformModel
+
+    m = trimesh.creation.icosphere(3)
+    V = m.vertices * rng.uniform(0.8, 1.3, 3) + 0.01 * rng.standard_normal(m.vertices.shape)
+    wp_device = "cpu" if device == "cpu" else device
+    fixed = DeformModel(V, m.faces, device=wp_device, dtype="float32", solver="cg",
+                        preconditioner="inverse")
+    reference = DeformModel(V, m.faces, device=wp_device, dtype="float32", solver="cg",
+                            preconditioner="inverse", tol=1e-7)
+    assert P.use_one_refinement_step(fixed)
+    assert fixed.solver.max_iters == 1 and fixed.solver.check_every == 0
+    states = [DeformationState(mod, "jw") for mod in (fixed, reference)]
+    scale = np.abs(V).max()
+    for _ in range(4):
+        dw = torch.tensor(0.05 * rng.standard_normal(tuple(states[0].w.shape)),
+                          dtype=torch.float32, device=states[0].w.device)
+        with torch.no_grad():
+            for s in states:
+                s.w += dw
+        a, b = (s.vertices().detach().cpu().numpy() for s in states)
+        assert np.abs(a - b).max() < 1e-5 * scale
+    jacobi = DeformModel(V, m.faces, device=wp_device, solver="cg", preconditioner="jacobi")
+    before = (jacobi.solver.max_iters, jacobi.solver.check_every)
+    assert not P.use_one_refinement_step(jacobi)
+    assert (jacobi.solver.max_iters, jacobi.solver.check_every) == before
+    assert not P.use_one_refinement_step(DeformModel(V, m.faces, device="cpu",
+                                                     solver="cholesky"))
