@@ -191,6 +191,8 @@ class PoissonSolver(_TapedSolve):
         self.last_stats: dict[str, SolveStats | None] = {"forward": None, "adjoint": None}
         self._last_k = {"forward": 0, "adjoint": 0}
         self._last = {}
+        self._pending = {"forward": False, "adjoint": False}  # residual left to stats()
+        self._residual_pending = False
 
     def _dense_inverse(self) -> wp.array:
         """L⁻¹ computed in float64 by a Cholesky factorisation on the solver's device (torch),
@@ -274,6 +276,11 @@ class PoissonSolver(_TapedSolve):
         k = 0
         previous = np.inf
         while True:
+            if k > 0 and k == self.max_iters and self.check_every <= 0:
+                # Fixed mode: nothing reads the result's residual (a diagnostic only), so its
+                # kernel is left out of the hot path; stats() computes it on demand.
+                self._residual_pending = True
+                return k
             self._launch_reduced(pk.residual, [*csr, b, self._bb, x, self._r, self._rr, k])
             if k == self.max_iters:
                 return k
@@ -340,7 +347,9 @@ class PoissonSolver(_TapedSolve):
         x = self._x[which]
         if not self.warm_start:
             x.zero_()
+        self._residual_pending = False
         k = self._run(b, x)
+        self._pending[which] = self._residual_pending
         self._last_k[which] = k
         self._last[which] = (b, out)
         wp.copy(out, x)
@@ -351,7 +360,17 @@ class PoissonSolver(_TapedSolve):
     def stats(self, which: str = "forward") -> SolveStats:
         """Iterations and relative residual of the last ``which`` solve (synchronises)."""
         k = self._last_k[which]
-        return SolveStats(k, self._rel_residual(k))
+        if not self._pending.get(which, False):
+            return SolveStats(k, self._rel_residual(k))
+        # the fixed-mode refinement skipped it: b - L x of that solve's b and x, now
+        b, _ = self._last[which]
+        csr = [self.offsets, self.columns, self.values]
+        self._rr.zero_()
+        self._bb.zero_()
+        self._launch_reduced(pk.squared_norms, [b, self._bb])
+        self._launch_reduced(pk.residual, [*csr, b, self._bb, self._x[which], self._r,
+                                           self._rr, 0])
+        return SolveStats(k, self._rel_residual(0))
 
 
 class CholeskySolver(_TapedSolve):

@@ -132,6 +132,16 @@ def test_float32_refinement_reaches_rounding_level_in_one_step(device, rng):
     exact32 = spla.spsolve(A.tocsc(), bn).astype(np.float32).astype(np.float64)
     floor = np.max(np.linalg.norm(A @ exact32 - bn, axis=0) / np.linalg.norm(bn, axis=0))
     assert s.true_residual() <= 2.0 * floor, (s.true_residual(), floor)
+    # Fixed mode leaves the result's residual out of the solve; stats() computes it on demand,
+    # per solve: an adjoint solve in between must not change the forward's.
+    y = wp.zeros_like(b)
+    g = wp.array(rng.standard_normal((s.n, 3)), dtype=wp.vec3f, device=s.device)
+    s.solve(g, y, "adjoint")
+    for which in ("forward", "adjoint"):
+        stats = s.stats(which)
+        assert stats.iterations == 1
+        assert np.isclose(stats.rel_residual, s.true_residual(which), rtol=0.05, atol=1e-7), (
+            which, stats.rel_residual, s.true_residual(which))
 
 
 def _scipy_constrained_solve(V, F, H, comp, centroids):
