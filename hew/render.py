@@ -480,29 +480,27 @@ class _AntialiasFn(torch.autograd.Function):
     def forward(ctx, color, rast, pos, tri, wings, max_walk):
         b, h, w, _ = color.shape
         out = torch.empty_like(color)
+        alpha = torch.empty((b, h, w, 2), dtype=torch.float32, device=color.device)
+        edge_of = torch.empty((b, h, w, 2), dtype=torch.int32, device=color.device)
         with _scope(color):
+            device = _wp_device(color)
             wp.launch(
-                K.antialias_forward,
+                K.antialias_pairs,
                 (b, h, w),
-                inputs=[
-                    _w(color),
-                    _w(rast, wp.vec4),
-                    _w(pos, wp.vec4),
-                    _w(tri, wp.vec3i),
-                    _w(wings),
-                    max_walk,
-                ],
-                outputs=[_w(out)],
-                device=_wp_device(color),
+                inputs=[_w(rast, wp.vec4), _w(pos, wp.vec4), _w(tri, wp.vec3i), _w(wings),
+                        max_walk],
+                outputs=[_w(alpha), _w(edge_of)],
+                device=device,
                 record_tape=False,
             )
-        ctx.save_for_backward(color, rast, pos, tri, wings)
-        ctx.max_walk = max_walk
+            wp.launch(K.antialias_forward, (b, h, w), inputs=[_w(color), _w(alpha)],
+                      outputs=[_w(out)], device=device, record_tape=False)
+        ctx.save_for_backward(color, pos, tri, alpha, edge_of)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        color, rast, pos, tri, wings = ctx.saved_tensors
+        color, pos, tri, alpha, edge_of = ctx.saved_tensors
         b, h, w, _ = color.shape
         grad_color = torch.zeros_like(color)
         grad_pos = torch.zeros_like(pos)
@@ -512,11 +510,10 @@ class _AntialiasFn(torch.autograd.Function):
                 (b, h, w),
                 inputs=[
                     _w(color),
-                    _w(rast, wp.vec4),
+                    _w(alpha),
+                    _w(edge_of),
                     _w(pos, wp.vec4),
                     _w(tri, wp.vec3i),
-                    _w(wings),
-                    ctx.max_walk,
                     _w(grad_out.contiguous()),
                     _w(grad_color),
                     _w(grad_pos, wp.vec4),
@@ -800,27 +797,31 @@ class Renderer:
                 f"{self.width}, C], got {tuple(color.shape)}"
             )
         out = self._buffer(name, color.shape, wp.float32)
-        inputs = [color, rast, pos, self.tri, self.wings, self.antialias_walk]
+        dim = color.shape[:3]
+        alpha = self._buffer(name + "/alpha", (*dim, 2), wp.float32, requires_grad=False)
+        edge_of = self._buffer(name + "/edge_of", (*dim, 2), wp.int32, requires_grad=False)
         wp.launch(
-            K.antialias_forward,
-            color.shape[:3],
-            inputs=inputs,
-            outputs=[out],
+            K.antialias_pairs,
+            dim,
+            inputs=[rast, pos, self.tri, self.wings, self.antialias_walk],
+            outputs=[alpha, edge_of],
             device=self.device,
             record_tape=False,
         )
+        wp.launch(K.antialias_forward, dim, inputs=[color, alpha], outputs=[out],
+                  device=self.device, record_tape=False)
         tape = _active_tape()
         if tape is not None:
             grad_color = self._scratch_grad(color, name + "/color")
             grad_pos = self._scratch_grad(pos, name + "/pos")
-            dim = color.shape[:3]
             device = self.device
+            tri = self.tri
 
             def backward():
                 wp.launch(
                     K.antialias_backward,
                     dim,
-                    inputs=[*inputs, out.grad, grad_color, grad_pos],
+                    inputs=[color, alpha, edge_of, pos, tri, out.grad, grad_color, grad_pos],
                     device=device,
                 )
 

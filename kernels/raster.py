@@ -672,25 +672,49 @@ def _aa_pair(
 
 
 @wp.kernel(enable_backward=False)
-def antialias_forward(
-    color: wp.array4d(dtype=float),
+def antialias_pairs(
     rast: wp.array3d(dtype=wp.vec4),
     pos: wp.array2d(dtype=wp.vec4),
     tri: wp.array(dtype=wp.vec3i),
     wings: wp.array2d(dtype=wp.int32),
     max_walk: int,
+    alpha: wp.array4d(dtype=float),
+    edge_of: wp.array4d(dtype=wp.int32),
+):
+    """Analyse every pixel pair once (``_aa_pair``): pair d of pixel (x, y) joins it to its right
+    (d = 0) or lower (d = 1) neighbour. alpha [B, H, W, 2] as ``_aa_pair``'s; edge_of [B, H, W, 2]
+    = 4 * triangle + edge of the silhouette edge where alpha != 0, else -1. wings[t] = (wing
+    vertex of edges 0-2, neighbour triangle across edges 0-2), -1 where none.
+
+    The blend and its adjoint read these instead of re-analysing: each pair is walked once per
+    forward and backward (a pixel belongs to four pairs). Launch dim (B, H, W)."""
+    b, y, x = wp.tid()
+    for d in range(2):
+        a, tsel, edge = _aa_pair(pos, tri, wings, rast, b, x, y, d, max_walk)
+        alpha[b, y, x, d] = a
+        code = wp.int32(-1)
+        if a != 0.0:
+            code = 4 * tsel + edge
+        edge_of[b, y, x, d] = code
+
+
+@wp.kernel(enable_backward=False)
+def antialias_forward(
+    color: wp.array4d(dtype=float),
+    alpha: wp.array4d(dtype=float),
     out: wp.array4d(dtype=float),
 ):
     """out = color blended across silhouette edges (nvdiffrast's analytic antialias, with the
-    walk across neighbouring triangles of ``_aa_pair``). wings[t] = (wing vertex of edges 0-2,
-    neighbour triangle across edges 0-2), -1 where none.
+    walk across neighbouring triangles of ``_aa_pair``), from the pair analysis of
+    ``antialias_pairs``: a pair's pixel 0 gets ``alpha (c1 - c0)`` added when alpha > 0, its
+    pixel 1 when alpha < 0.
 
-    Each pixel gathers the contributions of the four pixel pairs it belongs to, so the result is
+    Each pixel gathers the contributions of the four pairs it belongs to, so the result is
     deterministic and needs no atomics. Launch dim (B, H, W); backward: antialias_backward.
     """
     b, y, x = wp.tid()
-    height = rast.shape[1]
-    width = rast.shape[2]
+    height = color.shape[1]
+    width = color.shape[2]
     channels = color.shape[3]
     for c in range(channels):
         out[b, y, x, c] = color[b, y, x, c]
@@ -702,12 +726,12 @@ def antialias_forward(
             px = x - 1 + d
             py = y - d
         if px >= 0 and py >= 0 and px < width and py < height:
-            alpha, tsel, edge = _aa_pair(pos, tri, wings, rast, b, px, py, d, max_walk)
-            if (alpha > 0.0 and j < 2) or (alpha < 0.0 and j >= 2):
+            a = alpha[b, py, px, d]
+            if (a > 0.0 and j < 2) or (a < 0.0 and j >= 2):
                 qx = px + 1 - d
                 qy = py + d
                 for c in range(channels):
-                    out[b, y, x, c] = out[b, y, x, c] + alpha * (
+                    out[b, y, x, c] = out[b, y, x, c] + a * (
                         color[b, qy, qx, c] - color[b, py, px, c]
                     )
 
@@ -724,47 +748,71 @@ def _pixel_to_clip_grad(p: wp.vec4, g: wp.vec2, fw: float, fh: float) -> wp.vec4
 @wp.kernel(enable_backward=False)
 def antialias_backward(
     color: wp.array4d(dtype=float),
-    rast: wp.array3d(dtype=wp.vec4),
+    alpha: wp.array4d(dtype=float),
+    edge_of: wp.array4d(dtype=wp.int32),
     pos: wp.array2d(dtype=wp.vec4),
     tri: wp.array(dtype=wp.vec3i),
-    wings: wp.array2d(dtype=wp.int32),
-    max_walk: int,
     grad_out: wp.array4d(dtype=float),
     grad_color: wp.array4d(dtype=float),
     grad_pos: wp.array2d(dtype=wp.vec4),
 ):
-    """Accumulate d loss / d color and d loss / d pos of antialias_forward. Launch dim (B, H, W);
-    each pixel handles the pairs in which it is pixel 0.
+    """Accumulate d loss / d color and d loss / d pos of antialias_forward. Launch dim (B, H, W).
 
-    The crossing point of edge (a, c) with the pair's axis is x_c = (a_x c_y - a_y c_x) / (c_y -
-    a_y) in the swapped frame, alpha = ds / 2 - x_c; the gradient is zero where alpha saturated.
+    d loss / d color is gathered per pixel from its four pairs (plain adds, no atomics); each
+    pair's edge gradient is computed by the pair's pixel 0. The crossing point of edge (a, c)
+    with the pair's axis is x_c = (a_x c_y - a_y c_x) / (c_y - a_y) in the swapped frame,
+    alpha = ds / 2 - x_c; the gradient is zero where alpha saturated.
     """
     b, y, x = wp.tid()
-    height = rast.shape[1]
-    width = rast.shape[2]
+    height = color.shape[1]
+    width = color.shape[2]
     channels = color.shape[3]
+    # d/d color: out[t] += a (color[q] - color[p]) with t the pair's target pixel (p when a > 0,
+    # q when a < 0), so color[q] gets a g[t] and color[p] gets -a g[t].
     for c in range(channels):
-        wp.atomic_add(grad_color, b, y, x, c, grad_out[b, y, x, c])
+        g_own = grad_out[b, y, x, c]
+        for j in range(4):
+            d = j % 2
+            px = x
+            py = y
+            if j >= 2:
+                px = x - 1 + d
+                py = y - d
+            if px >= 0 and py >= 0 and px < width and py < height:
+                a = alpha[b, py, px, d]
+                if a != 0.0:
+                    qx = px + 1 - d
+                    qy = py + d
+                    tx = px
+                    ty = py
+                    if a < 0.0:
+                        tx = qx
+                        ty = qy
+                    g = grad_out[b, ty, tx, c]
+                    if j < 2:
+                        g_own -= a * g  # this pixel is the pair's p
+                    else:
+                        g_own += a * g  # this pixel is the pair's q
+        grad_color[b, y, x, c] = grad_color[b, y, x, c] + g_own
     fw = float(width)
     fh = float(height)
     for d in range(2):
-        alpha, tsel, edge = _aa_pair(pos, tri, wings, rast, b, x, y, d, max_walk)
-        if alpha != 0.0:
+        a = alpha[b, y, x, d]
+        if a != 0.0 and wp.abs(a) < 0.5:
             qx = x + 1 - d
             qy = y + d
             tx = x
             ty = y
-            if alpha < 0.0:
+            if a < 0.0:
                 tx = qx
                 ty = qy
             dd = wp.float32(0.0)
             for c in range(channels):
-                g = grad_out[b, ty, tx, c]
-                dd += g * (color[b, qy, qx, c] - color[b, y, x, c])
-                wp.atomic_add(grad_color, b, qy, qx, c, alpha * g)
-                wp.atomic_add(grad_color, b, y, x, c, -alpha * g)
-            if wp.abs(alpha) < 0.5 and dd != 0.0:
-                idx = tri[tsel]
+                dd += grad_out[b, ty, tx, c] * (color[b, qy, qx, c] - color[b, y, x, c])
+            if dd != 0.0:
+                code = edge_of[b, y, x, d]
+                idx = tri[code // 4]
+                edge = code % 4
                 # Edge k runs from vertex k+1 to k+2 (branches keep idx out of local memory).
                 ia = idx[1]
                 ic = idx[2]
@@ -778,14 +826,14 @@ def antialias_backward(
                 pc = pos[b, ic]
                 # Both centres lie on the frame's axis, so either may serve as the origin.
                 org = wp.vec2(float(x) + 0.5, float(y) + 0.5)
-                a = _swap_xy(_pixel_xy(pa, fw, fh) - org, d)
+                aa = _swap_xy(_pixel_xy(pa, fw, fh) - org, d)
                 c2 = _swap_xy(_pixel_xy(pc, fw, fh) - org, d)
-                dy = c2[1] - a[1]
-                xc = (a[0] * c2[1] - a[1] * c2[0]) / dy
+                dy = c2[1] - aa[1]
+                xc = (aa[0] * c2[1] - aa[1] * c2[0]) / dy
                 # d loss / d x_c = -dd; derivatives of x_c in the swapped frame.
                 gs = -dd / dy
                 ga = _swap_xy(wp.vec2(gs * c2[1], gs * (xc - c2[0])), d)
-                gc = _swap_xy(wp.vec2(-gs * a[1], gs * (a[0] - xc)), d)
+                gc = _swap_xy(wp.vec2(-gs * aa[1], gs * (aa[0] - xc)), d)
                 wp.atomic_add(grad_pos, b, ia, _pixel_to_clip_grad(pa, ga, fw, fh))
                 wp.atomic_add(grad_pos, b, ic, _pixel_to_clip_grad(pc, gc, fw, fh))
 
