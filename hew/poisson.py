@@ -258,7 +258,8 @@ class PoissonSolver(_TapedSolve):
 
     def _run(self, b: wp.array, x: wp.array) -> int:
         """Solve on the device from the current contents of ``x``; returns the iterations run
-        (``rr[k]`` then holds the squared residual of the result)."""
+        (``rr[k]`` then holds the squared residual of the result, except after a fixed-mode
+        refinement, which leaves it to ``stats``)."""
         self._rr.zero_()
         self._bb.zero_()
         self._launch_reduced(pk.squared_norms, [b, self._bb])
