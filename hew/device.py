@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import warp as wp
@@ -53,3 +54,27 @@ def torch_device(device=None):
     import torch
 
     return torch.device(resolve_device(device).alias)
+
+
+# --------------------------------------------------------------------------------------------
+# torch <-> Warp bridge: kernels launched on torch tensors, in torch's stream order
+
+
+def warp_device_of(t) -> wp.Device:
+    """The Warp device of a torch tensor."""
+    init_warp()
+    return wp.device_from_torch(t.device)
+
+
+def torch_stream_scope(t):
+    """Run Warp launches on torch's current stream so they order with torch's own work."""
+    if t.is_cuda:
+        return wp.ScopedStream(wp.stream_from_torch(t.device), sync_enter=False)
+    return contextlib.nullcontext()
+
+
+def warp_view(t, dtype=None):
+    """A zero-copy Warp array of a torch tensor (None passes through), without gradient."""
+    if t is None:
+        return None
+    return wp.from_torch(t, dtype=dtype, requires_grad=False)

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from hew.device import init_warp
+from hew.device import torch_stream_scope, warp_device_of, warp_view
 from hew_kernels import raster as K
 
 __all__ = [
@@ -219,22 +219,9 @@ def _active_tape() -> wp.Tape | None:
     return None if runtime is None else runtime.tape
 
 
-def _wp_device(t: torch.Tensor):
-    init_warp()
-    return wp.device_from_torch(t.device)
-
-
-def _scope(t: torch.Tensor):
-    """Run Warp launches on torch's current stream so they order with torch's own work."""
-    if t.is_cuda:
-        return wp.ScopedStream(wp.stream_from_torch(t.device), sync_enter=False)
-    return contextlib.nullcontext()
-
-
-def _w(t: torch.Tensor | None, dtype=None):
-    if t is None:
-        return None
-    return wp.from_torch(t, dtype=dtype, requires_grad=False)
+_wp_device = warp_device_of
+_scope = torch_stream_scope
+_w = warp_view
 
 
 def _launch_rasterize(pos, tri, keys, rast, device, splits: int = 1):

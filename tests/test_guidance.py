@@ -111,10 +111,8 @@ def test_condition_matches_brute_force(device, rng, num_landmarks):
     visible[1] = True
     landmarks = torch.tensor(lms, dtype=torch.float32, device=device)
     mask = torch.tensor(visible, device=device)
-    for thickness, max_patch in ((2.0, 1 << 24), (3.0, 4096)):  # 4096 forces segment chunks
-        labels = draw_mediapipe_face_labels(
-            landmarks, mask, size, size, thickness=thickness, max_patch_elements=max_patch
-        )
+    for thickness in (2.0, 3.0, 1.0):
+        labels = draw_mediapipe_face_labels(landmarks, mask, size, size, thickness=thickness)
         assert (
             labels.shape == (batch, size, size) and labels.device.type == torch.device(device).type
         )

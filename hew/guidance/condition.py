@@ -3,8 +3,9 @@
 ``CrucibleAI/ControlNetMediaPipeFace`` was trained on images drawn by the MediaPipe-face annotator
 (``controlnet_aux.mediapipe_face``): black background, the FACEMESH contour groups as 2 px lines in
 one colour per group, and the two pupils as 4 x 4 px squares. We draw the same image from the
-template's vertex-anchored landmarks projected with the render camera (as HeadEvolver does), in
-torch, on the landmarks' device, for a whole batch of views at once: no OpenCV, no per-view Python.
+template's vertex-anchored landmarks projected with the render camera (as HeadEvolver does), with
+Warp kernels (``hew_kernels.draw``) on the landmarks' device, for a whole batch of views at once: no
+OpenCV, no per-view Python, nothing read back from the GPU.
 
 Pixel convention (nvdiffrast's): landmark ``(x, y)`` is in pixels, ``x`` right and ``y`` down,
 pixel ``(row, col)`` covering ``[col, col + 1) x [row, row + 1)``; so a landmark lies in pixel
@@ -19,6 +20,10 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+import warp as wp
+
+from hew.device import torch_stream_scope, warp_device_of, warp_view
+from hew_kernels import draw
 
 # The FACEMESH_CONTOURS groups (MediaPipe face_mesh_connections, Apache-2.0) as the annotator uses
 # them. left/right are the subject's own: the left eye (263 ... 362) is on the image's right in an
@@ -161,7 +166,6 @@ def draw_mediapipe_face_labels(
     width: int,
     thickness: float = 2.0,
     pupil_size: int = 4,
-    max_patch_elements: int = 1 << 24,
 ) -> torch.Tensor:
     """Label image of the MediaPipe-face drawing: which colour of ``palette()`` each pixel gets.
 
@@ -174,7 +178,8 @@ def draw_mediapipe_face_labels(
     pixel whose centre lies within ``thickness / 2`` of the segment between the end points' pixel
     centres (a capsule, like cv2's thick lines with round caps). Pupils are ``pupil_size`` squares
     covering rows and columns ``floor(p) - pupil_size // 2`` to ``floor(p) + pupil_size // 2 - 1``
-    (the annotator's ``image[y - 2:y + 2, x - 2:x + 2]``), drawn last.
+    (the annotator's ``image[y - 2:y + 2, x - 2:x + 2]``), drawn last. Drawn by the Warp kernels
+    of ``hew_kernels.draw`` on the landmarks' device: no read-back from the GPU.
     """
     landmarks, visible = _check_inputs(landmarks, visible, height, width)
     if thickness <= 0:
@@ -183,73 +188,40 @@ def draw_mediapipe_face_labels(
     batch = landmarks.shape[0]
     pts = landmarks.detach().float()  # a drawing: no gradient flows through it
     edges_np, colour_np = _segment_table()
-    edges = torch.from_numpy(edges_np).to(device)
     shown = visible & _in_image(pts, height, width)
-    centres = _pixel_centres(torch.nan_to_num(pts), height, width)
-
-    a = centres[:, edges[:, 0]]  # [B, S, 2]
-    b = centres[:, edges[:, 1]]
-    seg_ok = shown[:, edges[:, 0]] & shown[:, edges[:, 1]]  # [B, S]
-    # Exact arithmetic: in doubled coordinates every pixel centre is an odd integer, so the
-    # capsule test runs on int64 (no float ties deciding a pixel on the line's edge).
-    pix_a = torch.floor(a).long()  # [B, S, 2] pixel index of each end point
-    pix_b = torch.floor(b).long()
-    grow = int(math.ceil(0.5 * float(thickness)))
-    # Each segment touches only the pixels of its bounding box grown by the radius: test a patch
-    # of P x P pixels per segment instead of the whole image.
-    lo = torch.minimum(pix_a, pix_b) - grow  # [B, S, 2] first pixel index per axis
-    extent = torch.where(seg_ok[..., None], (pix_a - pix_b).abs(), torch.zeros_like(lo))
-    patch = int(extent.max().item()) + 2 * grow + 1 if seg_ok.any() else 1
-    patch = min(patch, max(height, width) + 2 * grow + 1)
-    reach2 = float(thickness) ** 2  # the radius squared, doubled coordinates
-
-    best = torch.full((batch * height * width,), -1, dtype=torch.int64, device=device)
-    num_segments = edges.shape[0]
-    order = torch.arange(num_segments, device=device)
-    offsets = torch.arange(patch, device=device)
-    chunk = max(1, max_patch_elements // max(1, batch * patch * patch))
-    base = (torch.arange(batch, device=device) * height * width)[:, None, None, None]
-    for s0 in range(0, num_segments, chunk):
-        sl = slice(s0, s0 + chunk)
-        col = (lo[:, sl, 0, None] + offsets)[:, :, None, :]  # [B, s, 1, P]
-        row = (lo[:, sl, 1, None] + offsets)[:, :, :, None]  # [B, s, P, 1]
-        px = 2 * (col - pix_a[:, sl, 0, None, None])  # doubled offsets from end point a
-        py = 2 * (row - pix_a[:, sl, 1, None, None])
-        dx = 2 * (pix_b[:, sl, 0] - pix_a[:, sl, 0])[..., None, None]
-        dy = 2 * (pix_b[:, sl, 1] - pix_a[:, sl, 1])[..., None, None]
-        dot = px * dx + py * dy
-        length2 = dx * dx + dy * dy
-        cross = (px * dy - py * dx).double()
-        near_a = (px * px + py * py).double() <= reach2
-        near_b = ((px - dx) ** 2 + (py - dy) ** 2).double() <= reach2
-        near_line = cross * cross <= reach2 * length2.double()
-        inside = torch.where(dot <= 0, near_a, torch.where(dot >= length2, near_b, near_line))
-        inside &= (col >= 0) & (col < width) & (row >= 0) & (row < height)
-        inside &= seg_ok[:, sl, None, None]
-        flat = (row * width + col + base).expand_as(inside)
-        value = order[sl][None, :, None, None].expand_as(inside)
-        best.scatter_reduce_(0, flat[inside], value[inside], reduce="amax")
-
-    # label 0 for pixels no segment reached (best = -1)
-    colour = torch.from_numpy(np.concatenate([[0], colour_np])).to(device)
-    labels = colour[best + 1].view(batch, height, width)
-
+    # the pixel of each end point (clamped like MediaPipe's min(floor(x * W), W - 1))
+    ends = (_pixel_centres(torch.nan_to_num(pts), height, width) - 0.5).to(torch.int32)
     pupils, pupil_shown = pupil_positions(pts, visible)
-    pupil_shown &= _in_image(pupils, height, width)
-    half = int(pupil_size) // 2
-    span = torch.arange(-half, int(pupil_size) - half, device=device)
-    corner = torch.floor(torch.nan_to_num(pupils)).long()  # [B, 2, 2]
-    rows = (corner[..., 1, None, None] + span[:, None]).expand(-1, -1, span.numel(), span.numel())
-    cols = (corner[..., 0, None, None] + span[None, :]).expand_as(rows)
-    views = torch.arange(batch, device=device)[:, None, None, None].expand_as(rows)
-    value = (len(CONTOUR_GROUPS) + 1 + torch.arange(2, device=device))[None, :, None, None]
-    keep = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
-    keep &= pupil_shown[..., None, None]
-    # the left pupil (k = 1) is written after the right one, as the annotator does
-    for k in range(2):
-        m = keep[:, k]
-        labels[views[:, k][m], rows[:, k][m], cols[:, k][m]] = value[:, k].expand_as(rows[:, k])[m]
-    return labels
+    pupil_shown = pupil_shown & _in_image(pupils, height, width)
+    corner = torch.floor(torch.nan_to_num(pupils)).clamp(-(2**30), 2**30).to(torch.int32)
+    best = torch.full((batch, height, width), -1, dtype=torch.int32, device=device)
+    num_segments = len(edges_np)
+    with torch_stream_scope(best):
+        wdev = warp_device_of(best)
+        edges = wp.array(edges_np.astype(np.int32), dtype=wp.vec2i, device=wdev)
+        wp.launch(
+            draw.draw_capsules,
+            (batch, num_segments),
+            inputs=[warp_view(ends.contiguous()), warp_view(shown.to(torch.int32)), edges,
+                    float(thickness) ** 2, int(math.ceil(0.5 * float(thickness)))],
+            outputs=[warp_view(best)],
+            device=wdev,
+            record_tape=False,
+        )
+        # the pupils after every segment; the left one (k = 1) over the right, as the annotator
+        wp.launch(
+            draw.draw_squares,
+            (batch, 2),
+            inputs=[warp_view(corner.contiguous()), warp_view(pupil_shown.to(torch.int32)),
+                    -(int(pupil_size) // 2), int(pupil_size), num_segments],
+            outputs=[warp_view(best)],
+            device=wdev,
+            record_tape=False,
+        )
+    # label per drawing order: 0 for pixels nothing reached (best = -1)
+    pupil_labels = len(CONTOUR_GROUPS) + 1 + np.arange(2)
+    table = torch.from_numpy(np.concatenate([[0], colour_np, pupil_labels])).to(device)
+    return table[best.long() + 1]
 
 
 def draw_mediapipe_face(
