@@ -94,6 +94,18 @@ def _segment_table() -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(edges, dtype=np.int64), np.asarray(colour, dtype=np.int64)
 
 
+_CONSTANTS: dict[tuple[str, str], object] = {}
+
+
+def _constant(name: str, device, build):
+    """``build()`` made once per device and kept: a per-call copy from the host would wait for
+    the GPU's queue (pageable host-to-device copies synchronise the stream)."""
+    key = (name, str(device))
+    if key not in _CONSTANTS:
+        _CONSTANTS[key] = build()
+    return _CONSTANTS[key]
+
+
 def palette() -> np.ndarray:
     """Colours ``[len(CONTOUR_GROUPS) + 3, 3]`` uint8: background, each group, right and left pupil,
     indexed as the drawer's label image is."""
@@ -198,7 +210,8 @@ def draw_mediapipe_face_labels(
     num_segments = len(edges_np)
     with torch_stream_scope(best):
         wdev = warp_device_of(best)
-        edges = wp.array(edges_np.astype(np.int32), dtype=wp.vec2i, device=wdev)
+        edges = _constant("edges", wdev, lambda: wp.array(
+            edges_np.astype(np.int32), dtype=wp.vec2i, device=wdev))
         wp.launch(
             draw.draw_capsules,
             (batch, num_segments),
@@ -220,7 +233,8 @@ def draw_mediapipe_face_labels(
         )
     # label per drawing order: 0 for pixels nothing reached (best = -1)
     pupil_labels = len(CONTOUR_GROUPS) + 1 + np.arange(2)
-    table = torch.from_numpy(np.concatenate([[0], colour_np, pupil_labels])).to(device)
+    table = _constant("labels", device, lambda: torch.from_numpy(
+        np.concatenate([[0], colour_np, pupil_labels])).to(device))
     return table[best.long() + 1]
 
 
@@ -241,7 +255,8 @@ def draw_mediapipe_face(
     Draw at the resolution the guidance runs at (512 for SD 1.5): thickness is in pixels.
     """
     labels = draw_mediapipe_face_labels(landmarks, visible, height, width, thickness, pupil_size)
-    colours = torch.from_numpy(palette().astype(np.float32) / 255.0).to(labels.device)
+    colours = _constant("palette", labels.device, lambda: torch.from_numpy(
+        palette().astype(np.float32) / 255.0).to(labels.device))
     return colours[labels]
 
 
