@@ -192,7 +192,6 @@ class PoissonSolver(_TapedSolve):
         self._last_k = {"forward": 0, "adjoint": 0}
         self._last = {}
         self._pending = {"forward": False, "adjoint": False}  # residual left to stats()
-        self._residual_pending = False
 
     def _dense_inverse(self) -> wp.array:
         """L⁻¹ computed in float64 by a Cholesky factorisation on the solver's device (torch),
@@ -267,6 +266,13 @@ class PoissonSolver(_TapedSolve):
             return self._run_refinement(b, x)
         return self._run_cg(b, x)
 
+    def _skips_final_residual(self, k: int) -> bool:
+        """Whether a refinement that has run k steps stops without its result's residual:
+        in fixed mode nothing reads it (a diagnostic only), so its kernel stays out of the hot
+        path and stats() computes it on demand."""
+        return (self._minv is not None and self.check_every <= 0 and k > 0
+                and k == self.max_iters)
+
     def _run_refinement(self, b: wp.array, x: wp.array) -> int:
         """Iterative refinement with the dense inverse: ``x += M (b - L x)``. Each step
         multiplies the error by ``I - M L``, whose size is the rounding of M (about
@@ -277,10 +283,7 @@ class PoissonSolver(_TapedSolve):
         k = 0
         previous = np.inf
         while True:
-            if k > 0 and k == self.max_iters and self.check_every <= 0:
-                # Fixed mode: nothing reads the result's residual (a diagnostic only), so its
-                # kernel is left out of the hot path; stats() computes it on demand.
-                self._residual_pending = True
+            if self._skips_final_residual(k):
                 return k
             self._launch_reduced(pk.residual, [*csr, b, self._bb, x, self._r, self._rr, k])
             if k == self.max_iters:
@@ -348,9 +351,8 @@ class PoissonSolver(_TapedSolve):
         x = self._x[which]
         if not self.warm_start:
             x.zero_()
-        self._residual_pending = False
         k = self._run(b, x)
-        self._pending[which] = self._residual_pending
+        self._pending[which] = self._skips_final_residual(k)
         self._last_k[which] = k
         self._last[which] = (b, out)
         wp.copy(out, x)
