@@ -768,32 +768,32 @@ def antialias_backward(
     width = color.shape[2]
     channels = color.shape[3]
     # d/d color: out[t] += a (color[q] - color[p]) with t the pair's target pixel (p when a > 0,
-    # q when a < 0), so color[q] gets a g[t] and color[p] gets -a g[t].
+    # q when a < 0), so color[q] gets a g[t] and color[p] gets -a g[t]. Only this thread
+    # writes this pixel's entries: plain adds.
     for c in range(channels):
-        g_own = grad_out[b, y, x, c]
-        for j in range(4):
-            d = j % 2
-            px = x
-            py = y
-            if j >= 2:
-                px = x - 1 + d
-                py = y - d
-            if px >= 0 and py >= 0 and px < width and py < height:
-                a = alpha[b, py, px, d]
-                if a != 0.0:
-                    qx = px + 1 - d
-                    qy = py + d
-                    tx = px
-                    ty = py
-                    if a < 0.0:
-                        tx = qx
-                        ty = qy
-                    g = grad_out[b, ty, tx, c]
-                    if j < 2:
-                        g_own -= a * g  # this pixel is the pair's p
-                    else:
-                        g_own += a * g  # this pixel is the pair's q
-        grad_color[b, y, x, c] = grad_color[b, y, x, c] + g_own
+        grad_color[b, y, x, c] = grad_color[b, y, x, c] + grad_out[b, y, x, c]
+    for j in range(4):
+        d = j % 2
+        px = x
+        py = y
+        if j >= 2:
+            px = x - 1 + d
+            py = y - d
+        if px >= 0 and py >= 0 and px < width and py < height:
+            a = alpha[b, py, px, d]
+            if a != 0.0:
+                qx = px + 1 - d
+                qy = py + d
+                tx = px
+                ty = py
+                if a < 0.0:
+                    tx = qx
+                    ty = qy
+                w = a  # this pixel is the pair's q
+                if j < 2:
+                    w = -a  # this pixel is the pair's p
+                for c in range(channels):
+                    grad_color[b, y, x, c] = grad_color[b, y, x, c] + w * grad_out[b, ty, tx, c]
     fw = float(width)
     fh = float(height)
     for d in range(2):
