@@ -661,16 +661,19 @@ class SDSGuidance:
         # graphed only where a backward follows (the SDS step); a no-grad encode stays eager
         if not (self._use_graphs() and x.requires_grad and torch.is_grad_enabled()):
             return self._encoder_moments(x)
-        key = ("vae", *_graph_key((x,)))
-        fn = self._graphs.get(key)
-        if fn is None:
-            sample = x.detach().clone().requires_grad_(True)
-            fn = torch.cuda.make_graphed_callables(self._encoder_moments, (sample,))
-            self._graphs[key] = fn
+        fn = self._captured(("vae", *_graph_key((x,))), lambda: torch.cuda.make_graphed_callables(
+            self._encoder_moments, (x.detach().clone().requires_grad_(True),)))
         return fn(x)
 
     def _use_graphs(self) -> bool:
         return self.config.cuda_graphs and self.device.type == "cuda"
+
+    def _captured(self, key: tuple, capture: Callable[[], Any]) -> Any:
+        """The graphed callable for ``key`` (a name and the input shapes), captured on first
+        use."""
+        if key not in self._graphs:
+            self._graphs[key] = capture()
+        return self._graphs[key]
 
     def prepare_condition(self, condition: torch.Tensor) -> torch.Tensor:
         """ControlNet input [B, 3, R, R] in [0, 1] from condition images [B, H, W, 3] in [0, 1]
@@ -704,10 +707,8 @@ class SDSGuidance:
             cond = torch.cat([condition, condition])
         args = (x, t, emb, cond)
         if self._use_graphs():
-            key = ("noise", *_graph_key(args))
-            fn = self._graphs.get(key)
-            if fn is None:
-                fn = self._graphs[key] = CapturedCall(self._networks, args)
+            fn = self._captured(("noise", *_graph_key(args)),
+                                lambda: CapturedCall(self._networks, args))
             out = fn(*args).float()  # read before the next replay overwrites it
         else:
             out = self._networks(*args).float()
