@@ -164,11 +164,13 @@ def _in_image(p: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return (p[..., 0] >= 0) & (p[..., 0] <= width) & (p[..., 1] >= 0) & (p[..., 1] <= height)
 
 
-def _pixel_centres(p: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    # floor to the pixel (clamped like MediaPipe's min(floor(x * W), W - 1)), then its centre.
+def _pixel_index(p: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """(column, row) int64 [..., 2] of the pixel holding each point (NaN as 0), clamped like
+    MediaPipe's min(floor(x * W), W - 1)."""
+    p = torch.nan_to_num(p)
     col = torch.clamp(torch.floor(p[..., 0]), 0, width - 1)
     row = torch.clamp(torch.floor(p[..., 1]), 0, height - 1)
-    return torch.stack([col + 0.5, row + 0.5], dim=-1)
+    return torch.stack([col, row], dim=-1).long()
 
 
 def draw_mediapipe_face_labels(
@@ -201,8 +203,7 @@ def draw_mediapipe_face_labels(
     pts = landmarks.detach().float()  # a drawing: no gradient flows through it
     edges_np, colour_np = _segment_table()
     shown = visible & _in_image(pts, height, width)
-    # the pixel of each end point (clamped like MediaPipe's min(floor(x * W), W - 1))
-    ends = (_pixel_centres(torch.nan_to_num(pts), height, width) - 0.5).to(torch.int32)
+    ends = _pixel_index(pts, height, width).to(torch.int32)
     pupils, pupil_shown = pupil_positions(pts, visible)
     pupil_shown = pupil_shown & _in_image(pupils, height, width)
     corner = torch.floor(torch.nan_to_num(pupils)).clamp(-(2**30), 2**30).to(torch.int32)
@@ -289,8 +290,7 @@ def landmark_visibility_from_depth(
         )
     batch, height, width = depth_buffer.shape
     inside = _in_image(pixels, height, width) & torch.isfinite(depth)
-    col = torch.clamp(torch.floor(torch.nan_to_num(pixels[..., 0])), 0, width - 1).long()
-    row = torch.clamp(torch.floor(torch.nan_to_num(pixels[..., 1])), 0, height - 1).long()
+    col, row = _pixel_index(pixels, height, width).unbind(-1)
     flat = depth_buffer.reshape(batch, -1)
     surface = torch.gather(flat, 1, row * width + col)
     return inside & (depth <= surface + tolerance)
