@@ -134,7 +134,7 @@ def bench_cg(model, V, F, repeats: int, rng, pre: str) -> list[dict]:
     # Fixed iterations, no host synchronisation (CG: the count the warm solve needed).
     # (Refinement needs one step from a warm start; tol mode's extra step only detects that
     # the residual stopped halving.)
-    fixed = 1 if pre.startswith("inverse") else max(1, warm_iters)
+    fixed = 1 if pre.startswith(("inverse", "factor")) else max(1, warm_iters)
     s.set_iterations(max_iters=fixed, check_every=0)
     ms = timed(warm, repeats, sync)
     row("cg fixed", ms, fixed, s.true_residual())
@@ -208,7 +208,8 @@ def main(argv=None) -> int:
     p.add_argument("--tol", type=float, default=1e-6)
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--preconditioners", nargs="+", default=None,
-                   help="default: jacobi, plus inverse on CUDA for meshes up to 20k vertices")
+                   help="default: jacobi, plus inverse on CUDA for meshes up to 20k vertices, "
+                        "factor on the CPU")
     p.add_argument("--dense-chunks", type=int, nargs="+",
                    help="rows of the dense inverse per thread to try (PoissonSolver.dense_chunk)")
     p.add_argument("--json", type=Path)
@@ -218,8 +219,10 @@ def main(argv=None) -> int:
     for nv in args.sizes:
         pre = args.preconditioners
         if pre is None:
-            pre = ["jacobi"] + (["inverse"] if args.device.startswith("cuda") and nv <= 20000
-                                else [])
+            if args.device.startswith("cuda"):
+                pre = ["jacobi"] + (["inverse"] if nv <= 20000 else [])
+            else:
+                pre = ["jacobi", "factor"]
         rows.extend(bench_size(nv, args.device, args.dtype, args.tol, args.repeats, rng, pre,
                                args.dense_chunks))
     if args.json:
@@ -229,6 +232,16 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"{r['vertices']:>7} {r['method']:<34} {r['ms']:>9.3f} {r['iterations']:>6} "
               f"{r['rel_residual']:>9.1e}")
+    # Each preconditioner's best warm forward+adjoint against the prefactored Cholesky's.
+    for nv in sorted({r["vertices"] for r in rows}):
+        at = [r for r in rows if r["vertices"] == nv]
+        chol = [r["ms"] for r in at if r["method"] == "cholesky fwd+adj"]
+        if not chol:
+            continue
+        for pre in dict.fromkeys(r["method"].split("[")[-1][:-1] for r in at if "[" in r["method"]):
+            best = min(r["ms"] for r in at if r["method"].endswith(f"fwd+adj [{pre}]"))
+            print(f"{nv:>7} {pre}: best warm fwd+adj {best:.3f} ms = {best / chol[0]:.2f}x "
+                  f"the Cholesky's {chol[0]:.3f} ms")
     return 0
 
 

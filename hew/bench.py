@@ -115,9 +115,9 @@ class BenchConfig:
             raise BenchError(f"warmup must be >= 0, got {self.warmup}")
         if self.solver not in ("auto", "cg", "cholesky"):
             raise BenchError(f"solver must be 'auto', 'cg' or 'cholesky', got {self.solver!r}")
-        if self.preconditioner not in ("auto", "inverse", "jacobi"):
-            raise BenchError(f"preconditioner must be 'auto', 'inverse' or 'jacobi', got "
-                             f"{self.preconditioner!r}")
+        if self.preconditioner not in ("auto", "inverse", "factor", "jacobi"):
+            raise BenchError(f"preconditioner must be 'auto', 'inverse', 'factor' or 'jacobi', "
+                             f"got {self.preconditioner!r}")
 
 
 # --------------------------------------------------------------------------------------------

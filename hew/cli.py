@@ -685,8 +685,9 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
                    help="hew's Poisson solver (auto: cg on CUDA, cholesky on CPU)")
     p.add_argument("--cg-iterations", type=int,
                    help="fixed solver iterations (1: a refinement step with the dense inverse)")
-    p.add_argument("--preconditioner", choices=["auto", "inverse", "jacobi"],
-                   help="CG preconditioner (auto: the dense inverse on CUDA)")
+    p.add_argument("--preconditioner", choices=["auto", "inverse", "factor", "jacobi"],
+                   help="CG preconditioner (auto: the dense inverse on CUDA, the sparse factor "
+                        "on the CPU)")
     p.add_argument("--antialias-walk", type=int, help="antialias max_walk (8; 0 = nvdiffrast's)")
     p.add_argument("--no-reference", action="store_true", help="time hew only")
     p.add_argument("--no-nvdiffrast", action="store_true",

@@ -31,8 +31,10 @@ class DeformModel:
             cholespy: exact, fastest on the CPU, synchronises on CUDA), or "auto" (cholesky on
             the CPU, cg on CUDA).
         preconditioner: "jacobi" (CG), "inverse" (refinement with the dense exact inverse,
-            kept in float64: one step from a warm start, memory ``8 V²`` bytes) or "auto"
-            (inverse on CUDA up to 512 MB).
+            kept in float64: one step from a warm start, memory ``8 V²`` bytes), "factor"
+            (refinement with a sparse LU factor applied by substitution in one Warp thread:
+            the CPU's Warp solve, within 2x of CHOLMOD there; slow on a GPU) or "auto"
+            (inverse on CUDA up to 512 MB, else jacobi; factor on the CPU).
         With ``solver="auto"``: CG with the dense inverse on CUDA when it takes at most
         ``INVERSE_MAX_BYTES``, else the prefactored Cholesky (always on the CPU).
         tol, max_iters, check_every: CG stopping rule (see ``hew.poisson.PoissonSolver``).

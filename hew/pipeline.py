@@ -428,12 +428,12 @@ def _logit(x: torch.Tensor) -> torch.Tensor:
 
 
 def use_one_refinement_step(model: DeformModel) -> bool:
-    """Where ``model`` solves by refinement with the dense inverse, make every solve one step
-    from its warm start with no stopping test: that step reaches float32 rounding
-    (tests/test_deform.py), and the test reads the residual back from the GPU, stalling the
-    step twice per solve. Returns whether it changed the solver."""
+    """Where ``model`` solves by refinement with an exact preconditioner (the dense inverse or
+    the sparse factor), make every solve one step with no stopping test: that step reaches
+    float32 rounding (tests/test_deform.py), and the test reads the residual back from the
+    device, stalling the step twice per solve. Returns whether it changed the solver."""
     solver = getattr(model, "solver", None)
-    if getattr(solver, "preconditioner", None) != "inverse":
+    if getattr(solver, "preconditioner", None) not in ("inverse", "factor"):
         return False
     solver.set_iterations(max_iters=1, check_every=0)
     return True

@@ -1,6 +1,7 @@
 """Iterative solve of ``L X = B`` (three columns at once) with a tape-recorded adjoint:
-Jacobi-preconditioned conjugate gradients, or, where the dense inverse fits (small meshes on a
-GPU), iterative refinement with it.
+Jacobi-preconditioned conjugate gradients, or iterative refinement with an exact
+preconditioner: the dense inverse where it fits (small meshes on a GPU), or a prefactored
+sparse LU applied by substitution (the CPU).
 
 ``PoissonSolver`` owns the pinned CSR Laplacian and the solver workspace. Its solution buffer
 persists between calls, so each solve warm-starts from the previous one (the Jacobians change
@@ -125,9 +126,12 @@ class PoissonSolver(_TapedSolve):
         preconditioner: "jacobi" (CG with the diagonal), "inverse" (the exact dense inverse,
             precomputed in float64, applied as iterative refinement ``x += L⁻¹ (b - L x)``: one
             step from a warm start; ``n² x 4/8`` bytes of memory, so only for meshes up to
-            ~8k vertices on a GPU),
+            ~8k vertices on a GPU), "factor" (a sparse LU of L, factorised once on the host
+            by SuperLU with a fill-reducing symmetric ordering, applied by forward and backward
+            substitution in one sequential Warp thread, as refinement like "inverse": for the
+            CPU, where it runs about as fast as CHOLMOD's solve; on a GPU one thread is slow),
             or "auto" ("inverse" on CUDA when it takes at most ``inverse_max_bytes``, else
-            "jacobi").
+            "jacobi"; "factor" on the CPU).
         inverse_dtype: storage of the dense inverse. "float64" (default) even for float32
             solves: a float32 inverse limits refinement to about 1e-4 relative residual on a 5k
             vertex Laplacian (its rounding times cond(L)); in float64 one step reaches float32's
@@ -166,21 +170,29 @@ class PoissonSolver(_TapedSolve):
         itemsize = 8 if inverse_dtype == "float64" else 4
         if preconditioner == "auto":
             fits = n * n * itemsize <= inverse_max_bytes
-            preconditioner = "inverse" if dev.is_cuda and fits else "jacobi"
-        if preconditioner not in ("jacobi", "inverse"):
-            raise ValueError(f"preconditioner must be 'jacobi', 'inverse' or 'auto', "
+            if not dev.is_cuda:
+                preconditioner = "factor"
+            else:
+                preconditioner = "inverse" if fits else "jacobi"
+        if preconditioner not in ("jacobi", "inverse", "factor"):
+            raise ValueError(f"preconditioner must be 'jacobi', 'inverse', 'factor' or 'auto', "
                              f"got {preconditioner!r}")
         self.preconditioner = preconditioner
         self._minv = self._dense_inverse() if preconditioner == "inverse" else None
-        # With the exact inverse one or two steps suffice: check after each.
+        self._factor = self._sparse_factor() if preconditioner == "factor" else None
+        # Refinement with an exact preconditioner instead of CG.
+        self._refines = preconditioner in ("inverse", "factor")
+        # With an exact preconditioner one or two steps suffice: check after each.
         if check_every is None:
-            check_every = 1 if preconditioner == "inverse" else 10
+            check_every = 1 if self._refines else 10
         self.check_every = int(check_every)
         # Rows of M per thread of dense_symmetric_matvec (tuned on an H100: bench/poisson.py).
         self.dense_chunk = 64
         self._r = wp.zeros(n, dtype=self.vec3, device=dev)
         self._z = wp.zeros(n, dtype=self.vec3, device=dev)
         self._zd = wp.zeros(n if self._minv is not None else 0, dtype=wp.vec3d, device=dev)
+        self._yd = wp.zeros(n if self._factor is not None else 0, dtype=wp.vec3d, device=dev)
+        self._factor_launches: dict = {}
         self._p = wp.zeros(n, dtype=self.vec3, device=dev)
         self._ap = wp.zeros(n, dtype=self.vec3, device=dev)
         self._bb = wp.zeros(1, dtype=self.vec3, device=dev)
@@ -225,6 +237,44 @@ class PoissonSolver(_TapedSolve):
         vec4 = wp.vec4d if self.inverse_dtype == "float64" else wp.vec4f
         return wp.from_torch(padded.reshape(n, n4, 4).contiguous(), dtype=vec4)
 
+    def _sparse_factor(self) -> list[wp.array]:
+        """``Pr L Pc = Lo Up`` by SuperLU (scipy) in float64 with a symmetric minimum-degree
+        ordering and no pivoting (L is symmetric positive definite, so the diagonal is a
+        stable pivot and the fill is a Cholesky factor's), as the inputs of
+        ``lu_refinement_step`` after b and x: perm_r, perm_c, the strictly-lower CSR of Lo, the
+        strictly-upper CSR of Up, the inverse of Up's diagonal, L's values in float64 and an
+        x workspace."""
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spl
+
+        n, dev = self.n, self.device
+        a = sp.csr_matrix((self.values.numpy().astype(np.float64), self.columns.numpy(),
+                           self.offsets.numpy()), shape=(n, n)).tocsc()
+        try:
+            lu = spl.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                          options={"SymmetricMode": True})
+        except RuntimeError as exc:  # "Factor is exactly singular"
+            raise ValueError(f"preconditioner='factor': the pinned Laplacian could not be "
+                             f"factorised ({exc}); check the mesh with hew.validate") from exc
+        lower = sp.tril(lu.L, k=-1, format="csr")
+        upper = sp.triu(lu.U, k=1, format="csr")
+        diagonal = lu.U.diagonal()
+
+        def arr(x, dtype):
+            return wp.array(np.ascontiguousarray(x), dtype=dtype, device=dev)
+
+        def csr(m):
+            m.sort_indices()
+            return [arr(m.indptr.astype(np.int32), wp.int32),
+                    arr(m.indices.astype(np.int32), wp.int32),
+                    arr(m.data.astype(np.float64), wp.float64)]
+
+        return [arr(lu.perm_r.astype(np.int32), wp.int32),
+                arr(lu.perm_c.astype(np.int32), wp.int32),
+                *csr(lower), *csr(upper), arr(1.0 / diagonal, wp.float64),
+                arr(self.values.numpy().astype(np.float64), wp.float64),
+                wp.zeros(n, dtype=wp.vec3d, device=dev)]
+
     def _alloc_history(self) -> None:
         m = self.max_iters + 1
         self._rz = wp.zeros(m, dtype=self.vec3, device=self.device)
@@ -259,6 +309,8 @@ class PoissonSolver(_TapedSolve):
         """Solve on the device from the current contents of ``x``; returns the iterations run
         (``rr[k]`` then holds the squared residual of the result, except after a fixed-mode
         refinement, which leaves it to ``stats``)."""
+        if self._factor is not None:
+            return self._run_factor(b, x)  # sets bb and rr itself
         self._rr.zero_()
         self._bb.zero_()
         self._launch_reduced(pk.squared_norms, [b, self._bb])
@@ -270,11 +322,52 @@ class PoissonSolver(_TapedSolve):
         """Whether a refinement that has run k steps stops without its result's residual:
         in fixed mode nothing reads it (a diagnostic only), so its kernel stays out of the hot
         path and stats() computes it on demand."""
-        return (self._minv is not None and self.check_every <= 0 and k > 0
-                and k == self.max_iters)
+        return self._refines and self.check_every <= 0 and k > 0 and k == self.max_iters
+
+    def _factor_step(self, b: wp.array, x: wp.array, k: int, mode: int) -> None:
+        """One ``lu_refinement_step`` launch (mode 0: residual, 1: residual and correction,
+        2: solve from zero). Its launch is recorded once per (b, x, k, mode) and replayed:
+        packing its 21 arguments costs a tenth of a 5k-vertex solve on the CPU."""
+        key = (b.ptr, x.ptr, k, mode)
+        entry = self._factor_launches.get(key)
+        if entry is None:
+            if len(self._factor_launches) >= 16:  # b or x changing every call: do not hoard
+                self._factor_launches.clear()
+            cmd = wp.launch(pk.lu_refinement_step, dim=1, device=self.device,
+                            record_tape=False, record_cmd=True,
+                            inputs=[self.offsets, self.columns, self.values, b, x,
+                                    *self._factor, self._yd, self._bb, self._rr, k, mode])
+            # the recorded launch holds raw pointers: keep b and x alive with it
+            entry = self._factor_launches[key] = (cmd, b, x)
+        entry[0].launch()
+
+    def _run_factor(self, b: wp.array, x: wp.array) -> int:
+        """Iterative refinement with the sparse factor, one launch per step (see
+        ``_run_refinement``). Fixed mode starts from zero, where the first step is the plain
+        substitution ``A⁻¹ b`` (an exact factor gains nothing from a warm start, and its
+        residual would cost a fifth of the solve); tol mode measures each residual before it
+        corrects."""
+        if self.check_every <= 0:
+            if self.max_iters == 0:
+                self._factor_step(b, x, 0, 0)
+            for k in range(self.max_iters):
+                self._factor_step(b, x, k, 2 if k == 0 else 1)
+            return self.max_iters
+        previous = np.inf
+        k = 0
+        while True:
+            self._factor_step(b, x, k, 0)
+            if k == self.max_iters or self._converged(k):
+                return k
+            rel = self._rel_residual(k)
+            if rel > 0.5 * previous:  # rounding-limited: see _run_refinement
+                return k
+            previous = rel
+            self._factor_step(b, x, k, 1)
+            k += 1
 
     def _run_refinement(self, b: wp.array, x: wp.array) -> int:
-        """Iterative refinement with the dense inverse: ``x += M (b - L x)``. Each step
+        """Iterative refinement with the dense inverse M: ``x += M (b - L x)``. Each step
         multiplies the error by ``I - M L``, whose size is the rounding of M (about
         ``cond(L) eps``): one step from a warm start, a few from zero."""
         dev, n = self.device, self.n

@@ -340,3 +340,100 @@ def add_correction(z: wp.array(dtype=wp.vec3d), x: wp.array(dtype=Any)):
     """x += z (z in float64, x in the solver's dtype)."""
     i = wp.tid()
     x[i] = x[i] + type(x[i])(z[i])
+
+
+@wp.kernel
+def lu_refinement_step(
+    offsets: wp.array(dtype=wp.int32),
+    columns: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=Any),
+    b: wp.array(dtype=Any),
+    x: wp.array(dtype=Any),
+    perm_r: wp.array(dtype=wp.int32),
+    perm_c: wp.array(dtype=wp.int32),
+    l_offsets: wp.array(dtype=wp.int32),
+    l_columns: wp.array(dtype=wp.int32),
+    l_values: wp.array(dtype=wp.float64),
+    u_offsets: wp.array(dtype=wp.int32),
+    u_columns: wp.array(dtype=wp.int32),
+    u_values: wp.array(dtype=wp.float64),
+    u_inv_diagonal: wp.array(dtype=wp.float64),
+    values64: wp.array(dtype=wp.float64),
+    xd: wp.array(dtype=wp.vec3d),
+    y: wp.array(dtype=wp.vec3d),
+    bb: wp.array(dtype=Any),
+    rr: wp.array(dtype=Any),
+    k: int,
+    mode: int,
+):
+    """One step of iterative refinement ``x += A⁻¹ (b - A x)`` with a sparse factorisation
+    ``Pr A Pc = L U`` (SuperLU's), for the three columns at once, in one thread: launch with
+    dim 1.
+
+    ``mode`` 0 and 1 set bb[0] = b·b and rr[k] = r·r per column for r = b - A x (columns with
+    b = 0 get x = 0, as in ``_warm_residual``); mode 1 then solves ``L U w = Pr r``: forward
+    substitution with the unit lower triangle (its strictly-lower CSR), backward substitution
+    with U (its strictly-upper CSR and inverse diagonal), and adds ``Pc w`` to x. Mode 2 is
+    the step from x = 0, where r = b: it only substitutes (x = A⁻¹ b; bb and rr untouched),
+    which is the whole solve with an exact factor.
+    Sums in float64 whatever the solver's dtype: ``values64`` is A's values in float64, xd and
+    y are ``[n]`` float64 workspaces.
+
+    Substitution is sequential. This is the CPU's solver: Warp runs a CPU launch on one core
+    anyway, and one launch costs less there than the several of a parallel step. On a GPU one
+    thread walking the factor is far slower than CG."""
+    # The loops walk the CSR arrays with one running index (while, not range per row): about
+    # 1.4x faster on the CPU than per-row ranges over scalar components (5k-vertex factor).
+    n = b.shape[0]
+    if mode == 2:
+        for i in range(n):
+            y[perm_r[i]] = wp.vec3d(b[i])
+            xd[i] = wp.vec3d()
+    else:
+        zero = wp.float64(0.0)
+        b2 = wp.vec3d()
+        for i in range(n):
+            bi = wp.vec3d(b[i])
+            b2 += wp.cw_mul(bi, bi)
+        keep = wp.vec3d()
+        for c in range(3):
+            if b2[c] != zero:
+                keep[c] = wp.float64(1.0)
+        bb[0] = type(bb[0])(b2)
+        for i in range(n):
+            xd[i] = wp.cw_mul(keep, wp.vec3d(x[i]))
+        r2 = wp.vec3d()
+        e = wp.int32(0)
+        for i in range(n):
+            ri = wp.vec3d(b[i])
+            e1 = offsets[i + 1]
+            while e < e1:
+                ri -= values64[e] * xd[columns[e]]
+                e += 1
+            r2 += wp.cw_mul(ri, ri)
+            y[perm_r[i]] = ri
+        rr[k] = type(rr[0])(r2)
+        if mode == 0:
+            for i in range(n):
+                x[i] = type(x[0])(xd[i])
+            return
+    e = wp.int32(0)
+    for i in range(n):
+        s = y[i]
+        e1 = l_offsets[i + 1]
+        while e < e1:
+            s -= l_values[e] * y[l_columns[e]]
+            e += 1
+        y[i] = s
+    e = u_offsets[n] - 1
+    row = n - 1
+    while row >= 0:
+        s = y[row]
+        e0 = u_offsets[row]
+        while e >= e0:
+            s -= u_values[e] * y[u_columns[e]]
+            e -= 1
+        y[row] = u_inv_diagonal[row] * s
+        row -= 1
+    for i in range(n):
+        x[i] = type(x[0])(xd[i] + y[perm_c[i]])

@@ -82,12 +82,12 @@ def test_operators_equal_libigl(device, rng, kind):
     np.testing.assert_allclose(b.numpy(), ref, atol=1e-10 * abs(ref).max())
 
 
-SOLVERS = ["cg", "cg-inverse", "cholesky"]
+SOLVERS = ["cg", "cg-inverse", "cg-factor", "cholesky"]
 
 
 def _solver_kw(solver: str) -> dict:
-    if solver == "cg-inverse":
-        return {"solver": "cg", "preconditioner": "inverse"}
+    if solver.startswith("cg-"):
+        return {"solver": "cg", "preconditioner": solver[3:]}
     return {"solver": solver, "preconditioner": "jacobi"}
 
 
@@ -107,18 +107,17 @@ def test_target_jacobians_reproduce_target(device, rng, kind, dtype, tol, solver
     assert model.solver.stats().rel_residual <= (1e-10 if dtype == "float64" else 1e-4)
 
 
-def test_float32_refinement_reaches_rounding_level_in_one_step(device, rng):
-    """One refinement step from zero with the float64 inverse (residual and correction summed
-    in float64) leaves a float32 solution as good as the exact solution rounded to float32."""
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
-
+@pytest.mark.parametrize("preconditioner", ["inverse", "factor"])
+def test_float32_refinement_reaches_rounding_level_in_one_step(device, rng, preconditioner):
+    """One refinement step from zero with a float64 exact preconditioner (residual and
+    correction summed in float64) leaves a float32 solution as good as the exact solution
+    rounded to float32."""
     from hew.deform import divergence
 
     m = trimesh.creation.icosphere(3)
     V = m.vertices * rng.uniform(0.8, 1.3, 3) + 0.01 * rng.standard_normal(m.vertices.shape)
     model = DeformModel(V, m.faces, device=device, dtype="float32", solver="cg",
-                        preconditioner="inverse")
+                        preconditioner=preconditioner)
     s = model.solver
     s.set_iterations(max_iters=1, check_every=0)
     H = model.jacobians(V) + 0.1 * rng.standard_normal((len(m.faces), 3, 3))
@@ -169,6 +168,37 @@ def test_solve_equals_scipy_direct(device, rng, kind, solver):
     X = model.solve(H, c)
     ref = _scipy_constrained_solve(V, F, H, model.component_of_vertex, c)
     assert np.linalg.norm(X - ref) / np.linalg.norm(ref) <= 1e-8
+
+
+def test_factor_refinement_modes_agree_and_keep_zero_columns_zero(device, rng):
+    """The sparse-factor preconditioner: fixed mode (one substitution from zero, no read-back)
+    and tol mode (residual-checked refinement from a warm start) give the scipy solution; a
+    zero right-hand-side column gives exactly zero, whatever the warm start held."""
+    V, F = _multi(rng)
+    model = DeformModel(V, F, device=device, dtype="float64", solver="cg",
+                        preconditioner="factor", tol=1e-12)
+    s = model.solver
+    A = sp.csr_matrix((s.values.numpy(), s.columns.numpy(), s.offsets.numpy()), shape=(s.n, s.n))
+    bn = rng.standard_normal((s.n, 3))
+    ref = spla.spsolve(A.tocsc(), bn)
+    b = wp.array(bn, dtype=wp.vec3d, device=s.device)
+    x = wp.zeros_like(b)
+    s.solve(b, x)  # tol mode, from zero
+    np.testing.assert_allclose(x.numpy(), ref, atol=1e-10 * abs(ref).max())
+    s.solve(wp.array(bn * 1.01, dtype=wp.vec3d, device=s.device), x)  # warm
+    assert s.last_stats["forward"].iterations == 1
+    np.testing.assert_allclose(x.numpy(), 1.01 * ref, atol=1e-10 * abs(ref).max())
+    assert s.stats().rel_residual <= 1e-12
+    s.set_iterations(max_iters=1, check_every=0)
+    bz = bn.copy()
+    bz[:, 1] = 0.0
+    s.solve(wp.array(bz, dtype=wp.vec3d, device=s.device), x)
+    assert s.last_stats["forward"] is None or s.last_stats["forward"].iterations == 1
+    out = x.numpy()
+    assert np.all(out[:, 1] == 0.0)
+    np.testing.assert_allclose(out[:, [0, 2]], ref[:, [0, 2]], atol=1e-10 * abs(ref).max())
+    assert s.stats().rel_residual <= 1e-12
+    assert np.isclose(s.stats().rel_residual, s.true_residual(), rtol=0.05, atol=1e-14)
 
 
 def test_warm_start_cuts_iterations(device, rng):
