@@ -22,6 +22,7 @@ Columns (milliseconds, medians over ``--steps`` iterations after ``--warmup``):
 
 Variants: eager (fp16 on CUDA, diffusers' SDPA attention; the VAE's attention as matmuls),
 channels_last, compile (torch.compile of UNet and ControlNet), compile_cl (both),
+compile_all_cl (compile_cl and SDSConfig compile_vae: the VAE encoder compiled too),
 compile_graphs (torch.compile mode="reduce-overhead": CUDA graphs), graphs (SDSConfig
 cuda_graphs: the noise prediction and the VAE encoder's forward and backward replayed as CUDA
 graphs, no compilation), graphs_cl (graphs with channels_last).
@@ -48,8 +49,8 @@ from hew.guidance.sds import _import_diffusion_libraries  # noqa: E402
 from hew.pipeline import AvatarPipeline, GenerateConfig  # noqa: E402
 from hew.templates import get_template  # noqa: E402
 
-VARIANTS = ("eager", "channels_last", "compile", "compile_cl", "compile_graphs", "graphs",
-            "graphs_cl")
+VARIANTS = ("eager", "channels_last", "compile", "compile_cl", "compile_all_cl",
+            "compile_graphs", "graphs", "graphs_cl")
 
 
 class _GraphStepGuidance:
@@ -90,13 +91,14 @@ def time_steps(pipe: AvatarPipeline, first_step: int, stride: int, count: int, d
 
 def measure(variant: str, parts, template, args, device, dtype) -> dict:
     unet, controlnet, vae, scheduler, dim = parts
-    channels_last = variant in ("channels_last", "compile_cl", "graphs_cl")
+    channels_last = variant in ("channels_last", "compile_cl", "compile_all_cl", "graphs_cl")
     memory_format = torch.channels_last if channels_last else torch.contiguous_format
     for m in (unet, controlnet, vae):
         m.to(memory_format=memory_format)
     torch._dynamo.reset()
     sds = SDSConfig(dtype=str(dtype).removeprefix("torch."), channels_last=channels_last,
                     compile=variant.startswith("compile"),
+                    compile_vae=variant == "compile_all_cl",
                     cuda_graphs=variant.startswith("graphs"))
     guidance = SDSGuidance(unet, vae, scheduler, controlnet, config=sds, device=device)
     emb = torch.randn(4, 77, dim, generator=torch.Generator().manual_seed(1))

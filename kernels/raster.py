@@ -193,7 +193,10 @@ def rasterize_triangles(
                 if zw >= -1.0 and zw <= 1.0:
                     q = wp.uint32((zw * 0.5 + 0.5) * DEPTH_SCALE)
                     key = (wp.uint64(q) << wp.uint64(32)) | tid
-                    wp.atomic_min(keys, b, y, x, key)
+                    # Keys only decrease, so a plain read that is already smaller proves the
+                    # atomic would change nothing: skip it (most hidden fragments).
+                    if key < keys[b, y, x]:
+                        wp.atomic_min(keys, b, y, x, key)
 
 
 @wp.func

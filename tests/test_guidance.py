@@ -522,6 +522,29 @@ def test_vae_math_attention_matches_sdpa(tiny_models, device, rng):
     torch.testing.assert_close(grad_math, grad_sdpa, atol=tol * grad_sdpa.abs().max(), rtol=tol)
 
 
+def test_encoder_moments_equal_diffusers_posterior(tiny_models, device, rng):
+    """The posterior's mean and std as the guidance computes them (one traceable function for
+    torch.compile) equal diffusers' ``vae.encode(x).latent_dist``, and channels_last input
+    gives the same latents."""
+    g = tiny_guidance(tiny_models, device, sample_posterior=False)
+    x = torch.tensor(rng.uniform(-1, 1, size=(2, 3, 32, 32)), dtype=g.dtype, device=device)
+    mean, std = g._encoder_moments(x)
+    posterior = g.vae.encode(x).latent_dist
+    torch.testing.assert_close(mean, posterior.mean)
+    torch.testing.assert_close(std, posterior.std)
+    assert float(std.std()) > 0  # a real spread, not a constant
+    images = torch.tensor(rng.uniform(size=(2, 32, 32, 3)), dtype=torch.float32, device=device)
+    z = g.encode_images(images)
+    g.config.channels_last = True
+    g.vae.to(memory_format=torch.channels_last)
+    tol = 1e-5 if g.dtype == torch.float32 else 1e-2
+    try:
+        torch.testing.assert_close(g.encode_images(images), z, atol=tol, rtol=tol)
+    finally:
+        g.config.channels_last = False
+        g.vae.to(memory_format=torch.contiguous_format)
+
+
 def test_cuda_graphs_match_eager(tiny_models, device, rng):
     """With cuda_graphs the noise prediction and the VAE encoder replay captured graphs (on
     CUDA; the CPU ignores the flag): same loss and image gradient as eager, for two calls with

@@ -311,6 +311,8 @@ class SDSConfig:
     sample_posterior: sample the VAE posterior (True, as threestudio) or take its mean.
     dtype: "float16" / "float32" (None: float16 on CUDA, float32 on CPU).
     channels_last, compile: speed options for CUDA (torch.compile of UNet and ControlNet).
+    compile_vae: torch.compile the VAE encoder's forward and backward (the SDS step's largest
+        activations: fused group norms and SiLUs at the full render resolution).
     vae_math_attention: run the VAE's attention (one head of width 512 over every latent
         pixel) as plain matmuls + softmax instead of scaled_dot_product_attention: flash
         attention does not take that head width, and the memory-efficient kernel SDPA falls
@@ -338,6 +340,7 @@ class SDSConfig:
     dtype: str | None = None
     channels_last: bool = False
     compile: bool = False
+    compile_vae: bool = False
     vae_math_attention: bool = True
     cuda_graphs: bool = False
     seed: int = 0
@@ -374,10 +377,10 @@ class SDSConfig:
             )
         if self.resolution is not None and self.resolution < 8:
             raise GuidanceInputError(f"resolution must be at least 8, got {self.resolution}")
-        if self.cuda_graphs and self.compile:
+        if self.cuda_graphs and (self.compile or self.compile_vae):
             raise GuidanceInputError(
-                "cuda_graphs and compile do not combine: pick one (torch.compile with "
-                "mode='reduce-overhead' captures graphs of its own)")
+                "cuda_graphs and compile / compile_vae do not combine: pick one (torch.compile "
+                "with mode='reduce-overhead' captures graphs of its own)")
 
 
 def timestep_bounds(config: SDSConfig, step: int, total_steps: int) -> tuple[float, float]:
@@ -535,6 +538,9 @@ class SDSGuidance:
             self._unet_forward = torch.compile(unet)
             if controlnet is not None:
                 self._controlnet_forward = torch.compile(controlnet)
+        self._encoder_forward = self._encoder_moments
+        if self.config.compile_vae:
+            self._encoder_forward = torch.compile(self._encoder_moments)
         self._graphs: dict[tuple, Any] = {}  # cuda_graphs: captured calls per input shape
         self.prompt: str | None = None
         self.negative_prompt: str | None = None
@@ -643,6 +649,8 @@ class SDSGuidance:
                 x, (self.resolution, self.resolution), mode="bilinear", align_corners=False
             )
         x = (x * 2.0 - 1.0).to(self.device, self.dtype)
+        if self.config.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)  # as the encoder's weights
         mean, std = self._vae_moments(x)
         z = mean
         if self.config.sample_posterior:
@@ -652,15 +660,26 @@ class SDSGuidance:
         return (z.float() - self.shift_factor) * self.scaling_factor
 
     def _encoder_moments(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        posterior = self.vae.encode(x).latent_dist
-        return posterior.mean, posterior.std
+        """Mean and std of the VAE posterior, as ``vae.encode(x).latent_dist`` (diffusers'
+        DiagonalGaussianDistribution) without the wrapper objects, so torch.compile sees one
+        graph."""
+        vae = self.vae
+        if getattr(vae, "use_tiling", False) or getattr(vae, "use_slicing", False):
+            posterior = vae.encode(x).latent_dist
+            return posterior.mean, posterior.std
+        moments = vae.encoder(x)
+        if getattr(vae, "quant_conv", None) is not None:
+            moments = vae.quant_conv(moments)
+        mean, logvar = torch.chunk(moments, 2, dim=1)
+        logvar = torch.clamp(logvar, -30.0, 20.0)
+        return mean, torch.exp(0.5 * logvar)
 
     def _vae_moments(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The VAE posterior's mean and std [B, 4, h, w] of x [B, 3, R, R] in [-1, 1]; with
         ``cuda_graphs`` through graphs of the encoder's forward and backward."""
         # graphed only where a backward follows (the SDS step); a no-grad encode stays eager
         if not (self._use_graphs() and x.requires_grad and torch.is_grad_enabled()):
-            return self._encoder_moments(x)
+            return self._encoder_forward(x)
         fn = self._captured(("vae", *_graph_key((x,))), lambda: torch.cuda.make_graphed_callables(
             self._encoder_moments, (x.detach().clone().requires_grad_(True),)))
         return fn(x)
