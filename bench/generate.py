@@ -19,6 +19,10 @@ Columns (milliseconds, medians over ``--steps`` iterations after ``--warmup``):
                       engine's backward, optimiser, symmetry (synchronised phases)
   20k_min             20,000 iterations at the default schedule (the first half geometry, then
                       geometry and texture alternating) in minutes
+  *_pipelined_ms      iterations issued as ``run`` issues them (``step_async``: each one's
+                      read-back a step late, so the host prepares the next step while the GPU
+                      finishes this one): geometry only, and the alternating second half;
+                      pipelined_20k_min is the default schedule at those rates
 
 Variants: eager (fp16 on CUDA, diffusers' SDPA attention; the VAE's attention as matmuls),
 channels_last, compile (torch.compile of UNet and ControlNet), compile_cl (both),
@@ -89,6 +93,20 @@ def time_steps(pipe: AvatarPipeline, first_step: int, stride: int, count: int, d
     return out
 
 
+def time_pipelined(pipe: AvatarPipeline, first_step: int, count: int, device) -> float:
+    """ms per iteration of ``count`` consecutive iterations from ``first_step`` as ``run``
+    issues them (``step_async``: each step's read-back one step late), synchronised once."""
+    pipe.config.profile = False
+    pipe.step_index = first_step
+    sync(device)
+    t = time.perf_counter()
+    for _ in range(count):
+        pipe.step_async()
+    pipe.flush()
+    sync(device)
+    return 1e3 * (time.perf_counter() - t) / count
+
+
 def measure(variant: str, parts, template, args, device, dtype) -> dict:
     unet, controlnet, vae, scheduler, dim = parts
     channels_last = variant in ("channels_last", "compile_cl", "compile_all_cl", "graphs_cl")
@@ -134,6 +152,13 @@ def measure(variant: str, parts, template, args, device, dtype) -> dict:
         geo_steps = n * cfg.texture_from + n * (1 - cfg.texture_from) / 2
         tex_steps = n - geo_steps
         row["20k_min"] = round((geo_steps * geo["ms"] + tex_steps * tex["ms"]) / 6e4, 1)
+        # as run() issues them: geometry only, then the alternating second half
+        geo_pipe = time_pipelined(pipe, 300, args.steps, device)
+        mixed_pipe = time_pipelined(pipe, 14000, 2 * args.steps, device)
+        first = n * cfg.texture_from
+        row.update(geo_pipelined_ms=round(geo_pipe, 2), mixed_pipelined_ms=round(mixed_pipe, 2),
+                   pipelined_20k_min=round((first * geo_pipe + (n - first) * mixed_pipe)
+                                           / 6e4, 1))
         if device.type == "cuda":
             row["peak_gib"] = round(torch.cuda.max_memory_allocated(device) / 2**30, 2)
     except Exception as exc:  # noqa: BLE001 - report the failure in the table, keep going
@@ -182,7 +207,8 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row), flush=True)
     header = ["variant", "geo_ms", "tex_ms", "geo_guidance_ms", "geo_engine_ms",
-              "tex_guidance_ms", "tex_engine_ms", "20k_min", "peak_gib", "warmup_s"]
+              "tex_guidance_ms", "tex_engine_ms", "20k_min", "geo_pipelined_ms",
+              "mixed_pipelined_ms", "pipelined_20k_min", "peak_gib", "warmup_s"]
     print()
     print(" ".join(f"{h:>15}" for h in header))
     for row in rows:

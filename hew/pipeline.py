@@ -545,6 +545,7 @@ class AvatarPipeline:
         self.elapsed = 0.0
         self.timing = {"guidance": 0.0, "engine": 0.0, "steps": 0}
         self._fixed_vertices: torch.Tensor | None = None
+        self._pending: dict | None = None  # the step step_async left running
 
     # ---- parameters
 
@@ -651,6 +652,73 @@ class AvatarPipeline:
 
     def step(self) -> dict:
         """One iteration; returns its loss terms (floats) and ``"stage"``."""
+        self.step_async()
+        return self.flush()[-1]
+
+    def step_async(self) -> list[dict]:
+        """One iteration without waiting for its results: the GPU runs it while the host goes
+        on to the next (the step's own read-back would idle the GPU while the host issues the
+        next step's first kernels). Its loss terms and finiteness check are read one step
+        later; returns the records finished meanwhile (the previous step's, if any).
+
+        A step found non-finite is undone from a copy of the state taken before it (the step
+        after it, already run, is discarded too) and NonFiniteLossError names it, as ``step``
+        does. ``flush`` finishes the last step."""
+        snapshot = self._snapshot(self.stage_of(self.step_index))
+        pending = self._run_step()
+        pending["snapshot"] = snapshot
+        previous, self._pending = self._pending, pending
+        if previous is None:
+            return []
+        try:
+            return [self._finish(previous)]
+        except NonFiniteLossError:
+            self._pending = None  # the later step started from a bad state: dropped
+            raise
+
+    def flush(self) -> list[dict]:
+        """Finish the step ``step_async`` left running (waits for it); returns its record."""
+        pending, self._pending = self._pending, None
+        return [] if pending is None else [self._finish(pending)]
+
+    def _stage_state(self, stage: str):
+        """The parameters a ``stage`` step changes (by name) and their optimiser."""
+        if stage == "geometry":
+            return dict(self.state.parameters()), self.geometry_optimizer
+        return {"texture": self.texture_logits}, self.texture_optimizer
+
+    def _snapshot(self, stage: str) -> dict:
+        """Device copies of what a ``stage`` iteration changes (its parameters and their
+        optimiser's state), so a step found non-finite one step late can be undone."""
+        def copy(v):
+            return v.detach().clone() if torch.is_tensor(v) else v
+
+        live, opt = self._stage_state(stage)
+        return {"step": self.step_index, "stage": stage,
+                "params": {k: v.detach().clone() for k, v in live.items()},
+                "optim": {id(p): {k: copy(v) for k, v in st.items()}
+                          for p, st in opt.state.items()},
+                "fixed_vertices": self._fixed_vertices}
+
+    @torch.no_grad()
+    def _restore(self, snapshot: dict) -> None:
+        live, opt = self._stage_state(snapshot["stage"])
+        for k, v in live.items():
+            v.copy_(snapshot["params"][k])
+        saved = snapshot["optim"]
+        for group in opt.param_groups:
+            for p in group["params"]:
+                if id(p) in saved:
+                    opt.state[p] = saved[id(p)]
+                else:  # the optimiser had not stepped it yet
+                    opt.state.pop(p, None)
+        self.step_index = snapshot["step"]
+        self._fixed_vertices = snapshot["fixed_vertices"]
+
+    def _run_step(self) -> dict:
+        """Issue one iteration (forward, SDS, backward, update); returns what ``_finish`` reads
+        back: the loss terms and the finiteness flag on the device, copied to the host without
+        waiting."""
         from hew import render
 
         cfg = self.config
@@ -707,19 +775,13 @@ class AvatarPipeline:
         checks = [torch.isfinite(v).all() for v in terms.values()]
         checks += [torch.isfinite(p.grad).all() for p in params.values() if p.grad is not None]
         # one read-back per step: the terms, the finiteness check, the SDS diagnostics
+        extra_keys = [k for k in ("grad_norm", "timesteps") if k in info]
         extra = [torch.as_tensor(info[k], device=self.device).reshape(-1)[0].float()
-                 for k in ("grad_norm", "timesteps") if k in info]
+                 for k in extra_keys]
         values = torch.stack([*(v.detach().float() for v in terms.values()),
-                              torch.stack(checks).all().float(), *extra]).tolist()
-        record = dict(zip(terms, values[:len(terms)], strict=True))
-        finite = values[len(terms)]
-        for k, value in zip([k for k in ("grad_norm", "timesteps") if k in info],
-                            values[len(terms) + 1:], strict=True):
-            record["grad_norm" if k == "grad_norm" else "t"] = value
-        if finite < 1.0:
-            raise NonFiniteLossError(
-                f"the loss or a gradient became NaN/Inf at step {step} ({stage}: "
-                f"{outputs.format_terms(record)})")
+                              torch.stack(checks).all().float(), *extra])
+        # The update goes ahead before the check is read: a non-finite step is undone from
+        # the snapshot when it is (see step_async).
         if geometry:
             if self.frozen is not None:
                 for p in params.values():
@@ -741,14 +803,37 @@ class AvatarPipeline:
                     keep = self.texture_region <= 0
                     self.texture_logits[keep.expand_as(self.texture_logits)] = \
                         self.texture_start[keep.expand_as(self.texture_start)]
+        host = values.to("cpu", non_blocking=True)
+        event = None
+        if self.device.type == "cuda":
+            event = torch.cuda.Event()
+            event.record()
         self._sync()
         t_end = time.perf_counter()
         self.timing["guidance"] += t_engine - t_guidance
         self.timing["engine"] += (t_guidance - t_start) + (t_end - t_engine)
         self.timing["steps"] += 1
-        record["stage"] = stage
-        self.history.append(record)
         self.step_index += 1
+        return {"step": step, "stage": stage, "terms": list(terms), "extra": extra_keys,
+                "values": host, "event": event}
+
+    def _finish(self, pending: dict) -> dict:
+        """Read a step's results back (waits for them), check them, record them."""
+        if pending["event"] is not None:
+            pending["event"].synchronize()
+        values = pending["values"].tolist()
+        terms = pending["terms"]
+        record = dict(zip(terms, values[:len(terms)], strict=True))
+        finite = values[len(terms)]
+        for k, value in zip(pending["extra"], values[len(terms) + 1:], strict=True):
+            record["grad_norm" if k == "grad_norm" else "t"] = value
+        if finite < 1.0:
+            self._restore(pending["snapshot"])
+            raise NonFiniteLossError(
+                f"the loss or a gradient became NaN/Inf at step {pending['step']} "
+                f"({pending['stage']}: {outputs.format_terms(record)})")
+        record["stage"] = pending["stage"]
+        self.history.append(record)
         return record
 
     def _uv(self) -> torch.Tensor:
@@ -839,6 +924,11 @@ class AvatarPipeline:
 
     def save_checkpoint(self, out: str | Path) -> Path:
         """``out/checkpoints/step_NNNNNN.pt`` (older ones beyond ``keep_checkpoints`` go)."""
+        if self._pending is not None:
+            try:
+                self.flush()  # the state saved is that of finished steps only
+            except NonFiniteLossError:
+                pass  # that step is undone: the state before it is saved
         folder = Path(out) / CHECKPOINT_DIR
         path = outputs.save_checkpoint(folder / f"step_{self.step_index:06d}.pt",
                                        self.state_dict())
@@ -908,20 +998,27 @@ class AvatarPipeline:
         started = time.perf_counter() - self.elapsed
         try:
             while self.step_index < cfg.steps:
-                record = self.step()
-                self.elapsed = time.perf_counter() - started
-                if bar is not None:
-                    shown = {k: v for k, v in record.items() if k not in ("stage", "t")}
-                    bar.set_postfix_str(f"{record['stage'][:3]} "
-                                        f"{outputs.format_terms(shown)}", refresh=False)
-                    bar.update(1)
+                # Steps run one ahead of their read-back (step_async); where the state is
+                # read (previews, checkpoints, the callback, the end) the last one is finished
+                # first, so everything there is as after a synchronous step.
+                records = self.step_async()
                 n = self.step_index
-                if n % cfg.preview_every == 0 and n < cfg.steps:
+                preview = n % cfg.preview_every == 0 and n < cfg.steps
+                checkpoint = n % cfg.checkpoint_every == 0 and n < cfg.steps
+                if preview or checkpoint or callback is not None or n >= cfg.steps:
+                    records += self.flush()
+                self.elapsed = time.perf_counter() - started
+                if bar is not None and records:
+                    shown = {k: v for k, v in records[-1].items() if k not in ("stage", "t")}
+                    bar.set_postfix_str(f"{records[-1]['stage'][:3]} "
+                                        f"{outputs.format_terms(shown)}", refresh=False)
+                    bar.update(len(records))
+                if preview:
                     write_image(out / "previews" / f"step_{n:06d}.png", self.preview())
-                if n % cfg.checkpoint_every == 0 and n < cfg.steps:
+                if checkpoint:
                     self.save_checkpoint(out)
                 if callback is not None:
-                    callback(n, record, self)
+                    callback(n, records[-1], self)
         except NonFiniteLossError as exc:
             path = self.save_checkpoint(out)
             raise NonFiniteLossError(

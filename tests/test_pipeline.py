@@ -229,6 +229,39 @@ def test_nan_stops_with_the_last_good_state(tiny_models, template, tmp_path):
     assert data["step"] == 2 and len(data["history"]) == 2
     for k, v in pipe.state.parameters().items():  # the failed step changed nothing
         assert torch.isfinite(v).all() and torch.equal(data["params"][k], v.detach()), k
+    # The run issues each step before reading the previous one back (step_async), so step 2
+    # was found bad after step 3 had run from it: both are undone, exactly. Two clean
+    # synchronous steps give the same state and optimiser moments.
+    clean = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+    clean.step()
+    clean.step()
+    for k, v in clean.state.parameters().items():
+        assert torch.equal(data["params"][k], v.detach().cpu()), k
+    live = {id(p): n for n, p in pipe.state.parameters().items()}
+    ref = {n: clean.geometry_optimizer.state[p] for n, p in clean.state.parameters().items()
+           if p in clean.geometry_optimizer.state}
+    for p, st in pipe.geometry_optimizer.state.items():
+        for key in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(st[key], ref[live[id(p)]][key]), (live[id(p)], key)
+
+
+def test_pipelined_steps_equal_synchronous_steps(tiny_models, template):
+    """step_async (each step's read-back one step late) computes exactly what step() does."""
+    cfg = small_config(tiny_models, steps=4)
+    a = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+    b = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+    finished = []
+    for _ in range(4):
+        finished += a.step_async()
+    assert len(finished) == 3 and a.step_index == 4
+    finished += a.flush()
+    records = [b.step() for _ in range(4)]
+    assert finished == records == a.history == b.history
+    assert [r["stage"] for r in records] == ["geometry", "geometry", "geometry", "texture"]
+    for k, v in b.state.parameters().items():
+        assert torch.equal(a.state.parameters()[k], v), k
+    assert torch.equal(a.texture_logits, b.texture_logits)
+    assert a.flush() == []
 
 
 # --------------------------------------------------------------------------------------------
