@@ -537,7 +537,8 @@ class AvatarPipeline:
         self.texture_optimizer = None
         if self.texture_enabled:
             self.texture_logits.requires_grad_(True)
-            self.texture_optimizer = torch.optim.Adam([self.texture_logits], lr=cfg.lr_texture)
+            self.texture_optimizer = torch.optim.Adam([self.texture_logits], lr=cfg.lr_texture,
+                                                      fused=self._fused_adam())
 
         self.rng = np.random.default_rng(cfg.seed)
         self.step_index = 0
@@ -570,7 +571,12 @@ class AvatarPipeline:
         for g in groups:
             for t in g["params"]:
                 t.requires_grad_(True)
-        return torch.optim.Adam(groups)
+        return torch.optim.Adam(groups, fused=self._fused_adam())
+
+    def _fused_adam(self) -> bool | None:
+        # On CUDA one fused kernel updates every parameter (the default, foreach, issues about
+        # ten per step); the CPU keeps torch's default.
+        return True if self.device.type == "cuda" else None
 
     def _initial_texture(self, logits: torch.Tensor | None) -> torch.Tensor:
         cfg, dev, size = self.config, self.device, self.config.texture_size
