@@ -677,7 +677,7 @@ class AvatarPipeline:
         if previous is None:
             return []
         try:
-            return [self._finish(previous)]
+            return [self._finish(previous, later=pending)]
         except NonFiniteLossError:
             self._pending = None  # the later step started from a bad state: dropped
             raise
@@ -823,8 +823,10 @@ class AvatarPipeline:
         return {"step": step, "stage": stage, "terms": list(terms), "extra": extra_keys,
                 "values": host, "event": event}
 
-    def _finish(self, pending: dict) -> dict:
-        """Read a step's results back (waits for them), check them, record them."""
+    def _finish(self, pending: dict, later: dict | None = None) -> dict:
+        """Read a step's results back (waits for them), check them, record them. A
+        non-finite step is undone, and with it ``later``, the step issued after it (newest
+        first: each snapshot holds only what its own stage changes)."""
         if pending["event"] is not None:
             pending["event"].synchronize()
         values = pending["values"].tolist()
@@ -834,6 +836,8 @@ class AvatarPipeline:
         for k, value in zip(pending["extra"], values[len(terms) + 1:], strict=True):
             record["grad_norm" if k == "grad_norm" else "t"] = value
         if finite < 1.0:
+            if later is not None:
+                self._restore(later["snapshot"])
             self._restore(pending["snapshot"])
             raise NonFiniteLossError(
                 f"the loss or a gradient became NaN/Inf at step {pending['step']} "

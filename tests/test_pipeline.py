@@ -209,40 +209,51 @@ def test_resume_continues_exactly(tiny_models, template, tmp_path):
     assert torch.equal(a["contour"]["reference"], b["contour"]["reference"])
 
 
-def test_nan_stops_with_the_last_good_state(tiny_models, template, tmp_path):
+@pytest.mark.parametrize("bad", [2, 3])
+def test_nan_stops_with_the_last_good_state(tiny_models, template, tmp_path, bad):
+    """A NaN at step ``bad`` (2: geometry, 3: texture) stops the run with the state before it
+    checkpointed and in the pipeline."""
     cfg = small_config(tiny_models, steps=5, turntable=False)
     guidance = P.load_guidance(cfg)
 
     def poisoned(images, condition, azimuth, elevation, step, total):
         loss, info = guidance(images, condition, azimuth, elevation, step, total)
-        return (loss * math.nan if step == 2 else loss), info
+        return (loss * math.nan if step == bad else loss), info
 
     poisoned.resolution = guidance.resolution
     poisoned.generator = guidance.generator
     pipe = P.AvatarPipeline(template, poisoned, cfg)
-    with pytest.raises(P.NonFiniteLossError, match="step 2"):
+    assert pipe.stage_of(bad) == ("geometry" if bad == 2 else "texture")
+    with pytest.raises(P.NonFiniteLossError, match=f"step {bad}"):
         pipe.run(tmp_path, progress=False)
     assert not (tmp_path / "metrics.json").exists()
     saved = sorted((tmp_path / P.CHECKPOINT_DIR).glob("step_*.pt"))
-    assert [p.name for p in saved] == ["step_000002.pt"]
+    assert [p.name for p in saved] == [f"step_{bad:06d}.pt"]
     data = torch.load(saved[0], weights_only=True)
-    assert data["step"] == 2 and len(data["history"]) == 2
+    assert data["step"] == bad and len(data["history"]) == bad
     for k, v in pipe.state.parameters().items():  # the failed step changed nothing
         assert torch.isfinite(v).all() and torch.equal(data["params"][k], v.detach()), k
-    # The run issues each step before reading the previous one back (step_async), so step 2
-    # was found bad after step 3 had run from it: both are undone, exactly. Two clean
-    # synchronous steps give the same state and optimiser moments.
+    # The run issues each step before reading the previous one back (step_async), so the bad
+    # step was found after the next had run from it: both are undone, exactly. Clean
+    # synchronous steps up to it give the same state and optimiser moments.
     clean = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
-    clean.step()
-    clean.step()
+    for _ in range(bad):
+        clean.step()
     for k, v in clean.state.parameters().items():
         assert torch.equal(data["params"][k], v.detach().cpu()), k
-    live = {id(p): n for n, p in pipe.state.parameters().items()}
-    ref = {n: clean.geometry_optimizer.state[p] for n, p in clean.state.parameters().items()
-           if p in clean.geometry_optimizer.state}
-    for p, st in pipe.geometry_optimizer.state.items():
-        for key in ("exp_avg", "exp_avg_sq"):
-            assert torch.equal(st[key], ref[live[id(p)]][key]), (live[id(p)], key)
+    assert torch.equal(data["params"]["texture"], clean.texture_logits.detach().cpu())
+    assert torch.equal(pipe.texture_logits, clean.texture_logits)
+    for opt_a, opt_b, params in ((pipe.geometry_optimizer, clean.geometry_optimizer,
+                                  lambda q: q.state.parameters()),
+                                 (pipe.texture_optimizer, clean.texture_optimizer,
+                                  lambda q: {"texture": q.texture_logits})):
+        pa, pb = params(pipe), params(clean)
+        assert {n for n, t in pa.items() if t in opt_a.state} == \
+            {n for n, t in pb.items() if t in opt_b.state}
+        for n, t in pa.items():
+            if t in opt_a.state:
+                for key in ("exp_avg", "exp_avg_sq"):
+                    assert torch.equal(opt_a.state[t][key], opt_b.state[pb[n]][key]), (n, key)
 
 
 def test_pipelined_steps_equal_synchronous_steps(tiny_models, template):
