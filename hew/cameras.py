@@ -165,8 +165,11 @@ class Cameras:
         return self.projection @ self.view
 
     def to(self, device: torch.device | str) -> Cameras:
+        """The cameras on ``device`` (host to GPU without waiting for the GPU's queue)."""
+        from hew.device import to_device
+
         def move(t):
-            return None if t is None else t.to(device)
+            return None if t is None else to_device(t, device)
 
         return Cameras(*(move(getattr(self, f)) for f in self.__dataclass_fields__))
 

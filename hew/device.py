@@ -78,3 +78,39 @@ def warp_view(t, dtype=None):
     if t is None:
         return None
     return wp.from_torch(t, dtype=dtype, requires_grad=False)
+
+
+# --------------------------------------------------------------------------------------------
+# Host data on the GPU without stalling it: a copy from pageable host memory waits for the
+# stream to drain (so would every Python-side constant built per call); these do not.
+
+_CONSTANTS: dict = {}
+
+
+def device_constant(name, device, build):
+    """``build()`` made once per ``(name, device)`` and kept (lookup tables, index maps). The
+    name must identify the content (include any parameters it depends on)."""
+    key = (name, str(device))
+    if key not in _CONSTANTS:
+        _CONSTANTS[key] = build()
+    return _CONSTANTS[key]
+
+
+def to_device(value, device, dtype=None):
+    """``value`` (a tensor, numpy array, sequence or scalar) as a torch tensor on ``device``.
+    Host data bound for a GPU goes through pinned memory with a non-blocking copy, so the host
+    does not wait for the GPU's queue; a tensor already there is returned as it is (cast to
+    ``dtype`` if given)."""
+    import numpy as np
+    import torch
+
+    device = torch.device(device)
+    if torch.is_tensor(value) and value.device == device:
+        return value if dtype is None else value.to(dtype)
+    t = value if torch.is_tensor(value) else torch.as_tensor(
+        np.asarray(value) if not isinstance(value, (int, float, bool)) else value)
+    if dtype is not None:
+        t = t.to(dtype)
+    if device.type == "cuda" and t.device.type == "cpu":
+        return t.pin_memory().to(device, non_blocking=True)
+    return t.to(device)

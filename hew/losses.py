@@ -209,11 +209,10 @@ def reflect(points: torch.Tensor, axis: int = 0, center: float = 0.0) -> torch.T
     """Reflect points [..., 3] across the plane ``x_axis = center``."""
     if axis not in (0, 1, 2):
         raise LossInputError(f"axis must be 0, 1 or 2, got {axis}")
-    sign = torch.ones(3, dtype=points.dtype, device=points.device)
-    sign[axis] = -1.0
-    shift = torch.zeros(3, dtype=points.dtype, device=points.device)
-    shift[axis] = 2.0 * center
-    return points * sign + shift
+    # from the coordinates themselves: no per-call constant to copy to the device
+    coords = list(points.unbind(-1))
+    coords[axis] = 2.0 * center - coords[axis]
+    return torch.stack(coords, dim=-1)
 
 
 def symmetry_loss(vertices: torch.Tensor, mirror: torch.Tensor | np.ndarray, axis: int = 0,
@@ -262,33 +261,47 @@ def symmetrize_deformation(state, face_mirror: np.ndarray | torch.Tensor, axis: 
     default: every component is its own mirror, e.g. one head). Faces without a mirror
     (``face_mirror`` -1) are left alone. For the displacement baseline pass the vertex mirror
     map as ``face_mirror``: offsets are averaged the same way."""
-    fm = torch.as_tensor(np.asarray(face_mirror) if not torch.is_tensor(face_mirror)
-                         else face_mirror).long()
-    sign = torch.ones(3, dtype=torch.float64)
-    sign[axis] = -1.0
+    # Everything stays on the device with no read-back: the map is moved once per device, the
+    # reflection flips signs in place, masks select with where (boolean indexing would wait
+    # for the GPU to count the mask).
+    target = state.offsets if state.mode == "displacement" else state.j
+    fm = _mirror_on(face_mirror, target.device)
+    if fm.shape != (target.shape[0],):
+        raise LossInputError(f"face_mirror must be [{target.shape[0]}], got {tuple(fm.shape)}")
+    ok = fm >= 0
+    src = fm.clamp_min(0)
     if state.mode == "displacement":
         d = state.offsets
-        fm = fm.to(d.device)
-        ok = fm >= 0
-        mirrored = d[fm.clamp_min(0)] * sign.to(d)
-        d[ok] = 0.5 * (d[ok] + mirrored[ok])
+        mirrored = d[src]
+        mirrored[:, axis] = -mirrored[:, axis]
+        d.copy_(torch.where(ok[:, None], 0.5 * (d + mirrored), d))
         return
     j = state.j
-    fm = fm.to(j.device)
-    if fm.shape != (j.shape[0],):
-        raise LossInputError(f"face_mirror must be [F]={j.shape[0]}, got {tuple(fm.shape)}")
-    ok = fm >= 0
-    s = sign.to(j)
-    mirrored = s[:, None] * j[fm.clamp_min(0)] * s[None, :]
-    j[ok] = 0.5 * (j[ok] + mirrored[ok])
+    mirrored = j[src]  # M J M with M = diag(sign): rows and columns of ``axis`` negated
+    mirrored[:, axis, :] = -mirrored[:, axis, :]
+    mirrored[:, :, axis] = -mirrored[:, :, axis]
+    j.copy_(torch.where(ok[:, None, None], 0.5 * (j + mirrored), j))
     if state.w is not None:
         w = state.w
-        w[ok] = 0.5 * (w[ok] + w[fm.clamp_min(0)][ok])
+        keep = ok.view(-1, *([1] * (w.ndim - 1)))  # w is [F, 3] or (mode "s") [F]
+        w.copy_(torch.where(keep, 0.5 * (w + w[src]), w))
     c = state.centroids
-    comp = (torch.arange(c.shape[0]) if component_mirror is None
-            else torch.as_tensor(list(component_mirror))).long().to(c.device)
-    reflected = reflect(c[comp], axis, center)
-    c.copy_(0.5 * (c + reflected))
+    mirror_c = c
+    if component_mirror is not None:
+        mirror_c = c[_mirror_on(np.asarray(list(component_mirror), dtype=np.int64), c.device)]
+    c.copy_(0.5 * (c + reflect(mirror_c, axis, center)))
+
+
+def _mirror_on(mirror, device) -> torch.Tensor:
+    """An index map (numpy or torch) as a long tensor on ``device``, moved once per map."""
+    if torch.is_tensor(mirror) and mirror.device == torch.device(device):
+        return mirror.long()
+    from hew.device import device_constant
+
+    host = np.ascontiguousarray(mirror.cpu().numpy() if torch.is_tensor(mirror) else mirror,
+                                dtype=np.int64)
+    key = ("mirror_map", host.shape, host.tobytes())  # exact: the map's own bytes
+    return device_constant(key, device, lambda: torch.from_numpy(host).to(device))
 
 
 # --------------------------------------------------------------------------------------------

@@ -52,7 +52,7 @@ import torch
 
 from hew import losses as L
 from hew import outputs
-from hew.device import torch_device
+from hew.device import device_constant, to_device, torch_device
 
 if TYPE_CHECKING:
     from hew.model import DeformModel
@@ -383,12 +383,16 @@ def landmark_condition(template, vertices: torch.Tensor, cameras, rast: torch.Te
                                                tolerance)
     px, _ = project_landmarks(points, cameras, size, size)
     batch = len(cameras)
-    rows = torch.as_tensor(template.landmarks.ids.astype(np.int64), device=dev)
-    keep = rows < NUM_CONDITION_LANDMARKS
+    # which of the template's landmarks are MediaPipe's condition landmarks, and where they go
+    # (index tensors made once per template and device: no copy or mask count per step)
+    mp_ids = np.asarray(template.landmarks.ids, dtype=np.int64)
+    keep = np.flatnonzero(mp_ids < NUM_CONDITION_LANDMARKS)
+    src, rows = device_constant(("condition_rows", mp_ids.tobytes()), dev, lambda: (
+        torch.from_numpy(keep).to(dev), torch.from_numpy(mp_ids[keep]).to(dev)))
     full = torch.zeros(batch, NUM_CONDITION_LANDMARKS, 2, device=dev)
     shown = torch.zeros(batch, NUM_CONDITION_LANDMARKS, dtype=torch.bool, device=dev)
-    full[:, rows[keep]] = px[:, keep].float()
-    shown[:, rows[keep]] = visible_l[:, keep]
+    full[:, rows] = px.index_select(1, src).float()
+    shown[:, rows] = visible_l.index_select(1, src)
     return draw_mediapipe_face(full, shown, size, size), full, shown
 
 
@@ -734,7 +738,7 @@ class AvatarPipeline:
         t_start = time.perf_counter()
         cams = self.sample_cameras(cfg.views_per_step)
         light = render.random_light_directions(cams, self.rng, cfg.light_angle)
-        cams, light = cams.to(self.device), light.to(self.device)
+        cams, light = cams.to(self.device), to_device(light, self.device)
         if geometry:
             self.geometry_optimizer.zero_grad(set_to_none=True)
             verts = self.state.vertices().float()

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from hew.device import torch_stream_scope, warp_device_of, warp_view
+from hew.device import to_device, torch_stream_scope, warp_device_of, warp_view
 from hew_kernels import raster as K
 
 __all__ = [
@@ -1048,14 +1048,24 @@ def lambertian(
     (textured shading); ambient, diffuse: scalars or [B]. Returns [B, H, W, 3]."""
     n = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     cos = torch.einsum("bhwi,bi->bhw", n, light_dir.to(n.dtype)).clamp_min(0.0)[..., None]
-    amb = torch.as_tensor(ambient, dtype=n.dtype, device=n.device).reshape(-1, 1, 1, 1)
-    dif = torch.as_tensor(diffuse, dtype=n.dtype, device=n.device).reshape(-1, 1, 1, 1)
-    alb = torch.as_tensor(albedo, dtype=n.dtype, device=n.device)
+    amb = _per_view(ambient, n)
+    dif = _per_view(diffuse, n)
+    if isinstance(albedo, (int, float)):
+        return float(albedo) * (amb + dif * cos).expand(*cos.shape[:-1], 3)
+    alb = to_device(albedo, n.device, n.dtype)
     if alb.ndim == 0:
         alb = alb.expand(3)
     if alb.ndim == 1:
         alb = alb.reshape(1, 1, 1, -1)
     return alb * (amb + dif * cos)
+
+
+def _per_view(value, like: torch.Tensor):
+    """A scalar stays a Python number (no tensor to copy to the device); a per-view [B] value
+    becomes [B, 1, 1, 1] on ``like``'s device."""
+    if isinstance(value, (int, float)):
+        return float(value)
+    return to_device(value, like.device, like.dtype).reshape(-1, 1, 1, 1)
 
 
 def composite(
@@ -1077,15 +1087,16 @@ def composite(
         elif background == "random":
             gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
             b, c = foreground.shape[0], foreground.shape[-1]
-            background = torch.as_tensor(
-                gen.uniform(0, 1, (b, 1, 1, c)), dtype=foreground.dtype, device=foreground.device
-            )
+            background = to_device(gen.uniform(0, 1, (b, 1, 1, c)), foreground.device,
+                                   foreground.dtype)
         else:
             raise RenderInputError(
                 f"background must be 'white', 'black', 'random', a colour or an "
                 f"image, got {background!r}"
             )
-    bg = torch.as_tensor(background, dtype=foreground.dtype, device=foreground.device)
+    if isinstance(background, (int, float)):
+        return mask * foreground + (1.0 - mask) * float(background)
+    bg = to_device(background, foreground.device, foreground.dtype)
     if bg.ndim == 1:
         bg = bg.reshape(1, 1, 1, -1)
     return mask * foreground + (1.0 - mask) * bg

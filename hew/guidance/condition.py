@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from hew.device import torch_stream_scope, warp_device_of, warp_view
+from hew.device import device_constant, torch_stream_scope, warp_device_of, warp_view
 from hew_kernels import draw
 
 # The FACEMESH_CONTOURS groups (MediaPipe face_mesh_connections, Apache-2.0) as the annotator uses
@@ -94,16 +94,6 @@ def _segment_table() -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(edges, dtype=np.int64), np.asarray(colour, dtype=np.int64)
 
 
-_CONSTANTS: dict[tuple[str, str], object] = {}
-
-
-def _constant(name: str, device, build):
-    """``build()`` made once per device and kept: a per-call copy from the host would wait for
-    the GPU's queue (pageable host-to-device copies synchronise the stream)."""
-    key = (name, str(device))
-    if key not in _CONSTANTS:
-        _CONSTANTS[key] = build()
-    return _CONSTANTS[key]
 
 
 def palette() -> np.ndarray:
@@ -124,13 +114,16 @@ def pupil_positions(
     centroid of its eye contour, visible when at least half of that contour's landmarks are.
     """
     if landmarks.shape[1] >= NUM_LANDMARKS_REFINED:
-        idx = [RIGHT_PUPIL, LEFT_PUPIL]
-        return landmarks[:, idx], visible[:, idx]
+        idx = device_constant("pupil_landmarks", landmarks.device, lambda: torch.tensor(
+            [RIGHT_PUPIL, LEFT_PUPIL], device=landmarks.device))
+        return landmarks.index_select(1, idx), visible.index_select(1, idx)
     positions, shown = [], []
-    for eye in (RIGHT_EYE, LEFT_EYE):
-        ids = _eye_landmarks(eye)
-        positions.append(landmarks[:, ids].mean(dim=1))
-        shown.append(visible[:, ids].float().mean(dim=1) >= 0.5)
+    for side, eye in (("right", RIGHT_EYE), ("left", LEFT_EYE)):
+        ids = device_constant(f"eye_landmarks_{side}", landmarks.device,
+                              lambda e=eye: torch.as_tensor(np.asarray(_eye_landmarks(e)),
+                                                            device=landmarks.device))
+        positions.append(landmarks.index_select(1, ids).mean(dim=1))
+        shown.append(visible.index_select(1, ids).float().mean(dim=1) >= 0.5)
     return torch.stack(positions, dim=1), torch.stack(shown, dim=1)
 
 
@@ -211,7 +204,7 @@ def draw_mediapipe_face_labels(
     num_segments = len(edges_np)
     with torch_stream_scope(best):
         wdev = warp_device_of(best)
-        edges = _constant("edges", wdev, lambda: wp.array(
+        edges = device_constant("edges", wdev, lambda: wp.array(
             edges_np.astype(np.int32), dtype=wp.vec2i, device=wdev))
         wp.launch(
             draw.draw_capsules,
@@ -234,7 +227,7 @@ def draw_mediapipe_face_labels(
         )
     # label per drawing order: 0 for pixels nothing reached (best = -1)
     pupil_labels = len(CONTOUR_GROUPS) + 1 + np.arange(2)
-    table = _constant("labels", device, lambda: torch.from_numpy(
+    table = device_constant("labels", device, lambda: torch.from_numpy(
         np.concatenate([[0], colour_np, pupil_labels])).to(device))
     return table[best.long() + 1]
 
@@ -256,7 +249,7 @@ def draw_mediapipe_face(
     Draw at the resolution the guidance runs at (512 for SD 1.5): thickness is in pixels.
     """
     labels = draw_mediapipe_face_labels(landmarks, visible, height, width, thickness, pupil_size)
-    colours = _constant("palette", labels.device, lambda: torch.from_numpy(
+    colours = device_constant("palette", labels.device, lambda: torch.from_numpy(
         palette().astype(np.float32) / 255.0).to(labels.device))
     return colours[labels]
 
