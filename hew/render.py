@@ -271,7 +271,7 @@ def _launch_interpolate_backward(attr, rast, tri, grad_out, grad_attr, grad_rast
     b, h, w = rast.shape
     wp.launch(
         K.interpolate_backward,
-        (b, h, (w + BACKWARD_RUN - 1) // BACKWARD_RUN),
+        (b, h, (w + BACKWARD_RUN - 1) // BACKWARD_RUN, attr.shape[-1]),
         inputs=[_as_batched(attr), rast, tri, grad_out, BACKWARD_RUN],
         outputs=[_as_batched(grad_attr), grad_rast],
         device=device,

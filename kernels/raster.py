@@ -400,51 +400,47 @@ def interpolate_backward(
     shared attr [V, C] and its gradient as [1, V, C] views): grad_attr += d loss / d attr,
     grad_rast[..., :2] += d loss / d (u, v).
 
-    As resolve_pixels_backward, thread (b, y, s) walks a run of ``run`` pixels of row y and
+    As resolve_pixels_backward, thread (b, y, s, c) walks a run of ``run`` pixels of row y and
     adds each triangle's summed attribute gradient to its vertices once per run (the per-pixel
     atomics of an automatic adjoint serialise on shared vertices: on attributes shared by all
-    views, every view's pixels add to the same few entries). The thread owns its pixels and
-    does every channel, so their (u, v) gradient is a plain read-modify-write, not C atomics
-    on one address. Launch dim (B, H, ceil(W / run)).
+    views, every view's pixels add to the same few entries). Launch dim
+    (B, H, ceil(W / run), C).
     """
-    b, y, s = wp.tid()
+    b, y, s, c = wp.tid()
     width = rast.shape[2]
     ab = wp.min(b, attr.shape[0] - 1)
-    x0 = s * run
-    x1 = wp.min(x0 + run, width)
-    for c in range(attr.shape[2]):
-        cur = wp.int32(-1)
-        a0 = wp.float32(0.0)
-        a1 = wp.float32(0.0)
-        a2 = wp.float32(0.0)
-        for x in range(x0, x1):
-            r = rast[b, y, x]
-            t = int(r[3]) - 1
-            if t != cur:
-                if cur >= 0:
-                    idx = tri[cur]
-                    wp.atomic_add(grad_attr, ab, idx[0], c, a0)
-                    wp.atomic_add(grad_attr, ab, idx[1], c, a1)
-                    wp.atomic_add(grad_attr, ab, idx[2], c, a2)
-                cur = t
-                a0 = wp.float32(0.0)
-                a1 = wp.float32(0.0)
-                a2 = wp.float32(0.0)
-            go = grad_out[b, y, x, c]
-            if t >= 0 and go != 0.0:
-                idx = tri[t]
-                a0 += r[0] * go
-                a1 += r[1] * go
-                a2 += (1.0 - r[0] - r[1]) * go
-                v2 = attr[ab, idx[2], c]
-                du = go * (attr[ab, idx[0], c] - v2)
-                dv = go * (attr[ab, idx[1], c] - v2)
-                grad_rast[b, y, x] = grad_rast[b, y, x] + wp.vec4(du, dv, 0.0, 0.0)
-        if cur >= 0:
-            idx = tri[cur]
-            wp.atomic_add(grad_attr, ab, idx[0], c, a0)
-            wp.atomic_add(grad_attr, ab, idx[1], c, a1)
-            wp.atomic_add(grad_attr, ab, idx[2], c, a2)
+    cur = wp.int32(-1)
+    a0 = wp.float32(0.0)
+    a1 = wp.float32(0.0)
+    a2 = wp.float32(0.0)
+    for x in range(s * run, wp.min(s * run + run, width)):
+        r = rast[b, y, x]
+        t = int(r[3]) - 1
+        if t != cur:
+            if cur >= 0:
+                idx = tri[cur]
+                wp.atomic_add(grad_attr, ab, idx[0], c, a0)
+                wp.atomic_add(grad_attr, ab, idx[1], c, a1)
+                wp.atomic_add(grad_attr, ab, idx[2], c, a2)
+            cur = t
+            a0 = wp.float32(0.0)
+            a1 = wp.float32(0.0)
+            a2 = wp.float32(0.0)
+        go = grad_out[b, y, x, c]
+        if t >= 0 and go != 0.0:
+            idx = tri[t]
+            a0 += r[0] * go
+            a1 += r[1] * go
+            a2 += (1.0 - r[0] - r[1]) * go
+            v2 = attr[ab, idx[2], c]
+            du = go * (attr[ab, idx[0], c] - v2)
+            dv = go * (attr[ab, idx[1], c] - v2)
+            wp.atomic_add(grad_rast, b, y, x, wp.vec4(du, dv, 0.0, 0.0))
+    if cur >= 0:
+        idx = tri[cur]
+        wp.atomic_add(grad_attr, ab, idx[0], c, a0)
+        wp.atomic_add(grad_attr, ab, idx[1], c, a1)
+        wp.atomic_add(grad_attr, ab, idx[2], c, a2)
 
 
 # --------------------------------------------------------------------------------------------
