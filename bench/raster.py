@@ -77,7 +77,7 @@ def bench_case(
     graph: bool,
     use_torch: bool,
     nvdiffrast: bool = False,
-    splits: int = 1,
+    splits: int | None = None,
     walk: int = 8,
     profile: bool = False,
 ) -> dict:
@@ -255,8 +255,9 @@ def main() -> None:
     parser.add_argument(
         "--splits",
         type=int,
-        default=1,
-        help="threads per triangle in the visibility pass (Renderer.raster_splits)",
+        default=None,
+        help="threads per triangle in the visibility pass (Renderer.raster_splits; default: "
+        "hew.render.default_raster_splits, 4 on CUDA, 1 on the CPU)",
     )
     parser.add_argument(
         "--aa-walk",
@@ -321,12 +322,14 @@ def main() -> None:
                 for name, us in sorted(row.get("kernels_us", {}).items(), key=lambda kv: -kv[1]):
                     print(f"        {us:9.1f} us  {name}")
     if args.json:
+        from hew.render import default_raster_splits
+
         meta = {
             "device": device.alias,
             "device_name": device.name,
             "warp": wp.__version__,
             "repeats": repeats,
-            "raster_splits": args.splits,
+            "raster_splits": args.splits or default_raster_splits(device),
             "antialias_walk": args.aa_walk,
         }
         args.json.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))

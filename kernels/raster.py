@@ -193,10 +193,9 @@ def rasterize_triangles(
                 if zw >= -1.0 and zw <= 1.0:
                     q = wp.uint32((zw * 0.5 + 0.5) * DEPTH_SCALE)
                     key = (wp.uint64(q) << wp.uint64(32)) | tid
-                    # Keys only decrease, so a plain read that is already smaller proves the
-                    # atomic would change nothing: skip it (most hidden fragments).
-                    if key < keys[b, y, x]:
-                        wp.atomic_min(keys, b, y, x, key)
+                    # Fire and forget: reading the key first to skip hidden fragments made
+                    # this kernel 1.8x slower on an H100 (the thread then waits on the load).
+                    wp.atomic_min(keys, b, y, x, key)
 
 
 @wp.func
