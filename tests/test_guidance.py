@@ -549,8 +549,12 @@ def test_cuda_graphs_match_eager(tiny_models, device, rng):
     """With cuda_graphs the noise prediction and the VAE encoder replay captured graphs (on
     CUDA; the CPU ignores the flag): same loss and image gradient as eager, for two calls with
     different images (the replays read the new inputs)."""
-    eager = tiny_guidance(tiny_models, device, guidance_scale=7.5)
+    eager = tiny_guidance(tiny_models, device, guidance_scale=7.5, cuda_graphs=False)
     graphs = tiny_guidance(tiny_models, device, guidance_scale=7.5, cuda_graphs=True)
+    # the default: graphs on CUDA unless compiling
+    assert tiny_guidance(tiny_models, device)._use_graphs() == (torch.device(device).type
+                                                                 == "cuda")
+    assert not tiny_guidance(tiny_models, device, compile_vae=True)._use_graphs()
     emb = torch.tensor(rng.standard_normal((1, 77, 32)), dtype=torch.float32)
     neg = torch.tensor(rng.standard_normal((1, 77, 32)), dtype=torch.float32)
     for g in (eager, graphs):

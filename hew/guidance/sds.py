@@ -320,9 +320,11 @@ class SDSConfig:
         while the matmuls' score matrix is only [4096, 4096] per view.
     cuda_graphs: on CUDA, replay the ControlNet + UNet noise prediction and the VAE encoder
         (forward and backward) as CUDA graphs, one per input shape, captured on first use: an
-        eager step issues a few thousand small kernels from Python and the GPU waits on them.
-        Not with ``compile`` (use torch.compile(mode="reduce-overhead") for that); ignored on
-        the CPU.
+        eager step issues a few thousand small kernels from Python and the GPU waits on them
+        (a geometry step of the generate loop on an H100: 47 ms against 90 eager,
+        bench/generate.py). None (the default): on for CUDA unless ``compile`` or
+        ``compile_vae`` is set; True with either is refused (torch.compile with
+        mode="reduce-overhead" captures graphs of its own). Ignored on the CPU.
     seed: seed of the guidance's own random generator (timesteps, noise, posterior samples).
     """
 
@@ -342,7 +344,7 @@ class SDSConfig:
     compile: bool = False
     compile_vae: bool = False
     vae_math_attention: bool = True
-    cuda_graphs: bool = False
+    cuda_graphs: bool | None = None
     seed: int = 0
 
     def validate(self) -> None:
@@ -377,7 +379,7 @@ class SDSConfig:
             )
         if self.resolution is not None and self.resolution < 8:
             raise GuidanceInputError(f"resolution must be at least 8, got {self.resolution}")
-        if self.cuda_graphs and (self.compile or self.compile_vae):
+        if self.cuda_graphs is True and (self.compile or self.compile_vae):
             raise GuidanceInputError(
                 "cuda_graphs and compile / compile_vae do not combine: pick one (torch.compile "
                 "with mode='reduce-overhead' captures graphs of its own)")
@@ -685,7 +687,10 @@ class SDSGuidance:
         return fn(x)
 
     def _use_graphs(self) -> bool:
-        return self.config.cuda_graphs and self.device.type == "cuda"
+        on = self.config.cuda_graphs
+        if on is None:
+            on = not (self.config.compile or self.config.compile_vae)
+        return bool(on) and self.device.type == "cuda"
 
     def _captured(self, key: tuple, capture: Callable[[], Any]) -> Any:
         """The graphed callable for ``key`` (a name and the input shapes), captured on first
