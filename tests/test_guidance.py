@@ -545,6 +545,25 @@ def test_encoder_moments_equal_diffusers_posterior(tiny_models, device, rng):
         g.vae.to(memory_format=torch.contiguous_format)
 
 
+def test_compiled_vae_encoder_matches_eager(tiny_models, device, rng):
+    """compile_vae (torch.compile of the encoder's moments, forward and backward) gives the
+    eager latents and image gradient."""
+    eager = tiny_guidance(tiny_models, device, sample_posterior=False, cuda_graphs=False)
+    compiled = tiny_guidance(tiny_models, device, sample_posterior=False, compile_vae=True)
+    images = torch.tensor(rng.uniform(size=(2, 32, 32, 3)), dtype=torch.float32, device=device)
+    probe = torch.tensor(rng.standard_normal((2, 4, 16, 16)), dtype=torch.float32, device=device)
+    out = []
+    for g in (eager, compiled):
+        x = images.clone().requires_grad_(True)
+        z = g.encode_images(x)
+        (z * probe).sum().backward()
+        out.append((z.detach(), x.grad))
+    tol = 1e-5 if eager.dtype == torch.float32 else 1e-2
+    torch.testing.assert_close(out[1][0], out[0][0], atol=tol, rtol=tol)
+    scale = out[0][1].abs().max()
+    torch.testing.assert_close(out[1][1] / scale, out[0][1] / scale, atol=tol, rtol=tol)
+
+
 def test_cuda_graphs_match_eager(tiny_models, device, rng):
     """With cuda_graphs the noise prediction and the VAE encoder replay captured graphs (on
     CUDA; the CPU ignores the flag): same loss and image gradient as eager, for two calls with
