@@ -128,6 +128,17 @@ def squared_norms(b: wp.array(dtype=Any), bb: wp.array(dtype=Any)):
 
 
 @wp.func
+def _nonzero_columns(norms: Any, like: Any):
+    """1 in each column whose squared norm (``norms``, a 3-vector) is nonzero, else 0, as a
+    3-vector of ``like``'s type: the mask that zeroes the columns with b = 0."""
+    keep = type(like)()
+    for c in range(3):
+        if norms[c] != type(norms[0])(0.0):
+            keep[c] = type(like[0])(1.0)
+    return keep
+
+
+@wp.func
 def _warm_residual(
     offsets: wp.array(dtype=wp.int32),
     columns: wp.array(dtype=wp.int32),
@@ -143,12 +154,7 @@ def _warm_residual(
     Columns with b = 0 (bb from ``squared_norms``) have the exact solution 0: their x is
     zeroed, so a stale warm start cannot leak through (the adjoint of a zero gradient is zero).
     Reading x[j] masked makes the write to x[i] race-free (every reader sees the same value)."""
-    zero = type(values[0])(0.0)
-    keep = type(x[i])()
-    ref = bb[0]
-    for c in range(3):
-        if ref[c] != zero:
-            keep[c] = type(values[0])(1.0)
+    keep = _nonzero_columns(bb[0], x[i])
     ax = acc
     for e in range(offsets[i], offsets[i + 1]):
         ax += type(acc[0])(values[e]) * type(acc)(wp.cw_mul(keep, x[columns[e]]))
@@ -390,15 +396,11 @@ def lu_refinement_step(
             y[perm_r[i]] = wp.vec3d(b[i])
             xd[i] = wp.vec3d()
     else:
-        zero = wp.float64(0.0)
         b2 = wp.vec3d()
         for i in range(n):
             bi = wp.vec3d(b[i])
             b2 += wp.cw_mul(bi, bi)
-        keep = wp.vec3d()
-        for c in range(3):
-            if b2[c] != zero:
-                keep[c] = wp.float64(1.0)
+        keep = _nonzero_columns(b2, b2)
         bb[0] = type(bb[0])(b2)
         for i in range(n):
             xd[i] = wp.cw_mul(keep, wp.vec3d(x[i]))

@@ -747,6 +747,15 @@ def _pixel_to_clip_grad(p: wp.vec4, g: wp.vec2, fw: float, fh: float) -> wp.vec4
     return wp.vec4(gx, gy, 0.0, -(gx * p[0] + gy * p[1]) * iw)
 
 
+@wp.func
+def _pair_target(px: int, py: int, d: int, a: float):
+    """The pixel a pair (px, py)-(px + 1 - d, py + d) with alpha ``a`` blends into: its pixel 0
+    when a > 0, pixel 1 when a < 0 (``_aa_pair``)."""
+    if a < 0.0:
+        return px + 1 - d, py + d
+    return px, py
+
+
 @wp.kernel(enable_backward=False)
 def antialias_backward(
     color: wp.array4d(dtype=float),
@@ -784,13 +793,7 @@ def antialias_backward(
         if px >= 0 and py >= 0 and px < width and py < height:
             a = alpha[b, py, px, d]
             if a != 0.0:
-                qx = px + 1 - d
-                qy = py + d
-                tx = px
-                ty = py
-                if a < 0.0:
-                    tx = qx
-                    ty = qy
+                tx, ty = _pair_target(px, py, d, a)
                 w = a  # this pixel is the pair's q
                 if j < 2:
                     w = -a  # this pixel is the pair's p
@@ -803,11 +806,7 @@ def antialias_backward(
         if a != 0.0 and wp.abs(a) < 0.5:
             qx = x + 1 - d
             qy = y + d
-            tx = x
-            ty = y
-            if a < 0.0:
-                tx = qx
-                ty = qy
+            tx, ty = _pair_target(x, y, d, a)
             dd = wp.float32(0.0)
             for c in range(channels):
                 dd += grad_out[b, ty, tx, c] * (color[b, qy, qx, c] - color[b, y, x, c])
