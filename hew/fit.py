@@ -654,8 +654,9 @@ def fit_views(
         mirror = torch.as_tensor(template.mirror, device=dev).long()
         center = float(np.mean(template.vertices[:, 0] + template.vertices[template.mirror, 0])
                        / 2.0)
-        face_mirror = (template.mirror if cfg.mode == "displacement"
-                       else L.mirror_faces(template.faces, template.mirror))
+        face_mirror = torch.as_tensor(  # on the device once: no per-step copy
+            template.mirror if cfg.mode == "displacement"
+            else L.mirror_faces(template.faces, template.mirror), device=dev).long()
     chamfer_target = None
     if cfg.chamfer > 0:
         if target_points is None:

@@ -509,8 +509,9 @@ class AvatarPipeline:
         if cfg.symmetrize and template.mirror is not None:
             self.mirror_center = float(np.mean(
                 0.5 * (v0[:, 0] + v0[template.mirror, 0])[template.mirror >= 0]))
-            self.face_mirror = (template.mirror if cfg.mode == "displacement"
-                                else L.mirror_faces(template.faces, template.mirror))
+            self.face_mirror = torch.as_tensor(  # on the device once: no per-step copy
+                template.mirror if cfg.mode == "displacement"
+                else L.mirror_faces(template.faces, template.mirror), device=dev).long()
 
         # Edits: the faces (or vertices) whose parameters may change.
         self.frozen = None
