@@ -24,12 +24,18 @@ Columns (milliseconds, medians over ``--steps`` iterations after ``--warmup``):
                       finishes this one): geometry only, and the alternating second half;
                       pipelined_20k_min is the default schedule at those rates
 
-Variants: eager (fp16 on CUDA, diffusers' SDPA attention; the VAE's attention as matmuls),
-channels_last, compile (torch.compile of UNet and ControlNet), compile_cl (both),
-compile_all_cl (compile_cl and SDSConfig compile_vae: the VAE encoder compiled too),
-compile_graphs (torch.compile mode="reduce-overhead": CUDA graphs), graphs (SDSConfig
-cuda_graphs: the noise prediction and the VAE encoder's forward and backward replayed as CUDA
-graphs, no compilation), graphs_cl (graphs with channels_last).
+Variants (SDSConfig options; CUDA graphs are the product's default on CUDA, so every variant
+but eager / channels_last / compile* without "graphs" replays them):
+  eager            fp16, diffusers' SDPA attention, the VAE's attention as matmuls, no graphs
+  channels_last    eager with channels_last weights and VAE input
+  compile          torch.compile of UNet and ControlNet, no graphs; compile_cl: channels_last
+  compile_all_cl   compile_cl and compile_vae (the VAE encoder's forward and backward)
+  compile_reduce_overhead  torch.compile(mode="reduce-overhead") of UNet and ControlNet
+  graphs           the default: noise prediction and VAE encoder forward + backward replayed
+                   as CUDA graphs; graphs_cl with channels_last
+  compile_all_graphs     compile + compile_vae, the compiled functions captured as graphs;
+                   compile_all_cl_graphs with channels_last
+Every variant runs with cuDNN's autotuner on (SDSConfig.cudnn_benchmark, the default).
 """
 
 from __future__ import annotations
@@ -53,9 +59,20 @@ from hew.guidance.sds import _import_diffusion_libraries  # noqa: E402
 from hew.pipeline import AvatarPipeline, GenerateConfig  # noqa: E402
 from hew.templates import get_template  # noqa: E402
 
-VARIANTS = ("eager", "channels_last", "compile", "compile_cl", "compile_all_cl",
-            "compile_graphs", "graphs", "graphs_cl")
-
+VARIANTS = {  # name: SDSConfig options
+    "eager": {"cuda_graphs": False},
+    "channels_last": {"cuda_graphs": False, "channels_last": True},
+    "compile": {"cuda_graphs": False, "compile": True},
+    "compile_cl": {"cuda_graphs": False, "compile": True, "channels_last": True},
+    "compile_all_cl": {"cuda_graphs": False, "compile": True, "compile_vae": True,
+                       "channels_last": True},
+    "compile_reduce_overhead": {"cuda_graphs": False},  # compiled below
+    "graphs": {"cuda_graphs": True},
+    "graphs_cl": {"cuda_graphs": True, "channels_last": True},
+    "compile_all_graphs": {"cuda_graphs": True, "compile": True, "compile_vae": True},
+    "compile_all_cl_graphs": {"cuda_graphs": True, "compile": True, "compile_vae": True,
+                              "channels_last": True},
+}
 
 class _GraphStepGuidance:
     """The guidance with ``cudagraph_mark_step_begin`` before each call (the previous step's
@@ -109,20 +126,18 @@ def time_pipelined(pipe: AvatarPipeline, first_step: int, count: int, device) ->
 
 def measure(variant: str, parts, template, args, device, dtype) -> dict:
     unet, controlnet, vae, scheduler, dim = parts
-    channels_last = variant in ("channels_last", "compile_cl", "compile_all_cl", "graphs_cl")
-    memory_format = torch.channels_last if channels_last else torch.contiguous_format
+    options = VARIANTS[variant]
+    memory_format = (torch.channels_last if options.get("channels_last")
+                     else torch.contiguous_format)
     for m in (unet, controlnet, vae):
         m.to(memory_format=memory_format)
     torch._dynamo.reset()
-    sds = SDSConfig(dtype=str(dtype).removeprefix("torch."), channels_last=channels_last,
-                    compile=variant.startswith("compile"),
-                    compile_vae=variant == "compile_all_cl",
-                    cuda_graphs=variant.startswith("graphs"))
+    sds = SDSConfig(dtype=str(dtype).removeprefix("torch."), **options)
     guidance = SDSGuidance(unet, vae, scheduler, controlnet, config=sds, device=device)
     emb = torch.randn(4, 77, dim, generator=torch.Generator().manual_seed(1))
     guidance.set_text_embeddings(emb, torch.randn(1, 77, dim,
                                                   generator=torch.Generator().manual_seed(2)))
-    if variant == "compile_graphs":
+    if variant == "compile_reduce_overhead":
         # torch.compile(mode="reduce-overhead"): UNet and ControlNet replayed as CUDA graphs
         guidance._unet_forward = torch.compile(unet, mode="reduce-overhead")
         guidance._controlnet_forward = torch.compile(controlnet, mode="reduce-overhead")
@@ -170,8 +185,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--size", choices=("full", "tiny"), default="full")
-    ap.add_argument("--variants", nargs="+", choices=VARIANTS, default=["eager", "channels_last",
-                                                                        "compile"])
+    ap.add_argument("--variants", nargs="+", choices=list(VARIANTS),
+                    default=["eager", "graphs", "compile_all_graphs"])
     ap.add_argument("--resolution", type=int, default=512, help="render size (512)")
     ap.add_argument("--views", type=int, default=1, help="views per iteration (1)")
     ap.add_argument("--texture-size", type=int, default=1024)
@@ -184,10 +199,6 @@ def main() -> None:
     if device.type == "cuda" and device.index is None:
         device = torch.device("cuda:0")
     dtype = torch.float16 if device.type == "cuda" else torch.float32
-    if device.type == "cuda":
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
-        torch.backends.cudnn.benchmark = True
     diffusers, _ = _import_diffusion_libraries()
     diffusers.utils.logging.set_verbosity_error()
     template = get_template("makehuman")

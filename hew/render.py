@@ -276,16 +276,27 @@ def _as_batched(a: wp.array) -> wp.array:
 
 
 def _launch_interpolate_backward(attr, rast, tri, grad_out, grad_attr, grad_rast, device):
-    """grad_attr += d loss / d attr, grad_rast += d loss / d (u, v) of interpolate."""
+    """grad_attr += d loss / d attr, grad_rast += d loss / d (u, v) of interpolate; either
+    gradient may be None (not wanted: its kernel is skipped)."""
     b, h, w = rast.shape
-    wp.launch(
-        K.interpolate_backward,
-        (b, h, (w + BACKWARD_RUN - 1) // BACKWARD_RUN, attr.shape[-1]),
-        inputs=[_as_batched(attr), rast, tri, grad_out, BACKWARD_RUN],
-        outputs=[_as_batched(grad_attr), grad_rast],
-        device=device,
-        record_tape=False,
-    )
+    if grad_attr is not None:
+        wp.launch(
+            K.interpolate_backward_attr,
+            (b, h, (w + BACKWARD_RUN - 1) // BACKWARD_RUN, attr.shape[-1]),
+            inputs=[rast, tri, grad_out, BACKWARD_RUN],
+            outputs=[_as_batched(grad_attr)],
+            device=device,
+            record_tape=False,
+        )
+    if grad_rast is not None:
+        wp.launch(
+            K.interpolate_backward_barycentrics,
+            (b, h, w),
+            inputs=[_as_batched(attr), rast, tri, grad_out],
+            outputs=[grad_rast],
+            device=device,
+            record_tape=False,
+        )
 
 
 class _RasterizeFn(torch.autograd.Function):
@@ -361,16 +372,17 @@ class _InterpolateFn(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         attr, rast, tri, out = ctx.saved_tensors
-        grad_attr = torch.zeros_like(attr)
-        grad_rast = torch.zeros_like(rast)
+        want_attr, want_rast = ctx.needs_input_grad[:2]
+        grad_attr = torch.zeros_like(attr) if want_attr else None
+        grad_rast = torch.zeros_like(rast) if want_rast else None
         with _scope(attr):
             _launch_interpolate_backward(
                 _w(attr),
                 _w(rast, wp.vec4),
                 _w(tri, wp.vec3i),
                 _w(grad_out.contiguous()),
-                _w(grad_attr),
-                _w(grad_rast, wp.vec4),
+                None if grad_attr is None else _w(grad_attr),
+                None if grad_rast is None else _w(grad_rast, wp.vec4),
                 _wp_device(attr),
             )
         return grad_attr, grad_rast, None
@@ -753,8 +765,7 @@ class Renderer:
         )
         tape = _active_tape()
         if tape is not None and (attr.grad is not None or rast.grad is not None):
-            grad_attr = self._scratch_grad(attr, name + "/attr")
-            grad_rast = self._scratch_grad(rast, name + "/rast")
+            grad_attr, grad_rast = attr.grad, rast.grad  # None: not wanted, kernel skipped
             tri, device = self.tri, self.device
 
             def backward():

@@ -386,18 +386,15 @@ def interpolate_shared(
 
 
 @wp.kernel(enable_backward=False)
-def interpolate_backward(
-    attr: wp.array3d(dtype=float),
+def interpolate_backward_attr(
     rast: wp.array3d(dtype=wp.vec4),
     tri: wp.array(dtype=wp.vec3i),
     grad_out: wp.array4d(dtype=float),
     run: int,
     grad_attr: wp.array3d(dtype=float),
-    grad_rast: wp.array3d(dtype=wp.vec4),
 ):
-    """Adjoint of interpolate_batched (attr [B, V, C]) and of interpolate_shared (pass the
-    shared attr [V, C] and its gradient as [1, V, C] views): grad_attr += d loss / d attr,
-    grad_rast[..., :2] += d loss / d (u, v).
+    """grad_attr += d loss / d attr of interpolate_batched (attr [B, V, C]) or of
+    interpolate_shared (pass its gradient [V, C] as a [1, V, C] view).
 
     As resolve_pixels_backward, thread (b, y, s, c) walks a run of ``run`` pixels of row y and
     adds each triangle's summed attribute gradient to its vertices once per run (the per-pixel
@@ -407,7 +404,7 @@ def interpolate_backward(
     """
     b, y, s, c = wp.tid()
     width = rast.shape[2]
-    ab = wp.min(b, attr.shape[0] - 1)
+    ab = wp.min(b, grad_attr.shape[0] - 1)
     cur = wp.int32(-1)
     a0 = wp.float32(0.0)
     a1 = wp.float32(0.0)
@@ -426,20 +423,46 @@ def interpolate_backward(
             a1 = wp.float32(0.0)
             a2 = wp.float32(0.0)
         go = grad_out[b, y, x, c]
-        if t >= 0 and go != 0.0:
-            idx = tri[t]
+        if t >= 0:
             a0 += r[0] * go
             a1 += r[1] * go
             a2 += (1.0 - r[0] - r[1]) * go
-            v2 = attr[ab, idx[2], c]
-            du = go * (attr[ab, idx[0], c] - v2)
-            dv = go * (attr[ab, idx[1], c] - v2)
-            wp.atomic_add(grad_rast, b, y, x, wp.vec4(du, dv, 0.0, 0.0))
     if cur >= 0:
         idx = tri[cur]
         wp.atomic_add(grad_attr, ab, idx[0], c, a0)
         wp.atomic_add(grad_attr, ab, idx[1], c, a1)
         wp.atomic_add(grad_attr, ab, idx[2], c, a2)
+
+
+@wp.kernel(enable_backward=False)
+def interpolate_backward_barycentrics(
+    attr: wp.array3d(dtype=float),
+    rast: wp.array3d(dtype=wp.vec4),
+    tri: wp.array(dtype=wp.vec3i),
+    grad_out: wp.array4d(dtype=float),
+    grad_rast: wp.array3d(dtype=wp.vec4),
+):
+    """grad_rast[..., :2] += d loss / d (u, v) of interpolate (attr [B, V, C], or a shared
+    [V, C] as a [1, V, C] view), summed over the channels in one thread per pixel.
+
+    Each pixel has one writer, so the add is a plain read-modify-write: a thread per channel
+    would need an atomic per channel and pixel, which at 4 x 1024² was most of the
+    interpolation adjoint's time on an H100. Launch dim (B, H, W).
+    """
+    b, y, x = wp.tid()
+    r = rast[b, y, x]
+    t = int(r[3]) - 1
+    if t >= 0:
+        ab = wp.min(b, attr.shape[0] - 1)
+        idx = tri[t]
+        du = wp.float32(0.0)
+        dv = wp.float32(0.0)
+        for c in range(attr.shape[2]):
+            go = grad_out[b, y, x, c]
+            v2 = attr[ab, idx[2], c]
+            du += go * (attr[ab, idx[0], c] - v2)
+            dv += go * (attr[ab, idx[1], c] - v2)
+        grad_rast[b, y, x] = grad_rast[b, y, x] + wp.vec4(du, dv, 0.0, 0.0)
 
 
 # --------------------------------------------------------------------------------------------

@@ -564,16 +564,21 @@ def test_compiled_vae_encoder_matches_eager(tiny_models, device, rng):
     torch.testing.assert_close(out[1][1] / scale, out[0][1] / scale, atol=tol, rtol=tol)
 
 
-def test_cuda_graphs_match_eager(tiny_models, device, rng):
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager_graphs", "compiled_graphs"])
+def test_cuda_graphs_match_eager(tiny_models, device, rng, compiled):
     """With cuda_graphs the noise prediction and the VAE encoder replay captured graphs (on
-    CUDA; the CPU ignores the flag): same loss and image gradient as eager, for two calls with
-    different images (the replays read the new inputs)."""
+    CUDA; the CPU ignores the flag), of the compiled functions with compile / compile_vae:
+    same loss and image gradient as eager, for two calls with different images (the replays
+    read the new inputs)."""
+    if compiled and torch.device(device).type != "cuda":
+        pytest.skip("graphs of compiled functions need CUDA (compile alone: the test above)")
     eager = tiny_guidance(tiny_models, device, guidance_scale=7.5, cuda_graphs=False)
-    graphs = tiny_guidance(tiny_models, device, guidance_scale=7.5, cuda_graphs=True)
-    # the default: graphs on CUDA unless compiling
-    assert tiny_guidance(tiny_models, device)._use_graphs() == (torch.device(device).type
-                                                                 == "cuda")
-    assert not tiny_guidance(tiny_models, device, compile_vae=True)._use_graphs()
+    graphs = tiny_guidance(tiny_models, device, guidance_scale=7.5, cuda_graphs=True,
+                           compile=compiled, compile_vae=compiled)
+    # the default: graphs on CUDA, compiled or not
+    for options in ({}, {"compile_vae": True}):
+        assert tiny_guidance(tiny_models, device, **options)._use_graphs() == (
+            torch.device(device).type == "cuda")
     emb = torch.tensor(rng.standard_normal((1, 77, 32)), dtype=torch.float32)
     neg = torch.tensor(rng.standard_normal((1, 77, 32)), dtype=torch.float32)
     for g in (eager, graphs):
@@ -603,5 +608,4 @@ def test_cuda_graphs_match_eager(tiny_models, device, rng):
         assert {k[0] for k in graphs._graphs} == {"noise", "vae"}
     else:
         assert not graphs._graphs
-    with pytest.raises(GuidanceInputError, match="cuda_graphs and compile"):
-        SDSConfig(cuda_graphs=True, compile=True).validate()
+

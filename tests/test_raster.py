@@ -368,9 +368,10 @@ def test_interpolate_gradients_match_finite_differences(device, rng):
 
 @pytest.mark.parametrize("batched", [False, True])
 def test_run_aggregated_adjoints_match_warp_autodiff(device, rng, batched):
-    """The hand-written backward kernels (resolve_pixels_backward, interpolate_backward: runs of
-    pixels summed before the atomics) equal Warp's automatic adjoints of the forward kernels on
-    random meshes, views, attributes and incoming gradients."""
+    """The hand-written backward kernels (resolve_pixels_backward, interpolate_backward_attr:
+    runs of pixels summed before the atomics; interpolate_backward_barycentrics) equal Warp's
+    automatic adjoints of the forward kernels on random meshes, views, attributes and incoming
+    gradients, added to what the gradient arrays already hold."""
     from hew_kernels import raster as K
 
     b, h, w, c = 2, 23, 37, 3  # W not a multiple of the run length
@@ -405,10 +406,14 @@ def test_run_aggregated_adjoints_match_warp_autodiff(device, rng, batched):
         new_pos = torch.zeros_like(pos_t)
         R._launch_resolve_backward(wpos, wtri, wrast, R._w(g_rast, wp.vec4),
                                    R._w(new_pos, wp.vec4), dev)
-        new_attr = torch.zeros_like(attr_t)
-        new_rast = torch.zeros_like(rast_t)
+        # the kernels add to what the gradients hold: start from random values
+        prior_attr = _t(rng.standard_normal(tuple(attr_t.shape)), device)
+        prior_rast = _t(rng.standard_normal(tuple(rast_t.shape)), device)
+        new_attr, new_rast = prior_attr.clone(), prior_rast.clone()
         R._launch_interpolate_backward(R._w(attr_t), wrast, wtri, R._w(g_out), R._w(new_attr),
                                        R._w(new_rast, wp.vec4), dev)
+        new_attr -= prior_attr
+        new_rast -= prior_rast
     wp.synchronize_device(dev)
     assert (rast_t[..., 3] > 0).float().mean() > 0.2  # the sphere covers the image
     for new, ref in ((new_pos, ref_pos), (new_attr, ref_attr), (new_rast, ref_rast)):

@@ -322,9 +322,13 @@ class SDSConfig:
         (forward and backward) as CUDA graphs, one per input shape, captured on first use: an
         eager step issues a few thousand small kernels from Python and the GPU waits on them
         (a geometry step of the generate loop on an H100: 47 ms against 90 eager,
-        bench/generate.py). None (the default): on for CUDA unless ``compile`` or
-        ``compile_vae`` is set; True with either is refused (torch.compile with
-        mode="reduce-overhead" captures graphs of its own). Ignored on the CPU.
+        bench/generate.py). With ``compile`` / ``compile_vae`` the compiled functions are
+        captured once compiled (the warm-up before each capture compiles them), so the fused
+        kernels replay without Python in between. None (the default): on for CUDA. Ignored
+        on the CPU.
+    cudnn_benchmark: on CUDA, let cuDNN time its convolution algorithms for each shape on
+        first use (torch.backends.cudnn.benchmark, a process-wide switch set when the
+        guidance is built): the shapes never change during a run.
     seed: seed of the guidance's own random generator (timesteps, noise, posterior samples).
     """
 
@@ -345,6 +349,7 @@ class SDSConfig:
     compile_vae: bool = False
     vae_math_attention: bool = True
     cuda_graphs: bool | None = None
+    cudnn_benchmark: bool = True
     seed: int = 0
 
     def validate(self) -> None:
@@ -379,10 +384,6 @@ class SDSConfig:
             )
         if self.resolution is not None and self.resolution < 8:
             raise GuidanceInputError(f"resolution must be at least 8, got {self.resolution}")
-        if self.cuda_graphs is True and (self.compile or self.compile_vae):
-            raise GuidanceInputError(
-                "cuda_graphs and compile / compile_vae do not combine: pick one (torch.compile "
-                "with mode='reduce-overhead' captures graphs of its own)")
 
 
 def timestep_bounds(config: SDSConfig, step: int, total_steps: int) -> tuple[float, float]:
@@ -535,6 +536,8 @@ class SDSGuidance:
         self.scaling_factor = float(vae.config.scaling_factor)
         self.shift_factor = float(getattr(vae.config, "shift_factor", None) or 0.0)
         self.generator = torch.Generator(device=self.device).manual_seed(int(self.config.seed))
+        if self.device.type == "cuda" and self.config.cudnn_benchmark:
+            torch.backends.cudnn.benchmark = True
         self._unet_forward, self._controlnet_forward = unet, controlnet
         if self.config.compile:
             self._unet_forward = torch.compile(unet)
@@ -683,14 +686,11 @@ class SDSGuidance:
         if not (self._use_graphs() and x.requires_grad and torch.is_grad_enabled()):
             return self._encoder_forward(x)
         fn = self._captured(("vae", *_graph_key((x,))), lambda: torch.cuda.make_graphed_callables(
-            self._encoder_moments, (x.detach().clone().requires_grad_(True),)))
+            self._encoder_forward, (x.detach().clone().requires_grad_(True),)))
         return fn(x)
 
     def _use_graphs(self) -> bool:
-        on = self.config.cuda_graphs
-        if on is None:
-            on = not (self.config.compile or self.config.compile_vae)
-        return bool(on) and self.device.type == "cuda"
+        return self.config.cuda_graphs is not False and self.device.type == "cuda"
 
     def _captured(self, key: tuple, capture: Callable[[], Any]) -> Any:
         """The graphed callable for ``key`` (a name and the input shapes), captured on first
