@@ -72,6 +72,15 @@ VARIANTS = {  # name: SDSConfig options
     "compile_all_graphs": {"cuda_graphs": True, "compile": True, "compile_vae": True},
     "compile_all_cl_graphs": {"cuda_graphs": True, "compile": True, "compile_vae": True,
                               "channels_last": True},
+    # compile_all_cl_graphs with 1x1 convolutions as matmuls and fused q/k/v projections
+    "compile_all_cl_graphs_1x1": {"cuda_graphs": True, "compile": True, "compile_vae": True,
+                                  "channels_last": True},
+    # compile_all_cl_graphs with Inductor's channels-last layout forced on every graph
+    "compile_all_cl_graphs_force": {"cuda_graphs": True, "compile": True, "compile_vae": True,
+                                    "channels_last": True},
+    # UNet and ControlNet channels_last, the VAE's weights and input left to Inductor
+    "compile_all_graphs_vae_nchw": {"cuda_graphs": True, "compile": True, "compile_vae": True,
+                                    "channels_last": True},
 }
 
 class _GraphStepGuidance:
@@ -132,8 +141,18 @@ def measure(variant: str, parts, template, args, device, dtype) -> dict:
     for m in (unet, controlnet, vae):
         m.to(memory_format=memory_format)
     torch._dynamo.reset()
+    if device.type == "cuda":
+        torch._inductor.config.conv_1x1_as_mm = variant.endswith("_1x1")
+        torch._inductor.config.force_layout_optimization = variant.endswith("_force")
+        if variant.endswith("_1x1"):
+            for m in (unet, controlnet):
+                if hasattr(m, "fuse_qkv_projections"):
+                    m.fuse_qkv_projections()
     sds = SDSConfig(dtype=str(dtype).removeprefix("torch."), **options)
     guidance = SDSGuidance(unet, vae, scheduler, controlnet, config=sds, device=device)
+    if variant.endswith("_vae_nchw"):
+        vae.to(memory_format=torch.contiguous_format)
+        guidance.config.channels_last = False  # encode_images: contiguous input
     emb = torch.randn(4, 77, dim, generator=torch.Generator().manual_seed(1))
     guidance.set_text_embeddings(emb, torch.randn(1, 77, dim,
                                                   generator=torch.Generator().manual_seed(2)))
