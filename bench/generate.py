@@ -24,15 +24,15 @@ Columns (milliseconds, medians over ``--steps`` iterations after ``--warmup``):
                       finishes this one): geometry only, and the alternating second half;
                       pipelined_20k_min is the default schedule at those rates
 
-Variants (SDSConfig options; CUDA graphs are the product's default on CUDA, so every variant
-but eager / channels_last / compile* without "graphs" replays them):
+Variants (SDSConfig options; the product's default on CUDA is compile + compile_vae +
+channels_last + CUDA graphs, the variant "default" = compile_all_cl_graphs):
   eager            fp16, diffusers' SDPA attention, the VAE's attention as matmuls, no graphs
   channels_last    eager with channels_last weights and VAE input
   compile          torch.compile of UNet and ControlNet, no graphs; compile_cl: channels_last
   compile_all_cl   compile_cl and compile_vae (the VAE encoder's forward and backward)
   compile_reduce_overhead  torch.compile(mode="reduce-overhead") of UNet and ControlNet
-  graphs           the default: noise prediction and VAE encoder forward + backward replayed
-                   as CUDA graphs; graphs_cl with channels_last
+  graphs           noise prediction and VAE encoder forward + backward replayed as CUDA
+                   graphs, uncompiled; graphs_cl with channels_last
   compile_all_graphs     compile + compile_vae, the compiled functions captured as graphs;
                    compile_all_cl_graphs with channels_last
 Every variant runs with cuDNN's autotuner on (SDSConfig.cudnn_benchmark, the default).
@@ -59,17 +59,18 @@ from hew.guidance.sds import _import_diffusion_libraries  # noqa: E402
 from hew.pipeline import AvatarPipeline, GenerateConfig  # noqa: E402
 from hew.templates import get_template  # noqa: E402
 
+_OFF = {"cuda_graphs": False, "compile": False, "compile_vae": False, "channels_last": False}
 VARIANTS = {  # name: SDSConfig options
-    "eager": {"cuda_graphs": False},
-    "channels_last": {"cuda_graphs": False, "channels_last": True},
-    "compile": {"cuda_graphs": False, "compile": True},
-    "compile_cl": {"cuda_graphs": False, "compile": True, "channels_last": True},
-    "compile_all_cl": {"cuda_graphs": False, "compile": True, "compile_vae": True,
-                       "channels_last": True},
-    "compile_reduce_overhead": {"cuda_graphs": False},  # compiled below
-    "graphs": {"cuda_graphs": True},
-    "graphs_cl": {"cuda_graphs": True, "channels_last": True},
-    "compile_all_graphs": {"cuda_graphs": True, "compile": True, "compile_vae": True},
+    "default": {},  # SDSConfig's defaults: on CUDA, compiled + graphed + channels_last
+    "eager": _OFF,
+    "channels_last": {**_OFF, "channels_last": True},
+    "compile": {**_OFF, "compile": True},
+    "compile_cl": {**_OFF, "compile": True, "channels_last": True},
+    "compile_all_cl": {**_OFF, "compile": True, "compile_vae": True, "channels_last": True},
+    "compile_reduce_overhead": _OFF,  # compiled below
+    "graphs": {**_OFF, "cuda_graphs": True},
+    "graphs_cl": {**_OFF, "cuda_graphs": True, "channels_last": True},
+    "compile_all_graphs": {**_OFF, "cuda_graphs": True, "compile": True, "compile_vae": True},
     "compile_all_cl_graphs": {"cuda_graphs": True, "compile": True, "compile_vae": True,
                               "channels_last": True},
     # compile_all_cl_graphs with 1x1 convolutions as matmuls and fused q/k/v projections
@@ -136,10 +137,8 @@ def time_pipelined(pipe: AvatarPipeline, first_step: int, count: int, device) ->
 def measure(variant: str, parts, template, args, device, dtype) -> dict:
     unet, controlnet, vae, scheduler, dim = parts
     options = VARIANTS[variant]
-    memory_format = (torch.channels_last if options.get("channels_last")
-                     else torch.contiguous_format)
-    for m in (unet, controlnet, vae):
-        m.to(memory_format=memory_format)
+    for m in (unet, controlnet, vae):  # SDSGuidance makes them channels_last where it should
+        m.to(memory_format=torch.contiguous_format)
     torch._dynamo.reset()
     if device.type == "cuda":
         torch._inductor.config.conv_1x1_as_mm = variant.endswith("_1x1")
@@ -152,7 +151,7 @@ def measure(variant: str, parts, template, args, device, dtype) -> dict:
     guidance = SDSGuidance(unet, vae, scheduler, controlnet, config=sds, device=device)
     if variant.endswith("_vae_nchw"):
         vae.to(memory_format=torch.contiguous_format)
-        guidance.config.channels_last = False  # encode_images: contiguous input
+        guidance.channels_last = False  # encode_images: contiguous input
     emb = torch.randn(4, 77, dim, generator=torch.Generator().manual_seed(1))
     guidance.set_text_embeddings(emb, torch.randn(1, 77, dim,
                                                   generator=torch.Generator().manual_seed(2)))
@@ -205,7 +204,7 @@ def main() -> None:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--size", choices=("full", "tiny"), default="full")
     ap.add_argument("--variants", nargs="+", choices=list(VARIANTS),
-                    default=["eager", "graphs", "compile_all_graphs"])
+                    default=["eager", "graphs", "default"])
     ap.add_argument("--resolution", type=int, default=512, help="render size (512)")
     ap.add_argument("--views", type=int, default=1, help="views per iteration (1)")
     ap.add_argument("--texture-size", type=int, default=1024)

@@ -17,7 +17,11 @@ Times are medians over ``--repeats`` iterations in milliseconds, each iteration 
   taped Warp chain, replayed from two CUDA graphs on CUDA);
 - ``nvdr`` (``--nvdiffrast``, CUDA): the same chain through nvdiffrast when it is importable
   (built from its public source for the measurement; nothing of it is part of hew), and
-  ``same_tri``, the fraction of pixels where both rasterizers pick the same triangle.
+  ``same_tri``, the fraction of pixels where both rasterizers pick the same triangle;
+- ``busy`` / ``nvdr_busy``: GPU busy time of one graph replay / one nvdiffrast iteration (the
+  union of its kernels', copies' and memsets' intervals, torch.profiler): the work on the GPU
+  alone, which does not depend on the host's speed (nvdiffrast is launched from Python, so on a
+  slow host its wall time is the host's).
 
 The first iteration (kernel compile, buffer allocation) is not timed. On CPU the default sizes
 are small (``--quick`` sizes) so the run takes a minute or two; pass sizes to override.
@@ -66,6 +70,41 @@ def _median_ms(fn, repeats: int, device) -> float:
         wp.synchronize_device(device)
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
+
+
+def device_busy_ms(fn, repeats: int) -> float | None:
+    """GPU busy time of one ``fn()`` in milliseconds: the union of the intervals in which any
+    kernel, copy or memset of ``repeats`` calls runs (torch.profiler's CUDA activity), divided
+    by ``repeats``. Unlike a wall-clock time it does not depend on how fast the host issues the
+    work, so runs on hosts of different speeds compare. None without torch's CUDA profiler."""
+    try:
+        import torch
+        from torch.profiler import ProfilerActivity, profile
+    except ImportError:
+        return None
+    if not torch.cuda.is_available():
+        return None
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(repeats):
+            fn()
+        torch.cuda.synchronize()
+    spans = sorted(
+        (e.time_range.start, e.time_range.end)
+        for e in prof.events()
+        if e.device_type == torch.autograd.DeviceType.CUDA
+    )
+    if not spans:
+        return None
+    busy, start, end = 0.0, spans[0][0], spans[0][1]
+    for a, b in spans[1:]:
+        if a > end:
+            busy += end - start
+            start, end = a, b
+        else:
+            end = max(end, b)
+    busy += end - start
+    return busy / repeats / 1e3  # time_range is in microseconds
 
 
 def bench_case(
@@ -136,6 +175,7 @@ def bench_case(
         with wp.ScopedCapture(device=device) as capture:
             forward_backward()
         row["graph_ms"] = _median_ms(lambda: wp.capture_launch(capture.graph), repeats, device)
+        row["graph_busy_ms"] = device_busy_ms(lambda: wp.capture_launch(capture.graph), repeats)
         # Throughput of back-to-back replays (launch latency hidden).
         n = max(repeats, 20)
         wp.synchronize_device(device)
@@ -229,12 +269,13 @@ def bench_nvdiffrast(v, tri, cams, normals, res, median_ms) -> dict:
         dr.antialias(out, rast, pos, tri, topology_hash=topo).sum().backward()
 
     ms = median_ms(step)
+    busy = device_busy_ms(step, 10)
     with torch.no_grad():
         pos = cams.clip_positions(v)
         ids_dr = torch.flip(dr.rasterize(glctx, pos, tri, (res, res))[0][..., 3], dims=[1])
         ids_hew = R.rasterize(pos, tri, (res, res), validate=False)[..., 3]
         agree = (ids_dr == ids_hew).float().mean().item()
-    return {"nvdiffrast_ms": ms, "nvdiffrast_same_triangle": agree}
+    return {"nvdiffrast_ms": ms, "nvdiffrast_busy_ms": busy, "nvdiffrast_same_triangle": agree}
 
 
 def main() -> None:
@@ -282,7 +323,7 @@ def main() -> None:
     header = (
         f"{'res':>5} {'B':>2} {'tris':>7} {'cover':>5} {'fwd':>8} {'fwd+bwd':>8} "
         f"{'graph':>8} {'graph/it':>8} {'torch':>8} {'bridge':>8}"
-        + (f" {'nvdr':>8} {'same_tri':>8}" if args.nvdiffrast else "")
+        + (f" {'nvdr':>8} {'same_tri':>8} {'busy':>8} {'nvdr_bsy':>8}" if args.nvdiffrast else "")
         + f"   (ms, {device.alias}: {device.name})"
     )
     print(header)
@@ -314,6 +355,7 @@ def main() -> None:
                     f"{fmt('torch_ms')} {fmt('bridge_ms')}"
                     + (
                         f" {fmt('nvdiffrast_ms')} {fmt('nvdiffrast_same_triangle')}"
+                        f" {fmt('graph_busy_ms')} {fmt('nvdiffrast_busy_ms')}"
                         if args.nvdiffrast
                         else ""
                     ),

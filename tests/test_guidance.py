@@ -252,9 +252,12 @@ def tiny_models(tmp_path_factory):
 
 
 def tiny_guidance(tiny_models, device, **config) -> SDSGuidance:
+    """The guidance on the tiny models; uncompiled unless a test asks (on CUDA the product
+    default compiles, which the compile tests cover: compiling in every test costs minutes)."""
     models = GuidanceModels(
         base=tiny_models["base"], vae=tiny_models["vae"], controlnet=tiny_models["controlnet"]
     )
+    config = {"compile": False, "compile_vae": False, "channels_last": False, **config}
     return SDSGuidance.from_pretrained(models, SDSConfig(**config), device=device)
 
 
@@ -535,13 +538,13 @@ def test_encoder_moments_equal_diffusers_posterior(tiny_models, device, rng):
     assert float(std.std()) > 0  # a real spread, not a constant
     images = torch.tensor(rng.uniform(size=(2, 32, 32, 3)), dtype=torch.float32, device=device)
     z = g.encode_images(images)
-    g.config.channels_last = True
+    g.channels_last = True
     g.vae.to(memory_format=torch.channels_last)
     tol = 1e-5 if g.dtype == torch.float32 else 1e-2
     try:
         torch.testing.assert_close(g.encode_images(images), z, atol=tol, rtol=tol)
     finally:
-        g.config.channels_last = False
+        g.channels_last = False
         g.vae.to(memory_format=torch.contiguous_format)
 
 
@@ -562,6 +565,41 @@ def test_compiled_vae_encoder_matches_eager(tiny_models, device, rng):
     torch.testing.assert_close(out[1][0], out[0][0], atol=tol, rtol=tol)
     scale = out[0][1].abs().max()
     torch.testing.assert_close(out[1][1] / scale, out[0][1] / scale, atol=tol, rtol=tol)
+
+
+def test_speed_defaults_and_compile_fallback(tiny_models, device, rng, monkeypatch):
+    """compile / compile_vae / channels_last default to on for CUDA with Triton and off on the
+    CPU; a network whose compilation fails warns once and runs uncompiled, with the eager
+    result."""
+    from hew.guidance import sds as S
+
+    cuda = torch.device(device).type == "cuda" and S._triton_available()
+    models = GuidanceModels(
+        base=tiny_models["base"], vae=tiny_models["vae"], controlnet=tiny_models["controlnet"]
+    )
+    g = SDSGuidance.from_pretrained(models, SDSConfig(cuda_graphs=False), device=device)
+    assert (g.use_compile, g.use_compile_vae, g.channels_last) == (cuda, cuda, cuda)
+    g.vae.to(memory_format=torch.contiguous_format)
+
+    def broken_compile(fn, *args, **kwargs):
+        def fail(*a, **k):
+            raise RuntimeError("no C compiler found\nsecond line")
+        return fail
+
+    monkeypatch.setattr(S.torch, "compile", broken_compile)
+    eager = tiny_guidance(tiny_models, device, sample_posterior=False, cuda_graphs=False)
+    broken = tiny_guidance(tiny_models, device, sample_posterior=False, cuda_graphs=False,
+                           compile=True, compile_vae=True)
+    assert isinstance(broken._encoder_forward, S.CompiledOrEager)
+    images = torch.tensor(rng.uniform(size=(1, 32, 32, 3)), dtype=torch.float32, device=device)
+    with pytest.warns(RuntimeWarning, match="torch.compile of the VAE encoder failed.*no C "):
+        z = broken.encode_images(images)
+    torch.testing.assert_close(z, eager.encode_images(images))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once: the second call is quietly eager
+        torch.testing.assert_close(broken.encode_images(images), z)
 
 
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager_graphs", "compiled_graphs"])

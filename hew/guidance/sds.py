@@ -310,9 +310,14 @@ class SDSConfig:
     resolution: render size fed to the VAE (None: the UNet's sample_size times the VAE's scale).
     sample_posterior: sample the VAE posterior (True, as threestudio) or take its mean.
     dtype: "float16" / "float32" (None: float16 on CUDA, float32 on CPU).
-    channels_last, compile: speed options for CUDA (torch.compile of UNet and ControlNet).
-    compile_vae: torch.compile the VAE encoder's forward and backward (the SDS step's largest
-        activations: fused group norms and SiLUs at the full render resolution).
+    compile: torch.compile UNet and ControlNet; compile_vae: torch.compile the VAE encoder's
+        forward and backward (the SDS step's largest activations: fused group norms and SiLUs
+        at the full render resolution); channels_last: channels-last weights and VAE input.
+        None (the defaults): on for CUDA when Triton is installed, off on the CPU. Together
+        with the CUDA graphs they halve the guidance's GPU time on an H100 (bench/generate.py:
+        22 against 40 ms per step); the first step compiles, a minute or two, less once
+        Inductor's on-disk cache holds the kernels. A compilation that fails warns and runs
+        that network uncompiled.
     vae_math_attention: run the VAE's attention (one head of width 512 over every latent
         pixel) as plain matmuls + softmax instead of scaled_dot_product_attention: flash
         attention does not take that head width, and the memory-efficient kernel SDPA falls
@@ -344,9 +349,9 @@ class SDSConfig:
     resolution: int | None = None
     sample_posterior: bool = True
     dtype: str | None = None
-    channels_last: bool = False
-    compile: bool = False
-    compile_vae: bool = False
+    channels_last: bool | None = None
+    compile: bool | None = None
+    compile_vae: bool | None = None
     vae_math_attention: bool = True
     cuda_graphs: bool | None = None
     cudnn_benchmark: bool = True
@@ -436,6 +441,51 @@ def view_prompt(prompt: str, view: int) -> str:
 # The guidance
 
 
+def _triton_available() -> bool:
+    return importlib.util.find_spec("triton") is not None
+
+
+def _on_by_default(value: bool | None, device: torch.device) -> bool:
+    """A CUDA speed option's effective value: None means on for CUDA with Triton."""
+    if value is None:
+        return device.type == "cuda" and _triton_available()
+    return bool(value)
+
+
+class CompiledOrEager:
+    """``torch.compile(fn)`` that falls back to ``fn`` when its first call fails to compile
+    (no working Triton or C compiler, an unsupported GPU, a graph break Dynamo cannot handle):
+    a warning names the network and the error, and the step goes on uncompiled. Errors after a
+    first successful call propagate."""
+
+    def __init__(self, fn: Callable[..., Any], name: str) -> None:
+        self.fn, self.name = fn, name
+        self.compiled: Callable[..., Any] | None = torch.compile(fn)
+        self._proven = False
+
+    def __call__(self, *args, **kwargs):
+        if self.compiled is None:
+            return self.fn(*args, **kwargs)
+        if self._proven:
+            return self.compiled(*args, **kwargs)
+        try:
+            out = self.compiled(*args, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - any compile failure: run uncompiled
+            import warnings
+
+            warnings.warn(
+                f"torch.compile of the {self.name} failed ({type(exc).__name__}: "
+                f"{_first_line(exc)}); running it uncompiled (set sds_config.compile / "
+                "compile_vae to false to skip the attempt)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self.compiled = None
+            return self.fn(*args, **kwargs)
+        self._proven = True
+        return out
+
+
 def _default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
@@ -516,7 +566,10 @@ class SDSGuidance:
             from diffusers.models.attention_processor import AttnProcessor
 
             vae.set_attn_processor(AttnProcessor())
-        if self.config.channels_last:
+        self.channels_last = _on_by_default(self.config.channels_last, self.device)
+        self.use_compile = _on_by_default(self.config.compile, self.device)
+        self.use_compile_vae = _on_by_default(self.config.compile_vae, self.device)
+        if self.channels_last:
             for module in (unet, vae, controlnet):
                 if module is not None:
                     module.to(memory_format=torch.channels_last)
@@ -539,13 +592,13 @@ class SDSGuidance:
         if self.device.type == "cuda" and self.config.cudnn_benchmark:
             torch.backends.cudnn.benchmark = True
         self._unet_forward, self._controlnet_forward = unet, controlnet
-        if self.config.compile:
-            self._unet_forward = torch.compile(unet)
+        if self.use_compile:
+            self._unet_forward = CompiledOrEager(unet, "UNet")
             if controlnet is not None:
-                self._controlnet_forward = torch.compile(controlnet)
+                self._controlnet_forward = CompiledOrEager(controlnet, "ControlNet")
         self._encoder_forward = self._encoder_moments
-        if self.config.compile_vae:
-            self._encoder_forward = torch.compile(self._encoder_moments)
+        if self.use_compile_vae:
+            self._encoder_forward = CompiledOrEager(self._encoder_moments, "VAE encoder")
         self._graphs: dict[tuple, Any] = {}  # cuda_graphs: captured calls per input shape
         self.prompt: str | None = None
         self.negative_prompt: str | None = None
@@ -654,7 +707,7 @@ class SDSGuidance:
                 x, (self.resolution, self.resolution), mode="bilinear", align_corners=False
             )
         x = (x * 2.0 - 1.0).to(self.device, self.dtype)
-        if self.config.channels_last:
+        if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)  # as the encoder's weights
         mean, std = self._vae_moments(x)
         z = mean
