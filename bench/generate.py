@@ -73,9 +73,6 @@ VARIANTS = {  # name: SDSConfig options
     "compile_all_graphs": {**_OFF, "cuda_graphs": True, "compile": True, "compile_vae": True},
     "compile_all_cl_graphs": {"cuda_graphs": True, "compile": True, "compile_vae": True,
                               "channels_last": True},
-    # compile_all_cl_graphs with 1x1 convolutions as matmuls and fused q/k/v projections
-    "compile_all_cl_graphs_1x1": {"cuda_graphs": True, "compile": True, "compile_vae": True,
-                                  "channels_last": True},
     # compile_all_cl_graphs with Inductor's channels-last layout forced on every graph
     "compile_all_cl_graphs_force": {"cuda_graphs": True, "compile": True, "compile_vae": True,
                                     "channels_last": True},

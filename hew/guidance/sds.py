@@ -458,9 +458,13 @@ class CompiledOrEager:
     a warning names the network and the error, and the step goes on uncompiled. Errors after a
     first successful call propagate."""
 
+    # Inductor options: 1x1 convolutions as matmuls (diffusers' advice for SD; a few per cent
+    # of a step on an H100, bench/generate.py)
+    OPTIONS = {"conv_1x1_as_mm": True}
+
     def __init__(self, fn: Callable[..., Any], name: str) -> None:
         self.fn, self.name = fn, name
-        self.compiled: Callable[..., Any] | None = torch.compile(fn)
+        self.compiled: Callable[..., Any] | None = torch.compile(fn, options=self.OPTIONS)
         self._proven = False
 
     def __call__(self, *args, **kwargs):
@@ -593,6 +597,9 @@ class SDSGuidance:
             torch.backends.cudnn.benchmark = True
         self._unet_forward, self._controlnet_forward = unet, controlnet
         if self.use_compile:
+            for module in (unet, controlnet):
+                if module is not None and hasattr(module, "fuse_qkv_projections"):
+                    module.fuse_qkv_projections()  # one q/k/v matmul per self-attention
             self._unet_forward = CompiledOrEager(unet, "UNet")
             if controlnet is not None:
                 self._controlnet_forward = CompiledOrEager(controlnet, "ControlNet")
