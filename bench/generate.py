@@ -138,12 +138,7 @@ def measure(variant: str, parts, template, args, device, dtype) -> dict:
         m.to(memory_format=torch.contiguous_format)
     torch._dynamo.reset()
     if device.type == "cuda":
-        torch._inductor.config.conv_1x1_as_mm = variant.endswith("_1x1")
         torch._inductor.config.force_layout_optimization = variant.endswith("_force")
-        if variant.endswith("_1x1"):
-            for m in (unet, controlnet):
-                if hasattr(m, "fuse_qkv_projections"):
-                    m.fuse_qkv_projections()
     sds = SDSConfig(dtype=str(dtype).removeprefix("torch."), **options)
     guidance = SDSGuidance(unet, vae, scheduler, controlnet, config=sds, device=device)
     if variant.endswith("_vae_nchw"):
