@@ -598,7 +598,8 @@ class SDSGuidance:
         self._unet_forward, self._controlnet_forward = unet, controlnet
         if self.use_compile:
             for module in (unet, controlnet):
-                if module is not None and hasattr(module, "fuse_qkv_projections"):
+                fused = getattr(module, "original_attn_processors", None) is not None
+                if module is not None and hasattr(module, "fuse_qkv_projections") and not fused:
                     module.fuse_qkv_projections()  # one q/k/v matmul per self-attention
             self._unet_forward = CompiledOrEager(unet, "UNet")
             if controlnet is not None:
