@@ -62,6 +62,7 @@ from hew.templates import get_template  # noqa: E402
 _OFF = {"cuda_graphs": False, "compile": False, "compile_vae": False, "channels_last": False}
 VARIANTS = {  # name: SDSConfig options
     "default": {},  # SDSConfig's defaults: on CUDA, compiled + graphed + channels_last
+    "default_gn": {"vae_group_norm_nhwc": True},  # the VAE's group norms on the NHWC view
     "eager": _OFF,
     "channels_last": {**_OFF, "channels_last": True},
     "compile": {**_OFF, "compile": True},

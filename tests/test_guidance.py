@@ -567,6 +567,56 @@ def test_compiled_vae_encoder_matches_eager(tiny_models, device, rng):
     torch.testing.assert_close(out[1][1] / scale, out[0][1] / scale, atol=tol, rtol=tol)
 
 
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_group_norm_nhwc_matches_group_norm(device, rng, channels_last):
+    """group_norm_nhwc equals torch.nn.functional.group_norm, values and gradients, on
+    contiguous and channels_last input, and keeps channels_last memory without a copy."""
+    from hew.guidance.sds import GroupNormNHWC, group_norm_nhwc
+
+    x = torch.tensor(rng.standard_normal((2, 12, 5, 7)), dtype=torch.float64, device=device)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_(True)
+    w = torch.tensor(rng.standard_normal(12), device=device, requires_grad=True)
+    b = torch.tensor(rng.standard_normal(12), device=device, requires_grad=True)
+    probe = torch.tensor(rng.standard_normal((2, 12, 5, 7)), device=device)
+    y = group_norm_nhwc(x, 4, w, b, 1e-5)
+    ref = torch.nn.functional.group_norm(x, 4, w, b, 1e-5)
+    torch.testing.assert_close(y, ref, rtol=1e-12, atol=1e-12)
+    got = torch.autograd.grad((y * probe).sum(), (x, w, b))
+    want = torch.autograd.grad((ref * probe).sum(), (x, w, b))
+    for a, c in zip(got, want, strict=True):
+        torch.testing.assert_close(a, c, rtol=1e-10, atol=1e-10)
+    assert y.is_contiguous(memory_format=torch.channels_last) == channels_last
+    norm = torch.nn.GroupNorm(4, 12).double().to(device)
+    ref_module = torch.nn.functional.group_norm(x, 4, norm.weight, norm.bias, norm.eps)
+    norm.__class__ = GroupNormNHWC
+    torch.testing.assert_close(norm(x), ref_module, rtol=1e-12, atol=1e-12)
+
+
+def test_vae_group_norm_nhwc_gives_the_same_latents(tiny_models, device, rng):
+    """vae_group_norm_nhwc swaps the encoder's group norms and leaves latents and image
+    gradients as they were."""
+    from hew.guidance.sds import GroupNormNHWC
+
+    plain = tiny_guidance(tiny_models, device, sample_posterior=False)
+    nhwc = tiny_guidance(tiny_models, device, sample_posterior=False, vae_group_norm_nhwc=True)
+    assert any(isinstance(m, GroupNormNHWC) for m in nhwc.vae.encoder.modules())
+    assert not any(isinstance(m, GroupNormNHWC) for m in plain.vae.modules())
+    images = torch.tensor(rng.uniform(size=(2, 32, 32, 3)), dtype=torch.float32, device=device)
+    probe = torch.tensor(rng.standard_normal((2, 4, 16, 16)), dtype=torch.float32, device=device)
+    out = []
+    for g in (plain, nhwc):
+        x = images.clone().requires_grad_(True)
+        z = g.encode_images(x)
+        (z * probe).sum().backward()
+        out.append((z.detach(), x.grad))
+    tol = 1e-5 if plain.dtype == torch.float32 else 1e-2
+    torch.testing.assert_close(out[1][0], out[0][0], atol=tol, rtol=tol)
+    scale = out[0][1].abs().max()
+    torch.testing.assert_close(out[1][1] / scale, out[0][1] / scale, atol=tol, rtol=tol)
+
+
 def test_speed_defaults_and_compile_fallback(tiny_models, device, rng, monkeypatch):
     """compile / compile_vae / channels_last default to on for CUDA with Triton and off on the
     CPU; a network whose compilation fails warns once and runs uncompiled, with the eager

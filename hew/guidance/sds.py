@@ -323,6 +323,8 @@ class SDSConfig:
         attention does not take that head width, and the memory-efficient kernel SDPA falls
         back to spent 6.2 ms per step on its backward alone on an H100 (SD 1.5 VAE, 512²),
         while the matmuls' score matrix is only [4096, 4096] per view.
+    vae_group_norm_nhwc: compute the VAE encoder's group norms on the NHWC view of their
+        channels_last input (group_norm_nhwc), for channels_last + compile_vae.
     cuda_graphs: on CUDA, replay the ControlNet + UNet noise prediction and the VAE encoder
         (forward and backward) as CUDA graphs, one per input shape, captured on first use: an
         eager step issues a few thousand small kernels from Python and the GPU waits on them
@@ -353,6 +355,7 @@ class SDSConfig:
     compile: bool | None = None
     compile_vae: bool | None = None
     vae_math_attention: bool = True
+    vae_group_norm_nhwc: bool = False
     cuda_graphs: bool | None = None
     cudnn_benchmark: bool = True
     seed: int = 0
@@ -490,6 +493,49 @@ class CompiledOrEager:
         return out
 
 
+def group_norm_nhwc(
+    x: torch.Tensor, groups: int, weight: torch.Tensor | None, bias: torch.Tensor | None,
+    eps: float
+) -> torch.Tensor:
+    """F.group_norm of x [N, C, H, W] (or [N, C, L]) computed on its channels-last view, so a
+    channels_last x stays channels_last without a copy: Inductor lowers F.group_norm through an [N, G, C/G, H W]
+    reshape, which for channels_last memory is a copy, and the backward then hands NCHW
+    gradients to cuDNN's channels_last convolution backward, which copies them back (on an
+    H100 about 2.8 ms of the SDS step's VAE backward). Statistics in float32."""
+    n, c = x.shape[:2]
+    last = (0, *range(2, x.ndim), 1)  # channels last: a view of channels_last memory
+    xl = x.permute(last)
+    xg = xl.reshape(n, -1, groups, c // groups)
+    xg = xg.to(torch.promote_types(x.dtype, torch.float32))
+    var, mean = torch.var_mean(xg, dim=(1, 3), keepdim=True, correction=0)
+    y = ((xg - mean) * torch.rsqrt(var + eps)).to(x.dtype).reshape(xl.shape)
+    y = y.permute((0, x.ndim - 1, *range(1, x.ndim - 1)))
+    shape = (1, c) + (1,) * (x.ndim - 2)
+    if weight is not None:
+        y = y * weight.view(shape)
+    if bias is not None:
+        y = y + bias.view(shape)
+    return y
+
+
+class GroupNormNHWC(torch.nn.GroupNorm):
+    """torch.nn.GroupNorm through group_norm_nhwc (same parameters and state dict)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return group_norm_nhwc(x, self.num_groups, self.weight, self.bias, self.eps)
+
+
+def use_group_norm_nhwc(module: torch.nn.Module) -> int:
+    """Switch every torch.nn.GroupNorm inside ``module`` to GroupNormNHWC in place (the class
+    only: parameters stay); returns how many."""
+    count = 0
+    for m in module.modules():
+        if type(m) is torch.nn.GroupNorm:
+            m.__class__ = GroupNormNHWC
+            count += 1
+    return count
+
+
 def _default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
@@ -573,6 +619,8 @@ class SDSGuidance:
         self.channels_last = _on_by_default(self.config.channels_last, self.device)
         self.use_compile = _on_by_default(self.config.compile, self.device)
         self.use_compile_vae = _on_by_default(self.config.compile_vae, self.device)
+        if self.config.vae_group_norm_nhwc:
+            use_group_norm_nhwc(vae.encoder)
         if self.channels_last:
             for module in (unet, vae, controlnet):
                 if module is not None:
