@@ -498,10 +498,11 @@ def group_norm_nhwc(
     eps: float
 ) -> torch.Tensor:
     """F.group_norm of x [N, C, H, W] (or [N, C, L]) computed on its channels-last view, so a
-    channels_last x stays channels_last without a copy: Inductor lowers F.group_norm through an [N, G, C/G, H W]
-    reshape, which for channels_last memory is a copy, and the backward then hands NCHW
-    gradients to cuDNN's channels_last convolution backward, which copies them back (on an
-    H100 about 2.8 ms of the SDS step's VAE backward). Statistics in float32."""
+    channels_last x stays channels_last without a copy: Inductor lowers F.group_norm through
+    an [N, G, C/G, H W] reshape, which for channels_last memory is a copy, and the backward
+    then hands NCHW gradients to cuDNN's channels_last convolution backward, which copies them
+    back (on an H100 about 2.8 ms of the SDS step's VAE backward). Statistics in float32 (or
+    the input's wider type)."""
     n, c = x.shape[:2]
     last = (0, *range(2, x.ndim), 1)  # channels last: a view of channels_last memory
     xl = x.permute(last)
