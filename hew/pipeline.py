@@ -1010,6 +1010,11 @@ class AvatarPipeline:
         (out / "previews").mkdir(parents=True, exist_ok=True)
         outputs.write_config(out, cfg.to_dict())
         bar = outputs.progress_bar(cfg.steps, progress, cfg.stage, initial=self.step_index)
+        if bar is not None and (getattr(self.guidance, "use_compile", False)
+                                or getattr(self.guidance, "use_compile_vae", False)):
+            # torch.compile runs inside the first steps: say why they are slow
+            bar.set_postfix_str("compiling the guidance networks (first steps; a minute or "
+                                "two, less with Inductor's cache warm)", refresh=True)
         started = time.perf_counter() - self.elapsed
         try:
             while self.step_index < cfg.steps:
