@@ -553,15 +553,21 @@ def test_compiled_vae_encoder_matches_eager(tiny_models, device, rng):
     eager latents and image gradient."""
     eager = tiny_guidance(tiny_models, device, sample_posterior=False, cuda_graphs=False)
     compiled = tiny_guidance(tiny_models, device, sample_posterior=False, compile_vae=True)
+    assert_same_encoding(eager, compiled, rng, device)
+
+
+def assert_same_encoding(reference: SDSGuidance, other: SDSGuidance, rng, device) -> None:
+    """Both guidances encode random images to the same latents, with the same image gradient
+    of a random probe of the latents."""
     images = torch.tensor(rng.uniform(size=(2, 32, 32, 3)), dtype=torch.float32, device=device)
     probe = torch.tensor(rng.standard_normal((2, 4, 16, 16)), dtype=torch.float32, device=device)
     out = []
-    for g in (eager, compiled):
+    for g in (reference, other):
         x = images.clone().requires_grad_(True)
         z = g.encode_images(x)
         (z * probe).sum().backward()
         out.append((z.detach(), x.grad))
-    tol = 1e-5 if eager.dtype == torch.float32 else 1e-2
+    tol = 1e-5 if reference.dtype == torch.float32 else 1e-2
     torch.testing.assert_close(out[1][0], out[0][0], atol=tol, rtol=tol)
     scale = out[0][1].abs().max()
     torch.testing.assert_close(out[1][1] / scale, out[0][1] / scale, atol=tol, rtol=tol)
@@ -603,18 +609,7 @@ def test_vae_group_norm_nhwc_gives_the_same_latents(tiny_models, device, rng):
     nhwc = tiny_guidance(tiny_models, device, sample_posterior=False, vae_group_norm_nhwc=True)
     assert any(isinstance(m, GroupNormNHWC) for m in nhwc.vae.encoder.modules())
     assert not any(isinstance(m, GroupNormNHWC) for m in plain.vae.modules())
-    images = torch.tensor(rng.uniform(size=(2, 32, 32, 3)), dtype=torch.float32, device=device)
-    probe = torch.tensor(rng.standard_normal((2, 4, 16, 16)), dtype=torch.float32, device=device)
-    out = []
-    for g in (plain, nhwc):
-        x = images.clone().requires_grad_(True)
-        z = g.encode_images(x)
-        (z * probe).sum().backward()
-        out.append((z.detach(), x.grad))
-    tol = 1e-5 if plain.dtype == torch.float32 else 1e-2
-    torch.testing.assert_close(out[1][0], out[0][0], atol=tol, rtol=tol)
-    scale = out[0][1].abs().max()
-    torch.testing.assert_close(out[1][1] / scale, out[0][1] / scale, atol=tol, rtol=tol)
+    assert_same_encoding(plain, nhwc, rng, device)
 
 
 def test_speed_defaults_and_compile_fallback(tiny_models, device, rng, monkeypatch):
