@@ -646,6 +646,32 @@ def test_speed_defaults_and_compile_fallback(tiny_models, device, rng, monkeypat
         warnings.simplefilter("error")  # warned once: the second call is quietly eager
         torch.testing.assert_close(broken.encode_images(images), z)
 
+    class BackwardFails(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x):
+            return x.clone()
+
+        @staticmethod
+        def backward(ctx, g):
+            raise RuntimeError("backward compile failed")
+
+    def compile_with_broken_backward(fn, *args, **kwargs):
+        def run(x):
+            mean, std = fn(BackwardFails.apply(x))
+            return mean, std
+        return run
+
+    # a compiled forward whose backward fails (AOTAutograd compiles it lazily): caught on the
+    # first call, so the SDS step's own backward runs uncompiled
+    monkeypatch.setattr(S.torch, "compile", compile_with_broken_backward)
+    lazy = tiny_guidance(tiny_models, device, sample_posterior=False, cuda_graphs=False,
+                         compile_vae=True)
+    x = images.clone().requires_grad_(True)
+    with pytest.warns(RuntimeWarning, match="VAE encoder failed.*backward compile failed"):
+        z = lazy.encode_images(x)
+    z.sum().backward()
+    assert x.grad is not None and float(x.grad.abs().max()) > 0
+
 
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager_graphs", "compiled_graphs"])
 def test_cuda_graphs_match_eager(tiny_models, device, rng, compiled):
