@@ -631,6 +631,44 @@ def test_antialias_closed_mesh_silhouette_gradients(device, rng):
     assert abs(g0[3]) < 0.5 * abs(fd[3]) and err0 > err
 
 
+def test_antialias_blends_each_silhouette_crossing_once(device, rng):
+    """A silhouette edge crosses a pixel row (column) once, so one of two neighbouring
+    horizontal (vertical) pairs should blend across it. The walk's AA_EPS tolerance at both
+    ends keeps an edge within 1/16 px of a pixel centre from being lost, at the price of
+    sometimes blending it from both pairs; walking on through the far pixel's own triangle
+    also blended edges beyond the far centre (2.2-2.8 % of the crossings on the built-in head,
+    against 0.5-0.8 % now). The head from random views, where ears and eyelids fold."""
+    from hew.templates import get_template
+    from hew_kernels import raster as K
+
+    template = get_template("makehuman")
+    v = _t(template.vertices, device)
+    tri = _t(np.ascontiguousarray(template.faces), device, torch.int32)
+    centre = v.mean(0)
+    size = float((v.max(0).values - v.min(0).values).max())
+    cams = orbit_cameras(rng.uniform(-180, 180, 4), rng.uniform(-20, 30, 4), 2.2 * size, 40.0,
+                         target=centre.tolist(), near=0.01 * size).to(device)
+    pos = cams.clip_positions(v).contiguous()
+    rast = R.rasterize(pos, tri, (256, 256))
+    b, h, w = rast.shape[:3]
+    alpha = torch.zeros((b, h, w, 2), device=pos.device)
+    edge_of = torch.zeros((b, h, w, 2), dtype=torch.int32, device=pos.device)
+    with R._scope(pos):
+        wp.launch(K.antialias_pairs, (b, h, w),
+                  inputs=[R._w(rast, wp.vec4), R._w(pos, wp.vec4), R._w(tri, wp.vec3i),
+                          R._w(R.edge_wings(tri)), R.DEFAULT_AA_WALK],
+                  outputs=[R._w(alpha), R._w(edge_of)], device=R._wp_device(pos))
+    edge_of = edge_of.cpu()
+    assert int((edge_of >= 0).sum()) > 1000  # plenty of silhouette crossings
+    assert float(alpha.abs().max()) > 0.4
+    across = edge_of[:, :, :-1, 0]  # horizontal pairs, next to each other in a row
+    down = edge_of[:, :-1, :, 1]  # vertical pairs, next to each other in a column
+    twice_h = (across >= 0) & (across == edge_of[:, :, 1:, 0])
+    twice_v = (down >= 0) & (down == edge_of[:, 1:, :, 1])
+    crossings = int((edge_of >= 0).sum())
+    assert int(twice_h.sum()) + int(twice_v.sum()) < 0.012 * crossings
+
+
 def test_edge_wings(rng):
     sphere = trimesh.creation.icosphere(subdivisions=1)
     f = sphere.faces
