@@ -663,7 +663,10 @@ class SDSGuidance:
             for module in (unet, controlnet):
                 fused = getattr(module, "original_attn_processors", None) is not None
                 if module is not None and hasattr(module, "fuse_qkv_projections") and not fused:
-                    module.fuse_qkv_projections()  # one q/k/v matmul per self-attention
+                    try:
+                        module.fuse_qkv_projections()  # one q/k/v matmul per self-attention
+                    except ValueError:  # e.g. added K/V projections: diffusers cannot fuse
+                        pass
             self._unet_forward = CompiledOrEager(unet, "UNet")
             if controlnet is not None:
                 self._controlnet_forward = CompiledOrEager(controlnet, "ControlNet")
