@@ -673,6 +673,34 @@ def test_speed_defaults_and_compile_fallback(tiny_models, device, rng, monkeypat
     assert x.grad is not None and float(x.grad.abs().max()) > 0
 
 
+def test_compile_fuses_projections_without_changing_the_noise_prediction(
+    tiny_models, device, rng, monkeypatch
+):
+    """With compile the UNet's and ControlNet's q/k/v projections are fused (once); the noise
+    prediction stays as unfused (torch.compile replaced by the identity, to test the fusion
+    alone on any device)."""
+    from hew.guidance import sds as S
+
+    monkeypatch.setattr(S.torch, "compile", lambda fn, *a, **k: fn)
+    plain = tiny_guidance(tiny_models, device, cuda_graphs=False)
+    fused = tiny_guidance(tiny_models, device, cuda_graphs=False, compile=True)
+    assert getattr(fused.unet, "original_attn_processors", None) is not None
+    assert getattr(plain.unet, "original_attn_processors", None) is None
+    emb = torch.tensor(rng.standard_normal((2, 77, 32)), dtype=torch.float32)
+    neg = torch.tensor(rng.standard_normal((1, 77, 32)), dtype=torch.float32)
+    for g in (plain, fused):
+        g.set_text_embeddings(emb[:1], neg)
+    latents = torch.tensor(rng.standard_normal((2, 4, 16, 16)), dtype=torch.float32,
+                           device=device)
+    t = torch.tensor([50, 600], device=device)
+    cond = plain.prepare_condition(random_condition(rng, 2, 32, device))
+    text = emb.to(device, plain.dtype)
+    want = plain.predict_noise(latents, t, text, cond)
+    got = fused.predict_noise(latents, t, text, cond)
+    assert want.abs().max() > 0
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4 * float(want.abs().max()))
+
+
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager_graphs", "compiled_graphs"])
 def test_cuda_graphs_match_eager(tiny_models, device, rng, compiled):
     """With cuda_graphs the noise prediction and the VAE encoder replay captured graphs (on
