@@ -677,13 +677,13 @@ def _aa_pair(
             k, dc = _exit_edge(v0, v1, v2, ds, -1)
             step = wp.int32(0)
             while ok and k >= 0 and dc < 1.0 + AA_EPS:
-                # Leaving (clearly before the far centre) into the far pixel's own triangle:
-                # the edge is shared by two visible triangles and is no silhouette (a
-                # folded-back neighbour lies wholly on this side of the edge, so it could not
-                # cover the far centre beyond it), and any edge of the far triangle beyond its
-                # centre belongs to the next pair: walking on, AA_EPS let that edge blend here
-                # too, twice in all. Most pairs with two triangles end here, unwalked.
-                if far >= 0 and dc < 1.0 - AA_EPS and wings[cur, 3 + k] == far:
+                # Leaving into the far pixel's own triangle: the edge is shared by two visible
+                # triangles and is no silhouette (a folded-back neighbour lies wholly on this
+                # side of the edge, so it could not cover the far centre beyond it), and any
+                # edge of the far triangle beyond its centre belongs to the next pair (walking
+                # on, AA_EPS let such an edge blend here too: twice in all). Most pairs that
+                # see two triangles end here, unwalked.
+                if far >= 0 and wings[cur, 3 + k] == far:
                     break
                 if _is_silhouette(pos, wings, b, cur, k, v0, v1, v2, org, fw, fh, d):
                     a, c = _edge_ends(v0, v1, v2, k)

@@ -632,12 +632,11 @@ def test_antialias_closed_mesh_silhouette_gradients(device, rng):
 
 
 def test_antialias_blends_each_silhouette_crossing_once(device, rng):
-    """A silhouette edge crosses a pixel row (column) once, so one of two neighbouring
-    horizontal (vertical) pairs should blend across it. The walk's AA_EPS tolerance at both
-    ends keeps an edge within 1/16 px of a pixel centre from being lost, at the price of
-    sometimes blending it from both pairs; walking on through the far pixel's own triangle
-    also blended edges beyond the far centre (2.2-2.8 % of the crossings on the built-in head,
-    against 0.5-0.8 % now). The head from random views, where ears and eyelids fold."""
+    """A silhouette edge crosses a pixel row (column) once, so at most one of two neighbouring
+    horizontal (vertical) pairs may blend across it: the walk must stop in the far pixel's own
+    triangle rather than blend an edge beyond the far centre, which the next pair blends (the
+    walk used to: 2.2-2.8 % of the crossings on the built-in head were blended twice). The head
+    from random views, where ears and eyelids fold."""
     from hew.templates import get_template
     from hew_kernels import raster as K
 
@@ -665,8 +664,7 @@ def test_antialias_blends_each_silhouette_crossing_once(device, rng):
     down = edge_of[:, :-1, :, 1]  # vertical pairs, next to each other in a column
     twice_h = (across >= 0) & (across == edge_of[:, :, 1:, 0])
     twice_v = (down >= 0) & (down == edge_of[:, 1:, :, 1])
-    crossings = int((edge_of >= 0).sum())
-    assert int(twice_h.sum()) + int(twice_v.sum()) < 0.012 * crossings
+    assert int(twice_h.sum()) == 0 and int(twice_v.sum()) == 0
 
 
 def test_edge_wings(rng):
