@@ -551,9 +551,14 @@ def test_encoder_moments_equal_diffusers_posterior(tiny_models, device, rng):
 def test_compiled_vae_encoder_matches_eager(tiny_models, device, rng):
     """compile_vae (torch.compile of the encoder's moments, forward and backward) gives the
     eager latents and image gradient."""
+    import warnings
+
     eager = tiny_guidance(tiny_models, device, sample_posterior=False, cuda_graphs=False)
     compiled = tiny_guidance(tiny_models, device, sample_posterior=False, compile_vae=True)
-    assert_same_encoding(eager, compiled, rng, device)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no fallback to eager
+        assert_same_encoding(eager, compiled, rng, device)
+    assert compiled._encoder_forward.compiled is not None  # still compiled after the backward
 
 
 def assert_same_encoding(reference: SDSGuidance, other: SDSGuidance, rng, device) -> None:

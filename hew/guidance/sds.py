@@ -458,10 +458,10 @@ def _on_by_default(value: bool | None, device: torch.device) -> bool:
 class CompiledOrEager:
     """``torch.compile(fn)`` that falls back to ``fn`` when its first call fails to compile
     (no working Triton or C compiler, an unsupported GPU, a graph break Dynamo cannot handle):
-    a warning names the network and the error, and the step goes on uncompiled. The first call
-    with autograd also runs a backward of zeros through the result, since AOTAutograd compiles
-    the backward only when it is first needed: its failure falls back too instead of breaking
-    the step's backward. Errors after a first successful call propagate."""
+    a warning names the network and the error, and the step goes on uncompiled. A first call
+    with autograd first runs a trial forward and backward (AOTAutograd compiles the backward
+    only when it is first needed), so a failing backward compile falls back too instead of
+    breaking the step's backward. Errors after a first successful call propagate."""
 
     # Inductor options: 1x1 convolutions as matmuls (diffusers' advice for SD; a few per cent
     # of a step on an H100, bench/generate.py)
@@ -478,8 +478,9 @@ class CompiledOrEager:
         if self._proven:
             return self.compiled(*args, **kwargs)
         try:
+            if torch.is_grad_enabled():
+                self._trial_backward(args, kwargs)
             out = self.compiled(*args, **kwargs)
-            self._trial_backward(args, out)
         except Exception as exc:  # noqa: BLE001 - any compile failure: run uncompiled
             import warnings
 
@@ -495,16 +496,17 @@ class CompiledOrEager:
         self._proven = True
         return out
 
-    @staticmethod
-    def _trial_backward(args: tuple, out: Any) -> None:
-        if not torch.is_grad_enabled():
-            return
+    def _trial_backward(self, args: tuple, kwargs: dict) -> None:
+        """One forward and a backward of zeros, discarded, so the backward compiles here (a
+        compiled backward may run only once per forward: Inductor donates its buffers, so it
+        cannot be tried on the caller's graph and kept for the caller's backward)."""
+        out = self.compiled(*args, **kwargs)
         inputs = [a for a in args if isinstance(a, torch.Tensor) and a.requires_grad]
         outputs = [o for o in (out if isinstance(out, (tuple, list)) else (out,))
                    if isinstance(o, torch.Tensor) and o.requires_grad]
         if inputs and outputs:
             torch.autograd.grad(outputs, inputs, [torch.zeros_like(o) for o in outputs],
-                                retain_graph=True, allow_unused=True)
+                                allow_unused=True)
 
 
 def group_norm_nhwc(
