@@ -23,6 +23,8 @@ Columns (milliseconds, medians over ``--steps`` iterations after ``--warmup``):
                       read-back a step late, so the host prepares the next step while the GPU
                       finishes this one): geometry only, and the alternating second half;
                       pipelined_20k_min is the default schedule at those rates
+  geo_busy_ms         GPU busy time of a pipelined geometry step (torch.profiler; CUDA): close
+                      to geo_pipelined_ms when the GPU is the limit, well below it when the host
 
 Variants (SDSConfig options; the product's default on CUDA is compile + compile_vae +
 channels_last + CUDA graphs, the variant "default" = compile_all_cl_graphs):
@@ -54,6 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from generate_guidance import build_models, sync  # noqa: E402
 
+from hew.bench import device_busy_ms  # noqa: E402
 from hew.guidance import SDSConfig, SDSGuidance  # noqa: E402
 from hew.guidance.sds import _import_diffusion_libraries  # noqa: E402
 from hew.pipeline import AvatarPipeline, GenerateConfig  # noqa: E402
@@ -185,6 +188,12 @@ def measure(variant: str, parts, template, args, device, dtype) -> dict:
         row.update(geo_pipelined_ms=round(geo_pipe, 2), mixed_pipelined_ms=round(mixed_pipe, 2),
                    pipelined_20k_min=round((first * geo_pipe + (n - first) * mixed_pipe)
                                            / 6e4, 1))
+        # GPU busy time of a pipelined geometry step: beside geo_pipelined_ms it tells whether
+        # the loop waits on the GPU (busy close to the step) or on the host
+        pipe.step_index = 400
+        busy = device_busy_ms(pipe.step_async, args.steps)
+        pipe.flush()
+        row["geo_busy_ms"] = None if busy is None else round(busy, 2)
         if device.type == "cuda":
             row["peak_gib"] = round(torch.cuda.max_memory_allocated(device) / 2**30, 2)
     except Exception as exc:  # noqa: BLE001 - report the failure in the table, keep going
@@ -230,7 +239,7 @@ def main() -> None:
         print(json.dumps(row), flush=True)
     header = ["variant", "geo_ms", "tex_ms", "geo_guidance_ms", "geo_engine_ms",
               "tex_guidance_ms", "tex_engine_ms", "20k_min", "geo_pipelined_ms",
-              "mixed_pipelined_ms", "pipelined_20k_min", "peak_gib", "warmup_s"]
+              "mixed_pipelined_ms", "pipelined_20k_min", "geo_busy_ms", "peak_gib", "warmup_s"]
     print()
     print(" ".join(f"{h:>15}" for h in header))
     for row in rows:

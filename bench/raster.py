@@ -42,7 +42,7 @@ import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hew.bench import kernel_times_us  # noqa: E402
+from hew.bench import device_busy_ms, kernel_times_us  # noqa: E402
 from hew.cameras import orbit_cameras  # noqa: E402
 from hew.device import resolve_device  # noqa: E402
 from hew.render import Renderer  # noqa: E402
@@ -70,41 +70,6 @@ def _median_ms(fn, repeats: int, device) -> float:
         wp.synchronize_device(device)
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
-
-
-def device_busy_ms(fn, repeats: int) -> float | None:
-    """GPU busy time of one ``fn()`` in milliseconds: the union of the intervals in which any
-    kernel, copy or memset of ``repeats`` calls runs (torch.profiler's CUDA activity), divided
-    by ``repeats``. Unlike a wall-clock time it does not depend on how fast the host issues the
-    work, so runs on hosts of different speeds compare. None without torch's CUDA profiler."""
-    try:
-        import torch
-        from torch.profiler import ProfilerActivity, profile
-    except ImportError:
-        return None
-    if not torch.cuda.is_available():
-        return None
-    torch.cuda.synchronize()
-    with profile(activities=[ProfilerActivity.CUDA]) as prof:
-        for _ in range(repeats):
-            fn()
-        torch.cuda.synchronize()
-    spans = sorted(
-        (e.time_range.start, e.time_range.end)
-        for e in prof.events()
-        if e.device_type == torch.autograd.DeviceType.CUDA
-    )
-    if not spans:
-        return None
-    busy, start, end = 0.0, spans[0][0], spans[0][1]
-    for a, b in spans[1:]:
-        if a > end:
-            busy += end - start
-            start, end = a, b
-        else:
-            end = max(end, b)
-    busy += end - start
-    return busy / repeats / 1e3  # time_range is in microseconds
 
 
 def bench_case(

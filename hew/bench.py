@@ -755,6 +755,39 @@ def kernel_times_us(fn: Callable[[], None], repeats: int = 10) -> dict[str, floa
     return {k: statistics.median(t.get(k, 0.0) for t in per_call) for k in names}
 
 
+def device_busy_ms(fn: Callable[[], None], repeats: int) -> float | None:
+    """GPU busy time of one ``fn()`` in milliseconds: the union of the intervals in which any
+    kernel, copy or memset of ``repeats`` calls runs (torch.profiler's CUDA activity), divided
+    by ``repeats``. Unlike a wall-clock time it does not depend on how fast the host issues the
+    work, so runs on hosts of different speeds compare, and beside the wall time it tells a
+    host-bound loop from a GPU-bound one. None without CUDA."""
+    if not torch.cuda.is_available():
+        return None
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(repeats):
+            fn()
+        torch.cuda.synchronize()
+    spans = sorted(
+        (e.time_range.start, e.time_range.end)
+        for e in prof.events()
+        if e.device_type == torch.autograd.DeviceType.CUDA
+    )
+    if not spans:
+        return None
+    busy, start, end = 0.0, spans[0][0], spans[0][1]
+    for a, b in spans[1:]:
+        if a > end:
+            busy += end - start
+            start, end = a, b
+        else:
+            end = max(end, b)
+    busy += end - start
+    return busy / repeats / 1e3  # time_range is in microseconds
+
+
 def _staged_medians(run_staged, repeats: int) -> dict[str, float]:
     timer: dict[str, list[float]] = {}
     for _ in range(repeats):
