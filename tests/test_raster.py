@@ -364,6 +364,13 @@ def test_interpolate_gradients_match_finite_differences(device, rng):
     for idx in rng.choice(a.numel(), 6, replace=False):
         fd = _fd(lambda x: loss(pos.detach(), x), attr, int(idx), 1e-1).item()
         assert abs(fd - a.grad.view(-1)[idx].item()) < 1e-3 * max(1.0, abs(fd))
+    # Only one input wanting a gradient (its kernel alone runs): the same gradient.
+    pos_only = pos.detach().clone().requires_grad_(True)
+    loss(pos_only, attr).backward()
+    torch.testing.assert_close(pos_only.grad, pos.grad)
+    a_only = attr.clone().requires_grad_(True)
+    loss(pos.detach(), a_only).backward()
+    torch.testing.assert_close(a_only.grad, a.grad)
 
 
 @pytest.mark.parametrize("batched", [False, True])
