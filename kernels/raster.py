@@ -385,6 +385,16 @@ def interpolate_shared(
     out[b, y, x, c] = value
 
 
+@wp.func
+def _flush_attr_grads(
+    grad_attr: wp.array3d(dtype=float), b: int, idx: wp.vec3i, c: int, a0: float, a1: float,
+    a2: float
+):
+    wp.atomic_add(grad_attr, b, idx[0], c, a0)
+    wp.atomic_add(grad_attr, b, idx[1], c, a1)
+    wp.atomic_add(grad_attr, b, idx[2], c, a2)
+
+
 @wp.kernel(enable_backward=False)
 def interpolate_backward_attr(
     rast: wp.array3d(dtype=wp.vec4),
@@ -414,10 +424,7 @@ def interpolate_backward_attr(
         t = int(r[3]) - 1
         if t != cur:
             if cur >= 0:
-                idx = tri[cur]
-                wp.atomic_add(grad_attr, ab, idx[0], c, a0)
-                wp.atomic_add(grad_attr, ab, idx[1], c, a1)
-                wp.atomic_add(grad_attr, ab, idx[2], c, a2)
+                _flush_attr_grads(grad_attr, ab, tri[cur], c, a0, a1, a2)
             cur = t
             a0 = wp.float32(0.0)
             a1 = wp.float32(0.0)
@@ -428,10 +435,7 @@ def interpolate_backward_attr(
             a1 += r[1] * go
             a2 += (1.0 - r[0] - r[1]) * go
     if cur >= 0:
-        idx = tri[cur]
-        wp.atomic_add(grad_attr, ab, idx[0], c, a0)
-        wp.atomic_add(grad_attr, ab, idx[1], c, a1)
-        wp.atomic_add(grad_attr, ab, idx[2], c, a2)
+        _flush_attr_grads(grad_attr, ab, tri[cur], c, a0, a1, a2)
 
 
 @wp.kernel(enable_backward=False)

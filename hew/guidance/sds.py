@@ -11,12 +11,14 @@ message names the models and how to point hew at a local copy.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.metadata
 import importlib.util
 import math
 import os
 import socket
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -482,8 +484,6 @@ class CompiledOrEager:
                 self._trial_backward(args, kwargs)
             out = self.compiled(*args, **kwargs)
         except Exception as exc:  # noqa: BLE001 - any compile failure: run uncompiled
-            import warnings
-
             warnings.warn(
                 f"torch.compile of the {self.name} failed ({type(exc).__name__}: "
                 f"{_first_line(exc)}); running it uncompiled (set sds_config.compile / "
@@ -542,15 +542,23 @@ class GroupNormNHWC(torch.nn.GroupNorm):
         return group_norm_nhwc(x, self.num_groups, self.weight, self.bias, self.eps)
 
 
-def use_group_norm_nhwc(module: torch.nn.Module) -> int:
+def use_group_norm_nhwc(module: torch.nn.Module) -> None:
     """Switch every torch.nn.GroupNorm inside ``module`` to GroupNormNHWC in place (the class
-    only: parameters stay); returns how many."""
-    count = 0
+    only: parameters stay)."""
     for m in module.modules():
         if type(m) is torch.nn.GroupNorm:
             m.__class__ = GroupNormNHWC
-            count += 1
-    return count
+
+
+def _fuse_qkv(module) -> None:
+    """One q/k/v matmul per self-attention of a diffusers model (once; None and models
+    diffusers cannot fuse, e.g. with added K/V projections, stay as they are)."""
+    if module is None or not hasattr(module, "fuse_qkv_projections"):
+        return
+    if getattr(module, "original_attn_processors", None) is not None:
+        return  # fused already
+    with contextlib.suppress(ValueError):
+        module.fuse_qkv_projections()
 
 
 def _default_device() -> torch.device:
@@ -663,12 +671,7 @@ class SDSGuidance:
         self._unet_forward, self._controlnet_forward = unet, controlnet
         if self.use_compile:
             for module in (unet, controlnet):
-                fused = getattr(module, "original_attn_processors", None) is not None
-                if module is not None and hasattr(module, "fuse_qkv_projections") and not fused:
-                    try:
-                        module.fuse_qkv_projections()  # one q/k/v matmul per self-attention
-                    except ValueError:  # e.g. added K/V projections: diffusers cannot fuse
-                        pass
+                _fuse_qkv(module)
             self._unet_forward = CompiledOrEager(unet, "UNet")
             if controlnet is not None:
                 self._controlnet_forward = CompiledOrEager(controlnet, "ControlNet")
