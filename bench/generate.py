@@ -58,7 +58,7 @@ from generate_guidance import build_models, sync  # noqa: E402
 
 from hew.bench import device_busy_ms  # noqa: E402
 from hew.guidance import SDSConfig, SDSGuidance  # noqa: E402
-from hew.guidance.sds import _import_diffusion_libraries  # noqa: E402
+from hew.guidance.sds import GroupNormNHWC, _import_diffusion_libraries  # noqa: E402
 from hew.pipeline import AvatarPipeline, GenerateConfig  # noqa: E402
 from hew.templates import get_template  # noqa: E402
 
@@ -135,11 +135,24 @@ def time_pipelined(pipe: AvatarPipeline, first_step: int, count: int, device) ->
     return 1e3 * (time.perf_counter() - t) / count
 
 
+def reset_modules(unet, controlnet, vae) -> None:
+    """Undo what an earlier variant's SDSGuidance did to the shared modules in place
+    (channels_last weights, fused q/k/v, NHWC group norms), so each variant starts from the
+    same modules."""
+    for m in (unet, controlnet, vae):
+        m.to(memory_format=torch.contiguous_format)
+        if getattr(m, "original_attn_processors", None) is not None:
+            m.unfuse_qkv_projections()
+            m.original_attn_processors = None  # hew's _fuse_qkv fuses again when asked to
+        for sub in m.modules():
+            if type(sub) is GroupNormNHWC:
+                sub.__class__ = torch.nn.GroupNorm
+
+
 def measure(variant: str, parts, template, args, device, dtype) -> dict:
     unet, controlnet, vae, scheduler, dim = parts
     options = VARIANTS[variant]
-    for m in (unet, controlnet, vae):  # SDSGuidance makes them channels_last where it should
-        m.to(memory_format=torch.contiguous_format)
+    reset_modules(unet, controlnet, vae)
     torch._dynamo.reset()
     if device.type == "cuda":
         torch._inductor.config.force_layout_optimization = variant.endswith("_force")
