@@ -27,7 +27,9 @@ Columns (milliseconds, medians over ``--steps`` iterations after ``--warmup``):
                       to geo_pipelined_ms when the GPU is the limit, well below it when the host
 
 Variants (SDSConfig options; the product's default on CUDA is compile + compile_vae +
-channels_last + CUDA graphs, the variant "default" = compile_all_cl_graphs):
+channels_last + CUDA graphs + the VAE encoder's group norms on the NHWC view, the variant
+"default" = compile_all_cl_graphs):
+  default_no_gn    the defaults with the encoder's group norms left to Inductor's lowering
   eager            fp16, diffusers' SDPA attention, the VAE's attention as matmuls, no graphs
   channels_last    eager with channels_last weights and VAE input
   compile          torch.compile of UNet and ControlNet, no graphs; compile_cl: channels_last
@@ -65,7 +67,8 @@ from hew.templates import get_template  # noqa: E402
 _OFF = {"cuda_graphs": False, "compile": False, "compile_vae": False, "channels_last": False}
 VARIANTS = {  # name: SDSConfig options
     "default": {},  # SDSConfig's defaults: on CUDA, compiled + graphed + channels_last
-    "default_gn": {"vae_group_norm_nhwc": True},  # the VAE's group norms on the NHWC view
+    # the defaults with the VAE encoder's group norms as Inductor lowers them (session 5's)
+    "default_no_gn": {"vae_group_norm_nhwc": False},
     "eager": _OFF,
     "channels_last": {**_OFF, "channels_last": True},
     "compile": {**_OFF, "compile": True},

@@ -548,13 +548,17 @@ def test_encoder_moments_equal_diffusers_posterior(tiny_models, device, rng):
         g.vae.to(memory_format=torch.contiguous_format)
 
 
-def test_compiled_vae_encoder_matches_eager(tiny_models, device, rng):
+@pytest.mark.parametrize("channels_last", [False, True], ids=["nchw", "channels_last"])
+def test_compiled_vae_encoder_matches_eager(tiny_models, device, rng, channels_last):
     """compile_vae (torch.compile of the encoder's moments, forward and backward) gives the
-    eager latents and image gradient."""
+    eager latents and image gradient; with channels_last too (the CUDA defaults), through the
+    NHWC group norms that then replace the encoder's."""
     import warnings
 
     eager = tiny_guidance(tiny_models, device, sample_posterior=False, cuda_graphs=False)
-    compiled = tiny_guidance(tiny_models, device, sample_posterior=False, compile_vae=True)
+    compiled = tiny_guidance(tiny_models, device, sample_posterior=False, compile_vae=True,
+                             channels_last=channels_last)
+    assert compiled.group_norm_nhwc == channels_last
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # no fallback to eager
         assert_same_encoding(eager, compiled, rng, device)
@@ -629,6 +633,9 @@ def test_speed_defaults_and_compile_fallback(tiny_models, device, rng, monkeypat
     )
     g = SDSGuidance.from_pretrained(models, SDSConfig(cuda_graphs=False), device=device)
     assert (g.use_compile, g.use_compile_vae, g.channels_last) == (cuda, cuda, cuda)
+    assert g.group_norm_nhwc == cuda  # follows channels_last + compile_vae
+    nhwc = any(isinstance(m, S.GroupNormNHWC) for m in g.vae.encoder.modules())
+    assert nhwc == cuda
     g.vae.to(memory_format=torch.contiguous_format)
 
     def broken_compile(fn, *args, **kwargs):

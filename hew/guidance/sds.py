@@ -326,7 +326,11 @@ class SDSConfig:
         back to spent 6.2 ms per step on its backward alone on an H100 (SD 1.5 VAE, 512²),
         while the matmuls' score matrix is only [4096, 4096] per view.
     vae_group_norm_nhwc: compute the VAE encoder's group norms on the NHWC view of their
-        channels_last input (group_norm_nhwc), for channels_last + compile_vae.
+        channels_last input (group_norm_nhwc). Inductor otherwise lowers them through an
+        NCHW reshape, and cuDNN's channels_last convolution backward then copies every
+        gradient it receives back to channels_last: on an H100 the step's GPU time went from
+        22.3 to 19.4 ms with it (bench/generate.py, default against default_no_gn). None (the
+        default): on where channels_last and compile_vae both are (where it was measured).
     cuda_graphs: on CUDA, replay the ControlNet + UNet noise prediction and the VAE encoder
         (forward and backward) as CUDA graphs, one per input shape, captured on first use: an
         eager step issues a few thousand small kernels from Python and the GPU waits on them
@@ -357,7 +361,7 @@ class SDSConfig:
     compile: bool | None = None
     compile_vae: bool | None = None
     vae_math_attention: bool = True
-    vae_group_norm_nhwc: bool = False
+    vae_group_norm_nhwc: bool | None = None
     cuda_graphs: bool | None = None
     cudnn_benchmark: bool = True
     seed: int = 0
@@ -644,7 +648,10 @@ class SDSGuidance:
         self.channels_last = _on_by_default(self.config.channels_last, self.device)
         self.use_compile = _on_by_default(self.config.compile, self.device)
         self.use_compile_vae = _on_by_default(self.config.compile_vae, self.device)
-        if self.config.vae_group_norm_nhwc:
+        self.group_norm_nhwc = self.config.vae_group_norm_nhwc
+        if self.group_norm_nhwc is None:
+            self.group_norm_nhwc = self.channels_last and self.use_compile_vae
+        if self.group_norm_nhwc:
             use_group_norm_nhwc(vae.encoder)
         if self.channels_last:
             for module in (unet, vae, controlnet):
