@@ -558,7 +558,7 @@ def test_compiled_vae_encoder_matches_eager(tiny_models, device, rng, channels_l
     eager = tiny_guidance(tiny_models, device, sample_posterior=False, cuda_graphs=False)
     compiled = tiny_guidance(tiny_models, device, sample_posterior=False, compile_vae=True,
                              channels_last=channels_last)
-    assert compiled.group_norm_nhwc == channels_last
+    assert compiled.vae_group_norm_nhwc == channels_last
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # no fallback to eager
         assert_same_encoding(eager, compiled, rng, device)
@@ -633,7 +633,7 @@ def test_speed_defaults_and_compile_fallback(tiny_models, device, rng, monkeypat
     )
     g = SDSGuidance.from_pretrained(models, SDSConfig(cuda_graphs=False), device=device)
     assert (g.use_compile, g.use_compile_vae, g.channels_last) == (cuda, cuda, cuda)
-    assert g.group_norm_nhwc == cuda  # follows channels_last + compile_vae
+    assert g.vae_group_norm_nhwc == cuda  # follows channels_last + compile_vae
     nhwc = any(isinstance(m, S.GroupNormNHWC) for m in g.vae.encoder.modules())
     assert nhwc == cuda
     g.vae.to(memory_format=torch.contiguous_format)

@@ -648,10 +648,10 @@ class SDSGuidance:
         self.channels_last = _on_by_default(self.config.channels_last, self.device)
         self.use_compile = _on_by_default(self.config.compile, self.device)
         self.use_compile_vae = _on_by_default(self.config.compile_vae, self.device)
-        self.group_norm_nhwc = self.config.vae_group_norm_nhwc
-        if self.group_norm_nhwc is None:
-            self.group_norm_nhwc = self.channels_last and self.use_compile_vae
-        if self.group_norm_nhwc:
+        self.vae_group_norm_nhwc = self.config.vae_group_norm_nhwc
+        if self.vae_group_norm_nhwc is None:  # measured only with both on
+            self.vae_group_norm_nhwc = self.channels_last and self.use_compile_vae
+        if self.vae_group_norm_nhwc:
             use_group_norm_nhwc(vae.encoder)
         if self.channels_last:
             for module in (unet, vae, controlnet):
