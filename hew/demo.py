@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["DEMO_TARGETS", "DEMO_FRAME", "demo_character", "run_demo"]
+__all__ = ["DEMO_TARGETS", "DEMO_FRAME", "demo_character", "demo_head", "run_demo"]
 
 DEMO_TARGETS: dict[str, float] = {
     "head/head-square": 0.7,
@@ -54,6 +54,26 @@ def _rotation(axis, angle_degrees: float) -> np.ndarray:
     return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
 
 
+def demo_head(template, targets: dict[str, float] | None = None) -> np.ndarray:
+    """The demo's character on the built-in template's own vertices [V, 3] (metres, the
+    template's frame): MakeHuman's shape ``targets`` applied to the base mesh, before any
+    remeshing. The fit's ideal result; also a realistic avatar with exact correspondence."""
+    from hew.templates.makehuman import DECIMETRE, _read_target, anny_data_dir, read_base_mesh
+
+    targets = DEMO_TARGETS if targets is None else targets
+    data = anny_data_dir()
+    base = read_base_mesh(data)["vertices"].copy()
+    for name, weight in targets.items():
+        path = data / "mpfb2" / "targets" / f"{name}.target.gz"
+        if not path.exists():
+            raise FileNotFoundError(f"anny has no MakeHuman target {name!r} ({path})")
+        idx, off = _read_target(path)
+        base[idx] += weight * off
+    if template.source_vertex is None:
+        raise ValueError("the demo needs the built-in makehuman template (source_vertex ids)")
+    return base[template.source_vertex] * DECIMETRE
+
+
 def demo_character(template=None, faces: int = 9000, targets: dict[str, float] | None = None,
                    frame: dict | None = None) -> dict:
     """The demo's target head.
@@ -68,22 +88,11 @@ def demo_character(template=None, faces: int = 9000, targets: dict[str, float] |
 
     from hew.fit import Similarity
     from hew.templates import get_template
-    from hew.templates.makehuman import DECIMETRE, _read_target, anny_data_dir, read_base_mesh
 
     template = get_template("makehuman") if template is None else template
     targets = DEMO_TARGETS if targets is None else targets
     frame = DEMO_FRAME if frame is None else frame
-    data = anny_data_dir()
-    base = read_base_mesh(data)["vertices"].copy()
-    for name, weight in targets.items():
-        path = data / "mpfb2" / "targets" / f"{name}.target.gz"
-        if not path.exists():
-            raise FileNotFoundError(f"anny has no MakeHuman target {name!r} ({path})")
-        idx, off = _read_target(path)
-        base[idx] += weight * off
-    if template.source_vertex is None:
-        raise ValueError("the demo needs the built-in makehuman template (source_vertex ids)")
-    head = base[template.source_vertex] * DECIMETRE
+    head = demo_head(template, targets)
     landmarks = template.landmark_positions(head)
 
     # Remesh: Loop subdivision moves every vertex and adds new ones; decimation then collapses
