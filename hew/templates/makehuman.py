@@ -36,8 +36,10 @@ from hew.validate import remove_unreferenced_vertices, validate_mesh
 
 __all__ = [
     "ARKIT_BLENDSHAPES",
+    "ARKIT_CORRECTIVES",
     "BUILDER_VERSION",
     "anny_data_dir",
+    "arkit_pose",
     "build_makehuman_head",
     "cache_dir",
     "load_makehuman",
@@ -75,6 +77,16 @@ ARKIT_BLENDSHAPES = [
     "mouthStretchRight", "mouthUpperUpLeft", "mouthUpperUpRight", "noseSneerLeft",
     "noseSneerRight", "tongueOut",
 ]  # fmt: skip
+# ARKit's mouthClose is the lips closed over an open jaw: MakeHuman's faceunits (like most ARKit
+# rigs) model it as a delta on top of jawOpen, and face trackers report it only with jawOpen.
+# Alone at weight 1 it pushes the lower lip up through the upper one by the jaw's whole travel,
+# so a shape is checked posed with the shapes it corrects (see ``arkit_pose``).
+ARKIT_CORRECTIVES = {"mouthClose": ("jawOpen",)}
+
+
+def arkit_pose(name: str) -> tuple[str, ...]:
+    """The blendshapes set to weight 1 to show ``name``: itself and the shapes it corrects."""
+    return (*ARKIT_CORRECTIVES.get(name, ()), name)
 
 
 def anny_data_dir() -> Path:
