@@ -339,3 +339,71 @@ def test_transfer_rejects_unknown_names(rng):
         transfer_blendshapes(t, t.vertices, names=["nope"])
     with pytest.raises(ValueError, match="template's topology"):
         transfer_blendshapes(t, t.vertices[:-1])
+
+
+# ---------------------------------------------------------------------------------------------
+# Blendshapes at weight 1 stay embedded (issue 15, item 2)
+
+# Largest self-intersection of a built-in shape at weight 1, posed with the shapes it corrects
+# (hew.templates.makehuman.arkit_pose): 1.59 % of the faces, eyeBlinkLeft/Right, measured on
+# 2026-12-18 at f5394eb (bench/blendshapes.py): the upper lid closes a little past the lower
+# one. The neutral head has none.
+MAKEHUMAN_SHAPE_BOUND = 0.0175
+
+
+def _posed(vertices, shapes, name):
+    from hew.templates.makehuman import arkit_pose
+
+    return vertices + sum(shapes[n] for n in arkit_pose(name))
+
+
+def test_makehuman_blendshapes_stay_embedded(makehuman):
+    from hew.metrics import self_intersection_ratio
+
+    t = makehuman
+    assert self_intersection_ratio(t.vertices, t.faces) == 0.0
+    ratios = {n: self_intersection_ratio(_posed(t.vertices, t.blendshapes, n), t.faces)
+              for n in t.blendshapes}
+    worst = max(ratios, key=ratios.get)
+    assert ratios[worst] <= MAKEHUMAN_SHAPE_BOUND, (worst, ratios[worst])
+    assert sum(r > 0 for r in ratios.values()) > 10  # the check sees the lids and lips meet
+    # mouthClose is a corrective of jawOpen: alone it drives the lower lip through the upper.
+    alone = self_intersection_ratio(t.vertices + t.blendshapes["mouthClose"], t.faces)
+    assert alone > 0.02 > ratios["mouthClose"]
+
+
+def _smooth_warp(vertices: np.ndarray, rng) -> np.ndarray:
+    """A head reshaped as a fit might: per-axis scale, a wider or narrower jaw, a twist about
+    the vertical axis, then a similarity (scale, turn, shift); smooth, so it stays embedded."""
+    v = np.asarray(vertices, np.float64)
+    c = v.mean(0)
+    h = np.ptp(v[:, 1])
+    w = c + (v - c) * rng.uniform(0.85, 1.2, size=3)
+    low = np.exp(-(((v[:, 1] - v[:, 1].min()) / (0.3 * h)) ** 2))
+    w[:, 0] = c[0] + (w[:, 0] - c[0]) * (1 + rng.uniform(-0.15, 0.15) * low)
+    angle = rng.uniform(-0.3, 0.3) * (v[:, 1] - c[1]) / h
+    x, z = w[:, 0] - c[0], w[:, 2] - c[2]
+    w[:, 0] = c[0] + np.cos(angle) * x + np.sin(angle) * z
+    w[:, 2] = c[2] - np.sin(angle) * x + np.cos(angle) * z
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    return rng.uniform(0.5, 2.0) * w @ q.T + rng.normal(size=3)
+
+
+def test_transfer_keeps_each_shape_within_a_point_of_the_template(makehuman, rng, device):
+    """Every ARKit shape carried onto a reshaped head self-intersects within 1 point (of the
+    faces, percent) of the template's own shape."""
+    from hew.metrics import self_intersection_ratio
+    from hew.templates import transfer_blendshapes
+
+    t = makehuman
+    avatar = _smooth_warp(t.vertices, rng)
+    assert self_intersection_ratio(avatar, t.faces) == 0.0
+    shapes = transfer_blendshapes(t, avatar, device=device)
+    gaps = {}
+    for name in t.blendshapes:
+        before = self_intersection_ratio(_posed(t.vertices, t.blendshapes, name), t.faces)
+        after = self_intersection_ratio(_posed(avatar, shapes, name), t.faces)
+        gaps[name] = after - before
+    worst = max(gaps, key=lambda n: abs(gaps[n]))
+    assert abs(gaps[worst]) <= 0.01, (worst, gaps[worst])
