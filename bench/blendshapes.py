@@ -157,7 +157,12 @@ def main() -> None:
         path, neutral, shapes = "demo character (hew.demo.demo_head)", demo_head(template), {}
     elif args.avatar:
         path = args.avatar / "avatar.glb" if args.avatar.is_dir() else args.avatar
-        neutral, shapes = read_glb_shapes(path, len(template.vertices))
+        if not path.is_file():
+            raise SystemExit(f"no avatar GLB at {path}: give the avatar.glb of a hew run")
+        try:
+            neutral, shapes = read_glb_shapes(path, len(template.vertices))
+        except ValueError as exc:  # TemplateError, or read_glb on a file that is not a GLB
+            raise SystemExit(str(exc)) from None
     if args.avatar or args.character:
         if args.transfer:
             from hew.templates import transfer_blendshapes
