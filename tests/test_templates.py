@@ -181,7 +181,9 @@ def _fake_chumpy_modules():
     return {"chumpy": chumpy, "chumpy.ch": ch}, Ch
 
 
-def _synthetic_flame(rng, protocol):
+def _synthetic_flame(rng, protocol, **overrides):
+    """A FLAME 2020-like pickle; ``overrides`` replace entries of the model dict (a callable is
+    called with the model and returns the entry)."""
     import scipy.sparse as sp
 
     head = trimesh.creation.icosphere(subdivisions=2)
@@ -208,6 +210,8 @@ def _synthetic_flame(rng, protocol):
         "posedirs": rng.normal(size=(nv, 3, 36)), "J_regressor": reg, "weights": weights,
         "kintree_table": np.array([[4294967295, 0, 1, 1, 1], [0, 1, 2, 3, 4]]), "bs_style": "lbs",
     }  # fmt: skip
+    for key, value in overrides.items():
+        model[key] = value(model) if callable(value) else value
     saved = {k: sys.modules.get(k) for k in modules}
     sys.modules.update(modules)
     try:
@@ -290,6 +294,90 @@ def test_flame_refuses_malicious_pickle(tmp_path):
         get_template(path)
     path.write_bytes(pickle.dumps({"a": np.zeros(3)}))
     with pytest.raises(TemplateError, match="not a FLAME model"):
+        get_template(path)
+
+
+def test_flame_rebuilds_sparse_matrices_checked(tmp_path, rng):
+    """A sparse matrix is rebuilt from validated index arrays: scipy's kernels trust indices and
+    indptr, so a crafted file's toarray() would write outside the matrix."""
+    import scipy.sparse as sp
+
+    from hew.templates.flame import read_flame_pickle
+
+    def crafted(change):
+        def make(model):
+            m = model["J_regressor"].copy()
+            change(m)
+            return m
+
+        return make
+
+    nv = 162 + 2 * 42
+    cases = {
+        "index past the rows": crafted(lambda m: m.indices.__setitem__(3, 10**6)),
+        "negative index": crafted(lambda m: m.indices.__setitem__(0, -7)),
+        "indptr decreasing": crafted(lambda m: m.indptr.__setitem__(5, 10**4)),
+        "indices a float array": crafted(lambda m: setattr(m, "indices", m.indices * 1.5)),
+        # a few entries that ask for a 7.45 GiB dense regressor (100,000 x 10,000 float64)
+        "giant shape": lambda model: sp.csc_matrix(
+            (rng.random(3), ([0, 5, 9], [1, 2, 3])), shape=(100_000, 10_000)),
+    }
+    for name, make in cases.items():
+        blob, *_ = _synthetic_flame(rng, 2, J_regressor=make)
+        path = tmp_path / "crafted.pkl"
+        path.write_bytes(blob)
+        with pytest.raises(TemplateError, match="sparse matrix in the FLAME file") as info:
+            read_flame_pickle(path)
+        assert str(path) in str(info.value), name
+    # the valid formats still load, whatever sparse class the file used
+    for fmt in ("csr", "coo"):
+        blob, model, *_ = _synthetic_flame(
+            rng, 2, J_regressor=lambda m, fmt=fmt: m["J_regressor"].asformat(fmt))
+        path = tmp_path / f"{fmt}.pkl"
+        path.write_bytes(blob)
+        reg = read_flame_pickle(path)["J_regressor"]
+        assert reg.format == fmt and reg.shape == (5, nv)
+        assert np.array_equal(reg.toarray(), model["J_regressor"].toarray())
+
+
+class _Reduce:
+    """Pickles as ``func(*args)``: how a crafted file calls an admitted function."""
+
+    def __init__(self, func, *args):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return self.func, self.args
+
+
+def test_flame_bounds_array_sizes(tmp_path, rng):
+    """A small file must not allocate more than a FLAME model holds: numpy's _reconstruct and
+    ndarray take the shape from the file."""
+    from numpy._core.multiarray import _reconstruct
+
+    path = tmp_path / "big.pkl"
+    shape = (100_000, int(rng.integers(10_000, 20_000)))
+    path.write_bytes(pickle.dumps({"v_template": _Reduce(_reconstruct, np.ndarray, shape, b"d")}))
+    assert path.stat().st_size < 1000
+    with pytest.raises(TemplateError, match=r"asks for an array of shape .* more than a FLAME"):
+        get_template(path)
+    path.write_bytes(pickle.dumps({"v_template": _Reduce(np.ndarray, shape, "d")}))
+    with pytest.raises(TemplateError, match="refused to call numpy.ndarray"):
+        get_template(path)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("f", "not faces", r"'f' must be a 2-D integer array, got str"),
+    ("v_template", lambda m: m["v_template"][:, 0], r"'v_template' must be a 2-D numeric array"),
+    ("shapedirs", {"x": 1}, r"'shapedirs' must be a 3-D numeric array, got dict"),
+    ("f", lambda m: m["f"].astype(np.int64) + 10**6, r"f must be \[F,3\] vertex indices"),
+    ("weights", lambda m: m["weights"].x[:, :3], r"the skin's shapes disagree"),
+])  # fmt: skip
+def test_flame_wrong_types_are_named(tmp_path, rng, key, value, message):
+    blob, *_ = _synthetic_flame(rng, 2, **{key: value})
+    path = tmp_path / "wrong.pkl"
+    path.write_bytes(blob)
+    with pytest.raises(TemplateError, match=message):
         get_template(path)
 
 

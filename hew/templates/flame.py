@@ -7,6 +7,13 @@ classes, the latter replaced by an inert stand-in whose stored array is read out
 needed). Anything else (``os.system``, ``builtins.eval``, ...) is refused with
 ``UnsafePickleError`` before it is called. FLAME 2023 files (plain numpy) load the same way.
 
+Memory: scipy's sparse classes are never instantiated from the pickle's state (a BUILD would set
+``indices`` / ``indptr`` that scipy's C++ kernels trust, so ``toarray()`` would write where the
+file says): a stand-in records the state and the matrix is rebuilt from index arrays checked
+with ``check_format(full_check=True)``. Every array the file asks for is bounded by
+``MAX_ARRAY_BYTES`` before it is allocated (FLAME's largest, ``shapedirs`` [5023, 3, 400]
+float64, is 48 MB), the whole file by ``MAX_TOTAL_BYTES``.
+
 Eyeballs: FLAME's two eyeballs are separate closed components. By default they are kept (vertex
 ids stay FLAME's, so 3DMM correspondence and landmark embeddings stay valid; the Poisson solver
 fixes each component's mean) and labelled part ``eyeballs``; ``remove_eyeballs=True`` drops them
@@ -55,12 +62,93 @@ def _chumpy_class(name: str):
     return type(name, (_ChumpyStandIn,), {})
 
 
-def _allowed_class(cls) -> bool:
-    import scipy.sparse as sp
+# What a FLAME file can hold: its largest array (shapedirs [5023, 3, 400] float64) is 48 MB, all
+# of FLAME 2020 about 100 MB. A crafted file can ask for far more than its own size (an empty
+# array of any shape, a sparse matrix whose dense form is huge): refuse before allocating.
+MAX_ARRAY_BYTES = 1 << 28  # 256 MiB
+MAX_TOTAL_BYTES = 1 << 30  # 1 GiB
 
+
+class _SparseStandIn:
+    """Records the pickled state of a scipy sparse matrix; ``matrix()`` rebuilds it checked."""
+
+    format = ""
+
+    def __init__(self, *args, **kwargs) -> None:
+        self._state = None
+
+    def __setstate__(self, state) -> None:
+        self._state = state
+
+    def matrix(self):
+        """The scipy matrix, rebuilt from validated index arrays (TemplateError otherwise)."""
+        import scipy.sparse as sp
+
+        state = self._state
+        if isinstance(state, tuple) and len(state) == 2:  # (state, slotstate)
+            state = state[0]
+        if not isinstance(state, dict):
+            raise TemplateError(f"a {self.format} sparse matrix in the FLAME file has no state")
+        what = f"a {self.format} sparse matrix in the FLAME file"
+        shape = state.get("_shape", state.get("shape"))
+        if (not isinstance(shape, tuple) or len(shape) != 2
+                or not all(isinstance(n, (int, np.integer)) and n >= 0 for n in shape)):
+            raise TemplateError(f"{what}: shape must be two non-negative integers, got {shape!r}")
+        rows, cols = int(shape[0]), int(shape[1])
+        if rows * cols * 8 > MAX_ARRAY_BYTES:
+            raise TemplateError(f"{what}: shape {rows}x{cols} is larger than a FLAME model's "
+                                f"({MAX_ARRAY_BYTES >> 20} MiB dense); the file is damaged")
+
+        def arr(key: str, integer: bool) -> np.ndarray:
+            a = state.get(key)
+            ok = isinstance(a, np.ndarray) and a.ndim == 1 and (
+                np.issubdtype(a.dtype, np.integer) if integer
+                else np.issubdtype(a.dtype, np.number) or a.dtype == np.bool_)
+            if not ok:
+                raise TemplateError(f"{what}: {key!r} must be a 1-D "
+                                    f"{'integer' if integer else 'numeric'} array")
+            return a
+
+        data = arr("data", False)
+        try:
+            if self.format in ("csr", "csc"):
+                cls = sp.csr_matrix if self.format == "csr" else sp.csc_matrix
+                m = cls((data, arr("indices", True), arr("indptr", True)), shape=(rows, cols))
+            else:
+                coords = state.get("coords")
+                row, col = coords if isinstance(coords, tuple) and len(coords) == 2 else (
+                    state.get("row"), state.get("col"))
+                state = {"row": row, "col": col}
+                row, col = arr("row", True), arr("col", True)
+                if len(row) != len(data) or len(col) != len(data):
+                    raise ValueError("row, col and data differ in length")
+                if len(data) and (row.min() < 0 or row.max() >= rows
+                                  or col.min() < 0 or col.max() >= cols):
+                    raise ValueError("row or column index out of range")
+                m = sp.coo_matrix((data, (row, col)), shape=(rows, cols))
+            m.check_format(full_check=True) if self.format != "coo" else None
+        except ValueError as exc:
+            raise TemplateError(f"{what}: invalid index arrays ({exc}); the file is damaged "
+                                "or malicious") from exc
+        return m
+
+
+def _sparse_class(name: str):
+    return type(name, (_SparseStandIn,), {"format": name[:3]})
+
+
+class _NdarrayRef:
+    """Stands for ``numpy.ndarray`` in a pickle: ``_reconstruct`` takes it as its subtype, but
+    calling it (``ndarray(shape)``, an unbounded allocation) is refused."""
+
+    def __new__(cls, *args, **kwargs):
+        raise UnsafePickleError("refused to call numpy.ndarray from the FLAME file")
+
+
+def _allowed_class(cls) -> bool:
     if not isinstance(cls, type):
         return False
-    return issubclass(cls, _ChumpyStandIn) or cls in {getattr(sp, n) for n in _SCIPY_SPARSE}
+    return issubclass(cls, (_ChumpyStandIn, _SparseStandIn))
 
 
 def _reconstructor(cls, base, state=None):
@@ -95,6 +183,33 @@ _SCIPY_SPARSE = {"csc_matrix", "csr_matrix", "coo_matrix", "csc_array", "csr_arr
 
 
 class _FlameUnpickler(pickle.Unpickler):
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._allocated = 0
+
+    def _bounded_reconstruct(self, subtype, shape, dtype):
+        """numpy's ``_reconstruct`` (allocates ``shape`` of ``dtype``) after a size check."""
+        if subtype is not _NdarrayRef:
+            raise UnsafePickleError(f"refused to reconstruct an array of type {subtype!r}")
+        if isinstance(shape, (int, np.integer)):
+            shape = (shape,)
+        if not isinstance(shape, tuple) or not all(
+                isinstance(n, (int, np.integer)) and n >= 0 for n in shape):
+            raise UnsafePickleError(f"refused an array shape {shape!r} in the FLAME file")
+        try:
+            dt = np.dtype(dtype)
+        except TypeError as exc:
+            raise UnsafePickleError(f"refused an array dtype {dtype!r} in the FLAME file") from exc
+        size = int(np.prod(shape, dtype=object)) * max(dt.itemsize, 1)
+        self._allocated += size
+        if size > MAX_ARRAY_BYTES or self._allocated > MAX_TOTAL_BYTES:
+            raise TemplateError(f"the FLAME file asks for an array of shape {shape} ({dt}, "
+                                f"{size / 2**30:.3g} GiB), more than a FLAME model holds; the "
+                                "file is damaged or malicious")
+        # what numpy's _reconstruct does; the array's data then comes from its BUILD, whose
+        # size numpy checks against the shape
+        return np.ndarray(shape, dt)
+
     def find_class(self, module: str, name: str):
         if module.startswith("chumpy"):
             return _chumpy_class(name)
@@ -109,11 +224,13 @@ class _FlameUnpickler(pickle.Unpickler):
         if (module.startswith("numpy.") or module == "numpy") and name in _NUMPY_ALLOWED:
             if module in ("numpy", "numpy.core.multiarray", "numpy._core.multiarray",
                           "numpy.core.numeric", "numpy._core.numeric"):  # fmt: skip
+                if name == "ndarray":
+                    return _NdarrayRef
+                if name == "_reconstruct":
+                    return self._bounded_reconstruct
                 return super().find_class(module, name)
         if module.startswith("scipy.sparse") and name in _SCIPY_SPARSE:
-            import scipy.sparse as sp
-
-            return getattr(sp, name)
+            return _sparse_class(name)
         raise UnsafePickleError(
             f"refused to load '{module}.{name}' from the FLAME file: only numpy, scipy.sparse and "
             "chumpy arrays are allowed (the file may be damaged or malicious)"
@@ -134,7 +251,38 @@ def read_flame_pickle(path: str | Path) -> dict[str, object]:
             raise TemplateError(f"{path}: not a readable FLAME pickle ({exc})") from exc
     if not isinstance(data, dict):
         raise TemplateError(f"{path}: a FLAME model pickle holds a dict, got {type(data).__name__}")
-    return {k: (v.array() if isinstance(v, _ChumpyStandIn) else v) for k, v in data.items()}
+    try:
+        return {k: _plain(v) for k, v in data.items()}
+    except TemplateError as exc:
+        raise TemplateError(f"{path}: {exc}") from exc
+
+
+def _plain(value):
+    """A loaded value with the stand-ins replaced: chumpy -> its array, sparse -> checked scipy."""
+    if isinstance(value, _ChumpyStandIn):
+        value = value.array()
+    if isinstance(value, _SparseStandIn):
+        value = value.matrix()
+    return value
+
+
+def _flame_array(data: dict, key: str, path, ndim: int, kind: str) -> np.ndarray:
+    """``data[key]`` as a float64 (kind "f") or int64 (kind "i") array of ``ndim`` dimensions;
+    TemplateError naming the key otherwise (a FLAME file's arrays are numeric)."""
+    value = data[key]
+    a = value if isinstance(value, np.ndarray) else None
+    if a is None or a.ndim != ndim or not (np.issubdtype(a.dtype, np.integer) or (
+            kind == "f" and np.issubdtype(a.dtype, np.floating))):
+        got = (f"a {a.ndim}-D {a.dtype} array" if a is not None else type(value).__name__)
+        raise TemplateError(f"{path}: {key!r} must be a {ndim}-D "
+                            f"{'numeric' if kind == 'f' else 'integer'} array, got {got}; "
+                            "not a FLAME model file")
+    if kind == "f":
+        a = a.astype(np.float64)
+        if not np.all(np.isfinite(a)):
+            raise TemplateError(f"{path}: {key!r} has non-finite values")
+        return a
+    return a.astype(np.int64)
 
 
 def read_landmark_embedding(path: str | Path) -> Landmarks:
@@ -179,10 +327,15 @@ def load_flame(
     for key in ("v_template", "f", "shapedirs"):
         if key not in data:
             raise TemplateError(f"{path}: not a FLAME model (no {key!r})")
-    v = np.asarray(data["v_template"], dtype=np.float64)
-    f = np.asarray(data["f"], dtype=np.int64)
-    shapedirs = np.asarray(data["shapedirs"], dtype=np.float64)
-    if shapedirs.ndim != 3 or shapedirs.shape[:2] != v.shape:
+    v = _flame_array(data, "v_template", path, 2, "f")
+    f = _flame_array(data, "f", path, 2, "i")
+    shapedirs = _flame_array(data, "shapedirs", path, 3, "f")
+    if v.shape[1] != 3 or len(v) == 0:
+        raise TemplateError(f"{path}: v_template must be [V,3], got {v.shape}")
+    if f.shape[1] != 3 or len(f) == 0 or f.min() < 0 or f.max() >= len(v):
+        raise TemplateError(f"{path}: f must be [F,3] vertex indices in [0, {len(v)}), got shape "
+                            f"{f.shape}" + (f", range [{f.min()}, {f.max()}]" if f.size else ""))
+    if shapedirs.shape[:2] != v.shape:
         raise TemplateError(f"{path}: shapedirs must be [V,3,K], got {shapedirs.shape}")
     total = shapedirs.shape[2]
     n_expr_file = 100 if total >= 400 else max(total - 300, 0)
@@ -195,10 +348,17 @@ def load_flame(
     skin = None
     if all(k in data for k in ("weights", "J_regressor", "kintree_table")):
         reg = data["J_regressor"]
-        reg = reg.toarray() if sp.issparse(reg) else np.asarray(reg, dtype=np.float64)
+        # a sparse matrix's shape was bounded when it was rebuilt (read_flame_pickle)
+        reg = reg.toarray() if sp.issparse(reg) else _flame_array(data, "J_regressor", path, 2, "f")
+        weights = _flame_array(data, "weights", path, 2, "f")
+        kintree = _flame_array(data, "kintree_table", path, 2, "i")
+        if (reg.shape[1] != len(v) or weights.shape[0] != len(v)
+                or weights.shape[1] != reg.shape[0] or kintree.shape != (2, reg.shape[0])):
+            raise TemplateError(f"{path}: the skin's shapes disagree: J_regressor {reg.shape}, "
+                                f"weights {weights.shape}, kintree_table {kintree.shape} for "
+                                f"{len(v)} vertices (need [J,V], [V,J], [2,J])")
         joints = reg @ v
-        weights = np.asarray(data["weights"], dtype=np.float64)
-        parents = np.asarray(data["kintree_table"])[0].astype(np.int64)
+        parents = kintree[0]
         parents = np.where((parents < 0) | (parents >= len(joints)), -1, parents)
         names = ["global", "neck", "jaw", "eye_left", "eye_right"]
         names = names if len(joints) == 5 else [f"joint{i}" for i in range(len(joints))]
