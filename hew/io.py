@@ -139,57 +139,107 @@ def write_obj(
     return written
 
 
+def _obj_text(path: Path) -> str:
+    """An OBJ or MTL file's text: a UTF-8 byte-order mark dropped, and Latin-1 where the file is
+    not UTF-8 (exporters write comments and material names in the local code page)."""
+    from hew.validate import MeshError
+
+    if path.is_dir():
+        raise MeshError(f"{path} is a directory, not a mesh file")
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        return data.decode("latin-1")
+
+
 def read_obj(path: str | Path) -> dict:
     """Read an OBJ keeping its vertex order and per-corner UVs (polygons fan-triangulated).
 
     Returns {"vertices" [V,3], "faces" [F,3] int64, "uv" [U,2] or None, "uv_faces" [F,3] or None,
-    "texture" path of the first ``map_Kd`` or None}. Raises ValueError on malformed lines.
+    "texture" path of the first ``map_Kd`` or None}. Tolerant as trimesh's reader is (a UTF-8
+    byte-order mark, Latin-1 text, tabs or runs of spaces between fields, ``f v``, ``v/vt``,
+    ``v//vn``, ``v/vt/vn`` corners, negative indices relative to the last element read);
+    a malformed line raises ``MeshError`` naming the file and its 1-based line number, with the
+    OBJ's own 1-based indices.
     """
+    from hew.validate import MeshError
+
     path = Path(path)
-    verts: list[list[str]] = []
-    uvs: list[list[str]] = []
-    faces: list[list[int]] = []
+    verts: list[list[float]] = []
+    uvs: list[list[float]] = []
+    faces: list[list[int]] = []  # 0-based; out of range ones are reported after reading
     uv_faces: list[list[int]] = []
+    face_line: list[int] = []  # 1-based line of each triangle, for the range check's message
     mtllibs: list[str] = []
     missing_uv = False
-    with open(path) as fh:
-        for lineno, line in enumerate(fh, 1):
-            if line.startswith("v "):
-                verts.append(line.split()[1:4])
-            elif line.startswith("vt "):
-                uvs.append(line.split()[1:3])
-            elif line.startswith("f "):
-                corners = line.split()[1:]
-                if len(corners) < 3:
-                    raise ValueError(f"{path}:{lineno}: a face needs at least 3 corners")
-                vi, ti = [], []
-                for c in corners:
+    lines = _obj_text(path).splitlines()
+    for lineno, line in enumerate(lines, 1):
+        fields = line.split()
+        if not fields:
+            continue
+        key = fields[0]
+        if key == "v" or key == "vt":
+            try:
+                if key == "v":
+                    verts.append([float(fields[1]), float(fields[2]), float(fields[3])])
+                else:  # "vt u [v [w]]"
+                    uvs.append([float(fields[1]), float(fields[2]) if len(fields) > 2 else 0.0])
+            except (IndexError, ValueError):
+                need = "3 numbers (x y z)" if key == "v" else "1 or 2 numbers (u v)"
+                raise MeshError(f"{path}:{lineno}: a {key!r} line needs {need}, got "
+                                f"{line.strip()!r}") from None
+        elif key == "f":
+            if len(fields) < 4:
+                raise MeshError(f"{path}:{lineno}: a face needs at least 3 corners, got "
+                                f"{line.strip()!r}")
+            vi, ti = [], []
+            try:
+                for c in fields[1:]:
                     parts = c.split("/")
-                    a = int(parts[0])
-                    vi.append(a - 1 if a > 0 else len(verts) + a)
+                    a = int(parts[0])  # 1-based, or negative: relative to the last vertex read
+                    vi.append(a - 1 if a > 0 else (len(verts) + a if a < 0 else -(1 << 62)))
                     if len(parts) > 1 and parts[1]:
                         b = int(parts[1])
-                        ti.append(b - 1 if b > 0 else len(uvs) + b)
-                if len(ti) != len(vi):
-                    missing_uv = True
-                for k in range(1, len(vi) - 1):
-                    faces.append([vi[0], vi[k], vi[k + 1]])
-                    if len(ti) == len(vi):
-                        uv_faces.append([ti[0], ti[k], ti[k + 1]])
-            elif line.startswith("mtllib "):
-                mtllibs.append(line.split(None, 1)[1].strip())
+                        ti.append(b - 1 if b > 0 else (len(uvs) + b if b < 0 else -(1 << 62)))
+            except ValueError:
+                raise MeshError(f"{path}:{lineno}: face corners are 'v', 'v/vt', 'v//vn' or "
+                                f"'v/vt/vn' integer indices, got {line.strip()!r}") from None
+            if len(ti) != len(vi):
+                missing_uv = True
+            for k in range(1, len(vi) - 1):
+                faces.append([vi[0], vi[k], vi[k + 1]])
+                face_line.append(lineno)
+                if len(ti) == len(vi):
+                    uv_faces.append([ti[0], ti[k], ti[k + 1]])
+        elif key == "mtllib" and len(fields) > 1:
+            mtllibs.append(line.split(None, 1)[1].strip())
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    checks = [(f, len(verts), "vertex", "vertices")]
+    if uv_faces and len(uv_faces) == len(faces):
+        checks.append((np.asarray(uv_faces, dtype=np.int64), len(uvs), "texture coordinate",
+                       "texture coordinates"))
+    for idx, count, what, plural in checks:
+        bad = np.flatnonzero(((idx < 0) | (idx >= count)).any(axis=1))
+        if len(bad):
+            lineno = face_line[bad[0]]
+            raise MeshError(
+                f"{path}:{lineno}: the face {lines[lineno - 1].strip()!r} refers to a {what} "
+                f"that does not exist: the file has {count} {plural} (OBJ indices start at 1; "
+                f"negative ones count back from the last {what} before the face); "
+                f"{len(bad)} triangles are affected")
     texture = None
     for lib in mtllibs:
         mtl = path.with_name(lib)
-        if mtl.exists():
-            for line in mtl.read_text().splitlines():
-                if line.strip().startswith("map_Kd "):
+        if mtl.is_file():
+            for line in _obj_text(mtl).splitlines():
+                if line.strip().startswith("map_Kd") and len(line.split()) > 1:
                     texture = path.with_name(line.split(None, 1)[1].strip())
                     break
     has_uv = bool(uvs) and not missing_uv and len(uv_faces) == len(faces)
     return {
         "vertices": np.asarray(verts, dtype=np.float64).reshape(-1, 3),
-        "faces": np.asarray(faces, dtype=np.int64).reshape(-1, 3),
+        "faces": f,
         "uv": np.asarray(uvs, dtype=np.float64).reshape(-1, 2) if has_uv else None,
         "uv_faces": np.asarray(uv_faces, dtype=np.int64).reshape(-1, 3) if has_uv else None,
         "texture": texture,

@@ -70,6 +70,86 @@ def test_obj_round_trip_is_exact(tmp_path, rng):
     assert parts["part_of_face"] == t.part_of_face.tolist()
 
 
+def _hostile_obj(rng) -> tuple[bytes, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """An OBJ as exporters in the wild write them: a UTF-8 byte-order mark, a Latin-1 comment,
+    tabs and runs of spaces, quads, negative (relative) indices and every corner form.
+    Returns (bytes, vertices [V,3], triangles [F,3], uv [U,2], uv triangles [F,3])."""
+    m = trimesh.creation.icosphere(subdivisions=1)
+    v = np.asarray(m.vertices) + 0.01 * rng.normal(size=m.vertices.shape)
+    uv = rng.uniform(size=(len(v), 2))
+    # pairs of triangles sharing an edge become quads where possible; the rest stay triangles
+    tris = np.asarray(m.faces)
+    lines = ["# t\xeate sculpt\xe9e (Latin-1)", "mtllib\tnone.mtl"]
+    lines += [f"v\t{x:.17g}  {y:.17g}\t{z:.17g}" for x, y, z in v]
+    lines += [f"vt {a:.17g}\t{b:.17g}" for a, b in uv]
+    lines += ["vn 0 0 1"]
+    faces, corner_kinds = [], ["{v}/{t}", "{v}/{t}/1", "{v}/{t}/-1"]
+    for i, (a, b, c) in enumerate(tris):
+        kind = corner_kinds[i % 3]
+        refs = []
+        for k in (a, b, c):
+            # half of the corners as negative indices, relative to the last v / vt read
+            vi, ti = (k + 1, k + 1) if rng.random() < 0.5 else (k - len(v), k - len(uv))
+            refs.append(kind.format(v=vi, t=ti))
+        lines.append("f\t" + "  ".join(refs))
+        faces.append((a, b, c))
+    data = b"\xef\xbb\xbf" + ("\n".join(lines) + "\n").encode("latin-1")
+    return data, v, np.asarray(faces), uv, tris
+
+
+def test_obj_reader_tolerates_what_exporters_write(tmp_path, rng):
+    data, v, f, uv, uf = _hostile_obj(rng)
+    path = tmp_path / "wild.obj"
+    path.write_bytes(data)
+    m = hio.read_obj(path)
+    assert np.array_equal(m["vertices"], v)  # the BOM does not drop the first vertex
+    assert np.array_equal(m["faces"], f)
+    assert np.array_equal(m["uv"][m["uv_faces"]], uv[uf])
+    # a quad and the 'f v' / 'v//vn' forms, against trimesh's reader on the same file cleaned
+    # (this trimesh reads no vertex after a byte-order mark or a tab)
+    geometry = [line for line in data.split(b"\n") if not line.startswith((b"vt", b"f"))]
+    geometry += [b"f\t1//1 2//1 3//1 4//1", b"f -1 -2 -3"]
+    path.write_bytes(b"\n".join(geometry) + b"\n")
+    m = hio.read_obj(path)
+    clean = tmp_path / "clean.obj"
+    clean.write_bytes(b"\n".join(geometry)[3:].replace(b"\t", b" ") + b"\n")
+    ref = trimesh.load(str(clean), process=False, maintain_order=True, force="mesh")
+    assert np.array_equal(m["vertices"], v) and np.array_equal(ref.vertices, v)
+    n = len(v)
+    assert m["faces"].tolist() == [[0, 1, 2], [0, 2, 3], [n - 1, n - 2, n - 3]]
+    # the same triangles, each possibly started at another corner (trimesh splits a quad 0-2)
+    def canon(tri):
+        return [tuple(np.roll(t, -int(np.argmin(t)))) for t in tri]
+
+    assert canon(m["faces"]) == canon(ref.faces) and m["uv"] is None
+
+
+@pytest.mark.parametrize("line, message", [
+    ("v 1 2", r":7: a 'v' line needs 3 numbers"),
+    ("f 1 2", r":7: a face needs at least 3 corners"),
+    ("f 1 2 x", r":7: face corners are 'v', 'v/vt'"),
+    ("f 1 2 5", r":7: the face 'f 1 2 5' refers to a vertex that does not exist: the file has 4"),
+    ("f 1 2 0", r":7: the face 'f 1 2 0' refers to a vertex"),
+    ("f -1 -2 -5", r":7: the face 'f -1 -2 -5' refers to a vertex"),
+    ("f 1/1 2/2 3/9", r":7: the face 'f 1/1 2/2 3/9' refers to a texture coordinate that does not "
+                      r"exist: the file has 3"),
+])  # fmt: skip
+def test_obj_errors_name_file_line_and_obj_indices(tmp_path, rng, line, message):
+    from hew.validate import MeshError
+
+    v = rng.normal(size=(4, 3))
+    body = ["vt 0 0", "vt 1 0", "vt 0 1"] + [f"v {x} {y} {z}" for x, y, z in v[:3]]
+    body += [line, f"v {v[3, 0]} {v[3, 1]} {v[3, 2]}"]  # the bad line is line 7
+    path = tmp_path / "bad.obj"
+    path.write_text("\n".join(body) + "\n")
+    with pytest.raises(MeshError, match=str(path).replace(".", r"\.") + message):
+        hio.read_obj(path)
+    folder = tmp_path / "x.obj"
+    folder.mkdir()
+    with pytest.raises(MeshError, match="is a directory, not a mesh file"):
+        hio.read_obj(folder)
+
+
 def test_glb_contents(tmp_path, rng):
     t = _template(rng)
     path = hio.write_glb(t, tmp_path / "a.glb", morph_weights={"up": 0.25})
