@@ -71,6 +71,7 @@ __all__ = [
     "icp_similarity",
     "align_similarity",
     "check_target_mesh",
+    "check_image_views",
     "head_cameras",
     "render_reference_views",
     "fit_views",
@@ -842,6 +843,123 @@ def _intrinsics_projection(fx, fy, cx, cy, width, height, near, far) -> np.ndarr
     return p
 
 
+def _json_kind(value) -> str:
+    """The JSON name of a parsed value's type, for messages about a user's file."""
+    return {dict: "an object", list: "an array", str: "a string", bool: "a boolean",
+            type(None): "null"}.get(type(value), "a number")
+
+
+def _spec_number(entry: dict, key: str, where: str, default: float | None = None,
+                 positive: bool = False) -> float:
+    """``entry[key]`` as a finite float (``default`` when absent); FitError naming it else."""
+    value = entry.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(
+            value) or (positive and value <= 0):
+        raise FitError(f"{where}: {key!r} must be a finite{' positive' if positive else ''} "
+                       f"number, got {_json_kind(value)} ({value!r})")
+    return float(value)
+
+
+def _spec_matrix(value, shape: tuple[int, ...], where: str, key: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != shape or not np.all(np.isfinite(a)):
+        raise FitError(f"{where}: {key!r} must be {' x '.join(map(str, shape))} finite numbers, "
+                       f"got {value!r:.80}")
+    return a
+
+
+def _view_file(directory: Path, value, where: str, key: str) -> Path:
+    """A view's file named in cameras.json, which must lie inside ``directory``: a cameras.json
+    written by someone else must not make hew read files elsewhere (``../``, absolute paths,
+    symbolic links out)."""
+    if not isinstance(value, str) or not value.strip():
+        raise FitError(f"{where}: {key!r} must be a file name relative to {directory}, got "
+                       f"{_json_kind(value)}")
+    rel = Path(value)
+    inside = not rel.is_absolute() and ".." not in rel.parts
+    path = directory / rel
+    if inside and path.exists():
+        inside = path.resolve().is_relative_to(directory.resolve())
+    if not inside:
+        raise FitError(f"{where}: {key!r} {value!r} points outside {directory}; name files "
+                       "inside the target folder (e.g. masks/000.png)")
+    if not path.is_file():
+        raise FitError(f"{where}: no {key} file at {path}")
+    return path
+
+
+MIN_VIEW_SPREAD_DEGREES = 5.0
+
+
+def _mask_centroid_rays(ref: ReferenceViews) -> tuple[np.ndarray, np.ndarray]:
+    """The ray through each view's mask centroid: origins [K, 3], unit directions [K, 3]
+    (float64; views with an empty mask get NaN rows)."""
+    h, w = ref.resolution
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32),
+                            torch.arange(w, dtype=torch.float32), indexing="ij")
+    origins, dirs = ref.cameras.pixel_rays(h, w)
+    o = np.full((len(ref), 3), np.nan)
+    d = np.full((len(ref), 3), np.nan)
+    for k in range(len(ref)):
+        m = ref.mask[k, ..., 0].cpu()
+        total = float(m.sum())
+        if total <= 0:
+            continue
+        cy, cx = float((m * ys).sum() / total), float((m * xs).sum() / total)
+        iy, ix = min(h - 1, int(round(cy))), min(w - 1, int(round(cx)))
+        d[k] = dirs[k, iy, ix].cpu().double().numpy()
+        o[k] = origins[k, iy, ix].cpu().double().numpy()
+    return o, d
+
+
+def _nearest_point(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The point nearest (least squares) to lines ``origins + t dirs`` [K, 3] (NaN rows
+    skipped), and the eigenvalues of the normal matrix sum(I - d d^T) (ascending): the smallest
+    is 0 when the lines are parallel and the point's distance along them is undetermined."""
+    a, b = np.zeros((3, 3)), np.zeros(3)
+    for o, d in zip(origins, dirs, strict=True):
+        if np.all(np.isfinite(d)):
+            proj = np.eye(3) - np.outer(d, d)
+            a += proj
+            b += proj @ o
+    return np.linalg.lstsq(a, b, rcond=None)[0], np.linalg.eigvalsh(a)
+
+
+def check_image_views(ref: ReferenceViews, names: list[str], where: str) -> np.ndarray:
+    """Refuse views that cannot fix a head's placement before any fitting: fewer than 2, all
+    looking along nearly one direction, or a view that faces away from (or does not see) the
+    point that the others' masks agree on. Returns that point (world frame) [3]."""
+    if len(ref) < 2:
+        raise FitError(f"{where}: {len(ref)} view: one silhouette does not fix the head's "
+                       "distance, size or depth; give at least 2 views from different directions "
+                       "(4 or more around the head fit well)")
+    origins, dirs = _mask_centroid_rays(ref)
+    center, eig = _nearest_point(origins, dirs)
+    # Two lines at angle a give a smallest eigenvalue of 1 - cos(a).
+    if eig[0] < 1.0 - math.cos(math.radians(MIN_VIEW_SPREAD_DEGREES)):
+        raise FitError(f"{where}: the {len(ref)} views look at the subject along nearly one "
+                       f"direction (less than {MIN_VIEW_SPREAD_DEGREES:g} degrees apart), so its "
+                       "distance is undetermined; add views from other directions")
+    h, w = ref.resolution
+    clip = torch.cat([torch.as_tensor(center, dtype=torch.float32), torch.ones(1)])
+    clip = torch.einsum("kij,kjl,l->ki", ref.cameras.projection.cpu(), ref.cameras.view.cpu(),
+                        clip.to(ref.cameras.view.dtype))
+    for k in range(len(ref)):
+        ahead = float((center - origins[k]) @ dirs[k])
+        x, y, wc = (float(c) for c in (clip[k, 0], clip[k, 1], clip[k, 3]))
+        seen = wc > 0 and abs(x / wc) <= 1.0 and abs(y / wc) <= 1.0
+        if ahead <= 0 or not seen:
+            why = ("lies behind it: the camera looks away from the subject" if ahead <= 0
+                   else "is outside its image")
+            raise FitError(f"{where}: view {k} ({names[k]}): the point the views' masks agree "
+                           f"on {why}; check its matrix (world_to_camera vs camera_to_world, the "
+                           "convention) or remove the view")
+    return center
+
+
 def load_image_target(directory: str | Path, resolution: int = 128, device=None) -> dict:
     """Read a posed-image target (the format is in README.md, "Fitting"):
     ``DIR/cameras.json`` with ``views``, each naming a mask (and optionally a normal map and
@@ -852,13 +970,20 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
     from hew.cameras import Cameras
 
     directory = Path(directory)
+    if not directory.is_dir():
+        raise FitError(f"{directory}: --target-images needs a folder holding cameras.json and "
+                       "the masks (see README.md, 'Fitting from images')")
     spec_path = directory / "cameras.json"
-    if not spec_path.exists():
-        raise FitError(f"{directory}: no cameras.json (see README.md, 'Fitting from images')")
+    if not spec_path.is_file():
+        what = "is a directory, not" if spec_path.is_dir() else "holds no"
+        raise FitError(f"{directory} {what} cameras.json (see README.md, 'Fitting from images')")
     try:
-        spec = json.loads(spec_path.read_text())
-    except json.JSONDecodeError as exc:
+        spec = json.loads(spec_path.read_bytes().decode("utf-8-sig"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise FitError(f"{spec_path}: not valid JSON ({exc})") from exc
+    if not isinstance(spec, dict):
+        raise FitError(f"{spec_path}: must hold a JSON object {{\"views\": [...], ...}}, got "
+                       f"{_json_kind(spec)}")
     views = spec.get("views")
     if not isinstance(views, list) or not views:
         raise FitError(f"{spec_path}: 'views' must be a non-empty list")
@@ -869,13 +994,24 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
     dev = torch_device(device)
     masks, normals, depths, view_m, proj_m, eyes, names = [], [], [], [], [], [], []
     size = None
+    near = _spec_number(spec, "near", str(spec_path), 1e-3, positive=True)
+    far = _spec_number(spec, "far", str(spec_path), 1e4, positive=True)
     for i, v in enumerate(views):
         where = f"{spec_path}: views[{i}]"
+        if not isinstance(v, dict):
+            raise FitError(f"{where} must be an object with mask, fx, fy, cx, cy and a camera "
+                           f"matrix, got {_json_kind(v)}")
         for key in ("mask", "fx", "fy", "cx", "cy"):
             if key not in v:
                 raise FitError(f"{where} lacks {key!r}")
-        mask = _read_float_image(directory / v["mask"])
+        fx, fy = (_spec_number(v, k, where, positive=True) for k in ("fx", "fy"))
+        cx, cy = (_spec_number(v, k, where) for k in ("cx", "cy"))
+        mask = _read_float_image(_view_file(directory, v["mask"], where, "mask"))
         mask = mask[..., 3:4] if mask.shape[-1] == 4 else mask[..., :1]
+        if not float(mask.max()) > 0.5:
+            raise FitError(f"{where}: the mask {v['mask']} has no foreground (no pixel > 0.5): "
+                           "a view that does not show the subject cannot be fitted; fix the mask "
+                           "(white or alpha = subject) or remove the view")
         h, w = mask.shape[:2]
         if size is None:
             size = (h, w)
@@ -883,38 +1019,41 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
             raise FitError(f"{where}: every view must have the same size; {v['mask']} is "
                            f"{w}x{h}, the first is {size[1]}x{size[0]}")
         if "world_to_camera" in v:
-            w2c = np.asarray(v["world_to_camera"], np.float64)
+            w2c = _spec_matrix(v["world_to_camera"], (4, 4), where, "world_to_camera")
         elif "camera_to_world" in v:
-            w2c = np.linalg.inv(np.asarray(v["camera_to_world"], np.float64))
+            c2w = _spec_matrix(v["camera_to_world"], (4, 4), where, "camera_to_world")
+            if abs(np.linalg.det(c2w)) < 1e-12:
+                raise FitError(f"{where}: 'camera_to_world' is singular")
+            w2c = np.linalg.inv(c2w)
         else:
             raise FitError(f"{where} needs 'world_to_camera' or 'camera_to_world' (4x4)")
-        if w2c.shape != (4, 4) or not np.all(np.isfinite(w2c)):
-            raise FitError(f"{where}: the camera matrix must be a finite 4x4")
         view = flip @ w2c
         rot = view[:3, :3]
         if abs(np.linalg.det(rot) - 1.0) > 1e-3 or np.abs(rot @ rot.T - np.eye(3)).max() > 1e-3:
             raise FitError(f"{where}: the camera matrix's rotation is not orthonormal")
         eye = -rot.T @ view[:3, 3]
-        near, far = float(spec.get("near", 1e-3)), float(spec.get("far", 1e4))
-        proj = _intrinsics_projection(v["fx"], v["fy"], v["cx"], v["cy"], w, h, near, far)
+        if not near < far:
+            raise FitError(f"{spec_path}: need near < far, got near={near}, far={far}")
+        proj = _intrinsics_projection(fx, fy, cx, cy, w, h, near, far)
         scale = resolution / max(h, w)
         hh, ww = max(1, round(h * scale)), max(1, round(w * scale))
         m = _resize(mask, hh, ww)
         masks.append(np.clip(m, 0.0, 1.0))
         if v.get("normal"):
-            n = _read_float_image(directory / v["normal"])[..., :3] * 2.0 - 1.0
+            n = _read_float_image(_view_file(directory, v["normal"], where, "normal"))
+            n = n[..., :3] * 2.0 - 1.0
             n = n @ flip[:3, :3]  # to OpenGL camera axes (flip is its own inverse)
             n = n @ rot  # camera to world: R^T n, row vectors
             n = _resize(n, hh, ww)
             n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
             normals.append(n * (m > 0.5))
         if v.get("depth"):
-            d = _read_float_image(directory / v["depth"])[..., :1]
+            d = _read_float_image(_view_file(directory, v["depth"], where, "depth"))[..., :1]
             depths.append(_resize(d, hh, ww, nearest=True))
         view_m.append(view)
         proj_m.append(proj)
         eyes.append(eye)
-        names.append(v.get("name", Path(v["mask"]).stem))
+        names.append(str(v.get("name", Path(v["mask"]).stem)))
     for kind, lst in (("normal", normals), ("depth", depths)):
         if lst and len(lst) != len(views):
             raise FitError(f"{spec_path}: give a {kind} map for every view or for none")
@@ -925,12 +1064,13 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
     cams = Cameras(tens(view_m), tens(proj_m), tens(eyes))
     ref = ReferenceViews(cams, tens(masks), tens(normals) if normals else None,
                          tens(depths) if depths else None)
-    if float(ref.mask.sum()) == 0:
-        raise FitError(f"{directory}: every mask is empty (foreground must be white / > 0.5)")
-    up = spec.get("up")
-    front = spec.get("front")
-    return {"views": ref, "up": None if up is None else np.asarray(up, np.float64),
-            "front": None if front is None else np.asarray(front, np.float64), "names": names}
+    up, front = (None if spec.get(k) is None else _spec_matrix(spec[k], (3,), str(spec_path), k)
+                 for k in ("up", "front"))
+    for key, value in (("up", up), ("front", front)):
+        if value is not None and np.linalg.norm(value) == 0:
+            raise FitError(f"{spec_path}: {key!r} must be a non-zero direction")
+    check_image_views(ref, names, str(spec_path))
+    return {"views": ref, "up": up, "front": front, "names": names}
 
 
 def _views_in_frame(views: ReferenceViews, world_to_frame: Similarity) -> ReferenceViews:
@@ -986,27 +1126,12 @@ def align_to_images(template, target: dict, steps: int = 150, progress: bool = T
     cams = ref.cameras
     h, w = ref.resolution
     # Translation: the point closest to the rays through the mask centroids.
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32),
-                            torch.arange(w, dtype=torch.float32), indexing="ij")
-    origins, dirs = cams.pixel_rays(h, w)
-    a = np.zeros((3, 3))
-    b = np.zeros(3)
+    center, _ = _nearest_point(*_mask_centroid_rays(ref))
     extents = []
     for k in range(len(ref)):
-        m = ref.mask[k, ..., 0].cpu()
-        total = float(m.sum())
-        if total <= 0:
-            continue
-        cy, cx = float((m * ys).sum() / total), float((m * xs).sum() / total)
-        iy, ix = min(h - 1, int(round(cy))), min(w - 1, int(round(cx)))
-        d = dirs[k, iy, ix].cpu().double().numpy()
-        o = origins[k, iy, ix].cpu().double().numpy()
-        proj = np.eye(3) - np.outer(d, d)
-        a += proj
-        b += proj @ o
-        rows = np.flatnonzero(m.numpy().max(1) > 0.5)
-        extents.append((k, (rows.max() - rows.min() + 1) / h if len(rows) else 0.0))
-    center = np.linalg.lstsq(a, b, rcond=None)[0]
+        rows = np.flatnonzero(ref.mask[k, ..., 0].cpu().numpy().max(1) > 0.5)
+        if len(rows):
+            extents.append((k, (rows.max() - rows.min() + 1) / h))
     # Scale: the mask height at the centre's distance, against the template's height.
     heights = []
     for k, frac in extents:

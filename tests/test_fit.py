@@ -193,6 +193,75 @@ def test_image_target_errors(tmp_path):
         fit.load_image_target(tmp_path)
 
 
+def _edit_spec(tmp_path, change):
+    spec = json.loads((tmp_path / "cameras.json").read_text())
+    spec = change(spec) or spec
+    (tmp_path / "cameras.json").write_text(json.dumps(spec))
+
+
+def _set(view_index, key, value):
+    def change(spec):
+        spec["views"][view_index][key] = value
+
+    return change
+
+
+def _looking_away(spec):
+    # each camera turned 180 degrees about its own vertical axis: it faces away from the head
+    turn = np.diag([-1.0, 1.0, -1.0, 1.0])
+    for v in spec["views"]:
+        v["world_to_camera"] = (turn @ np.asarray(v["world_to_camera"])).tolist()
+
+
+@pytest.mark.parametrize("case, change, message", [
+    ("list", lambda spec: spec["views"], r"must hold a JSON object .*got an array"),
+    ("view not an object", lambda spec: {"views": ["masks/0.png"]},
+     r"views\[0\] must be an object with mask, .*got a string"),
+    ("string fx", _set(2, "fx", "800"), r"views\[2\]: 'fx' must be a finite positive number, "
+                                        r"got a string"),
+    ("bad matrix", _set(1, "world_to_camera", [[1, 0], [0, 1]]),
+     r"'world_to_camera' must be 4 x 4"),
+    ("string near", lambda spec: {**spec, "near": "0.1"}, r"'near' must be a finite positive"),
+    ("parent path", _set(3, "mask", "../outside.png"), r"views\[3\]: 'mask' '../outside.png' "
+                                                       r"points outside"),
+    ("absolute path", _set(0, "normal", "/etc/passwd"), r"'normal' '/etc/passwd' points outside"),
+    ("single view", lambda spec: {**spec, "views": spec["views"][:1]},
+     r"1 view: one silhouette does not fix"),
+    ("one direction", lambda spec: {**spec, "views": [spec["views"][0]] * 3},
+     r"along nearly one direction"),
+    ("looking away", _looking_away, r"view 0 \(0\): .* lies behind it: the camera looks away"),
+])  # fmt: skip
+def test_image_target_refuses_what_cannot_be_fitted(tmp_path, case, change, message):
+    v, f = _lumpy(1)
+    _write_image_target(tmp_path, v, f)
+    (tmp_path.parent / "outside.png").write_bytes((tmp_path / "masks" / "0.png").read_bytes())
+    _edit_spec(tmp_path, change)
+    with pytest.raises(fit.FitError, match=message):
+        fit.load_image_target(tmp_path, resolution=24)
+
+
+def test_image_target_refuses_black_masks_links_out_and_folders(tmp_path, rng):
+    from hew.io import write_image
+
+    v, f = _lumpy(1)
+    _write_image_target(tmp_path, v, f)
+    k = int(rng.integers(0, 6))
+    write_image(tmp_path / "masks" / f"{k}.png", np.zeros((40, 48)))
+    with pytest.raises(fit.FitError, match=rf"views\[{k}\]: the mask masks/{k}.png has no "
+                                           "foreground"):
+        fit.load_image_target(tmp_path, resolution=24)
+    outside = tmp_path.parent / "secret.png"
+    write_image(outside, rng.random((40, 48)))
+    (tmp_path / "masks" / f"{k}.png").unlink()
+    (tmp_path / "masks" / f"{k}.png").symlink_to(outside)
+    with pytest.raises(fit.FitError, match="points outside"):
+        fit.load_image_target(tmp_path, resolution=24)
+    (tmp_path / "cameras.json").unlink()
+    (tmp_path / "cameras.json").mkdir()
+    with pytest.raises(fit.FitError, match="is a directory, not cameras.json"):
+        fit.load_image_target(tmp_path, resolution=24)
+
+
 def test_fit_images_places_and_fits_the_template(tmp_path):
     """The template (at the origin, unit size) fitted to views of a moved, scaled and deformed
     copy: the alignment finds the placement and the fit improves the silhouettes."""
