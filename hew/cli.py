@@ -69,13 +69,12 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
 def _load_eval_mesh(path: str) -> dict:
     """{"vertices", "faces", "uv", "uv_faces", "texture" (array or None)} of a mesh file, vertex
     order kept and nothing repaired (the mesh is measured as it is)."""
-    from pathlib import Path
 
     import numpy as np
 
-    file = Path(path)
-    if not file.exists():
-        raise FileNotFoundError(f"no mesh file at {file}")
+    from hew.io import input_file
+
+    file = input_file(path, "mesh file")
     suffix = file.suffix.lower()
     if suffix == ".npz":
         from hew.templates import HeadTemplate
@@ -95,6 +94,12 @@ def _load_eval_mesh(path: str) -> dict:
         loaded = trimesh.load(str(file), process=False, maintain_order=True, force="mesh")
     except Exception as exc:  # trimesh raises many types for unreadable files
         raise ValueError(f"{file}: trimesh could not read it ({exc})") from exc
+    if len(loaded.faces) == 0:  # force="mesh" drops a point cloud's points: say what it is
+        from hew.validate import point_cloud_error
+
+        raw = trimesh.load(str(file), process=False)
+        if isinstance(raw, trimesh.PointCloud) and len(raw.vertices):
+            raise point_cloud_error(file, len(raw.vertices))
     uv = texture = None
     visual = getattr(loaded, "visual", None)
     if getattr(visual, "kind", None) == "texture" and visual.uv is not None:
@@ -422,7 +427,6 @@ def _add_fit(p: argparse.ArgumentParser) -> None:
 
 
 def _run_fit(args: argparse.Namespace) -> int:
-    import json
     import time
     from pathlib import Path
 
@@ -443,7 +447,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         mesh = _load_eval_mesh(args.target)
         landmarks = None
         if args.target_landmarks:
-            landmarks = json.loads(Path(args.target_landmarks).read_text())
+            landmarks = fit.load_target_landmarks(args.target_landmarks)
         result = fit.fit_mesh(template, mesh["vertices"], mesh["faces"], cfg,
                               target_landmarks=landmarks, align=not args.no_align,
                               progress=not args.quiet)

@@ -72,6 +72,7 @@ __all__ = [
     "align_similarity",
     "check_target_mesh",
     "check_image_views",
+    "load_target_landmarks",
     "head_cameras",
     "render_reference_views",
     "fit_views",
@@ -737,6 +738,48 @@ def _progress(total: int, enabled: bool, desc: str):
     return progress_bar(total, enabled, desc)
 
 
+def _read_json(path: str | Path, what: str):
+    """A user's JSON file, parsed; FitError naming the file when it is missing or not JSON."""
+    from hew.io import input_file
+
+    try:
+        path = input_file(path, what)
+        return json.loads(path.read_bytes().decode("utf-8-sig"))
+    except FileNotFoundError as exc:
+        raise FitError(str(exc)) from exc
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise FitError(f"{path}: not valid JSON ({exc})") from exc
+
+
+def load_target_landmarks(path: str | Path) -> dict:
+    """A ``--target-landmarks`` file: ``{"ids": [L MediaPipe ids], "positions": [[x, y, z] x
+    L]}`` (``landmarks.json`` as hew writes it qualifies); FitError naming what is wrong."""
+    data = _read_json(path, "landmark JSON file")
+    _check_target_landmarks(data, str(path))
+    return data
+
+
+def _check_target_landmarks(data, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """(ids [L] int64, positions [L, 3] float64) of a target-landmark dict, checked."""
+    form = 'a JSON object {"ids": [L MediaPipe ids], "positions": [[x, y, z], ... L rows]}'
+    if not isinstance(data, dict) or "ids" not in data or "positions" not in data:
+        got = (f"an object with keys {sorted(data)[:6]}" if isinstance(data, dict)
+               else _json_kind(data))
+        raise FitError(f"{where}: target landmarks must be {form}, got {got}")
+    try:
+        ids = np.asarray(data["ids"])
+        pos = np.asarray(data["positions"], dtype=np.float64)
+    except (TypeError, ValueError):
+        ids = pos = np.zeros(0)
+    if ids.ndim != 1 or not (np.issubdtype(ids.dtype, np.integer) or len(ids) == 0):
+        raise FitError(f"{where}: target landmarks' 'ids' must be a list of integer MediaPipe "
+                       f"ids, got {str(data['ids'])[:60]}")
+    if pos.shape != (len(ids), 3) or not np.all(np.isfinite(pos)):
+        raise FitError(f"{where}: target landmarks' 'positions' must be {len(ids)} rows of 3 "
+                       f"finite numbers (one per id), got shape {pos.shape}")
+    return ids.astype(np.int64), pos
+
+
 def _landmark_pairs(template, target_landmarks: dict | None):
     """(rows into template.landmarks, target positions [L, 3]) of landmarks on the template's
     surface that the target also has; (None, None) without target landmarks."""
@@ -744,11 +787,7 @@ def _landmark_pairs(template, target_landmarks: dict | None):
         return None, None
     if template.landmarks is None:
         raise FitError(f"target landmarks were given but template {template.name!r} has none")
-    ids = np.asarray(target_landmarks["ids"], dtype=np.int64)
-    pos = np.asarray(target_landmarks["positions"], dtype=np.float64)
-    if pos.shape != (len(ids), 3) or not np.all(np.isfinite(pos)):
-        raise FitError(f"target landmarks: positions must be a finite [{len(ids)}, 3] array, "
-                       f"got {pos.shape}")
+    ids, pos = _check_target_landmarks(target_landmarks, "target landmarks")
     row_of = {int(i): r for r, i in enumerate(template.landmarks.ids.tolist())}
     rows, keep = [], []
     for j, i in enumerate(ids.tolist()):
@@ -977,10 +1016,7 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
     if not spec_path.is_file():
         what = "is a directory, not" if spec_path.is_dir() else "holds no"
         raise FitError(f"{directory} {what} cameras.json (see README.md, 'Fitting from images')")
-    try:
-        spec = json.loads(spec_path.read_bytes().decode("utf-8-sig"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FitError(f"{spec_path}: not valid JSON ({exc})") from exc
+    spec = _read_json(spec_path, "cameras.json")
     if not isinstance(spec, dict):
         raise FitError(f"{spec_path}: must hold a JSON object {{\"views\": [...], ...}}, got "
                        f"{_json_kind(spec)}")

@@ -22,6 +22,7 @@ if TYPE_CHECKING:  # hew.templates imports this module's readers; no import cycl
     from hew.templates.base import HeadTemplate
 
 __all__ = [
+    "input_file",
     "read_image",
     "read_obj",
     "read_glb",
@@ -139,14 +140,21 @@ def write_obj(
     return written
 
 
+def input_file(path: str | Path, what: str) -> Path:
+    """``path`` as a Path to an existing file, else FileNotFoundError (a message the CLI shows)
+    naming ``what`` was expected there; a directory (``x.obj/``) is not a file."""
+    path = Path(path).expanduser()
+    if path.is_dir():
+        raise FileNotFoundError(f"{path} is a directory, not a {what}: give the file itself")
+    if not path.exists():
+        raise FileNotFoundError(f"no {what} at {path}")
+    return path
+
+
 def _obj_text(path: Path) -> str:
     """An OBJ or MTL file's text: a UTF-8 byte-order mark dropped, and Latin-1 where the file is
     not UTF-8 (exporters write comments and material names in the local code page)."""
-    from hew.validate import MeshError
-
-    if path.is_dir():
-        raise MeshError(f"{path} is a directory, not a mesh file")
-    data = path.read_bytes()
+    data = input_file(path, "mesh file").read_bytes()
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError:

@@ -38,6 +38,7 @@ __all__ = [
     "remove_faces",
     "remove_degenerate_faces",
     "orient_faces_consistently",
+    "point_cloud_error",
 ]
 
 _LIST_AT_MOST = 10
@@ -50,6 +51,13 @@ class MeshError(ValueError):
     def __init__(self, message: str, problems: dict[str, np.ndarray] | None = None):
         super().__init__(message)
         self.problems: dict[str, np.ndarray] = problems or {}
+
+
+def point_cloud_error(path, points: int) -> MeshError:
+    """The error for a file that holds points but no faces (a scanner's raw .ply)."""
+    return MeshError(f"{path} is a point cloud ({points} points, no faces): hew needs a triangle "
+                     "mesh; reconstruct a surface from the points first (e.g. screened Poisson "
+                     "reconstruction in MeshLab or Open3D)")
 
 
 @dataclass(frozen=True)

@@ -304,3 +304,48 @@ def test_cli_fit_writes_every_output(tmp_path):
     assert 0.9 < m["normal_consistency"] <= 1.0
     assert main(args) == 1  # a finished run is not overwritten without --force
     assert main([*args, "--force", "--no-turntable"]) == 0
+
+
+@pytest.mark.parametrize("case", ["directory obj", "npz without keys", "landmarks wrong shape",
+                                  "landmarks not an object", "point cloud", "cameras list",
+                                  "cameras directory"])
+def test_cli_reports_bad_inputs_without_traceback(tmp_path, capsys, rng, case):
+    """Expected failures end in one message and exit 1 (an exception escaping main() would be
+    a traceback)."""
+    from hew.cli import main
+
+    v, f = _lumpy(1)
+    trimesh.Trimesh(v, f, process=False).export(tmp_path / "template.obj")
+    scan = tmp_path / "scan.ply"
+    trimesh.Trimesh(v * rng.uniform(0.9, 1.1, 3), f, process=False).export(scan)
+    fit_args = ["fit", "--template", str(tmp_path / "template.obj"), "--out",
+                str(tmp_path / "out"), "--steps", "1", "--resolution", "24", "--quiet"]
+    if case == "directory obj":
+        (tmp_path / "x.obj").mkdir()
+        argv, words = [*fit_args, "--target", str(tmp_path / "x.obj")], "is a directory"
+    elif case == "npz without keys":
+        np.savez(tmp_path / "t.npz", vertices=v)
+        argv, words = ["eval", str(tmp_path / "t.npz")], "lacks the arrays ['faces', 'meta_json']"
+    elif case.startswith("landmarks"):
+        lm = tmp_path / "lm.json"
+        data = (rng.normal(size=(5, 3)).tolist() if case.endswith("object")
+                else {"ids": [1, 4, 33], "positions": rng.normal(size=(3, 2)).tolist()})
+        lm.write_text(json.dumps(data))
+        argv = [*fit_args, "--target", str(scan), "--target-landmarks", str(lm)]
+        words = "must be a JSON object" if case.endswith("object") else "3 rows of 3 finite"
+    elif case == "point cloud":
+        trimesh.PointCloud(v).export(tmp_path / "cloud.ply")
+        argv, words = [*fit_args, "--target", str(tmp_path / "cloud.ply")], "is a point cloud"
+    else:
+        target = tmp_path / "views"
+        target.mkdir()
+        if case == "cameras list":
+            (target / "cameras.json").write_text(json.dumps([{"mask": "m.png"}]))
+            words = "must hold a JSON object"
+        else:
+            (target / "cameras.json").mkdir()
+            words = "is a directory, not cameras.json"
+        argv = [*fit_args, "--target-images", str(target)]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err, err

@@ -146,7 +146,7 @@ def test_obj_errors_name_file_line_and_obj_indices(tmp_path, rng, line, message)
         hio.read_obj(path)
     folder = tmp_path / "x.obj"
     folder.mkdir()
-    with pytest.raises(MeshError, match="is a directory, not a mesh file"):
+    with pytest.raises(FileNotFoundError, match="x.obj is a directory, not a mesh file"):
         hio.read_obj(folder)
 
 

@@ -68,6 +68,9 @@ def get_template(name_or_path: str | Path, **kwargs) -> HeadTemplate:
             f"unknown template {key!r}; built-in templates: {', '.join(_BUILTIN)}; "
             "or give a path to a FLAME .pkl, a .npz template or a mesh (.obj, .ply, .off, .glb)"
         )
+    from hew.io import input_file
+
+    input_file(path, "template file")  # a directory named like one is refused here
     if suffix == ".pkl":
         from hew.templates.flame import load_flame
 

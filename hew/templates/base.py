@@ -338,8 +338,31 @@ class HeadTemplate:
 
     @classmethod
     def load_npz(cls, path: str | Path) -> HeadTemplate:
-        with np.load(path, allow_pickle=False) as z:
-            a = {k: z[k] for k in z.files}
+        """A template written by ``save_npz``; TemplateError naming what a file lacks."""
+        import zipfile
+
+        from hew.io import input_file
+
+        path = input_file(path, "template .npz")
+        hint = "not a hew template (write one with `hew template NAME --out FILE.npz`)"
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                a = {k: z[k] for k in z.files}
+        except (OSError, ValueError, zipfile.BadZipFile) as exc:
+            raise TemplateError(f"{path}: not a readable .npz ({exc}); {hint}") from exc
+        missing = sorted({"vertices", "faces", "meta_json"} - set(a))
+        if missing:
+            raise TemplateError(f"{path}: {hint}: it lacks the arrays {missing}")
+        try:
+            return cls._from_npz_arrays(a)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            if isinstance(exc, TemplateError):
+                raise TemplateError(f"{path}: {exc}") from exc
+            what = f"the entry {exc}" if isinstance(exc, KeyError) else f"a bad entry ({exc})"
+            raise TemplateError(f"{path}: {hint}: {what}") from exc
+
+    @classmethod
+    def _from_npz_arrays(cls, a: dict[str, np.ndarray]) -> HeadTemplate:
         meta = json.loads(a.pop("meta_json").tobytes().decode())
         names = meta["blendshape_names"]
         shapes = a.pop("blendshapes", np.zeros((0,) + a["vertices"].shape))

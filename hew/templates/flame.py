@@ -239,9 +239,9 @@ class _FlameUnpickler(pickle.Unpickler):
 
 def read_flame_pickle(path: str | Path) -> dict[str, object]:
     """Read a FLAME ``.pkl`` safely; chumpy arrays come back as numpy arrays."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no FLAME model at {path}")
+    from hew.io import input_file
+
+    path = input_file(path, "FLAME model")
     with open(path, "rb") as fh:
         try:
             data = _FlameUnpickler(fh, encoding="latin1").load()
@@ -288,7 +288,9 @@ def _flame_array(data: dict, key: str, path, ndim: int, kind: str) -> np.ndarray
 def read_landmark_embedding(path: str | Path) -> Landmarks:
     """FLAME's MediaPipe landmark embedding (``mediapipe_landmark_embedding.npz``: arrays
     ``lmk_face_idx [L]``, ``lmk_b_coords [L,3]``, ``landmark_indices [L]``)."""
-    with np.load(path, allow_pickle=False) as z:
+    from hew.io import input_file
+
+    with np.load(input_file(path, "landmark embedding (.npz)"), allow_pickle=False) as z:
         missing = {"lmk_face_idx", "lmk_b_coords", "landmark_indices"} - set(z.files)
         if missing:
             raise TemplateError(f"{path}: landmark embedding lacks {sorted(missing)}")

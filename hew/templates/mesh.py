@@ -19,6 +19,7 @@ from hew.validate import (
     MeshError,
     degenerate_faces,
     orient_faces_consistently,
+    point_cloud_error,
     remove_faces,
     remove_unreferenced_vertices,
     validate_mesh,
@@ -48,6 +49,8 @@ def _as_single_mesh(loaded, path: Path):
                 mesh.apply_transform(transform)
             return mesh
         return geometries[0]
+    if isinstance(loaded, trimesh.PointCloud):
+        raise point_cloud_error(path, len(loaded.vertices))
     if not isinstance(loaded, trimesh.Trimesh):
         raise TemplateError(f"{path}: not a triangle mesh (trimesh read a {type(loaded).__name__})")
     return loaded
@@ -85,9 +88,9 @@ def load_mesh_template(
     """
     import trimesh
 
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no mesh file at {path}")
+    from hew.io import input_file
+
+    path = input_file(path, "mesh file")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise TemplateError(
             f"{path}: unsupported mesh format; use one of {', '.join(MESH_SUFFIXES)}"
