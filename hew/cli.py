@@ -408,6 +408,10 @@ def _print_fit_summary(metrics: dict, out: str) -> None:
         rows.append(f"wall time          {t['total_seconds']:.1f} s")
     print("\n".join(rows))
     print(f"wrote {out}/avatar.obj, avatar.glb, landmarks.json, metrics.json, preview.png, ...")
+    from hew.fit import fit_warnings
+
+    for warning in fit_warnings(metrics):
+        print(f"hew: warning: {warning}", file=sys.stderr)
 
 
 @_command("fit", "Fit the template to a target mesh (any topology) or to posed images.")

@@ -81,6 +81,7 @@ __all__ = [
     "align_to_images",
     "fit_images",
     "fit_metrics",
+    "fit_warnings",
     "avatar_template",
     "write_fit_outputs",
     "render_preview",
@@ -1308,6 +1309,22 @@ def fit_metrics(template, vertices: np.ndarray, *, target: tuple | None = None,
     if reference is not None:
         out["silhouette_iou"] = _silhouette_iou(template, v, reference)
     return out
+
+
+# A fit that converged overlaps its reference silhouettes by 0.9 or more (the tests' fits reach
+# 0.95); below this, the cameras, masks or alignment are likely wrong.
+LOW_SILHOUETTE_IOU = 0.8
+
+
+def fit_warnings(metrics: dict) -> list[str]:
+    """What a user must hear about a finished fit's ``metrics`` (empty when it looks right)."""
+    iou = metrics.get("silhouette_iou")
+    if iou is not None and iou < LOW_SILHOUETTE_IOU:
+        return [f"the avatar's silhouettes overlap the reference views by IoU {iou:.2f} only "
+                f"(a fit reaches {LOW_SILHOUETTE_IOU} or more): check the cameras (convention, "
+                "world_to_camera vs camera_to_world, intrinsics in pixels) and the masks, or "
+                "run more --steps"]
+    return []
 
 
 @torch.no_grad()

@@ -349,3 +349,14 @@ def test_cli_reports_bad_inputs_without_traceback(tmp_path, capsys, rng, case):
     assert main(argv) == 1
     err = capsys.readouterr().err
     assert words in err and "Traceback" not in err, err
+
+
+def test_cli_warns_at_a_low_final_silhouette_iou(capsys, rng):
+    from hew.cli import _print_fit_summary
+
+    low = float(rng.uniform(0.0, 0.7))
+    _print_fit_summary({"silhouette_iou": low}, "out")
+    err = capsys.readouterr().err
+    assert f"warning: the avatar's silhouettes overlap the reference views by IoU {low:.2f}" in err
+    _print_fit_summary({"silhouette_iou": float(rng.uniform(0.9, 1.0))}, "out")
+    assert "warning" not in capsys.readouterr().err
