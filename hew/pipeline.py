@@ -517,9 +517,7 @@ class AvatarPipeline:
         self.frozen = None
         self.texture_region = None
         if cfg.parts is not None:
-            part_faces = template.part_mask(cfg.parts)
-            if not part_faces.any():
-                raise GenerateError(f"parts {cfg.parts} have no faces on {template.name!r}")
+            part_faces = part_faces_of(template, cfg.parts)
             if cfg.stage == "edit" or (cfg.stage == "generate" and self.geometry_enabled):
                 if cfg.mode == "displacement":
                     free = np.zeros(template.num_vertices, bool)
@@ -1154,6 +1152,16 @@ def load_avatar(avatar_dir: str | Path) -> tuple[Any, dict, dict]:
     return HeadTemplate.load_npz(d / TEMPLATE_FILE), start, data["config"]
 
 
+def part_faces_of(template, parts: list[str]) -> np.ndarray:
+    """Faces [F] bool of ``parts`` on ``template``; an unknown part (TemplateError, naming the
+    template's parts) or one without faces is refused. The commands call it before the models
+    load, so a typo costs no minutes."""
+    faces = template.part_mask(parts)
+    if not faces.any():
+        raise GenerateError(f"parts {parts} have no faces on {template.name!r}")
+    return faces
+
+
 def _slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:40] or "edit"
 
@@ -1175,6 +1183,9 @@ def generate(prompt: str, out: str | Path, config: GenerateConfig | None = None,
     elif prompt:
         cfg = dataclasses.replace(cfg, prompt=prompt)
     outputs.check_output_dir(out, force, "generate run", GenerateError)
+    if cfg.parts is not None:  # parts are checked on the template before the models load
+        template = template if template is not None else get_template(cfg.template)
+        part_faces_of(template, cfg.parts)
     guidance = guidance or load_guidance(cfg)
     template = template if template is not None else get_template(cfg.template)
     pipe = AvatarPipeline(template, guidance, cfg)
@@ -1205,6 +1216,7 @@ def edit(avatar_dir: str | Path, prompt: str, parts: list[str] | str, out: str |
                                   mode=saved["mode"], template=saved["template"],
                                   texture_from=1.0, geometry_until=1.0)
     outputs.check_output_dir(out, force, "edit run", GenerateError)
+    part_faces_of(template, cfg.parts)
     guidance = guidance or load_guidance(cfg)
     pipe = AvatarPipeline(template, guidance, cfg, start=start)
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
@@ -1228,6 +1240,8 @@ def retexture(avatar_dir: str | Path, prompt: str, out: str | Path,
     if from_scratch:
         start = {**start, "texture": None}
     outputs.check_output_dir(out, force, "texture run", GenerateError)
+    if cfg.parts is not None:
+        part_faces_of(template, cfg.parts)
     guidance = guidance or load_guidance(cfg)
     pipe = AvatarPipeline(template, guidance, cfg, start=start)
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)

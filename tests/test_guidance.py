@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from tiny_models import build_tiny_models
+from tiny_models import build_tiny_models, write_tiny_controlnet
 
 from hew.guidance import (
     CONTOUR_GROUPS,
@@ -440,6 +440,23 @@ def test_local_copy_through_environment(tiny_models, monkeypatch):
         assert g.controlnet is not None and g.resolution == 32
     monkeypatch.setenv("HEW_CONTROLNET", "none")
     assert SDSGuidance.from_pretrained(device="cpu").controlnet is None
+
+
+@pytest.mark.parametrize("changes, words", [
+    ({"cross_attention_dim": 48}, "cross_attention_dim 48 vs 32"),
+    ({"block_out_channels": (32, 96)}, "block_out_channels (32, 96) vs (32, 64)"),
+    ({"layers_per_block": 2}, "layers_per_block 2 vs 1"),
+])  # fmt: skip
+def test_mismatched_controlnet_is_refused_at_load(tiny_models, tmp_path, changes, words):
+    """A ControlNet of another base model family must be refused when it loads, naming both
+    models, not at the first step with a bare shape error."""
+    bad = write_tiny_controlnet(tmp_path / "other_controlnet", **changes)
+    models = GuidanceModels(base=tiny_models["base"], vae=tiny_models["vae"], controlnet=bad)
+    with pytest.raises(GuidanceUnavailable) as err:
+        sds_mod.load_components(models)
+    message = str(err.value)
+    assert words in message and bad in message and tiny_models["base"] in message, message
+    assert "does not match the UNet" in message
 
 
 def test_offline_message_names_models(monkeypatch, tmp_path):

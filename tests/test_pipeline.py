@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from tiny_models import build_tiny_models
+from tiny_models import build_tiny_models, write_tiny_controlnet
 
 from hew import pipeline as P
 from hew.guidance import CONTOUR_GROUPS, GuidanceUnavailable, palette
@@ -152,6 +152,41 @@ def test_texture_only_in_a_region(generated, tiny_models, template, tmp_path):
 
     np.testing.assert_array_equal(read_obj(out / "avatar.obj")["vertices"],
                                   read_obj(src / "avatar.obj")["vertices"])
+
+
+def test_mismatched_controlnet_is_refused_before_writing(tiny_models, tmp_path, capsys):
+    from hew.cli import main
+
+    bad = write_tiny_controlnet(tmp_path / "sdxl_like", cross_attention_dim=48)
+    out = tmp_path / "goblin"
+    args = ["generate", "a goblin", "--out", str(out), "--sd-model", tiny_models["base"],
+            "--vae", tiny_models["vae"], "--controlnet", bad, *small_flags(1)]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert f"the ControlNet {bad}" in err and f"the UNet of {tiny_models['base']}" in err, err
+    assert "cross_attention_dim 48 vs 32" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["generate", "edit", "texture"])
+def test_unknown_part_is_reported_before_the_models_load(template, monkeypatch, tmp_path, capsys,
+                                                         command):
+    """Models that do not exist: a command that loaded them before checking its parts would
+    report them missing instead."""
+    from hew.cli import main
+
+    monkeypatch.setattr(P, "load_avatar", lambda avatar_dir: (
+        template, {}, {"mode": "jw", "template": "makehuman"}))
+    missing = str(tmp_path / "no_such_models")
+    head = (["generate", "a goblin"] if command == "generate"
+            else [command, str(tmp_path / "avatar"), "--prompt", "a goblin"])
+    out = tmp_path / "out"
+    args = [*head, "--parts", "nose,snout", "--out", str(out), "--sd-model", missing, "--vae",
+            missing, "--controlnet", missing, *small_flags(1)]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "unknown parts ['snout']" in err and "'nose'" in err and "Traceback" not in err, err
+    assert not out.exists()
 
 
 # --------------------------------------------------------------------------------------------

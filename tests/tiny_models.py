@@ -51,6 +51,27 @@ def write_tiny_clip_tokenizer(folder) -> int:
     return len(vocab)
 
 
+TINY_BLOCKS = {"block_out_channels": (32, 64), "layers_per_block": 1, "norm_num_groups": 32}
+
+
+def write_tiny_controlnet(folder: Path, **changes) -> str:
+    """A tiny ControlNet matching ``build_tiny_models``' UNet, saved as ``folder/diffusion_sd15``
+    (fp16 variant files); ``changes`` override its config (a mismatched one for tests)."""
+    diffusers, _ = sds_mod._import_diffusion_libraries()
+    config = {"in_channels": 4, "cross_attention_dim": 32, "attention_head_dim": 4,
+              "down_block_types": ("DownBlock2D", "CrossAttnDownBlock2D"),
+              "conditioning_embedding_out_channels": (16, 32), **TINY_BLOCKS, **changes}
+    controlnet = diffusers.ControlNetModel(**config)
+    # A fresh ControlNet's output convolutions are zero (it starts as a no-op); give them weights,
+    # as a trained one has, so that the condition reaches the UNet.
+    with torch.no_grad():
+        for param in controlnet.parameters():
+            if not param.any():
+                param.normal_(0.0, 0.2)
+    controlnet.save_pretrained(Path(folder) / "diffusion_sd15", variant="fp16")
+    return str(folder)
+
+
 def build_tiny_models(root: Path) -> dict[str, str]:
     """Write tiny random SD-like models under ``root``; returns {"base", "vae", "controlnet"}
     directory paths (the guidance runs at 32 px: UNet sample size 16, VAE scale 2)."""
@@ -64,7 +85,7 @@ def build_tiny_models(root: Path) -> dict[str, str]:
         eos_token_id=vocab_size - 1, pad_token_id=vocab_size - 1,
     )  # fmt: skip
     transformers.CLIPTextModel(text_config).save_pretrained(root / "base" / "text_encoder")
-    blocks = {"block_out_channels": (32, 64), "layers_per_block": 1, "norm_num_groups": 32}
+    blocks = TINY_BLOCKS
     unet = diffusers.UNet2DConditionModel(
         sample_size=16, in_channels=4, out_channels=4, cross_attention_dim=32,
         attention_head_dim=4, down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
@@ -81,18 +102,7 @@ def build_tiny_models(root: Path) -> dict[str, str]:
         down_block_types=("DownEncoderBlock2D",) * 2, up_block_types=("UpDecoderBlock2D",) * 2,
         **blocks,
     ).save_pretrained(root / "vae")  # fmt: skip
-    controlnet = diffusers.ControlNetModel(
-        in_channels=4, cross_attention_dim=32, attention_head_dim=4,
-        down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
-        conditioning_embedding_out_channels=(16, 32), **blocks,
-    )  # fmt: skip
-    # A fresh ControlNet's output convolutions are zero (it starts as a no-op); give them weights,
-    # as a trained one has, so that the condition reaches the UNet.
-    with torch.no_grad():
-        for param in controlnet.parameters():
-            if not param.any():
-                param.normal_(0.0, 0.2)
-    controlnet.save_pretrained(root / "controlnet" / "diffusion_sd15", variant="fp16")
+    write_tiny_controlnet(root / "controlnet")
     return {
         "base": str(root / "base"),
         "vae": str(root / "vae"),

@@ -287,7 +287,44 @@ def load_components(
             diffusers.ControlNetModel, "ControlNet", models.controlnet,
             models.controlnet_subfolder, ("fp16", None), models, dtype,
         )  # fmt: skip
+    check_components_match(parts, models)
     return parts
+
+
+def check_components_match(parts: dict[str, Any], models: GuidanceModels) -> None:
+    """Refuse components that cannot run together (GuidanceUnavailable naming both models).
+    The UNet and the ControlNet read the text encoder's states (cross-attention width), and
+    the ControlNet adds one residual per UNet down-block layer and one at the mid block, so
+    their latent channels, block channels and layers per block must agree; otherwise the
+    first step fails with a bare shape error deep inside diffusers."""
+    unet = parts["unet"].config
+    base = f"the UNet of {models.base}"
+    text = parts.get("text_encoder")
+    width = getattr(getattr(text, "config", None), "hidden_size", None)
+    if width is not None and width != unet.cross_attention_dim:
+        raise GuidanceUnavailable(
+            f"the text encoder of {models.base} (hidden_size {width}) does not match {base} "
+            f"(cross_attention_dim {unet.cross_attention_dim}): the base model folder is mixed up")
+    controlnet = parts.get("controlnet")
+    if controlnet is None:
+        return
+
+    def value(config, key):
+        v = getattr(config, key, None)
+        return tuple(v) if isinstance(v, (list, tuple)) else v
+
+    differ = [f"{key} {value(controlnet.config, key)} vs {value(unet, key)}"
+              for key in ("cross_attention_dim", "block_out_channels", "layers_per_block",
+                          "in_channels")
+              if value(controlnet.config, key) != value(unet, key)]
+    if differ:
+        where = models.controlnet + (f" (subfolder {models.controlnet_subfolder})"
+                                     if models.controlnet_subfolder else "")
+        raise GuidanceUnavailable(
+            f"the ControlNet {where} does not match {base}: {'; '.join(differ)} (ControlNet vs "
+            "UNet); use a ControlNet trained for this base model's family (Stable Diffusion 1.5: "
+            f"{DEFAULT_CONTROLNET}, subfolder {DEFAULT_CONTROLNET_SUBFOLDER}), or --controlnet "
+            "none")
 
 
 # --------------------------------------------------------------------------------------------
