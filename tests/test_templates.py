@@ -304,9 +304,9 @@ def test_flame_rebuilds_sparse_matrices_checked(tmp_path, rng):
 
     from hew.templates.flame import read_flame_pickle
 
-    def crafted(change):
+    def crafted(change, fmt="csc"):
         def make(model):
-            m = model["J_regressor"].copy()
+            m = model["J_regressor"].asformat(fmt, copy=True)
             change(m)
             return m
 
@@ -318,6 +318,8 @@ def test_flame_rebuilds_sparse_matrices_checked(tmp_path, rng):
         "negative index": crafted(lambda m: m.indices.__setitem__(0, -7)),
         "indptr decreasing": crafted(lambda m: m.indptr.__setitem__(5, 10**4)),
         "indices a float array": crafted(lambda m: setattr(m, "indices", m.indices * 1.5)),
+        "coo row past the rows": crafted(lambda m: m.row.__setitem__(2, 99), "coo"),
+        "csr column negative": crafted(lambda m: m.indices.__setitem__(1, -1), "csr"),
         # a few entries that ask for a 7.45 GiB dense regressor (100,000 x 10,000 float64)
         "giant shape": lambda model: sp.csc_matrix(
             (rng.random(3), ([0, 5, 9], [1, 2, 3])), shape=(100_000, 10_000)),

@@ -99,8 +99,8 @@ class _SparseStandIn:
             raise TemplateError(f"{what}: shape {rows}x{cols} is larger than a FLAME model's "
                                 f"({MAX_ARRAY_BYTES >> 20} MiB dense); the file is damaged")
 
-        def arr(key: str, integer: bool) -> np.ndarray:
-            a = state.get(key)
+        def arr(key: str, integer: bool, a=None) -> np.ndarray:
+            a = state.get(key) if a is None else a
             ok = isinstance(a, np.ndarray) and a.ndim == 1 and (
                 np.issubdtype(a.dtype, np.integer) if integer
                 else np.issubdtype(a.dtype, np.number) or a.dtype == np.bool_)
@@ -114,19 +114,18 @@ class _SparseStandIn:
             if self.format in ("csr", "csc"):
                 cls = sp.csr_matrix if self.format == "csr" else sp.csc_matrix
                 m = cls((data, arr("indices", True), arr("indptr", True)), shape=(rows, cols))
+                m.check_format(full_check=True)  # indices in range, indptr monotonic
             else:
                 coords = state.get("coords")
                 row, col = coords if isinstance(coords, tuple) and len(coords) == 2 else (
                     state.get("row"), state.get("col"))
-                state = {"row": row, "col": col}
-                row, col = arr("row", True), arr("col", True)
+                row, col = arr("row", True, row), arr("col", True, col)
                 if len(row) != len(data) or len(col) != len(data):
                     raise ValueError("row, col and data differ in length")
                 if len(data) and (row.min() < 0 or row.max() >= rows
                                   or col.min() < 0 or col.max() >= cols):
                     raise ValueError("row or column index out of range")
                 m = sp.coo_matrix((data, (row, col)), shape=(rows, cols))
-            m.check_format(full_check=True) if self.format != "coo" else None
         except ValueError as exc:
             raise TemplateError(f"{what}: invalid index arrays ({exc}); the file is damaged "
                                 "or malicious") from exc
@@ -245,8 +244,8 @@ def read_flame_pickle(path: str | Path) -> dict[str, object]:
     with open(path, "rb") as fh:
         try:
             data = _FlameUnpickler(fh, encoding="latin1").load()
-        except UnsafePickleError:
-            raise
+        except TemplateError as exc:  # refused by the unpickler: say which file
+            raise type(exc)(f"{path}: {exc}") from exc
         except Exception as exc:
             raise TemplateError(f"{path}: not a readable FLAME pickle ({exc})") from exc
     if not isinstance(data, dict):
