@@ -459,6 +459,18 @@ def test_mismatched_controlnet_is_refused_at_load(tiny_models, tmp_path, changes
     assert "does not match the UNet" in message
 
 
+def test_text_encoder_that_does_not_match_the_unet_is_refused(tiny_models, rng):
+    """A base folder whose text encoder comes from another model (hidden size != the UNet's
+    cross-attention width)."""
+    parts = sds_mod.load_components(GuidanceModels(
+        base=tiny_models["base"], vae=tiny_models["vae"], controlnet=None))
+    width = int(rng.integers(33, 64))
+    parts["text_encoder"].config.hidden_size = width
+    with pytest.raises(GuidanceUnavailable, match=rf"text encoder of .*\(hidden_size {width}\) "
+                                                  r"does not match the UNet .*dim 32"):
+        sds_mod.check_components_match(parts, GuidanceModels(base=tiny_models["base"]))
+
+
 def test_offline_message_names_models(monkeypatch, tmp_path):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     for name in ("HEW_SD_MODEL", "HEW_SD_VAE", "HEW_CONTROLNET"):
