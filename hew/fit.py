@@ -851,7 +851,12 @@ def fit_mesh(
 def _read_float_image(path: Path) -> np.ndarray:
     """[H, W, C] float32 (uint8 files scaled to [0, 1]; .npy arrays as stored)."""
     if path.suffix.lower() == ".npy":
-        a = np.load(path).astype(np.float32)
+        try:
+            a = np.load(path, allow_pickle=False).astype(np.float32)
+        except (OSError, ValueError, TypeError) as exc:
+            raise FitError(f"cannot read {path} as a numeric .npy array ({exc})") from exc
+        if a.ndim not in (2, 3):
+            raise FitError(f"{path}: an image array must be [H, W] or [H, W, C], got {a.shape}")
         return a[..., None] if a.ndim == 2 else a
     import OpenImageIO as oiio
 

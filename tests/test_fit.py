@@ -262,6 +262,18 @@ def test_image_target_refuses_black_masks_links_out_and_folders(tmp_path, rng):
         fit.load_image_target(tmp_path, resolution=24)
 
 
+def test_image_target_refuses_unreadable_npy_maps(tmp_path, rng):
+    v, f = _lumpy(1)
+    _write_image_target(tmp_path, v, f)
+    np.save(tmp_path / "pickled.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    np.save(tmp_path / "line.npy", rng.random(40))
+    for name, words in (("pickled.npy", "as a numeric .npy array"),
+                        ("line.npy", r"must be \[H, W\] or \[H, W, C\], got \(40,\)")):
+        _edit_spec(tmp_path, _set(0, "depth", name))
+        with pytest.raises(fit.FitError, match=words):
+            fit.load_image_target(tmp_path, resolution=24)
+
+
 def test_fit_images_places_and_fits_the_template(tmp_path):
     """The template (at the origin, unit size) fitted to views of a moved, scaled and deformed
     copy: the alignment finds the placement and the fit improves the silhouettes."""
