@@ -988,7 +988,6 @@ def check_image_views(ref: ReferenceViews, names: list[str], where: str) -> np.n
         raise FitError(f"{where}: the {len(ref)} views look at the subject along nearly one "
                        f"direction (less than {MIN_VIEW_SPREAD_DEGREES:g} degrees apart), so its "
                        "distance is undetermined; add views from other directions")
-    h, w = ref.resolution
     clip = torch.cat([torch.as_tensor(center, dtype=torch.float32), torch.ones(1)])
     clip = torch.einsum("kij,kjl,l->ki", ref.cameras.projection.cpu(), ref.cameras.view.cpu(),
                         clip.to(ref.cameras.view.dtype))

@@ -355,7 +355,7 @@ class HeadTemplate:
             raise TemplateError(f"{path}: {hint}: it lacks the arrays {missing}")
         try:
             return cls._from_npz_arrays(a)
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, TemplateError):
                 raise TemplateError(f"{path}: {exc}") from exc
             what = f"the entry {exc}" if isinstance(exc, KeyError) else f"a bad entry ({exc})"
