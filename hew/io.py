@@ -234,8 +234,8 @@ def read_obj(path: str | Path) -> dict:
             raise MeshError(
                 f"{path}:{lineno}: the face {lines[lineno - 1].strip()!r} refers to a {what} "
                 f"that does not exist: the file has {count} {plural} (OBJ indices start at 1; "
-                f"negative ones count back from the last {what} before the face); "
-                f"{len(bad)} triangles are affected")
+                f"negative ones count back from the last {what} before the face; "
+                f"{len(bad)} triangle{'s' if len(bad) != 1 else ''} affected)")
     texture = None
     for lib in mtllibs:
         mtl = path.with_name(lib)

@@ -100,10 +100,7 @@ def load_mesh_template(
         # Our own reader: trimesh would split vertices at UV seams and renumber them.
         from hew.io import read_image, read_obj
 
-        try:
-            obj = read_obj(path)
-        except (ValueError, IndexError) as exc:
-            raise TemplateError(f"{path}: malformed OBJ ({exc})") from exc
+        obj = read_obj(path)  # MeshError naming the file and line of a malformed one
         vertices, faces, uv, uv_faces = obj["vertices"], obj["faces"], obj["uv"], obj["uv_faces"]
         material = Material()
         if obj["texture"] is not None and Path(obj["texture"]).exists():
