@@ -784,14 +784,13 @@ def clip_views(
         if tex.ndim != 3 or tex.shape[2] < 3:
             raise MetricsInputError(f"texture must be [Ht,Wt,3], got {tex.shape}")
         tex = tex[..., :3].astype(np.float32) / (255.0 if tex.dtype == np.uint8 else 1.0)
-        uv_img = np.stack([uv_np[:, 0], 1.0 - uv_np[:, 1]], axis=1)  # row 0 = top of the image
         out["appearance"] = render.shade(
             verts,
             tri,
             cameras,
             resolution,
             mode="textured",
-            uv=torch.as_tensor(uv_img, dtype=torch.float32, device=device),
+            uv=torch.as_tensor(uv_np, dtype=torch.float32, device=device),
             uv_tri=torch.as_tensor(uv_f, dtype=torch.int32, device=device),
             tex=torch.as_tensor(np.ascontiguousarray(tex), device=device),
             **common,

@@ -409,9 +409,10 @@ def uv_region_mask(template, faces: np.ndarray, size: int, dilate: int = 2,
     faces = np.asarray(faces)
     sel = np.flatnonzero(faces) if faces.dtype == bool else faces.astype(np.int64)
     uv = torch.as_tensor(template.uv, dtype=torch.float32, device=device)
-    # texel (i, j) has its centre at uv ((j + .5) / W, (i + .5) / H); the rasterizer's pixel
-    # (j, i) at ndc ((2j + 1) / W - 1, 1 - (2i + 1) / H): x = 2u - 1, y = 1 - 2v.
-    pos = torch.stack([2 * uv[:, 0] - 1, 1 - 2 * uv[:, 1], torch.zeros_like(uv[:, 0]),
+    # texel (i, j) has its centre at uv ((j + .5) / W, 1 - (i + .5) / H) (v up, as
+    # hew.render.texture samples); the rasterizer's pixel (j, i) at ndc ((2j + 1) / W - 1,
+    # 1 - (2i + 1) / H): x = 2u - 1, y = 2v - 1.
+    pos = torch.stack([2 * uv[:, 0] - 1, 2 * uv[:, 1] - 1, torch.zeros_like(uv[:, 0]),
                        torch.ones_like(uv[:, 0])], dim=-1)[None].contiguous()
     tri = torch.as_tensor(template.uv_faces[sel], dtype=torch.int32, device=device)
     mask = render.coverage(render.rasterize(pos, tri, size))[0]

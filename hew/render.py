@@ -464,9 +464,14 @@ class _TextureFn(torch.autograd.Function):
 def texture(tex: torch.Tensor, uv: torch.Tensor, mode: str = "wrap") -> torch.Tensor:
     """Bilinear texture lookup with gradients to the texels and the coordinates.
 
-    tex: float32 [Ht, Wt, C]; uv: float32 [B, H, W, 2] (u along columns, v along rows, no
-    flip); mode: "wrap" (periodic) or "clamp" (edge texels extend). Returns [B, H, W, C]. Every
-    pixel is sampled, background included: multiply by a coverage mask.
+    tex: float32 [Ht, Wt, C], row 0 the image's top (as the image file stores it); uv: float32
+    [B, H, W, 2] in hew's one UV convention, OBJ's and Blender's: u to the right along the
+    columns, v up from the image's bottom, so (0, 0) is the bottom-left corner, (0, 1) the
+    top-left, and texel (i, j) is centred at ((j + 0.5) / Wt, 1 - (i + 0.5) / Ht). Templates,
+    ``uv_region_mask``, renders and OBJ files keep UVs in it; only the GLB writer flips v
+    (glTF's origin is the top-left). mode: "wrap" (periodic) or "clamp" (edge texels extend).
+    Returns [B, H, W, C]. Every pixel is sampled, background included: multiply by a coverage
+    mask.
     """
     if mode not in _WRAP_MODES:
         raise RenderInputError(f"mode must be one of {sorted(_WRAP_MODES)}, got {mode!r}")
@@ -779,7 +784,8 @@ class Renderer:
     def texture(
         self, tex: wp.array, uv: wp.array, mode: str = "wrap", name: str = "texture"
     ) -> wp.array:
-        """tex: array3d(float) [Ht, Wt, C]; uv: array4d(float) [B, H, W, 2] -> [B, H, W, C]."""
+        """tex: array3d(float) [Ht, Wt, C]; uv: array4d(float) [B, H, W, 2] -> [B, H, W, C]
+        (UVs with v up from the image's bottom, as :func:`texture`)."""
         if mode not in _WRAP_MODES:
             raise RenderInputError(f"mode must be one of {sorted(_WRAP_MODES)}, got {mode!r}")
         if tex.ndim != 3 or uv.ndim != 4 or uv.shape[-1] != 2:

@@ -487,10 +487,11 @@ def texture_bilinear(
     mode: int,
     out: wp.array4d(dtype=float),
 ):
-    """Bilinear lookup of a texture tex[row, col, c] at uv[b, y, x, 0:2]; u runs along columns, v
-    along rows, texel (i, j) centred at ((j + 0.5) / W, (i + 0.5) / H). ``mode``: WRAP_CLAMP (edge
-    texels extend outwards) or WRAP_REPEAT (periodic). Differentiable with respect to the texels
-    and to uv. Launch dim (B, H, W, C)."""
+    """Bilinear lookup of a texture tex[row, col, c] (row 0 = the image's top) at uv[b, y, x,
+    0:2] in the OBJ / Blender convention: u runs along columns, v up from the image's bottom
+    (v = 0 at the last row), so texel (i, j) is centred at ((j + 0.5) / W, 1 - (i + 0.5) / H).
+    ``mode``: WRAP_CLAMP (edge texels extend outwards) or WRAP_REPEAT (periodic).
+    Differentiable with respect to the texels and to uv. Launch dim (B, H, W, C)."""
     b, y, x, c = wp.tid()
     th = tex.shape[0]
     tw = tex.shape[1]
@@ -502,7 +503,7 @@ def texture_bilinear(
     # Clamping the coordinate keeps the integer conversion defined; outside [-1, n] both taps
     # land on the edge texel under clamp mode, so the value (and its gradient) is unchanged.
     fx = wp.clamp(u * float(tw) - 0.5, -1.0, float(tw))
-    fy = wp.clamp(v * float(th) - 0.5, -1.0, float(th))
+    fy = wp.clamp((1.0 - v) * float(th) - 0.5, -1.0, float(th))  # v up, rows down
     x0f = wp.floor(fx)
     y0f = wp.floor(fy)
     ax = fx - x0f

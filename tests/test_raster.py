@@ -431,7 +431,7 @@ def test_run_aggregated_adjoints_match_warp_autodiff(device, rng, batched):
 def _bilinear_ref(tex, uv, mode):
     th, tw, _ = tex.shape
     u, v = uv[..., 0].astype(np.float64), uv[..., 1].astype(np.float64)
-    x, y = u * tw - 0.5, v * th - 0.5
+    x, y = u * tw - 0.5, (1 - v) * th - 0.5  # v up from the image's bottom row
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     ax, ay = (x - x0)[..., None], (y - y0)[..., None]
 
@@ -442,6 +442,30 @@ def _bilinear_ref(tex, uv, mode):
     return (1 - ay) * ((1 - ax) * tex[r0, c0] + ax * tex[r0, c1]) + ay * (
         (1 - ax) * tex[r1, c0] + ax * tex[r1, c1]
     )
+
+
+def test_template_albedo_lands_on_its_faces(device):
+    """The built-in head rendered with its own albedo through texture() and its UVs as given
+    (hew's one UV convention, v up, is the template's and OBJ's): the lips' red lands on the
+    lips' faces, not on the chin."""
+    from hew.templates import get_template
+
+    t = get_template("makehuman")
+    lips = t.part_mask("lips")
+    verts = _t(t.vertices, device)
+    centre = t.vertices[t.faces[lips]].reshape(-1, 3).mean(0)
+    cams = orbit_cameras(0.0, 0.0, 0.25, 30.0, target=centre.astype(np.float32), near=0.01,
+                         far=1.0, device=device)
+    rast = R.rasterize(cams.clip_positions(verts), _t(t.faces, device, torch.int32), 64)
+    uv = R.interpolate(_t(t.uv, device), rast, _t(t.uv_faces, device, torch.int32))
+    albedo = R.texture(_t(t.material.texture / 255.0, device), uv, "clamp")[0].cpu().numpy()
+    face = rast[0, ..., 3].long().cpu().numpy() - 1
+    on_lips = (face >= 0) & lips[np.maximum(face, 0)]
+    elsewhere = (face >= 0) & ~on_lips
+    assert on_lips.sum() > 100 and elsewhere.sum() > 1000  # the view shows lips, chin, cheeks
+    lip_coloured = albedo[..., 1] < 0.5  # green 0.38 on the lips, 0.62 on the skin
+    assert lip_coloured[on_lips].mean() > 0.95
+    assert lip_coloured[elsewhere].mean() < 0.01
 
 
 @pytest.mark.parametrize("mode", ["wrap", "clamp"])
