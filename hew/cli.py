@@ -497,7 +497,8 @@ def _add_generate_options(p: argparse.ArgumentParser) -> None:
                    help="deformation: H = W J (jw), isotropic S, J only, vertex displacement")
     p.add_argument("--resolution", type=int, help="render size (512)")
     p.add_argument("--views-per-step", type=int, help="cameras per iteration (1)")
-    p.add_argument("--texture-size", type=int, help="albedo map size (1024)")
+    p.add_argument("--texture-size", type=int,
+                   help="albedo map size (generate: 1024; edit, texture: the source avatar's)")
     p.add_argument("--negative-prompt", help="negative prompt")
     p.add_argument("--seed", type=int)
     p.add_argument("--preview-every", type=int, help="preview grid every N steps")

@@ -77,6 +77,7 @@ CHECKPOINT_FORMAT = "hew.generate/1"
 STATE_FILE = "avatar_state.pt"
 TEMPLATE_FILE = "template.npz"
 CHECKPOINT_DIR = "checkpoints"
+DEFAULT_TEXTURE_SIZE = 1024  # a new avatar's albedo map; edit and texture keep the source's
 NUM_CONDITION_LANDMARKS = 478  # MediaPipe's refined face mesh: the pupils are 468 and 473
 
 
@@ -121,8 +122,9 @@ class GenerateConfig:
     of view), ``target_jitter`` (relative to the diagonal), ``light_angle`` (degrees from the
     camera direction).
 
-    Texture: ``texture_size`` (1024), ``lr_texture`` (Adam on the logits), ``texture_init``
-    ("gray", or "template" for the template's own albedo).
+    Texture: ``texture_size`` (None: 1024 for a new avatar, the source avatar's albedo size for
+    edit and texture), ``lr_texture`` (Adam on the logits), ``texture_init`` ("gray", or
+    "template" for the template's own albedo).
 
     Guidance: ``sds_config`` (``hew.guidance.SDSConfig`` fields, e.g. guidance_scale) and
     ``models`` (``hew.guidance.GuidanceModels`` fields: base, vae, controlnet, ...).
@@ -165,7 +167,7 @@ class GenerateConfig:
     distance_range: tuple[float, float] = (1.0, 1.2)
     target_jitter: float = 0.02
     light_angle: float = 45.0
-    texture_size: int = 1024
+    texture_size: int | None = None
     lr_texture: float = 0.01
     texture_init: str = "gray"
     sds_config: dict = field(default_factory=dict)
@@ -197,7 +199,8 @@ class GenerateConfig:
         if self.texture_init not in ("gray", "template"):
             raise GenerateError(f"texture_init must be 'gray' or 'template', got "
                                 f"{self.texture_init!r}")
-        for name in ("steps", "views_per_step", "resolution", "contour_refresh", "texture_size",
+        sizes = () if self.texture_size is None else ("texture_size",)  # None: resolved later
+        for name in ("steps", "views_per_step", "resolution", "contour_refresh", *sizes,
                      "preview_every", "preview_resolution", "checkpoint_every",
                      "keep_checkpoints", "turntable_frames", "turntable_resolution"):
             value = getattr(self, name)
@@ -461,6 +464,8 @@ class AvatarPipeline:
         from hew.model import DeformModel
         from hew.render import edge_wings
 
+        start = start or {}
+        config = _with_texture_size(config, start.get("texture"))
         self.template, self.guidance, self.config = template, guidance, config
         cfg = config
         self.device = torch_device(cfg.device)
@@ -480,7 +485,6 @@ class AvatarPipeline:
                                 dtype="float32")
             use_one_refinement_step(model)
         self.model = model
-        start = start or {}
         kw = {"device": dev, "dtype": torch.float32}
         take = {k: start[k].to(**kw).clone() for k in ("j", "w", "centroids", "offsets")
                 if start.get(k) is not None}
@@ -1122,6 +1126,15 @@ class AvatarPipeline:
         return m
 
 
+def _with_texture_size(cfg: GenerateConfig, source: torch.Tensor | None) -> GenerateConfig:
+    """``cfg`` with ``texture_size`` set: as given, else the side of the ``source`` albedo map
+    ([T, T, 3], the avatar an edit or texture run starts from), else DEFAULT_TEXTURE_SIZE."""
+    if cfg.texture_size is not None:
+        return cfg
+    size = DEFAULT_TEXTURE_SIZE if source is None else int(max(source.shape[:2]))
+    return dataclasses.replace(cfg, texture_size=size)
+
+
 def _final_losses(history: list[dict], window: int = 50) -> dict:
     """Per stage, the mean of each loss term over the last ``window`` steps of that stage."""
     out: dict = {}
@@ -1227,6 +1240,7 @@ def retexture(avatar_dir: str | Path, prompt: str, out: str | Path,
                                   mode=saved["mode"], template=saved["template"],
                                   texture_from=0.0, geometry_until=0.0)
     if from_scratch:
+        cfg = _with_texture_size(cfg, start.get("texture"))  # the source's size all the same
         start = {**start, "texture": None}
     outputs.check_output_dir(out, force, "texture run", GenerateError)
     guidance = guidance or load_guidance(cfg)
