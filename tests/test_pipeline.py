@@ -155,6 +155,183 @@ def test_texture_only_in_a_region(generated, tiny_models, template, tmp_path):
 
 
 # --------------------------------------------------------------------------------------------
+# Where the painted albedo lands in the exported files (read back by trimesh alone)
+
+RED, GREEN, BLUE = (0.9, 0.1, 0.1), (0.1, 0.9, 0.1), (0.1, 0.1, 0.9)
+# A front half-orbit; texture_ambient 1 makes the rendered colour the albedo itself.
+PAINT = {"steps": 12, "resolution": 96, "device": "cpu", "turntable": False,
+         "texture_ambient": 1.0, "azimuth_range": [-40, 40], "elevation_range": [-15, 15],
+         "lr_texture": 0.3, "preview_resolution": 32}
+PAINT_FLAGS = ["--quiet"] + [a for k, v in PAINT.items() for a in ("--set", f"{k}={json.dumps(v)}")]
+
+
+class PaintByPart:
+    """A stand-in for the guidance that pulls every rendered pixel towards RED where a face of
+    ``part`` is under it and GREEN elsewhere (the pipeline's cameras recorded as it draws them,
+    the faces under each pixel rasterized again): after a texture run the albedo holds the
+    part's colour wherever the texture op put that part, so the exports show where it went."""
+
+    def __init__(self, template, part: str):
+        self.part = torch.as_tensor(template.part_mask(part))
+        self.pipe = None
+
+    def attach(self, pipe) -> None:
+        self.pipe = pipe
+        draw = pipe.sample_cameras
+
+        def record(batch):
+            self.cameras = draw(batch)
+            return self.cameras
+
+        pipe.sample_cameras = record
+
+    def __call__(self, images, condition, azimuth, elevation, step, steps):
+        from hew import render
+
+        cams = self.cameras.to(images.device)
+        rast = render.rasterize(cams.clip_positions(self.pipe.vertices()), self.pipe.faces,
+                                images.shape[1])
+        face = rast[..., 3].long() - 1
+        target = torch.where(self.part[face.clamp_min(0)][..., None], images.new_tensor(RED),
+                             images.new_tensor(GREEN))
+        return (((images - target) ** 2) * (face >= 0)[..., None]).sum(), {}
+
+
+def paint_everything(colour):
+    """A stand-in guidance pulling every pixel towards ``colour`` (the background has no
+    gradient: only what the texture op samples on the head moves)."""
+    def guidance(images, condition, azimuth, elevation, step, steps):
+        return ((images - images.new_tensor(colour)) ** 2).sum(), {}
+    return guidance
+
+
+def _coloured(colours: np.ndarray, rgb) -> np.ndarray:
+    """[F] bool: which faces read back as ``rgb`` (the brightest channel well above the rest)."""
+    c = colours.astype(np.int64)
+    k = int(np.argmax(rgb))
+    others = np.delete(c, k, axis=1)
+    return (c[:, k] > 150) & (others.max(1) < 100)
+
+
+@pytest.fixture(scope="module")
+def painted_lips(tmp_path_factory, template):
+    """An avatar whose albedo (128², grey at first) a texture run painted RED on the lips and
+    GREEN elsewhere, as the renders saw them."""
+    cfg = P.GenerateConfig.from_preset("texture", prompt="red lips", texture_size=128, **PAINT)
+    guide = PaintByPart(template, "lips")
+    pipe = P.AvatarPipeline(template, guide, cfg)
+    guide.attach(pipe)
+    out = tmp_path_factory.mktemp("paint") / "lips"
+    pipe.run(out, progress=False)
+    return out, pipe.vertices().double().cpu().numpy()
+
+
+def test_painted_albedo_lands_on_its_faces_in_the_exports(painted_lips, template):
+    """OBJ + MTL + PNG and GLB, each read by trimesh with its own UV convention: the lips'
+    colour is on the lips' faces (the ones the renders showed), nowhere else."""
+    from uv_readback import face_colours
+
+    out, verts = painted_lips
+    lips = template.part_mask("lips")
+    for name in ("avatar.obj", "avatar.glb"):
+        colours = face_colours(out / name, verts, template.faces)
+        red, green = _coloured(colours, RED), _coloured(colours, GREEN)
+        assert red[lips].mean() > 0.5, name  # some lips faces face away from every view
+        assert red[~lips].mean() < 0.02, name
+        assert green[~lips].mean() > 0.5, name
+
+
+def test_template_texture_init_renders_on_its_faces(template):
+    """texture_init: template, rendered as the texture steps render it (the pipeline's UVs and
+    albedo through render.shade): the template's lip colour lands on the lips' pixels."""
+    from hew import render
+    from hew.cameras import orbit_cameras
+
+    cfg = P.GenerateConfig.from_preset("texture", prompt="lips", texture_size=256,
+                                       texture_init="template", **PAINT)
+    pipe = P.AvatarPipeline(template, paint_everything(BLUE), cfg)
+    lips = template.part_mask("lips")
+    centre = template.vertices[template.faces[lips]].reshape(-1, 3).mean(0)
+    cams = orbit_cameras(0.0, 0.0, 0.25, 30.0, target=centre.astype(np.float32), near=0.01,
+                         far=1.0)
+    out = render.shade(pipe.vertices(), pipe.faces, cams, 64, "textured", uv=pipe._uv(),
+                       uv_tri=pipe._uv_faces(), tex=pipe.albedo(), ambient=1.0)
+    face = out["rast"][0, ..., 3].long().numpy() - 1
+    on_lips = (face >= 0) & lips[np.maximum(face, 0)]
+    elsewhere = (face >= 0) & ~on_lips
+    assert on_lips.sum() > 100 and elsewhere.sum() > 1000
+    lip_coloured = out["image"][0, ..., 1].detach().numpy() < 0.5  # lips green 0.38, skin 0.62
+    assert lip_coloured[on_lips].mean() > 0.9
+    assert lip_coloured[elsewhere].mean() < 0.02
+
+
+def _far_in_uv(template, faces: np.ndarray, texels: float, size: int) -> np.ndarray:
+    """[F] bool: faces whose UV centroid lies more than ``texels`` texels of a ``size``² map
+    from every point of the UV triangles of ``faces`` (sampled densely): the texels a part edit
+    may touch (its triangles grown by uv_region_mask's dilation and the bilinear taps) end
+    nearer."""
+    from scipy.spatial import cKDTree
+
+    a, b = np.meshgrid(np.linspace(0, 1, 12), np.linspace(0, 1, 12))
+    keep = a + b <= 1
+    bary = np.stack([a[keep], b[keep], 1 - a[keep] - b[keep]], 1)  # [S, 3]
+    corners = template.uv[template.uv_faces[faces]]  # [P, 3, 2]
+    points = np.einsum("sk,pkd->psd", bary, corners).reshape(-1, 2)
+    centroids = template.uv[template.uv_faces].mean(1)
+    return cKDTree(points).query(centroids)[0] > texels / size
+
+
+def test_texture_parts_lands_on_the_parts_in_the_exports(painted_lips, template, tmp_path,
+                                                         monkeypatch):
+    """``hew texture --parts nose`` painting BLUE, read back from the OBJ and the GLB: blue on
+    the nose's faces, and every face away from the nose's UVs exactly as before; the source's
+    128² albedo size is kept."""
+    from uv_readback import face_colours
+
+    from hew.cli import main
+    from hew.io import read_image
+
+    src, verts = painted_lips
+    monkeypatch.setattr(P, "load_guidance", lambda cfg: paint_everything(BLUE))
+    out = tmp_path / "blue_nose"
+    assert main(["texture", str(src), "--prompt", "a blue nose", "--parts", "nose",
+                 "--out", str(out), *PAINT_FLAGS]) == 0
+    nose = template.part_mask("nose")
+    far = _far_in_uv(template, nose, 4.0, 128)
+    assert far.mean() > 0.5
+    for name in ("avatar.obj", "avatar.glb"):
+        before = face_colours(src / name, verts, template.faces)
+        after = face_colours(out / name, verts, template.faces)
+        assert _coloured(after, BLUE)[nose].mean() > 0.5, name
+        np.testing.assert_array_equal(after[far], before[far], err_msg=name)
+    assert read_image(out / "albedo.png").shape[:2] == (128, 128)
+
+
+def test_edit_and_texture_keep_the_albedo_size(painted_lips, tmp_path, monkeypatch):
+    """edit and texture keep the source avatar's albedo size (128² here, not 1024²) unless
+    --texture-size says otherwise."""
+    from hew.cli import main
+    from hew.io import read_image
+
+    src, _ = painted_lips
+    monkeypatch.setattr(P, "load_guidance", lambda cfg: paint_everything(BLUE))
+    quick = ["--steps", "1", "--resolution", "32", "--device", "cpu", "--quiet",
+             "--no-turntable", "--set", "preview_resolution=32"]
+    assert main(["edit", str(src), "--prompt", "a longer nose", "--parts", "nose",
+                 "--out", str(tmp_path / "edit"), *quick]) == 0
+    _, s0, _ = P.load_avatar(src)
+    _, s1, c1 = P.load_avatar(tmp_path / "edit")
+    assert torch.equal(s1["texture"], s0["texture"]) and c1["texture_size"] == 128
+    assert read_image(tmp_path / "edit" / "albedo.png").shape[:2] == (128, 128)
+    assert main(["texture", str(src), "--prompt", "blue", "--from-scratch",
+                 "--out", str(tmp_path / "scratch"), *quick]) == 0
+    assert read_image(tmp_path / "scratch" / "albedo.png").shape[:2] == (128, 128)
+    assert main(["texture", str(src), "--prompt", "blue", "--texture-size", "64",
+                 "--out", str(tmp_path / "given"), *quick]) == 0
+    assert read_image(tmp_path / "given" / "albedo.png").shape[:2] == (64, 64)
+
+
+# --------------------------------------------------------------------------------------------
 # Gradients, resume, NaN stop
 
 
