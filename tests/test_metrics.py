@@ -523,3 +523,41 @@ def test_eval_builtin_head_with_clip(tmp_path, capsys, tiny_clip, rng):
     assert fg.any()
     assert (geo[..., 0] - geo[..., 2]).abs()[fg].max() < 1e-5
     assert (app[..., 0] - app[..., 2]).abs()[fg].mean() > 0.02
+
+
+def test_appearance_views_put_the_albedo_on_its_faces(tmp_path):
+    """hew eval's appearance renders of an exported OBJ (its loader, then clip_views): the
+    built-in head's lip colour lands on the lips' pixels (UVs in hew's one convention, v up)."""
+    from hew.cameras import orbit_cameras
+    from hew.cli import _load_eval_mesh
+    from hew.io import write_obj
+    from hew.render import rasterize
+    from hew.templates import get_template
+
+    t = get_template("makehuman")
+    write_obj(t, tmp_path / "head.obj", texture_name="albedo.png")
+    mesh = _load_eval_mesh(str(tmp_path / "head.obj"))
+    res, fov, elevation = 192, 40.0, 10.0
+    images = metrics.clip_views(mesh["vertices"], mesh["faces"], views=1, resolution=res,
+                                uv=mesh["uv"], uv_faces=mesh["uv_faces"],
+                                texture=mesh["texture"], elevation=elevation, fov=fov,
+                                device="cpu")
+    # the same camera as clip_views' (its docstring), to know the face under each pixel
+    v = t.vertices
+    centre = (v.min(0) + v.max(0)) / 2
+    bound = float(np.linalg.norm(v - centre, axis=1).max())
+    radius = bound / np.sin(np.radians(fov) / 2) * 1.05
+    cams = orbit_cameras(0.0, elevation, radius, fov, target=centre.astype(np.float32),
+                         near=max(radius - 1.5 * bound, radius * 1e-3), far=radius + 1.5 * bound)
+    rast = rasterize(cams.clip_positions(torch.as_tensor(v, dtype=torch.float32)),
+                     torch.as_tensor(t.faces, dtype=torch.int32), res)
+    face = rast[0, ..., 3].long().numpy() - 1
+    lips = t.part_mask("lips")
+    on_lips = (face >= 0) & lips[np.maximum(face, 0)]
+    elsewhere = (face >= 0) & ~on_lips
+    assert on_lips.sum() > 30 and elsewhere.sum() > 3000
+    img = images["appearance"][0].numpy()
+    # green / red: 0.54 on the lips, 0.78 on the skin, whatever the light
+    lip_coloured = img[..., 1] / np.maximum(img[..., 0], 1e-3) < 0.65
+    assert lip_coloured[on_lips].mean() > 0.8
+    assert lip_coloured[elsewhere].mean() < 0.02
