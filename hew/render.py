@@ -31,8 +31,7 @@ Conventions:
 - Depth test: the smallest ``z/w`` in ``[-1, 1]`` wins; equal (quantised) depths go to the
   lowest triangle id. A pixel centre exactly on an edge belongs to the triangle on its ``+x``
   side (``+y`` side, towards row 0, for horizontal edges); shared edges are watertight.
-- Texture coordinates: u along columns, v along rows (v = 0 is row 0), texel centres at
-  ``(j + 0.5)/W, (i + 0.5)/H``; no flip is applied (as nvdiffrast).
+- Texture coordinates: OBJ's convention, v up from the image's bottom (see :func:`texture`).
 - All triangles are drawn (no back-face culling); antialias needs a welded mesh (duplicated
   vertices make every edge a silhouette). Triangles crossing the eye plane are handled by
   homogeneous rasterization (no geometric clipping) but scan the whole image.
