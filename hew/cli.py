@@ -296,7 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    import hew.device  # noqa: F401  (sets Warp's log level before any kernel module loads)
+    if getattr(args, "uses_warp", True):  # hew view runs no kernel: skip Warp's import time
+        import hew.device  # noqa: F401  (sets Warp's log level before any kernel module loads)
     if args.command is None:
         parser.print_help()
         return 2
@@ -728,6 +729,40 @@ def _run_bench(args: argparse.Namespace) -> int:
         Path(args.out).write_text(text + "\n")
     print(text if args.json else format_table(report))
     return 0
+
+
+# ---- hew view -------------------------------------------------------------------------------
+
+
+@_command("view", "Look at runs or meshes side by side in the browser (viser), blendshapes live.")
+def _add_view(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sources", nargs="+", metavar="DIR_OR_MESH",
+                   help="run folders (hew demo / fit / generate --out; a running one refreshes) "
+                   "or mesh files (.glb with morph targets, .obj, .ply, ...)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (127.0.0.1: this machine only; 0.0.0.0 shares it)")
+    p.add_argument("--port", type=int, default=8080, help="port (8080)")
+    p.set_defaults(run=_run_view, uses_warp=False)
+
+
+def _run_view(args: argparse.Namespace) -> int:
+    import time
+
+    from hew.view import Viewer, load_source
+
+    sources = [load_source(s) for s in args.sources]
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"hew view: warning: serving on {args.host}: anyone who can reach this machine "
+              "can see these avatars", file=sys.stderr)
+    viewer = Viewer(sources, host=args.host, port=args.port)
+    print(f"hew view: {viewer.url} (Ctrl-C to stop)", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        return 130  # the shell's code for Ctrl-C, without a traceback
+    finally:
+        viewer.stop()
 
 
 if __name__ == "__main__":

@@ -1,0 +1,601 @@
+"""``hew view``: a local web viewer of runs and meshes, on viser (its three.js client ships in
+its wheel, so it works offline).
+
+A *source* is a run folder as ``hew demo`` / ``hew fit`` / ``hew generate`` write it
+(``avatar.glb`` or ``avatar.obj``, ``albedo.png``, ``landmarks.json``, ``parts.json``,
+``metrics.json``; a run still being written lacks ``metrics.json``, or lives in
+``<out>.partial``) or a bare mesh file (``.glb`` with its ``<stem>.landmarks.json`` and
+``<stem>.parts.json`` beside it as ``hew template --out`` writes them, ``.obj``, or anything
+trimesh reads). Each source is loaded into a :class:`ViewMesh` on glTF vertices (split where the
+UVs are); the viewer shows them side by side, and the blendshape sliders deform them live by
+sending a fresh GLB of the posed mesh (positions and normals change, the texture PNG is encoded
+once).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "ViewError",
+    "ViewMesh",
+    "RunProgress",
+    "load_source",
+    "run_progress",
+    "posed_vertices",
+    "vertex_normals",
+    "mesh_glb",
+    "Viewer",
+]
+
+FINISHED_MARKER = "metrics.json"
+"""``hew.outputs.FINISHED_MARKER`` (a test keeps them equal): not imported from there, because
+hew.outputs imports torch, seconds that ``hew view`` does not need to open."""
+
+PARTIAL_SUFFIX = ".partial"
+"""A run being written lives in ``<out>.partial`` and is renamed to ``<out>`` at its end."""
+
+# Part colours (RGB, 0-255): distinct, readable on the grey background.
+PART_COLOURS = np.array([
+    [230, 159, 0], [86, 180, 233], [0, 158, 115], [240, 228, 66], [0, 114, 178],
+    [213, 94, 0], [204, 121, 167], [150, 150, 150], [120, 70, 20], [160, 220, 120],
+], dtype=np.uint8)  # fmt: skip
+
+
+class ViewError(ValueError):
+    """A source that cannot be shown: names the path, what is wrong and what to give instead."""
+
+
+@dataclasses.dataclass
+class ViewMesh:
+    """One source on glTF vertices (N of them, split at UV seams; ``vertex_ids`` maps each to
+    the mesh's own vertex, so normals and landmarks are computed on the welded mesh).
+
+    vertices [N,3] float32, faces [F,3] int32 (the exported triangle order, as parts.json
+    indexes it), uv [N,2] float32 in glTF's convention (v down) or None, texture_png the
+    albedo's PNG bytes or None, blendshapes [K,N,3] float32 offsets named by
+    ``blendshape_names``, part_of_face [F] int or None, landmarks: (vertex ids [L,k] into the
+    welded mesh, weights [L,k]) or None, animation: (times [T], weights [T,K]) from a glTF
+    animation of the morph weights, or None."""
+
+    name: str
+    path: Path
+    vertices: np.ndarray
+    faces: np.ndarray
+    vertex_ids: np.ndarray
+    uv: np.ndarray | None = None
+    texture_png: bytes | None = None
+    blendshape_names: list[str] = dataclasses.field(default_factory=list)
+    blendshapes: np.ndarray | None = None
+    part_names: list[str] = dataclasses.field(default_factory=list)
+    part_of_face: np.ndarray | None = None
+    landmarks: tuple[np.ndarray, np.ndarray] | None = None
+    metrics: dict | None = None
+    animation: tuple[np.ndarray, np.ndarray] | None = None
+    run_folder: Path | None = None
+
+
+@dataclasses.dataclass
+class RunProgress:
+    """What a run folder shows of its progress: finished (``metrics.json`` written), its newest
+    preview image, and the loss terms of its newest checkpoint (a list of per-step dicts)."""
+
+    folder: Path
+    finished: bool
+    preview: Path | None
+    losses: list[dict]
+
+
+# ---- loading -------------------------------------------------------------------------------
+
+
+def _glb_mesh(path: Path) -> dict:
+    from hew.io import glb_accessor, read_glb
+
+    try:
+        gltf, blob = read_glb(path)
+    except (ValueError, OSError) as exc:
+        raise ViewError(f"{path}: cannot read the GLB ({exc}); give a GLB that hew or another "
+                        "glTF 2.0 exporter wrote") from exc
+    try:
+        prim = gltf["meshes"][0]["primitives"][0]
+        attr = prim["attributes"]
+        vertices = glb_accessor(gltf, blob, attr["POSITION"]).astype(np.float32)
+        faces = glb_accessor(gltf, blob, prim["indices"]).reshape(-1, 3).astype(np.int32)
+    except (KeyError, IndexError) as exc:
+        raise ViewError(f"{path}: the GLB has no indexed triangle mesh in meshes[0] "
+                        f"(missing {exc}); export it with indices") from exc
+    out: dict = {"vertices": vertices, "faces": faces}
+    out["vertex_ids"] = (glb_accessor(gltf, blob, attr["_HEW_VERTEX"])[:, 0].astype(np.int64)
+                         if "_HEW_VERTEX" in attr else np.arange(len(vertices)))
+    if "TEXCOORD_0" in attr:
+        out["uv"] = glb_accessor(gltf, blob, attr["TEXCOORD_0"]).astype(np.float32)
+    material = (gltf.get("materials") or [{}])[prim.get("material", 0)]
+    tex = material.get("pbrMetallicRoughness", {}).get("baseColorTexture")
+    if tex is not None and "uv" in out:
+        image = gltf["images"][gltf["textures"][tex["index"]]["source"]]
+        view = gltf["bufferViews"][image["bufferView"]]
+        start = view.get("byteOffset", 0)
+        out["texture_png"] = bytes(blob[start:start + view["byteLength"]])
+    targets = prim.get("targets") or []
+    if targets:
+        names = gltf["meshes"][0].get("extras", {}).get("targetNames") or \
+            [f"target{k}" for k in range(len(targets))]
+        out["blendshape_names"] = list(names)
+        out["blendshapes"] = np.stack(
+            [glb_accessor(gltf, blob, t["POSITION"]) for t in targets]).astype(np.float32)
+        out["animation"] = _glb_morph_animation(gltf, blob, len(targets))
+    return out
+
+
+def _glb_morph_animation(gltf: dict, blob: bytes, num_targets: int):
+    """The first glTF animation's morph-weight channel of node 0 as (times [T], weights [T,K]),
+    or None. Only reads the standard glTF layout; ``hew animate`` writes it."""
+    from hew.io import glb_accessor
+
+    for anim in gltf.get("animations") or []:
+        for channel in anim.get("channels", []):
+            target = channel.get("target", {})
+            if target.get("path") == "weights" and target.get("node", 0) == 0:
+                sampler = anim["samplers"][channel["sampler"]]
+                times = glb_accessor(gltf, blob, sampler["input"])[:, 0].astype(np.float64)
+                weights = glb_accessor(gltf, blob, sampler["output"]).reshape(-1)
+                if sampler.get("interpolation") == "CUBICSPLINE":
+                    weights = weights.reshape(len(times), 3, num_targets)[:, 1]
+                return times, weights.reshape(len(times), num_targets).astype(np.float32)
+    return None
+
+
+def _obj_mesh(path: Path) -> dict:
+    from hew.io import read_obj
+
+    data = read_obj(path)
+    v, f = np.asarray(data["vertices"], np.float32), np.asarray(data["faces"], np.int64)
+    out: dict = {"vertices": v, "faces": f.astype(np.int32), "vertex_ids": np.arange(len(v))}
+    uv, uv_faces = data.get("uv"), data.get("uv_faces")
+    if uv is not None and uv_faces is not None:
+        # split at UV seams as the GLB writer does; glTF's v runs down the image
+        pairs = np.stack([f.reshape(-1), np.asarray(uv_faces, np.int64).reshape(-1)], 1)
+        unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
+        uvs = np.asarray(uv, np.float32)[unique[:, 1]]
+        out.update(vertices=v[unique[:, 0]], faces=inverse.reshape(-1, 3).astype(np.int32),
+                   vertex_ids=unique[:, 0], uv=np.stack([uvs[:, 0], 1 - uvs[:, 1]], 1))
+        texture = data.get("texture") or (path.parent / "albedo.png")
+        if Path(texture).is_file():
+            out["texture_png"] = Path(texture).read_bytes()
+    return out
+
+
+def _other_mesh(path: Path) -> dict:
+    import trimesh
+
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many types for foreign files
+        raise ViewError(f"{path}: cannot read it as a mesh ({exc}); give a .glb, .obj, .ply, "
+                        ".off or .stl file or a run folder") from exc
+    v = np.asarray(mesh.vertices, np.float32)
+    return {"vertices": v, "faces": np.asarray(mesh.faces, np.int32),
+            "vertex_ids": np.arange(len(v))}
+
+
+def _side_json(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (ValueError, OSError) as exc:
+        raise ViewError(f"{path}: not readable JSON ({exc}); rewrite it or remove it") from exc
+
+
+def _run_mesh_file(folder: Path) -> Path | None:
+    for name in ("avatar.glb", "avatar.obj"):
+        if (folder / name).is_file():
+            return folder / name
+    return None
+
+
+def resolve_run_folder(path: str | Path) -> Path:
+    """The folder to read for run ``path``: ``path`` itself, or ``<path>.partial`` while the
+    run is being written there."""
+    path = Path(path).expanduser()
+    partial = path.with_name(path.name + PARTIAL_SUFFIX)
+    if not path.exists() and partial.is_dir():
+        return partial
+    return path
+
+
+def load_source(path: str | Path) -> ViewMesh:
+    """A run folder or mesh file as a :class:`ViewMesh`; ViewError says what is missing."""
+    given = Path(path).expanduser()
+    path = resolve_run_folder(given)
+    if not path.exists():
+        raise ViewError(f"no run folder or mesh file at {given}")
+    folder = None
+    if path.is_dir():
+        folder = path
+        mesh_file = _run_mesh_file(path)
+        if mesh_file is None:
+            raise ViewError(f"{path} holds no avatar.glb or avatar.obj yet; give a finished or "
+                            "running hew run folder, or a mesh file")
+        landmarks_file, parts_file = path / "landmarks.json", path / "parts.json"
+    else:
+        mesh_file = path
+        stem = path.with_suffix("")
+        landmarks_file = stem.with_name(stem.name + ".landmarks.json")
+        parts_file = stem.with_name(stem.name + ".parts.json")
+    suffix = mesh_file.suffix.lower()
+    data = (_glb_mesh if suffix == ".glb" else _obj_mesh if suffix == ".obj" else _other_mesh)(
+        mesh_file)
+    mesh = ViewMesh(name=given.name, path=mesh_file, run_folder=folder, **data)
+    if len(mesh.faces) == 0 or mesh.faces.max() >= len(mesh.vertices):
+        raise ViewError(f"{mesh_file}: no triangles, or triangles index missing vertices")
+    welded = int(mesh.vertex_ids.max()) + 1
+    parts = _side_json(parts_file)
+    if parts is not None:
+        pof = np.asarray(parts.get("part_of_face", []), np.int64)
+        if len(pof) != len(mesh.faces):
+            raise ViewError(f"{parts_file}: part_of_face has {len(pof)} entries for "
+                            f"{len(mesh.faces)} triangles in {mesh_file.name}; it belongs to "
+                            "another mesh: remove it or export both again")
+        mesh.part_names, mesh.part_of_face = list(parts.get("part_names", [])), pof
+    lm = _side_json(landmarks_file)
+    if lm is not None and "vertex_ids" in lm:
+        ids, w = np.asarray(lm["vertex_ids"], np.int64), np.asarray(lm["vertex_weights"])
+        if ids.size and ids.max() >= welded:
+            raise ViewError(f"{landmarks_file}: vertex_ids reach {ids.max()}, past the "
+                            f"{welded} vertices of {mesh_file.name}; it belongs to another mesh")
+        mesh.landmarks = (ids, w)
+    if folder is not None:
+        mesh.metrics = _side_json(folder / FINISHED_MARKER)
+    return mesh
+
+
+def run_progress(folder: str | Path) -> RunProgress:
+    """The newest preview (``previews/step_*.png``, else ``preview.png``) and the loss history
+    of the newest checkpoint (``checkpoints/step_*.pt``) of a run folder."""
+    folder = resolve_run_folder(folder)
+    previews = sorted((folder / "previews").glob("step_*.png")) if folder.is_dir() else []
+    preview = previews[-1] if previews else (folder / "preview.png"
+                                             if (folder / "preview.png").is_file() else None)
+    losses: list[dict] = []
+    checkpoints = sorted((folder / "checkpoints").glob("step_*.pt")) if folder.is_dir() else []
+    if checkpoints:
+        from hew.outputs import OutputError, load_checkpoint
+
+        try:
+            losses = list(load_checkpoint(checkpoints[-1]).get("history", []))
+        except OutputError:
+            losses = []  # being replaced right now: the next refresh reads it
+    return RunProgress(folder, (folder / FINISHED_MARKER).is_file(), preview, losses)
+
+
+# ---- posing and the GLB sent to the client -------------------------------------------------
+
+
+def posed_vertices(mesh: ViewMesh, weights: np.ndarray) -> np.ndarray:
+    """Vertices [N,3] with blendshape ``weights`` [K] applied (linear blend, as glTF does)."""
+    if mesh.blendshapes is None or not np.any(weights):
+        return mesh.vertices
+    out = mesh.vertices.copy()
+    # axpy per active shape: no BLAS call, whose threads contend on a loaded machine (a
+    # tensordot of one shape took 20 ms on the 2-core CPU, this loop well under 1 ms)
+    for k in np.flatnonzero(weights):
+        out += np.float32(weights[k]) * mesh.blendshapes[k]
+    return out
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, vertex_ids: np.ndarray
+                   ) -> np.ndarray:
+    """Area-weighted unit normals [N,3] of glTF vertices, summed over the welded mesh (the
+    ``vertex_ids`` [N]) so that UV seams do not show as creases."""
+    welded = int(vertex_ids.max()) + 1
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    corner = vertex_ids[faces].reshape(-1)
+    n = np.stack([np.bincount(corner, np.repeat(fn[:, c], 3), welded) for c in range(3)], 1)
+    n = n[vertex_ids]
+    return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)).astype(np.float32)
+
+
+def mesh_glb(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
+             uv: np.ndarray | None = None, texture_png: bytes | None = None,
+             colours: np.ndarray | None = None) -> bytes:
+    """A minimal GLB of one triangle mesh: positions [N,3], normals [N,3], optionally UVs [N,2]
+    (glTF convention) with a base-colour PNG, or vertex colours [N,3] uint8."""
+    from hew.io import _GlbBuilder
+
+    g = _GlbBuilder()
+    attributes = {"POSITION": g.accessor(np.asarray(vertices, np.float32), "VEC3", bounds=True),
+                  "NORMAL": g.accessor(np.asarray(normals, np.float32), "VEC3")}
+    pbr: dict = {"baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0,
+                 "roughnessFactor": 0.8}
+    gltf: dict = {"asset": {"version": "2.0", "generator": "hew view"}, "scene": 0,
+                  "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}]}
+    if colours is not None:
+        # normalised unsigned bytes: three.js reads them as sRGB-free linear colours
+        attributes["COLOR_0"] = g.accessor(np.asarray(colours, np.uint8), "VEC3")
+        g.accessors[-1]["normalized"] = True
+    elif uv is not None and texture_png is not None:
+        attributes["TEXCOORD_0"] = g.accessor(np.asarray(uv, np.float32), "VEC2")
+        gltf["images"] = [{"bufferView": g.view(texture_png), "mimeType": "image/png"}]
+        gltf["samplers"] = [{"magFilter": 9729, "minFilter": 9987}]
+        gltf["textures"] = [{"sampler": 0, "source": 0}]
+        pbr["baseColorTexture"] = {"index": 0}
+    indices = g.accessor(np.asarray(faces, np.uint32).reshape(-1), "SCALAR", target=34963)
+    gltf["meshes"] = [{"primitives": [{"attributes": attributes, "indices": indices,
+                                       "material": 0, "mode": 4}]}]
+    gltf["materials"] = [{"pbrMetallicRoughness": pbr, "doubleSided": True}]
+    while len(g.blob) % 4:
+        g.blob.append(0)
+    gltf.update(bufferViews=g.views, accessors=g.accessors, buffers=[{"byteLength": len(g.blob)}])
+    js = json.dumps(gltf, separators=(",", ":")).encode()
+    js += b" " * ((4 - len(js) % 4) % 4)
+    import struct
+
+    return b"".join([struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(js) + 8 + len(g.blob)),
+                     struct.pack("<I4s", len(js), b"JSON"), js,
+                     struct.pack("<I4s", len(g.blob), b"BIN\x00"), bytes(g.blob)])
+
+
+def vertex_part_colours(mesh: ViewMesh) -> np.ndarray:
+    """[N,3] uint8: each vertex coloured by the part of the last face that uses it."""
+    colours = np.full((len(mesh.vertices), 3), 200, np.uint8)
+    if mesh.part_of_face is not None:
+        colours[mesh.faces.reshape(-1)] = PART_COLOURS[np.repeat(mesh.part_of_face, 3)
+                                                       % len(PART_COLOURS)]
+    return colours
+
+
+def landmark_positions(mesh: ViewMesh, vertices: np.ndarray) -> np.ndarray | None:
+    """[L,3] landmark positions on posed glTF ``vertices`` (weights on the welded mesh)."""
+    if mesh.landmarks is None:
+        return None
+    welded = np.zeros((int(mesh.vertex_ids.max()) + 1, 3), np.float32)
+    welded[mesh.vertex_ids] = vertices
+    ids, w = mesh.landmarks
+    return np.einsum("lk,lkc->lc", w, welded[ids]).astype(np.float32)
+
+
+# ---- the viewer ----------------------------------------------------------------------------
+
+
+def _flat_scalars(d: dict, prefix: str = "") -> list[tuple[str, object]]:
+    rows: list[tuple[str, object]] = []
+    for key, value in d.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            rows += _flat_scalars(value, name + ".")
+        elif isinstance(value, (int, float, str, bool)) or value is None:
+            rows.append((name, value))
+    return rows
+
+
+def metrics_markdown(metrics: dict | None) -> str:
+    """The run's metrics.json as a Markdown table of its scalar entries."""
+    if not metrics:
+        return "*no metrics.json (a bare mesh, or a run still being written)*"
+    rows = [f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |"
+            for k, v in _flat_scalars(metrics)]
+    return "| metric | value |\n| --- | --- |\n" + "\n".join(rows)
+
+
+def _losses_markdown(progress: RunProgress) -> str:
+    state = "finished" if progress.finished else "running"
+    if not progress.losses:
+        return f"**{state}**: no checkpoint with losses yet"
+    last = progress.losses[-1]
+    terms = ", ".join(f"{k} {v:.4g}" for k, v in last.items() if isinstance(v, float))
+    return f"**{state}**, step {len(progress.losses)}: {terms}"
+
+
+class Viewer:
+    """The viser server with every source side by side along x, a GUI folder per source
+    (display mode, wireframe, landmarks, metrics, progress of a running run) and one slider per
+    blendshape name shared by the sources that have it."""
+
+    def __init__(self, sources: list[ViewMesh], host: str = "127.0.0.1", port: int = 8080,
+                 refresh_seconds: float = 2.0) -> None:
+        try:
+            import viser
+        except ImportError as exc:
+            raise ViewError("hew view needs viser: pip install -e \".[view]\" (or "
+                            "pip install viser)") from exc
+        self.sources = sources
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server.scene.set_up_direction("+y")
+        self.mode = "texture"
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.refresh_seconds = refresh_seconds
+        self.names = list(dict.fromkeys(n for s in sources for n in s.blendshape_names))
+        self.weights = np.zeros(len(self.names), np.float32)
+        self._handles: list[dict] = []
+        self._place_sources()
+        self._build_gui()
+        for i in range(len(sources)):
+            self._add_source(i)
+        self.update_all()
+        self._watcher = threading.Thread(target=self._watch, daemon=True)
+        self._watcher.start()
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+
+    def _place_sources(self) -> None:
+        # side by side along x with a gap of a tenth of the widest; the camera frames them all
+        lo = [s.vertices.min(0) for s in self.sources]
+        hi = [s.vertices.max(0) for s in self.sources]
+        width = max(float((h - low)[0]) for low, h in zip(lo, hi, strict=True))
+        self.offsets, x = [], 0.0
+        for low, h in zip(lo, hi, strict=True):
+            centre = (low + h) / 2
+            self.offsets.append(np.array([x - centre[0], -centre[1], -centre[2]], np.float32))
+            x += 1.1 * width
+        self.extent = max(float(np.max(h - low)) for low, h in zip(lo, hi, strict=True))
+        mid = (x - 1.1 * width) / 2
+        cam = self.server.initial_camera
+        cam.look_at = (mid, 0.0, 0.0)
+        cam.position = (mid, 0.05 * self.extent, 1.4 * self.extent + 0.5 * x)
+        cam.fov = np.deg2rad(50.0)
+
+    def _build_gui(self) -> None:
+        gui = self.server.gui
+        self.mode_handle = gui.add_dropdown("display", ("texture", "normals", "parts", "grey"),
+                                            initial_value="texture")
+        self.wire_handle = gui.add_checkbox("wireframe", False)
+        self.landmark_handle = gui.add_checkbox("landmarks", True)
+        self.mode_handle.on_update(lambda _: self.update_all(geometry=False))
+        self.wire_handle.on_update(lambda _: self.update_all())
+        self.landmark_handle.on_update(lambda _: self.update_all())
+        self.sliders = {}
+        if self.names:
+            reset = gui.add_button("reset blendshapes")
+            reset.on_click(lambda _: self._reset())
+            self._add_animation_hook()
+            with gui.add_folder("blendshapes"):
+                for k, name in enumerate(self.names):
+                    slider = gui.add_slider(name, 0.0, 1.0, 0.01, 0.0)
+                    slider.on_update(lambda event, k=k: self.set_weight(k, event.target.value))
+                    self.sliders[name] = slider
+
+    def _add_animation_hook(self) -> None:
+        """Play a glTF morph-weight animation a source carries (``hew animate``'s GLB)."""
+        animated = [s for s in self.sources if s.animation is not None]
+        if not animated:
+            return
+        times, frames = animated[0].animation
+        names = animated[0].blendshape_names
+        columns = [self.names.index(n) for n in names]
+        play = self.server.gui.add_checkbox("play animation", False)
+
+        def player() -> None:
+            start = time.perf_counter()
+            while play.value and not self._stop.is_set():
+                t = (time.perf_counter() - start) % max(float(times[-1]), 1e-3)
+                frame = min(int(np.searchsorted(times, t)), len(times) - 1)
+                self.weights[:] = 0
+                self.weights[columns] = frames[frame]
+                self.update_all()
+                time.sleep(1 / 30)
+
+        play.on_update(lambda _: play.value and threading.Thread(target=player,
+                                                                 daemon=True).start())
+
+    def _add_source(self, i: int) -> None:
+        s, gui = self.sources[i], self.server.gui
+        handles: dict = {"glb_key": None}
+        with gui.add_folder(f"{i}: {s.name}", expand_by_default=i == 0):
+            handles["metrics"] = gui.add_markdown(metrics_markdown(s.metrics))
+            if s.run_folder is not None:
+                progress = run_progress(s.run_folder)
+                handles["progress"] = gui.add_markdown(_losses_markdown(progress))
+                handles["preview"] = None
+                handles["preview_path"] = None
+                handles["finished"] = progress.finished
+                self._show_preview(handles, progress)
+        self._handles.append(handles)
+
+    def _show_preview(self, handles: dict, progress: RunProgress) -> None:
+        if progress.preview is None or progress.preview == handles["preview_path"]:
+            return
+        from hew.io import read_image
+
+        image = read_image(progress.preview)
+        if handles["preview"] is None:
+            handles["preview"] = self.server.gui.add_image(image, label="newest preview")
+        else:
+            handles["preview"].image = image
+        handles["preview_path"] = progress.preview
+
+    def _reset(self) -> None:
+        with self.server.atomic():
+            for slider in self.sliders.values():
+                slider.value = 0.0
+        self.weights[:] = 0
+        self.update_all()
+
+    def set_weight(self, k: int, value: float) -> None:
+        self.weights[k] = value
+        self.update_all()
+
+    def update_all(self, geometry: bool = True) -> None:
+        """Send every source posed with the current weights in the current display mode."""
+        with self._lock, self.server.atomic():  # one batch of messages per change
+            for i in range(len(self.sources)):
+                self._update_source(i)
+
+    def _update_source(self, i: int) -> None:
+        s, h, scene = self.sources[i], self._handles[i], self.server.scene
+        weights = np.array([self.weights[self.names.index(n)] for n in s.blendshape_names],
+                           np.float32)
+        v = posed_vertices(s, weights)
+        n = vertex_normals(v, s.faces, s.vertex_ids)
+        mode = self.mode_handle.value
+        colours = None
+        if mode == "normals":
+            colours = np.round((n + 1) * 127.5).astype(np.uint8)
+        elif mode == "parts":
+            colours = vertex_part_colours(s)
+        elif mode == "grey" or s.texture_png is None:
+            colours = np.full((len(v), 3), 200, np.uint8)
+        data = mesh_glb(v, s.faces, n, uv=s.uv, texture_png=s.texture_png, colours=colours)
+        name, position = f"/source{i}/mesh", tuple(self.offsets[i])
+        if h.get("mesh") is None:
+            h["mesh"] = scene.add_glb(name, data, position=position)
+        else:
+            h["mesh"].glb_data = data
+        if self.wire_handle.value:
+            if h.get("wire") is None:
+                h["wire"] = scene.add_mesh_simple(f"/source{i}/wire", v, s.faces,
+                                                  color=(20, 20, 20), wireframe=True,
+                                                  position=position)
+            else:
+                h["wire"].vertices = v
+        elif h.get("wire") is not None:
+            h["wire"].remove()
+            h["wire"] = None
+        lm = landmark_positions(s, v) if self.landmark_handle.value else None
+        if lm is not None:
+            if h.get("landmarks") is None:
+                h["landmarks"] = scene.add_point_cloud(
+                    f"/source{i}/landmarks", lm, colors=(255, 30, 30),
+                    point_size=0.006 * self.extent, point_shape="circle", position=position)
+            else:
+                h["landmarks"].points = lm
+        elif h.get("landmarks") is not None:
+            h["landmarks"].remove()
+            h["landmarks"] = None
+
+    def _watch(self) -> None:
+        """Refresh the running runs: newest preview, losses, and the mesh once finished."""
+        while not self._stop.wait(self.refresh_seconds):
+            for i, s in enumerate(self.sources):
+                h = self._handles[i]
+                if s.run_folder is None or h.get("finished"):
+                    continue
+                progress = run_progress(Path(str(s.run_folder).removesuffix(PARTIAL_SUFFIX)))
+                h["progress"].content = _losses_markdown(progress)
+                self._show_preview(h, progress)
+                if progress.finished:
+                    h["finished"] = True
+                    try:
+                        fresh = load_source(progress.folder)
+                    except ViewError:
+                        continue  # the files are being moved: the next refresh reads them
+                    if fresh.blendshape_names == s.blendshape_names:
+                        fresh.name = s.name
+                        self.sources[i] = fresh
+                        h["metrics"].content = metrics_markdown(fresh.metrics)
+                        self.update_all()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.server.stop()
