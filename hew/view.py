@@ -440,11 +440,14 @@ class Viewer:
             self.offsets.append(np.array([x - centre[0], -centre[1], -centre[2]], np.float32))
             x += 1.1 * width
         self.extent = max(float(np.max(h - low)) for low, h in zip(lo, hi, strict=True))
-        mid = (x - 1.1 * width) / 2
+        mid, span = (x - 1.1 * width) / 2, max(self.extent, x)
+        # from the front (+z), far enough that the row fills about 3/4 of the view's height
+        self.camera_fov = float(np.deg2rad(40.0))
+        self.camera_look_at = np.array([mid, 0.0, 0.0])
+        self.camera_position = np.array([mid, 0.0, 0.7 * span / np.tan(self.camera_fov / 2)])
         cam = self.server.initial_camera
-        cam.look_at = (mid, 0.0, 0.0)
-        cam.position = (mid, 0.05 * self.extent, 1.4 * self.extent + 0.5 * x)
-        cam.fov = np.deg2rad(50.0)
+        cam.look_at, cam.position = tuple(self.camera_look_at), tuple(self.camera_position)
+        cam.fov = self.camera_fov
 
     def _build_gui(self) -> None:
         gui = self.server.gui

@@ -1,0 +1,309 @@
+"""hew view: reading run folders and meshes, posing, the GLB sent to the browser, the command
+line, and the page itself in a headless Chromium (skipped only where none is installed)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from hew import view as V
+from hew.io import _GlbBuilder, export_template, write_image
+from hew.templates import get_template
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def head_glb(tmp_path_factory) -> Path:
+    """The built-in head exported as hew template --out writes it (GLB + side JSON files)."""
+    path = tmp_path_factory.mktemp("head") / "head.glb"
+    export_template(get_template("makehuman"), path)
+    return path
+
+
+def test_finished_marker_is_the_outputs_one():
+    from hew.outputs import FINISHED_MARKER
+
+    assert V.FINISHED_MARKER == FINISHED_MARKER
+
+
+def test_glb_source_poses_as_its_morph_targets(head_glb, rng):
+    template = get_template("makehuman")
+    mesh = V.load_source(head_glb)
+    assert mesh.blendshape_names == list(template.blendshapes)
+    assert mesh.texture_png is not None and mesh.part_of_face is not None
+    assert mesh.landmarks is not None and len(mesh.faces) == template.num_faces
+    # glTF vertices map back to the template's: posing by random weights is the template's
+    # blend of the same shapes, on the same vertices
+    weights = rng.uniform(0.0, 1.0, len(mesh.blendshape_names)).astype(np.float32)
+    weights[rng.uniform(size=len(weights)) < 0.5] = 0.0
+    expect = template.vertices + sum(w * template.blendshapes[n]
+                                     for n, w in zip(mesh.blendshape_names, weights, strict=True))
+    np.testing.assert_allclose(V.posed_vertices(mesh, weights), expect[mesh.vertex_ids],
+                               atol=1e-5)
+    lm = V.landmark_positions(mesh, mesh.vertices)
+    np.testing.assert_allclose(lm, template.landmarks.positions(template.vertices,
+                                                                template.faces), atol=1e-5)
+
+
+def test_vertex_normals_are_welded_area_weighted(head_glb, rng):
+    mesh = V.load_source(head_glb)
+    # moved per welded vertex: seam copies stay together, as posing keeps them
+    noise = rng.normal(0, 1e-3, (mesh.vertex_ids.max() + 1, 3)).astype(np.float32)
+    v = mesh.vertices + noise[mesh.vertex_ids]
+    n = V.vertex_normals(v, mesh.faces, mesh.vertex_ids)
+    # reference: area-weighted normals on the welded mesh, by np.add.at
+    welded = np.zeros((mesh.vertex_ids.max() + 1, 3))
+    welded[mesh.vertex_ids] = v
+    wf = mesh.vertex_ids[mesh.faces]
+    fn = np.cross(welded[wf[:, 1]] - welded[wf[:, 0]], welded[wf[:, 2]] - welded[wf[:, 0]])
+    acc = np.zeros_like(welded)
+    for c in range(3):
+        np.add.at(acc, wf[:, c], fn)
+    ref = acc / np.linalg.norm(acc, axis=1, keepdims=True)
+    np.testing.assert_allclose(n, ref[mesh.vertex_ids], atol=1e-4)
+    # seam copies of one vertex get one normal
+    assert len(mesh.vertex_ids) > len(np.unique(mesh.vertex_ids))
+
+
+def test_mesh_glb_reads_back(head_glb, rng):
+    mesh = V.load_source(head_glb)
+    v = mesh.vertices + rng.normal(0, 1e-2, mesh.vertices.shape).astype(np.float32)
+    n = V.vertex_normals(v, mesh.faces, mesh.vertex_ids)
+    for kwargs in ({"uv": mesh.uv, "texture_png": mesh.texture_png},
+                   {"colours": V.vertex_part_colours(mesh)}):
+        data = V.mesh_glb(v, mesh.faces, n, **kwargs)
+        back = trimesh.load(io.BytesIO(data), file_type="glb", force="mesh", process=False)
+        np.testing.assert_allclose(back.vertices, v, atol=1e-6)
+        np.testing.assert_array_equal(back.faces, mesh.faces)
+
+
+def test_glb_morph_animation_is_read(rng):
+    k, t = 3, 5
+    times = np.sort(rng.uniform(0, 2, t)).astype(np.float32)
+    weights = rng.uniform(0, 1, (t, k)).astype(np.float32)
+    g = _GlbBuilder()
+    gltf = {"animations": [{"samplers": [{"input": g.accessor(times[:, None], "SCALAR"),
+                                          "output": g.accessor(weights.reshape(-1, 1), "SCALAR"),
+                                          "interpolation": "LINEAR"}],
+                            "channels": [{"sampler": 0,
+                                          "target": {"node": 0, "path": "weights"}}]}],
+            "accessors": g.accessors, "bufferViews": g.views}
+    got_times, got = V._glb_morph_animation(gltf, bytes(g.blob), k)
+    np.testing.assert_allclose(got_times, times)
+    np.testing.assert_array_equal(got, weights)
+
+
+def test_bad_sources_are_named(tmp_path, head_glb):
+    with pytest.raises(V.ViewError, match="no run folder or mesh file at"):
+        V.load_source(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(V.ViewError, match="holds no avatar.glb or avatar.obj"):
+        V.load_source(tmp_path / "empty")
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(head_glb, run / "avatar.glb")
+    (run / "parts.json").write_text(json.dumps({"part_names": ["a"], "part_of_face": [0, 0]}))
+    with pytest.raises(V.ViewError, match=r"parts.json: part_of_face has 2 entries"):
+        V.load_source(run)
+    (run / "avatar.glb").write_bytes(b"not a glb at all")
+    with pytest.raises(V.ViewError, match="cannot read the GLB"):
+        V.load_source(run)
+
+
+def test_running_run_shows_newest_preview_and_losses(tmp_path, head_glb, rng):
+    from hew.outputs import save_checkpoint
+
+    partial = tmp_path / "out.partial"  # a run being written, renamed to out/ at its end
+    (partial / "previews").mkdir(parents=True)
+    shutil.copy(head_glb, partial / "avatar.glb")
+    for step in (250, 500):
+        write_image(partial / "previews" / f"step_{step:06d}.png",
+                    rng.integers(0, 255, (8, 8, 3), dtype=np.uint8))
+    history = [{"total": float(x), "sds": float(x) / 2} for x in rng.uniform(0, 1, 7)]
+    save_checkpoint(partial / "checkpoints" / "step_000500.pt", {"history": history})
+    save_checkpoint(partial / "checkpoints" / "step_000250.pt", {"history": history[:3]})
+    progress = V.run_progress(tmp_path / "out")
+    assert not progress.finished and progress.folder == partial
+    assert progress.preview.name == "step_000500.png" and progress.losses == history
+    mesh = V.load_source(tmp_path / "out")
+    assert mesh.run_folder == partial and mesh.metrics is None
+    partial.rename(tmp_path / "out")
+    (tmp_path / "out" / "metrics.json").write_text(json.dumps({"steps": 500}))
+    assert V.run_progress(tmp_path / "out").finished
+    assert V.load_source(tmp_path / "out").metrics == {"steps": 500}
+
+
+def test_cli_prints_url_and_stops_quietly_on_ctrl_c(head_glb):
+    port = _free_port()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "hew", "view", str(head_glb), "--port",
+                             str(port)], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        line = ""
+        while time.monotonic() < deadline and "Ctrl-C" not in line:
+            line = proc.stdout.readline()
+            if not line and proc.poll() is not None:
+                break
+        assert f"hew view: http://127.0.0.1:{port}" in line, proc.stderr.read()
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err = proc.stderr.read()
+    assert rc == 130 and "Traceback" not in err, err
+
+
+def test_cli_missing_source_is_a_message(tmp_path):
+    from hew.cli import main
+
+    assert main(["view", str(tmp_path / "nope")]) == 1
+
+
+# ---- the page in a headless Chromium ------------------------------------------------------
+
+
+def _project(points: np.ndarray, viewer: V.Viewer, width: int, height: int) -> np.ndarray:
+    """Pixel (x, y) of world points through the viewer's initial camera (three.js: vertical
+    fov, +y up)."""
+    pos, target = viewer.camera_position, viewer.camera_look_at
+    f = (target - pos) / np.linalg.norm(target - pos)
+    r = np.cross(f, [0.0, 1.0, 0.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    d = points - pos
+    t = np.tan(viewer.camera_fov / 2)
+    x = (d @ r) / ((d @ f) * t * width / height)
+    y = (d @ u) / ((d @ f) * t)
+    return np.stack([(x + 1) / 2 * width, (1 - y) / 2 * height], 1)
+
+
+def _screenshot(driver) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(driver.get_screenshot_as_png())).convert("RGB"),
+                      dtype=np.int16)
+
+
+def _wait_for(driver, condition, seconds: float):
+    """Screenshots until ``condition(image)`` holds; returns (image, seconds waited)."""
+    start = time.monotonic()
+    while True:
+        image = _screenshot(driver)
+        if condition(image):
+            return image, time.monotonic() - start
+        if time.monotonic() - start > seconds:
+            raise AssertionError(f"the page did not change as expected within {seconds} s")
+        time.sleep(0.05)
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+
+
+@pytest.mark.skipif(CHROMIUM is None or CHROMEDRIVER is None,
+                    reason="no chromium / chromedriver installed (Debian: apt-get install -y "
+                    "chromium chromium-driver); CI installs them")
+def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path):
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+
+    mesh = V.load_source(head_glb)
+    viewer = V.Viewer([mesh], port=_free_port())
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
+                "--window-size=1200,700", "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader"):
+        options.add_argument(arg)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    try:
+        driver.set_page_load_timeout(30)
+        driver.get(viewer.url)
+        height, width = _screenshot(driver).shape[:2]
+        head = _project(mesh.vertices + viewer.offsets[0], viewer, width, height)
+        px = np.round(head).astype(int)
+        assert (px[:, 0].min() > 0 and px[:, 0].max() < width and px[:, 1].min() > 0
+                and px[:, 1].max() < height), "the head is framed inside the canvas"
+        inside = np.zeros((height, width), bool)
+        inside[px[:, 1], px[:, 0]] = True
+
+        # the head's pixels differ from the background (sampled at the canvas' left edge,
+        # below the notification and above the axes gizmo); a strip left of the head does not
+        def head_shown(image):
+            background = image[height // 2, 4]
+            differs = np.abs(image - background).max(2) > 20
+            left = differs[height // 3:2 * height // 3, 4:max(px[:, 0].min() - 20, 5)]
+            return differs[inside].mean() > 0.9 and left.mean() < 0.01
+
+        shown, waited = _wait_for(driver, head_shown, 40)
+        print(f"head drawn {waited:.2f} s after the page loaded")
+        time.sleep(0.5)
+        shown = _screenshot(driver)  # settled: the next change is the slider's
+
+        # jawOpen through the page's own slider: focus its thumb, End = the maximum
+        label = driver.find_element(By.XPATH, "//label[text()='jawOpen']")
+        thumb = driver.find_element(By.CSS_SELECTOR,
+                                    f"[id='{label.get_attribute('for')}'] [role=slider]")
+        thumb.send_keys(Keys.END)
+        k = mesh.blendshape_names.index("jawOpen")
+        moved = np.linalg.norm(mesh.blendshapes[k], axis=1)
+        jaw = moved > 0.05 * moved.max()
+        box = np.concatenate([_project(mesh.vertices[jaw] + viewer.offsets[0], viewer, width,
+                                       height),
+                              _project(mesh.vertices[jaw] + mesh.blendshapes[k][jaw]
+                                       + viewer.offsets[0], viewer, width, height)])
+        lo, hi = box.min(0) - 8, box.max(0) + 8
+
+        def changed(image):
+            return (np.abs(image - shown).max(2) > 30).sum() > 200
+
+        opened, waited = _wait_for(driver, changed, 20)
+        print(f"jawOpen = 1 drawn {waited * 1e3:.0f} ms after the key press (screenshot polling)")
+        from PIL import Image
+
+        for name, image in (("head", shown), ("jaw_open", opened)):
+            path = tmp_path / f"view_{name}.png"
+            Image.fromarray(image.astype(np.uint8)).save(path)
+            print(f"screenshot: {path}")
+        # changes in the canvas around the head (the GUI panel on the right moves its slider)
+        diff = np.abs(opened - shown).max(2) > 30
+        x0, x1 = px[:, 0].min() - 20, px[:, 0].max() + 20
+        ys, xs = np.nonzero(diff[:, x0:x1])
+        xs = xs + x0
+        within = (xs >= lo[0]) & (xs <= hi[0]) & (ys >= lo[1]) & (ys <= hi[1])
+        assert viewer.weights[viewer.names.index("jawOpen")] == pytest.approx(1.0)
+        assert within.mean() > 0.9, (within.mean(), lo, hi)
+        # the chin moved down: changed pixels reach below where the neutral chin ends
+        assert ys.max() > _project(mesh.vertices[jaw] + viewer.offsets[0], viewer, width,
+                                   height)[:, 1].max()
+
+        errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+        assert not errors, errors
+    finally:
+        driver.quit()
+        viewer.stop()
