@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import sys
 import threading
 import time
 from pathlib import Path
@@ -414,6 +416,8 @@ class Viewer:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self.refresh_seconds = refresh_seconds
+        self.timing = os.environ.get("HEW_VIEW_TIMING") == "1"
+        self._resetting = False
         self.names = list(dict.fromkeys(n for s in sources for n in s.blendshape_names))
         self.weights = np.zeros(len(self.names), np.float32)
         self._handles: list[dict] = []
@@ -519,21 +523,29 @@ class Viewer:
         handles["preview_path"] = progress.preview
 
     def _reset(self) -> None:
-        with self.server.atomic():
+        self._resetting = True  # one update for all the sliders, not one each
+        try:
             for slider in self.sliders.values():
                 slider.value = 0.0
+        finally:
+            self._resetting = False
         self.weights[:] = 0
         self.update_all()
 
     def set_weight(self, k: int, value: float) -> None:
         self.weights[k] = value
-        self.update_all()
+        if not self._resetting:
+            self.update_all()
 
     def update_all(self, geometry: bool = True) -> None:
         """Send every source posed with the current weights in the current display mode."""
+        start = time.perf_counter()
         with self._lock, self.server.atomic():  # one batch of messages per change
             for i in range(len(self.sources)):
                 self._update_source(i)
+        if self.timing:  # bench/view.py reads these lines
+            print(f"hew view: update {(time.perf_counter() - start) * 1e3:.2f} ms",
+                  file=sys.stderr, flush=True)
 
     def _update_source(self, i: int) -> None:
         s, h, scene = self.sources[i], self._handles[i], self.server.scene

@@ -307,3 +307,34 @@ def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path):
     finally:
         driver.quit()
         viewer.stop()
+
+
+def test_slider_values_pose_the_sent_mesh(head_glb, rng):
+    import runpy
+
+    mesh = V.load_source(head_glb)
+    viewer = V.Viewer([mesh, mesh], port=_free_port(), refresh_seconds=60)
+    try:
+        names = rng.choice(viewer.names, 3, replace=False)
+        values = rng.uniform(0.2, 1.0, 3)
+        for name, value in zip(names, values, strict=True):
+            viewer.sliders[name].value = float(value)  # as examples/view_runs.py poses
+        weights = np.zeros(len(mesh.blendshape_names), np.float32)
+        for name, value in zip(names, values, strict=True):
+            weights[mesh.blendshape_names.index(name)] = value
+        for i in range(2):
+            sent = trimesh.load(io.BytesIO(viewer._handles[i]["mesh"].glb_data),
+                                file_type="glb", force="mesh", process=False)
+            np.testing.assert_allclose(sent.vertices, V.posed_vertices(mesh, weights),
+                                       atol=1e-6)
+        viewer._reset()
+        assert not viewer.weights.any()
+        sent = trimesh.load(io.BytesIO(viewer._handles[0]["mesh"].glb_data), file_type="glb",
+                            force="mesh", process=False)
+        np.testing.assert_allclose(sent.vertices, mesh.vertices, atol=1e-6)
+    finally:
+        viewer.stop()
+    # the example's poses name shapes the built-in head has
+    poses = runpy.run_path(str(REPO / "examples" / "view_runs.py"))["POSES"]
+    for pose in poses.values():
+        assert set(pose) <= set(mesh.blendshape_names), pose
