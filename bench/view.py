@@ -13,7 +13,8 @@ Times, each from one ``hew view`` process started here:
   keyboard): ``server_ms``, the viewer's update (posing, normals, the GLB; measured in the
   process and printed to stderr by ``HEW_VIEW_TIMING=1``), and ``shown_ms``, the key press until
   a screenshot of the canvas differs (an upper bound: a screenshot also waits for a frame;
-  ``screenshot_ms`` is what one costs with nothing changing).
+  ``screenshot_ms`` is what one costs with nothing changing, ``frame_ms`` the page's own
+  interval between animation frames).
 """
 
 from __future__ import annotations
@@ -101,6 +102,14 @@ def main() -> int:
             _shot(driver)
             idle.append((time.perf_counter() - start) * 1e3)
         report["screenshot_ms"] = idle
+        # the page's own frame interval (requestAnimationFrame), screenshots not involved: no
+        # change can show faster than one frame
+        driver.set_script_timeout(60)
+        report["frame_ms"] = driver.execute_async_script("""
+            const done = arguments[arguments.length - 1], t = [];
+            function tick(now) { t.push(now); if (t.length < 11) requestAnimationFrame(tick);
+                                 else done(t.slice(1).map((x, i) => x - t[i])); }
+            requestAnimationFrame(tick);""")
         shown = []
         for i in range(args.changes):
             before = _shot(driver)[region]
@@ -119,7 +128,7 @@ def main() -> int:
     server = [float(line.split()[-2]) for line in proc.stderr.read().splitlines()
               if line.startswith("hew view: update")]
     report["server_ms"] = server
-    for key in ("shown_ms", "server_ms", "screenshot_ms"):
+    for key in ("shown_ms", "server_ms", "screenshot_ms", "frame_ms"):
         if report[key]:
             report[key + "_median"] = float(np.median(report[key]))
     print(json.dumps(report, indent=1))

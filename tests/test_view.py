@@ -338,3 +338,9 @@ def test_slider_values_pose_the_sent_mesh(head_glb, rng):
     poses = runpy.run_path(str(REPO / "examples" / "view_runs.py"))["POSES"]
     for pose in poses.values():
         assert set(pose) <= set(mesh.blendshape_names), pose
+
+
+def test_missing_viser_says_how_to_install(head_glb, monkeypatch):
+    monkeypatch.setitem(sys.modules, "viser", None)  # import viser raises ImportError
+    with pytest.raises(V.ViewError, match=r'pip install -e "\.\[view\]"'):
+        V.Viewer([V.load_source(head_glb)], port=_free_port())
