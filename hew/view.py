@@ -499,7 +499,8 @@ class Viewer:
     def _add_source(self, i: int) -> None:
         s, gui = self.sources[i], self.server.gui
         handles: dict = {"glb_key": None}
-        with gui.add_folder(f"{i}: {s.name}", expand_by_default=i == 0):
+        handles["folder"] = gui.add_folder(f"{i}: {s.name}", expand_by_default=i == 0)
+        with handles["folder"]:
             handles["metrics"] = gui.add_markdown(metrics_markdown(s.metrics))
             if s.run_folder is not None:
                 progress = run_progress(s.run_folder)
@@ -517,7 +518,8 @@ class Viewer:
 
         image = read_image(progress.preview)
         if handles["preview"] is None:
-            handles["preview"] = self.server.gui.add_image(image, label="newest preview")
+            with handles["folder"]:  # also from the refresh thread: into the source's folder
+                handles["preview"] = self.server.gui.add_image(image, label="newest preview")
         else:
             handles["preview"].image = image
         handles["preview_path"] = progress.preview
@@ -596,19 +598,22 @@ class Viewer:
                 h = self._handles[i]
                 if s.run_folder is None or h.get("finished"):
                     continue
-                progress = run_progress(Path(str(s.run_folder).removesuffix(PARTIAL_SUFFIX)))
-                h["progress"].content = _losses_markdown(progress)
-                self._show_preview(h, progress)
+                try:
+                    progress = run_progress(Path(str(s.run_folder).removesuffix(PARTIAL_SUFFIX)))
+                    h["progress"].content = _losses_markdown(progress)
+                    self._show_preview(h, progress)
+                except (OSError, ValueError):
+                    continue  # a file half written or being moved: the next refresh reads it
                 if progress.finished:
-                    h["finished"] = True
                     try:
                         fresh = load_source(progress.folder)
                     except ViewError:
                         continue  # the files are being moved: the next refresh reads them
-                    if fresh.blendshape_names == s.blendshape_names:
+                    h["finished"] = True
+                    h["metrics"].content = metrics_markdown(fresh.metrics)
+                    if set(fresh.blendshape_names) <= set(self.names):  # the sliders fit it
                         fresh.name = s.name
                         self.sources[i] = fresh
-                        h["metrics"].content = metrics_markdown(fresh.metrics)
                         self.update_all()
 
     def stop(self) -> None:

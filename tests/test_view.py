@@ -344,3 +344,53 @@ def test_missing_viser_says_how_to_install(head_glb, monkeypatch):
     monkeypatch.setitem(sys.modules, "viser", None)  # import viser raises ImportError
     with pytest.raises(V.ViewError, match=r'pip install -e "\.\[view\]"'):
         V.Viewer([V.load_source(head_glb)], port=_free_port())
+
+
+def test_obj_and_glb_sources_agree(head_glb, tmp_path):
+    template = get_template("makehuman")
+    export_template(template, tmp_path / "head.obj")
+    for path in (head_glb, tmp_path / "head.obj"):
+        mesh = V.load_source(path)
+        welded = np.zeros_like(template.vertices)
+        welded[mesh.vertex_ids] = mesh.vertices
+        np.testing.assert_allclose(welded, template.vertices, atol=1e-5)
+        np.testing.assert_array_equal(mesh.vertex_ids[mesh.faces], template.faces)
+        assert mesh.texture_png is not None and mesh.part_of_face is not None, path
+        assert mesh.landmarks is not None, path
+
+
+def test_viewer_refreshes_a_running_run(tmp_path, head_glb, rng):
+    from hew.outputs import save_checkpoint
+
+    partial = tmp_path / "out.partial"
+    (partial / "previews").mkdir(parents=True)
+    shutil.copy(head_glb, partial / "avatar.glb")
+    viewer = V.Viewer([V.load_source(tmp_path / "out")], port=_free_port(),
+                      refresh_seconds=0.1)
+    try:
+        h = viewer._handles[0]
+        assert h["preview_path"] is None and not h["finished"]
+        write_image(partial / "previews" / "step_000250.png",
+                    rng.integers(0, 255, (8, 8, 3), dtype=np.uint8))
+        loss = float(rng.uniform(1, 2))
+        save_checkpoint(partial / "checkpoints" / "step_000250.pt",
+                        {"history": [{"total": loss}] * 250})
+        deadline = time.monotonic() + 20
+        while h["preview_path"] is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert h["preview_path"] == partial / "previews" / "step_000250.png"
+        # shown in the run's own GUI folder, though added from the refresh thread
+        assert h["preview"]._impl.parent_container_id == h["folder"]._impl.uuid
+        while "step 250" not in h["progress"].content and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert f"total {loss:.4g}" in h["progress"].content
+        partial.rename(tmp_path / "out")
+        (tmp_path / "out" / "metrics.json").write_text(json.dumps({"steps": 250}))
+        while not h["finished"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        while "| steps | 250 |" not in h["metrics"].content and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "| steps | 250 |" in h["metrics"].content
+        assert viewer.sources[0].run_folder == tmp_path / "out"
+    finally:
+        viewer.stop()
