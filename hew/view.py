@@ -418,6 +418,7 @@ class Viewer:
         self.refresh_seconds = refresh_seconds
         self.timing = os.environ.get("HEW_VIEW_TIMING") == "1"
         self._resetting = False
+        self._player: threading.Thread | None = None
         self.names = list(dict.fromkeys(n for s in sources for n in s.blendshape_names))
         self.weights = np.zeros(len(self.names), np.float32)
         self._handles: list[dict] = []
@@ -481,7 +482,7 @@ class Viewer:
         times, frames = animated[0].animation
         names = animated[0].blendshape_names
         columns = [self.names.index(n) for n in names]
-        play = self.server.gui.add_checkbox("play animation", False)
+        self.play_handle = play = self.server.gui.add_checkbox("play animation", False)
 
         def player() -> None:
             start = time.perf_counter()
@@ -493,8 +494,12 @@ class Viewer:
                 self.update_all()
                 time.sleep(1 / 30)
 
-        play.on_update(lambda _: play.value and threading.Thread(target=player,
-                                                                 daemon=True).start())
+        def start(_) -> None:
+            if play.value and (self._player is None or not self._player.is_alive()):
+                self._player = threading.Thread(target=player, daemon=True)
+                self._player.start()
+
+        play.on_update(start)
 
     def _add_source(self, i: int) -> None:
         s, gui = self.sources[i], self.server.gui
@@ -618,4 +623,7 @@ class Viewer:
 
     def stop(self) -> None:
         self._stop.set()
+        for thread in (self._player, self._watcher):  # no update after the server is gone
+            if thread is not None:
+                thread.join(timeout=5)
         self.server.stop()
