@@ -755,7 +755,8 @@ def _run_view(args: argparse.Namespace) -> int:
         print(f"hew view: warning: serving on {args.host}: anyone who can reach this machine "
               "can see these avatars", file=sys.stderr)
     viewer = Viewer(sources, host=args.host, port=args.port)
-    print(f"hew view: {viewer.url} (Ctrl-C to stop)", flush=True)
+    taken = "" if viewer.server.get_port() == args.port else f"; port {args.port} was taken"
+    print(f"hew view: {viewer.url} (Ctrl-C to stop{taken})", flush=True)
     try:
         while True:
             time.sleep(3600)

@@ -439,3 +439,16 @@ def test_a_loaded_animation_plays(head_glb, tmp_path, rng):
         assert np.abs(frames - viewer.weights).max(1).min() < 1e-6
     finally:
         viewer.stop()
+
+
+def test_url_names_the_port_bound_when_the_asked_one_is_taken(head_glb):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        viewer = V.Viewer([V.load_source(head_glb)], port=port)
+        try:
+            bound = viewer.server.get_port()
+            assert bound != port and viewer.url == f"http://127.0.0.1:{bound}"
+        finally:
+            viewer.stop()
