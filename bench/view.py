@@ -77,11 +77,15 @@ def main() -> int:
                             text=True, env=env)
     report: dict = {"source": args.source, "browser_s": browser_s}
     try:
+        url = None
         for line in proc.stdout:
             if "Ctrl-C" in line:
+                url = line.split()[2]  # "hew view: URL (Ctrl-C ...": the port bound
                 break
+        if url is None:
+            raise SystemExit(f"hew view did not start: {proc.stderr.read()}")
         report["url_s"] = time.perf_counter() - t0
-        driver.get(f"http://127.0.0.1:{port}")
+        driver.get(url)
         height, width = _shot(driver).shape[:2]
         region = (slice(height // 4, height), slice(width // 4, width // 2 + width // 8))
         while True:  # the head drawn: the middle of the canvas is no longer background

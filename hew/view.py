@@ -513,7 +513,8 @@ class Viewer:
                 handles["preview"] = None
                 handles["preview_path"] = None
                 handles["finished"] = progress.finished
-                self._show_preview(handles, progress)
+        if s.run_folder is not None:
+            self._show_preview(handles, progress)  # enters the folder itself
         self._handles.append(handles)
 
     def _show_preview(self, handles: dict, progress: RunProgress) -> None:

@@ -452,3 +452,20 @@ def test_url_names_the_port_bound_when_the_asked_one_is_taken(head_glb):
             assert bound != port and viewer.url == f"http://127.0.0.1:{bound}"
         finally:
             viewer.stop()
+
+
+def test_finished_run_opens_with_its_preview_and_metrics(tmp_path, head_glb, rng):
+    run = tmp_path / "demo"  # as hew demo leaves it: preview.png and metrics.json
+    run.mkdir()
+    shutil.copy(head_glb, run / "avatar.glb")
+    write_image(run / "preview.png", rng.integers(0, 255, (8, 8, 3), dtype=np.uint8))
+    chamfer = float(rng.uniform(0.001, 0.01))
+    (run / "metrics.json").write_text(json.dumps({"chamfer": {"ratio": chamfer}}))
+    viewer = V.Viewer([V.load_source(run)], port=_free_port())
+    try:
+        h = viewer._handles[0]
+        assert h["finished"] and h["preview_path"] == run / "preview.png"
+        assert h["preview"]._impl.parent_container_id == h["folder"]._impl.uuid
+        assert f"| chamfer.ratio | {chamfer:.4g} |" in h["metrics"].content
+    finally:
+        viewer.stop()
