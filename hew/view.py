@@ -412,6 +412,9 @@ class Viewer:
         self.sources = sources
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.server.scene.set_up_direction("+y")
+        # viser's default image-based lighting costs 0.4-1.6 s a frame in software WebGL (the
+        # 2-core CPU's headless Chromium; 17 ms without it): its directional lights suffice
+        self.server.scene.configure_environment_map(None)
         self.mode = "texture"
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -423,6 +426,11 @@ class Viewer:
         self.weights = np.zeros(len(self.names), np.float32)
         self._handles: list[dict] = []
         self._place_sources()
+        # a soft fill and a light at the camera, so that the face is lit from the front
+        self.server.scene.configure_default_lights(cast_shadow=False)
+        self.server.scene.add_light_ambient("/light/fill", intensity=1.2)
+        self.server.scene.add_light_point("/light/head", intensity=2.0, decay=0.0,
+                                          position=tuple(self.camera_position))
         self._build_gui()
         for i in range(len(sources)):
             self._add_source(i)
@@ -572,14 +580,18 @@ class Viewer:
         data = mesh_glb(v, s.faces, n, uv=s.uv, texture_png=s.texture_png, colours=colours)
         name, position = f"/source{i}/mesh", tuple(self.offsets[i])
         if h.get("mesh") is None:
-            h["mesh"] = scene.add_glb(name, data, position=position)
+            # no shadow maps: with them each frame took 0.7-1.1 s in software WebGL (2-core
+            # CPU, headless Chromium), without them 17 ms
+            h["mesh"] = scene.add_glb(name, data, position=position, cast_shadow=False,
+                                      receive_shadow=False)
         else:
             h["mesh"].glb_data = data
         if self.wire_handle.value:
             if h.get("wire") is None:
                 h["wire"] = scene.add_mesh_simple(f"/source{i}/wire", v, s.faces,
                                                   color=(20, 20, 20), wireframe=True,
-                                                  position=position)
+                                                  position=position, cast_shadow=False,
+                                                  receive_shadow=False)
             else:
                 h["wire"].vertices = v
         elif h.get("wire") is not None:
