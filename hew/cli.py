@@ -289,18 +289,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    import hew.device  # noqa: F401  (sets Warp's log level before any kernel module loads)
-    if args.command is None:
-        parser.print_help()
-        return 2
     try:
-        return int(args.run(args) or 0)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        # Errors hew raises on bad input carry a message meant for the user: no traceback.
-        print(f"hew {args.command}: error: {exc}", file=sys.stderr)
-        return 1
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        import hew.device  # noqa: F401  (sets Warp's log level before any kernel module loads)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        try:
+            return int(args.run(args) or 0)
+        except (ValueError, FileNotFoundError, RuntimeError) as exc:
+            # Errors hew raises on bad input carry a message meant for the user: no traceback.
+            print(f"hew {args.command}: error: {exc}", file=sys.stderr)
+            return 1
+    except KeyboardInterrupt:
+        # Ctrl-C: what could be saved was saved where it was interrupted (generate: a
+        # checkpoint); a finished run in --out is left as it was. 130 = 128 + SIGINT.
+        print("\nhew: interrupted", file=sys.stderr)
+        return 130
 
 
 @_command("template", "List the built-in templates, or export one with all its attributes.")
@@ -429,13 +435,14 @@ def _run_fit(args: argparse.Namespace) -> int:
     import warp as wp
 
     from hew import fit
+    from hew.outputs import check_output_dir
     from hew.templates import get_template
 
     wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
     start = time.perf_counter()
     out = Path(args.out)
-    if (out / "metrics.json").exists() and not args.force:
-        raise ValueError(f"{out} already holds a finished fit (metrics.json); pass --force")
+    inputs = [args.target, args.target_images, args.target_landmarks, args.template]
+    check_output_dir(out, args.force, "fit", fit.FitError, inputs=inputs)  # before any work
     cfg = _fit_config(args)
     template = get_template(args.template)
     target = landmarks = None
@@ -452,7 +459,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         result = fit.fit_images(template, args.target_images, cfg, progress=not args.quiet)
     metrics = fit.write_fit_outputs(result, template, out, config=cfg, target=target,
                                     true_landmarks=landmarks, turntable=not args.no_turntable,
-                                    force=args.force, started=start)
+                                    force=args.force, started=start, inputs=inputs)
     _print_fit_summary(metrics, str(out))
     return 0
 

@@ -114,16 +114,13 @@ def run_demo(out: str | Path, config=None, progress: bool = True, force: bool = 
     import time
 
     from hew.fit import FitConfig, FitError, fit_mesh, write_fit_outputs
+    from hew.outputs import check_output_dir
     from hew.templates import get_template
 
     start = time.perf_counter()
-    out = Path(out)
-    if (out / "metrics.json").exists() and not force:
-        raise FitError(f"{out} already holds a finished demo (metrics.json); pass --force")
+    check_output_dir(out, force, "demo", FitError)  # before any work
     template = get_template("makehuman")
     character = demo_character(template)
-    out.mkdir(parents=True, exist_ok=True)
-    _write_target_obj(out / "target.obj", character["vertices"], character["faces"])
     cfg = config or FitConfig()
     result = fit_mesh(template, character["vertices"], character["faces"], cfg,
                       progress=progress)
@@ -135,7 +132,10 @@ def run_demo(out: str | Path, config=None, progress: bool = True, force: bool = 
                                 extra={"demo": {"targets": character["targets"],
                                                 "true_template_frame":
                                                     character["template_frame"].to_json()}},
-                                started=start)
+                                started=start,
+                                files=lambda folder: _write_target_obj(
+                                    folder / "target.obj", character["vertices"],
+                                    character["faces"]))
     return metrics
 
 

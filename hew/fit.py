@@ -40,7 +40,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,8 +50,8 @@ import torch
 from hew import losses as L
 from hew.device import torch_device
 from hew.outputs import (
+    RunFolder,
     avatar_template,
-    check_output_dir,
     format_terms,
     progress_bar,
     render_turntable,
@@ -1201,12 +1201,21 @@ def write_fit_outputs(result: FitResult, template, out: str | Path, *,
                       config: FitConfig | None = None, target: tuple | None = None,
                       true_landmarks: dict | None = None, turntable: bool = True,
                       force: bool = False, extra: dict | None = None,
-                      started: float | None = None) -> dict:
-    """Write the avatar and its reports into ``out`` (see the module notes) and return the
-    metrics dict (also written to ``metrics.json``). Refuses to overwrite a finished run
-    (``metrics.json`` present) unless ``force``."""
-    out = check_output_dir(out, force, "fit", FitError)
-    out.mkdir(parents=True, exist_ok=True)
+                      started: float | None = None,
+                      files: Callable[[Path], object] | None = None,
+                      inputs: Sequence[str | Path | None] = ()) -> dict:
+    """Write the avatar and its reports as a run in ``out`` (see the module notes; staged
+    beside it and renamed into place when complete, ``hew.outputs.RunFolder``) and return the
+    metrics dict (also written to ``metrics.json``). ``files(folder)`` writes further files
+    into the run (the demo's target). Refuses a finished run in ``out`` unless ``force``, and
+    ``inputs`` that lie in ``out``."""
+    with RunFolder(out, "fit", force=force, inputs=inputs, error=FitError) as run:
+        return _write_fit_files(result, template, run.path, config, target, true_landmarks,
+                                turntable, extra, started, files)
+
+
+def _write_fit_files(result: FitResult, template, out: Path, config, target, true_landmarks,
+                     turntable: bool, extra, started, files) -> dict:
     t0 = time.perf_counter()
     write_avatar(avatar_template(template, result.vertices), out)
     export_seconds = time.perf_counter() - t0
@@ -1235,5 +1244,8 @@ def write_fit_outputs(result: FitResult, template, out: str | Path, *,
         m["timings"]["total_seconds"] = time.perf_counter() - started
     if config is not None:
         write_config(out, config.to_json())
+    if files is not None:
+        files(out)
     write_metrics(out, m)
     return m
+

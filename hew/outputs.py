@@ -1,11 +1,17 @@
 """What a run leaves behind, shared by fitting (``hew.fit``) and generation (``hew.pipeline``):
-the output directory's guard against overwriting, the avatar files (OBJ / MTL / albedo PNG, GLB
-with transferred morph targets, landmarks.json, parts.json), config.yaml and metrics.json,
-uniformly shaded or textured preview renders, image grids, the turntable GIF, atomic
-checkpoints, and the progress bar.
+the run folder (written beside ``--out`` and renamed into place when complete), the avatar files
+(OBJ / MTL / albedo PNG, GLB with transferred morph targets, landmarks.json, parts.json),
+config.yaml and metrics.json, uniformly shaded or textured preview renders, image grids, the
+turntable GIF, atomic checkpoints, and the progress bar.
 
-One mechanism for every command: a run's directory is *finished* when ``metrics.json`` exists
-(written last), and :func:`check_output_dir` refuses to overwrite a finished run unless forced.
+One mechanism for every command (:class:`RunFolder`): a run is written into ``<out>.partial``
+beside ``out`` (the same filesystem), marked finished by ``hew_run.json`` written last, and then
+renamed to ``out``, replacing an old run there only at that moment. So ``out`` is always absent,
+an old finished run or the new finished run: an interrupted run never looks finished and never
+costs the old one. :func:`check_output_dir` refuses, before any work, what cannot be written
+(a file, an unwritable place, a non-empty folder hew did not write, an input among the outputs,
+a finished run without ``force``). A generate run in progress keeps its checkpoints in
+``<out>.partial/checkpoints``, where ``resume`` finds them.
 """
 
 from __future__ import annotations
@@ -14,7 +20,12 @@ import dataclasses
 import json
 import math
 import os
-from collections.abc import Sequence
+import shutil
+import signal
+import threading
+import time
+from collections.abc import Iterable, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +34,9 @@ import torch
 __all__ = [
     "OutputError",
     "FINISHED_MARKER",
+    "CHECKPOINT_DIR",
+    "RunFolder",
+    "partial_dir",
     "check_output_dir",
     "progress_bar",
     "format_terms",
@@ -39,8 +53,13 @@ __all__ = [
     "load_checkpoint",
 ]
 
-FINISHED_MARKER = "metrics.json"
-"""The file written last: its presence marks a finished run."""
+FINISHED_MARKER = "hew_run.json"
+"""A hew run's own file: {"schema": "hew.run/1", "status": "in progress" | "finished", ...};
+status "finished" is written last, just before the folder is renamed into place."""
+RUN_SCHEMA = "hew.run/1"
+PARTIAL_SUFFIX = ".partial"
+CHECKPOINT_DIR = "checkpoints"
+"""Where a run in progress keeps its checkpoints (``step_*.pt``), inside its folder."""
 
 
 class OutputError(ValueError):
@@ -48,15 +67,226 @@ class OutputError(ValueError):
     or a checkpoint that cannot be read."""
 
 
+def _absolute(out: str | Path) -> Path:
+    # Symlinks resolved: the run is staged beside the real folder, on its filesystem.
+    return Path(out).expanduser().resolve()
+
+
+def partial_dir(out: str | Path) -> Path:
+    """``<out>.partial``: where the run for ``out`` is written until it is complete (beside
+    ``out``, so the final rename stays on one filesystem and is atomic)."""
+    out = _absolute(out)
+    return out.with_name(out.name + PARTIAL_SUFFIX)
+
+
+def _replaced_dir(out: Path) -> Path:
+    # The old run between the two renames of RunFolder.finish (for an instant).
+    return out.with_name(f".{out.name}.replaced")
+
+
+def _run_status(folder: Path) -> str | None:
+    """"finished", "in progress", or None when ``folder`` holds no hew run. A folder written
+    before hew_run.json existed counts as a run by its config.yaml beside metrics.json
+    (finished) or checkpoints/ (in progress)."""
+    marker = folder / FINISHED_MARKER
+    if marker.is_file():
+        try:
+            data = json.loads(marker.read_text())
+        except (OSError, ValueError):
+            return None
+        if isinstance(data, dict) and data.get("schema") == RUN_SCHEMA:
+            return "finished" if data.get("status") == "finished" else "in progress"
+        return None
+    if (folder / "config.yaml").is_file():
+        if (folder / "metrics.json").is_file():
+            return "finished"
+        if (folder / CHECKPOINT_DIR).is_dir():
+            return "in progress"
+    return None
+
+
+def _checkpoints(folder: Path) -> list[Path]:
+    return sorted((folder / CHECKPOINT_DIR).glob("step_*.pt"))
+
+
+def _write_marker(folder: Path, what: str, status: str) -> None:
+    from hew import __version__
+
+    path = folder / FINISHED_MARKER
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"schema": RUN_SCHEMA, "status": status, "run": what,
+                               "hew": __version__,
+                               "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+                              indent=2))
+    os.replace(tmp, path)
+
+
+def _remove_run(folder: Path) -> None:
+    """Delete a folder hew wrote, its marker last: if this is interrupted, what is left is
+    still recognised as hew's and removed next time."""
+    for child in folder.iterdir():
+        if child.name != FINISHED_MARKER:
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+    (folder / FINISHED_MARKER).unlink(missing_ok=True)
+    folder.rmdir()
+
+
+@contextmanager
+def _sigint_deferred():
+    """Ctrl-C waits until the block is done (it then raises KeyboardInterrupt as usual): the
+    renames that put a run in place happen all or not at all."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda *_: caught.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
+def _recover(out: Path) -> None:
+    """Finish or undo a swap cut short between its two renames (a crash or a kill there)."""
+    old = _replaced_dir(out)
+    if not old.is_dir() or (_run_status(old) is None and any(old.iterdir())):
+        return  # none, or not hew's: left alone
+    if not out.exists():
+        partial = partial_dir(out)
+        done = partial.is_dir() and _run_status(partial) == "finished"
+        os.rename(partial if done else old, out)
+    if old.exists():
+        _remove_run(old)
+
+
+def _fail(error: type[Exception], message: str) -> None:
+    raise error(message)
+
+
 def check_output_dir(out: str | Path, force: bool, what: str = "run",
-                     error: type[Exception] = OutputError) -> Path:
-    """Refuse to overwrite a finished run in ``out`` (``metrics.json`` present) unless
-    ``force``; raises ``error`` saying what to do. Creates nothing."""
-    out = Path(out)
-    if (out / FINISHED_MARKER).exists() and not force:
-        raise error(f"{out} already holds a finished {what} ({FINISHED_MARKER}); pass --force to "
-                    "overwrite it or choose another --out")
+                     error: type[Exception] = OutputError, *, resume: bool = False,
+                     inputs: Iterable[str | Path | None] = ()) -> Path:
+    """Check, before any work, that a run can be written to ``out``; returns it as an absolute
+    path. Raises ``error`` saying what to do when ``out`` is a file or lies in a place that
+    cannot be written; is a non-empty folder hew did not write; holds a finished run (unless
+    ``force``); when a run in progress waits in ``<out>.partial`` (unless ``resume`` or
+    ``force``), or ``resume`` finds none; or when one of ``inputs`` (paths that exist; None is
+    skipped) lies inside ``out``, which the run replaces. Creates nothing."""
+    out = _absolute(out)
+    partial = partial_dir(out)
+    cwd = Path.cwd().resolve()
+    if out == cwd or out in cwd.parents:
+        _fail(error, f"--out {out} is the current folder or holds it: the run replaces its "
+                     "--out folder as a whole; give a folder of its own, e.g. --out "
+                     f"{cwd / 'run'}")
+    for item in inputs:
+        if item is None or not Path(item).expanduser().exists():
+            continue
+        path = _absolute(item)
+        for place in (out, partial):
+            if path == place or place in path.parents:
+                _fail(error, f"the input {path} lies in --out {out}, which this run replaces "
+                             "as a whole: give another --out, or move the input out of it")
+    if out.exists() and not out.is_dir():
+        _fail(error, f"--out {out} is a file: --out names the folder a run is written into; "
+                     "give a folder path")
+    _recover(out)
+    place = out.parent
+    while not place.exists():
+        place = place.parent
+    if not place.is_dir():
+        _fail(error, f"cannot create --out {out}: {place} is a file; give a folder path")
+    if not os.access(place, os.W_OK | os.X_OK):
+        _fail(error, f"cannot write --out {out}: {place} is not writable (permissions or a "
+                     "read-only filesystem); give a folder in a writable place")
+    if out.is_dir() and any(out.iterdir()):
+        status = _run_status(out)
+        if status is None:
+            _fail(error, f"--out {out} is a folder that hew did not write (it is not empty and "
+                         f"has no {FINISHED_MARKER}): hew replaces only its own runs; give a "
+                         "new or empty folder")
+        if not force:
+            hint = (f"pass --resume --force to continue the run in {partial} and replace it"
+                    if resume else "pass --force to replace it (the whole folder) or give "
+                    "another --out")
+            _fail(error, f"--out {out} already holds a {status} {what}; {hint}")
+    if partial.exists():
+        if not partial.is_dir() or _run_status(partial) is None:
+            _fail(error, f"{partial} is in the way: hew writes the run for --out {out} there "
+                         "first, and did not write what is there; move it away")
+        saved = _checkpoints(partial)
+        if saved and not (resume or force):
+            _fail(error, f"a {what} in progress for --out {out} waits in {partial} "
+                         f"({saved[-1].name}); pass --resume to continue it or --force to "
+                         "start over")
+    if resume and not (partial.is_dir() and _checkpoints(partial)):
+        _fail(error, f"nothing to resume for --out {out}: no run in progress ({partial}/"
+                     f"{CHECKPOINT_DIR}/step_*.pt)")
     return out
+
+
+class RunFolder:
+    """The folder a run is written into: ``with RunFolder(out, ...) as run:`` write into
+    ``run.path`` (``<out>.partial``); when the block ends normally the run is marked finished
+    (``hew_run.json`` last) and renamed to ``out``, replacing what was there only then. When it
+    ends with an exception the partial folder is kept if it holds checkpoints (``resume``
+    continues it) and removed otherwise; ``out`` is left as it was.
+
+    ``out``, ``force``, ``resume``, ``inputs`` and ``error`` as for :func:`check_output_dir`,
+    which runs again here; ``resume`` reopens the partial folder as it is."""
+
+    def __init__(self, out: str | Path, what: str = "run", *, force: bool = False,
+                 resume: bool = False, inputs: Iterable[str | Path | None] = (),
+                 error: type[Exception] = OutputError):
+        self.what, self.force, self.resume, self.error = what, force, resume, error
+        self.out = check_output_dir(out, force, what, error, resume=resume, inputs=inputs)
+        self.path = partial_dir(self.out)
+        self.finished = False
+
+    def __enter__(self) -> RunFolder:
+        if not self.resume:
+            if self.path.exists():
+                _remove_run(self.path)  # hew's (checked): left over, or started over (force)
+            try:
+                self.path.mkdir(parents=True)
+            except OSError as exc:
+                raise self.error(f"cannot write --out {self.out}: {self.path}: "
+                                 f"{exc.strerror or exc}") from exc
+            _write_marker(self.path, self.what, "in progress")
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.finish()
+        elif self.path.is_dir() and not _checkpoints(self.path):
+            _remove_run(self.path)
+
+    def finish(self) -> Path:
+        """Mark the run finished and rename it to ``out``; an old run there goes only now.
+        Called when the ``with`` block ends normally."""
+        out = self.out
+        if self.finished:
+            return out
+        _recover(out)
+        if out.is_dir() and any(out.iterdir()) and _run_status(out) is None:
+            # written into while the run went on: keep both, say where the run is
+            raise self.error(f"--out {out} was filled by something else during the run; the "
+                             f"finished run is in {self.path}")
+        old = _replaced_dir(out)
+        with _sigint_deferred():
+            _write_marker(self.path, self.what, "finished")
+            if out.exists():
+                os.rename(out, old)
+            os.rename(self.path, out)
+            self.finished = True
+            if old.exists():
+                _remove_run(old)
+        return out
 
 
 def progress_bar(total: int, enabled: bool, desc: str, initial: int = 0):
@@ -152,8 +382,8 @@ def write_config(out: str | Path, config: dict, name: str = "config.yaml") -> Pa
 
 
 def write_metrics(out: str | Path, metrics: dict) -> Path:
-    """``metrics.json``, written last (atomically): it marks the run as finished."""
-    path = Path(out) / FINISHED_MARKER
+    """``metrics.json``, written atomically (the run's end is marked by :class:`RunFolder`)."""
+    path = Path(out) / "metrics.json"
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(json_safe(metrics), indent=2))
     os.replace(tmp, path)

@@ -76,7 +76,7 @@ __all__ = [
 CHECKPOINT_FORMAT = "hew.generate/1"
 STATE_FILE = "avatar_state.pt"
 TEMPLATE_FILE = "template.npz"
-CHECKPOINT_DIR = "checkpoints"
+CHECKPOINT_DIR = outputs.CHECKPOINT_DIR
 NUM_CONDITION_LANDMARKS = 478  # MediaPipe's refined face mesh: the pupils are 468 and 473
 
 
@@ -984,29 +984,29 @@ class AvatarPipeline:
     def run(self, out: str | Path, *, resume: bool = False, force: bool = False,
             progress: bool = True, callback: Callable[[int, dict, AvatarPipeline], None]
             | None = None) -> dict:
-        """Optimise to ``config.steps`` and write every output into ``out``; returns the
-        metrics. ``resume`` continues from the newest checkpoint in ``out/checkpoints``.
-        A finished run (metrics.json) is not overwritten without ``force``; neither is a run in
-        progress (checkpoints) without ``resume`` or ``force``. ``callback(step, record,
-        pipeline)`` runs after every iteration (and its checkpoint)."""
+        """Optimise to ``config.steps`` and write every output as a run in ``out``; returns
+        the metrics. The run is written into ``<out>.partial`` (checkpoints included) and
+        renamed to ``out`` when complete (``hew.outputs.RunFolder``); ``resume`` continues
+        from the newest checkpoint there. A finished run is not replaced without ``force``;
+        neither is a run in progress started over without ``resume`` or ``force``.
+        ``callback(step, record, pipeline)`` runs after every iteration (and its
+        checkpoint)."""
+        cfg = self.config
+        with outputs.RunFolder(out, f"{cfg.stage} run", force=force, resume=resume,
+                               error=GenerateError) as run:
+            self._run(run.path, resume, progress, callback)
+            return self.write_outputs(run.path)
+
+    def _run(self, out: Path, resume: bool, progress: bool, callback) -> None:
         from hew.io import write_image
 
         cfg = self.config
-        out = outputs.check_output_dir(out, force, f"{cfg.stage} run", GenerateError)
         folder = out / CHECKPOINT_DIR
         existing = sorted(folder.glob("step_*.pt")) if folder.exists() else []
         if resume:
             if not existing:
                 raise GenerateError(f"nothing to resume in {out}: no {CHECKPOINT_DIR}/step_*.pt")
             self.load_state_dict(outputs.load_checkpoint(existing[-1]))
-        elif existing and not force:
-            raise GenerateError(f"{out} holds a run in progress ({existing[-1].name}); pass "
-                                "--resume to continue it or --force to start over")
-        elif force:
-            for old in existing:
-                old.unlink()
-            # the old run's marker goes now: an interrupted new run must not look finished
-            (out / outputs.FINISHED_MARKER).unlink(missing_ok=True)
         (out / "previews").mkdir(parents=True, exist_ok=True)
         outputs.write_config(out, cfg.to_dict())
         bar = outputs.progress_bar(cfg.steps, progress, cfg.stage, initial=self.step_index)
@@ -1052,7 +1052,6 @@ class AvatarPipeline:
         finally:
             if bar is not None:
                 bar.close()
-        return self.write_outputs(out)
 
     def write_outputs(self, out: str | Path) -> dict:
         """The avatar files, previews, turntable, state for edits, config and metrics."""
@@ -1167,14 +1166,16 @@ def generate(prompt: str, out: str | Path, config: GenerateConfig | None = None,
     from hew.templates import get_template
 
     cfg = config or GenerateConfig()
+    # before any work; a run in progress (and its config.yaml) is in <out>.partial
+    outputs.check_output_dir(out, force, "generate run", GenerateError, resume=resume,
+                             inputs=[cfg.template])
     if resume:
-        cfg = _resumed_config(out, cfg)
+        cfg = _resumed_config(outputs.partial_dir(out), cfg)
         if prompt and prompt != cfg.prompt:
             raise GenerateError(f"the run in {out} is for {cfg.prompt!r}, not {prompt!r}: "
                                 "resume it with its own prompt or start a new --out")
     elif prompt:
         cfg = dataclasses.replace(cfg, prompt=prompt)
-    outputs.check_output_dir(out, force, "generate run", GenerateError)
     guidance = guidance or load_guidance(cfg)
     template = template if template is not None else get_template(cfg.template)
     pipe = AvatarPipeline(template, guidance, cfg)
@@ -1196,15 +1197,16 @@ def edit(avatar_dir: str | Path, prompt: str, parts: list[str] | str, out: str |
          force: bool = False, progress: bool = True, callback=None) -> dict:
     """``hew edit``: re-optimise H only on the faces of ``parts`` of an avatar, for
     ``prompt`` (geometry only; the texture is kept). Returns the metrics."""
+    outputs.check_output_dir(out, force, "edit run", GenerateError, resume=resume,
+                             inputs=[avatar_dir])
     template, start, saved = load_avatar(avatar_dir)
     cfg = config or GenerateConfig.from_preset("edit")
     if resume:
-        cfg = _resumed_config(out, cfg)
+        cfg = _resumed_config(outputs.partial_dir(out), cfg)
     else:
         cfg = dataclasses.replace(cfg, stage="edit", prompt=prompt, parts=parts,
                                   mode=saved["mode"], template=saved["template"],
                                   texture_from=1.0, geometry_until=1.0)
-    outputs.check_output_dir(out, force, "edit run", GenerateError)
     guidance = guidance or load_guidance(cfg)
     pipe = AvatarPipeline(template, guidance, cfg, start=start)
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
@@ -1217,17 +1219,18 @@ def retexture(avatar_dir: str | Path, prompt: str, out: str | Path,
     """``hew texture``: optimise only the albedo map of an avatar (geometry fixed) for
     ``prompt``, only inside ``parts`` when given. ``from_scratch`` starts from the config's
     texture init instead of the avatar's albedo. Returns the metrics."""
+    outputs.check_output_dir(out, force, "texture run", GenerateError, resume=resume,
+                             inputs=[avatar_dir])
     template, start, saved = load_avatar(avatar_dir)
     cfg = config or GenerateConfig.from_preset("texture")
     if resume:
-        cfg = _resumed_config(out, cfg)
+        cfg = _resumed_config(outputs.partial_dir(out), cfg)
     else:
         cfg = dataclasses.replace(cfg, stage="texture", prompt=prompt, parts=parts,
                                   mode=saved["mode"], template=saved["template"],
                                   texture_from=0.0, geometry_until=0.0)
     if from_scratch:
         start = {**start, "texture": None}
-    outputs.check_output_dir(out, force, "texture run", GenerateError)
     guidance = guidance or load_guidance(cfg)
     pipe = AvatarPipeline(template, guidance, cfg, start=start)
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
