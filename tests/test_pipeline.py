@@ -13,6 +13,7 @@ import torch
 import yaml
 from tiny_models import build_tiny_models
 
+from hew import outputs
 from hew import pipeline as P
 from hew.guidance import CONTOUR_GROUPS, GuidanceUnavailable, palette
 from hew.guidance import condition as cond_mod
@@ -227,7 +228,8 @@ def test_nan_stops_with_the_last_good_state(tiny_models, template, tmp_path, bad
     with pytest.raises(P.NonFiniteLossError, match=f"step {bad}"):
         pipe.run(tmp_path, progress=False)
     assert not (tmp_path / "metrics.json").exists()
-    saved = sorted((tmp_path / P.CHECKPOINT_DIR).glob("step_*.pt"))
+    # the run in progress, its checkpoints with it, waits beside --out
+    saved = sorted((outputs.partial_dir(tmp_path) / P.CHECKPOINT_DIR).glob("step_*.pt"))
     assert [p.name for p in saved] == [f"step_{bad:06d}.pt"]
     data = torch.load(saved[0], weights_only=True)
     assert data["step"] == bad and len(data["history"]) == bad
