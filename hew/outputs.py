@@ -22,6 +22,7 @@ import math
 import os
 import shutil
 import signal
+import socket
 import threading
 import time
 from collections.abc import Iterable, Sequence
@@ -84,25 +85,48 @@ def _replaced_dir(out: Path) -> Path:
     return out.with_name(f".{out.name}.replaced")
 
 
-def _run_status(folder: Path) -> str | None:
-    """"finished", "in progress", or None when ``folder`` holds no hew run. A folder written
-    before hew_run.json existed counts as a run by its config.yaml beside metrics.json
-    (finished) or checkpoints/ (in progress)."""
-    marker = folder / FINISHED_MARKER
-    if marker.is_file():
-        try:
-            data = json.loads(marker.read_text())
-        except (OSError, ValueError):
-            return None
-        if isinstance(data, dict) and data.get("schema") == RUN_SCHEMA:
-            return "finished" if data.get("status") == "finished" else "in progress"
+def _read_marker(folder: Path) -> dict | None:
+    try:
+        data = json.loads((folder / FINISHED_MARKER).read_text())
+    except (OSError, ValueError):
         return None
+    return data if isinstance(data, dict) and data.get("schema") == RUN_SCHEMA else None
+
+
+def _run_status(folder: Path) -> str | None:
+    """"finished", "in progress", or None when ``folder`` holds no hew run. A run written
+    before hew_run.json existed is known by hew's own files: config.yaml, metrics.json,
+    avatar.obj and avatar.glb (finished), or config.yaml and checkpoints/step_*.pt (a generate
+    run in progress); config.yaml and metrics.json alone are common to many tools."""
+    if (folder / FINISHED_MARKER).is_file():
+        data = _read_marker(folder)
+        if data is None:
+            return None
+        return "finished" if data.get("status") == "finished" else "in progress"
     if (folder / "config.yaml").is_file():
-        if (folder / "metrics.json").is_file():
+        if all((folder / name).is_file() for name in ("metrics.json", "avatar.obj",
+                                                       "avatar.glb")):
             return "finished"
-        if (folder / CHECKPOINT_DIR).is_dir():
+        if _checkpoints(folder):
             return "in progress"
     return None
+
+
+def _live_writer(folder: Path) -> int | None:
+    """The id of another process on this machine that is writing the run in ``folder`` now
+    (its marker names it and it is alive), else None."""
+    data = _read_marker(folder) or {}
+    pid = data.get("pid")
+    if data.get("status") == "finished" or not isinstance(pid, int) or pid == os.getpid() \
+            or data.get("host") != socket.gethostname():
+        return None
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        return pid  # alive, another user's
+    return pid
 
 
 def _checkpoints(folder: Path) -> list[Path]:
@@ -116,8 +140,8 @@ def _write_marker(folder: Path, what: str, status: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps({"schema": RUN_SCHEMA, "status": status, "run": what,
                                "hew": __version__,
-                               "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
-                              indent=2))
+                               "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                               "host": socket.gethostname(), "pid": os.getpid()}, indent=2))
     os.replace(tmp, path)
 
 
@@ -214,11 +238,16 @@ def check_output_dir(out: str | Path, force: bool, what: str = "run",
             hint = (f"pass --resume --force to continue the run in {partial} and replace it"
                     if resume else "pass --force to replace it (the whole folder) or give "
                     "another --out")
-            _fail(error, f"--out {out} already holds a {status} {what}; {hint}")
+            kind = "a finished" if status == "finished" else "an unfinished"
+            _fail(error, f"--out {out} already holds {kind} {what}; {hint}")
     if partial.exists():
         if not partial.is_dir() or _run_status(partial) is None:
             _fail(error, f"{partial} is in the way: hew writes the run for --out {out} there "
                          "first, and did not write what is there; move it away")
+        pid = _live_writer(partial)
+        if pid is not None:
+            _fail(error, f"another hew process (id {pid}) is writing the run for --out {out} "
+                         f"in {partial} now: wait for it to finish, or stop it first")
         saved = _checkpoints(partial)
         if saved and not (resume or force):
             _fail(error, f"a {what} in progress for --out {out} waits in {partial} "
@@ -257,7 +286,7 @@ class RunFolder:
             except OSError as exc:
                 raise self.error(f"cannot write --out {self.out}: {self.path}: "
                                  f"{exc.strerror or exc}") from exc
-            _write_marker(self.path, self.what, "in progress")
+        _write_marker(self.path, self.what, "in progress")  # names this process as its writer
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -275,6 +304,7 @@ class RunFolder:
         _recover(out)
         if out.is_dir() and any(out.iterdir()) and _run_status(out) is None:
             # written into while the run went on: keep both, say where the run is
+            _write_marker(self.path, self.what, "finished")
             raise self.error(f"--out {out} was filled by something else during the run; the "
                              f"finished run is in {self.path}")
         old = _replaced_dir(out)

@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,15 @@ def _work_started(*_, **__):
 
 def _ctrl_c(*_, **__):
     raise KeyboardInterrupt
+
+
+def run_interrupted(args: list[str]) -> int:
+    """``main(args)``, where a Ctrl-C that escapes it fails the test (instead of stopping the
+    whole test session, as an escaped KeyboardInterrupt does)."""
+    try:
+        return main(args)
+    except KeyboardInterrupt:
+        pytest.fail("Ctrl-C escaped hew's main: the user gets a traceback, not exit code 130")
 
 
 # --------------------------------------------------------------------------------------------
@@ -93,7 +103,7 @@ def test_force_rerun_interrupted_mid_export_keeps_the_old_run(scan, old_run, mon
 
     monkeypatch.setattr(hew.io, "write_obj", obj_then_interrupt)
     capsys.readouterr()
-    assert main(fit_args(scan, old_run, "--force", "--no-turntable")) == 130
+    assert run_interrupted(fit_args(scan, old_run, "--force", "--no-turntable")) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "Traceback" not in err
     assert _snapshot(old_run) == before
@@ -106,7 +116,7 @@ def test_force_rerun_interrupted_mid_export_keeps_the_old_run(scan, old_run, mon
 def test_interrupted_first_run_leaves_nothing(scan, tmp_path, monkeypatch):
     monkeypatch.setattr(fit, "render_turntable", _ctrl_c)
     out = tmp_path / "new"
-    assert main(fit_args(scan, out)) == 130
+    assert run_interrupted(fit_args(scan, out)) == 130
     assert list(tmp_path.iterdir()) == []
 
 
@@ -248,6 +258,44 @@ def test_ctrl_c_during_the_swap_waits_until_it_is_done(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 
+def test_a_run_of_an_older_hew_is_known_by_its_files(tmp_path, rng):
+    """Written before hew_run.json: replaced with --force. config.yaml and metrics.json alone
+    (many tools write them) are not enough."""
+    out = tmp_path / "old"
+    out.mkdir()
+    for name in ("config.yaml", "metrics.json"):
+        (out / name).write_text(f"{name}: {rng.integers(1 << 30)}\n")
+    with pytest.raises(outputs.OutputError, match="a folder that hew did not write"):
+        outputs.check_output_dir(out, force=True)
+    for name in ("avatar.obj", "avatar.glb"):
+        (out / name).write_bytes(rng.bytes(32))
+    with pytest.raises(outputs.OutputError, match="already holds a finished run; pass --force"):
+        outputs.check_output_dir(out, force=False)
+    _finished_run(out, "new")
+    assert sorted(p.name for p in out.iterdir()) == ["avatar.obj", outputs.FINISHED_MARKER]
+
+
+def test_a_run_another_process_is_writing_is_not_touched(tmp_path):
+    import subprocess
+
+    out = tmp_path / "run"
+    partial = outputs.partial_dir(out)
+    partial.mkdir()
+    other = subprocess.Popen(["sleep", "60"])
+    try:
+        marker = {"schema": outputs.RUN_SCHEMA, "status": "in progress", "run": "fit",
+                  "host": socket.gethostname(), "pid": other.pid}
+        (partial / outputs.FINISHED_MARKER).write_text(json.dumps(marker))
+        with pytest.raises(outputs.OutputError, match=f"another hew process \\(id {other.pid}"):
+            outputs.check_output_dir(out, force=True)
+    finally:
+        other.kill()
+        other.wait()
+    _finished_run(out, "after")  # its writer gone, the partial run is hew's leftover
+    assert (out / "avatar.obj").read_text() == "after"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
 # --------------------------------------------------------------------------------------------
 # hew generate
 
@@ -290,7 +338,7 @@ def test_generate_interrupted_force_rerun_keeps_the_old_run_and_resumes(tiny_mod
 
     monkeypatch.setattr(P.AvatarPipeline, "step_async", step_then_ctrl_c)
     capsys.readouterr()
-    assert main(generate_args(tiny_models, out, 4, "--force")) == 130
+    assert run_interrupted(generate_args(tiny_models, out, 4, "--force")) == 130
     captured = capsys.readouterr()
     assert "Traceback" not in captured.err and "continue with --resume" in captured.out
     assert _snapshot(out) == before
@@ -306,3 +354,8 @@ def test_generate_interrupted_force_rerun_keeps_the_old_run_and_resumes(tiny_mod
     assert main(["generate", "--resume", "--force", "--out", str(out), "--quiet"]) == 0
     assert json.loads((out / "metrics.json").read_text())["steps"] == 4
     assert sorted(p.name for p in tmp_path.iterdir()) == ["goblin"]
+    # an edit of the avatar into its own folder would replace the avatar it starts from
+    monkeypatch.setattr(P, "load_guidance", _work_started)
+    assert main(["edit", str(out), "--prompt", "a goblin with a long nose", "--parts", "nose",
+                 "--out", str(out), "--force", "--quiet"]) == 1
+    assert f"the input {out} lies in --out {out}" in capsys.readouterr().err
