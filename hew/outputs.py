@@ -125,7 +125,12 @@ def _live_writer(folder: Path) -> int | None:
     except ProcessLookupError:
         return None
     except PermissionError:
-        return pid  # alive, another user's
+        pass  # alive, another user's
+    try:  # where the system says what runs under that id, a reused id is told apart
+        if b"hew" not in Path(f"/proc/{pid}/cmdline").read_bytes():
+            return None
+    except OSError:
+        pass
     return pid
 
 

@@ -11,6 +11,7 @@ import os
 import shutil
 import signal
 import socket
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -281,16 +282,23 @@ def test_a_run_another_process_is_writing_is_not_touched(tmp_path):
     out = tmp_path / "run"
     partial = outputs.partial_dir(out)
     partial.mkdir()
-    other = subprocess.Popen(["sleep", "60"])
+    # a live process whose command line names hew, as `hew fit ...` does, and one that does
+    # not (a process id reused after hew's writer died)
+    writer = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "hew"])
+    stranger = subprocess.Popen(["sleep", "60"])
     try:
         marker = {"schema": outputs.RUN_SCHEMA, "status": "in progress", "run": "fit",
-                  "host": socket.gethostname(), "pid": other.pid}
+                  "host": socket.gethostname(), "pid": writer.pid}
         (partial / outputs.FINISHED_MARKER).write_text(json.dumps(marker))
-        with pytest.raises(outputs.OutputError, match=f"another hew process \\(id {other.pid}"):
+        with pytest.raises(outputs.OutputError, match=f"another hew process \\(id {writer.pid}"):
             outputs.check_output_dir(out, force=True)
+        marker["pid"] = stranger.pid
+        (partial / outputs.FINISHED_MARKER).write_text(json.dumps(marker))
+        outputs.check_output_dir(out, force=True)
     finally:
-        other.kill()
-        other.wait()
+        for p in (writer, stranger):
+            p.kill()
+            p.wait()
     _finished_run(out, "after")  # its writer gone, the partial run is hew's leftover
     assert (out / "avatar.obj").read_text() == "after"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
