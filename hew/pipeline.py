@@ -998,6 +998,8 @@ class AvatarPipeline:
             return self.write_outputs(run.path)
 
     def _run(self, out: Path, resume: bool, progress: bool, callback) -> None:
+        """The loop of :meth:`run` in the run folder in progress ``out``: previews and
+        checkpoints there, a checkpoint at Ctrl-C or a non-finite step."""
         from hew.io import write_image
 
         cfg = self.config
