@@ -53,6 +53,7 @@ import torch
 from hew import losses as L
 from hew import outputs
 from hew.device import device_constant, to_device, torch_device
+from hew.settings import convert_fields
 
 if TYPE_CHECKING:
     from hew.model import DeformModel
@@ -185,8 +186,19 @@ class GenerateConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Raise GenerateError naming the first bad setting."""
+        """Convert every field to its declared type (values from YAML or ``--set`` may be
+        strings: ``1e-3``), then raise GenerateError naming the first bad setting."""
         from hew.deform import MODES
+        from hew.guidance.sds import GuidanceModels, SDSConfig
+
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name, value in convert_fields(GenerateConfig, values, GenerateError).items():
+            setattr(self, name, value)
+        # the guidance's settings are typed by their own dataclasses (and misspelt keys
+        # refused here, before any model loads)
+        self.sds_config = convert_fields(SDSConfig, self.sds_config, GenerateError,
+                                         "sds_config.")
+        self.models = convert_fields(GuidanceModels, self.models, GenerateError, "models.")
 
         if self.mode not in MODES:
             raise GenerateError(f"mode must be one of {MODES}, got {self.mode!r}")
@@ -201,24 +213,22 @@ class GenerateConfig:
                      "preview_every", "preview_resolution", "checkpoint_every",
                      "keep_checkpoints", "turntable_frames", "turntable_resolution"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+            if value <= 0:
                 raise GenerateError(f"{name} must be a positive integer, got {value!r}")
         for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "lr_texture", "sds",
                      "landmark", "contour", "target_jitter", "light_angle"):
-            value = float(getattr(self, name))
+            value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
                 raise GenerateError(f"{name} must be a finite number >= 0, got {value}")
         for name in ("geometry_until", "texture_from", "normal_probability", "albedo",
                      "ambient", "texture_ambient", "background"):
-            value = float(getattr(self, name))
+            value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise GenerateError(f"{name} must lie in [0, 1], got {value}")
         for name in ("azimuth_range", "elevation_range", "fov_range", "distance_range"):
             pair = getattr(self, name)
-            if len(pair) != 2 or not all(math.isfinite(float(x)) for x in pair) or \
-                    float(pair[0]) > float(pair[1]):
-                raise GenerateError(f"{name} must be a (low, high) pair, got {pair!r}")
-            setattr(self, name, (float(pair[0]), float(pair[1])))
+            if not all(math.isfinite(x) for x in pair) or pair[0] > pair[1]:
+                raise GenerateError(f"{name} must be a (low, high) pair, got {list(pair)!r}")
         if not (0.0 < self.fov_range[0] and self.fov_range[1] < 180.0):
             raise GenerateError(f"fov_range must lie in (0, 180), got {self.fov_range}")
         if self.distance_range[0] <= 0:
@@ -230,15 +240,8 @@ class GenerateConfig:
             raise GenerateError(
                 f"the steps between geometry_until ({self.geometry_until}) and texture_from "
                 f"({self.texture_from}) would optimise nothing: let the stages meet or overlap")
-        if self.parts is not None:
-            if isinstance(self.parts, str):
-                self.parts = [p.strip() for p in self.parts.split(",") if p.strip()]
-            self.parts = [str(p) for p in self.parts]
-            if not self.parts:
-                raise GenerateError("parts is empty: name at least one part, or leave it unset")
-        for name in ("sds_config", "models"):
-            if not isinstance(getattr(self, name), dict):
-                raise GenerateError(f"{name} must be a mapping, got {getattr(self, name)!r}")
+        if self.parts is not None and not self.parts:
+            raise GenerateError("parts is empty: name at least one part, or leave it unset")
 
     # ---- (de)serialisation and overrides
 
@@ -248,11 +251,7 @@ class GenerateConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> GenerateConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise GenerateError(f"unknown config keys {unknown}; known keys: {sorted(known)}")
-        return cls(**data)
+        return cls(**convert_fields(cls, data, GenerateError))
 
     @classmethod
     def from_preset(cls, preset: str = "paper", **overrides) -> GenerateConfig:
@@ -273,6 +272,10 @@ class GenerateConfig:
         data = yaml.safe_load(path.read_text()) or {}
         if not isinstance(data, dict):
             raise GenerateError(f"{path}: a config file must hold a mapping of settings")
+        try:
+            data = convert_fields(cls, data, GenerateError)
+        except GenerateError as exc:
+            raise GenerateError(f"{path}: {exc}") from None
         merged = {**data, **overrides}
         return cls.from_preset(merged.pop("preset", "paper"), **merged)
 

@@ -428,3 +428,40 @@ def test_one_refinement_step_matches_tolerance_mode(device, rng):
     assert (jacobi.solver.max_iters, jacobi.solver.check_every) == before
     assert not P.use_one_refinement_step(DeformModel(V, m.faces, device="cpu",
                                                      solver="cholesky"))
+
+
+def test_config_values_take_their_field_types(tmp_path):
+    """YAML reads 1e-3 as a string and 3e3 too: every field (the guidance's included) is
+    converted to its declared type, from a file and from --set alike, or refused naming the
+    field, the value and the type wanted."""
+    path = tmp_path / "run.yaml"
+    path.write_text("preset: quick\nlr_j: 1e-3\nsteps: 3e3\nturntable: off\n"
+                    "sds_config:\n  grad_clip: 1e-2\n")
+    cfg = P.GenerateConfig.from_yaml(path)
+    assert yaml.safe_load("lr_j: 1e-3")["lr_j"] == "1e-3"  # what the conversion is for
+    assert (cfg.lr_j, cfg.steps, cfg.turntable, cfg.sds_config) == \
+        (0.001, 3000, False, {"grad_clip": 0.01})
+    assert type(cfg.lr_j) is float and type(cfg.steps) is int
+    assert type(cfg.sds_config["grad_clip"]) is float
+    cfg = cfg.with_overrides(["lr_w=2e-3", "lr_texture=5E-4", "elevation_range=[-5, 1e1]",
+                              "models.local_files_only=true", "seed=7.0"])
+    assert (cfg.lr_w, cfg.lr_texture, cfg.elevation_range, cfg.seed) == \
+        (0.002, 0.0005, (-5.0, 10.0), 7)
+    assert type(cfg.lr_w) is float and type(cfg.seed) is int
+    assert cfg.models == {"local_files_only": True}
+    # the values as the optimiser takes them: Adam accepts the lr it is given
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=cfg.lr_w)
+    for bad, words in ((["lr_j=1e-3x"], r"lr_j is '1e-3x' \(str\): expected a number"),
+                       (["steps=12.5"], r"steps is 12.5 \(float\): expected an integer"),
+                       (["symmetrize=maybe"], r"symmetrize .* expected true or false"),
+                       (["fov_range=[30]"], r"fov_range .* expected a list of 2 values"),
+                       (["sds_config.guidance_scale=high"],
+                        r"sds_config.guidance_scale is 'high' \(str\): expected a number"),
+                       (["sds_config.guidance=50"], "unknown setting sds_config.guidance"),
+                       (["models.bse=/x"], "unknown setting models.bse")):
+        with pytest.raises(P.GenerateError, match=words):
+            cfg.with_overrides(bad)
+    path.write_text("lr_j: fast\n")
+    with pytest.raises(P.GenerateError, match=rf"{path.name}: setting lr_j is 'fast'.*"
+                       r"e\.g\. lr_j: 0\.01"):
+        P.GenerateConfig.from_yaml(path)
