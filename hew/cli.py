@@ -507,14 +507,16 @@ def _add_generate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controlnet", help="ControlNetMediaPipeFace: hub id or directory")
     p.add_argument("--device", help="cpu or cuda (default: cuda when present)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its "
-                   "newest checkpoint")
+                   "newest checkpoint, with its own settings: --steps, learning rates and loss "
+                   "weights (--set lr_j=...), preview / checkpoint cadence, --no-turntable and "
+                   "--device may change; the rest is refused")
     p.add_argument("--force", action="store_true", help="overwrite a finished run in --out")
     p.add_argument("--no-turntable", action="store_true", help="skip turntable.gif")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _generate_config(args: argparse.Namespace, preset: str, **fixed):
-    from hew.pipeline import GenerateConfig
+def _generate_config(args: argparse.Namespace, preset: str, out: str, **fixed):
+    from hew.pipeline import GenerateConfig, saved_config
 
     flags = {"steps": args.steps, "mode": args.mode, "resolution": args.resolution,
              "views_per_step": args.views_per_step, "texture_size": args.texture_size,
@@ -525,7 +527,14 @@ def _generate_config(args: argparse.Namespace, preset: str, **fixed):
     if args.no_turntable:
         flags["turntable"] = False
     flags.update(fixed)
-    if args.config:
+    if args.resume:
+        # A resumed run starts from its own settings; what is given here changes them (and
+        # the pipeline refuses what may not change in a run under way).
+        if args.preset:
+            flags["preset"] = args.preset
+        changes = {**GenerateConfig.read_yaml(args.config), **flags} if args.config else flags
+        cfg = saved_config(out, **changes)
+    elif args.config:
         if args.preset:
             flags["preset"] = args.preset
         cfg = GenerateConfig.from_yaml(args.config, **flags)
@@ -580,10 +589,10 @@ def _run_generate(args: argparse.Namespace) -> int:
         fixed["parts"] = args.parts
     if args.prompt:
         fixed["prompt"] = args.prompt
-    cfg = _generate_config(args, "paper", **fixed)
     if not args.prompt and not args.resume:
         raise ValueError('give a prompt, e.g. hew generate "a goblin" --out goblin')
     out = args.out or f"avatars/{_slug(args.prompt or 'avatar')}"
+    cfg = _generate_config(args, "paper", out, **fixed)
     metrics = generate(args.prompt, out, cfg, resume=args.resume, force=args.force,
                        progress=not args.quiet)
     _print_generate_summary(metrics, out)
@@ -602,8 +611,8 @@ def _add_edit(p: argparse.ArgumentParser) -> None:
 def _run_edit(args: argparse.Namespace) -> int:
     from hew.pipeline import edit
 
-    cfg = _generate_config(args, "edit")
     out = args.out or _default_out(args.avatar, "edit " + args.parts)
+    cfg = _generate_config(args, "edit", out)
     metrics = edit(args.avatar, args.prompt, args.parts, out, cfg, resume=args.resume,
                    force=args.force, progress=not args.quiet)
     _print_generate_summary(metrics, out)
@@ -624,8 +633,8 @@ def _add_texture(p: argparse.ArgumentParser) -> None:
 def _run_texture(args: argparse.Namespace) -> int:
     from hew.pipeline import retexture
 
-    cfg = _generate_config(args, "texture")
     out = args.out or _default_out(args.avatar, "texture " + (args.parts or "all"))
+    cfg = _generate_config(args, "texture", out)
     metrics = retexture(args.avatar, args.prompt, out, cfg, parts=args.parts,
                         from_scratch=args.from_scratch, resume=args.resume, force=args.force,
                         progress=not args.quiet)

@@ -264,6 +264,12 @@ class GenerateConfig:
     def from_yaml(cls, path: str | Path, **overrides) -> GenerateConfig:
         """A config file (a mapping of the fields; its ``preset`` supplies the defaults of the
         fields it does not set), then ``overrides``."""
+        merged = {**cls.read_yaml(path), **overrides}
+        return cls.from_preset(merged.pop("preset", "paper"), **merged)
+
+    @classmethod
+    def read_yaml(cls, path: str | Path) -> dict:
+        """The settings a config file sets, each converted to its field's type."""
         import yaml
 
         path = Path(path)
@@ -273,11 +279,9 @@ class GenerateConfig:
         if not isinstance(data, dict):
             raise GenerateError(f"{path}: a config file must hold a mapping of settings")
         try:
-            data = convert_fields(cls, data, GenerateError)
+            return convert_fields(cls, data, GenerateError)
         except GenerateError as exc:
             raise GenerateError(f"{path}: {exc}") from None
-        merged = {**data, **overrides}
-        return cls.from_preset(merged.pop("preset", "paper"), **merged)
 
     def with_overrides(self, assignments: list[str]) -> GenerateConfig:
         """A copy with ``KEY=VALUE`` assignments applied (values parsed as YAML; dotted keys
@@ -564,18 +568,31 @@ class AvatarPipeline:
             p.pop("centroids", None)  # the head stays where it is (and an edit moves nothing)
         return p
 
-    def _geometry_optimizer(self) -> torch.optim.Adam:
+    def _geometry_groups(self) -> list[tuple[torch.Tensor, float]]:
+        """(parameter, learning rate) of each geometry optimiser group, in group order."""
         cfg = self.config
         p = self._geometry_params()
-        groups = []
         if cfg.mode == "displacement":
-            groups.append({"params": [p["offsets"]], "lr": cfg.lr_offsets * self.diag})
-        else:
-            groups.append({"params": [p["j"]], "lr": cfg.lr_j})
-            if "w" in p:
-                groups.append({"params": [p["w"]], "lr": cfg.lr_w})
-            if "centroids" in p:
-                groups.append({"params": [p["centroids"]], "lr": cfg.lr_centroid * self.diag})
+            return [(p["offsets"], cfg.lr_offsets * self.diag)]
+        groups = [(p["j"], cfg.lr_j)]
+        if "w" in p:
+            groups.append((p["w"], cfg.lr_w))
+        if "centroids" in p:
+            groups.append((p["centroids"], cfg.lr_centroid * self.diag))
+        return groups
+
+    def _set_learning_rates(self) -> None:
+        """The config's learning rates on the optimisers (a checkpoint's optimiser state
+        brings the rates it was saved with; a resumed run may have changed them)."""
+        if self.geometry_optimizer is not None:
+            for group, (_, lr) in zip(self.geometry_optimizer.param_groups,
+                                      self._geometry_groups(), strict=True):
+                group["lr"] = lr
+        if self.texture_optimizer is not None:
+            self.texture_optimizer.param_groups[0]["lr"] = self.config.lr_texture
+
+    def _geometry_optimizer(self) -> torch.optim.Adam:
+        groups = [{"params": [t], "lr": lr} for t, lr in self._geometry_groups()]
         for g in groups:
             for t in g["params"]:
                 t.requires_grad_(True)
@@ -920,6 +937,7 @@ class AvatarPipeline:
             self.geometry_optimizer.load_state_dict(data["optimizers"]["geometry"])
         if data["optimizers"]["texture"] is not None and self.texture_optimizer is not None:
             self.texture_optimizer.load_state_dict(data["optimizers"]["texture"])
+        self._set_learning_rates()
         self.contour.reference = data["contour"]["reference"].to(self.device)
         self.contour.refreshed_at = int(data["contour"]["refreshed_at"])
         self.landmarks.reference = data["landmark_reference"].to(self.device)
@@ -1002,6 +1020,10 @@ class AvatarPipeline:
             if not existing:
                 raise GenerateError(f"nothing to resume in {out}: no {CHECKPOINT_DIR}/step_*.pt")
             self.load_state_dict(outputs.load_checkpoint(existing[-1]))
+            if self.step_index > cfg.steps:
+                raise GenerateError(
+                    f"steps is {cfg.steps}, but the run in {out} has done {self.step_index} "
+                    f"steps ({existing[-1].name}): resume with --steps {self.step_index} or more")
         elif existing and not force:
             raise GenerateError(f"{out} holds a run in progress ({existing[-1].name}); pass "
                                 "--resume to continue it or --force to start over")
@@ -1044,10 +1066,12 @@ class AvatarPipeline:
                     callback(n, records[-1], self)
         except NonFiniteLossError as exc:
             path = self.save_checkpoint(out)
+            lower = " ".join(f"--set {k}={getattr(cfg, k) / 2:g}"
+                             for k in ("lr_j", "lr_w", "lr_texture"))
             raise NonFiniteLossError(
                 f"{exc}. The last good state (step {self.step_index}) is saved in {path}; "
-                "lower the learning rates (lr_j, lr_w, lr_texture) or sds_config.grad_clip and "
-                "run again with --resume") from exc
+                f"continue it with lower learning rates, e.g. --resume {lower} (half of now), "
+                "or a gradient clip, e.g. --resume --set sds_config.grad_clip=1") from exc
         except KeyboardInterrupt:
             path = self.save_checkpoint(out)
             print(f"\ninterrupted: state saved in {path}; continue with --resume")
@@ -1171,10 +1195,7 @@ def generate(prompt: str, out: str | Path, config: GenerateConfig | None = None,
 
     cfg = config or GenerateConfig()
     if resume:
-        cfg = _resumed_config(out, cfg)
-        if prompt and prompt != cfg.prompt:
-            raise GenerateError(f"the run in {out} is for {cfg.prompt!r}, not {prompt!r}: "
-                                "resume it with its own prompt or start a new --out")
+        cfg = _resumed_config(out, config, **({"prompt": prompt} if prompt else {}))
     elif prompt:
         cfg = dataclasses.replace(cfg, prompt=prompt)
     outputs.check_output_dir(out, force, "generate run", GenerateError)
@@ -1184,14 +1205,66 @@ def generate(prompt: str, out: str | Path, config: GenerateConfig | None = None,
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
 
 
-def _resumed_config(out, cfg: GenerateConfig) -> GenerateConfig:
-    """A resumed run keeps the settings it started with (config.yaml in ``out``)."""
+RESUMABLE_FIELDS = frozenset({
+    "steps", "lr_j", "lr_w", "lr_centroid", "lr_offsets", "lr_texture", "sds", "landmark",
+    "contour", "preview_every", "preview_resolution", "checkpoint_every", "keep_checkpoints",
+    "turntable", "turntable_frames", "turntable_resolution", "device", "profile"})
+"""GenerateConfig fields a resumed run may change: how long, how fast, how hard each loss
+pulls, what it writes on the way and where it runs. The rest (prompt, template, mode,
+resolution, cameras, texture size, seed, the models, ...) define the run under way."""
+
+RESUMABLE_SUBFIELDS = {
+    "sds_config": frozenset({"grad_clip", "compile", "compile_vae", "channels_last",
+                             "cuda_graphs", "cudnn_benchmark", "vae_math_attention",
+                             "vae_group_norm_nhwc"}),
+    "models": frozenset({"cache_dir", "local_files_only"}),
+}
+"""Entries of ``sds_config`` / ``models`` a resumed run may change: the gradient clip and
+how the same networks run, never which networks or what they compute."""
+
+
+def saved_config(out: str | Path, **changes) -> GenerateConfig:
+    """The settings the run in ``out`` started with (its config.yaml), then ``changes``."""
     path = Path(out) / "config.yaml"
     if not path.exists():
-        raise GenerateError(f"nothing to resume in {out}: no config.yaml")
-    saved = GenerateConfig.from_yaml(path)
-    saved.device = cfg.device if cfg.device is not None else saved.device
-    return saved
+        raise GenerateError(f"nothing to resume in {out}: no config.yaml (a run writes it "
+                            "when it starts)")
+    return GenerateConfig.from_yaml(path, **changes)
+
+
+def _resumed_config(out, config: GenerateConfig | None, **given) -> GenerateConfig:
+    """The config of a resumed run: the run's own (``saved_config``) when ``config`` is None,
+    else ``config``, which may differ from it only in ``RESUMABLE_FIELDS`` (and
+    ``RESUMABLE_SUBFIELDS``); ``given`` (the command's prompt, parts) must match too.
+    Anything else raises GenerateError naming the setting and both values."""
+    from hew.guidance.sds import SDSConfig
+
+    saved = saved_config(out)
+    cfg = dataclasses.replace(config or saved,
+                              **{k: v for k, v in given.items() if v not in (None, "")})
+    old, new = saved.to_dict(), cfg.to_dict()
+    sds_defaults = {f.name: f.default for f in dataclasses.fields(SDSConfig)}
+    differ = []
+    for key in old:
+        if key in RESUMABLE_SUBFIELDS:
+            fill = sds_defaults if key == "sds_config" else {}
+            differ += [(f"{key}.{k}", old[key].get(k, fill.get(k)), new[key].get(k, fill.get(k)))
+                       for k in sorted(set(old[key]) | set(new[key]))
+                       if k not in RESUMABLE_SUBFIELDS[key]]
+        elif key not in RESUMABLE_FIELDS:
+            differ.append((key, old[key], new[key]))
+    if (saved.lr_centroid > 0) != (cfg.lr_centroid > 0):
+        # 0 leaves the centroids out of the optimiser: its saved state would not fit
+        differ.append(("lr_centroid", saved.lr_centroid, cfg.lr_centroid))
+    for key, was, now in differ:
+        if was != now:
+            raise GenerateError(
+                f"--resume continues the run in {out} as it started: {key} is {was!r} there, "
+                f"{now!r} here, and it cannot change in a run under way. Drop that setting, or "
+                f"start a new run in another --out. A resumed run may change "
+                f"{', '.join(sorted(RESUMABLE_FIELDS))}, and sds_config."
+                f"{', sds_config.'.join(sorted(RESUMABLE_SUBFIELDS['sds_config']))}")
+    return cfg
 
 
 def edit(avatar_dir: str | Path, prompt: str, parts: list[str] | str, out: str | Path,
@@ -1202,7 +1275,7 @@ def edit(avatar_dir: str | Path, prompt: str, parts: list[str] | str, out: str |
     template, start, saved = load_avatar(avatar_dir)
     cfg = config or GenerateConfig.from_preset("edit")
     if resume:
-        cfg = _resumed_config(out, cfg)
+        cfg = _resumed_config(out, config, prompt=prompt, parts=parts)
     else:
         cfg = dataclasses.replace(cfg, stage="edit", prompt=prompt, parts=parts,
                                   mode=saved["mode"], template=saved["template"],
@@ -1223,7 +1296,7 @@ def retexture(avatar_dir: str | Path, prompt: str, out: str | Path,
     template, start, saved = load_avatar(avatar_dir)
     cfg = config or GenerateConfig.from_preset("texture")
     if resume:
-        cfg = _resumed_config(out, cfg)
+        cfg = _resumed_config(out, config, prompt=prompt, parts=parts)
     else:
         cfg = dataclasses.replace(cfg, stage="texture", prompt=prompt, parts=parts,
                                   mode=saved["mode"], template=saved["template"],

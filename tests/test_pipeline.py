@@ -465,3 +465,48 @@ def test_config_values_take_their_field_types(tmp_path):
     with pytest.raises(P.GenerateError, match=rf"{path.name}: setting lr_j is 'fast'.*"
                        r"e\.g\. lr_j: 0\.01"):
         P.GenerateConfig.from_yaml(path)
+
+
+def test_nan_stop_then_resume_with_lower_learning_rates(tiny_models, tmp_path, capsys):
+    """The NaN stop says to lower the learning rates and resume: the resumed run takes the
+    new rates, steps and cadence from the command line (and through to its optimisers), and
+    refuses, naming it, a setting that cannot change in a run under way."""
+    from hew.cli import main
+
+    out = tmp_path / "run"
+    cfg = small_config(tiny_models, steps=4, turntable=False)
+    guidance = P.load_guidance(cfg)
+
+    def poisoned(images, condition, azimuth, elevation, step, total):
+        loss, info = guidance(images, condition, azimuth, elevation, step, total)
+        return (loss * math.nan if step == 2 else loss), info
+
+    poisoned.resolution = guidance.resolution
+    with pytest.raises(P.NonFiniteLossError, match=r"--resume --set lr_j=0\.005") as err:
+        P.generate("a goblin", out, cfg, guidance=poisoned, progress=False)
+    assert "--set lr_w=0.0075" in str(err.value)
+    for flags, words in ((["--mode", "s"], "mode is 'jw' there, 's' here"),
+                         (["--resolution", "64"], "resolution is 48 there, 64 here"),
+                         (["--seed", "5"], "seed is 0 there, 5 here"),
+                         (["--set", "sds_config.guidance_scale=7"],
+                          "sds_config.guidance_scale is 100.0 there, 7.0 here"),
+                         (["--set", "texture_size=64"], "texture_size"),
+                         (["--template", "flame"], "template is 'makehuman' there"),
+                         (["--steps", "1"], "has done 2 steps")):
+        code = main(["generate", "--resume", "--out", str(out), "--quiet", *flags])
+        assert code == 1, flags
+        assert words in capsys.readouterr().err, flags
+    assert main(["generate", "a troll", "--resume", "--out", str(out), "--quiet"]) == 1
+    assert "prompt is 'a goblin' there, 'a troll' here" in capsys.readouterr().err
+    code = main(["generate", "--resume", "--out", str(out), "--quiet", "--steps", "5",
+                 "--set", "lr_j=1e-3", "--set", "lr_w=2e-3", "--set", "lr_texture=5e-3",
+                 "--checkpoint-every", "1"])
+    assert code == 0, capsys.readouterr().err
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert (saved["steps"], saved["lr_j"], saved["lr_w"], saved["checkpoint_every"]) == \
+        (5, 0.001, 0.002, 1)
+    assert json.loads((out / "metrics.json").read_text())["steps"] == 5
+    state = torch.load(out / P.CHECKPOINT_DIR / "step_000004.pt", weights_only=True)
+    assert state["step"] == 4 and len(state["history"]) == 4
+    assert [g["lr"] for g in state["optimizers"]["geometry"]["param_groups"]] == [0.001, 0.002]
+    assert state["optimizers"]["texture"]["param_groups"][0]["lr"] == 0.005
