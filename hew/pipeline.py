@@ -559,6 +559,7 @@ class AvatarPipeline:
         self.timing = {"guidance": 0.0, "engine": 0.0, "steps": 0}
         self._fixed_vertices: torch.Tensor | None = None
         self._pending: dict | None = None  # the step step_async left running
+        self._issued: list[dict] = []  # snapshots of the steps not finished yet (rewind)
 
     # ---- parameters
 
@@ -695,17 +696,13 @@ class AvatarPipeline:
         A step found non-finite is undone from a copy of the state taken before it (the step
         after it, already run, is discarded too) and NonFiniteLossError names it, as ``step``
         does. ``flush`` finishes the last step."""
-        snapshot = self._snapshot(self.stage_of(self.step_index))
+        # the copy is kept until the step is finished (``rewind``)
+        self._issued.append(self._snapshot(self.stage_of(self.step_index)))
         pending = self._run_step()
-        pending["snapshot"] = snapshot
         previous, self._pending = self._pending, pending
         if previous is None:
             return []
-        try:
-            return [self._finish(previous, later=pending)]
-        except NonFiniteLossError:
-            self._pending = None  # the later step started from a bad state: dropped
-            raise
+        return [self._finish(previous)]
 
     def flush(self) -> list[dict]:
         """Finish the step ``step_async`` left running (waits for it); returns its record."""
@@ -718,9 +715,28 @@ class AvatarPipeline:
             return dict(self.state.parameters()), self.geometry_optimizer
         return {"texture": self.texture_logits}, self.texture_optimizer
 
+    def rewind(self, keep_pending: bool = False) -> None:
+        """Undo every step issued and not finished (newest first; one may have been cut off
+        half-way, by Ctrl-C): the state, random generators included, is then as after the
+        last finished step, from which a resumed run continues exactly. ``keep_pending``
+        keeps the step ``step_async`` left running when it is the next to finish (it was
+        issued whole; ``flush`` finishes it)."""
+        done = len(self.history)  # the steps finished, the resumed ones included
+        pending = self._pending
+        if keep_pending and pending is not None and pending["step"] == done:
+            done += 1
+        else:
+            pending = None
+        for snapshot in reversed(self._issued):
+            if snapshot["step"] >= done:
+                self._restore(snapshot)
+        self._issued = [s for s in self._issued if s["step"] < done]
+        self._pending = pending
+
     def _snapshot(self, stage: str) -> dict:
-        """Device copies of what a ``stage`` iteration changes (its parameters and their
-        optimiser's state), so a step found non-finite one step late can be undone."""
+        """Copies of what a ``stage`` iteration changes (its parameters, their optimiser's
+        state, the random generators it draws from, the contour reference it may refresh),
+        so a step found non-finite one step late, or cut off, can be undone."""
         def copy(v):
             return v.detach().clone() if torch.is_tensor(v) else v
 
@@ -729,7 +745,8 @@ class AvatarPipeline:
                 "params": {k: v.detach().clone() for k, v in live.items()},
                 "optim": {id(p): {k: copy(v) for k, v in st.items()}
                           for p, st in opt.state.items()},
-                "fixed_vertices": self._fixed_vertices}
+                "fixed_vertices": self._fixed_vertices, "rng": self._rng_state(),
+                "contour": (self.contour.reference, self.contour.refreshed_at)}
 
     @torch.no_grad()
     def _restore(self, snapshot: dict) -> None:
@@ -745,6 +762,8 @@ class AvatarPipeline:
                     opt.state.pop(p, None)
         self.step_index = snapshot["step"]
         self._fixed_vertices = snapshot["fixed_vertices"]
+        self._set_rng_state(snapshot["rng"])
+        self.contour.reference, self.contour.refreshed_at = snapshot["contour"]
 
     def _run_step(self) -> dict:
         """Issue one iteration (forward, SDS, backward, update); returns what ``_finish`` reads
@@ -848,10 +867,9 @@ class AvatarPipeline:
         return {"step": step, "stage": stage, "terms": list(terms), "extra": extra_keys,
                 "values": host, "event": event}
 
-    def _finish(self, pending: dict, later: dict | None = None) -> dict:
+    def _finish(self, pending: dict) -> dict:
         """Read a step's results back (waits for them), check them, record them. A
-        non-finite step is undone, and with it ``later``, the step issued after it (newest
-        first: each snapshot holds only what its own stage changes)."""
+        non-finite step is undone, and with it the step issued after it (``rewind``)."""
         if pending["event"] is not None:
             pending["event"].synchronize()
         values = pending["values"].tolist()
@@ -861,14 +879,13 @@ class AvatarPipeline:
         for k, value in zip(pending["extra"], values[len(terms) + 1:], strict=True):
             record["grad_norm" if k == "grad_norm" else "t"] = value
         if finite < 1.0:
-            if later is not None:
-                self._restore(later["snapshot"])
-            self._restore(pending["snapshot"])
+            self.rewind()
             raise NonFiniteLossError(
                 f"the loss or a gradient became NaN/Inf at step {pending['step']} "
                 f"({pending['stage']}: {outputs.format_terms(record)})")
         record["stage"] = pending["stage"]
         self.history.append(record)
+        self._issued = [s for s in self._issued if s["step"] > pending["step"]]
         return record
 
     def _uv(self) -> torch.Tensor:
@@ -890,13 +907,6 @@ class AvatarPipeline:
         params = {k: v.detach().clone() for k, v in self.state.parameters().items()}
         if self.texture_logits is not None:
             params["texture"] = self.texture_logits.detach().clone()
-        rng: dict[str, Any] = {"numpy": self.rng.bit_generator.state,
-                               "torch": torch.get_rng_state()}
-        gen = getattr(self.guidance, "generator", None)
-        if isinstance(gen, torch.Generator):
-            rng["guidance"] = gen.get_state()
-        if self.device.type == "cuda":
-            rng["cuda"] = torch.cuda.get_rng_state(self.device)
         return {
             "format": CHECKPOINT_FORMAT,
             "step": self.step_index,
@@ -914,7 +924,7 @@ class AvatarPipeline:
             "landmark_reference": self.landmarks.reference.detach().clone(),
             "frozen": None if self.frozen is None else dict(self.frozen),
             "texture_start": self.texture_start,
-            "rng": rng,
+            "rng": self._rng_state(),
             "history": self.history,
             "elapsed": self.elapsed,
             "timing": dict(self.timing),
@@ -945,18 +955,34 @@ class AvatarPipeline:
             self.frozen = {k: v.to(self.device) for k, v in data["frozen"].items()}
         if data.get("texture_start") is not None:
             self.texture_start = data["texture_start"].to(self.device)
-        self.rng.bit_generator.state = data["rng"]["numpy"]
-        torch.set_rng_state(data["rng"]["torch"].cpu())
-        gen = getattr(self.guidance, "generator", None)
-        if "guidance" in data["rng"] and isinstance(gen, torch.Generator):
-            gen.set_state(data["rng"]["guidance"].cpu())  # generator states live on the host
-        if "cuda" in data["rng"] and self.device.type == "cuda":
-            torch.cuda.set_rng_state(data["rng"]["cuda"].cpu(), self.device)
+        self._set_rng_state(data["rng"])
         self.step_index = int(data["step"])
         self.history = list(data["history"])
         self.elapsed = float(data["elapsed"])
         self.timing = dict(data["timing"])
         self._fixed_vertices = None
+        self._issued, self._pending = [], None
+
+    def _rng_state(self) -> dict[str, Any]:
+        """The states of every random generator a step draws from (cameras, lights and the
+        render choice; torch's; the guidance's timesteps and noise)."""
+        rng: dict[str, Any] = {"numpy": self.rng.bit_generator.state,
+                               "torch": torch.get_rng_state()}
+        gen = getattr(self.guidance, "generator", None)
+        if isinstance(gen, torch.Generator):
+            rng["guidance"] = gen.get_state()
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        return rng
+
+    def _set_rng_state(self, rng: dict[str, Any]) -> None:
+        self.rng.bit_generator.state = rng["numpy"]
+        torch.set_rng_state(rng["torch"].cpu())
+        gen = getattr(self.guidance, "generator", None)
+        if "guidance" in rng and isinstance(gen, torch.Generator):
+            gen.set_state(rng["guidance"].cpu())  # generator states live on the host
+        if "cuda" in rng and self.device.type == "cuda":
+            torch.cuda.set_rng_state(rng["cuda"].cpu(), self.device)
 
     def save_checkpoint(self, out: str | Path) -> Path:
         """``out/checkpoints/step_NNNNNN.pt`` (older ones beyond ``keep_checkpoints`` go)."""
@@ -1073,6 +1099,9 @@ class AvatarPipeline:
                 f"continue it with lower learning rates, e.g. --resume {lower} (half of now), "
                 "or a gradient clip, e.g. --resume --set sds_config.grad_clip=1") from exc
         except KeyboardInterrupt:
+            # Ctrl-C may land inside a step, after it drew its cameras and noise or changed
+            # the parameters: saved is the state after the last finished step
+            self.rewind(keep_pending=True)
             path = self.save_checkpoint(out)
             print(f"\ninterrupted: state saved in {path}; continue with --resume")
             raise

@@ -510,3 +510,53 @@ def test_nan_stop_then_resume_with_lower_learning_rates(tiny_models, tmp_path, c
     assert state["step"] == 4 and len(state["history"]) == 4
     assert [g["lr"] for g in state["optimizers"]["geometry"]["param_groups"]] == [0.001, 0.002]
     assert state["optimizers"]["texture"]["param_groups"][0]["lr"] == 0.005
+
+
+def test_interrupted_run_resumes_exactly(tiny_models, template, tmp_path):
+    """Ctrl-C inside a step (after it drew its cameras and render choice, in the guidance; or
+    after its update, before the step was counted) saves the state after the last finished
+    step, random generators included: resumed, the run ends as the uninterrupted one."""
+    cfg = small_config(tiny_models, steps=4, turntable=False)
+    straight = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+    straight.run(tmp_path / "straight", progress=False)
+    for k, where in ((2, "guidance"), (3, "update")):
+        guidance = P.load_guidance(cfg)
+
+        def interrupting(images, condition, azimuth, elevation, step, total,
+                         guidance=guidance, k=k, where=where):
+            if step == k and where == "guidance":
+                raise KeyboardInterrupt
+            return guidance(images, condition, azimuth, elevation, step, total)
+
+        interrupting.resolution = guidance.resolution
+        interrupting.generator = guidance.generator
+        pipe = P.AvatarPipeline(template, interrupting, cfg)
+        if where == "update":  # step 3 is a texture step: cut off after its Adam update
+            assert pipe.stage_of(k) == "texture"
+            update = pipe.texture_optimizer.step
+
+            def update_then_interrupt(*args, update=update, pipe=pipe, k=k, **kwargs):
+                update(*args, **kwargs)
+                if pipe.step_index == k:
+                    raise KeyboardInterrupt
+
+            pipe.texture_optimizer.step = update_then_interrupt
+        out = tmp_path / where
+        with pytest.raises(KeyboardInterrupt):
+            pipe.run(out, progress=False)
+        saved = sorted((out / P.CHECKPOINT_DIR).glob("step_*.pt"))
+        assert [p.name for p in saved] == [f"step_{k:06d}.pt"], where
+        data = torch.load(saved[0], weights_only=False)
+        assert data["step"] == k and len(data["history"]) == k, where
+        resumed = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+        resumed.run(out, resume=True, progress=False)
+        a, b = straight.state_dict(), resumed.state_dict()
+        assert b["step"] == 4, where
+        for name in a["params"]:
+            torch.testing.assert_close(b["params"][name], a["params"][name], rtol=1e-5,
+                                       atol=1e-6, msg=f"{where}: {name}")
+        assert [r["stage"] for r in b["history"]] == [r["stage"] for r in a["history"]]
+        for ra, rb in zip(a["history"], b["history"], strict=True):
+            assert {k: v for k, v in rb.items() if k != "stage"} == pytest.approx(
+                {k: v for k, v in ra.items() if k != "stage"}, rel=1e-5), where
+        torch.testing.assert_close(b["contour"]["reference"], a["contour"]["reference"])
