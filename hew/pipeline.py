@@ -40,6 +40,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
 import re
 import time
 from collections.abc import Callable
@@ -322,7 +323,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 def load_guidance(config: GenerateConfig, device=None):
     """``hew.guidance.SDSGuidance`` from ``config.models`` / ``config.sds_config`` (seeded with
     ``config.seed``), with the prompt set. Raises ``GuidanceUnavailable`` (nothing loaded,
-    nothing written) when the weights cannot be had."""
+    nothing written) when the weights cannot be had. ``config.models`` then records the
+    sources exactly (``GuidanceModels.resolved``: absolute paths, hub revisions), so that
+    config.yaml says which weights made the run, also when they came from ``HEW_*``."""
     from hew.guidance import DEFAULT_NEGATIVE_PROMPT, GuidanceModels, SDSConfig, SDSGuidance
 
     if not config.prompt or not config.prompt.strip():
@@ -334,6 +337,7 @@ def load_guidance(config: GenerateConfig, device=None):
         raise GenerateError(f"bad models / sds_config setting: {exc}") from exc
     guidance = SDSGuidance.from_pretrained(models, sds_cfg, device=torch_device(
         config.device if device is None else device))
+    config.models = dataclasses.asdict(models.resolved())
     negative = DEFAULT_NEGATIVE_PROMPT if config.negative_prompt is None \
         else config.negative_prompt
     guidance.set_prompt(config.prompt, negative)
@@ -1266,12 +1270,29 @@ def _resumed_config(out, config: GenerateConfig | None, **given) -> GenerateConf
     else ``config``, which may differ from it only in ``RESUMABLE_FIELDS`` (and
     ``RESUMABLE_SUBFIELDS``); ``given`` (the command's prompt, parts) must match too.
     Anything else raises GenerateError naming the setting and both values."""
-    from hew.guidance.sds import SDSConfig
+    from hew.guidance.sds import (
+        ENV_BASE_MODEL,
+        ENV_CONTROLNET,
+        ENV_VAE,
+        GuidanceModels,
+        SDSConfig,
+    )
 
     saved = saved_config(out)
     cfg = dataclasses.replace(config or saved,
                               **{k: v for k, v in given.items() if v not in (None, "")})
     old, new = saved.to_dict(), cfg.to_dict()
+    # the weights compared as they resolve (absolute paths, hub revisions; HEW_* variables
+    # fill what a config leaves out, as in a run that recorded nothing)
+    old["models"], new["models"] = (dataclasses.asdict(GuidanceModels(**m).resolved())
+                                    for m in (old["models"], new["models"]))
+    here = GuidanceModels().resolved()
+    for key, var in (("base", ENV_BASE_MODEL), ("vae", ENV_VAE), ("controlnet", ENV_CONTROLNET)):
+        if var in os.environ and getattr(here, key) != old["models"][key]:
+            raise GenerateError(
+                f"{var} is {os.environ[var]!r} (that is {getattr(here, key)!r}), but the run in "
+                f"{out} was made with {key} {old['models'][key]!r}: a run continues with its "
+                f"own weights. Unset {var} or set it to {old['models'][key]!r}")
     sds_defaults = {f.name: f.default for f in dataclasses.fields(SDSConfig)}
     differ = []
     for key in old:

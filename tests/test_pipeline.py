@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -560,3 +561,58 @@ def test_interrupted_run_resumes_exactly(tiny_models, template, tmp_path):
             assert {k: v for k, v in rb.items() if k != "stage"} == pytest.approx(
                 {k: v for k, v in ra.items() if k != "stage"}, rel=1e-5), where
         torch.testing.assert_close(b["contour"]["reference"], a["contour"]["reference"])
+
+
+def test_config_records_the_weights_and_resume_keeps_them(tiny_models, tmp_path, monkeypatch,
+                                                          capsys):
+    """Weights named by HEW_* variables (a relative directory, a hub id in the local cache)
+    are recorded in config.yaml as absolute paths and the hub revision; a resume that would
+    load other weights (another variable, another flag) is refused, naming it."""
+    import shutil
+
+    from hew.cli import main
+
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    hub = tmp_path / "hub"
+    repo = hub / "models--tiny-org--tiny-base"
+    shutil.copytree(tiny_models["base"], repo / "snapshots" / commit)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    shutil.copytree(tiny_models["vae"], tmp_path / "weights" / "vae")
+    shutil.copytree(tiny_models["vae"], tmp_path / "weights" / "other_vae")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HEW_SD_MODEL", "tiny-org/tiny-base")
+    monkeypatch.setenv("HEW_SD_VAE", "weights/vae")
+    monkeypatch.setenv("HEW_CONTROLNET", tiny_models["controlnet"])
+    cfg = small_config({"cache_dir": str(hub)}, steps=3, checkpoint_every=1, turntable=False)
+    assert cfg.models == {"cache_dir": str(hub)}
+
+    class Stop(Exception):
+        """Ends the run after step 1's checkpoint: a run in progress."""
+
+    def stop(step, record, pipe):
+        if step == 1:
+            raise Stop
+
+    out = tmp_path / "run"
+    with pytest.raises(Stop):
+        P.generate("a goblin", out, cfg, progress=False, callback=stop)
+    models = yaml.safe_load((out / "config.yaml").read_text())["models"]
+    assert models["base"] == "tiny-org/tiny-base" and models["base_revision"] == commit
+    assert models["vae"] == str(tmp_path / "weights" / "vae")
+    assert models["controlnet"] == str(Path(tiny_models["controlnet"]).resolve())
+    assert models["vae_revision"] is None and models["controlnet_revision"] is None
+    for env, flags, words in (
+            ({"HEW_SD_VAE": "weights/other_vae"}, [], "HEW_SD_VAE is 'weights/other_vae'"),
+            ({}, ["--sd-model", tiny_models["base"]], "models.base is 'tiny-org/tiny-base'"),
+            ({}, ["--set", "models.base_revision=main"], "models.base_revision")):
+        for k, v in env.items():
+            monkeypatch.setenv(k, v)
+        assert main(["generate", "--resume", "--out", str(out), "--quiet", *flags]) == 1
+        assert words in capsys.readouterr().err, words
+        monkeypatch.setenv("HEW_SD_VAE", "weights/vae")
+    # the same weights named another way (absolute path) resume, pinned to the revision
+    monkeypatch.setenv("HEW_SD_VAE", str(tmp_path / "weights" / "vae"))
+    assert main(["generate", "--resume", "--out", str(out), "--quiet"]) == 0, \
+        capsys.readouterr().err
+    assert yaml.safe_load((out / "config.yaml").read_text())["models"] == models

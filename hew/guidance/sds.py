@@ -12,6 +12,7 @@ message names the models and how to point hew at a local copy.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib
 import importlib.metadata
 import importlib.util
@@ -79,7 +80,9 @@ class GuidanceModels:
     paper's models. With ``local_files_only`` (the default: hew uses no network at run time)
     only local directories and the Hugging Face cache are read; ``local_files_only=False``, or
     ``HEW_ALLOW_DOWNLOAD=1``, lets missing weights download from the hub (``HF_HUB_OFFLINE=1``
-    forbids it again). ``cache_dir`` overrides the Hugging Face cache.
+    forbids it again). ``cache_dir`` overrides the Hugging Face cache. ``base_revision``,
+    ``vae_revision``, ``controlnet_revision``: the hub revision (commit) of a hub id (None: the
+    cache's newest); ``resolved()`` fills them in, as a run's config.yaml records them.
     """
 
     base: str = field(default_factory=lambda: _env_or(ENV_BASE_MODEL, DEFAULT_BASE_MODEL))
@@ -95,6 +98,26 @@ class GuidanceModels:
             os.environ.get(ENV_ALLOW_DOWNLOAD, "").strip().lower() not in ("1", "true", "yes", "on")
         )
     )
+    base_revision: str | None = None
+    vae_revision: str | None = None
+    controlnet_revision: str | None = None
+
+    def resolved(self) -> GuidanceModels:
+        """These sources made exact, as a run records them: local directories as absolute
+        paths, hub ids with the revision the local cache holds (where none is set)."""
+        out = dataclasses.replace(self)
+        for name, subfolder in (("base", "unet"), ("vae", self.vae_subfolder),
+                                ("controlnet", self.controlnet_subfolder)):
+            source = getattr(self, name)
+            if source is None:
+                continue
+            path = os.path.expanduser(source)
+            if os.path.isdir(path):
+                setattr(out, name, os.path.abspath(path))
+            elif not _looks_like_path(source) and getattr(self, f"{name}_revision") is None:
+                setattr(out, f"{name}_revision", _cached_revision(source, subfolder,
+                                                                  self.cache_dir))
+        return out
 
     def describe(self) -> str:
         """One line per component: what hew will load and from where."""
@@ -131,6 +154,20 @@ def _hub_reachable(timeout: float = 3.0) -> bool:
             return True
     except OSError:
         return False
+
+
+def _cached_revision(repo_id: str, subfolder: str | None, cache_dir: str | None) -> str | None:
+    """The commit of hub model ``repo_id`` that the Hugging Face cache holds (None: none)."""
+    try:
+        from huggingface_hub import try_to_load_from_cache
+    except ImportError:
+        return None
+    filename = f"{subfolder}/config.json" if subfolder else "config.json"
+    found = try_to_load_from_cache(repo_id, filename, cache_dir=cache_dir)
+    if not isinstance(found, str):
+        return None
+    parts = os.path.normpath(found).split(os.sep)  # .../snapshots/<commit>/<subfolder>/...
+    return parts[parts.index("snapshots") + 1] if "snapshots" in parts else None
 
 
 def _looks_like_path(source: str) -> bool:
@@ -194,9 +231,11 @@ def _from_pretrained(
     dtype: torch.dtype | None,
     extra: dict[str, Any] | None = None,
     check: Callable[[Any], str | None] | None = None,
+    revision: str | None = None,
 ):
     """Load one component, trying the local copy (or cache) first and the hub second.
-    ``check`` returns why a loaded object is unusable (None when it is fine)."""
+    ``check`` returns why a loaded object is unusable (None when it is fine); ``revision``
+    pins a hub id's commit (a run's recorded one)."""
     tried: list[str] = []
     local_dir = os.path.isdir(os.path.expanduser(source))
     if local_dir:
@@ -220,6 +259,8 @@ def _from_pretrained(
                 kwargs["subfolder"] = subfolder
             if models.cache_dir is not None:
                 kwargs["cache_dir"] = models.cache_dir
+            if revision is not None and not local_dir:
+                kwargs["revision"] = revision
             if variant is not None:
                 kwargs["variant"] = variant
             if dtype is not None:
@@ -257,10 +298,11 @@ def load_components(
     parts: dict[str, Any] = {}
     parts["tokenizer"] = _from_pretrained(
         transformers.CLIPTokenizer, "tokenizer", base, "tokenizer", (None,), models, None,
-        check=_check_tokenizer,
+        check=_check_tokenizer, revision=models.base_revision,
     )  # fmt: skip
     parts["scheduler"] = _from_pretrained(
-        diffusers.DDPMScheduler, "scheduler", base, "scheduler", (None,), models, None
+        diffusers.DDPMScheduler, "scheduler", base, "scheduler", (None,), models, None,
+        revision=models.base_revision,
     )
     # transformers >= 5 "kernelizes" models by default, fetching replacement layers from the hub
     # at run time: never wanted here (offline, frozen encoder run once per prompt).
@@ -268,17 +310,20 @@ def load_components(
     text_extra = {"use_kernels": False} if version >= (4, 54) else {}
     parts["text_encoder"] = _from_pretrained(
         transformers.CLIPTextModel, "text encoder", base, "text_encoder", (None, "fp16"), models,
-        dtype, text_extra,
+        dtype, text_extra, revision=models.base_revision,
     )  # fmt: skip
     parts["unet"] = _from_pretrained(
-        diffusers.UNet2DConditionModel, "UNet", base, "unet", (None, "fp16"), models, dtype
+        diffusers.UNet2DConditionModel, "UNet", base, "unet", (None, "fp16"), models, dtype,
+        revision=models.base_revision,
     )
     if models.vae:
-        vae_source, vae_subfolder = models.vae, models.vae_subfolder
+        vae_source, vae_subfolder, vae_revision = models.vae, models.vae_subfolder, \
+            models.vae_revision
     else:
-        vae_source, vae_subfolder = base, "vae"
+        vae_source, vae_subfolder, vae_revision = base, "vae", models.base_revision
     parts["vae"] = _from_pretrained(
-        diffusers.AutoencoderKL, "VAE", vae_source, vae_subfolder, (None, "fp16"), models, dtype
+        diffusers.AutoencoderKL, "VAE", vae_source, vae_subfolder, (None, "fp16"), models, dtype,
+        revision=vae_revision,
     )
     parts["controlnet"] = None
     if models.controlnet is not None:
@@ -286,6 +331,7 @@ def load_components(
         parts["controlnet"] = _from_pretrained(
             diffusers.ControlNetModel, "ControlNet", models.controlnet,
             models.controlnet_subfolder, ("fp16", None), models, dtype,
+            revision=models.controlnet_revision,
         )  # fmt: skip
     return parts
 
