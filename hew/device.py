@@ -15,12 +15,48 @@ if os.environ.get("HEW_WARP_VERBOSE", "") in ("", "0"):
     wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
 
 
+# What Warp's native start-up writes to stderr that a user of hew does not need: on a machine
+# without a GPU every command would begin with it (a CUDA device asked for is refused by
+# resolve_device with the devices there are).
+_WARP_NOISE = ("Could not find or load the NVIDIA CUDA driver",)
+
+
 def init_warp() -> None:
     """Initialise Warp once (kernels compile lazily, cached under ``WARP_CACHE_PATH``)."""
     global _initialised
     if not _initialised:
-        wp.init()
+        with native_stderr_without(_WARP_NOISE):
+            wp.init()
         _initialised = True
+
+
+@contextlib.contextmanager
+def native_stderr_without(drop: tuple[str, ...]):
+    """Inside the block, what is written to file descriptor 2 (native libraries print there,
+    past ``sys.stderr``) is held back; after it, passed on less the lines containing any of
+    ``drop``."""
+    import sys
+    import tempfile
+
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no file descriptor 2 (an embedded interpreter): nothing to filter
+        yield
+        return
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            held.seek(0)
+            text = held.read().decode(errors="replace")
+            sys.stderr.write("".join(line for line in text.splitlines(keepends=True)
+                                     if not any(d in line for d in drop)))
+            sys.stderr.flush()
 
 
 def resolve_device(device: str | wp.Device | None = None) -> wp.Device:

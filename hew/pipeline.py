@@ -320,9 +320,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 (geometry only, on the chosen parts) and "texture" (texture only)."""
 
 
-def load_guidance(config: GenerateConfig, device=None):
+def load_guidance(config: GenerateConfig, device=None, progress: bool = True):
     """``hew.guidance.SDSGuidance`` from ``config.models`` / ``config.sds_config`` (seeded with
-    ``config.seed``), with the prompt set. Raises ``GuidanceUnavailable`` (nothing loaded,
+    ``config.seed``), with the prompt set (``progress=False``: without the libraries' loading
+    bars). Raises ``GuidanceUnavailable`` (nothing loaded,
     nothing written) when the weights cannot be had. ``config.models`` then records the
     sources exactly (``GuidanceModels.resolved``: absolute paths, hub revisions), so that
     config.yaml says which weights made the run, also when they came from ``HEW_*``."""
@@ -335,6 +336,10 @@ def load_guidance(config: GenerateConfig, device=None):
         sds_cfg = SDSConfig(**{"seed": config.seed, **config.sds_config})
     except TypeError as exc:
         raise GenerateError(f"bad models / sds_config setting: {exc}") from exc
+    if not progress:
+        from hew.guidance.sds import hide_loading_bars
+
+        hide_loading_bars()
     guidance = SDSGuidance.from_pretrained(models, sds_cfg, device=torch_device(
         config.device if device is None else device))
     config.models = dataclasses.asdict(models.resolved())
@@ -1232,7 +1237,7 @@ def generate(prompt: str, out: str | Path, config: GenerateConfig | None = None,
     elif prompt:
         cfg = dataclasses.replace(cfg, prompt=prompt)
     outputs.check_output_dir(out, force, "generate run", GenerateError)
-    guidance = guidance or load_guidance(cfg)
+    guidance = guidance or load_guidance(cfg, progress=progress)
     template = template if template is not None else get_template(cfg.template)
     pipe = AvatarPipeline(template, guidance, cfg)
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
@@ -1331,7 +1336,7 @@ def edit(avatar_dir: str | Path, prompt: str, parts: list[str] | str, out: str |
                                   mode=saved["mode"], template=saved["template"],
                                   texture_from=1.0, geometry_until=1.0)
     outputs.check_output_dir(out, force, "edit run", GenerateError)
-    guidance = guidance or load_guidance(cfg)
+    guidance = guidance or load_guidance(cfg, progress=progress)
     pipe = AvatarPipeline(template, guidance, cfg, start=start)
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
 
@@ -1354,6 +1359,6 @@ def retexture(avatar_dir: str | Path, prompt: str, out: str | Path,
     if from_scratch:
         start = {**start, "texture": None}
     outputs.check_output_dir(out, force, "texture run", GenerateError)
-    guidance = guidance or load_guidance(cfg)
+    guidance = guidance or load_guidance(cfg, progress=progress)
     pipe = AvatarPipeline(template, guidance, cfg, start=start)
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)

@@ -616,3 +616,33 @@ def test_config_records_the_weights_and_resume_keeps_them(tiny_models, tmp_path,
     assert main(["generate", "--resume", "--out", str(out), "--quiet"]) == 0, \
         capsys.readouterr().err
     assert yaml.safe_load((out / "config.yaml").read_text())["models"] == models
+
+
+def test_quiet_generate_prints_nothing_on_stderr(tiny_models, tmp_path):
+    """`hew generate --quiet` on a CPU machine, with a local ControlNet folder that holds only
+    the default (not fp16) files: stderr stays empty (no Warp CUDA driver warning, no loading
+    bars, no error logged for the fp16 variant it does not hold, nothing at exit)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    plain = tmp_path / "controlnet" / "diffusion_sd15"
+    plain.mkdir(parents=True)
+    source = Path(tiny_models["controlnet"]) / "diffusion_sd15"
+    shutil.copy(source / "config.json", plain)
+    shutil.copy(source / "diffusion_pytorch_model.fp16.safetensors",
+                plain / "diffusion_pytorch_model.safetensors")
+    env = {k: v for k, v in os.environ.items() if k != "HEW_WARP_VERBOSE"}
+    if torch.cuda.is_available():
+        env["CUDA_VISIBLE_DEVICES"] = ""  # the CPU machine's case
+    flags = [a for a in small_flags(1) if a != "--quiet"]
+    result = subprocess.run(
+        [sys.executable, "-m", "hew", "generate", "a goblin", "--out", str(tmp_path / "out"),
+         "--sd-model", tiny_models["base"], "--vae", tiny_models["vae"], "--controlnet",
+         str(plain.parent), *flags, "--no-turntable", "--quiet"],
+        cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True,
+        timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert result.stderr == ""
+    assert "self-intersection" in result.stdout and (tmp_path / "out" / "metrics.json").exists()

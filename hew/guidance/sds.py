@@ -248,6 +248,8 @@ def _from_pretrained(
         raise GuidanceUnavailable(
             _unavailable_message(what, source, subfolder, [f"no directory {source}"], models)
         )
+    if local_dir:
+        variants = _local_variants(os.path.join(source, subfolder or ""), variants)
     modes = [True] if (local_dir or _hub_offline(models)) else [True, False]
     for local_only in modes:
         if not local_only and not _hub_reachable():
@@ -267,7 +269,10 @@ def _from_pretrained(
                 kwargs["dtype"] = dtype
             place = "local files" if local_only else "hub"
             try:
-                loaded = cls.from_pretrained(source, **kwargs)
+                with warnings.catch_warnings():
+                    # diffusers passes huggingface_hub an argument it deprecated: not the user's
+                    warnings.filterwarnings("ignore", message=".*local_dir_use_symlinks")
+                    loaded = cls.from_pretrained(source, **kwargs)
             except Exception as exc:  # noqa: BLE001 - every failure becomes one clear message
                 tried.append(f"{place}, variant {variant or 'default'}: {_first_line(exc)}")
                 continue
@@ -276,6 +281,37 @@ def _from_pretrained(
                 return loaded
             tried.append(f"{place}, variant {variant or 'default'}: {problem}")
     raise GuidanceUnavailable(_unavailable_message(what, source, subfolder, tried, models))
+
+
+def _local_variants(folder: str, variants: tuple[str | None, ...]) -> tuple[str | None, ...]:
+    """Those of ``variants`` (None: the default files) whose weight files local ``folder``
+    holds: diffusers logs an error for every variant it tries and does not find. All of them
+    when it holds none (the loaders then say what is missing)."""
+    if len(variants) < 2:
+        return variants
+    try:
+        names = [n for n in os.listdir(folder) if n.endswith((".safetensors", ".bin", ".json"))]
+    except OSError:
+        return variants
+
+    def held(variant: str | None) -> bool:
+        if variant is None:  # model.safetensors, model-00001-of-00002.safetensors
+            return any(n.count(".") == 1 and not n.endswith(".json") for n in names)
+        return any(f".{variant}." in n or f".{variant}-" in n for n in names)
+
+    found = tuple(v for v in variants if held(v))
+    return found or variants
+
+
+def hide_loading_bars() -> None:
+    """No progress bars from huggingface_hub, transformers and diffusers while weights load
+    (``--quiet``: a quiet tool prints what the user needs)."""
+    diffusers, transformers = _import_diffusion_libraries()
+    import huggingface_hub.utils
+
+    huggingface_hub.utils.disable_progress_bars()
+    transformers.utils.logging.disable_progress_bar()
+    diffusers.utils.logging.disable_progress_bar()
 
 
 def _check_tokenizer(tokenizer) -> str | None:
