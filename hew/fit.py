@@ -553,7 +553,11 @@ class FitConfig:
 
     def __post_init__(self):
         from hew.deform import MODES
+        from hew.settings import convert_fields
 
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name, value in convert_fields(FitConfig, values, FitError).items():
+            setattr(self, name, value)  # typed as declared ("1e-3" from a file is a number)
         if self.mode not in MODES:
             raise FitError(f"mode must be one of {MODES}, got {self.mode!r}")
         for name in ("steps", "views_per_step", "views", "resolution", "contour_refresh"):

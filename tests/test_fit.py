@@ -109,6 +109,20 @@ def test_fit_config_rejects_bad_options():
         fit.FitConfig(normal=-1.0)
 
 
+def test_fit_config_fields_take_their_declared_types():
+    """Values as a YAML file gives them (1e-3 is a string there) become the declared types;
+    what cannot be converted is refused naming the field, the value and the type."""
+    cfg = fit.FitConfig(lr_j="1e-3", steps="3e2", symmetrize="on", azimuth_range=[-90, "9e1"])
+    assert (cfg.lr_j, cfg.steps, cfg.symmetrize, cfg.azimuth_range) == \
+        (0.001, 300, True, (-90.0, 90.0))
+    assert type(cfg.lr_j) is float and type(cfg.steps) is int
+    with pytest.raises(fit.FitError, match=r"lr_w is 'fast' \(str\): expected a number"):
+        fit.FitConfig(lr_w="fast")
+    with pytest.raises(fit.FitError, match=r"views is 2\.5 \(float\): expected an integer"):
+        fit.FitConfig(views=2.5)
+
+
+
 def test_fit_to_a_known_deformation_converges(rng):
     """The sphere-like template fitted to a known smooth deformation of itself (target given in
     the template frame): relative chamfer from ~4 % to below 1 %, without self-intersections."""

@@ -758,3 +758,13 @@ def test_cuda_graphs_match_eager(tiny_models, device, rng, compiled):
     else:
         assert not graphs._graphs
 
+
+def test_sds_config_fields_take_their_declared_types():
+    from hew.guidance import GuidanceInputError, SDSConfig
+
+    cfg = SDSConfig(guidance_scale="7.5e1", grad_clip="1e-2", resolution="64", compile="off")
+    cfg.validate()
+    assert (cfg.guidance_scale, cfg.grad_clip, cfg.resolution, cfg.compile) == \
+        (75.0, 0.01, 64, False)
+    with pytest.raises(GuidanceInputError, match=r"grad_clip is 'none\?' .*a number or null"):
+        SDSConfig(grad_clip="none?").validate()

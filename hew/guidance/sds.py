@@ -449,7 +449,13 @@ class SDSConfig:
     seed: int = 0
 
     def validate(self) -> None:
-        """Raise GuidanceInputError naming the first bad setting."""
+        """Convert every field to its declared type (``hew.settings``), then raise
+        GuidanceInputError naming the first bad setting."""
+        from hew.settings import convert_fields
+
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name, value in convert_fields(SDSConfig, values, GuidanceInputError).items():
+            setattr(self, name, value)
         if not 0.0 <= self.min_step_percent <= self.max_step_percent <= 1.0:
             raise GuidanceInputError(
                 "need 0 <= min_step_percent <= max_step_percent <= 1, got "
