@@ -619,9 +619,10 @@ def test_config_records_the_weights_and_resume_keeps_them(tiny_models, tmp_path,
 
 
 def test_quiet_generate_prints_nothing_on_stderr(tiny_models, tmp_path):
-    """`hew generate --quiet` on a CPU machine, with a local ControlNet folder that holds only
-    the default (not fp16) files: stderr stays empty (no Warp CUDA driver warning, no loading
-    bars, no error logged for the fp16 variant it does not hold, nothing at exit)."""
+    """`hew generate --quiet --device cpu`, with a local ControlNet folder that holds only the
+    default (not fp16) files: stderr stays empty (no Warp CUDA driver warning on a machine
+    without a GPU, no loading bars, no error logged for the fp16 variant it does not hold,
+    nothing at exit)."""
     import os
     import shutil
     import subprocess
@@ -634,8 +635,6 @@ def test_quiet_generate_prints_nothing_on_stderr(tiny_models, tmp_path):
     shutil.copy(source / "diffusion_pytorch_model.fp16.safetensors",
                 plain / "diffusion_pytorch_model.safetensors")
     env = {k: v for k, v in os.environ.items() if k != "HEW_WARP_VERBOSE"}
-    if torch.cuda.is_available():
-        env["CUDA_VISIBLE_DEVICES"] = ""  # the CPU machine's case
     flags = [a for a in small_flags(1) if a != "--quiet"]
     result = subprocess.run(
         [sys.executable, "-m", "hew", "generate", "a goblin", "--out", str(tmp_path / "out"),
