@@ -40,6 +40,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
 import re
 import time
 from collections.abc import Callable
@@ -53,6 +54,7 @@ import torch
 from hew import losses as L
 from hew import outputs
 from hew.device import device_constant, to_device, torch_device
+from hew.settings import convert_fields
 
 if TYPE_CHECKING:
     from hew.model import DeformModel
@@ -187,8 +189,19 @@ class GenerateConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Raise GenerateError naming the first bad setting."""
+        """Convert every field to its declared type (values from YAML or ``--set`` may be
+        strings: ``1e-3``), then raise GenerateError naming the first bad setting."""
         from hew.deform import MODES
+        from hew.guidance.sds import GuidanceModels, SDSConfig
+
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name, value in convert_fields(GenerateConfig, values, GenerateError).items():
+            setattr(self, name, value)
+        # the guidance's settings are typed by their own dataclasses (and misspelt keys
+        # refused here, before any model loads)
+        self.sds_config = convert_fields(SDSConfig, self.sds_config, GenerateError,
+                                         "sds_config.")
+        self.models = convert_fields(GuidanceModels, self.models, GenerateError, "models.")
 
         if self.mode not in MODES:
             raise GenerateError(f"mode must be one of {MODES}, got {self.mode!r}")
@@ -204,24 +217,22 @@ class GenerateConfig:
                      "preview_every", "preview_resolution", "checkpoint_every",
                      "keep_checkpoints", "turntable_frames", "turntable_resolution"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+            if value <= 0:
                 raise GenerateError(f"{name} must be a positive integer, got {value!r}")
         for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "lr_texture", "sds",
                      "landmark", "contour", "target_jitter", "light_angle"):
-            value = float(getattr(self, name))
+            value = getattr(self, name)
             if not math.isfinite(value) or value < 0:
                 raise GenerateError(f"{name} must be a finite number >= 0, got {value}")
         for name in ("geometry_until", "texture_from", "normal_probability", "albedo",
                      "ambient", "texture_ambient", "background"):
-            value = float(getattr(self, name))
+            value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise GenerateError(f"{name} must lie in [0, 1], got {value}")
         for name in ("azimuth_range", "elevation_range", "fov_range", "distance_range"):
             pair = getattr(self, name)
-            if len(pair) != 2 or not all(math.isfinite(float(x)) for x in pair) or \
-                    float(pair[0]) > float(pair[1]):
-                raise GenerateError(f"{name} must be a (low, high) pair, got {pair!r}")
-            setattr(self, name, (float(pair[0]), float(pair[1])))
+            if not all(math.isfinite(x) for x in pair) or pair[0] > pair[1]:
+                raise GenerateError(f"{name} must be a (low, high) pair, got {list(pair)!r}")
         if not (0.0 < self.fov_range[0] and self.fov_range[1] < 180.0):
             raise GenerateError(f"fov_range must lie in (0, 180), got {self.fov_range}")
         if self.distance_range[0] <= 0:
@@ -233,15 +244,8 @@ class GenerateConfig:
             raise GenerateError(
                 f"the steps between geometry_until ({self.geometry_until}) and texture_from "
                 f"({self.texture_from}) would optimise nothing: let the stages meet or overlap")
-        if self.parts is not None:
-            if isinstance(self.parts, str):
-                self.parts = [p.strip() for p in self.parts.split(",") if p.strip()]
-            self.parts = [str(p) for p in self.parts]
-            if not self.parts:
-                raise GenerateError("parts is empty: name at least one part, or leave it unset")
-        for name in ("sds_config", "models"):
-            if not isinstance(getattr(self, name), dict):
-                raise GenerateError(f"{name} must be a mapping, got {getattr(self, name)!r}")
+        if self.parts is not None and not self.parts:
+            raise GenerateError("parts is empty: name at least one part, or leave it unset")
 
     # ---- (de)serialisation and overrides
 
@@ -251,11 +255,7 @@ class GenerateConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> GenerateConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise GenerateError(f"unknown config keys {unknown}; known keys: {sorted(known)}")
-        return cls(**data)
+        return cls(**convert_fields(cls, data, GenerateError))
 
     @classmethod
     def from_preset(cls, preset: str = "paper", **overrides) -> GenerateConfig:
@@ -268,6 +268,12 @@ class GenerateConfig:
     def from_yaml(cls, path: str | Path, **overrides) -> GenerateConfig:
         """A config file (a mapping of the fields; its ``preset`` supplies the defaults of the
         fields it does not set), then ``overrides``."""
+        merged = {**cls.read_yaml(path), **overrides}
+        return cls.from_preset(merged.pop("preset", "paper"), **merged)
+
+    @classmethod
+    def read_yaml(cls, path: str | Path) -> dict:
+        """The settings a config file sets, each converted to its field's type."""
         import yaml
 
         path = Path(path)
@@ -276,8 +282,10 @@ class GenerateConfig:
         data = yaml.safe_load(path.read_text()) or {}
         if not isinstance(data, dict):
             raise GenerateError(f"{path}: a config file must hold a mapping of settings")
-        merged = {**data, **overrides}
-        return cls.from_preset(merged.pop("preset", "paper"), **merged)
+        try:
+            return convert_fields(cls, data, GenerateError)
+        except GenerateError as exc:
+            raise GenerateError(f"{path}: {exc}") from None
 
     def with_overrides(self, assignments: list[str]) -> GenerateConfig:
         """A copy with ``KEY=VALUE`` assignments applied (values parsed as YAML; dotted keys
@@ -315,10 +323,13 @@ PRESETS: dict[str, dict[str, Any]] = {
 (geometry only, on the chosen parts) and "texture" (texture only)."""
 
 
-def load_guidance(config: GenerateConfig, device=None):
+def load_guidance(config: GenerateConfig, device=None, progress: bool = True):
     """``hew.guidance.SDSGuidance`` from ``config.models`` / ``config.sds_config`` (seeded with
-    ``config.seed``), with the prompt set. Raises ``GuidanceUnavailable`` (nothing loaded,
-    nothing written) when the weights cannot be had."""
+    ``config.seed``), with the prompt set (``progress=False``: without the libraries' loading
+    bars). Raises ``GuidanceUnavailable`` (nothing loaded,
+    nothing written) when the weights cannot be had. ``config.models`` then records the
+    sources exactly (``GuidanceModels.resolved``: absolute paths, hub revisions), so that
+    config.yaml says which weights made the run, also when they came from ``HEW_*``."""
     from hew.guidance import DEFAULT_NEGATIVE_PROMPT, GuidanceModels, SDSConfig, SDSGuidance
 
     if not config.prompt or not config.prompt.strip():
@@ -328,8 +339,13 @@ def load_guidance(config: GenerateConfig, device=None):
         sds_cfg = SDSConfig(**{"seed": config.seed, **config.sds_config})
     except TypeError as exc:
         raise GenerateError(f"bad models / sds_config setting: {exc}") from exc
+    if not progress:
+        from hew.guidance.sds import hide_loading_bars
+
+        hide_loading_bars()
     guidance = SDSGuidance.from_pretrained(models, sds_cfg, device=torch_device(
         config.device if device is None else device))
+    config.models = dataclasses.asdict(models.resolved())
     negative = DEFAULT_NEGATIVE_PROMPT if config.negative_prompt is None \
         else config.negative_prompt
     guidance.set_prompt(config.prompt, negative)
@@ -555,6 +571,7 @@ class AvatarPipeline:
         self.timing = {"guidance": 0.0, "engine": 0.0, "steps": 0}
         self._fixed_vertices: torch.Tensor | None = None
         self._pending: dict | None = None  # the step step_async left running
+        self._issued: list[dict] = []  # snapshots of the steps not finished yet (rewind)
 
     # ---- parameters
 
@@ -564,18 +581,31 @@ class AvatarPipeline:
             p.pop("centroids", None)  # the head stays where it is (and an edit moves nothing)
         return p
 
-    def _geometry_optimizer(self) -> torch.optim.Adam:
+    def _geometry_groups(self) -> list[tuple[torch.Tensor, float]]:
+        """(parameter, learning rate) of each geometry optimiser group, in group order."""
         cfg = self.config
         p = self._geometry_params()
-        groups = []
         if cfg.mode == "displacement":
-            groups.append({"params": [p["offsets"]], "lr": cfg.lr_offsets * self.diag})
-        else:
-            groups.append({"params": [p["j"]], "lr": cfg.lr_j})
-            if "w" in p:
-                groups.append({"params": [p["w"]], "lr": cfg.lr_w})
-            if "centroids" in p:
-                groups.append({"params": [p["centroids"]], "lr": cfg.lr_centroid * self.diag})
+            return [(p["offsets"], cfg.lr_offsets * self.diag)]
+        groups = [(p["j"], cfg.lr_j)]
+        if "w" in p:
+            groups.append((p["w"], cfg.lr_w))
+        if "centroids" in p:
+            groups.append((p["centroids"], cfg.lr_centroid * self.diag))
+        return groups
+
+    def _set_learning_rates(self) -> None:
+        """The config's learning rates on the optimisers (a checkpoint's optimiser state
+        brings the rates it was saved with; a resumed run may have changed them)."""
+        if self.geometry_optimizer is not None:
+            for group, (_, lr) in zip(self.geometry_optimizer.param_groups,
+                                      self._geometry_groups(), strict=True):
+                group["lr"] = lr
+        if self.texture_optimizer is not None:
+            self.texture_optimizer.param_groups[0]["lr"] = self.config.lr_texture
+
+    def _geometry_optimizer(self) -> torch.optim.Adam:
+        groups = [{"params": [t], "lr": lr} for t, lr in self._geometry_groups()]
         for g in groups:
             for t in g["params"]:
                 t.requires_grad_(True)
@@ -678,17 +708,13 @@ class AvatarPipeline:
         A step found non-finite is undone from a copy of the state taken before it (the step
         after it, already run, is discarded too) and NonFiniteLossError names it, as ``step``
         does. ``flush`` finishes the last step."""
-        snapshot = self._snapshot(self.stage_of(self.step_index))
+        # the copy is kept until the step is finished (``rewind``)
+        self._issued.append(self._snapshot(self.stage_of(self.step_index)))
         pending = self._run_step()
-        pending["snapshot"] = snapshot
         previous, self._pending = self._pending, pending
         if previous is None:
             return []
-        try:
-            return [self._finish(previous, later=pending)]
-        except NonFiniteLossError:
-            self._pending = None  # the later step started from a bad state: dropped
-            raise
+        return [self._finish(previous)]
 
     def flush(self) -> list[dict]:
         """Finish the step ``step_async`` left running (waits for it); returns its record."""
@@ -701,9 +727,28 @@ class AvatarPipeline:
             return dict(self.state.parameters()), self.geometry_optimizer
         return {"texture": self.texture_logits}, self.texture_optimizer
 
+    def rewind(self, keep_pending: bool = False) -> None:
+        """Undo every step issued and not finished (newest first; one may have been cut off
+        half-way, by Ctrl-C): the state, random generators included, is then as after the
+        last finished step, from which a resumed run continues exactly. ``keep_pending``
+        keeps the step ``step_async`` left running when it is the next to finish (it was
+        issued whole; ``flush`` finishes it)."""
+        done = len(self.history)  # the steps finished, the resumed ones included
+        pending = self._pending
+        if keep_pending and pending is not None and pending["step"] == done:
+            done += 1
+        else:
+            pending = None
+        for snapshot in reversed(self._issued):
+            if snapshot["step"] >= done:
+                self._restore(snapshot)
+        self._issued = [s for s in self._issued if s["step"] < done]
+        self._pending = pending
+
     def _snapshot(self, stage: str) -> dict:
-        """Device copies of what a ``stage`` iteration changes (its parameters and their
-        optimiser's state), so a step found non-finite one step late can be undone."""
+        """Copies of what a ``stage`` iteration changes (its parameters, their optimiser's
+        state, the random generators it draws from, the contour reference it may refresh),
+        so a step found non-finite one step late, or cut off, can be undone."""
         def copy(v):
             return v.detach().clone() if torch.is_tensor(v) else v
 
@@ -712,7 +757,8 @@ class AvatarPipeline:
                 "params": {k: v.detach().clone() for k, v in live.items()},
                 "optim": {id(p): {k: copy(v) for k, v in st.items()}
                           for p, st in opt.state.items()},
-                "fixed_vertices": self._fixed_vertices}
+                "fixed_vertices": self._fixed_vertices, "rng": self._rng_state(),
+                "contour": (self.contour.reference, self.contour.refreshed_at)}
 
     @torch.no_grad()
     def _restore(self, snapshot: dict) -> None:
@@ -728,6 +774,8 @@ class AvatarPipeline:
                     opt.state.pop(p, None)
         self.step_index = snapshot["step"]
         self._fixed_vertices = snapshot["fixed_vertices"]
+        self._set_rng_state(snapshot["rng"])
+        self.contour.reference, self.contour.refreshed_at = snapshot["contour"]
 
     def _run_step(self) -> dict:
         """Issue one iteration (forward, SDS, backward, update); returns what ``_finish`` reads
@@ -831,10 +879,9 @@ class AvatarPipeline:
         return {"step": step, "stage": stage, "terms": list(terms), "extra": extra_keys,
                 "values": host, "event": event}
 
-    def _finish(self, pending: dict, later: dict | None = None) -> dict:
+    def _finish(self, pending: dict) -> dict:
         """Read a step's results back (waits for them), check them, record them. A
-        non-finite step is undone, and with it ``later``, the step issued after it (newest
-        first: each snapshot holds only what its own stage changes)."""
+        non-finite step is undone, and with it the step issued after it (``rewind``)."""
         if pending["event"] is not None:
             pending["event"].synchronize()
         values = pending["values"].tolist()
@@ -844,14 +891,13 @@ class AvatarPipeline:
         for k, value in zip(pending["extra"], values[len(terms) + 1:], strict=True):
             record["grad_norm" if k == "grad_norm" else "t"] = value
         if finite < 1.0:
-            if later is not None:
-                self._restore(later["snapshot"])
-            self._restore(pending["snapshot"])
+            self.rewind()
             raise NonFiniteLossError(
                 f"the loss or a gradient became NaN/Inf at step {pending['step']} "
                 f"({pending['stage']}: {outputs.format_terms(record)})")
         record["stage"] = pending["stage"]
         self.history.append(record)
+        self._issued = [s for s in self._issued if s["step"] > pending["step"]]
         return record
 
     def _uv(self) -> torch.Tensor:
@@ -873,13 +919,6 @@ class AvatarPipeline:
         params = {k: v.detach().clone() for k, v in self.state.parameters().items()}
         if self.texture_logits is not None:
             params["texture"] = self.texture_logits.detach().clone()
-        rng: dict[str, Any] = {"numpy": self.rng.bit_generator.state,
-                               "torch": torch.get_rng_state()}
-        gen = getattr(self.guidance, "generator", None)
-        if isinstance(gen, torch.Generator):
-            rng["guidance"] = gen.get_state()
-        if self.device.type == "cuda":
-            rng["cuda"] = torch.cuda.get_rng_state(self.device)
         return {
             "format": CHECKPOINT_FORMAT,
             "step": self.step_index,
@@ -897,7 +936,7 @@ class AvatarPipeline:
             "landmark_reference": self.landmarks.reference.detach().clone(),
             "frozen": None if self.frozen is None else dict(self.frozen),
             "texture_start": self.texture_start,
-            "rng": rng,
+            "rng": self._rng_state(),
             "history": self.history,
             "elapsed": self.elapsed,
             "timing": dict(self.timing),
@@ -920,6 +959,7 @@ class AvatarPipeline:
             self.geometry_optimizer.load_state_dict(data["optimizers"]["geometry"])
         if data["optimizers"]["texture"] is not None and self.texture_optimizer is not None:
             self.texture_optimizer.load_state_dict(data["optimizers"]["texture"])
+        self._set_learning_rates()
         self.contour.reference = data["contour"]["reference"].to(self.device)
         self.contour.refreshed_at = int(data["contour"]["refreshed_at"])
         self.landmarks.reference = data["landmark_reference"].to(self.device)
@@ -927,18 +967,34 @@ class AvatarPipeline:
             self.frozen = {k: v.to(self.device) for k, v in data["frozen"].items()}
         if data.get("texture_start") is not None:
             self.texture_start = data["texture_start"].to(self.device)
-        self.rng.bit_generator.state = data["rng"]["numpy"]
-        torch.set_rng_state(data["rng"]["torch"].cpu())
-        gen = getattr(self.guidance, "generator", None)
-        if "guidance" in data["rng"] and isinstance(gen, torch.Generator):
-            gen.set_state(data["rng"]["guidance"].cpu())  # generator states live on the host
-        if "cuda" in data["rng"] and self.device.type == "cuda":
-            torch.cuda.set_rng_state(data["rng"]["cuda"].cpu(), self.device)
+        self._set_rng_state(data["rng"])
         self.step_index = int(data["step"])
         self.history = list(data["history"])
         self.elapsed = float(data["elapsed"])
         self.timing = dict(data["timing"])
         self._fixed_vertices = None
+        self._issued, self._pending = [], None
+
+    def _rng_state(self) -> dict[str, Any]:
+        """The states of every random generator a step draws from (cameras, lights and the
+        render choice; torch's; the guidance's timesteps and noise)."""
+        rng: dict[str, Any] = {"numpy": self.rng.bit_generator.state,
+                               "torch": torch.get_rng_state()}
+        gen = getattr(self.guidance, "generator", None)
+        if isinstance(gen, torch.Generator):
+            rng["guidance"] = gen.get_state()
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        return rng
+
+    def _set_rng_state(self, rng: dict[str, Any]) -> None:
+        self.rng.bit_generator.state = rng["numpy"]
+        torch.set_rng_state(rng["torch"].cpu())
+        gen = getattr(self.guidance, "generator", None)
+        if "guidance" in rng and isinstance(gen, torch.Generator):
+            gen.set_state(rng["guidance"].cpu())  # generator states live on the host
+        if "cuda" in rng and self.device.type == "cuda":
+            torch.cuda.set_rng_state(rng["cuda"].cpu(), self.device)
 
     def save_checkpoint(self, out: str | Path) -> Path:
         """``out/checkpoints/step_NNNNNN.pt`` (older ones beyond ``keep_checkpoints`` go)."""
@@ -1012,6 +1068,10 @@ class AvatarPipeline:
             if not existing:
                 raise GenerateError(f"nothing to resume in {out}: no {CHECKPOINT_DIR}/step_*.pt")
             self.load_state_dict(outputs.load_checkpoint(existing[-1]))
+            if self.step_index > cfg.steps:
+                raise GenerateError(
+                    f"steps is {cfg.steps}, but the run in {out} has done {self.step_index} "
+                    f"steps ({existing[-1].name}): resume with --steps {self.step_index} or more")
         (out / "previews").mkdir(parents=True, exist_ok=True)
         outputs.write_config(out, cfg.to_dict())
         bar = outputs.progress_bar(cfg.steps, progress, cfg.stage, initial=self.step_index)
@@ -1046,11 +1106,16 @@ class AvatarPipeline:
                     callback(n, records[-1], self)
         except NonFiniteLossError as exc:
             path = self.save_checkpoint(out)
+            lower = " ".join(f"--set {k}={getattr(cfg, k) / 2:g}"
+                             for k in ("lr_j", "lr_w", "lr_texture"))
             raise NonFiniteLossError(
                 f"{exc}. The last good state (step {self.step_index}) is saved in {path}; "
-                "lower the learning rates (lr_j, lr_w, lr_texture) or sds_config.grad_clip and "
-                "run again with --resume") from exc
+                f"continue it with lower learning rates, e.g. --resume {lower} (half of now), "
+                "or a gradient clip, e.g. --resume --set sds_config.grad_clip=1") from exc
         except KeyboardInterrupt:
+            # Ctrl-C may land inside a step, after it drew its cameras and noise or changed
+            # the parameters: saved is the state after the last finished step
+            self.rewind(keep_pending=True)
             path = self.save_checkpoint(out)
             print(f"\ninterrupted: state saved in {path}; continue with --resume")
             raise
@@ -1194,29 +1259,96 @@ def generate(prompt: str, out: str | Path, config: GenerateConfig | None = None,
     outputs.check_output_dir(out, force, "generate run", GenerateError, resume=resume,
                              inputs=[cfg.template])
     if resume:
-        cfg = _resumed_config(outputs.partial_dir(out), cfg)
-        if prompt and prompt != cfg.prompt:
-            raise GenerateError(f"the run in {out} is for {cfg.prompt!r}, not {prompt!r}: "
-                                "resume it with its own prompt or start a new --out")
+        cfg = _resumed_config(out, config, **({"prompt": prompt} if prompt else {}))
     elif prompt:
         cfg = dataclasses.replace(cfg, prompt=prompt)
     if cfg.parts is not None:  # parts are checked on the template before the models load
         template = template if template is not None else get_template(cfg.template)
         part_faces_of(template, cfg.parts)
-    guidance = guidance or load_guidance(cfg)
+    guidance = guidance or load_guidance(cfg, progress=progress)
     template = template if template is not None else get_template(cfg.template)
     pipe = AvatarPipeline(template, guidance, cfg)
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
 
 
-def _resumed_config(out, cfg: GenerateConfig) -> GenerateConfig:
-    """A resumed run keeps the settings it started with (config.yaml in ``out``)."""
-    path = Path(out) / "config.yaml"
+RESUMABLE_FIELDS = frozenset({
+    "steps", "lr_j", "lr_w", "lr_centroid", "lr_offsets", "lr_texture", "sds", "landmark",
+    "contour", "preview_every", "preview_resolution", "checkpoint_every", "keep_checkpoints",
+    "turntable", "turntable_frames", "turntable_resolution", "device", "profile"})
+"""GenerateConfig fields a resumed run may change: how long, how fast, how hard each loss
+pulls, what it writes on the way and where it runs. The rest (prompt, template, mode,
+resolution, cameras, texture size, seed, the models, ...) define the run under way."""
+
+RESUMABLE_SUBFIELDS = {
+    "sds_config": frozenset({"grad_clip", "compile", "compile_vae", "channels_last",
+                             "cuda_graphs", "cudnn_benchmark", "vae_math_attention",
+                             "vae_group_norm_nhwc"}),
+    "models": frozenset({"cache_dir", "local_files_only"}),
+}
+"""Entries of ``sds_config`` / ``models`` a resumed run may change: the gradient clip and
+how the same networks run, never which networks or what they compute."""
+
+
+def saved_config(out: str | Path, **changes) -> GenerateConfig:
+    """The settings the run in progress for ``out`` started with (its config.yaml, in
+    ``<out>.partial`` where the run waits), then ``changes``."""
+    path = outputs.partial_dir(out) / "config.yaml"
     if not path.exists():
-        raise GenerateError(f"nothing to resume in {out}: no config.yaml")
-    saved = GenerateConfig.from_yaml(path)
-    saved.device = cfg.device if cfg.device is not None else saved.device
-    return saved
+        raise GenerateError(f"nothing to resume in {out}: no config.yaml (a run writes it "
+                            "when it starts)")
+    return GenerateConfig.from_yaml(path, **changes)
+
+
+def _resumed_config(out, config: GenerateConfig | None, **given) -> GenerateConfig:
+    """The config of a resumed run: the run's own (``saved_config``) when ``config`` is None,
+    else ``config``, which may differ from it only in ``RESUMABLE_FIELDS`` (and
+    ``RESUMABLE_SUBFIELDS``); ``given`` (the command's prompt, parts) must match too.
+    Anything else raises GenerateError naming the setting and both values."""
+    from hew.guidance.sds import (
+        ENV_BASE_MODEL,
+        ENV_CONTROLNET,
+        ENV_VAE,
+        GuidanceModels,
+        SDSConfig,
+    )
+
+    saved = saved_config(out)
+    cfg = dataclasses.replace(config or saved,
+                              **{k: v for k, v in given.items() if v not in (None, "")})
+    old, new = saved.to_dict(), cfg.to_dict()
+    # the weights compared as they resolve (absolute paths, hub revisions; HEW_* variables
+    # fill what a config leaves out, as in a run that recorded nothing)
+    old["models"], new["models"] = (dataclasses.asdict(GuidanceModels(**m).resolved())
+                                    for m in (old["models"], new["models"]))
+    here = GuidanceModels().resolved()
+    for key, var in (("base", ENV_BASE_MODEL), ("vae", ENV_VAE), ("controlnet", ENV_CONTROLNET)):
+        if var in os.environ and getattr(here, key) != old["models"][key]:
+            raise GenerateError(
+                f"{var} is {os.environ[var]!r} (that is {getattr(here, key)!r}), but the run in "
+                f"{out} was made with {key} {old['models'][key]!r}: a run continues with its "
+                f"own weights. Unset {var} or set it to {old['models'][key]!r}")
+    sds_defaults = {f.name: f.default for f in dataclasses.fields(SDSConfig)}
+    differ = []
+    for key in old:
+        if key in RESUMABLE_SUBFIELDS:
+            fill = sds_defaults if key == "sds_config" else {}
+            differ += [(f"{key}.{k}", old[key].get(k, fill.get(k)), new[key].get(k, fill.get(k)))
+                       for k in sorted(set(old[key]) | set(new[key]))
+                       if k not in RESUMABLE_SUBFIELDS[key]]
+        elif key not in RESUMABLE_FIELDS:
+            differ.append((key, old[key], new[key]))
+    if (saved.lr_centroid > 0) != (cfg.lr_centroid > 0):
+        # 0 leaves the centroids out of the optimiser: its saved state would not fit
+        differ.append(("lr_centroid", saved.lr_centroid, cfg.lr_centroid))
+    for key, was, now in differ:
+        if was != now:
+            raise GenerateError(
+                f"--resume continues the run in {out} as it started: {key} is {was!r} there, "
+                f"{now!r} here, and it cannot change in a run under way. Drop that setting, or "
+                f"start a new run in another --out. A resumed run may change "
+                f"{', '.join(sorted(RESUMABLE_FIELDS))}, and sds_config."
+                f"{', sds_config.'.join(sorted(RESUMABLE_SUBFIELDS['sds_config']))}")
+    return cfg
 
 
 def edit(avatar_dir: str | Path, prompt: str, parts: list[str] | str, out: str | Path,
@@ -1229,13 +1361,13 @@ def edit(avatar_dir: str | Path, prompt: str, parts: list[str] | str, out: str |
     template, start, saved = load_avatar(avatar_dir)
     cfg = config or GenerateConfig.from_preset("edit")
     if resume:
-        cfg = _resumed_config(outputs.partial_dir(out), cfg)
+        cfg = _resumed_config(out, config, prompt=prompt, parts=parts)
     else:
         cfg = dataclasses.replace(cfg, stage="edit", prompt=prompt, parts=parts,
                                   mode=saved["mode"], template=saved["template"],
                                   texture_from=1.0, geometry_until=1.0)
     part_faces_of(template, cfg.parts)
-    guidance = guidance or load_guidance(cfg)
+    guidance = guidance or load_guidance(cfg, progress=progress)
     pipe = AvatarPipeline(template, guidance, cfg, start=start)
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
 
@@ -1252,7 +1384,7 @@ def retexture(avatar_dir: str | Path, prompt: str, out: str | Path,
     template, start, saved = load_avatar(avatar_dir)
     cfg = config or GenerateConfig.from_preset("texture")
     if resume:
-        cfg = _resumed_config(outputs.partial_dir(out), cfg)
+        cfg = _resumed_config(out, config, prompt=prompt, parts=parts)
     else:
         cfg = dataclasses.replace(cfg, stage="texture", prompt=prompt, parts=parts,
                                   mode=saved["mode"], template=saved["template"],
@@ -1262,6 +1394,6 @@ def retexture(avatar_dir: str | Path, prompt: str, out: str | Path,
         start = {**start, "texture": None}
     if cfg.parts is not None:
         part_faces_of(template, cfg.parts)
-    guidance = guidance or load_guidance(cfg)
+    guidance = guidance or load_guidance(cfg, progress=progress)
     pipe = AvatarPipeline(template, guidance, cfg, start=start)
     return pipe.run(out, resume=resume, force=force, progress=progress, callback=callback)
