@@ -329,7 +329,7 @@ def test_texture_parts_lands_on_the_parts_in_the_exports(painted_lips, template,
     from hew.io import read_image
 
     src, verts = painted_lips
-    monkeypatch.setattr(P, "load_guidance", lambda cfg: paint_everything(BLUE))
+    monkeypatch.setattr(P, "load_guidance", lambda cfg, **_: paint_everything(BLUE))
     out = tmp_path / "blue_nose"
     assert main(["texture", str(src), "--prompt", "a blue nose", "--parts", "nose",
                  "--out", str(out), *PAINT_FLAGS]) == 0
@@ -351,7 +351,7 @@ def test_edit_and_texture_keep_the_albedo_size(painted_lips, tmp_path, monkeypat
     from hew.io import read_image
 
     src, _ = painted_lips
-    monkeypatch.setattr(P, "load_guidance", lambda cfg: paint_everything(BLUE))
+    monkeypatch.setattr(P, "load_guidance", lambda cfg, **_: paint_everything(BLUE))
     quick = ["--steps", "1", "--resolution", "32", "--device", "cpu", "--quiet",
              "--no-turntable", "--set", "preview_resolution=32"]
     assert main(["edit", str(src), "--prompt", "a longer nose", "--parts", "nose",
@@ -759,7 +759,8 @@ def test_interrupted_run_resumes_exactly(tiny_models, template, tmp_path):
         out = tmp_path / where
         with pytest.raises(KeyboardInterrupt):
             pipe.run(out, progress=False)
-        saved = sorted((out / P.CHECKPOINT_DIR).glob("step_*.pt"))
+        # the run in progress waits in <out>.partial (hew.outputs.RunFolder)
+        saved = sorted((outputs.partial_dir(out) / P.CHECKPOINT_DIR).glob("step_*.pt"))
         assert [p.name for p in saved] == [f"step_{k:06d}.pt"], where
         data = torch.load(saved[0], weights_only=False)
         assert data["step"] == k and len(data["history"]) == k, where
@@ -811,7 +812,8 @@ def test_config_records_the_weights_and_resume_keeps_them(tiny_models, tmp_path,
     out = tmp_path / "run"
     with pytest.raises(Stop):
         P.generate("a goblin", out, cfg, progress=False, callback=stop)
-    models = yaml.safe_load((out / "config.yaml").read_text())["models"]
+    # the run in progress waits in <out>.partial
+    models = yaml.safe_load((outputs.partial_dir(out) / "config.yaml").read_text())["models"]
     assert models["base"] == "tiny-org/tiny-base" and models["base_revision"] == commit
     assert models["vae"] == str(tmp_path / "weights" / "vae")
     assert models["controlnet"] == str(Path(tiny_models["controlnet"]).resolve())
