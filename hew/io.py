@@ -1,5 +1,6 @@
 """Files in and out: OBJ + MTL + texture image, GLB (glTF 2.0: UVs, texture, morph targets,
-skin), ``landmarks.json`` and ``parts.json``.
+skin, an optional animation of the morph weights and joint rotations), ``landmarks.json`` and
+``parts.json``.
 
 Images are written with OpenImageIO. GLB is written directly (the format is small): one mesh
 primitive whose vertices are the template's vertices split where a vertex has several UVs (glTF
@@ -10,6 +11,8 @@ errors (``tests/test_io.py`` runs it when node is present; ``.ci/run`` installs 
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import json
 import struct
 import tempfile
@@ -26,6 +29,8 @@ __all__ = [
     "read_image",
     "read_obj",
     "read_glb",
+    "read_glb_template",
+    "GlbAnimation",
     "write_image",
     "write_obj",
     "write_glb",
@@ -349,6 +354,36 @@ class _GlbBuilder:
         return len(self.accessors) - 1
 
 
+@dataclasses.dataclass
+class GlbAnimation:
+    """One glTF animation: ``times [T]`` seconds (strictly increasing), morph-target
+    ``weights [T, K]`` for the targets ``names [K]`` (targets not named stay at 0), and
+    optionally ``rotations [T, 4]`` unit quaternions (x, y, z, w, glTF's order) of the skin
+    joint ``joint`` in its parent's frame (hew's joints rest unrotated). Keys are linear."""
+
+    times: np.ndarray
+    names: list[str]
+    weights: np.ndarray
+    rotations: np.ndarray | None = None
+    joint: str = "head"
+    name: str = "animation"
+
+    def __post_init__(self) -> None:
+        self.times = np.asarray(self.times, np.float64)
+        self.weights = np.asarray(self.weights, np.float64)
+        t = len(self.times)
+        if self.times.ndim != 1 or t == 0 or np.any(np.diff(self.times) <= 0):
+            raise ExportError("animation times must be [T], T >= 1, strictly increasing")
+        if self.weights.shape != (t, len(self.names)):
+            raise ExportError(f"animation weights must be [{t}, {len(self.names)}] (times x "
+                              f"names), got {list(self.weights.shape)}")
+        if self.rotations is not None:
+            self.rotations = np.asarray(self.rotations, np.float64)
+            if self.rotations.shape != (t, 4):
+                raise ExportError(f"animation rotations must be [{t}, 4], got "
+                                  f"{list(self.rotations.shape)}")
+
+
 def write_glb(
     template: HeadTemplate,
     path: str | Path,
@@ -357,11 +392,13 @@ def write_glb(
     blendshapes: dict[str, np.ndarray] | None = None,
     include_skin: bool = True,
     morph_weights: dict[str, float] | None = None,
+    animation: GlbAnimation | None = None,
 ) -> Path:
     """Write a GLB: the mesh (positions, normals, UVs, ``_HEW_VERTEX``), the albedo texture, the
     blendshapes as morph targets (names in ``mesh.extras.targetNames``; ``blendshapes``
     overrides the template's, e.g. offsets transferred to an avatar) and the skin when present.
-    ``morph_weights`` sets the default weights of named targets (0 otherwise)."""
+    ``morph_weights`` sets the default weights of named targets (0 otherwise); ``animation``
+    adds a glTF animation of the morph weights (and a joint's rotation)."""
     import trimesh
 
     path = Path(path)
@@ -472,6 +509,8 @@ def write_glb(
         ]  # fmt: skip
         gltf["nodes"][0]["skin"] = 0
 
+    if animation is not None:
+        gltf["animations"] = [_animation_json(g, gltf, mesh, animation, skin)]
     gltf["meshes"] = [mesh]
     gltf["bufferViews"] = g.views
     gltf["accessors"] = g.accessors
@@ -486,6 +525,33 @@ def write_glb(
         fh.write(struct.pack("<I4s", len(js), b"JSON") + js)
         fh.write(struct.pack("<I4s", len(g.blob), b"BIN\x00") + bytes(g.blob))
     return path
+
+
+def _animation_json(g: _GlbBuilder, gltf: dict, mesh: dict, anim: GlbAnimation, skin) -> dict:
+    """The glTF animation object of ``anim`` (its accessors added to ``g``): one sampler and
+    channel for the mesh node's morph weights, one for the joint's rotation."""
+    names = mesh.get("extras", {}).get("targetNames", [])
+    unknown = [n for n in anim.names if n not in names]
+    if unknown:
+        raise ExportError(f"the animation drives morph targets the mesh lacks: {unknown}")
+    times = g.accessor(anim.times.astype(np.float32), "SCALAR", target=None, bounds=True)
+    # glTF wants the weights of every target at each key, in the mesh's target order.
+    full = np.zeros((len(anim.times), len(names)), np.float32)
+    full[:, [names.index(n) for n in anim.names]] = anim.weights
+    samplers = [{"input": times, "output": g.accessor(full.reshape(-1), "SCALAR", target=None),
+                 "interpolation": "LINEAR"}]
+    channels = [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]
+    if anim.rotations is not None:
+        if skin is None or anim.joint not in skin.joint_names:
+            raise ExportError(f"the animation turns the joint {anim.joint!r}, which the mesh's "
+                              "skin lacks (export with the skin, or drop the rotations)")
+        q = anim.rotations / np.linalg.norm(anim.rotations, axis=1, keepdims=True)
+        samplers.append({"input": times, "output": g.accessor(q.astype(np.float32), "VEC4",
+                                                              target=None),
+                         "interpolation": "LINEAR"})
+        node = 1 + skin.joint_names.index(anim.joint)  # joints follow the mesh node
+        channels.append({"sampler": 1, "target": {"node": node, "path": "rotation"}})
+    return {"name": anim.name, "samplers": samplers, "channels": channels}
 
 
 def read_glb(path: str | Path) -> tuple[dict, bytes]:
@@ -512,6 +578,75 @@ def glb_accessor(gltf: dict, blob: bytes, index: int) -> np.ndarray:
     start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
     arr = np.frombuffer(blob, dtype=dtype, count=acc["count"] * width, offset=start)
     return arr.reshape(acc["count"], width)
+
+
+def read_glb_template(path: str | Path, name: str | None = None) -> HeadTemplate:
+    """A GLB that :func:`write_glb` wrote, back as a HeadTemplate in the template's vertex order
+    (through ``_HEW_VERTEX``): vertices, faces, UVs, the texture, the morph targets as
+    blendshapes and the skin; landmarks and parts are not in a GLB. Values are float32 as
+    stored. Raises ExportError for a GLB hew did not write."""
+    from PIL import Image
+
+    from hew.templates.base import HeadTemplate, Material, Skin
+
+    path = input_file(path, "GLB file")
+    try:
+        gltf, blob = read_glb(path)
+        prim = gltf["meshes"][0]["primitives"][0]
+    except (ValueError, KeyError, IndexError, struct.error) as exc:
+        raise ExportError(f"{path}: not a GLB file with a mesh ({exc})") from exc
+    attrs = prim["attributes"]
+    if "_HEW_VERTEX" not in attrs:
+        raise ExportError(f"{path}: not a GLB written by hew (no _HEW_VERTEX attribute); give "
+                          "the avatar.glb of a hew run or a GLB from hew template --out")
+    acc = lambda i: glb_accessor(gltf, blob, i)  # noqa: E731
+    src = acc(attrs["_HEW_VERTEX"])[:, 0].astype(np.int64)
+    tris = acc(prim["indices"]).reshape(-1, 3).astype(np.int64)
+    num = int(src.max()) + 1
+
+    def welded(a: np.ndarray) -> np.ndarray:  # glTF vertices -> template vertices
+        out = np.zeros((num, a.shape[1]), np.float64)
+        out[src] = a
+        return out
+
+    uv = uv_faces = None
+    if "TEXCOORD_0" in attrs:
+        t = acc(attrs["TEXCOORD_0"]).astype(np.float64)
+        uv, uv_faces = np.stack([t[:, 0], 1.0 - t[:, 1]], 1), tris
+    names = gltf["meshes"][0].get("extras", {}).get("targetNames", [])
+    shapes = {n: welded(acc(tg["POSITION"])) for n, tg in
+              zip(names, prim.get("targets", []), strict=True)}
+    mat = gltf["materials"][prim["material"]] if "material" in prim else {}
+    pbr = mat.get("pbrMetallicRoughness", {})
+    texture = None
+    if "baseColorTexture" in pbr and gltf.get("images"):
+        view = gltf["bufferViews"][gltf["images"][0]["bufferView"]]
+        start = view.get("byteOffset", 0)
+        png = io.BytesIO(blob[start:start + view["byteLength"]])
+        texture = np.array(Image.open(png).convert("RGB"))  # writable
+    material = Material(mat.get("name", "skin"),
+                        tuple(pbr.get("baseColorFactor", (1.0, 1.0, 1.0, 1.0))), texture,
+                        roughness=pbr.get("roughnessFactor", 0.8),
+                        metallic=pbr.get("metallicFactor", 0.0))
+    skin = None
+    if gltf.get("skins") and "JOINTS_0" in attrs:
+        joints = gltf["skins"][0]["joints"]
+        nodes = gltf["nodes"]
+        parents = np.full(len(joints), -1)
+        for j, node in enumerate(joints):
+            for child in nodes[node].get("children", []):
+                parents[joints.index(child)] = j
+        positions = np.zeros((len(joints), 3))
+        for j, node in enumerate(joints):  # parents come first (write_glb's order)
+            local = np.asarray(nodes[node].get("translation", [0.0, 0.0, 0.0]), np.float64)
+            positions[j] = local + (positions[parents[j]] if parents[j] >= 0 else 0.0)
+        # the copies of a split vertex carry the same joints and weights: any one will do
+        skin = Skin([nodes[n].get("name", f"joint{j}") for j, n in enumerate(joints)], parents,
+                    positions, welded(acc(attrs["JOINTS_0"]).astype(np.float64)).astype(np.int64),
+                    welded(acc(attrs["WEIGHTS_0"])))
+    return HeadTemplate(name or gltf["nodes"][0].get("name", path.stem),
+                        welded(acc(attrs["POSITION"])), src[tris], uv=uv, uv_faces=uv_faces,
+                        blendshapes=shapes, skin=skin, material=material)
 
 
 # ----------------------------------------------------------------------------------------------
