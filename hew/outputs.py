@@ -181,15 +181,15 @@ def framing_cameras(vertices: np.ndarray, azimuths: Sequence[float], elevation: 
 @torch.no_grad()
 def shaded_views(vertices, faces, cameras, resolution: int, *, uv=None, uv_faces=None,
                  texture=None, background: float = 1.0) -> np.ndarray:
-    """[B, H, W, 3] float32 renders of a mesh at ``cameras``: a uniform albedo, or
-    ``texture`` [Ht, Wt, 3] through ``uv`` [U, 2] / ``uv_faces`` [F, 3] when given; lit from
-    the camera's side and a little above."""
+    """[B, H, W, 3] float32 renders of a mesh (``vertices`` [V, 3], or [B, V, 3]: one pose a
+    camera) at ``cameras``: a uniform albedo, or ``texture`` [Ht, Wt, 3] through ``uv`` [U, 2]
+    / ``uv_faces`` [F, 3] when given; lit from the camera's side and a little above."""
     from hew import render
 
     dev = cameras.device
     v = torch.as_tensor(np.asarray(vertices), dtype=torch.float32, device=dev)
     f = torch.as_tensor(np.asarray(faces), dtype=torch.int32, device=dev)
-    light = torch.nn.functional.normalize(cameras.eye - v.mean(0), dim=-1)
+    light = torch.nn.functional.normalize(cameras.eye - v.mean(-2), dim=-1)  # [V,3] or [B,V,3]
     up = torch.tensor([0.0, 1.0, 0.0], device=dev)
     light = torch.nn.functional.normalize(light + 0.5 * up, dim=-1)
     kwargs: dict = {"mode": "lambertian", "albedo": 0.8}
