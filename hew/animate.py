@@ -6,23 +6,7 @@ optionally the head's yaw, pitch and roll per frame. Readers here make one from 
 (:func:`read_curves`): Live Link Face's CSV export, or a plain CSV / JSON of weights; a
 capture from a video can yield one the same way and go through :func:`animate` unchanged.
 
-File rules (documented in ``hew animate --help``):
-- Live Link Face CSV: a ``Timecode`` column ``HH:MM:SS:FF.mmm`` (FF the frame of the second,
-  .mmm its fraction), ``BlendShapeCount``, the 52 names capitalised (``EyeBlinkLeft``), then
-  ``HeadYaw, HeadPitch, HeadRoll`` and the eyes' yaw / pitch / roll (read, not used yet: the
-  avatar has no eyeballs). The timecode's frame rate is the largest FF + 1 rounded up to a
-  standard rate (24, 25, 30, 48, 50, 60, 120); a take that never crosses a second needs ``--fps``.
-- Plain CSV: a header of ARKit names as ``ARKIT_BLENDSHAPES`` spells them, optionally ``time``
-  (seconds) and ``headYaw, headPitch, headRoll``; without ``time``, ``--fps`` is required.
-- JSON: ``{"fps": 30, "times": [...], "frames": [{"jawOpen": 0.4, "headYaw": 0.1, ...}, ...]}``
-  (``fps`` or ``times``; names a frame leaves out are 0).
-- Names not known are refused, as are cells that are not finite numbers, with the file, line
-  (or frame) and column. ARKit weights run 0..1: values outside are clamped, with one warning
-  saying how many, where the first was and the extremes (trackers overshoot by small amounts).
-- Head angles are radians, rotations about the avatar's own axes (+y up, +x its left, +z the
-  way the face looks; right-handed): yaw about y, pitch about x, roll about z, applied as
-  R = R_y(yaw) R_x(pitch) R_z(roll) at the head joint, the jaw following.
-- ``--fps`` replaces the file's times with a uniform grid at that rate.
+The file rules are ``hew.cli.ANIMATE_FILES_DOC`` (``hew animate --help`` prints them).
 """
 
 from __future__ import annotations

@@ -642,6 +642,69 @@ def _run_texture(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- hew animate -----------------------------------------------------------------------------
+
+
+ANIMATE_FILES_DOC = """\
+Curves files:
+- Live Link Face CSV: a ``Timecode`` column ``HH:MM:SS:FF.mmm`` (FF the frame of the second,
+  .mmm its fraction), ``BlendShapeCount``, the 52 names capitalised (``EyeBlinkLeft``), then
+  ``HeadYaw, HeadPitch, HeadRoll`` and the eyes' yaw / pitch / roll (read, not used yet: the
+  avatar has no eyeballs). The timecode's frame rate is the largest FF + 1 rounded up to a
+  standard rate (24, 25, 30, 48, 50, 60, 120); a take that never crosses a second needs ``--fps``.
+- Plain CSV: a header of ARKit names as ``ARKIT_BLENDSHAPES`` spells them, optionally ``time``
+  (seconds) and ``headYaw, headPitch, headRoll``; without ``time``, ``--fps`` is required.
+- JSON: ``{"fps": 30, "times": [...], "frames": [{"jawOpen": 0.4, "headYaw": 0.1, ...}, ...]}``
+  (``fps`` or ``times``; names a frame leaves out are 0).
+- Names not known are refused, as are cells that are not finite numbers, with the file, line
+  (or frame) and column. ARKit weights run 0..1: values outside are clamped, with one warning
+  saying how many, where the first was and the extremes (trackers overshoot by small amounts).
+- Head angles are radians, rotations about the avatar's own axes (+y up, +x its left, +z the
+  way the face looks; right-handed): yaw about y, pitch about x, roll about z, applied as
+  R = R_y(yaw) R_x(pitch) R_z(roll) at the head joint, the jaw following.
+- ``--fps`` replaces the file's times with a uniform grid at that rate.
+"""
+
+
+@_command("animate", "Animate an avatar from ARKit curves: a GLB animation, MP4, GIF and CSV.")
+def _add_animate(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = ANIMATE_FILES_DOC
+    p.add_argument("avatar", metavar="AVATAR",
+                   help="a run folder with avatar.glb (hew fit, demo, generate) or a GLB hew "
+                   "wrote (hew template makehuman --out head.glb)")
+    p.add_argument("--curves", required=True, metavar="FILE",
+                   help="Live Link Face CSV, or a plain CSV / JSON of ARKit weights per frame")
+    p.add_argument("--fps", type=float, help="frame rate (replaces the file's times)")
+    p.add_argument("--out", help="output folder (default: AVATAR's folder + _animate_<curves>)")
+    p.add_argument("--force", action="store_true", help="overwrite a finished animation")
+    p.add_argument("--resolution", type=int, default=256, help="video size (256)")
+    p.add_argument("--no-video", action="store_true", help="only the GLB and weights.csv")
+    p.add_argument("--device", help="cpu or cuda (renders; default: cuda when present)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_animate)
+
+
+def _run_animate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hew.animate import animate, read_curves
+
+    curves = read_curves(args.curves, fps=args.fps)
+    for warning in curves.warnings:
+        print(f"hew: warning: {warning}", file=sys.stderr)
+    avatar = Path(args.avatar)
+    base = str(avatar if avatar.is_dir() else avatar.with_suffix(""))
+    out = args.out or _default_out(base, "animate " + Path(args.curves).stem)
+    m = animate(avatar, curves, out, resolution=args.resolution, video=not args.no_video,
+                force=args.force, device=args.device, progress=not args.quiet)
+    for warning in m["warnings"][len(curves.warnings):]:
+        print(f"hew: warning: {warning}", file=sys.stderr)
+    print(f"{m['frames']} frames at {m['fps']:g} fps ({m['duration_seconds']:.2f} s); wrote "
+          f"{out}/{', '.join(m['files'])}, metrics.json")
+    return 0
+
+
 # ---- hew bench -------------------------------------------------------------------------------
 
 BENCH_JSON_DOC = """\
