@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ import torch
 import yaml
 from tiny_models import build_tiny_models, write_tiny_controlnet
 
+from hew import outputs
 from hew import pipeline as P
 from hew.guidance import CONTOUR_GROUPS, GuidanceUnavailable, palette
 from hew.guidance import condition as cond_mod
@@ -439,7 +441,8 @@ def test_nan_stops_with_the_last_good_state(tiny_models, template, tmp_path, bad
     with pytest.raises(P.NonFiniteLossError, match=f"step {bad}"):
         pipe.run(tmp_path, progress=False)
     assert not (tmp_path / "metrics.json").exists()
-    saved = sorted((tmp_path / P.CHECKPOINT_DIR).glob("step_*.pt"))
+    # the run in progress, its checkpoints with it, waits beside --out
+    saved = sorted((outputs.partial_dir(tmp_path) / P.CHECKPOINT_DIR).glob("step_*.pt"))
     assert [p.name for p in saved] == [f"step_{bad:06d}.pt"]
     data = torch.load(saved[0], weights_only=True)
     assert data["step"] == bad and len(data["history"]) == bad
@@ -640,3 +643,219 @@ def test_one_refinement_step_matches_tolerance_mode(device, rng):
     assert (jacobi.solver.max_iters, jacobi.solver.check_every) == before
     assert not P.use_one_refinement_step(DeformModel(V, m.faces, device="cpu",
                                                      solver="cholesky"))
+
+
+def test_config_values_take_their_field_types(tmp_path):
+    """YAML reads 1e-3 as a string and 3e3 too: every field (the guidance's included) is
+    converted to its declared type, from a file and from --set alike, or refused naming the
+    field, the value and the type wanted."""
+    path = tmp_path / "run.yaml"
+    path.write_text("preset: quick\nlr_j: 1e-3\nsteps: 3e3\nturntable: off\n"
+                    "sds_config:\n  grad_clip: 1e-2\n")
+    cfg = P.GenerateConfig.from_yaml(path)
+    assert yaml.safe_load("lr_j: 1e-3")["lr_j"] == "1e-3"  # what the conversion is for
+    assert (cfg.lr_j, cfg.steps, cfg.turntable, cfg.sds_config) == \
+        (0.001, 3000, False, {"grad_clip": 0.01})
+    assert type(cfg.lr_j) is float and type(cfg.steps) is int
+    assert type(cfg.sds_config["grad_clip"]) is float
+    cfg = cfg.with_overrides(["lr_w=2e-3", "lr_texture=5E-4", "elevation_range=[-5, 1e1]",
+                              "models.local_files_only=true", "seed=7.0"])
+    assert (cfg.lr_w, cfg.lr_texture, cfg.elevation_range, cfg.seed) == \
+        (0.002, 0.0005, (-5.0, 10.0), 7)
+    assert type(cfg.lr_w) is float and type(cfg.seed) is int
+    assert cfg.models == {"local_files_only": True}
+    # the values as the optimiser takes them: Adam accepts the lr it is given
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=cfg.lr_w)
+    for bad, words in ((["lr_j=1e-3x"], r"lr_j is '1e-3x' \(str\): expected a number"),
+                       (["steps=12.5"], r"steps is 12.5 \(float\): expected an integer"),
+                       (["symmetrize=maybe"], r"symmetrize .* expected true or false"),
+                       (["fov_range=[30]"], r"fov_range .* expected a list of 2 values"),
+                       (["sds_config.guidance_scale=high"],
+                        r"sds_config.guidance_scale is 'high' \(str\): expected a number"),
+                       (["sds_config.guidance=50"], "unknown setting sds_config.guidance"),
+                       (["models.bse=/x"], "unknown setting models.bse")):
+        with pytest.raises(P.GenerateError, match=words):
+            cfg.with_overrides(bad)
+    path.write_text("lr_j: fast\n")
+    with pytest.raises(P.GenerateError, match=rf"{path.name}: setting lr_j is 'fast'.*"
+                       r"e\.g\. lr_j: 0\.01"):
+        P.GenerateConfig.from_yaml(path)
+
+
+def test_nan_stop_then_resume_with_lower_learning_rates(tiny_models, tmp_path, capsys):
+    """The NaN stop says to lower the learning rates and resume: the resumed run takes the
+    new rates, steps and cadence from the command line (and through to its optimisers), and
+    refuses, naming it, a setting that cannot change in a run under way."""
+    from hew.cli import main
+
+    out = tmp_path / "run"
+    cfg = small_config(tiny_models, steps=4, turntable=False)
+    guidance = P.load_guidance(cfg)
+
+    def poisoned(images, condition, azimuth, elevation, step, total):
+        loss, info = guidance(images, condition, azimuth, elevation, step, total)
+        return (loss * math.nan if step == 2 else loss), info
+
+    poisoned.resolution = guidance.resolution
+    with pytest.raises(P.NonFiniteLossError, match=r"--resume --set lr_j=0\.005") as err:
+        P.generate("a goblin", out, cfg, guidance=poisoned, progress=False)
+    assert "--set lr_w=0.0075" in str(err.value)
+    for flags, words in ((["--mode", "s"], "mode is 'jw' there, 's' here"),
+                         (["--resolution", "64"], "resolution is 48 there, 64 here"),
+                         (["--seed", "5"], "seed is 0 there, 5 here"),
+                         (["--set", "sds_config.guidance_scale=7"],
+                          "sds_config.guidance_scale is 100.0 there, 7.0 here"),
+                         (["--set", "texture_size=64"], "texture_size"),
+                         (["--template", "flame"], "template is 'makehuman' there"),
+                         (["--steps", "1"], "has done 2 steps")):
+        code = main(["generate", "--resume", "--out", str(out), "--quiet", *flags])
+        assert code == 1, flags
+        assert words in capsys.readouterr().err, flags
+    assert main(["generate", "a troll", "--resume", "--out", str(out), "--quiet"]) == 1
+    assert "prompt is 'a goblin' there, 'a troll' here" in capsys.readouterr().err
+    code = main(["generate", "--resume", "--out", str(out), "--quiet", "--steps", "5",
+                 "--set", "lr_j=1e-3", "--set", "lr_w=2e-3", "--set", "lr_texture=5e-3",
+                 "--checkpoint-every", "1"])
+    assert code == 0, capsys.readouterr().err
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert (saved["steps"], saved["lr_j"], saved["lr_w"], saved["checkpoint_every"]) == \
+        (5, 0.001, 0.002, 1)
+    assert json.loads((out / "metrics.json").read_text())["steps"] == 5
+    state = torch.load(out / P.CHECKPOINT_DIR / "step_000004.pt", weights_only=True)
+    assert state["step"] == 4 and len(state["history"]) == 4
+    assert [g["lr"] for g in state["optimizers"]["geometry"]["param_groups"]] == [0.001, 0.002]
+    assert state["optimizers"]["texture"]["param_groups"][0]["lr"] == 0.005
+
+
+def test_interrupted_run_resumes_exactly(tiny_models, template, tmp_path):
+    """Ctrl-C inside a step (after it drew its cameras and render choice, in the guidance; or
+    after its update, before the step was counted) saves the state after the last finished
+    step, random generators included: resumed, the run ends as the uninterrupted one."""
+    cfg = small_config(tiny_models, steps=4, turntable=False)
+    straight = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+    straight.run(tmp_path / "straight", progress=False)
+    for k, where in ((2, "guidance"), (3, "update")):
+        guidance = P.load_guidance(cfg)
+
+        def interrupting(images, condition, azimuth, elevation, step, total,
+                         guidance=guidance, k=k, where=where):
+            if step == k and where == "guidance":
+                raise KeyboardInterrupt
+            return guidance(images, condition, azimuth, elevation, step, total)
+
+        interrupting.resolution = guidance.resolution
+        interrupting.generator = guidance.generator
+        pipe = P.AvatarPipeline(template, interrupting, cfg)
+        if where == "update":  # step 3 is a texture step: cut off after its Adam update
+            assert pipe.stage_of(k) == "texture"
+            update = pipe.texture_optimizer.step
+
+            def update_then_interrupt(*args, update=update, pipe=pipe, k=k, **kwargs):
+                update(*args, **kwargs)
+                if pipe.step_index == k:
+                    raise KeyboardInterrupt
+
+            pipe.texture_optimizer.step = update_then_interrupt
+        out = tmp_path / where
+        with pytest.raises(KeyboardInterrupt):
+            pipe.run(out, progress=False)
+        saved = sorted((out / P.CHECKPOINT_DIR).glob("step_*.pt"))
+        assert [p.name for p in saved] == [f"step_{k:06d}.pt"], where
+        data = torch.load(saved[0], weights_only=False)
+        assert data["step"] == k and len(data["history"]) == k, where
+        resumed = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+        resumed.run(out, resume=True, progress=False)
+        a, b = straight.state_dict(), resumed.state_dict()
+        assert b["step"] == 4, where
+        for name in a["params"]:
+            torch.testing.assert_close(b["params"][name], a["params"][name], rtol=1e-5,
+                                       atol=1e-6, msg=f"{where}: {name}")
+        assert [r["stage"] for r in b["history"]] == [r["stage"] for r in a["history"]]
+        for ra, rb in zip(a["history"], b["history"], strict=True):
+            assert {k: v for k, v in rb.items() if k != "stage"} == pytest.approx(
+                {k: v for k, v in ra.items() if k != "stage"}, rel=1e-5), where
+        torch.testing.assert_close(b["contour"]["reference"], a["contour"]["reference"])
+
+
+def test_config_records_the_weights_and_resume_keeps_them(tiny_models, tmp_path, monkeypatch,
+                                                          capsys):
+    """Weights named by HEW_* variables (a relative directory, a hub id in the local cache)
+    are recorded in config.yaml as absolute paths and the hub revision; a resume that would
+    load other weights (another variable, another flag) is refused, naming it."""
+    import shutil
+
+    from hew.cli import main
+
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    hub = tmp_path / "hub"
+    repo = hub / "models--tiny-org--tiny-base"
+    shutil.copytree(tiny_models["base"], repo / "snapshots" / commit)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    shutil.copytree(tiny_models["vae"], tmp_path / "weights" / "vae")
+    shutil.copytree(tiny_models["vae"], tmp_path / "weights" / "other_vae")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HEW_SD_MODEL", "tiny-org/tiny-base")
+    monkeypatch.setenv("HEW_SD_VAE", "weights/vae")
+    monkeypatch.setenv("HEW_CONTROLNET", tiny_models["controlnet"])
+    cfg = small_config({"cache_dir": str(hub)}, steps=3, checkpoint_every=1, turntable=False)
+    assert cfg.models == {"cache_dir": str(hub)}
+
+    class Stop(Exception):
+        """Ends the run after step 1's checkpoint: a run in progress."""
+
+    def stop(step, record, pipe):
+        if step == 1:
+            raise Stop
+
+    out = tmp_path / "run"
+    with pytest.raises(Stop):
+        P.generate("a goblin", out, cfg, progress=False, callback=stop)
+    models = yaml.safe_load((out / "config.yaml").read_text())["models"]
+    assert models["base"] == "tiny-org/tiny-base" and models["base_revision"] == commit
+    assert models["vae"] == str(tmp_path / "weights" / "vae")
+    assert models["controlnet"] == str(Path(tiny_models["controlnet"]).resolve())
+    assert models["vae_revision"] is None and models["controlnet_revision"] is None
+    for env, flags, words in (
+            ({"HEW_SD_VAE": "weights/other_vae"}, [], "HEW_SD_VAE is 'weights/other_vae'"),
+            ({}, ["--sd-model", tiny_models["base"]], "models.base is 'tiny-org/tiny-base'"),
+            ({}, ["--set", "models.base_revision=main"], "models.base_revision")):
+        for k, v in env.items():
+            monkeypatch.setenv(k, v)
+        assert main(["generate", "--resume", "--out", str(out), "--quiet", *flags]) == 1
+        assert words in capsys.readouterr().err, words
+        monkeypatch.setenv("HEW_SD_VAE", "weights/vae")
+    # the same weights named another way (absolute path) resume, pinned to the revision
+    monkeypatch.setenv("HEW_SD_VAE", str(tmp_path / "weights" / "vae"))
+    assert main(["generate", "--resume", "--out", str(out), "--quiet"]) == 0, \
+        capsys.readouterr().err
+    assert yaml.safe_load((out / "config.yaml").read_text())["models"] == models
+
+
+def test_quiet_generate_prints_nothing_on_stderr(tiny_models, tmp_path):
+    """`hew generate --quiet --device cpu`, with a local ControlNet folder that holds only the
+    default (not fp16) files: stderr stays empty (no Warp CUDA driver warning on a machine
+    without a GPU, no loading bars, no error logged for the fp16 variant it does not hold,
+    nothing at exit)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    plain = tmp_path / "controlnet" / "diffusion_sd15"
+    plain.mkdir(parents=True)
+    source = Path(tiny_models["controlnet"]) / "diffusion_sd15"
+    shutil.copy(source / "config.json", plain)
+    shutil.copy(source / "diffusion_pytorch_model.fp16.safetensors",
+                plain / "diffusion_pytorch_model.safetensors")
+    env = {k: v for k, v in os.environ.items() if k != "HEW_WARP_VERBOSE"}
+    flags = [a for a in small_flags(1) if a != "--quiet"]
+    result = subprocess.run(
+        [sys.executable, "-m", "hew", "generate", "a goblin", "--out", str(tmp_path / "out"),
+         "--sd-model", tiny_models["base"], "--vae", tiny_models["vae"], "--controlnet",
+         str(plain.parent), *flags, "--no-turntable", "--quiet"],
+        cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True,
+        timeout=600)
+    assert result.returncode == 0, result.stderr
+    assert result.stderr == ""
+    assert "self-intersection" in result.stdout and (tmp_path / "out" / "metrics.json").exists()
