@@ -407,16 +407,17 @@ def render_frames(avatar, curves: Curves, resolution: int = 256, azimuth: float 
 def animate(avatar: str | Path, curves: Curves, out: str | Path, *, resolution: int = 256,
             video: bool = True, force: bool = False, device=None,
             progress: bool = False) -> dict:
-    """Write into ``out``: ``animation.glb`` (the avatar with a glTF animation of its morph
-    weights and head joint), ``weights.csv`` (``curves`` as read), with ``video``
-    ``animation.mp4`` (H.264 through imageio-ffmpeg's ffmpeg) and ``animation.gif``, and last
-    ``metrics.json`` (what was written, frame counts, timings). Refuses to overwrite a finished
-    run unless ``force``. Returns the metrics dict."""
+    """Write a run into ``out`` (staged beside it and renamed into place when complete,
+    ``hew.outputs.RunFolder``): ``animation.glb`` (the avatar with a glTF animation of its
+    morph weights and head joint), ``weights.csv`` (``curves`` as read), with ``video``
+    ``animation.mp4`` (H.264 through imageio-ffmpeg's ffmpeg) and ``animation.gif``, and
+    ``metrics.json`` (what was written, frame counts, timings, warnings). Refuses a finished
+    run in ``out`` unless ``force``. Returns the metrics dict."""
     from hew.io import GlbAnimation, write_glb
-    from hew.outputs import check_output_dir, write_metrics
+    from hew.outputs import RunFolder, write_metrics
 
-    out = check_output_dir(out, force, "animation", AnimateError)
     started = time.perf_counter()
+    inputs = [avatar, curves.source or None]
     head_model = load_avatar_glb(avatar)
     names = [n for n in ARKIT_BLENDSHAPES if n in head_model.blendshapes]
     lacking = [n for k, n in enumerate(ARKIT_BLENDSHAPES)
@@ -428,40 +429,49 @@ def animate(avatar: str | Path, curves: Curves, out: str | Path, *, resolution: 
     if rotations is not None and (head_model.skin is None
                                   or "head" not in head_model.skin.joint_names):
         raise AnimateError("the curves turn the head but the avatar has no 'head' joint")
-    out.mkdir(parents=True, exist_ok=True)
     columns = [ARKIT_BLENDSHAPES.index(n) for n in names]
     anim = GlbAnimation(curves.times, names, curves.weights[:, columns], rotations,
                         name=Path(curves.source).stem or "curves")
-    write_glb(head_model, out / "animation.glb", animation=anim)
-    write_weights_csv(curves, out / "weights.csv")
-    written = ["animation.glb", "weights.csv"]
-    frames = 0
-    if video:
-        import imageio_ffmpeg
-        from PIL import Image
+    with RunFolder(out, "animation", force=force, inputs=inputs, error=AnimateError) as run:
+        folder = run.path
+        write_glb(head_model, folder / "animation.glb", animation=anim)
+        write_weights_csv(curves, folder / "weights.csv")
+        written = ["animation.glb", "weights.csv"]
+        frames = 0
+        resolution += resolution % 2  # H.264 in yuv420p needs an even size
+        if video:
+            frames = _write_video(head_model, curves, folder, resolution, device, progress)
+            written += ["animation.mp4", "animation.gif"]
+        metrics = {"source": curves.source, "frames": len(curves.times), "fps": curves.fps,
+                   "duration_seconds": float(curves.times[-1]), "video_frames": frames,
+                   "blendshapes": len(names), "head_rotation": curves.head is not None,
+                   "resolution": resolution if video else None, "files": written,
+                   "warnings": warnings,
+                   "timings": {"total_seconds": time.perf_counter() - started}}
+        write_metrics(folder, metrics)
+    return metrics
 
-        size = (resolution, resolution)
-        # macro_block_size=1: the size as asked (256, 512 ... are multiples of 16 anyway)
-        writer = imageio_ffmpeg.write_frames(str(out / "animation.mp4"), size,
-                                             fps=curves.fps, codec="libx264",
-                                             pix_fmt_out="yuv420p", macro_block_size=1,
-                                             output_params=["-crf", "18"])
-        writer.send(None)
-        gif = []
-        for image in render_frames(head_model, curves, resolution, device=device,
+
+def _write_video(avatar, curves: Curves, folder: Path, resolution: int, device,
+                 progress: bool) -> int:
+    """``animation.mp4`` and ``animation.gif`` of the rendered frames; returns their count."""
+    import imageio_ffmpeg
+    from PIL import Image
+
+    # macro_block_size=1: the size as asked, not rounded up to 16
+    writer = imageio_ffmpeg.write_frames(str(folder / "animation.mp4"), (resolution, resolution),
+                                         fps=curves.fps, codec="libx264",
+                                         pix_fmt_out="yuv420p", macro_block_size=1,
+                                         output_params=["-crf", "18"])
+    writer.send(None)
+    gif = []
+    try:
+        for image in render_frames(avatar, curves, resolution, device=device,
                                    progress=progress):
             writer.send(np.ascontiguousarray(image))
             gif.append(Image.fromarray(image))
-            frames += 1
+    finally:
         writer.close()
-        gif[0].save(out / "animation.gif", save_all=True, append_images=gif[1:],
-                    duration=max(int(round(1000 / curves.fps)), 20), loop=0)
-        written += ["animation.mp4", "animation.gif"]
-    metrics = {"source": curves.source, "frames": len(curves.times), "fps": curves.fps,
-               "duration_seconds": float(curves.times[-1]), "video_frames": frames,
-               "blendshapes": len(names), "head_rotation": curves.head is not None,
-               "resolution": resolution if video else None, "files": written,
-               "warnings": warnings,
-               "timings": {"total_seconds": time.perf_counter() - started}}
-    write_metrics(out, metrics)
-    return metrics
+    gif[0].save(folder / "animation.gif", save_all=True, append_images=gif[1:],
+                duration=max(int(round(1000 / curves.fps)), 20), loop=0)
+    return len(gif)

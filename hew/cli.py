@@ -693,7 +693,8 @@ def _add_animate(p: argparse.ArgumentParser) -> None:
                    help="Live Link Face CSV, or a plain CSV / JSON of ARKit weights per frame")
     p.add_argument("--fps", type=float, help="frame rate (replaces the file's times)")
     p.add_argument("--out", help="output folder (default: AVATAR's folder + _animate_<curves>)")
-    p.add_argument("--force", action="store_true", help="overwrite a finished animation")
+    p.add_argument("--force", action="store_true",
+                   help="replace a finished animation in --out (the whole folder)")
     p.add_argument("--resolution", type=int, default=256, help="video size (256)")
     p.add_argument("--no-video", action="store_true", help="only the GLB and weights.csv")
     p.add_argument("--device", help="cpu or cuda (renders; default: cuda when present)")
@@ -704,14 +705,17 @@ def _add_animate(p: argparse.ArgumentParser) -> None:
 def _run_animate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from hew.animate import animate, read_curves
+    from hew.animate import AnimateError, animate, read_curves
+    from hew.outputs import check_output_dir
 
-    curves = read_curves(args.curves, fps=args.fps)
-    for warning in curves.warnings:
-        print(f"hew: warning: {warning}", file=sys.stderr)
     avatar = Path(args.avatar)
     base = str(avatar if avatar.is_dir() else avatar.with_suffix(""))
     out = args.out or _default_out(base, "animate " + Path(args.curves).stem)
+    check_output_dir(out, args.force, "animation", AnimateError,
+                     inputs=[args.avatar, args.curves])  # before any work
+    curves = read_curves(args.curves, fps=args.fps)
+    for warning in curves.warnings:
+        print(f"hew: warning: {warning}", file=sys.stderr)
     m = animate(avatar, curves, out, resolution=args.resolution, video=not args.no_video,
                 force=args.force, device=args.device, progress=not args.quiet)
     for warning in m["warnings"][len(curves.warnings):]:

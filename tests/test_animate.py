@@ -249,7 +249,7 @@ def test_rendered_jaw_open_differs_from_neutral_where_the_chin_is(template_glb):
     assert np.median(rows) > nose[1]
 
 
-def test_cli_animate_writes_every_output(tmp_path, rng, template_glb):
+def test_cli_animate_writes_every_output(tmp_path, rng, template_glb, capsys):
     import imageio_ffmpeg
     from PIL import Image
 
@@ -262,13 +262,17 @@ def test_cli_animate_writes_every_output(tmp_path, rng, template_glb):
             "--resolution", "64", "--quiet"]
     assert main(argv) == 0
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["animation.gif", "animation.glb", "animation.mp4", "metrics.json",
-                     "weights.csv"]
+    assert names == ["animation.gif", "animation.glb", "animation.mp4", "hew_run.json",
+                     "metrics.json", "weights.csv"]
     reader = imageio_ffmpeg.read_frames(str(out / "animation.mp4"))
     meta = next(reader)
     assert meta["size"] == (64, 64) and meta["fps"] == 30.0
     assert sum(1 for _ in reader) == 14
     assert Image.open(out / "animation.gif").n_frames == 14
     assert json.loads((out / "metrics.json").read_text())["video_frames"] == 14
-    assert main(argv) == 1  # a finished animation is not overwritten without --force
+    assert main(argv) == 1  # a finished animation is not replaced without --force
+    assert "already holds a finished animation; pass --force" in capsys.readouterr().err
+    assert main([*argv, "--force", "--no-video"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["animation.glb", "hew_run.json",
+                                                     "metrics.json", "weights.csv"]
     _check_validator([out / "animation.glb"])
