@@ -112,9 +112,10 @@ def _finish(path: Path, weights: np.ndarray, times: np.ndarray | None, head, fps
     bad = (weights < 0) | (weights > 1)
     if bad.any():
         row, col = np.argwhere(bad)[0]
-        warnings.append(f"{path}: {int(bad.sum())} weights outside 0..1 (min {weights.min():.4g}, "
-                        f"max {weights.max():.4g}; the first at {where(int(row), int(col))}) "
-                        "were clamped to 0..1")
+        out = weights[bad]
+        warnings.append(f"{path}: {int(bad.sum())} weights outside 0..1 (from {out.min():.4g} "
+                        f"to {out.max():.4g}; the first at {where(int(row), int(col))}) were "
+                        "clamped to 0..1")
         weights = np.clip(weights, 0.0, 1.0)
     if fps is not None:
         times = np.arange(len(weights)) / float(fps)

@@ -141,7 +141,7 @@ def test_out_of_range_weights_are_clamped_with_one_warning(tmp_path, rng):
     back = anim.read_curves(tmp_path / "c.csv")
     assert np.array_equal(back.weights, np.clip(w, 0, 1))
     assert len(back.warnings) == 1
-    assert "2 weights outside 0..1 (min -0.5, max 1.25; the first at line 4, column 7 " \
+    assert "2 weights outside 0..1 (from -0.5 to 1.25; the first at line 4, column 7 " \
            f"({ARKIT_BLENDSHAPES[5]})" in back.warnings[0]
 
 
