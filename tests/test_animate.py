@@ -218,6 +218,10 @@ def test_animation_glb_holds_weights_times_and_head_rotation(tmp_path, rng, temp
     assert np.allclose(Rotation.from_quat(q[3]).as_matrix(), expect_r.as_matrix(), atol=1e-6)
     assert np.array_equal(anim.read_curves(tmp_path / "run" / "weights.csv").weights,
                           curves.weights)
+    import trimesh  # an independent reader opens it
+
+    scene = trimesh.load(tmp_path / "run" / "animation.glb")
+    assert len(next(iter(scene.geometry.values())).faces) == len(get_template("makehuman").faces)
     _check_validator([tmp_path / "run" / "animation.glb"])
 
 
