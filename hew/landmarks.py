@@ -1,0 +1,625 @@
+"""MediaPipe Face Mesh landmarks found, not assumed: in images, on meshes, on templates.
+
+- :func:`detect_image`: the 478 landmarks of the refined face mesh in one RGB image, with the
+  face detector's confidence (``None`` where no face reaches ``min_confidence``).
+- :func:`detect_mesh`: the landmarks of a head mesh in any orientation, scale and units.
+  (1) A sweep: shaded renders from 20 directions spread over the sphere, each tried at the four
+  quarter turns of the image, rank the views by the detector's confidence. (2) The best view is
+  rendered upright and its landmarks are lifted onto the surface, which gives the face's frame
+  (front, up) and size. (3) A spread of views around that front (the face framed to fill the
+  image), each detected; every 2D landmark is lifted onto the surface through the rasterizer
+  (the triangle under it, the camera ray through the landmark intersected with that triangle).
+  (4) Per landmark, the views' surface points are fused: observations where the surface is
+  seen at a grazing angle are dropped (MediaPipe also places landmarks the head hides, on the
+  silhouette), then the coordinate-wise median, observations farther than 3 median absolute
+  deviations (and at least 2 % of the interocular distance) from it rejected, the mean of the
+  rest snapped onto the surface. The spread (RMS distance of the kept observations to the
+  fused point) is reported per landmark.
+- :func:`template_landmarks`: the same as a template's ``Landmarks`` (face + barycentrics).
+
+Renders are lit from the camera (a light at the viewer): MediaPipe finds faces on plain grey
+shaded renders lit so, and none on renders lit from a fixed world direction. Views below
+``min_confidence`` are not used: the detector has "found" faces on the back of a head at
+confidence 0.3 (0.6 by default here; frontal renders of the built-in head score about 0.9).
+
+Needs the ``mediapipe`` package at the version the ``landmarks`` extra pins (its wheel ships
+the face detection and face landmark models, so nothing is downloaded).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+__all__ = [
+    "LandmarkError",
+    "LandmarksUnavailable",
+    "NoFaceFound",
+    "ImageLandmarks",
+    "MeshLandmarks",
+    "NUM_LANDMARKS",
+    "MIN_CONFIDENCE",
+    "detect_image",
+    "detect_mesh",
+    "template_landmarks",
+    "render_shaded",
+    "lift_points",
+    "fuse_observations",
+]
+
+NUM_LANDMARKS = 478  # the refined face mesh: 468 surface landmarks and 2 x 5 iris points
+MIN_CONFIDENCE = 0.6
+MEDIAPIPE_VERSION = "0.10.14"
+# Landmarks that fix the face's frame: eye outer corners (subject's right 33, left 263),
+# forehead top 10, chin 152; the pupils (iris centres) for the interocular distance.
+RIGHT_EYE_OUTER, LEFT_EYE_OUTER, FOREHEAD, CHIN = 33, 263, 10, 152
+RIGHT_PUPIL, LEFT_PUPIL = 468, 473
+RIGHT_EYE_CONTOUR = (33, 7, 163, 144, 145, 153, 154, 155, 133, 246, 161, 160, 159, 158, 157,
+                     173)  # fmt: skip
+LEFT_EYE_CONTOUR = (263, 249, 390, 373, 374, 380, 381, 382, 362, 466, 388, 387, 386, 385, 384,
+                    398)  # fmt: skip
+
+
+class LandmarkError(ValueError):
+    """Landmarks cannot be detected: bad input, or no face found."""
+
+
+class LandmarksUnavailable(LandmarkError):
+    """The ``mediapipe`` package (with its bundled face models) is not installed."""
+
+
+class NoFaceFound(LandmarkError):
+    """No view of a mesh (or the image) shows a face the detector is confident about."""
+
+
+# --------------------------------------------------------------------------------------------
+# The detector
+
+
+_DETECTORS: dict = {}
+
+
+def _mediapipe():
+    """The mediapipe module, or a LandmarksUnavailable that says how to install it."""
+    os.environ.setdefault("GLOG_minloglevel", "2")  # MediaPipe's C++ start-up chatter
+    try:
+        import mediapipe as mp
+    except ImportError as exc:
+        raise LandmarksUnavailable(
+            "landmark detection needs MediaPipe's face mesh, which is not installed: "
+            f"pip install 'mediapipe=={MEDIAPIPE_VERSION}' (or pip install -e '.[landmarks]'; "
+            "wheels exist for Python 3.8-3.12); or give the landmarks yourself "
+            f"(--target-landmarks) ({exc})") from exc
+    if not hasattr(getattr(mp, "solutions", None), "face_mesh"):
+        raise LandmarksUnavailable(
+            f"mediapipe {getattr(mp, '__version__', '?')} has no bundled face mesh "
+            f"(mp.solutions.face_mesh); install mediapipe=={MEDIAPIPE_VERSION}, the version "
+            "hew pins because its wheel ships the face models")
+    return mp
+
+
+def _detectors(min_confidence: float):
+    """(face detector, face mesh) built once per process (MediaPipe graphs are slow to start)."""
+    if "mesh" not in _DETECTORS:
+        mp = _mediapipe()
+        # The face detector only scores: its threshold is applied by the caller, so the
+        # confidence of a rejected face can still be reported.
+        _DETECTORS["detector"] = mp.solutions.face_detection.FaceDetection(
+            model_selection=0, min_detection_confidence=0.05)
+        _DETECTORS["mesh"] = mp.solutions.face_mesh.FaceMesh(
+            static_image_mode=True, refine_landmarks=True, max_num_faces=1,
+            min_detection_confidence=0.05)
+    return _DETECTORS["detector"], _DETECTORS["mesh"]
+
+
+@dataclass
+class ImageLandmarks:
+    """Landmarks of one face in an image.
+
+    points [478, 2] float64 pixels, x right, y down, pixel (row, col) covering [col, col + 1)
+    x [row, row + 1) (as ``hew.guidance.condition`` draws them); z [478] MediaPipe's relative
+    depth (x's scale, smaller is nearer); confidence: the face detector's score in [0, 1].
+    """
+
+    points: np.ndarray
+    z: np.ndarray
+    confidence: float
+
+    @property
+    def interocular(self) -> float:
+        """Distance between the pupils, pixels."""
+        return float(np.linalg.norm(self.points[LEFT_PUPIL] - self.points[RIGHT_PUPIL]))
+
+
+def _as_uint8_rgb(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=-1)
+    if img.ndim != 3 or img.shape[-1] not in (3, 4) or min(img.shape[:2]) < 16:
+        raise LandmarkError(f"an image must be [H, W, 3] (RGB, H and W >= 16), got "
+                            f"{img.shape}")
+    img = img[..., :3]
+    if img.dtype != np.uint8:
+        if not np.all(np.isfinite(img)):
+            raise LandmarkError("the image has non-finite pixels")
+        img = (np.clip(img, 0.0, 1.0) * 255.0).round().astype(np.uint8)
+    return np.ascontiguousarray(img)
+
+
+def face_confidence(image: np.ndarray) -> float:
+    """The face detector's best score in an RGB image (0 where it sees no face)."""
+    detector, _ = _detectors(MIN_CONFIDENCE)
+    res = detector.process(_as_uint8_rgb(image))
+    if not res.detections:
+        return 0.0
+    return float(max(d.score[0] for d in res.detections))
+
+
+def detect_image(image: np.ndarray, min_confidence: float = MIN_CONFIDENCE
+                 ) -> ImageLandmarks | None:
+    """The 478 face-mesh landmarks of the face in ``image`` [H, W, 3] (uint8, or float in
+    [0, 1]; RGB), or None where the detector's confidence stays below ``min_confidence``."""
+    img = _as_uint8_rgb(image)
+    conf = face_confidence(img)
+    if conf < min_confidence:
+        return None
+    _, mesh = _detectors(min_confidence)
+    res = mesh.process(img)
+    if not res.multi_face_landmarks:
+        return None
+    lm = res.multi_face_landmarks[0].landmark
+    h, w = img.shape[:2]
+    xyz = np.array([(p.x, p.y, p.z) for p in lm], dtype=np.float64)
+    if len(xyz) != NUM_LANDMARKS:
+        raise LandmarkError(f"the face mesh returned {len(xyz)} landmarks, expected "
+                            f"{NUM_LANDMARKS} (refine_landmarks)")
+    # MediaPipe's normalised coordinates are fractions of the image's width and height.
+    return ImageLandmarks(xyz[:, :2] * [w, h], xyz[:, 2] * w, conf)
+
+
+def _rotate_back(points: np.ndarray, k: int, size: int) -> np.ndarray:
+    """Pixel coordinates found in ``np.rot90(image, k)`` of a square image, in the image."""
+    p = np.array(points, dtype=np.float64)
+    for _ in range(k % 4):
+        # np.rot90 (counter-clockwise): rotated (x', y') = (y, size - x)
+        p = np.stack([size - p[:, 1], p[:, 0]], axis=1)
+    return p
+
+
+# --------------------------------------------------------------------------------------------
+# Rendering and lifting
+
+
+def render_shaded(vertices: np.ndarray, faces: np.ndarray, cameras, resolution: int,
+                  background: float = 0.5) -> tuple[np.ndarray, torch.Tensor]:
+    """Grey renders lit from the camera (a light at the viewer, two-sided: scans may be open or
+    inconsistently wound) and their raster: (images [B, R, R, 3] float32 in [0, 1], rast [B, R,
+    R, 4] as ``hew.render.rasterize`` returns it)."""
+    from hew import render
+
+    v = torch.as_tensor(np.asarray(vertices), dtype=torch.float32)
+    f = torch.as_tensor(np.asarray(faces), dtype=torch.int32)
+    rast = render.rasterize(cameras.clip_positions(v), f, resolution)
+    normals = render.interpolate(render.vertex_normals(v, f), rast, f)
+    normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    to_camera = torch.nn.functional.normalize(cameras.eye - v.mean(0), dim=-1)
+    cos = torch.einsum("bhwi,bi->bhw", normals, to_camera).abs()[..., None]
+    covered = render.coverage(rast)
+    grey = 0.8 * (0.2 + 0.8 * cos)
+    image = covered * grey + (1.0 - covered) * background
+    return image.expand(*image.shape[:3], 3).numpy(), rast
+
+
+def _unproject(cameras, index: int, pixels: np.ndarray, size: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """World rays (origins [N, 3], unit directions [N, 3]) through continuous pixel coordinates
+    [N, 2] of view ``index`` (``Cameras.project``'s convention)."""
+    mvp = cameras.view_projection[index].double().numpy()
+    inv = np.linalg.inv(mvp)
+    ndc = np.stack([2.0 * pixels[:, 0] / size - 1.0, 1.0 - 2.0 * pixels[:, 1] / size], axis=1)
+    ends = []
+    for z in (-1.0, 1.0):
+        h = np.c_[ndc, np.full(len(ndc), z), np.ones(len(ndc))] @ inv.T
+        ends.append(h[:, :3] / h[:, 3:4])
+    d = ends[1] - ends[0]
+    return ends[0], d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def lift_points(vertices: np.ndarray, faces: np.ndarray, cameras, index: int,
+                rast: torch.Tensor, pixels: np.ndarray, search: int = 3
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Lift 2D points of one view onto the surface the view sees.
+
+    pixels [N, 2] continuous pixel coordinates in view ``index`` of ``cameras``, rendered as
+    ``rast`` [B, R, R, 4]. The triangle under each point is the rasterizer's at its pixel (or,
+    on the background, at the nearest covered pixel within ``search`` pixels: MediaPipe puts
+    outline landmarks on the silhouette); the ray through the point is intersected with that
+    triangle's plane. Returns (face [N] int64, -1 where nothing is under the point;
+    barycentric [N, 3]; points [N, 3]; cosine [N] between the face normal and the direction to
+    the camera, absolute: 1 seen head-on, 0 at grazing angle).
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    tri = rast[index, ..., 3].round().long().numpy() - 1  # [R, R], -1 on the background
+    size = tri.shape[0]
+    px = np.asarray(pixels, np.float64)
+    col = np.clip(np.floor(px[:, 0]).astype(np.int64), 0, size - 1)
+    row = np.clip(np.floor(px[:, 1]).astype(np.int64), 0, size - 1)
+    inside = (px[:, 0] >= 0) & (px[:, 0] < size) & (px[:, 1] >= 0) & (px[:, 1] < size)
+    face = np.where(inside, tri[row, col], -1)
+    if search > 0 and (face < 0).any():
+        covered_r, covered_c = np.nonzero(tri >= 0)
+        for n in np.flatnonzero((face < 0) & inside):
+            d2 = (covered_r - row[n]) ** 2 + (covered_c - col[n]) ** 2
+            if len(d2) and d2.min() <= search * search:
+                k = int(np.argmin(d2))
+                face[n] = tri[covered_r[k], covered_c[k]]
+    origin, direction = _unproject(cameras, index, px, size)
+    bary = np.zeros((len(px), 3))
+    points = np.zeros((len(px), 3))
+    cosine = np.zeros(len(px))
+    ok = face >= 0
+    if ok.any():
+        a, b, c = (v[f[face[ok], k]] for k in range(3))
+        n = np.cross(b - a, c - a)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        denom = (n * direction[ok]).sum(1)
+        t = ((a - origin[ok]) * n).sum(1) / np.where(np.abs(denom) > 1e-12, denom, 1e-12)
+        p = origin[ok] + t[:, None] * direction[ok]
+        w = _barycentric(p, a, b, c)
+        bary[ok] = w
+        points[ok] = w[:, :1] * a + w[:, 1:2] * b + w[:, 2:3] * c
+        cosine[ok] = np.abs(denom)
+    return face, bary, points, cosine
+
+
+def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Barycentric weights [N, 3] of points [N, 3] in triangles (a, b, c), clamped onto the
+    triangle (a ray near an edge may meet the plane just outside it)."""
+    e1, e2, ep = b - a, c - a, p - a
+    d00, d01, d11 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+    d20, d21 = (ep * e1).sum(1), (ep * e2).sum(1)
+    den = np.maximum(d00 * d11 - d01 * d01, 1e-300)
+    wb = (d11 * d20 - d01 * d21) / den
+    wc = (d00 * d21 - d01 * d20) / den
+    w = np.clip(np.stack([1.0 - wb - wc, wb, wc], axis=1), 0.0, None)
+    return w / np.maximum(w.sum(1, keepdims=True), 1e-300)
+
+
+def fuse_observations(points: np.ndarray, valid: np.ndarray, floor: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robust fusion of per-view observations.
+
+    points [K, L, 3] surface points of L landmarks in K views, valid [K, L] bool; ``floor``:
+    the smallest rejection radius (world units). Per landmark: the coordinate-wise median,
+    observations beyond max(3 x the median absolute distance, floor) from it rejected, the mean
+    of the rest. Returns (fused [L, 3] (NaN where no view has the landmark), spread [L] (RMS
+    distance of the kept observations to the fused point), kept [K, L] bool).
+    """
+    k, n = valid.shape
+    fused = np.full((n, 3), np.nan)
+    spread = np.full(n, np.nan)
+    kept = np.zeros_like(valid)
+    for j in range(n):
+        obs = np.flatnonzero(valid[:, j])
+        if len(obs) == 0:
+            continue
+        p = points[obs, j]
+        med = np.median(p, axis=0)
+        dist = np.linalg.norm(p - med, axis=1)
+        radius = max(3.0 * float(np.median(dist)), floor)
+        keep = dist <= radius
+        fused[j] = p[keep].mean(0)
+        spread[j] = float(np.sqrt(np.mean(((p[keep] - fused[j]) ** 2).sum(1))))
+        kept[obs[keep], j] = True
+    return fused, spread, kept
+
+
+# --------------------------------------------------------------------------------------------
+# Meshes
+
+
+def _fibonacci_directions(count: int) -> np.ndarray:
+    """``count`` unit vectors spread evenly over the sphere [count, 3]."""
+    i = np.arange(count) + 0.5
+    phi = np.arccos(1.0 - 2.0 * i / count)
+    theta = math.pi * (1.0 + 5.0**0.5) * i
+    return np.stack([np.sin(phi) * np.cos(theta), np.cos(phi), np.sin(phi) * np.sin(theta)], 1)
+
+
+def _cameras(eyes: np.ndarray, target: np.ndarray, ups: np.ndarray, dist: float, fov: float):
+    """Cameras at ``eyes`` [B, 3] looking at ``target`` [3] with image-up ``ups`` [B, 3]."""
+    from hew.cameras import Cameras, look_at, perspective
+
+    eye = torch.as_tensor(eyes, dtype=torch.float32)
+    tgt = torch.as_tensor(np.broadcast_to(target, eyes.shape), dtype=torch.float32)
+    view = look_at(eye, tgt, torch.as_tensor(ups, dtype=torch.float32))
+    proj = perspective(torch.full((len(eyes),), float(fov)), 1.0, dist * 0.05, dist * 4.0)
+    return Cameras(view, proj, eye)
+
+
+@dataclass
+class MeshLandmarks:
+    """Landmarks detected on a mesh.
+
+    ids [L] MediaPipe ids (0..477); faces [L] the mesh face each lies on, barycentric [L, 3];
+    positions [L, 3] (mesh units); spread [L]: RMS distance of the fused views' observations to
+    the landmark (mesh units); observations [L]: views kept per landmark; views: views with a
+    confident face (of ``views_tried``); confidence: the detector's median score over them;
+    front / up [3]: the face's viewing direction and up in the mesh's frame; interocular:
+    distance between the pupils (mesh units).
+    """
+
+    ids: np.ndarray
+    faces: np.ndarray
+    barycentric: np.ndarray
+    positions: np.ndarray
+    spread: np.ndarray
+    observations: np.ndarray
+    views: int
+    views_tried: int
+    confidence: float
+    front: np.ndarray
+    up: np.ndarray
+    interocular: float
+    info: dict = field(default_factory=dict)
+
+    def position(self, mediapipe_id: int) -> np.ndarray:
+        return self.positions[int(np.flatnonzero(self.ids == mediapipe_id)[0])]
+
+    def to_target(self) -> dict:
+        """{"ids", "positions"}: the form ``hew.fit.fit_mesh(target_landmarks=)`` takes."""
+        return {"ids": self.ids.copy(), "positions": self.positions.copy()}
+
+
+def _face_frame(points: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(front, up, right) of a face from its eye corners, forehead and chin: right points to
+    the subject's left (+x of a template that faces +z)."""
+    right = points[LEFT_EYE_OUTER] - points[RIGHT_EYE_OUTER]
+    right /= np.linalg.norm(right)
+    up = points[FOREHEAD] - points[CHIN]
+    up -= (up @ right) * right
+    up /= np.linalg.norm(up)
+    return np.cross(right, up), up, right
+
+
+def _detect_views(vertices, faces, cameras, resolution: int, min_confidence: float):
+    """Detect in every view of ``cameras``: (images, rast, [ImageLandmarks | None])."""
+    images, rast = render_shaded(vertices, faces, cameras, resolution)
+    return images, rast, [detect_image(im, min_confidence) for im in images]
+
+
+def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 512,
+                min_confidence: float = MIN_CONFIDENCE, sweep: int = 20,
+                spread_degrees: tuple[float, ...] = (0.0, 20.0, 40.0),
+                front: np.ndarray | None = None, up: np.ndarray | None = None,
+                what: str = "mesh") -> MeshLandmarks:
+    """The 478 MediaPipe landmarks of a head mesh [V, 3] / [F, 3], in any orientation, scale
+    and units (see the module notes).
+
+    resolution: size of the detection renders; sweep: directions tried to find the face
+    (skipped when ``front`` and ``up``, the face's direction and up in the mesh's frame, are
+    given); spread_degrees: the fused views' angles off the front (0, and rings of 6 views at
+    each further angle, elevations squeezed to two thirds). Raises NoFaceFound where no view
+    shows a face the detector is confident about; ``what`` names the mesh in messages.
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise LandmarkError(f"{what}: vertices must be [V, 3] and faces [F, 3], got {v.shape} "
+                            f"and {f.shape}")
+    if not np.all(np.isfinite(v)) or f.min() < 0 or f.max() >= len(v):
+        raise LandmarkError(f"{what}: non-finite vertices or face indices out of range")
+    lo, hi = v[np.unique(f)].min(0), v[np.unique(f)].max(0)
+    center = 0.5 * (lo + hi)
+    radius = 0.5 * float(np.linalg.norm(hi - lo))
+    if radius <= 0:
+        raise LandmarkError(f"{what}: all vertices coincide")
+    fov = 30.0
+    dist = radius / math.sin(math.radians(fov) * 0.5) * 1.05
+    tried = 0
+
+    # 1. the sweep: which direction, and which quarter turn of the image, shows a face
+    best = None
+    if front is None or up is None:
+        dirs = _fibonacci_directions(sweep)
+        ups = np.where(np.abs(dirs[:, 1:2]) > 0.9, [[0.0, 0.0, 1.0]], [[0.0, 1.0, 0.0]])
+        cams = _cameras(center + dist * dirs, center, ups, dist, fov)
+        images, _ = render_shaded(v, f, cams, 256)
+        scores = np.zeros((sweep, 4))
+        for i, im in enumerate(images):
+            for k in range(4):
+                scores[i, k] = face_confidence(np.rot90(im, k))
+        tried += sweep * 4
+        i, k = np.unravel_index(int(np.argmax(scores)), scores.shape)
+        if scores[i, k] < min_confidence:
+            raise NoFaceFound(
+                f"{what}: no face found in shaded renders from {sweep} directions at 4 image "
+                f"turns each (best detector confidence {scores[i, k]:.2f} < {min_confidence}); "
+                "hew needs a head with a face (eyes, nose, mouth) to place its landmarks, or "
+                "give the landmarks yourself (--target-landmarks)")
+        view = cams.view[i].double().numpy()
+        cam_right, cam_up = view[0, :3], view[1, :3]
+        # np.rot90 turns the image counter-clockwise: after k turns the image's top shows
+        # what lay towards cos(k 90) up + sin(k 90) right.
+        angle = math.radians(90.0 * k)
+        front = dirs[i]
+        up = math.cos(angle) * cam_up + math.sin(angle) * cam_right
+        best = float(scores[i, k])
+    front = np.asarray(front, np.float64) / np.linalg.norm(front)
+    up = np.asarray(up, np.float64)
+    up = up - (up @ front) * front
+    up /= np.linalg.norm(up)
+
+    # 2. the face's frame and size from the landmarks of the upright view towards it
+    cams = _cameras(center[None] + dist * front[None], center, up[None], dist, fov)
+    _, rast, found = _detect_views(v, f, cams, resolution, min_confidence)
+    tried += 1
+    if found[0] is None:
+        raise NoFaceFound(f"{what}: a face was seen in the sweep (confidence {best}) but not in "
+                          "the upright view towards it; the mesh may not be a head")
+    frame_ids = [RIGHT_EYE_OUTER, LEFT_EYE_OUTER, FOREHEAD, CHIN]
+    fid, _, pts, _ = lift_points(v, f, cams, 0, rast, found[0].points[frame_ids])
+    if (fid < 0).any():
+        raise NoFaceFound(f"{what}: the face's eye corners, forehead or chin are not on the "
+                          "surface in the view towards the face")
+    face_front, face_up, face_right = _face_frame(dict(zip(frame_ids, pts, strict=True)))
+    if face_front @ front < 0:  # a mirrored detection would flip the frame; keep the view's
+        face_front = -face_front
+    face_center = pts.mean(0)
+    face_size = float(np.linalg.norm(pts[2] - pts[3]))  # forehead to chin
+
+    # 3. a spread of views around the front, the face framed to fill about 60 % of the image
+    fdist = 0.5 * face_size / 0.6 / math.tan(math.radians(fov) * 0.5) * 1.4
+    basis = np.stack([face_right, face_up, face_front], 1)
+    eyes, ups = [], []
+    for ring in spread_degrees:
+        for az in (0.0,) if ring == 0 else np.arange(6) * 60.0 + 30.0:
+            a, b = math.radians(ring) * math.cos(math.radians(az)), math.radians(
+                ring) * math.sin(math.radians(az)) * 2.0 / 3.0
+            d = basis @ np.array([math.sin(a) * math.cos(b), math.sin(b),
+                                  math.cos(a) * math.cos(b)])
+            eyes.append(face_center + fdist * d)
+            ups.append(face_up)
+    cams = _cameras(np.asarray(eyes), face_center, np.asarray(ups), fdist, fov)
+    _, rast, found = _detect_views(v, f, cams, resolution, min_confidence)
+    tried += len(eyes)
+    confident = [i for i, d in enumerate(found) if d is not None]
+    if not confident:
+        raise NoFaceFound(f"{what}: no confident face in the {len(eyes)} views around the "
+                          "face's front")
+
+    # 4. lift each view's landmarks and fuse
+    obs = np.zeros((len(confident), NUM_LANDMARKS, 3))
+    valid = np.zeros((len(confident), NUM_LANDMARKS), dtype=bool)
+    for r, i in enumerate(confident):
+        fid, _, pts, cosine = lift_points(v, f, cams, i, rast, found[i].points)
+        obs[r] = pts
+        # grazing: MediaPipe also places the landmarks the head hides, on the silhouette
+        valid[r] = (fid >= 0) & (cosine > 0.25)
+    eyes_np = obs[:, [RIGHT_PUPIL, LEFT_PUPIL]]
+    interocular = float(np.median(np.linalg.norm(eyes_np[:, 0] - eyes_np[:, 1], axis=1)))
+    fused, spread, kept = fuse_observations(obs, valid, 0.02 * interocular)
+    missing = np.flatnonzero(np.isnan(fused[:, 0]))
+    if len(missing):  # seen only at grazing angles: the front view's lift
+        fid, _, pts, _ = lift_points(v, f, cams, confident[0], rast,
+                                     found[confident[0]].points[missing])
+        fused[missing] = np.where((fid >= 0)[:, None], pts, np.nan)
+        spread[missing] = np.nan
+    good = np.flatnonzero(np.isfinite(fused[:, 0]))
+    from hew.fit import _closest_points
+
+    _, face_ids, closest = _closest_points(fused[good], v, f)
+    face_ids = np.asarray(face_ids, np.int64)
+    a, b, c = (v[f[face_ids, k]] for k in range(3))
+    bary = _barycentric(closest, a, b, c)
+    positions = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:3] * c
+    left, right = (np.flatnonzero(good == i) for i in (LEFT_PUPIL, RIGHT_PUPIL))
+    if len(left) and len(right):
+        interocular = float(np.linalg.norm(positions[left[0]] - positions[right[0]]))
+    conf = float(np.median([found[i].confidence for i in confident]))
+    return MeshLandmarks(
+        ids=good.astype(np.int32), faces=face_ids.astype(np.int32), barycentric=bary,
+        positions=positions, spread=spread[good], observations=kept.sum(0)[good],
+        views=len(confident), views_tried=tried, confidence=conf, front=face_front,
+        up=face_up, interocular=interocular,
+        info={"sweep_confidence": best, "fused_views": len(eyes), "face_size": face_size})
+
+
+def template_landmarks(template, **kwargs):
+    """Detect a template's landmarks on its own renders (``detect_mesh``) as its
+    ``Landmarks`` (face index + barycentrics): the 468 surface landmarks, and the pupils 468 /
+    473 as the centroid of their eye contour (on a head whose eyes are holes an iris centre has
+    no surface point; the ControlNet annotator draws the pupils there)."""
+    from hew.templates.base import Landmarks
+
+    found = detect_mesh(template.vertices, template.faces, what=f"template {template.name!r}",
+                        **kwargs)
+    surface = found.ids < 468
+    ids = np.concatenate([found.ids[surface], [RIGHT_PUPIL, LEFT_PUPIL]])
+    faces = np.concatenate([found.faces[surface], [-1, -1]])
+    bary = np.concatenate([found.barycentric[surface], np.zeros((2, 3))])
+    centroid_of = {RIGHT_PUPIL: list(RIGHT_EYE_CONTOUR), LEFT_PUPIL: list(LEFT_EYE_CONTOUR)}
+    return Landmarks(ids, faces, bary, centroid_of), found
+
+
+# --------------------------------------------------------------------------------------------
+# The face check
+
+
+def _head_orbit(vertices: np.ndarray, azimuths, elevation: float, fov: float = 30.0):
+    """Orbit cameras around a head in the template frame (+y up, the face towards +z) that
+    frame the whole head; (cameras, distance)."""
+    from hew.cameras import orbit_cameras
+
+    lo, hi = vertices.min(0), vertices.max(0)
+    radius = 0.5 * float(np.linalg.norm(hi - lo))
+    dist = radius / math.sin(math.radians(fov) * 0.5) * 1.05
+    cams = orbit_cameras(list(azimuths), elevation, dist, fov,
+                         (0.5 * (lo + hi)).astype(np.float32), near=dist * 0.05,
+                         far=dist * 4.0)
+    return cams, dist
+
+
+def projected_landmarks(template, vertices: np.ndarray, cameras, rast: torch.Tensor
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The template's landmarks on ``vertices`` projected into each view: (ids [L], pixels
+    [B, L, 2], visible [B, L] bool), visibility by the rendered depth as the ControlNet
+    condition decides it."""
+    from hew.guidance import landmark_visibility_from_depth
+    from hew.pipeline import _linear_depth, project_landmarks
+
+    v = np.asarray(vertices, np.float64)
+    points = torch.as_tensor(template.landmarks.positions(v, template.faces), dtype=torch.float32)
+    size = rast.shape[1]
+    pixels, depth = project_landmarks(points, cameras, size, size)
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    dist = float(cameras.radius.max()) if cameras.radius is not None else diag
+    pixel = 2.0 * dist * math.tan(math.radians(float(cameras.fov_y.max())) * 0.5) / size
+    visible = landmark_visibility_from_depth(pixels, depth, _linear_depth(rast, cameras),
+                                             0.01 * diag + 2.0 * pixel)
+    return np.asarray(template.landmarks.ids), pixels.numpy().astype(np.float64), visible.numpy()
+
+
+def face_check(template, vertices: np.ndarray | None = None,
+               azimuths: tuple[float, ...] = (0.0, 45.0, -45.0), elevation: float = 0.0,
+               resolution: int = 512, min_confidence: float = MIN_CONFIDENCE) -> dict:
+    """A weight-free check that a mesh with the template's topology is still a face with its
+    landmarks in place: MediaPipe on shaded renders (front and +-45 degrees by default) against
+    the template's own landmarks projected into the same views.
+
+    Per view: face found, the detector's confidence, and the pixel distances between detected
+    and projected landmarks (the landmarks the head does not hide) over the detected
+    interocular distance. Returns {"face_found" (every view), "views" [...], "error" (mean of
+    the views' median relative errors; None where a view has no face)}.
+    """
+    if template.landmarks is None:
+        raise LandmarkError(f"template {template.name!r} has no landmarks to check against")
+    v = np.asarray(template.vertices if vertices is None else vertices, np.float64)
+    cams, _ = _head_orbit(v, azimuths, elevation)
+    images, rast = render_shaded(v, template.faces, cams, resolution)
+    ids, pixels, visible = projected_landmarks(template, v, cams, rast)
+    views = []
+    for b, az in enumerate(azimuths):
+        found = detect_image(images[b], min_confidence)
+        entry = {"azimuth": float(az), "elevation": float(elevation), "face_found": found is
+                 not None, "confidence": round(face_confidence(images[b]), 4)}
+        if found is not None:
+            sel = visible[b] & (ids < NUM_LANDMARKS)
+            d = np.linalg.norm(found.points[ids[sel]] - pixels[b, sel], axis=1)
+            io = found.interocular
+            entry.update({
+                "landmarks": int(sel.sum()), "interocular_px": round(io, 2),
+                "error_px_median": round(float(np.median(d)), 3),
+                "error_px_p90": round(float(np.percentile(d, 90)), 3),
+                "error_median": round(float(np.median(d)) / io, 4),
+                "error_p90": round(float(np.percentile(d, 90)) / io, 4),
+            })
+        views.append(entry)
+    ok = all(e["face_found"] for e in views)
+    return {"face_found": ok, "resolution": resolution, "views": views,
+            "error": round(float(np.mean([e["error_median"] for e in views])), 4) if ok else None}
