@@ -49,6 +49,8 @@ __all__ = [
     "render_shaded",
     "lift_points",
     "fuse_observations",
+    "face_check",
+    "condition_check",
 ]
 
 NUM_LANDMARKS = 478  # the refined face mesh: 468 surface landmarks and 2 x 5 iris points
@@ -214,6 +216,15 @@ def render_shaded(vertices: np.ndarray, faces: np.ndarray, cameras, resolution: 
     return image.expand(*image.shape[:3], 3).numpy(), rast
 
 
+def _project(cameras, index: int, points: np.ndarray, size: int) -> np.ndarray:
+    """Continuous pixel coordinates [N, 2] of world points [N, 3] in view ``index`` (float64,
+    ``Cameras.project``'s convention)."""
+    mvp = cameras.view_projection[index].double().numpy()
+    h = np.c_[points, np.ones(len(points))] @ mvp.T
+    ndc = h[:, :2] / h[:, 3:4]
+    return np.stack([(ndc[:, 0] + 1.0) * 0.5 * size, (1.0 - ndc[:, 1]) * 0.5 * size], axis=1)
+
+
 def _unproject(cameras, index: int, pixels: np.ndarray, size: int
                ) -> tuple[np.ndarray, np.ndarray]:
     """World rays (origins [N, 3], unit directions [N, 3]) through continuous pixel coordinates
@@ -336,7 +347,7 @@ def _cameras(eyes: np.ndarray, target: np.ndarray, ups: np.ndarray, dist: float,
     from hew.cameras import Cameras, look_at, perspective
 
     eye = torch.as_tensor(eyes, dtype=torch.float32)
-    tgt = torch.as_tensor(np.broadcast_to(target, eyes.shape), dtype=torch.float32)
+    tgt = torch.as_tensor(np.broadcast_to(target, eyes.shape).copy(), dtype=torch.float32)
     view = look_at(eye, tgt, torch.as_tensor(ups, dtype=torch.float32))
     proj = perspective(torch.full((len(eyes),), float(fov)), 1.0, dist * 0.05, dist * 4.0)
     return Cameras(view, proj, eye)
@@ -510,14 +521,27 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
                                      found[confident[0]].points[missing])
         fused[missing] = np.where((fid >= 0)[:, None], pts, np.nan)
         spread[missing] = np.nan
+        kept[0, missing] = fid >= 0
+    # The fused mean of points on a curved surface lies off it (inside a convex jaw): each is
+    # lifted again through the rasterizer, in the kept view that sees it most head-on, so the
+    # landmark is a surface point a camera sees (a closest point can land in the mouth cavity).
     good = np.flatnonzero(np.isfinite(fused[:, 0]))
-    from hew.fit import _closest_points
-
-    _, face_ids, closest = _closest_points(fused[good], v, f)
-    face_ids = np.asarray(face_ids, np.int64)
-    a, b, c = (v[f[face_ids, k]] for k in range(3))
-    bary = _barycentric(closest, a, b, c)
-    positions = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:3] * c
+    face_ids = np.full(NUM_LANDMARKS, -1, np.int64)
+    bary = np.zeros((NUM_LANDMARKS, 3))
+    positions = np.full((NUM_LANDMARKS, 3), np.nan)
+    best_cos = np.full(NUM_LANDMARKS, -1.0)
+    for r, i in enumerate(confident):
+        sel = good[kept[r, good]]
+        if len(sel) == 0:
+            continue
+        pixels = _project(cams, i, fused[sel], resolution)
+        fid, w, pts, cosine = lift_points(v, f, cams, i, rast, pixels)
+        better = (fid >= 0) & (cosine > best_cos[sel])
+        take = sel[better]
+        face_ids[take], bary[take], positions[take] = fid[better], w[better], pts[better]
+        best_cos[take] = cosine[better]
+    good = np.flatnonzero(face_ids >= 0)
+    face_ids, bary, positions = face_ids[good], bary[good], positions[good]
     left, right = (np.flatnonzero(good == i) for i in (LEFT_PUPIL, RIGHT_PUPIL))
     if len(left) and len(right):
         interocular = float(np.linalg.norm(positions[left[0]] - positions[right[0]]))
@@ -623,3 +647,34 @@ def face_check(template, vertices: np.ndarray | None = None,
     ok = all(e["face_found"] for e in views)
     return {"face_found": ok, "resolution": resolution, "views": views,
             "error": round(float(np.mean([e["error_median"] for e in views])), 4) if ok else None}
+
+
+def condition_check(template, size: int = 512) -> dict:
+    """The ControlNet condition drawn from the template's landmarks for a front view and a back
+    view (elevation 0): which face-oval landmarks, and how many face features (contour and
+    pupil landmarks), each shows, and how many pixels it draws."""
+    import torch
+
+    from hew import render
+    from hew.guidance.condition import CONTOUR_GROUPS
+    from hew.pipeline import landmark_condition
+
+    v = template.vertices
+    cams, dist = _head_orbit(v, (0.0, 180.0), 0.0)
+    vt = torch.as_tensor(v, dtype=torch.float32)
+    ft = torch.as_tensor(template.faces, dtype=torch.int32)
+    rast = render.rasterize(cams.clip_positions(vt), ft, size)
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    pixel = 2.0 * dist * np.tan(np.radians(15.0)) / size
+    images, _, shown = landmark_condition(template, vt, cams, rast, size, 0.01 * diag + 2 * pixel)
+    oval = sorted({i for pair in CONTOUR_GROUPS[0][1] for i in pair})
+    features = sorted({i for _, pairs, _ in CONTOUR_GROUPS for pair in pairs for i in pair}
+                      | {RIGHT_PUPIL, LEFT_PUPIL})
+    out = {}
+    for b, name in enumerate(("front", "back")):
+        s = shown[b].numpy()
+        out[name] = {"oval_shown": int(s[oval].sum()), "oval": len(oval),
+                     "oval_hidden": [i for i in oval if not s[i]],
+                     "features_shown": int(s[features].sum()), "features": len(features),
+                     "drawn_pixels": int((images[b].sum(-1) > 0).sum())}
+    return out

@@ -19,7 +19,7 @@ What the builder does, and why:
 - skin: the default rig's weights folded onto the joints neck01, neck02, neck03, head, jaw (a
   removed bone's weight goes to its nearest kept ancestor; a bone with none, to neck01);
 - landmarks from ``hew/data/makehuman_landmarks.json`` (made by
-  ``tools/make_makehuman_landmarks.py``, which registers MediaPipe's canonical face to this head).
+  ``tools/make_makehuman_landmarks.py``: MediaPipe's face mesh on the head's own renders).
 """
 
 from __future__ import annotations
