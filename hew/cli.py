@@ -358,12 +358,18 @@ def _add_fit_options(p: argparse.ArgumentParser, steps: int) -> None:
     p.add_argument("--lr-w", type=float, default=0.005, help="Adam lr of W or S (0.005)")
     for name, default, text in (
         ("silhouette", 1.0, "silhouette"), ("normal", 0.5, "normal image"),
-        ("depth", 0.0, "depth"), ("landmark", 0.0, "landmark (L_lmk)"),
-        ("contour", 0.0, "evolving contour (L_op)"), ("symmetry", 0.0, "symmetry"),
-        ("chamfer", 0.0, "3D chamfer (mesh targets)"),
+        ("depth", 0.0, "depth"), ("contour", 0.0, "evolving contour (L_op)"),
+        ("symmetry", 0.0, "symmetry"), ("chamfer", 0.0, "3D chamfer (mesh targets)"),
     ):
         p.add_argument(f"--{name}", type=float, default=default,
                        help=f"weight of the {text} term ({default:g})")
+    p.add_argument("--landmark", type=float, default=None,
+                   help="weight of the landmark term L_lmk (default: hew.fit's "
+                   "DEFAULT_LANDMARK_WEIGHT towards the target's landmarks, detected or "
+                   "--target-landmarks; 0 without any)")
+    p.add_argument("--no-detect-landmarks", action="store_true",
+                   help="do not detect the target mesh's landmarks (MediaPipe): align by "
+                   "moments + ICP")
     p.add_argument("--symmetrize", action="store_true",
                    help="project J, W and centroids onto their mirror-symmetric part each step")
     p.add_argument("--no-turntable", action="store_true", help="skip turntable.gif")
@@ -380,7 +386,7 @@ def _fit_config(args: argparse.Namespace):
                      silhouette=args.silhouette, normal=args.normal, depth=args.depth,
                      landmark=args.landmark, contour=args.contour, symmetry=args.symmetry,
                      chamfer=args.chamfer, symmetrize=args.symmetrize, seed=args.seed,
-                     device=args.device)
+                     device=args.device, detect_landmarks=not args.no_detect_landmarks)
 
 
 def _print_fit_summary(metrics: dict, out: str) -> None:

@@ -68,6 +68,7 @@ __all__ = [
     "Similarity",
     "ReferenceViews",
     "umeyama",
+    "robust_umeyama",
     "icp_similarity",
     "align_similarity",
     "check_target_mesh",
@@ -75,6 +76,7 @@ __all__ = [
     "render_reference_views",
     "fit_views",
     "fit_mesh",
+    "detect_target_landmarks",
     "load_image_target",
     "align_to_images",
     "fit_images",
@@ -84,6 +86,11 @@ __all__ = [
     "render_preview",
     "render_turntable",
 ]
+
+
+# L_lmk's weight towards a target's landmarks (mean squared distance in the template's units,
+# metres for the built-in head) when none is given; chosen on the demo (README, "Fitting").
+DEFAULT_LANDMARK_WEIGHT = 300.0
 
 
 class FitError(ValueError):
@@ -164,6 +171,25 @@ def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None =
     rot = u @ np.diag(e) @ vt
     scale = float((d * e).sum() / var_s) if with_scale else 1.0
     return Similarity(scale, rot, mu_d - scale * rot @ mu_s)
+
+
+def robust_umeyama(source: np.ndarray, target: np.ndarray, iterations: int = 10,
+                   threshold: float = 3.0) -> tuple[Similarity, np.ndarray]:
+    """``umeyama`` robust to a few bad pairs (a mislocated landmark): refit on the pairs whose
+    residual is at most ``threshold`` times the median residual (of the last fit) until the
+    inliers stop changing. Returns (transform, inliers [N] bool)."""
+    src = np.asarray(source, np.float64)
+    dst = np.asarray(target, np.float64)
+    keep = np.ones(len(src), dtype=bool)
+    t = umeyama(src, dst)
+    for _ in range(iterations):
+        r = np.linalg.norm(t.apply(src) - dst, axis=1)
+        new = r <= threshold * max(float(np.median(r)), 1e-300)
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+        t = umeyama(src[keep], dst[keep])
+    return t, keep
 
 
 def _signed_permutations() -> list[np.ndarray]:
@@ -369,11 +395,12 @@ def align_similarity(template_vertices: np.ndarray, template_faces: np.ndarray,
         if lt.shape != lg.shape or len(lt) < 3:
             raise FitError(f"landmark alignment needs >= 3 paired landmarks, got {lt.shape} "
                            f"and {lg.shape}")
-        init = umeyama(lg, lt)
-        t, rms = icp_similarity(moving, fixed, init, final_iterations, moving_landmarks=lg,
-                                fixed_landmarks=lt, moving_mesh=(gv, gf), fixed_mesh=(tv, tf),
-                                tol=1e-9)
-        return t, {"method": "landmarks+icp", "rms": rms, "candidates": 1}
+        init, inliers = robust_umeyama(lg, lt)
+        t, rms = icp_similarity(moving, fixed, init, final_iterations,
+                                moving_landmarks=lg[inliers], fixed_landmarks=lt[inliers],
+                                moving_mesh=(gv, gf), fixed_mesh=(tv, tf), tol=1e-9)
+        return t, {"method": "landmarks+icp", "rms": rms, "candidates": 1,
+                   "landmarks": int(len(lg)), "landmark_inliers": int(inliers.sum())}
 
     def frame(points):
         mu = points.mean(0)
@@ -519,10 +546,14 @@ class FitConfig:
     steps; a fit's gradients are consistent and a few hundred steps at 0.003 / 0.005 converge
     without crumpling the closed lips and cavities (0.01 self-intersects there). lr_centroid and
     lr_offsets are relative to the template's bounding-box diagonal. Weights: silhouette,
-    normal, depth (reference terms), landmark (L_lmk against the target's landmarks when given,
-    else the template's), contour (L_op, reference refreshed every contour_refresh steps),
-    symmetry (soft loss through the mirror map) and chamfer (3D, mesh targets).
+    normal, depth (reference terms), landmark (L_lmk against the target's landmarks when it has
+    them, else the template's; None: ``DEFAULT_LANDMARK_WEIGHT`` with target landmarks,
+    detected or given, and 0 without), contour (L_op, reference refreshed every
+    contour_refresh steps), symmetry (soft loss through the mirror map) and chamfer (3D,
+    mesh targets).
     symmetrize: project J, W and centroids onto their mirror-symmetric part every step.
+    detect_landmarks: a mesh target without given landmarks gets MediaPipe's
+    (``hew.landmarks.detect_mesh``) for the alignment and L_lmk.
     """
 
     mode: str = "jw"
@@ -537,7 +568,7 @@ class FitConfig:
     silhouette: float = 1.0
     normal: float = 0.5
     depth: float = 0.0
-    landmark: float = 0.0
+    landmark: float | None = None
     contour: float = 0.0
     contour_refresh: int = 300
     symmetry: float = 0.0
@@ -550,6 +581,7 @@ class FitConfig:
     decay_start: float = 0.7
     seed: int = 0
     device: str | None = None
+    detect_landmarks: bool = True
 
     def __post_init__(self):
         from hew.deform import MODES
@@ -561,6 +593,8 @@ class FitConfig:
                 raise FitError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "silhouette", "normal",
                      "depth", "landmark", "contour", "symmetry", "chamfer"):
+            if name == "landmark" and self.landmark is None:
+                continue
             value = float(getattr(self, name))
             if not math.isfinite(value) or value < 0:
                 raise FitError(f"{name} must be a finite number >= 0, got {value}")
@@ -568,6 +602,13 @@ class FitConfig:
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v)
                 for k, v in dataclasses.asdict(self).items()}
+
+    def landmark_weight(self, target_landmarks: bool) -> float:
+        """L_lmk's weight: ``landmark`` when set, else the default for a target with (or
+        without) landmarks."""
+        if self.landmark is not None:
+            return float(self.landmark)
+        return DEFAULT_LANDMARK_WEIGHT if target_landmarks else 0.0
 
 
 @dataclass
@@ -638,7 +679,8 @@ def fit_views(
     weights = {"silhouette": cfg.silhouette, "normal": cfg.normal, "depth": cfg.depth}
     need_depth = cfg.depth > 0 and reference.depth is not None
     lmk = None
-    if cfg.landmark > 0:
+    landmark_weight = cfg.landmark_weight(target_landmarks is not None)
+    if landmark_weight > 0:
         lmk = L.LandmarkRegularizer(template, reference=target_landmarks, rows=landmark_rows,
                                     device=dev)
     contour = None
@@ -688,7 +730,7 @@ def fit_views(
         terms = L.multiview_loss(out, ref, weights)
         loss = terms.pop("total")
         if lmk is not None:
-            terms["landmark"] = cfg.landmark * lmk(verts)
+            terms["landmark"] = landmark_weight * lmk(verts)
         if contour is not None:
             terms["contour"] = cfg.contour * contour.loss(out["mask"], cams, reference.resolution,
                                                           step, verts)
@@ -760,6 +802,34 @@ def _landmark_pairs(template, target_landmarks: dict | None):
     return np.asarray(rows), pos[keep]
 
 
+def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
+                            ) -> tuple[dict | None, dict]:
+    """MediaPipe's landmarks on a target mesh [V, 3] / [F, 3] (``hew.landmarks.detect_mesh``)
+    as ``fit_mesh``'s ``target_landmarks`` ({"ids", "positions"}: the surface landmarks 0..467
+    whose views agree, spread at most 10 % of the interocular distance; the iris points are
+    left out, they lie in the eyes, which many heads leave open), and what happened
+    ({"found", "landmarks", "views", "confidence", "seconds"}). Where no face is found (or
+    MediaPipe is not installed) it warns and returns (None, info): the fit aligns by moments +
+    ICP instead."""
+    import warnings
+
+    from hew import landmarks as LM
+
+    start = time.perf_counter()
+    try:
+        found = LM.detect_mesh(vertices, faces, what="target")
+    except (LM.NoFaceFound, LM.LandmarksUnavailable) as exc:
+        warnings.warn(f"{exc}. Aligning the target by moments + ICP instead, which can put the "
+                      "face on the back of the head: check preview.png", stacklevel=2)
+        return None, {"found": False, "reason": str(exc),
+                      "seconds": round(time.perf_counter() - start, 3)}
+    keep = (found.ids < 468) & ~(found.spread > 0.1 * found.interocular)
+    return ({"ids": found.ids[keep], "positions": found.positions[keep]},
+            {"found": True, "landmarks": int(keep.sum()), "views": found.views,
+             "views_tried": found.views_tried, "confidence": round(found.confidence, 4),
+             "seconds": round(time.perf_counter() - start, 3)})
+
+
 def fit_mesh(
     template,
     target_vertices: np.ndarray,
@@ -774,11 +844,16 @@ def fit_mesh(
     """Fit ``template`` to a target mesh of any topology, scale and placement.
 
     target_landmarks: optional {"ids": [L] MediaPipe ids, "positions": [L, 3] in the target's
-    frame} (used for the alignment and, with ``config.landmark`` > 0, as L_lmk's reference).
+    frame} (used for the alignment and as L_lmk's reference); without them, and with
+    ``config.detect_landmarks``, MediaPipe's are detected on the target
+    (:func:`detect_target_landmarks`; moments + ICP with a warning where no face is found).
     align=False takes the target as already in the template's frame. The result's
     ``alignment`` maps the target into the template frame, where the avatar lives."""
     cfg = config or FitConfig()
     tv, tf = check_target_mesh(target_vertices, target_faces)
+    detection = None
+    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
+        target_landmarks, detection = detect_target_landmarks(tv, tf)
     rows, lm_target = _landmark_pairs(template, target_landmarks)
     alignment, info = Similarity(), {"method": "none"}
     if align:
@@ -786,8 +861,16 @@ def fit_mesh(
         alignment, info = align_similarity(template.vertices, template.faces, tv, tf,
                                            template_landmarks=lm_template,
                                            target_landmarks=lm_target, rng=cfg.seed)
+    if detection is not None:
+        info["landmark_detection"] = detection
     aligned = alignment.apply(tv)
     lm_aligned = None if lm_target is None else alignment.apply(lm_target)
+    if detection is not None and lm_aligned is not None:
+        # L_lmk pulls towards the landmarks the aligned pairs agree on (a detection can
+        # misplace a few, and the template's and the target's faces differ)
+        r = np.linalg.norm(lm_aligned - template.landmark_positions()[rows], axis=1)
+        keep = r <= 3.0 * np.median(r)
+        rows, lm_aligned = rows[keep], lm_aligned[keep]
     dev = torch_device(cfg.device)
     cams = head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, cfg.seed,
                         cfg.elevation_range, cfg.azimuth_range, cfg.fov, device=dev)

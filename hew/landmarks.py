@@ -118,6 +118,16 @@ def _detectors(min_confidence: float):
     return _DETECTORS["detector"], _DETECTORS["mesh"]
 
 
+def _process(graph, image: np.ndarray):
+    import warnings
+
+    with warnings.catch_warnings():
+        # protobuf 4 deprecates an API that mediapipe 0.10.14 calls on every frame
+        warnings.filterwarnings("ignore", message="SymbolDatabase.GetPrototype",
+                                category=UserWarning)
+        return graph.process(image)
+
+
 @dataclass
 class ImageLandmarks:
     """Landmarks of one face in an image.
@@ -155,7 +165,7 @@ def _as_uint8_rgb(image: np.ndarray) -> np.ndarray:
 def face_confidence(image: np.ndarray) -> float:
     """The face detector's best score in an RGB image (0 where it sees no face)."""
     detector, _ = _detectors(MIN_CONFIDENCE)
-    res = detector.process(_as_uint8_rgb(image))
+    res = _process(detector, _as_uint8_rgb(image))
     if not res.detections:
         return 0.0
     return float(max(d.score[0] for d in res.detections))
@@ -170,7 +180,7 @@ def detect_image(image: np.ndarray, min_confidence: float = MIN_CONFIDENCE
     if conf < min_confidence:
         return None
     _, mesh = _detectors(min_confidence)
-    res = mesh.process(img)
+    res = _process(mesh, img)
     if not res.multi_face_landmarks:
         return None
     lm = res.multi_face_landmarks[0].landmark
