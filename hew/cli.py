@@ -35,6 +35,12 @@ a value that is not finite, e.g. the aspect ratio of a zero-area face, is null):
   template.landmark_drift       null, or {landmarks, mean, rms, max, mean_relative,
                                 rms_relative, max_relative}: distances in mesh units, relative
                                 = divided by the template's bounding-box diagonal
+  template.face_check           null (no landmarks), or {face_found, resolution, views, error}:
+                                MediaPipe on shaded renders (front, +-45 degrees) against the
+                                template's landmarks projected there; per view face_found,
+                                confidence, error_median / error_p90 (over the detected
+                                interocular distance) and in pixels; face_found null with
+                                "unavailable" where mediapipe is not installed
   clip                          null, or {model, prompt, views, resolution, geometry,
                                 appearance}: mean CLIP score, 100 * max(cos, 0), of the views
                                 shaded with a uniform albedo (geometry) and textured
@@ -192,7 +198,12 @@ def evaluate_mesh(
             "area_ratio": q["area_ratio"],
             "aspect_ratio": q["template_aspect_ratio"],
             "landmark_drift": drift,
+            "face_check": None,
         }
+        if t.landmarks is not None:
+            from hew.landmarks import face_check_or_reason
+
+            report["template"]["face_check"] = face_check_or_reason(t, v)
     if prompt is not None:
         torch_device = device
         if device is not None:
@@ -217,6 +228,17 @@ def evaluate_mesh(
             ),
         }
     return _json_safe(report)
+
+
+def _face_check_text(check: dict) -> str:
+    """One line for ``hew.landmarks.face_check``'s result."""
+    if check.get("face_found") is None:
+        return f"n/a ({check.get('unavailable', 'not run')})"
+    views = ", ".join(
+        f"{v['azimuth']:+.0f}°: " + (f"{100 * v['error_median']:.1f} %" if v["face_found"]
+                                     else "no face") for v in check["views"])
+    return (f"face {'found in every view' if check['face_found'] else 'NOT found'}; landmark "
+            f"error / interocular ({views})")
 
 
 def format_eval_table(report: dict) -> str:
@@ -252,6 +274,8 @@ def format_eval_table(report: dict) -> str:
              f"({100 * d['mean_relative']:.2f} % / {100 * d['max_relative']:.2f} % of the "
              f"bounding-box diagonal, {d['landmarks']} landmarks)")
         )
+        if t.get("face_check") is not None:
+            rows.append(("face check", _face_check_text(t["face_check"])))
     c = report["clip"]
     if c is not None:
         rows += [
@@ -404,6 +428,8 @@ def _print_fit_summary(metrics: dict, out: str) -> None:
     if e:
         rows.append(f"landmark error     {100 * e['mean_relative']:.2f} % of the head height "
                     f"(template: {100 * e['template_mean_relative']:.2f} %)")
+    if metrics.get("face_check") is not None:
+        rows.append(f"face check         {_face_check_text(metrics['face_check'])}")
     t = metrics.get("timings", {})
     if "total_seconds" in t:
         rows.append(f"wall time          {t['total_seconds']:.1f} s")

@@ -6,17 +6,19 @@ Pipeline:
 1. **Similarity alignment** (scale, rotation, translation) of the target into the template's
    frame, :func:`align_similarity`:
 
-   - with target landmarks (MediaPipe ids matching the template's, at least 3): the closed-form
-     least-squares similarity of the landmark pairs (Umeyama 1991), then ICP;
-   - otherwise: moment initialisation (centroids, the ratio of RMS radii for the scale) with 48
-     rotation candidates (the 24 proper rotations between the two principal-axis frames, to cover
-     the sign and order ambiguity of PCA, and the 24 axis-aligned rotations, for files saved
-     z-up or facing another axis), each refined by a few iterations of ICP; the lowest untrimmed
-     symmetric mean distance wins (the trimmed residual cannot tell near-symmetric flips apart)
-     and is refined to convergence. The ICP is symmetric (closest points both ways, pairs
-     beyond 2.5x the median distance dropped) with a similarity Umeyama step per iteration;
-     the last stage is point-to-plane Gauss-Newton on exact closest points (point-to-point
-     converges only linearly and stalls where the surfaces slide).
+   - with target landmarks (MediaPipe ids matching the template's, at least 3; given, or
+     detected on the target by ``hew.landmarks.detect_mesh``): the closed-form least-squares
+     similarity of the landmark pairs (Umeyama 1991), refitted without the pairs beyond 3x the
+     median residual (:func:`robust_umeyama`), then ICP;
+   - otherwise (no face found: a warning): moment initialisation (centroids, the ratio of RMS
+     radii for the scale) with 48 rotation candidates (the 24 proper rotations between the two
+     principal-axis frames, to cover the sign and order ambiguity of PCA, and the 24 axis-aligned
+     rotations, for files saved z-up or facing another axis), each refined by a few iterations of
+     ICP; the lowest untrimmed symmetric mean distance wins (the trimmed residual cannot tell
+     near-symmetric flips apart) and is refined to convergence. The ICP is symmetric (closest
+     points both ways, pairs beyond 2.5x the median distance dropped) with a similarity Umeyama
+     step per iteration; the last stage is point-to-plane Gauss-Newton on exact closest points
+     (point-to-point converges only linearly and stalls where the surfaces slide).
    - image targets: :func:`align_to_images` places the template in the cameras' world by
      triangulating the mask centroids (translation), the mask extents (scale) and the up/front
      hints (rotation), then refines scale, rotation and translation on the silhouettes by
@@ -1229,6 +1231,10 @@ def fit_metrics(template, vertices: np.ndarray, *, target: tuple | None = None,
                                      "template_mean_relative": float(err0.mean() / height)}
     if reference is not None:
         out["silhouette_iou"] = _silhouette_iou(template, v, reference)
+    if template.landmarks is not None:
+        from hew.landmarks import face_check_or_reason
+
+        out["face_check"] = face_check_or_reason(template, v)
     return out
 
 

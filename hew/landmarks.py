@@ -50,6 +50,7 @@ __all__ = [
     "lift_points",
     "fuse_observations",
     "face_check",
+    "face_check_or_reason",
     "condition_check",
 ]
 
@@ -444,7 +445,8 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
     dist = radius / math.sin(math.radians(fov) * 0.5) * 1.05
     tried = 0
 
-    # 1. the sweep: which direction, and which quarter turn of the image, shows a face
+    # 1. the sweep: which directions, and which quarter turns of the image, show a face
+    candidates = []  # (front, up, sweep confidence), best first
     best = None
     if front is None or up is None:
         dirs = _fibonacci_directions(sweep)
@@ -456,38 +458,47 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
             for k in range(4):
                 scores[i, k] = face_confidence(np.rot90(im, k))
         tried += sweep * 4
-        i, k = np.unravel_index(int(np.argmax(scores)), scores.shape)
-        if scores[i, k] < min_confidence:
+        best = round(float(scores.max()), 2)
+        if best < min_confidence:
             raise NoFaceFound(
                 f"{what}: no face found in shaded renders from {sweep} directions at 4 image "
-                f"turns each (best detector confidence {scores[i, k]:.2f} < {min_confidence}); "
+                f"turns each (best detector confidence {best:.2f} < {min_confidence}); "
                 "hew needs a head with a face (eyes, nose, mouth) to place its landmarks, or "
                 "give the landmarks yourself (--target-landmarks)")
-        view = cams.view[i].double().numpy()
-        cam_right, cam_up = view[0, :3], view[1, :3]
-        # np.rot90 turns the image counter-clockwise: after k turns the image's top shows
-        # what lay towards cos(k 90) up + sin(k 90) right.
-        angle = math.radians(90.0 * k)
-        front = dirs[i]
-        up = math.cos(angle) * cam_up + math.sin(angle) * cam_right
-        best = float(scores[i, k])
-    front = np.asarray(front, np.float64) / np.linalg.norm(front)
-    up = np.asarray(up, np.float64)
-    up = up - (up @ front) * front
-    up /= np.linalg.norm(up)
+        for flat in np.argsort(-scores, axis=None)[:4]:
+            i, k = np.unravel_index(int(flat), scores.shape)
+            if scores[i, k] < min_confidence:
+                break
+            view = cams.view[i].double().numpy()
+            # np.rot90 turns the image counter-clockwise: after k turns the image's top shows
+            # what lay towards cos(k 90) up + sin(k 90) right.
+            angle = math.radians(90.0 * k)
+            candidates.append((dirs[i], math.cos(angle) * view[1, :3]
+                               + math.sin(angle) * view[0, :3], float(scores[i, k])))
+    else:
+        candidates.append((np.asarray(front, np.float64), np.asarray(up, np.float64), None))
 
-    # 2. the face's frame and size from the landmarks of the upright view towards it
-    cams = _cameras(center[None] + dist * front[None], center, up[None], dist, fov)
-    _, rast, found = _detect_views(v, f, cams, resolution, min_confidence)
-    tried += 1
-    if found[0] is None:
-        raise NoFaceFound(f"{what}: a face was seen in the sweep (confidence {best}) but not in "
-                          "the upright view towards it; the mesh may not be a head")
+    # 2. the face's frame and size from the landmarks of the upright view towards it (the
+    # sweep's best candidates in turn: a low-resolution hit may not hold up)
     frame_ids = [RIGHT_EYE_OUTER, LEFT_EYE_OUTER, FOREHEAD, CHIN]
-    fid, _, pts, _ = lift_points(v, f, cams, 0, rast, found[0].points[frame_ids])
-    if (fid < 0).any():
-        raise NoFaceFound(f"{what}: the face's eye corners, forehead or chin are not on the "
-                          "surface in the view towards the face")
+    for cand_front, cand_up, _ in candidates:
+        front = cand_front / np.linalg.norm(cand_front)
+        up = cand_up - (cand_up @ front) * front
+        up /= np.linalg.norm(up)
+        cams = _cameras(center[None] + dist * front[None], center, up[None], dist, fov)
+        _, rast, found = _detect_views(v, f, cams, resolution, min_confidence)
+        tried += 1
+        if found[0] is None:
+            continue
+        fid, _, pts, _ = lift_points(v, f, cams, 0, rast, found[0].points[frame_ids])
+        if (fid >= 0).all():
+            break
+    else:
+        raise NoFaceFound(
+            f"{what}: a face was seen in the sweep (confidence {best}) but not in the "
+            f"upright views towards the {len(candidates)} best directions (or its eyes, "
+            "forehead or chin were not on the surface); the mesh may not be a head, or give "
+            "the landmarks yourself (--target-landmarks)")
     face_front, face_up, face_right = _face_frame(dict(zip(frame_ids, pts, strict=True)))
     if face_front @ front < 0:  # a mirrored detection would flip the frame; keep the view's
         face_front = -face_front
@@ -657,6 +668,15 @@ def face_check(template, vertices: np.ndarray | None = None,
     ok = all(e["face_found"] for e in views)
     return {"face_found": ok, "resolution": resolution, "views": views,
             "error": round(float(np.mean([e["error_median"] for e in views])), 4) if ok else None}
+
+
+def face_check_or_reason(template, vertices: np.ndarray | None = None, **kwargs) -> dict:
+    """``face_check``, or {"face_found": None, "unavailable": why} where MediaPipe is not
+    installed (metrics stay computable without it)."""
+    try:
+        return face_check(template, vertices, **kwargs)
+    except LandmarksUnavailable as exc:
+        return {"face_found": None, "unavailable": str(exc)}
 
 
 def condition_check(template, size: int = 512) -> dict:

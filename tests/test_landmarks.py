@@ -259,3 +259,21 @@ def test_missing_mediapipe_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(LM, "_DETECTORS", {})
     with pytest.raises(LM.LandmarksUnavailable, match=r"pip install 'mediapipe==0\.10\.14'"):
         LM.detect_image(np.full((32, 32, 3), 0.5))
+
+
+@needs_mediapipe
+def test_face_check_finds_the_face_in_front_and_fails_where_it_is_behind(head, tmp_path):
+    from hew.cli import evaluate_mesh, format_eval_table
+    from hew.io import write_obj
+
+    good = fit.fit_metrics(head, head.vertices)["face_check"]
+    assert good["face_found"] and good["error"] < 0.15
+    assert all(v["face_found"] for v in good["views"])
+    # the same topology turned 180 degrees about its up axis: the front views see the back
+    turned = head.vertices * [-1.0, 1.0, -1.0] + [0.0, 0.0, 2 * head.vertices[:, 2].mean()]
+    path = tmp_path / "turned.obj"
+    write_obj(head, path, vertices=turned)
+    report = evaluate_mesh(str(path), template="makehuman")
+    bad = report["template"]["face_check"]
+    assert bad["face_found"] is False and bad["error"] is None
+    assert "NOT found" in format_eval_table(report)
