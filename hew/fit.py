@@ -92,7 +92,7 @@ __all__ = [
 
 # L_lmk's weight towards a target's landmarks (mean squared distance in the template's units,
 # metres for the built-in head) when none is given; chosen on the demo (README, "Fitting").
-DEFAULT_LANDMARK_WEIGHT = 300.0
+DEFAULT_LANDMARK_WEIGHT = 1000.0
 
 
 class FitError(ValueError):

@@ -3,8 +3,9 @@
 - :func:`detect_image`: the 478 landmarks of the refined face mesh in one RGB image, with the
   face detector's confidence (``None`` where no face reaches ``min_confidence``).
 - :func:`detect_mesh`: the landmarks of a head mesh in any orientation, scale and units.
-  (1) A sweep: shaded renders from 20 directions spread over the sphere, each tried at the four
-  quarter turns of the image, rank the views by the detector's confidence. (2) The best view is
+  (1) A sweep: shaded renders from 20 directions spread over the sphere, each at 8 image rolls
+  (two camera rolls, four quarter turns of the image each), rank the views by the detector's
+  confidence. (2) The best view is
   rendered upright and its landmarks are lifted onto the surface, which gives the face's frame
   (front, up) and size. (3) A spread of views around that front (the face framed to fill the
   image), each detected; every 2D landmark is lifted onto the surface through the rasterizer
@@ -56,6 +57,10 @@ __all__ = [
 
 NUM_LANDMARKS = 478  # the refined face mesh: 468 surface landmarks and 2 x 5 iris points
 MIN_CONFIDENCE = 0.6
+# The sweep that looks for the face ranks directions at a lower resolution and threshold; its
+# candidates are then verified upright at the detection resolution against MIN_CONFIDENCE.
+SWEEP_RESOLUTION = 320
+SWEEP_CONFIDENCE = 0.4
 MEDIAPIPE_VERSION = "0.10.14"
 # Landmarks that fix the face's frame: eye outer corners (subject's right 33, left 263),
 # forehead top 10, chin 152; the pupils (iris centres) for the interocular distance.
@@ -451,29 +456,39 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
     if front is None or up is None:
         dirs = _fibonacci_directions(sweep)
         ups = np.where(np.abs(dirs[:, 1:2]) > 0.9, [[0.0, 0.0, 1.0]], [[0.0, 1.0, 0.0]])
-        cams = _cameras(center + dist * dirs, center, ups, dist, fov)
-        images, _ = render_shaded(v, f, cams, 256)
-        scores = np.zeros((sweep, 4))
+        # two camera rolls 45 degrees apart, each image at its 4 quarter turns: the face is
+        # within 22.5 degrees of upright in one of the 8 (the detector tolerates about that)
+        tilted = np.cross(dirs, ups)
+        ups = np.concatenate([ups, (ups + tilted / np.linalg.norm(tilted, axis=1,
+                                                                   keepdims=True))])
+        dirs2 = np.concatenate([dirs, dirs])
+        cams = _cameras(center + dist * dirs2, center, ups, dist, fov)
+        images, _ = render_shaded(v, f, cams, SWEEP_RESOLUTION)
+        scores = np.zeros((len(dirs2), 4))
         for i, im in enumerate(images):
             for k in range(4):
                 scores[i, k] = face_confidence(np.rot90(im, k))
-        tried += sweep * 4
+        tried += scores.size
         best = round(float(scores.max()), 2)
-        if best < min_confidence:
+        # the sweep only ranks: every candidate is verified upright at full resolution below
+        if best < SWEEP_CONFIDENCE:
             raise NoFaceFound(
-                f"{what}: no face found in shaded renders from {sweep} directions at 4 image "
-                f"turns each (best detector confidence {best:.2f} < {min_confidence}); "
+                f"{what}: no face found in shaded renders from {sweep} directions at 8 image "
+                f"rolls each (best detector confidence {best:.2f} < {SWEEP_CONFIDENCE}); "
                 "hew needs a head with a face (eyes, nose, mouth) to place its landmarks, or "
                 "give the landmarks yourself (--target-landmarks)")
-        for flat in np.argsort(-scores, axis=None)[:4]:
-            i, k = np.unravel_index(int(flat), scores.shape)
-            if scores[i, k] < min_confidence:
+        # the best turn of each view, the 8 best views (a false hit, on hair or a crown, scores
+        # in one view: the real face must still get its turn)
+        turn = scores.argmax(1)
+        for i in np.argsort(-scores.max(1))[:8]:
+            k = int(turn[i])
+            if scores[i, k] < SWEEP_CONFIDENCE:
                 break
             view = cams.view[i].double().numpy()
             # np.rot90 turns the image counter-clockwise: after k turns the image's top shows
             # what lay towards cos(k 90) up + sin(k 90) right.
             angle = math.radians(90.0 * k)
-            candidates.append((dirs[i], math.cos(angle) * view[1, :3]
+            candidates.append((dirs2[i], math.cos(angle) * view[1, :3]
                                + math.sin(angle) * view[0, :3], float(scores[i, k])))
     else:
         candidates.append((np.asarray(front, np.float64), np.asarray(up, np.float64), None))
@@ -481,17 +496,31 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
     # 2. the face's frame and size from the landmarks of the upright view towards it (the
     # sweep's best candidates in turn: a low-resolution hit may not hold up)
     frame_ids = [RIGHT_EYE_OUTER, LEFT_EYE_OUTER, FOREHEAD, CHIN]
-    for cand_front, cand_up, _ in candidates:
-        front = cand_front / np.linalg.norm(cand_front)
-        up = cand_up - (cand_up @ front) * front
-        up /= np.linalg.norm(up)
+
+    def face_frame(front: np.ndarray, up: np.ndarray, threshold: float):
+        """(front, up, right, lifted frame points) of the face seen upright from ``front``."""
+        nonlocal tried
+        front = front / np.linalg.norm(front)
+        up = up - (up @ front) * front
+        up = up / np.linalg.norm(up)
         cams = _cameras(center[None] + dist * front[None], center, up[None], dist, fov)
-        _, rast, found = _detect_views(v, f, cams, resolution, min_confidence)
+        _, rast, found = _detect_views(v, f, cams, resolution, threshold)
         tried += 1
         if found[0] is None:
-            continue
+            return None
         fid, _, pts, _ = lift_points(v, f, cams, 0, rast, found[0].points[frame_ids])
-        if (fid >= 0).all():
+        if (fid < 0).any():
+            return None
+        face_front, face_up, face_right = _face_frame(dict(zip(frame_ids, pts, strict=True)))
+        if face_front @ front < 0:  # a mirrored detection would flip the frame
+            face_front = -face_front
+        return face_front, face_up, face_right, pts
+
+    # The sweep's best view may see the face three-quarters (the detector is less sure there):
+    # its frame is taken at the sweep's threshold, then refined once from straight in front.
+    for cand_front, cand_up, _ in candidates:
+        frame = face_frame(cand_front, cand_up, SWEEP_CONFIDENCE)
+        if frame is not None:
             break
     else:
         raise NoFaceFound(
@@ -499,9 +528,8 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
             f"upright views towards the {len(candidates)} best directions (or its eyes, "
             "forehead or chin were not on the surface); the mesh may not be a head, or give "
             "the landmarks yourself (--target-landmarks)")
-    face_front, face_up, face_right = _face_frame(dict(zip(frame_ids, pts, strict=True)))
-    if face_front @ front < 0:  # a mirrored detection would flip the frame; keep the view's
-        face_front = -face_front
+    frame = face_frame(frame[0], frame[1], min_confidence) or frame
+    face_front, face_up, face_right, pts = frame
     face_center = pts.mean(0)
     face_size = float(np.linalg.norm(pts[2] - pts[3]))  # forehead to chin
 
