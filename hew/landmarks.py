@@ -524,10 +524,10 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
             break
     else:
         raise NoFaceFound(
-            f"{what}: a face was seen in the sweep (confidence {best}) but not in the "
-            f"upright views towards the {len(candidates)} best directions (or its eyes, "
-            "forehead or chin were not on the surface); the mesh may not be a head, or give "
-            "the landmarks yourself (--target-landmarks)")
+            f"{what}: no face found: the sweep's {len(candidates)} best views (confidence up to "
+            f"{best}) show none upright at {resolution} px (or its eyes, forehead or chin are "
+            "not on the surface); the mesh may not be a head with a face, or give the "
+            "landmarks yourself (--target-landmarks)")
     frame = face_frame(frame[0], frame[1], min_confidence) or frame
     face_front, face_up, face_right, pts = frame
     face_center = pts.mean(0)
