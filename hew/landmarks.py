@@ -528,7 +528,8 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
             f"{best}) show none upright at {resolution} px (or its eyes, forehead or chin are "
             "not on the surface); the mesh may not be a head with a face, or give the "
             "landmarks yourself (--target-landmarks)")
-    frame = face_frame(frame[0], frame[1], min_confidence) or frame
+    if best is not None:  # a frame found by the sweep; a given front and up are kept
+        frame = face_frame(frame[0], frame[1], min_confidence) or frame
     face_front, face_up, face_right, pts = frame
     face_center = pts.mean(0)
     face_size = float(np.linalg.norm(pts[2] - pts[3]))  # forehead to chin
