@@ -35,6 +35,12 @@ a value that is not finite, e.g. the aspect ratio of a zero-area face, is null):
   template.landmark_drift       null, or {landmarks, mean, rms, max, mean_relative,
                                 rms_relative, max_relative}: distances in mesh units, relative
                                 = divided by the template's bounding-box diagonal
+  template.face_check           null (no landmarks), or {face_found, resolution, views, error}:
+                                MediaPipe on shaded renders (front, +-45 degrees) against the
+                                template's landmarks projected there; per view face_found,
+                                confidence, error_median / error_p90 (over the detected
+                                interocular distance) and in pixels; face_found null with
+                                "unavailable" where mediapipe is not installed
   clip                          null, or {model, prompt, views, resolution, geometry,
                                 appearance}: mean CLIP score, 100 * max(cos, 0), of the views
                                 shaded with a uniform albedo (geometry) and textured
@@ -197,7 +203,12 @@ def evaluate_mesh(
             "area_ratio": q["area_ratio"],
             "aspect_ratio": q["template_aspect_ratio"],
             "landmark_drift": drift,
+            "face_check": None,
         }
+        if t.landmarks is not None:
+            from hew.landmarks import face_check_or_reason
+
+            report["template"]["face_check"] = face_check_or_reason(t, v)
     if prompt is not None:
         torch_device = device
         if device is not None:
@@ -222,6 +233,17 @@ def evaluate_mesh(
             ),
         }
     return _json_safe(report)
+
+
+def _face_check_text(check: dict) -> str:
+    """One line for ``hew.landmarks.face_check``'s result."""
+    if check.get("face_found") is None:
+        return f"n/a ({check.get('unavailable', 'not run')})"
+    views = ", ".join(
+        f"{v['azimuth']:+.0f}°: " + (f"{100 * v['error_median']:.1f} %" if v["face_found"]
+                                     else "no face") for v in check["views"])
+    return (f"face {'found in every view' if check['face_found'] else 'NOT found'}; landmark "
+            f"error / interocular ({views})")
 
 
 def format_eval_table(report: dict) -> str:
@@ -257,6 +279,8 @@ def format_eval_table(report: dict) -> str:
              f"({100 * d['mean_relative']:.2f} % / {100 * d['max_relative']:.2f} % of the "
              f"bounding-box diagonal, {d['landmarks']} landmarks)")
         )
+        if t.get("face_check") is not None:
+            rows.append(("face check", _face_check_text(t["face_check"])))
     c = report["clip"]
     if c is not None:
         rows += [
@@ -369,12 +393,18 @@ def _add_fit_options(p: argparse.ArgumentParser, steps: int) -> None:
     p.add_argument("--lr-w", type=float, default=0.005, help="Adam lr of W or S (0.005)")
     for name, default, text in (
         ("silhouette", 1.0, "silhouette"), ("normal", 0.5, "normal image"),
-        ("depth", 0.0, "depth"), ("landmark", 0.0, "landmark (L_lmk)"),
-        ("contour", 0.0, "evolving contour (L_op)"), ("symmetry", 0.0, "symmetry"),
-        ("chamfer", 0.0, "3D chamfer (mesh targets)"),
+        ("depth", 0.0, "depth"), ("contour", 0.0, "evolving contour (L_op)"),
+        ("symmetry", 0.0, "symmetry"), ("chamfer", 0.0, "3D chamfer (mesh targets)"),
     ):
         p.add_argument(f"--{name}", type=float, default=default,
                        help=f"weight of the {text} term ({default:g})")
+    p.add_argument("--landmark", type=float, default=None,
+                   help="weight of the landmark term L_lmk (default: hew.fit's "
+                   "DEFAULT_LANDMARK_WEIGHT towards the target's landmarks, detected or "
+                   "--target-landmarks; 0 without any)")
+    p.add_argument("--no-detect-landmarks", action="store_true",
+                   help="do not detect the target mesh's landmarks (MediaPipe): align by "
+                   "moments + ICP")
     p.add_argument("--symmetrize", action="store_true",
                    help="project J, W and centroids onto their mirror-symmetric part each step")
     p.add_argument("--no-turntable", action="store_true", help="skip turntable.gif")
@@ -391,7 +421,7 @@ def _fit_config(args: argparse.Namespace):
                      silhouette=args.silhouette, normal=args.normal, depth=args.depth,
                      landmark=args.landmark, contour=args.contour, symmetry=args.symmetry,
                      chamfer=args.chamfer, symmetrize=args.symmetrize, seed=args.seed,
-                     device=args.device)
+                     device=args.device, detect_landmarks=not args.no_detect_landmarks)
 
 
 def _print_fit_summary(metrics: dict, out: str) -> None:
@@ -409,6 +439,8 @@ def _print_fit_summary(metrics: dict, out: str) -> None:
     if e:
         rows.append(f"landmark error     {100 * e['mean_relative']:.2f} % of the head height "
                     f"(template: {100 * e['template_mean_relative']:.2f} %)")
+    if metrics.get("face_check") is not None:
+        rows.append(f"face check         {_face_check_text(metrics['face_check'])}")
     t = metrics.get("timings", {})
     if "total_seconds" in t:
         rows.append(f"wall time          {t['total_seconds']:.1f} s")
