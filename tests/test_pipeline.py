@@ -538,10 +538,15 @@ def test_condition_colours_and_hidden_landmarks(template, azimuth):
     on_surface = template.landmarks.faces >= 0
     ids = rows[on_surface]
     points = template.landmark_positions()[on_surface]
-    reference = _ray_visible(template, cams.eye[0].numpy().astype(np.float64), points,
-                             0.01 * diag)
+    eye = cams.eye[0].numpy().astype(np.float64)
+    reference = _ray_visible(template, eye, points, 0.01 * diag)
+    # Landmarks on a rim (eyelids, inner lips, the far jaw's silhouette) are hidden or not by
+    # a hair: compare where the exact answer holds from half to twice the tolerance.
+    clear = (_ray_visible(template, eye, points, 0.005 * diag)
+             == _ray_visible(template, eye, points, 0.02 * diag))
+    assert clear.mean() > 0.85, clear.mean()
     got = visible[0, torch.as_tensor(ids.astype(np.int64))].numpy()
-    assert (got == reference).mean() > 0.95, (got == reference).mean()
+    assert (got == reference)[clear].mean() > 0.95, (got == reference)[clear].mean()
     if azimuth == 180.0:  # from behind: at most a few face-oval points at the silhouette
         assert got.mean() < 0.05
         drawn = {tuple(c) for c in rgb.reshape(-1, 3)}
