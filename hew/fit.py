@@ -521,7 +521,9 @@ class FitConfig:
     lr_offsets are relative to the template's bounding-box diagonal. Weights: silhouette,
     normal, depth (reference terms), landmark (L_lmk against the target's landmarks when given,
     else the template's), contour (L_op, reference refreshed every contour_refresh steps),
-    symmetry (soft loss through the mirror map) and chamfer (3D, mesh targets).
+    symmetry (soft loss through the mirror map), chamfer (3D, mesh targets) and penetration
+    (``hew.losses.PenetrationTerm``: surfaces near each other at rest, the closed lips and the
+    mouth cavity behind them, stay on their side; 0 turns it off).
     symmetrize: project J, W and centroids onto their mirror-symmetric part every step.
     """
 
@@ -544,6 +546,7 @@ class FitConfig:
     symmetrize: bool = False
     chamfer: float = 0.0
     chamfer_samples: int = 3000
+    penetration: float = 1.0
     elevation_range: tuple[float, float] = (-15.0, 40.0)
     azimuth_range: tuple[float, float] = (-180.0, 180.0)
     fov: float = 30.0
@@ -560,7 +563,7 @@ class FitConfig:
             if int(getattr(self, name)) <= 0:
                 raise FitError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "silhouette", "normal",
-                     "depth", "landmark", "contour", "symmetry", "chamfer"):
+                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration"):
             value = float(getattr(self, name))
             if not math.isfinite(value) or value < 0:
                 raise FitError(f"{name} must be a finite number >= 0, got {value}")
@@ -666,6 +669,10 @@ def fit_views(
         sample_faces, sample_bary = L.sample_surface(template.vertices, template.faces,
                                                      cfg.chamfer_samples, cfg.seed)
 
+    penetration = None
+    if cfg.penetration > 0:
+        penetration = L.PenetrationTerm(template.vertices, template.faces, device=dev)
+
     gen = torch.Generator().manual_seed(cfg.seed)
     k = min(cfg.views_per_step, len(reference))
     history: list[dict] = []
@@ -698,6 +705,8 @@ def fit_views(
         if chamfer_target is not None:
             pts = L.surface_points(verts, template.faces, sample_faces, sample_bary)
             terms["chamfer"] = cfg.chamfer * L.chamfer_loss(pts, chamfer_target) / (diag * diag)
+        if penetration is not None:
+            terms["penetration"] = cfg.penetration * penetration(verts, step)
         if extra_loss is not None:
             terms["extra"] = extra_loss(step, out, cams)
         loss = sum(terms.values())

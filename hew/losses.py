@@ -36,6 +36,8 @@ __all__ = [
     "symmetry_loss",
     "mirror_faces",
     "symmetrize_deformation",
+    "penetration_energy",
+    "PenetrationTerm",
     "silhouette_loss",
     "normal_loss",
     "depth_loss",
@@ -495,3 +497,109 @@ def chamfer_distance(vertices_a: np.ndarray, faces_a: np.ndarray, vertices_b: np
     out["chamfer"] = 0.5 * (out["a_to_b"] + out["b_to_a"])
     out["normal_consistency"] = 0.5 * (cos[0] + cos[1])
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Penetration
+
+
+def penetration_energy(vertices: torch.Tensor, faces: torch.Tensor, pairs: torch.Tensor,
+                       side: torch.Tensor, margin: torch.Tensor,
+                       scale: torch.Tensor | None = None) -> torch.Tensor:
+    """``sum_p (relu(margin_p - side_p d_p) / scale_p)²`` over vertex-face pairs [P, 2]
+    (vertex, face): ``d_p`` is the signed distance of the vertex to the plane of the face
+    (normal ``(b - a) x (c - a)``) in ``vertices`` [V, 3]; ``side`` [P] (+1 or -1) is the side
+    the vertex must stay on, ``margin`` [P] how far from the plane, ``scale`` [P] a length
+    (default 1). A pair counts only while the vertex projects inside the face (beside it the
+    plane says nothing about crossing)."""
+    if pairs.numel() == 0:
+        return vertices.sum() * 0.0
+    tri = faces.long()[pairs[:, 1]]
+    a, b, c = vertices[tri[:, 0]], vertices[tri[:, 1]], vertices[tri[:, 2]]
+    p = vertices[pairs[:, 0]]
+    n = torch.linalg.cross(b - a, c - a)
+    nn = (n * n).sum(-1)
+    d = ((p - a) * n).sum(-1) / nn.clamp_min(1e-30).sqrt()
+    # The projection is inside when p sees every edge turn the way the face's normal does.
+    with torch.no_grad():
+        inside = ((torch.linalg.cross(b - p, c - p) * n).sum(-1) >= 0) & (
+            (torch.linalg.cross(c - p, a - p) * n).sum(-1) >= 0) & (
+            (torch.linalg.cross(a - p, b - p) * n).sum(-1) >= 0) & (nn > 0)
+    depth = torch.relu(margin.to(d.dtype) - side.to(d.dtype) * d) * inside
+    if scale is not None:
+        depth = depth / scale.to(d.dtype)
+    return depth.square().sum()
+
+
+class PenetrationTerm:
+    """Keeps surfaces that lie near each other at rest on the side they started on: the
+    closed lips, the mouth cavity and the rolled-in lip surfaces behind them, eyelids and
+    sockets. Image terms pull the visible lip seam out to a target whose seam is shallower
+    (decimated characters, scans with closed mouths); without this the rolled-in surfaces
+    behind it, a fraction of an edge apart and seen by no camera, are pressed through each
+    other.
+
+    Lengths are in units of each vertex's mean edge length h_v at rest (the template is finer
+    at the lips and eyes than on the scalp). Pairs (vertex, face) within ``radius`` h_v of
+    each other on the current surface come from a Warp BVH query
+    (``hew.metrics.near_vertex_faces``) every ``refresh`` steps; pairs within ``rings`` rings
+    of each other on the template (neighbours that bend, not surfaces that meet) are left
+    out, and so are pairs whose vertex lies within ``min_gap`` h_v of the face's plane at rest
+    (no side to keep). Each pair keeps the side of the plane it had at rest, with a margin of
+    a quarter of the rest gap (at most h_v / 4). ``__call__(vertices [V, 3], step)`` is
+    :func:`penetration_energy` with ``scale = h_v``."""
+
+    def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray, radius: float = 1.0,
+                 rings: int = 2, refresh: int = 5, min_gap: float = 0.05, device=None):
+        import scipy.sparse as sp
+
+        self.rest = np.asarray(rest_vertices, np.float64)
+        self.faces_np = np.asarray(faces, np.int64)
+        f = self.faces_np
+        nv, nf = len(self.rest), len(f)
+        edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        length = np.linalg.norm(self.rest[edges[:, 0]] - self.rest[edges[:, 1]], axis=1)
+        count = np.bincount(edges.ravel(), minlength=nv)
+        total = np.bincount(edges.ravel(), np.repeat(length, 2), minlength=nv)
+        self.h = total / np.maximum(count, 1)  # [V] mean incident edge length
+        self.radius = radius * self.h
+        self.min_gap = min_gap
+        self.refresh = int(refresh)
+        vf = sp.csr_matrix((np.ones(3 * nf), (f.ravel(), np.repeat(np.arange(nf), 3))),
+                           shape=(nv, nf))
+        vv = ((vf @ vf.T) > 0).astype(np.float64).tocsr()  # vertex and its 1-ring
+        reach = sp.identity(nv, format="csr")
+        for _ in range(max(int(rings) - 1, 0)):
+            reach = ((reach @ vv) > 0).astype(np.float64).tocsr()
+        self.excluded = ((reach @ vf) > 0).tocsr()  # faces within `rings` rings of a vertex
+        self.faces = torch.as_tensor(f, device=device)
+        self.device = device
+        self.find_pairs(self.rest)
+
+    def find_pairs(self, vertices: np.ndarray) -> None:
+        """Re-select the pairs on ``vertices`` [V, 3] (the current surface)."""
+        from hew.metrics import near_vertex_faces
+
+        pairs = near_vertex_faces(vertices, self.faces_np, self.radius)
+        if len(pairs):
+            far = ~np.asarray(self.excluded[pairs[:, 0], pairs[:, 1]]).ravel().astype(bool)
+            pairs = pairs[far]
+        tri = self.rest[self.faces_np[pairs[:, 1]]]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        d0 = ((self.rest[pairs[:, 0]] - tri[:, 0]) * n).sum(1)
+        h = self.h[pairs[:, 0]]
+        keep = np.abs(d0) > self.min_gap * h
+        pairs, d0, h = pairs[keep], d0[keep], h[keep]
+        dev = self.device
+        self.pairs = torch.as_tensor(pairs, dtype=torch.long, device=dev)
+        self.side = torch.as_tensor(np.sign(d0), dtype=torch.float32, device=dev)
+        self.margin = torch.as_tensor(0.25 * np.minimum(np.abs(d0), h), dtype=torch.float32,
+                                      device=dev)
+        self.scale = torch.as_tensor(h, dtype=torch.float32, device=dev)
+
+    def __call__(self, vertices: torch.Tensor, step: int) -> torch.Tensor:
+        if step % self.refresh == 0:
+            self.find_pairs(vertices.detach().double().cpu().numpy())
+        return penetration_energy(vertices, self.faces, self.pairs, self.side, self.margin,
+                                  self.scale)

@@ -20,6 +20,7 @@ __all__ = [
     "self_intersections",
     "self_intersecting_faces",
     "self_intersection_ratio",
+    "near_vertex_faces",
     "face_areas",
     "aspect_ratios",
     "normal_cosines",
@@ -420,6 +421,41 @@ def self_intersection_ratio(vertices: Any, faces: Any, device=None) -> float:
     """Faces in any intersecting pair over all faces (the paper's self-intersection ratio; 0 for
     an embedded surface). Equals ``len(unique(IF)) / len(F)`` with libigl's ``IF``."""
     return self_intersections(vertices, faces, device).ratio
+
+
+def near_vertex_faces(vertices: Any, faces: Any, radius: Any, device=None) -> np.ndarray:
+    """Pairs [P, 2] (vertex, face) of ``vertices [V,3]`` and ``faces [F,3]``: the face does not
+    use the vertex and its closest point lies within ``radius`` (a number, or [V] per vertex)
+    of it (a Warp BVH query, ``hew_kernels.contact``). Sorted by vertex, then face."""
+    from hew_kernels import contact, quality
+
+    v, f = _mesh_arrays(vertices, faces)
+    wp, dev, points, tris = _warp_mesh(v, f, device)
+    nf = len(f)
+    r = np.ascontiguousarray(np.broadcast_to(np.asarray(radius, np.float64), (len(v),)))
+    if not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise MetricsInputError("radius must be finite and >= 0")
+    lowers = wp.empty(nf, dtype=wp.vec3, device=dev)
+    uppers = wp.empty(nf, dtype=wp.vec3, device=dev)
+    # float32 boxes must hold the float64 triangles: grow them by well over float32 rounding.
+    pad = float(np.abs(v).max()) * 1e-6 + 1e-30
+    wp.launch(quality.face_bounds, nf, inputs=[points, tris, pad], outputs=[lowers, uppers],
+              device=dev)
+    bvh = wp.Bvh(lowers, uppers)
+    capacity = max(1024, 16 * len(v))
+    while True:
+        pairs = wp.empty(capacity, dtype=wp.vec2i, device=dev)
+        count = wp.zeros(1, dtype=wp.int32, device=dev)
+        wp.launch(contact.near_vertex_faces, len(v),
+                  inputs=[bvh.id, points, tris, wp.array(r, dtype=wp.float64, device=dev)],
+                  outputs=[pairs, count],
+                  device=dev)
+        n = int(count.numpy()[0])
+        if n <= capacity:
+            break
+        capacity = n  # rare: re-run with room for every pair
+    out = pairs.numpy()[:n].astype(np.int64).reshape(-1, 2)
+    return out[np.lexsort((out[:, 1], out[:, 0]))]
 
 
 # --------------------------------------------------------------------------------------------
