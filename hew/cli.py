@@ -361,6 +361,8 @@ def _add_fit_options(p: argparse.ArgumentParser, steps: int) -> None:
         ("depth", 0.0, "depth"), ("landmark", 0.0, "landmark (L_lmk)"),
         ("contour", 0.0, "evolving contour (L_op)"), ("symmetry", 0.0, "symmetry"),
         ("chamfer", 0.0, "3D chamfer (mesh targets)"),
+        ("penetration", 1.0, "penetration (surfaces near at rest, e.g. closed lips, keep "
+         "their side; 0: off)"),
     ):
         p.add_argument(f"--{name}", type=float, default=default,
                        help=f"weight of the {text} term ({default:g})")
@@ -379,7 +381,8 @@ def _fit_config(args: argparse.Namespace):
                      resolution=args.resolution, lr_j=args.lr_j, lr_w=args.lr_w,
                      silhouette=args.silhouette, normal=args.normal, depth=args.depth,
                      landmark=args.landmark, contour=args.contour, symmetry=args.symmetry,
-                     chamfer=args.chamfer, symmetrize=args.symmetrize, seed=args.seed,
+                     chamfer=args.chamfer, penetration=args.penetration,
+                     symmetrize=args.symmetrize, seed=args.seed,
                      device=args.device)
 
 
