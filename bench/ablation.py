@@ -45,6 +45,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--lr-offsets", type=float, default=0.0005,
                     help="displacement lr, relative to the bounding-box diagonal (0.0005)")
     ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--penetration", type=float, default=1.0,
+                    help="weight of the fit's penetration term (1; 0 compares the "
+                    "parameterisations alone)")
     ap.add_argument("--device", default=None, help="cpu or cuda (default: cuda when present)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default="bench/ablation.json")
@@ -65,7 +68,8 @@ def main(argv=None) -> dict:
     dev = fit._torch_device(args.device)
     base = fit.FitConfig(steps=args.steps, resolution=args.resolution,
                          views_per_step=args.views_per_step, lr_j=args.lr_j, lr_w=args.lr_w,
-                         lr_offsets=args.lr_offsets, seed=args.seed, device=args.device)
+                         lr_offsets=args.lr_offsets, penetration=args.penetration,
+                         seed=args.seed, device=args.device)
     cams = fit.head_cameras(np.concatenate([template.vertices, aligned]), base.views, args.seed,
                             base.elevation_range, base.azimuth_range, base.fov, device=dev)
     reference = fit.render_reference_views(aligned, tf, cams, base.resolution)

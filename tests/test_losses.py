@@ -203,3 +203,65 @@ def test_evolving_contour_refreshes_its_reference_every_n_steps():
     assert float(contour.loss(mask, cams, 32, 2, grown)) == pytest.approx(first)
     assert float(contour.loss(mask, cams, 32, 3, grown)) == pytest.approx(0.0, abs=1e-7)
     assert contour.refreshed_at == 3
+
+
+def _sheets(rng, n=6, gap=0.3):
+    """Two jittered n x n grids, one ``gap`` above the other, both facing +z: a closed mouth's
+    lips in miniature."""
+    g = np.stack(np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij"), -1)
+    g = g.reshape(-1, 2) + rng.uniform(-0.03, 0.03, size=(n * n, 2))
+    quads = np.array([[i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1]
+                      for i in range(n - 1) for j in range(n - 1)])
+    tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    lower = np.c_[g, rng.uniform(-0.02, 0.02, n * n)]
+    upper = np.c_[g, gap + rng.uniform(-0.02, 0.02, n * n)]
+    return np.concatenate([lower, upper]), np.concatenate([tri, tri + n * n])
+
+
+def _penetration_reference(V, F, pairs, side, margin, scale):
+    total = 0.0
+    for (v, f), s, m, h in zip(pairs, side, margin, scale, strict=True):
+        a, b, c = V[F[f]]
+        n = np.cross(b - a, c - a)
+        p = V[v]
+        bary = [np.dot(np.cross(y - p, z - p), n) for y, z in ((b, c), (c, a), (a, b))]
+        if min(bary) >= 0:
+            total += (max(m - s * np.dot(p - a, n) / np.linalg.norm(n), 0.0) / h) ** 2
+    return total
+
+
+def test_penetration_energy_matches_reference_and_gradcheck(rng):
+    V, F = _sheets(rng)
+    nv = len(V) // 2
+    V[nv:, 2] -= rng.uniform(0.2, 0.45, size=nv)  # the upper sheet pushed partly through
+    pairs = np.array([(v, f) for v in range(nv, len(V)) for f in range(len(F) // 2)])
+    side = np.ones(len(pairs))
+    margin = rng.uniform(0.01, 0.05, len(pairs))
+    scale = rng.uniform(0.5, 2.0, len(pairs))
+    expected = _penetration_reference(V, F, pairs, side, margin, scale)
+    x = torch.tensor(V, dtype=torch.float64, requires_grad=True)
+    args = (torch.as_tensor(F), torch.as_tensor(pairs), torch.as_tensor(side),
+            torch.as_tensor(margin), torch.as_tensor(scale))
+    got = L.penetration_energy(x, *args)
+    assert expected > 0.05
+    assert float(got.detach()) == pytest.approx(expected, rel=1e-10)
+    assert torch.autograd.gradcheck(lambda y: L.penetration_energy(y, *args), (x,))
+
+
+def test_penetration_term_keeps_sheets_apart(rng):
+    V, F = _sheets(rng)
+    nv = len(V) // 2
+    # Gap 0.3 against edges of about 0.2: the sheets are near pairs; grid neighbours are not.
+    term = L.PenetrationTerm(V, F, radius=2.0, refresh=1)
+    x = torch.tensor(V, dtype=torch.float32, requires_grad=True)
+    assert float(term(x, 0).detach()) == 0.0
+    across = (term.pairs[:, 0] < nv) != (term.pairs[:, 1] < len(F) // 2)
+    assert set(term.pairs[across, 0].tolist()) == set(range(len(V)))  # each sees the other sheet
+    pushed = V.copy()
+    pushed[nv:, 2] -= 0.35  # through the lower sheet
+    y = torch.tensor(pushed, dtype=torch.float32, requires_grad=True)
+    energy = term(y, 0)
+    energy.backward()
+    assert float(energy.detach()) > 1.0
+    # The gradient pushes the upper sheet back up (descent raises it) and the lower one down.
+    assert float(y.grad[nv:, 2].sum()) < 0 and float(y.grad[:nv, 2].sum()) > 0

@@ -4,6 +4,7 @@ trimesh for triangle quality and landmarks, a CLIPModel's own forward pass for t
 import json
 import string
 
+import igl
 import igl.copyleft.cgal as igl_cgal
 import numpy as np
 import pytest
@@ -523,3 +524,36 @@ def test_eval_builtin_head_with_clip(tmp_path, capsys, tiny_clip, rng):
     assert fg.any()
     assert (geo[..., 0] - geo[..., 2]).abs()[fg].max() < 1e-5
     assert (app[..., 0] - app[..., 2]).abs()[fg].mean() > 0.02
+
+
+def _brute_near_vertex_faces(V, F, radius):
+    """Every (vertex, face) pair with the face not using the vertex and the closed triangle
+    within ``radius[v]`` of it, from libigl's point-triangle distances."""
+    pairs = []
+    for f in range(len(F)):
+        d2, _, _ = igl.point_mesh_squared_distance(V, V, F[f:f + 1].astype(np.int64))
+        near = np.flatnonzero(np.sqrt(d2) <= radius)
+        pairs += [(v, f) for v in near.tolist() if v not in F[f]]
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+def test_near_vertex_faces_matches_brute_force(device, rng):
+    for _ in range(3):
+        V, F = _random_soup(rng, 60, 90)
+        radius = rng.uniform(0.05, 0.6, size=len(V))
+        d2 = np.stack([igl.point_mesh_squared_distance(V, V, F[f:f + 1].astype(np.int64))[0]
+                       for f in range(len(F))])
+        # No distance within rounding of its radius: the comparison is not decided by rounding.
+        assert np.abs(np.sqrt(d2) - radius[None]).min() > 1e-9
+        expected = _brute_near_vertex_faces(V, F, radius)
+        got = metrics.near_vertex_faces(V, F, radius, device)
+        assert len(expected) > 50
+        assert np.array_equal(got, expected)
+    # A scalar radius, and more pairs than the first buffer holds (the kernel runs again).
+    V, F = _random_soup(rng, 40, 400)
+    got = metrics.near_vertex_faces(V, F, 0.8, device)
+    assert len(got) > 16 * len(V)
+    assert np.array_equal(got, _brute_near_vertex_faces(V, F, np.full(len(V), 0.8)))
+    with pytest.raises(MetricsInputError, match="radius"):
+        metrics.near_vertex_faces(V, F, -1.0, device)
