@@ -235,3 +235,30 @@ def test_cli_fit_writes_every_output(tmp_path):
     assert 0.9 < m["normal_consistency"] <= 1.0
     assert main(args) == 1  # a finished run is not overwritten without --force
     assert main([*args, "--force", "--no-turntable"]) == 0
+
+
+def test_short_demo_fit_keeps_the_closed_lips_apart(rng):
+    """The built-in head fitted to the demo character (in the template's frame) for a few
+    steps: without the penetration term the closed lips and the mouth cavity behind them press
+    through each other within 20 steps; with it (the default) they stay apart."""
+    from hew import metrics
+    from hew.demo import demo_character
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    character = demo_character(template)
+    target = character["template_frame"].apply(character["vertices"])
+    seed = int(rng.integers(1 << 16))
+    ratios = {}
+    for name, extra in (("off", {"penetration": 0.0}), ("default", {})):
+        cfg = fit.FitConfig(steps=20, resolution=64, views=16, symmetrize=True, seed=seed,
+                            **extra)
+        result = fit.fit_mesh(template, target, character["faces"], cfg, align=False,
+                              progress=False)
+        mask = metrics.self_intersecting_faces(result.vertices, template.faces)
+        ratios[name] = float(mask.mean())
+        if name == "off":
+            mouth = template.part_mask(["lips", "mouth_interior"])
+            assert mask[mouth].sum() > 0.8 * mask.sum()  # the case this test is about
+    assert ratios["off"] > 0.005, ratios
+    assert ratios["default"] < 0.001, ratios
