@@ -65,7 +65,7 @@ def main(argv=None) -> dict:
     tv, tf = fit.check_target_mesh(character["vertices"], character["faces"])
     alignment, _ = fit.align_similarity(template.vertices, template.faces, tv, tf, rng=args.seed)
     aligned = alignment.apply(tv)
-    dev = fit._torch_device(args.device)
+    dev = fit.torch_device(args.device)
     base = fit.FitConfig(steps=args.steps, resolution=args.resolution,
                          views_per_step=args.views_per_step, lr_j=args.lr_j, lr_w=args.lr_w,
                          lr_offsets=args.lr_offsets, penetration=args.penetration,
