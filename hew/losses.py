@@ -546,11 +546,12 @@ class PenetrationTerm:
     of each other on the template (neighbours that bend, not surfaces that meet) are left
     out, and so are pairs whose vertex lies within ``min_gap`` h_v of the face's plane at rest
     (no side to keep). Each pair keeps the side of the plane it had at rest, with a margin of
-    a quarter of the rest gap (at most h_v / 4). ``__call__(vertices [V, 3], step)`` is
+    ``margin`` times the rest gap (at most ``margin`` h_v). ``__call__(vertices [V, 3], step)`` is
     :func:`penetration_energy` with ``scale = h_v``."""
 
     def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray, radius: float = 1.0,
-                 rings: int = 2, refresh: int = 5, min_gap: float = 0.05, device=None):
+                 rings: int = 2, refresh: int = 5, min_gap: float = 0.05, margin: float = 0.25,
+                 device=None):
         import scipy.sparse as sp
 
         self.rest = np.asarray(rest_vertices, np.float64)
@@ -564,6 +565,7 @@ class PenetrationTerm:
         self.h = total / np.maximum(count, 1)  # [V] mean incident edge length
         self.radius = radius * self.h
         self.min_gap = min_gap
+        self.margin_fraction = margin
         self.refresh = int(refresh)
         vf = sp.csr_matrix((np.ones(3 * nf), (f.ravel(), np.repeat(np.arange(nf), 3))),
                            shape=(nv, nf))
@@ -594,7 +596,8 @@ class PenetrationTerm:
         dev = self.device
         self.pairs = torch.as_tensor(pairs, dtype=torch.long, device=dev)
         self.side = torch.as_tensor(np.sign(d0), dtype=torch.float32, device=dev)
-        self.margin = torch.as_tensor(0.25 * np.minimum(np.abs(d0), h), dtype=torch.float32,
+        self.margin = torch.as_tensor(self.margin_fraction * np.minimum(np.abs(d0), h),
+                                      dtype=torch.float32,
                                       device=dev)
         self.scale = torch.as_tensor(h, dtype=torch.float32, device=dev)
 
