@@ -395,6 +395,8 @@ def _add_fit_options(p: argparse.ArgumentParser, steps: int) -> None:
         ("silhouette", 1.0, "silhouette"), ("normal", 0.5, "normal image"),
         ("depth", 0.0, "depth"), ("contour", 0.0, "evolving contour (L_op)"),
         ("symmetry", 0.0, "symmetry"), ("chamfer", 0.0, "3D chamfer (mesh targets)"),
+        ("penetration", 1.0, "penetration (surfaces near at rest, e.g. closed lips, keep "
+         "their side; 0: off)"),
     ):
         p.add_argument(f"--{name}", type=float, default=default,
                        help=f"weight of the {text} term ({default:g})")
@@ -420,8 +422,9 @@ def _fit_config(args: argparse.Namespace):
                      resolution=args.resolution, lr_j=args.lr_j, lr_w=args.lr_w,
                      silhouette=args.silhouette, normal=args.normal, depth=args.depth,
                      landmark=args.landmark, contour=args.contour, symmetry=args.symmetry,
-                     chamfer=args.chamfer, symmetrize=args.symmetrize, seed=args.seed,
-                     device=args.device, detect_landmarks=not args.no_detect_landmarks)
+                     chamfer=args.chamfer, penetration=args.penetration,
+                     symmetrize=args.symmetrize, seed=args.seed, device=args.device,
+                     detect_landmarks=not args.no_detect_landmarks)
 
 
 def _print_fit_summary(metrics: dict, out: str) -> None:

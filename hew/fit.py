@@ -554,8 +554,9 @@ class FitConfig:
     normal, depth (reference terms), landmark (L_lmk against the target's landmarks when it has
     them, else the template's; None: ``DEFAULT_LANDMARK_WEIGHT`` with target landmarks,
     detected or given, and 0 without), contour (L_op, reference refreshed every
-    contour_refresh steps), symmetry (soft loss through the mirror map) and chamfer (3D,
-    mesh targets).
+    contour_refresh steps), symmetry (soft loss through the mirror map), chamfer (3D, mesh
+    targets) and penetration (``hew.losses.PenetrationTerm``: surfaces near each other at
+    rest, the closed lips and the mouth cavity behind them, stay on their side; 0 turns it off).
     symmetrize: project J, W and centroids onto their mirror-symmetric part every step.
     detect_landmarks: a mesh target without given landmarks gets MediaPipe's
     (``hew.landmarks.detect_mesh``) for the alignment and L_lmk.
@@ -580,6 +581,7 @@ class FitConfig:
     symmetrize: bool = False
     chamfer: float = 0.0
     chamfer_samples: int = 3000
+    penetration: float = 1.0
     elevation_range: tuple[float, float] = (-15.0, 40.0)
     azimuth_range: tuple[float, float] = (-180.0, 180.0)
     fov: float = 30.0
@@ -601,7 +603,7 @@ class FitConfig:
             if int(getattr(self, name)) <= 0:
                 raise FitError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "silhouette", "normal",
-                     "depth", "landmark", "contour", "symmetry", "chamfer"):
+                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration"):
             if name == "landmark" and self.landmark is None:
                 continue
             value = float(getattr(self, name))
@@ -717,6 +719,10 @@ def fit_views(
         sample_faces, sample_bary = L.sample_surface(template.vertices, template.faces,
                                                      cfg.chamfer_samples, cfg.seed)
 
+    penetration = None
+    if cfg.penetration > 0:
+        penetration = L.PenetrationTerm(template.vertices, template.faces, device=dev)
+
     gen = torch.Generator().manual_seed(cfg.seed)
     k = min(cfg.views_per_step, len(reference))
     history: list[dict] = []
@@ -749,6 +755,8 @@ def fit_views(
         if chamfer_target is not None:
             pts = L.surface_points(verts, template.faces, sample_faces, sample_bary)
             terms["chamfer"] = cfg.chamfer * L.chamfer_loss(pts, chamfer_target) / (diag * diag)
+        if penetration is not None:
+            terms["penetration"] = cfg.penetration * penetration(verts, step)
         if extra_loss is not None:
             terms["extra"] = extra_loss(step, out, cams)
         loss = sum(terms.values())

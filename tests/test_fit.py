@@ -386,3 +386,30 @@ def test_cli_warns_at_a_low_final_silhouette_iou(capsys, rng):
     assert f"warning: the avatar's silhouettes overlap the reference views by IoU {low:.2f}" in err
     _print_fit_summary({"silhouette_iou": float(rng.uniform(0.9, 1.0))}, "out")
     assert "warning" not in capsys.readouterr().err
+
+
+def test_short_demo_fit_keeps_the_closed_lips_apart(rng):
+    """The built-in head fitted to the demo character (in the template's frame) for a few
+    steps: without the penetration term the closed lips and the mouth cavity behind them press
+    through each other within 20 steps; with it (the default) they stay apart."""
+    from hew import metrics
+    from hew.demo import demo_character
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    character = demo_character(template)
+    target = character["template_frame"].apply(character["vertices"])
+    seed = int(rng.integers(1 << 16))
+    ratios = {}
+    for name, extra in (("off", {"penetration": 0.0}), ("default", {})):
+        cfg = fit.FitConfig(steps=20, resolution=64, views=16, symmetrize=True, seed=seed,
+                            **extra)
+        result = fit.fit_mesh(template, target, character["faces"], cfg, align=False,
+                              progress=False)
+        mask = metrics.self_intersecting_faces(result.vertices, template.faces)
+        ratios[name] = float(mask.mean())
+        if name == "off":
+            mouth = template.part_mask(["lips", "mouth_interior"])
+            assert mask[mouth].sum() > 0.8 * mask.sum()  # the case this test is about
+    assert ratios["off"] > 0.005, ratios
+    assert ratios["default"] < 0.001, ratios
