@@ -31,7 +31,8 @@ a value that is not finite, e.g. the aspect ratio of a zero-area face, is null):
   degenerate_faces              faces of zero area
   template                      null, or {source, flipped_faces, flipped_ratio,
                                 area_ratio (statistics of area / template area),
-                                aspect_ratio (statistics on the template), landmark_drift}
+                                aspect_ratio (statistics on the template), landmark_drift,
+                                face_check}
   template.landmark_drift       null, or {landmarks, mean, rms, max, mean_relative,
                                 rms_relative, max_relative}: distances in mesh units, relative
                                 = divided by the template's bounding-box diagonal

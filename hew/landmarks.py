@@ -110,24 +110,36 @@ def _mediapipe():
     return mp
 
 
+# What MediaPipe's native graphs write to stderr as they start and run their first frames
+# (TensorFlow Lite, absl and its inference calculators): nothing a user of hew can act on.
+_MEDIAPIPE_NOISE = ("Created TensorFlow Lite XNNPACK delegate",
+                    "All log messages before absl::InitializeLog()",
+                    "inference_feedback_manager.cc")
+
+
 def _detectors(min_confidence: float):
     """(face detector, face mesh) built once per process (MediaPipe graphs are slow to start)."""
     if "mesh" not in _DETECTORS:
         mp = _mediapipe()
         # The face detector only scores: its threshold is applied by the caller, so the
         # confidence of a rejected face can still be reported.
-        _DETECTORS["detector"] = mp.solutions.face_detection.FaceDetection(
-            model_selection=0, min_detection_confidence=0.05)
-        _DETECTORS["mesh"] = mp.solutions.face_mesh.FaceMesh(
-            static_image_mode=True, refine_landmarks=True, max_num_faces=1,
-            min_detection_confidence=0.05)
+        from hew.device import native_stderr_without
+
+        with native_stderr_without(_MEDIAPIPE_NOISE):
+            _DETECTORS["detector"] = mp.solutions.face_detection.FaceDetection(
+                model_selection=0, min_detection_confidence=0.05)
+            _DETECTORS["mesh"] = mp.solutions.face_mesh.FaceMesh(
+                static_image_mode=True, refine_landmarks=True, max_num_faces=1,
+                min_detection_confidence=0.05)
     return _DETECTORS["detector"], _DETECTORS["mesh"]
 
 
 def _process(graph, image: np.ndarray):
     import warnings
 
-    with warnings.catch_warnings():
+    from hew.device import native_stderr_without
+
+    with warnings.catch_warnings(), native_stderr_without(_MEDIAPIPE_NOISE):
         # protobuf 4 deprecates an API that mediapipe 0.10.14 calls on every frame
         warnings.filterwarnings("ignore", message="SymbolDatabase.GetPrototype",
                                 category=UserWarning)

@@ -277,3 +277,25 @@ def test_face_check_finds_the_face_in_front_and_fails_where_it_is_behind(head, t
     bad = report["template"]["face_check"]
     assert bad["face_found"] is False and bad["error"] is None
     assert "NOT found" in format_eval_table(report)
+
+
+@needs_mediapipe
+def test_detection_prints_nothing_on_stderr(tmp_path):
+    """MediaPipe's native graphs log their start-up (TensorFlow Lite, absl) to stderr: a quiet
+    command prints what its user needs, so detection on a front render writes nothing there."""
+    import subprocess
+    import sys
+
+    script = (
+        "import numpy as np\n"
+        "from hew import landmarks as LM\n"
+        "from hew.templates import get_template\n"
+        "t = get_template('makehuman')\n"
+        "cams, _ = LM._head_orbit(t.vertices, [0.0], 0.0)\n"
+        "image = LM.render_shaded(t.vertices, t.faces, cams, 256)[0][0]\n"
+        "print(LM.detect_image(image).confidence > 0.6)\n")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip().splitlines()[-1] == "True"
+    assert run.stderr == "", run.stderr

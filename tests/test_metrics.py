@@ -437,7 +437,11 @@ def test_eval_json_and_table(tmp_path, capsys, rng):
     assert set(report["self_intersection"]) == {"ratio", "faces", "pairs", "degenerate_faces"}
     assert set(report["template"]) == {
         "source", "flipped_faces", "flipped_ratio", "area_ratio", "aspect_ratio", "landmark_drift",
+        "face_check",
     }  # fmt: skip
+    if report["template"]["face_check"] is not None:
+        assert set(report["template"]["face_check"]) == {"face_found", "resolution", "views",
+                                                         "error"}
     assert set(report["template"]["landmark_drift"]) == {
         "landmarks", "mean", "rms", "max", "mean_relative", "rms_relative", "max_relative",
     }  # fmt: skip
