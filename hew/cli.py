@@ -31,10 +31,17 @@ a value that is not finite, e.g. the aspect ratio of a zero-area face, is null):
   degenerate_faces              faces of zero area
   template                      null, or {source, flipped_faces, flipped_ratio,
                                 area_ratio (statistics of area / template area),
-                                aspect_ratio (statistics on the template), landmark_drift}
+                                aspect_ratio (statistics on the template), landmark_drift,
+                                face_check}
   template.landmark_drift       null, or {landmarks, mean, rms, max, mean_relative,
                                 rms_relative, max_relative}: distances in mesh units, relative
                                 = divided by the template's bounding-box diagonal
+  template.face_check           null (no landmarks), or {face_found, resolution, views, error}:
+                                MediaPipe on shaded renders (front, +-45 degrees) against the
+                                template's landmarks projected there; per view face_found,
+                                confidence, error_median / error_p90 (over the detected
+                                interocular distance) and in pixels; face_found null with
+                                "unavailable" where mediapipe is not installed
   clip                          null, or {model, prompt, views, resolution, geometry,
                                 appearance}: mean CLIP score, 100 * max(cos, 0), of the views
                                 shaded with a uniform albedo (geometry) and textured
@@ -197,7 +204,12 @@ def evaluate_mesh(
             "area_ratio": q["area_ratio"],
             "aspect_ratio": q["template_aspect_ratio"],
             "landmark_drift": drift,
+            "face_check": None,
         }
+        if t.landmarks is not None:
+            from hew.landmarks import face_check_or_reason
+
+            report["template"]["face_check"] = face_check_or_reason(t, v)
     if prompt is not None:
         torch_device = device
         if device is not None:
@@ -222,6 +234,17 @@ def evaluate_mesh(
             ),
         }
     return _json_safe(report)
+
+
+def _face_check_text(check: dict) -> str:
+    """One line for ``hew.landmarks.face_check``'s result."""
+    if check.get("face_found") is None:
+        return f"n/a ({check.get('unavailable', 'not run')})"
+    views = ", ".join(
+        f"{v['azimuth']:+.0f}°: " + (f"{100 * v['error_median']:.1f} %" if v["face_found"]
+                                     else "no face") for v in check["views"])
+    return (f"face {'found in every view' if check['face_found'] else 'NOT found'}; landmark "
+            f"error / interocular ({views})")
 
 
 def format_eval_table(report: dict) -> str:
@@ -257,6 +280,8 @@ def format_eval_table(report: dict) -> str:
              f"({100 * d['mean_relative']:.2f} % / {100 * d['max_relative']:.2f} % of the "
              f"bounding-box diagonal, {d['landmarks']} landmarks)")
         )
+        if t.get("face_check") is not None:
+            rows.append(("face check", _face_check_text(t["face_check"])))
     c = report["clip"]
     if c is not None:
         rows += [
@@ -294,19 +319,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "uses_warp", True):  # hew view runs no kernel: skip Warp's import time
-        import hew.device  # noqa: F401  (sets Warp's log level before any kernel module loads)
-    if args.command is None:
-        parser.print_help()
-        return 2
     try:
-        return int(args.run(args) or 0)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        # Errors hew raises on bad input carry a message meant for the user: no traceback.
-        print(f"hew {args.command}: error: {exc}", file=sys.stderr)
-        return 1
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if getattr(args, "uses_warp", True):  # hew view runs no kernel: skip Warp's import
+            import hew.device  # noqa: F401  (sets Warp's log level before any kernel module loads)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        try:
+            return int(args.run(args) or 0)
+        except (ValueError, FileNotFoundError, RuntimeError) as exc:
+            # Errors hew raises on bad input carry a message meant for the user: no traceback.
+            print(f"hew {args.command}: error: {exc}", file=sys.stderr)
+            return 1
+    except KeyboardInterrupt:
+        # Ctrl-C: what could be saved was saved where it was interrupted (generate: a
+        # checkpoint); a finished run in --out is left as it was. 130 = 128 + SIGINT.
+        print("\nhew: interrupted", file=sys.stderr)
+        return 130
 
 
 @_command("template", "List the built-in templates, or export one with all its attributes.")
@@ -364,12 +395,20 @@ def _add_fit_options(p: argparse.ArgumentParser, steps: int) -> None:
     p.add_argument("--lr-w", type=float, default=0.005, help="Adam lr of W or S (0.005)")
     for name, default, text in (
         ("silhouette", 1.0, "silhouette"), ("normal", 0.5, "normal image"),
-        ("depth", 0.0, "depth"), ("landmark", 0.0, "landmark (L_lmk)"),
-        ("contour", 0.0, "evolving contour (L_op)"), ("symmetry", 0.0, "symmetry"),
-        ("chamfer", 0.0, "3D chamfer (mesh targets)"),
+        ("depth", 0.0, "depth"), ("contour", 0.0, "evolving contour (L_op)"),
+        ("symmetry", 0.0, "symmetry"), ("chamfer", 0.0, "3D chamfer (mesh targets)"),
+        ("penetration", 1.0, "penetration (surfaces near at rest, e.g. closed lips, keep "
+         "their side; 0: off)"),
     ):
         p.add_argument(f"--{name}", type=float, default=default,
                        help=f"weight of the {text} term ({default:g})")
+    p.add_argument("--landmark", type=float, default=None,
+                   help="weight of the landmark term L_lmk (default: hew.fit's "
+                   "DEFAULT_LANDMARK_WEIGHT towards the target's landmarks, detected or "
+                   "--target-landmarks; 0 without any)")
+    p.add_argument("--no-detect-landmarks", action="store_true",
+                   help="do not detect the target mesh's landmarks (MediaPipe): align by "
+                   "moments + ICP")
     p.add_argument("--symmetrize", action="store_true",
                    help="project J, W and centroids onto their mirror-symmetric part each step")
     p.add_argument("--no-turntable", action="store_true", help="skip turntable.gif")
@@ -385,8 +424,9 @@ def _fit_config(args: argparse.Namespace):
                      resolution=args.resolution, lr_j=args.lr_j, lr_w=args.lr_w,
                      silhouette=args.silhouette, normal=args.normal, depth=args.depth,
                      landmark=args.landmark, contour=args.contour, symmetry=args.symmetry,
-                     chamfer=args.chamfer, symmetrize=args.symmetrize, seed=args.seed,
-                     device=args.device)
+                     chamfer=args.chamfer, penetration=args.penetration,
+                     symmetrize=args.symmetrize, seed=args.seed, device=args.device,
+                     detect_landmarks=not args.no_detect_landmarks)
 
 
 def _print_fit_summary(metrics: dict, out: str) -> None:
@@ -404,6 +444,8 @@ def _print_fit_summary(metrics: dict, out: str) -> None:
     if e:
         rows.append(f"landmark error     {100 * e['mean_relative']:.2f} % of the head height "
                     f"(template: {100 * e['template_mean_relative']:.2f} %)")
+    if metrics.get("face_check") is not None:
+        rows.append(f"face check         {_face_check_text(metrics['face_check'])}")
     t = metrics.get("timings", {})
     if "total_seconds" in t:
         rows.append(f"wall time          {t['total_seconds']:.1f} s")
@@ -438,13 +480,14 @@ def _run_fit(args: argparse.Namespace) -> int:
     import warp as wp
 
     from hew import fit
+    from hew.outputs import check_output_dir
     from hew.templates import get_template
 
     wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
     start = time.perf_counter()
     out = Path(args.out)
-    if (out / "metrics.json").exists() and not args.force:
-        raise ValueError(f"{out} already holds a finished fit (metrics.json); pass --force")
+    inputs = [args.target, args.target_images, args.target_landmarks, args.template]
+    check_output_dir(out, args.force, "fit", fit.FitError, inputs=inputs)  # before any work
     cfg = _fit_config(args)
     template = get_template(args.template)
     target = landmarks = None
@@ -461,7 +504,7 @@ def _run_fit(args: argparse.Namespace) -> int:
         result = fit.fit_images(template, args.target_images, cfg, progress=not args.quiet)
     metrics = fit.write_fit_outputs(result, template, out, config=cfg, target=target,
                                     true_landmarks=landmarks, turntable=not args.no_turntable,
-                                    force=args.force, started=start)
+                                    force=args.force, started=start, inputs=inputs)
     _print_fit_summary(metrics, str(out))
     return 0
 
@@ -517,14 +560,16 @@ def _add_generate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controlnet", help="ControlNetMediaPipeFace: hub id or directory")
     p.add_argument("--device", help="cpu or cuda (default: cuda when present)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its "
-                   "newest checkpoint")
+                   "newest checkpoint, with its own settings: --steps, learning rates and loss "
+                   "weights (--set lr_j=...), preview / checkpoint cadence, --no-turntable and "
+                   "--device may change; the rest is refused")
     p.add_argument("--force", action="store_true", help="overwrite a finished run in --out")
     p.add_argument("--no-turntable", action="store_true", help="skip turntable.gif")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _generate_config(args: argparse.Namespace, preset: str, **fixed):
-    from hew.pipeline import GenerateConfig
+def _generate_config(args: argparse.Namespace, preset: str, out: str, **fixed):
+    from hew.pipeline import GenerateConfig, saved_config
 
     flags = {"steps": args.steps, "mode": args.mode, "resolution": args.resolution,
              "views_per_step": args.views_per_step, "texture_size": args.texture_size,
@@ -535,7 +580,14 @@ def _generate_config(args: argparse.Namespace, preset: str, **fixed):
     if args.no_turntable:
         flags["turntable"] = False
     flags.update(fixed)
-    if args.config:
+    if args.resume:
+        # A resumed run starts from its own settings; what is given here changes them (and
+        # the pipeline refuses what may not change in a run under way).
+        if args.preset:
+            flags["preset"] = args.preset
+        changes = {**GenerateConfig.read_yaml(args.config), **flags} if args.config else flags
+        cfg = saved_config(out, **changes)
+    elif args.config:
         if args.preset:
             flags["preset"] = args.preset
         cfg = GenerateConfig.from_yaml(args.config, **flags)
@@ -590,10 +642,10 @@ def _run_generate(args: argparse.Namespace) -> int:
         fixed["parts"] = args.parts
     if args.prompt:
         fixed["prompt"] = args.prompt
-    cfg = _generate_config(args, "paper", **fixed)
     if not args.prompt and not args.resume:
         raise ValueError('give a prompt, e.g. hew generate "a goblin" --out goblin')
     out = args.out or f"avatars/{_slug(args.prompt or 'avatar')}"
+    cfg = _generate_config(args, "paper", out, **fixed)
     metrics = generate(args.prompt, out, cfg, resume=args.resume, force=args.force,
                        progress=not args.quiet)
     _print_generate_summary(metrics, out)
@@ -612,8 +664,8 @@ def _add_edit(p: argparse.ArgumentParser) -> None:
 def _run_edit(args: argparse.Namespace) -> int:
     from hew.pipeline import edit
 
-    cfg = _generate_config(args, "edit")
     out = args.out or _default_out(args.avatar, "edit " + args.parts)
+    cfg = _generate_config(args, "edit", out)
     metrics = edit(args.avatar, args.prompt, args.parts, out, cfg, resume=args.resume,
                    force=args.force, progress=not args.quiet)
     _print_generate_summary(metrics, out)
@@ -634,12 +686,79 @@ def _add_texture(p: argparse.ArgumentParser) -> None:
 def _run_texture(args: argparse.Namespace) -> int:
     from hew.pipeline import retexture
 
-    cfg = _generate_config(args, "texture")
     out = args.out or _default_out(args.avatar, "texture " + (args.parts or "all"))
+    cfg = _generate_config(args, "texture", out)
     metrics = retexture(args.avatar, args.prompt, out, cfg, parts=args.parts,
                         from_scratch=args.from_scratch, resume=args.resume, force=args.force,
                         progress=not args.quiet)
     _print_generate_summary(metrics, out)
+    return 0
+
+
+# ---- hew animate -----------------------------------------------------------------------------
+
+
+ANIMATE_FILES_DOC = """\
+Curves files:
+- Live Link Face CSV: a ``Timecode`` column ``HH:MM:SS:FF.mmm`` (FF the frame of the second,
+  .mmm its fraction), ``BlendShapeCount``, the 52 names capitalised (``EyeBlinkLeft``), then
+  ``HeadYaw, HeadPitch, HeadRoll`` and the eyes' yaw / pitch / roll (read, not used yet: the
+  avatar has no eyeballs). The timecode's frame rate is the largest FF + 1 rounded up to a
+  standard rate (24, 25, 30, 48, 50, 60, 120); a take that never crosses a second needs ``--fps``.
+- Plain CSV: a header of ARKit names as ``ARKIT_BLENDSHAPES`` spells them, optionally ``time``
+  (seconds) and ``headYaw, headPitch, headRoll``; without ``time``, ``--fps`` is required.
+- JSON: ``{"fps": 30, "times": [...], "frames": [{"jawOpen": 0.4, "headYaw": 0.1, ...}, ...]}``
+  (``fps`` or ``times``; names a frame leaves out are 0).
+- Names not known are refused, as are cells that are not finite numbers, with the file, line
+  (or frame) and column. ARKit weights run 0..1: values outside are clamped, with one warning
+  saying how many, where the first was and the extremes (trackers overshoot by small amounts).
+- Head angles are radians, rotations about the avatar's own axes (+y up, +x its left, +z the
+  way the face looks; right-handed): yaw about y, pitch about x, roll about z, applied as
+  R = R_y(yaw) R_x(pitch) R_z(roll) at the head joint, the jaw following.
+- ``--fps`` replaces the file's times with a uniform grid at that rate.
+"""
+
+
+@_command("animate", "Animate an avatar from ARKit curves: a GLB animation, MP4, GIF and CSV.")
+def _add_animate(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = ANIMATE_FILES_DOC
+    p.add_argument("avatar", metavar="AVATAR",
+                   help="a run folder with avatar.glb (hew fit, demo, generate) or a GLB hew "
+                   "wrote (hew template makehuman --out head.glb)")
+    p.add_argument("--curves", required=True, metavar="FILE",
+                   help="Live Link Face CSV, or a plain CSV / JSON of ARKit weights per frame")
+    p.add_argument("--fps", type=float, help="frame rate (replaces the file's times)")
+    p.add_argument("--out", help="output folder (default: AVATAR's folder + _animate_<curves>)")
+    p.add_argument("--force", action="store_true",
+                   help="replace a finished animation in --out (the whole folder)")
+    p.add_argument("--resolution", type=int, default=256, help="video size (256)")
+    p.add_argument("--no-video", action="store_true", help="only the GLB and weights.csv")
+    p.add_argument("--device", help="cpu or cuda (renders; default: cuda when present)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_animate)
+
+
+def _run_animate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hew.animate import AnimateError, animate, read_curves
+    from hew.outputs import check_output_dir
+
+    avatar = Path(args.avatar)
+    base = str(avatar if avatar.is_dir() else avatar.with_suffix(""))
+    out = args.out or _default_out(base, "animate " + Path(args.curves).stem)
+    check_output_dir(out, args.force, "animation", AnimateError,
+                     inputs=[args.avatar, args.curves])  # before any work
+    curves = read_curves(args.curves, fps=args.fps)
+    for warning in curves.warnings:
+        print(f"hew: warning: {warning}", file=sys.stderr)
+    m = animate(avatar, curves, out, resolution=args.resolution, video=not args.no_video,
+                force=args.force, device=args.device, progress=not args.quiet)
+    for warning in m["warnings"][len(curves.warnings):]:
+        print(f"hew: warning: {warning}", file=sys.stderr)
+    print(f"{m['frames']} frames at {m['fps']:g} fps ({m['duration_seconds']:.2f} s); wrote "
+          f"{out}/{', '.join(m['files'])}, metrics.json")
     return 0
 
 

@@ -6,17 +6,19 @@ Pipeline:
 1. **Similarity alignment** (scale, rotation, translation) of the target into the template's
    frame, :func:`align_similarity`:
 
-   - with target landmarks (MediaPipe ids matching the template's, at least 3): the closed-form
-     least-squares similarity of the landmark pairs (Umeyama 1991), then ICP;
-   - otherwise: moment initialisation (centroids, the ratio of RMS radii for the scale) with 48
-     rotation candidates (the 24 proper rotations between the two principal-axis frames, to cover
-     the sign and order ambiguity of PCA, and the 24 axis-aligned rotations, for files saved
-     z-up or facing another axis), each refined by a few iterations of ICP; the lowest untrimmed
-     symmetric mean distance wins (the trimmed residual cannot tell near-symmetric flips apart)
-     and is refined to convergence. The ICP is symmetric (closest points both ways, pairs
-     beyond 2.5x the median distance dropped) with a similarity Umeyama step per iteration;
-     the last stage is point-to-plane Gauss-Newton on exact closest points (point-to-point
-     converges only linearly and stalls where the surfaces slide).
+   - with target landmarks (MediaPipe ids matching the template's, at least 3; given, or
+     detected on the target by ``hew.landmarks.detect_mesh``): the closed-form least-squares
+     similarity of the landmark pairs (Umeyama 1991), refitted without the pairs beyond 3x the
+     median residual (:func:`robust_umeyama`), then ICP;
+   - otherwise (no face found: a warning): moment initialisation (centroids, the ratio of RMS
+     radii for the scale) with 48 rotation candidates (the 24 proper rotations between the two
+     principal-axis frames, to cover the sign and order ambiguity of PCA, and the 24 axis-aligned
+     rotations, for files saved z-up or facing another axis), each refined by a few iterations of
+     ICP; the lowest untrimmed symmetric mean distance wins (the trimmed residual cannot tell
+     near-symmetric flips apart) and is refined to convergence. The ICP is symmetric (closest
+     points both ways, pairs beyond 2.5x the median distance dropped) with a similarity Umeyama
+     step per iteration; the last stage is point-to-plane Gauss-Newton on exact closest points
+     (point-to-point converges only linearly and stalls where the surfaces slide).
    - image targets: :func:`align_to_images` places the template in the cameras' world by
      triangulating the mask centroids (translation), the mask extents (scale) and the up/front
      hints (rotation), then refines scale, rotation and translation on the silhouettes by
@@ -40,7 +42,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,8 +52,8 @@ import torch
 from hew import losses as L
 from hew.device import torch_device
 from hew.outputs import (
+    RunFolder,
     avatar_template,
-    check_output_dir,
     format_terms,
     progress_bar,
     render_turntable,
@@ -68,6 +70,7 @@ __all__ = [
     "Similarity",
     "ReferenceViews",
     "umeyama",
+    "robust_umeyama",
     "icp_similarity",
     "align_similarity",
     "check_target_mesh",
@@ -77,6 +80,7 @@ __all__ = [
     "render_reference_views",
     "fit_views",
     "fit_mesh",
+    "detect_target_landmarks",
     "load_image_target",
     "align_to_images",
     "fit_images",
@@ -87,6 +91,11 @@ __all__ = [
     "render_preview",
     "render_turntable",
 ]
+
+
+# L_lmk's weight towards a target's landmarks (mean squared distance in the template's units,
+# metres for the built-in head) when none is given; chosen on the demo (README, "Fitting").
+DEFAULT_LANDMARK_WEIGHT = 1000.0
 
 
 class FitError(ValueError):
@@ -167,6 +176,25 @@ def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None =
     rot = u @ np.diag(e) @ vt
     scale = float((d * e).sum() / var_s) if with_scale else 1.0
     return Similarity(scale, rot, mu_d - scale * rot @ mu_s)
+
+
+def robust_umeyama(source: np.ndarray, target: np.ndarray, iterations: int = 10,
+                   threshold: float = 3.0) -> tuple[Similarity, np.ndarray]:
+    """``umeyama`` robust to a few bad pairs (a mislocated landmark): refit on the pairs whose
+    residual is at most ``threshold`` times the median residual (of the last fit) until the
+    inliers stop changing. Returns (transform, inliers [N] bool)."""
+    src = np.asarray(source, np.float64)
+    dst = np.asarray(target, np.float64)
+    keep = np.ones(len(src), dtype=bool)
+    t = umeyama(src, dst)
+    for _ in range(iterations):
+        r = np.linalg.norm(t.apply(src) - dst, axis=1)
+        new = r <= threshold * max(float(np.median(r)), 1e-300)
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+        t = umeyama(src[keep], dst[keep])
+    return t, keep
 
 
 def _signed_permutations() -> list[np.ndarray]:
@@ -372,11 +400,12 @@ def align_similarity(template_vertices: np.ndarray, template_faces: np.ndarray,
         if lt.shape != lg.shape or len(lt) < 3:
             raise FitError(f"landmark alignment needs >= 3 paired landmarks, got {lt.shape} "
                            f"and {lg.shape}")
-        init = umeyama(lg, lt)
-        t, rms = icp_similarity(moving, fixed, init, final_iterations, moving_landmarks=lg,
-                                fixed_landmarks=lt, moving_mesh=(gv, gf), fixed_mesh=(tv, tf),
-                                tol=1e-9)
-        return t, {"method": "landmarks+icp", "rms": rms, "candidates": 1}
+        init, inliers = robust_umeyama(lg, lt)
+        t, rms = icp_similarity(moving, fixed, init, final_iterations,
+                                moving_landmarks=lg[inliers], fixed_landmarks=lt[inliers],
+                                moving_mesh=(gv, gf), fixed_mesh=(tv, tf), tol=1e-9)
+        return t, {"method": "landmarks+icp", "rms": rms, "candidates": 1,
+                   "landmarks": int(len(lg)), "landmark_inliers": int(inliers.sum())}
 
     def frame(points):
         mu = points.mean(0)
@@ -522,10 +551,15 @@ class FitConfig:
     steps; a fit's gradients are consistent and a few hundred steps at 0.003 / 0.005 converge
     without crumpling the closed lips and cavities (0.01 self-intersects there). lr_centroid and
     lr_offsets are relative to the template's bounding-box diagonal. Weights: silhouette,
-    normal, depth (reference terms), landmark (L_lmk against the target's landmarks when given,
-    else the template's), contour (L_op, reference refreshed every contour_refresh steps),
-    symmetry (soft loss through the mirror map) and chamfer (3D, mesh targets).
+    normal, depth (reference terms), landmark (L_lmk against the target's landmarks when it has
+    them, else the template's; None: ``DEFAULT_LANDMARK_WEIGHT`` with target landmarks,
+    detected or given, and 0 without), contour (L_op, reference refreshed every
+    contour_refresh steps), symmetry (soft loss through the mirror map), chamfer (3D, mesh
+    targets) and penetration (``hew.losses.PenetrationTerm``: surfaces near each other at
+    rest, the closed lips and the mouth cavity behind them, stay on their side; 0 turns it off).
     symmetrize: project J, W and centroids onto their mirror-symmetric part every step.
+    detect_landmarks: a mesh target without given landmarks gets MediaPipe's
+    (``hew.landmarks.detect_mesh``) for the alignment and L_lmk.
     """
 
     mode: str = "jw"
@@ -540,30 +574,38 @@ class FitConfig:
     silhouette: float = 1.0
     normal: float = 0.5
     depth: float = 0.0
-    landmark: float = 0.0
+    landmark: float | None = None
     contour: float = 0.0
     contour_refresh: int = 300
     symmetry: float = 0.0
     symmetrize: bool = False
     chamfer: float = 0.0
     chamfer_samples: int = 3000
+    penetration: float = 1.0
     elevation_range: tuple[float, float] = (-15.0, 40.0)
     azimuth_range: tuple[float, float] = (-180.0, 180.0)
     fov: float = 30.0
     decay_start: float = 0.7
     seed: int = 0
     device: str | None = None
+    detect_landmarks: bool = True
 
     def __post_init__(self):
         from hew.deform import MODES
+        from hew.settings import convert_fields
 
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name, value in convert_fields(FitConfig, values, FitError).items():
+            setattr(self, name, value)  # typed as declared ("1e-3" from a file is a number)
         if self.mode not in MODES:
             raise FitError(f"mode must be one of {MODES}, got {self.mode!r}")
         for name in ("steps", "views_per_step", "views", "resolution", "contour_refresh"):
             if int(getattr(self, name)) <= 0:
                 raise FitError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "silhouette", "normal",
-                     "depth", "landmark", "contour", "symmetry", "chamfer"):
+                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration"):
+            if name == "landmark" and self.landmark is None:
+                continue
             value = float(getattr(self, name))
             if not math.isfinite(value) or value < 0:
                 raise FitError(f"{name} must be a finite number >= 0, got {value}")
@@ -571,6 +613,13 @@ class FitConfig:
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v)
                 for k, v in dataclasses.asdict(self).items()}
+
+    def landmark_weight(self, target_landmarks: bool) -> float:
+        """L_lmk's weight: ``landmark`` when set, else the default for a target with (or
+        without) landmarks."""
+        if self.landmark is not None:
+            return float(self.landmark)
+        return DEFAULT_LANDMARK_WEIGHT if target_landmarks else 0.0
 
 
 @dataclass
@@ -641,7 +690,8 @@ def fit_views(
     weights = {"silhouette": cfg.silhouette, "normal": cfg.normal, "depth": cfg.depth}
     need_depth = cfg.depth > 0 and reference.depth is not None
     lmk = None
-    if cfg.landmark > 0:
+    landmark_weight = cfg.landmark_weight(target_landmarks is not None)
+    if landmark_weight > 0:
         lmk = L.LandmarkRegularizer(template, reference=target_landmarks, rows=landmark_rows,
                                     device=dev)
     contour = None
@@ -669,6 +719,10 @@ def fit_views(
         sample_faces, sample_bary = L.sample_surface(template.vertices, template.faces,
                                                      cfg.chamfer_samples, cfg.seed)
 
+    penetration = None
+    if cfg.penetration > 0:
+        penetration = L.PenetrationTerm(template.vertices, template.faces, device=dev)
+
     gen = torch.Generator().manual_seed(cfg.seed)
     k = min(cfg.views_per_step, len(reference))
     history: list[dict] = []
@@ -691,7 +745,7 @@ def fit_views(
         terms = L.multiview_loss(out, ref, weights)
         loss = terms.pop("total")
         if lmk is not None:
-            terms["landmark"] = cfg.landmark * lmk(verts)
+            terms["landmark"] = landmark_weight * lmk(verts)
         if contour is not None:
             terms["contour"] = cfg.contour * contour.loss(out["mask"], cams, reference.resolution,
                                                           step, verts)
@@ -701,6 +755,8 @@ def fit_views(
         if chamfer_target is not None:
             pts = L.surface_points(verts, template.faces, sample_faces, sample_bary)
             terms["chamfer"] = cfg.chamfer * L.chamfer_loss(pts, chamfer_target) / (diag * diag)
+        if penetration is not None:
+            terms["penetration"] = cfg.penetration * penetration(verts, step)
         if extra_loss is not None:
             terms["extra"] = extra_loss(step, out, cams)
         loss = sum(terms.values())
@@ -801,6 +857,34 @@ def _landmark_pairs(template, target_landmarks: dict | None):
     return np.asarray(rows), pos[keep]
 
 
+def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
+                            ) -> tuple[dict | None, dict]:
+    """MediaPipe's landmarks on a target mesh [V, 3] / [F, 3] (``hew.landmarks.detect_mesh``)
+    as ``fit_mesh``'s ``target_landmarks`` ({"ids", "positions"}: the surface landmarks 0..467
+    whose views agree, spread at most 10 % of the interocular distance; the iris points are
+    left out, they lie in the eyes, which many heads leave open), and what happened
+    ({"found", "landmarks", "views", "confidence", "seconds"}). Where no face is found (or
+    MediaPipe is not installed) it warns and returns (None, info): the fit aligns by moments +
+    ICP instead."""
+    import warnings
+
+    from hew import landmarks as LM
+
+    start = time.perf_counter()
+    try:
+        found = LM.detect_mesh(vertices, faces, what="target")
+    except (LM.NoFaceFound, LM.LandmarksUnavailable) as exc:
+        warnings.warn(f"{exc}. Aligning the target by moments + ICP instead, which can put the "
+                      "face on the back of the head: check preview.png", stacklevel=2)
+        return None, {"found": False, "reason": str(exc),
+                      "seconds": round(time.perf_counter() - start, 3)}
+    keep = (found.ids < 468) & ~(found.spread > 0.1 * found.interocular)
+    return ({"ids": found.ids[keep], "positions": found.positions[keep]},
+            {"found": True, "landmarks": int(keep.sum()), "views": found.views,
+             "views_tried": found.views_tried, "confidence": round(found.confidence, 4),
+             "seconds": round(time.perf_counter() - start, 3)})
+
+
 def fit_mesh(
     template,
     target_vertices: np.ndarray,
@@ -815,11 +899,16 @@ def fit_mesh(
     """Fit ``template`` to a target mesh of any topology, scale and placement.
 
     target_landmarks: optional {"ids": [L] MediaPipe ids, "positions": [L, 3] in the target's
-    frame} (used for the alignment and, with ``config.landmark`` > 0, as L_lmk's reference).
+    frame} (used for the alignment and as L_lmk's reference); without them, and with
+    ``config.detect_landmarks``, MediaPipe's are detected on the target
+    (:func:`detect_target_landmarks`; moments + ICP with a warning where no face is found).
     align=False takes the target as already in the template's frame. The result's
     ``alignment`` maps the target into the template frame, where the avatar lives."""
     cfg = config or FitConfig()
     tv, tf = check_target_mesh(target_vertices, target_faces)
+    detection = None
+    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
+        target_landmarks, detection = detect_target_landmarks(tv, tf)
     rows, lm_target = _landmark_pairs(template, target_landmarks)
     alignment, info = Similarity(), {"method": "none"}
     if align:
@@ -827,8 +916,16 @@ def fit_mesh(
         alignment, info = align_similarity(template.vertices, template.faces, tv, tf,
                                            template_landmarks=lm_template,
                                            target_landmarks=lm_target, rng=cfg.seed)
+    if detection is not None:
+        info["landmark_detection"] = detection
     aligned = alignment.apply(tv)
     lm_aligned = None if lm_target is None else alignment.apply(lm_target)
+    if detection is not None and lm_aligned is not None:
+        # L_lmk pulls towards the landmarks the aligned pairs agree on (a detection can
+        # misplace a few, and the template's and the target's faces differ)
+        r = np.linalg.norm(lm_aligned - template.landmark_positions()[rows], axis=1)
+        keep = r <= 3.0 * np.median(r)
+        rows, lm_aligned = rows[keep], lm_aligned[keep]
     dev = torch_device(cfg.device)
     cams = head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, cfg.seed,
                         cfg.elevation_range, cfg.azimuth_range, cfg.fov, device=dev)
@@ -1312,6 +1409,10 @@ def fit_metrics(template, vertices: np.ndarray, *, target: tuple | None = None,
                                      "template_mean_relative": float(err0.mean() / height)}
     if reference is not None:
         out["silhouette_iou"] = _silhouette_iou(template, v, reference)
+    if template.landmarks is not None:
+        from hew.landmarks import face_check_or_reason
+
+        out["face_check"] = face_check_or_reason(template, v)
     return out
 
 
@@ -1383,12 +1484,21 @@ def write_fit_outputs(result: FitResult, template, out: str | Path, *,
                       config: FitConfig | None = None, target: tuple | None = None,
                       true_landmarks: dict | None = None, turntable: bool = True,
                       force: bool = False, extra: dict | None = None,
-                      started: float | None = None) -> dict:
-    """Write the avatar and its reports into ``out`` (see the module notes) and return the
-    metrics dict (also written to ``metrics.json``). Refuses to overwrite a finished run
-    (``metrics.json`` present) unless ``force``."""
-    out = check_output_dir(out, force, "fit", FitError)
-    out.mkdir(parents=True, exist_ok=True)
+                      started: float | None = None,
+                      files: Callable[[Path], object] | None = None,
+                      inputs: Sequence[str | Path | None] = ()) -> dict:
+    """Write the avatar and its reports as a run in ``out`` (see the module notes; staged
+    beside it and renamed into place when complete, ``hew.outputs.RunFolder``) and return the
+    metrics dict (also written to ``metrics.json``). ``files(folder)`` writes further files
+    into the run (the demo's target). Refuses a finished run in ``out`` unless ``force``, and
+    ``inputs`` that lie in ``out``."""
+    with RunFolder(out, "fit", force=force, inputs=inputs, error=FitError) as run:
+        return _write_fit_files(result, template, run.path, config, target, true_landmarks,
+                                turntable, extra, started, files)
+
+
+def _write_fit_files(result: FitResult, template, out: Path, config, target, true_landmarks,
+                     turntable: bool, extra, started, files) -> dict:
     t0 = time.perf_counter()
     write_avatar(avatar_template(template, result.vertices), out)
     export_seconds = time.perf_counter() - t0
@@ -1417,5 +1527,8 @@ def write_fit_outputs(result: FitResult, template, out: str | Path, *,
         m["timings"]["total_seconds"] = time.perf_counter() - started
     if config is not None:
         write_config(out, config.to_json())
+    if files is not None:
+        files(out)
     write_metrics(out, m)
     return m
+

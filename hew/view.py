@@ -3,8 +3,8 @@ its wheel, so it works offline).
 
 A *source* is a run folder as ``hew demo`` / ``hew fit`` / ``hew generate`` write it
 (``avatar.glb`` or ``avatar.obj``, ``albedo.png``, ``landmarks.json``, ``parts.json``,
-``metrics.json``; a run still being written lacks ``metrics.json``, or lives in
-``<out>.partial``) or a bare mesh file (``.glb`` with its ``<stem>.landmarks.json`` and
+``metrics.json``; a run still being written lives in ``<out>.partial``, its ``hew_run.json``
+not yet "finished") or a bare mesh file (``.glb`` with its ``<stem>.landmarks.json`` and
 ``<stem>.parts.json`` beside it as ``hew template --out`` writes them, ``.obj``, or anything
 trimesh reads). Each source is loaded into a :class:`ViewMesh` on glTF vertices (split where the
 UVs are); the viewer shows them side by side, and the blendshape sliders deform them live by
@@ -36,9 +36,10 @@ __all__ = [
     "Viewer",
 ]
 
-FINISHED_MARKER = "metrics.json"
-"""``hew.outputs.FINISHED_MARKER`` (a test keeps them equal): not imported from there, because
-hew.outputs imports torch, seconds that ``hew view`` does not need to open."""
+FINISHED_MARKER = "hew_run.json"
+"""``hew.outputs.FINISHED_MARKER`` and ``PARTIAL_SUFFIX`` below (a test keeps them equal):
+not imported from there, because hew.outputs imports torch, seconds that ``hew view`` does not
+need to open."""
 
 PARTIAL_SUFFIX = ".partial"
 """A run being written lives in ``<out>.partial`` and is renamed to ``<out>`` at its end."""
@@ -85,7 +86,7 @@ class ViewMesh:
 
 @dataclasses.dataclass
 class RunProgress:
-    """What a run folder shows of its progress: finished (``metrics.json`` written), its newest
+    """What a run folder shows of its progress: finished (:func:`run_finished`), its newest
     preview image, and the loss terms of its newest checkpoint (a list of per-step dicts)."""
 
     folder: Path
@@ -255,8 +256,20 @@ def load_source(path: str | Path) -> ViewMesh:
                             f"{welded} vertices of {mesh_file.name}; it belongs to another mesh")
         mesh.landmarks = (ids, w)
     if folder is not None:
-        mesh.metrics = _side_json(folder / FINISHED_MARKER)
+        mesh.metrics = _side_json(folder / "metrics.json")
     return mesh
+
+
+def run_finished(folder: Path) -> bool:
+    """Whether a run folder is finished: its ``hew_run.json`` says so, or (a run written before
+    hew_run.json existed) it has none and has ``metrics.json``, written last then."""
+    try:
+        marker = json.loads((folder / FINISHED_MARKER).read_text())
+    except FileNotFoundError:
+        return (folder / "metrics.json").is_file()
+    except (OSError, ValueError):
+        return False  # being written
+    return isinstance(marker, dict) and marker.get("status") == "finished"
 
 
 def run_progress(folder: str | Path) -> RunProgress:
@@ -275,7 +288,7 @@ def run_progress(folder: str | Path) -> RunProgress:
             losses = list(load_checkpoint(checkpoints[-1]).get("history", []))
         except OutputError:
             losses = []  # being replaced right now: the next refresh reads it
-    return RunProgress(folder, (folder / FINISHED_MARKER).is_file(), preview, losses)
+    return RunProgress(folder, run_finished(folder), preview, losses)
 
 
 # ---- posing and the GLB sent to the client -------------------------------------------------

@@ -109,6 +109,20 @@ def test_fit_config_rejects_bad_options():
         fit.FitConfig(normal=-1.0)
 
 
+def test_fit_config_fields_take_their_declared_types():
+    """Values as a YAML file gives them (1e-3 is a string there) become the declared types;
+    what cannot be converted is refused naming the field, the value and the type."""
+    cfg = fit.FitConfig(lr_j="1e-3", steps="3e2", symmetrize="on", azimuth_range=[-90, "9e1"])
+    assert (cfg.lr_j, cfg.steps, cfg.symmetrize, cfg.azimuth_range) == \
+        (0.001, 300, True, (-90.0, 90.0))
+    assert type(cfg.lr_j) is float and type(cfg.steps) is int
+    with pytest.raises(fit.FitError, match=r"lr_w is 'fast' \(str\): expected a number"):
+        fit.FitConfig(lr_w="fast")
+    with pytest.raises(fit.FitError, match=r"views is 2\.5 \(float\): expected an integer"):
+        fit.FitConfig(views=2.5)
+
+
+
 def test_fit_to_a_known_deformation_converges(rng):
     """The sphere-like template fitted to a known smooth deformation of itself (target given in
     the template frame): relative chamfer from ~4 % to below 1 %, without self-intersections."""
@@ -372,3 +386,30 @@ def test_cli_warns_at_a_low_final_silhouette_iou(capsys, rng):
     assert f"warning: the avatar's silhouettes overlap the reference views by IoU {low:.2f}" in err
     _print_fit_summary({"silhouette_iou": float(rng.uniform(0.9, 1.0))}, "out")
     assert "warning" not in capsys.readouterr().err
+
+
+def test_short_demo_fit_keeps_the_closed_lips_apart(rng):
+    """The built-in head fitted to the demo character (in the template's frame) for a few
+    steps: without the penetration term the closed lips and the mouth cavity behind them press
+    through each other within 20 steps; with it (the default) they stay apart."""
+    from hew import metrics
+    from hew.demo import demo_character
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    character = demo_character(template)
+    target = character["template_frame"].apply(character["vertices"])
+    seed = int(rng.integers(1 << 16))
+    ratios = {}
+    for name, extra in (("off", {"penetration": 0.0}), ("default", {})):
+        cfg = fit.FitConfig(steps=20, resolution=64, views=16, symmetrize=True, seed=seed,
+                            **extra)
+        result = fit.fit_mesh(template, target, character["faces"], cfg, align=False,
+                              progress=False)
+        mask = metrics.self_intersecting_faces(result.vertices, template.faces)
+        ratios[name] = float(mask.mean())
+        if name == "off":
+            mouth = template.part_mask(["lips", "mouth_interior"])
+            assert mask[mouth].sum() > 0.8 * mask.sum()  # the case this test is about
+    assert ratios["off"] > 0.005, ratios
+    assert ratios["default"] < 0.001, ratios

@@ -39,10 +39,10 @@ def head_glb(tmp_path_factory) -> Path:
     return path
 
 
-def test_finished_marker_is_the_outputs_one():
-    from hew.outputs import FINISHED_MARKER
+def test_run_folder_names_are_the_outputs_ones():
+    from hew.outputs import FINISHED_MARKER, PARTIAL_SUFFIX
 
-    assert V.FINISHED_MARKER == FINISHED_MARKER
+    assert (V.FINISHED_MARKER, V.PARTIAL_SUFFIX) == (FINISHED_MARKER, PARTIAL_SUFFIX)
 
 
 def test_glb_source_poses_as_its_morph_targets(head_glb, rng):
@@ -129,11 +129,17 @@ def test_bad_sources_are_named(tmp_path, head_glb):
         V.load_source(run)
 
 
+def _marker(folder: Path, status: str) -> None:
+    """hew_run.json as hew.outputs.RunFolder writes it."""
+    (folder / "hew_run.json").write_text(json.dumps({"schema": "hew.run/1", "status": status}))
+
+
 def test_running_run_shows_newest_preview_and_losses(tmp_path, head_glb, rng):
     from hew.outputs import save_checkpoint
 
     partial = tmp_path / "out.partial"  # a run being written, renamed to out/ at its end
     (partial / "previews").mkdir(parents=True)
+    _marker(partial, "in progress")
     shutil.copy(head_glb, partial / "avatar.glb")
     for step in (250, 500):
         write_image(partial / "previews" / f"step_{step:06d}.png",
@@ -146,8 +152,10 @@ def test_running_run_shows_newest_preview_and_losses(tmp_path, head_glb, rng):
     assert progress.preview.name == "step_000500.png" and progress.losses == history
     mesh = V.load_source(tmp_path / "out")
     assert mesh.run_folder == partial and mesh.metrics is None
+    (partial / "metrics.json").write_text(json.dumps({"steps": 500}))
+    assert not V.run_progress(tmp_path / "out").finished  # metrics.json alone does not finish
+    _marker(partial, "finished")
     partial.rename(tmp_path / "out")
-    (tmp_path / "out" / "metrics.json").write_text(json.dumps({"steps": 500}))
     assert V.run_progress(tmp_path / "out").finished
     assert V.load_source(tmp_path / "out").metrics == {"steps": 500}
 
@@ -364,6 +372,7 @@ def test_viewer_refreshes_a_running_run(tmp_path, head_glb, rng):
 
     partial = tmp_path / "out.partial"
     (partial / "previews").mkdir(parents=True)
+    _marker(partial, "in progress")
     shutil.copy(head_glb, partial / "avatar.glb")
     viewer = V.Viewer([V.load_source(tmp_path / "out")], port=_free_port(),
                       refresh_seconds=0.1)
@@ -384,8 +393,9 @@ def test_viewer_refreshes_a_running_run(tmp_path, head_glb, rng):
         while "step 250" not in h["progress"].content and time.monotonic() < deadline:
             time.sleep(0.05)
         assert f"total {loss:.4g}" in h["progress"].content
+        (partial / "metrics.json").write_text(json.dumps({"steps": 250}))
+        _marker(partial, "finished")
         partial.rename(tmp_path / "out")
-        (tmp_path / "out" / "metrics.json").write_text(json.dumps({"steps": 250}))
         while not h["finished"] and time.monotonic() < deadline:
             time.sleep(0.05)
         while "| steps | 250 |" not in h["metrics"].content and time.monotonic() < deadline:
@@ -455,7 +465,7 @@ def test_url_names_the_port_bound_when_the_asked_one_is_taken(head_glb):
 
 
 def test_finished_run_opens_with_its_preview_and_metrics(tmp_path, head_glb, rng):
-    run = tmp_path / "demo"  # as hew demo leaves it: preview.png and metrics.json
+    run = tmp_path / "demo"  # as hew demo left it before hew_run.json: metrics.json last
     run.mkdir()
     shutil.copy(head_glb, run / "avatar.glb")
     write_image(run / "preview.png", rng.integers(0, 255, (8, 8, 3), dtype=np.uint8))
