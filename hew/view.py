@@ -198,7 +198,7 @@ def _side_json(path: Path) -> dict | None:
 
 
 def _run_mesh_file(folder: Path) -> Path | None:
-    for name in ("avatar.glb", "avatar.obj"):
+    for name in ("avatar.glb", "avatar.obj", "animation.glb"):  # the last: hew animate's
         if (folder / name).is_file():
             return folder / name
     return None
@@ -225,8 +225,8 @@ def load_source(path: str | Path) -> ViewMesh:
         folder = path
         mesh_file = _run_mesh_file(path)
         if mesh_file is None:
-            raise ViewError(f"{path} holds no avatar.glb or avatar.obj yet; give a finished or "
-                            "running hew run folder, or a mesh file")
+            raise ViewError(f"{path} holds no avatar.glb, avatar.obj or animation.glb yet; give "
+                            "a finished or running hew run folder, or a mesh file")
         landmarks_file, parts_file = path / "landmarks.json", path / "parts.json"
     else:
         mesh_file = path

@@ -116,7 +116,7 @@ def test_bad_sources_are_named(tmp_path, head_glb):
     with pytest.raises(V.ViewError, match="no run folder or mesh file at"):
         V.load_source(tmp_path / "nothing")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(V.ViewError, match="holds no avatar.glb or avatar.obj"):
+    with pytest.raises(V.ViewError, match="holds no avatar.glb, avatar.obj or animation.glb"):
         V.load_source(tmp_path / "empty")
     run = tmp_path / "run"
     run.mkdir()
@@ -406,36 +406,18 @@ def test_viewer_refreshes_a_running_run(tmp_path, head_glb, rng):
         viewer.stop()
 
 
-def _with_morph_animation(glb: Path, out: Path, times: np.ndarray, frames: np.ndarray) -> Path:
-    """``glb`` with a glTF animation of its morph weights appended (as hew animate writes)."""
-    import struct
-
-    from hew.io import read_glb
-
-    gltf, blob = read_glb(glb)
-    g = _GlbBuilder()
-    g.blob, g.views, g.accessors = bytearray(blob), gltf["bufferViews"], gltf["accessors"]
-    inp = g.accessor(times.astype(np.float32)[:, None], "SCALAR", target=None, bounds=True)
-    outp = g.accessor(frames.astype(np.float32).reshape(-1, 1), "SCALAR", target=None)
-    gltf["animations"] = [{"samplers": [{"input": inp, "output": outp}],
-                           "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}]}]
-    while len(g.blob) % 4:
-        g.blob.append(0)
-    gltf["buffers"] = [{"byteLength": len(g.blob)}]
-    js = json.dumps(gltf).encode()
-    js += b" " * ((4 - len(js) % 4) % 4)
-    out.write_bytes(struct.pack("<4sII", b"glTF", 2, 28 + len(js) + len(g.blob))
-                    + struct.pack("<I4s", len(js), b"JSON") + js
-                    + struct.pack("<I4s", len(g.blob), b"BIN\x00") + bytes(g.blob))
-    return out
-
-
 def test_a_loaded_animation_plays(head_glb, tmp_path, rng):
-    k = len(V.load_source(head_glb).blendshape_names)
+    from hew.io import GlbAnimation, write_glb
+
+    template = get_template("makehuman")
+    names = list(template.blendshapes)
     times = np.linspace(0.0, 1.0, 6)
-    frames = np.zeros((6, k))
-    frames[:, rng.choice(k, 2, replace=False)] = rng.uniform(0.2, 1.0, (6, 2))
-    mesh = V.load_source(_with_morph_animation(head_glb, tmp_path / "anim.glb", times, frames))
+    frames = np.zeros((6, len(names)))
+    frames[:, rng.choice(len(names), 2, replace=False)] = rng.uniform(0.2, 1.0, (6, 2))
+    run = tmp_path / "animated"  # as hew animate writes its run folder
+    run.mkdir()
+    write_glb(template, run / "animation.glb", animation=GlbAnimation(times, names, frames))
+    mesh = V.load_source(run)
     np.testing.assert_allclose(mesh.animation[1], frames, atol=1e-6)
     viewer = V.Viewer([mesh], port=_free_port())
     try:
