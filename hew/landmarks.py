@@ -131,6 +131,11 @@ def _detectors(min_confidence: float):
             _DETECTORS["mesh"] = mp.solutions.face_mesh.FaceMesh(
                 static_image_mode=True, refine_landmarks=True, max_num_faces=1,
                 min_detection_confidence=0.05)
+            # the graphs open their inference calculators (and log it from their own
+            # threads) on the first frame: run one here, where that log is held back
+            blank = np.full((64, 64, 3), 128, np.uint8)
+            for graph in (_DETECTORS["detector"], _DETECTORS["mesh"]):
+                _process(graph, blank)
     return _DETECTORS["detector"], _DETECTORS["mesh"]
 
 
