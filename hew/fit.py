@@ -1425,10 +1425,14 @@ def fit_warnings(metrics: dict) -> list[str]:
     """What a user must hear about a finished fit's ``metrics`` (empty when it looks right)."""
     iou = metrics.get("silhouette_iou")
     if iou is not None and iou < LOW_SILHOUETTE_IOU:
+        # a mesh target (it has a chamfer) has no cameras to check: its views are ours
+        advice = ("the target may hold more than a head (shoulders, a bust's base, a body): "
+                  "cut it below the chin and neck, check the placement in alignment.json, or "
+                  "run more --steps" if "chamfer" in metrics else
+                  "check the cameras (convention, world_to_camera vs camera_to_world, "
+                  "intrinsics in pixels) and the masks, or run more --steps")
         return [f"the avatar's silhouettes overlap the reference views by IoU {iou:.2f} only "
-                f"(a fit reaches {LOW_SILHOUETTE_IOU} or more): check the cameras (convention, "
-                "world_to_camera vs camera_to_world, intrinsics in pixels) and the masks, or "
-                "run more --steps"]
+                f"(a fit reaches {LOW_SILHOUETTE_IOU} or more): {advice}"]
     return []
 
 

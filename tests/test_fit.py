@@ -384,6 +384,10 @@ def test_cli_warns_at_a_low_final_silhouette_iou(capsys, rng):
     _print_fit_summary({"silhouette_iou": low}, "out")
     err = capsys.readouterr().err
     assert f"warning: the avatar's silhouettes overlap the reference views by IoU {low:.2f}" in err
+    assert "check the cameras" in err
+    # a mesh target (it has a chamfer) has no cameras: the advice is about the mesh
+    (warning,) = fit.fit_warnings({"silhouette_iou": low, "chamfer": {"relative": 0.01}})
+    assert "more than a head" in warning and "cameras" not in warning, warning
     _print_fit_summary({"silhouette_iou": float(rng.uniform(0.9, 1.0))}, "out")
     assert "warning" not in capsys.readouterr().err
 
