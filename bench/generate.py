@@ -67,7 +67,7 @@ from hew.templates import get_template  # noqa: E402
 _OFF = {"cuda_graphs": False, "compile": False, "compile_vae": False, "channels_last": False}
 VARIANTS = {  # name: SDSConfig options
     "default": {},  # SDSConfig's defaults: on CUDA, compiled + graphed + channels_last
-    # the defaults with the VAE encoder's group norms as Inductor lowers them (session 5's)
+    # the defaults with the VAE encoder's group norms as Inductor lowers them (as of a470547)
     "default_no_gn": {"vae_group_norm_nhwc": False},
     "eager": _OFF,
     "channels_last": {**_OFF, "channels_last": True},
