@@ -429,6 +429,13 @@ def _fit_config(args: argparse.Namespace):
                      detect_landmarks=not args.no_detect_landmarks)
 
 
+def _face_check_rows(metrics: dict) -> list[str]:
+    """The summary line of a run's face check (fit and text runs alike), or none."""
+    if metrics.get("face_check") is None:
+        return []
+    return [f"face check         {_face_check_text(metrics['face_check'])}"]
+
+
 def _print_fit_summary(metrics: dict, out: str) -> None:
     rows = []
     si = metrics.get("self_intersection", {})
@@ -444,8 +451,7 @@ def _print_fit_summary(metrics: dict, out: str) -> None:
     if e:
         rows.append(f"landmark error     {100 * e['mean_relative']:.2f} % of the head height "
                     f"(template: {100 * e['template_mean_relative']:.2f} %)")
-    if metrics.get("face_check") is not None:
-        rows.append(f"face check         {_face_check_text(metrics['face_check'])}")
+    rows += _face_check_rows(metrics)
     t = metrics.get("timings", {})
     if "total_seconds" in t:
         rows.append(f"wall time          {t['total_seconds']:.1f} s")
@@ -610,6 +616,7 @@ def _print_generate_summary(metrics: dict, out) -> None:
     if d:
         rows.append(f"landmark drift     {100 * d['mean_relative']:.2f} % of the bounding-box "
                     "diagonal (mean)")
+    rows += _face_check_rows(metrics)
     t = metrics["timings"]
     rows.append(f"iterations         {metrics['steps']}  ({t['iteration_ms']:.1f} ms each: "
                 f"guidance {t['guidance_ms_per_iteration']:.1f}, engine "

@@ -1173,6 +1173,15 @@ class AvatarPipeline:
                                  self.template.landmarks.barycentric[on])
             m["landmark_drift"] = {k: d[k] for k in ("mean", "rms", "max", "mean_relative",
                                                      "max_relative")}
+        metrics_s = time.perf_counter() - t0
+        face_check_s = None
+        if self.template.landmarks is not None:
+            from hew.landmarks import face_check_or_reason
+
+            # renders + MediaPipe, as every fit's metrics hold it; timed apart (its cost shows)
+            t0 = time.perf_counter()
+            m["face_check"] = face_check_or_reason(self.template, v)
+            face_check_s = time.perf_counter() - t0
         m["final_losses"] = _final_losses(self.history)
         steps = max(self.timing["steps"], 1)
         m["timings"] = {
@@ -1182,7 +1191,7 @@ class AvatarPipeline:
             "engine_ms_per_iteration": 1e3 * self.timing["engine"] / steps,
             "split_synchronized": bool(cfg.profile or self.device.type == "cpu"),
             "export_seconds": export_s, "preview_seconds": preview_s,
-            "metrics_seconds": time.perf_counter() - t0,
+            "metrics_seconds": metrics_s, "face_check_seconds": face_check_s,
         }
         m["device"] = str(self.device)
         outputs.write_config(out, cfg.to_dict())

@@ -104,6 +104,38 @@ def test_generate_writes_every_output(generated, template):
     assert main(args) == 1
 
 
+FACE_CHECK_KEYS = {"face_found", "resolution", "views", "error"}  # as hew eval documents them
+
+
+@pytest.mark.parametrize("mediapipe", [True, False], ids=["mediapipe", "no_mediapipe"])
+def test_text_run_metrics_and_summary_hold_the_face_check(tiny_models, tmp_path, capsys,
+                                                          monkeypatch, mediapipe):
+    """`hew generate`'s metrics.json holds the face check of the avatar (as a fit's does), and
+    the summary prints its line; without MediaPipe it reads n/a, the run still succeeds."""
+    from hew import landmarks as LM
+    from hew.cli import main
+
+    if not mediapipe:
+        def missing(*args, **kwargs):
+            raise LM.LandmarksUnavailable("mediapipe is not installed")
+        monkeypatch.setattr(LM, "face_check", missing)
+    out = tmp_path / "goblin"
+    assert main(["generate", "a goblin", "--out", str(out), *model_flags(tiny_models),
+                 *small_flags(1), "--no-turntable"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    printed = capsys.readouterr().out
+    line = [row for row in printed.splitlines() if row.startswith("face check")]
+    assert len(line) == 1, printed
+    if mediapipe:
+        assert set(m["face_check"]) == FACE_CHECK_KEYS
+        assert [v["azimuth"] for v in m["face_check"]["views"]] == [0.0, 45.0, -45.0]
+        assert "landmark error / interocular" in line[0] and "+45°" in line[0], line
+        assert m["timings"]["face_check_seconds"] > 0
+    else:
+        assert m["face_check"]["face_found"] is None and "unavailable" in m["face_check"]
+        assert "n/a (mediapipe is not installed)" in line[0], line
+
+
 def _vector_field(avatar_dir) -> np.ndarray:
     _, start, _ = P.load_avatar(avatar_dir)
     return (start["w"][:, :, None] * start["j"]).numpy()
