@@ -416,30 +416,47 @@ def landmark_condition(template, vertices: torch.Tensor, cameras, rast: torch.Te
 
 
 @torch.no_grad()
-def uv_region_mask(template, faces: np.ndarray, size: int, dilate: int = 2,
-                   device=None) -> torch.Tensor:
-    """Texels [size, size, 1] float (1 inside) of the albedo map that the UV triangles of
-    ``faces`` (a bool [F] mask or face indices) cover, grown by ``dilate`` texels so bilinear
-    lookups at the region's edge stay inside."""
-    from hew import render
+def uv_region_mask(template, faces: np.ndarray, size: int, device=None) -> torch.Tensor:
+    """Texels [size, size, 1] float (1 inside) of the albedo map that a bilinear lookup
+    anywhere in the UV triangles of ``faces`` (a bool [F] mask or face indices) reads, and no
+    others: the texels whose centre lies within one texel (per axis) of a triangle.
 
+    Texel centres covered by the triangles grown by a fixed number of texels would miss the
+    taps of slivers that cover no centre (a seam of unpainted texels at the region's border)
+    and, grown by 2, reach the UV centres of ~15 % of the other faces next to a small part."""
     if template.uv is None:
         raise GenerateError(f"template {template.name!r} has no UVs: it cannot be textured")
     faces = np.asarray(faces)
     sel = np.flatnonzero(faces) if faces.dtype == bool else faces.astype(np.int64)
-    uv = torch.as_tensor(template.uv, dtype=torch.float32, device=device)
     # texel (i, j) has its centre at uv ((j + .5) / W, 1 - (i + .5) / H) (v up, as
-    # hew.render.texture samples); the rasterizer's pixel (j, i) at ndc ((2j + 1) / W - 1,
-    # 1 - (2i + 1) / H): x = 2u - 1, y = 2v - 1.
-    pos = torch.stack([2 * uv[:, 0] - 1, 2 * uv[:, 1] - 1, torch.zeros_like(uv[:, 0]),
-                       torch.ones_like(uv[:, 0])], dim=-1)[None].contiguous()
-    tri = torch.as_tensor(template.uv_faces[sel], dtype=torch.int32, device=device)
-    mask = render.coverage(render.rasterize(pos, tri, size))[0]
-    if dilate > 0:
-        k = 2 * dilate + 1
-        mask = torch.nn.functional.max_pool2d(mask.permute(2, 0, 1)[None], k, 1, dilate)[0]
-        mask = mask.permute(1, 2, 0)
-    return mask.contiguous()
+    # hew.render.texture samples): in texel units x = u W, y = (1 - v) H, centre (j + .5, i + .5)
+    uv = np.asarray(template.uv, np.float64)[template.uv_faces[sel]]  # [P, 3, 2]
+    tri = np.stack([uv[..., 0] * size, (1.0 - uv[..., 1]) * size], -1)
+    # a lookup at x reads the columns j with |j + .5 - x| <= 1: candidates from each
+    # triangle's bounding box grown by one texel
+    lo = np.ceil(tri.min(1) - 1.5).astype(np.int64)
+    hi = np.floor(tri.max(1) + 0.5).astype(np.int64)
+    n = np.maximum(hi - lo + 1, 0)  # [P, 2] columns, rows
+    count = n[:, 0] * n[:, 1]
+    owner = np.repeat(np.arange(len(tri)), count)
+    k = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
+    j = lo[owner, 0] + k % n[owner, 0]
+    i = lo[owner, 1] + k // n[owner, 0]
+    centre = np.stack([j + 0.5, i + 0.5], -1)
+    # separating axes of a triangle and the square of half-side 1 around a centre: the two
+    # axes hold by the candidates' choice; the three edge normals remain
+    t = tri[owner]  # [N, 3, 2]
+    touch = np.ones(len(owner), bool)
+    for e in range(3):
+        d = t[:, (e + 1) % 3] - t[:, e]
+        normal = np.stack([-d[:, 1], d[:, 0]], -1)
+        proj = np.einsum("nkd,nd->nk", t, normal)
+        c = np.einsum("nd,nd->n", centre, normal)
+        r = np.abs(normal).sum(-1) * (1.0 + 1e-6)  # a hair wider: the closed square, rounding
+        touch &= (c - r <= proj.max(1)) & (c + r >= proj.min(1))
+    mask = np.zeros((size, size, 1), np.float32)
+    mask[i[touch] % size, j[touch] % size, 0] = 1.0  # taps past an edge wrap, as renders sample
+    return torch.from_numpy(mask).to(device)
 
 
 # --------------------------------------------------------------------------------------------

@@ -337,8 +337,8 @@ def test_template_texture_init_renders_on_its_faces(template):
 def _far_in_uv(template, faces: np.ndarray, texels: float, size: int) -> np.ndarray:
     """[F] bool: faces whose UV centroid lies more than ``texels`` texels of a ``size``² map
     from every point of the UV triangles of ``faces`` (sampled densely): the texels a part edit
-    may touch (its triangles grown by uv_region_mask's dilation and the bilinear taps) end
-    nearer."""
+    may touch (uv_region_mask's texels within one texel of its triangles, read at the centroid's
+    texel) end nearer."""
     from scipy.spatial import cKDTree
 
     a, b = np.meshgrid(np.linspace(0, 1, 12), np.linspace(0, 1, 12))
@@ -348,6 +348,45 @@ def _far_in_uv(template, faces: np.ndarray, texels: float, size: int) -> np.ndar
     points = np.einsum("sk,pkd->psd", bary, corners).reshape(-1, 2)
     centroids = template.uv[template.uv_faces].mean(1)
     return cKDTree(points).query(centroids)[0] > texels / size
+
+
+def _bilinear_taps(uv: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns [N, 4] of the texels a wrapped bilinear lookup at ``uv`` [N, 2] reads
+    (texel (i, j) centred at ((j + .5) / size, 1 - (i + .5) / size), as hew.render.texture)."""
+    j0 = np.floor(uv[:, 0] * size - 0.5).astype(np.int64)
+    i0 = np.floor((1 - uv[:, 1]) * size - 0.5).astype(np.int64)
+    rows = np.stack([i0, i0, i0 + 1, i0 + 1], 1) % size
+    cols = np.stack([j0, j0 + 1, j0, j0 + 1], 1) % size
+    return rows, cols
+
+
+@pytest.mark.parametrize("size", [32, 128])
+def test_uv_region_mask_holds_every_texel_a_lookup_in_the_part_reads(template, rng, size):
+    """Random points in every part's UV triangles: each of their four bilinear taps is in the
+    part's region (no seam of unpainted texels at its border, slivers included)."""
+    uv = template.uv[template.uv_faces]
+    for name in template.part_names:
+        part = np.flatnonzero(template.part_mask(name))
+        if len(part) == 0:
+            continue
+        region = P.uv_region_mask(template, part, size)[..., 0].numpy() > 0
+        bary = rng.dirichlet(np.ones(3), size=(len(part), 8))  # [P, 8, 3]
+        points = np.einsum("psk,pkd->psd", bary, uv[part]).reshape(-1, 2)
+        rows, cols = _bilinear_taps(points, size)
+        assert region[rows, cols].all(), (name, size, int((~region[rows, cols]).sum()))
+
+
+def test_uv_region_mask_spills_little_onto_other_parts(template):
+    """The nose's region of a 128² map reaches the UV-centroid texels of few other faces (its
+    triangles' texels and one texel around them: 6.4 %; grown by 2 texels it was 14.9 %)."""
+    size = 128
+    nose = template.part_mask("nose")
+    region = P.uv_region_mask(template, nose, size)[..., 0].numpy() > 0
+    centroids = template.uv[template.uv_faces[~nose]].mean(1)
+    col = np.clip(np.floor(centroids[:, 0] * size), 0, size - 1).astype(np.int64)
+    row = np.clip(np.floor((1 - centroids[:, 1]) * size), 0, size - 1).astype(np.int64)
+    spill = region[row, col].mean()
+    assert 0.0 < spill < 0.08, spill
 
 
 def test_texture_parts_lands_on_the_parts_in_the_exports(painted_lips, template, tmp_path,
@@ -366,13 +405,19 @@ def test_texture_parts_lands_on_the_parts_in_the_exports(painted_lips, template,
     assert main(["texture", str(src), "--prompt", "a blue nose", "--parts", "nose",
                  "--out", str(out), *PAINT_FLAGS]) == 0
     nose = template.part_mask("nose")
-    far = _far_in_uv(template, nose, 4.0, 128)
+    # a texel the edit may change lies within one texel per axis of the nose's triangles
+    # (sqrt 2), and a face's centroid reads the texel within sqrt(.5) of it: 2.5 texels
+    far = _far_in_uv(template, nose, 2.5, 128)
     assert far.mean() > 0.5
     for name in ("avatar.obj", "avatar.glb"):
         before = face_colours(src / name, verts, template.faces)
         after = face_colours(out / name, verts, template.faces)
         assert _coloured(after, BLUE)[nose].mean() > 0.5, name
         np.testing.assert_array_equal(after[far], before[far], err_msg=name)
+        spill = (after != before).any(1)[~nose].mean()
+        print(f"{name}: non-nose faces changed {100 * spill:.2f} %, nose faces blue "
+              f"{100 * _coloured(after, BLUE)[nose].mean():.1f} %")
+        assert spill < 0.08, (name, spill)
     assert read_image(out / "albedo.png").shape[:2] == (128, 128)
 
 
