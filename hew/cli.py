@@ -695,6 +695,35 @@ def _run_texture(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- hew batch -------------------------------------------------------------------------------
+
+
+@_command("batch", "Many runs at once on Ray: a jobs file of generate / fit / edit / texture.")
+def _add_batch(p: argparse.ArgumentParser) -> None:
+    p.add_argument("jobs", metavar="JOBS",
+                   help="a .yaml list, .csv (header: kind,name,OPTION,...) or .jsonl of jobs, "
+                   "each {kind: generate|fit|edit|texture, name: FOLDER, OPTION: VALUE, ...} "
+                   "with the single command's options (true for a flag)")
+    p.add_argument("--out", required=True, help="folder of the runs (DIR/<name>), logs/ and "
+                   "summary.csv / summary.json")
+    p.add_argument("--address", help="an existing Ray cluster (default: start a local one)")
+    p.add_argument("--num-cpus", type=int, help="CPUs of the local cluster (jobs at once "
+                   "without GPUs; default: this machine's, at most 8)")
+    p.add_argument("--jobs-per-gpu", type=int, default=1, help="jobs sharing a GPU (1)")
+    p.add_argument("--retries", type=int, default=1,
+                   help="more attempts for a job whose worker crashed (1); a bad input is "
+                   "reported at once")
+    p.add_argument("--force", action="store_true", help="rerun finished jobs too")
+    p.add_argument("--ray-temp-dir", help="Ray's session folder (default: Ray's, /tmp/ray)")
+    p.set_defaults(run=_run_batch)
+
+
+def _run_batch(args: argparse.Namespace) -> int:
+    from hew.batch import main_batch
+
+    return main_batch(args)
+
+
 # ---- hew animate -----------------------------------------------------------------------------
 
 

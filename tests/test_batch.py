@@ -1,0 +1,185 @@
+"""hew batch: jobs files read and checked against the single commands' options, and a local Ray
+cluster of 2 CPUs running tiny fits whose run folders equal the single command's, a bad mesh
+reported at the end with a non-zero exit, and a rerun skipping the finished jobs."""
+
+import csv
+import json
+import os
+import tempfile
+
+import numpy as np
+import pytest
+import trimesh
+
+from hew import batch
+from hew.cli import main
+from hew.io import read_obj
+
+pytest.importorskip("ray", reason="hew batch needs the batch extra (pip install -e .[batch])")
+
+FIT = {"steps": 3, "resolution": 24, "views_per_step": 2, "no_turntable": True,
+       "no_detect_landmarks": True}
+
+
+def _scene(tmp_path, rng):
+    """A small template and two scans of it, moved and stretched (random, seeded per test)."""
+    s = trimesh.creation.icosphere(1)
+    v, f = np.asarray(s.vertices) * [1.0, 1.4, 0.8], np.asarray(s.faces)
+    trimesh.Trimesh(v, f, process=False).export(tmp_path / "template.obj")
+    scans = []
+    for i in range(2):
+        scan = tmp_path / f"scan_{i}.ply"
+        moved = v * rng.uniform(0.85, 1.15, 3) * rng.uniform(2, 4) + rng.normal(size=3)
+        trimesh.Trimesh(moved, f, process=False).export(scan)
+        scans.append(str(scan))
+    trimesh.PointCloud(v).export(tmp_path / "cloud.ply")  # not a mesh: the failing job
+    return str(tmp_path / "template.obj"), scans, str(tmp_path / "cloud.ply")
+
+
+def _fit_argv(options: dict) -> list[str]:
+    argv = []
+    for key, value in options.items():
+        flag = "--" + key.replace("_", "-")
+        argv += [flag] if value is True else [flag, str(value)]
+    return argv
+
+
+def _comparable(run) -> dict:
+    m = json.loads((run / "metrics.json").read_text())
+    m.pop("timings")
+    return m
+
+
+@pytest.fixture
+def ray_temp():
+    # Ray's unix sockets must fit in 107 bytes: a short folder of this test's own
+    path = tempfile.mkdtemp(prefix="hewray", dir="/tmp")
+    yield path
+    import ray
+
+    assert not ray.is_initialized()
+    import shutil
+
+    shutil.rmtree(path, ignore_errors=True)
+
+
+def _ray_processes(temp: str) -> list[int]:
+    """Ids of the processes whose command line names Ray's session folder ``temp``."""
+    found = []
+    for pid in os.listdir("/proc"):
+        try:
+            if pid.isdigit() and temp.encode() in open(f"/proc/{pid}/cmdline", "rb").read():
+                found.append(int(pid))
+        except OSError:
+            pass
+    return found
+
+
+def test_batch_of_fits_equals_the_single_commands_and_reports_a_bad_mesh(
+        tmp_path, rng, capsys, ray_temp):
+    template, scans, cloud = _scene(tmp_path, rng)
+    seeds = [int(s) for s in rng.integers(0, 1000, 2)]
+    singles = []
+    for i, scan in enumerate(scans):
+        single = tmp_path / f"single_{i}"
+        argv = ["fit", "--target", scan, "--template", template, "--seed", str(seeds[i]),
+                *_fit_argv(FIT), "--out", str(single), "--quiet"]
+        assert main(argv) == 0
+        singles.append(single)
+    jobs = tmp_path / "jobs.jsonl"
+    lines = [{"kind": "fit", "name": f"scan_{i}", "target": scan, "template": template,
+              "seed": seeds[i], **FIT} for i, scan in enumerate(scans)]
+    lines.insert(1, {"kind": "fit", "name": "cloud", "target": cloud, "template": template,
+                     **FIT})
+    jobs.write_text("\n".join(json.dumps(line) for line in lines) + "\n")
+    out = tmp_path / "batch"
+    args = ["batch", str(jobs), "--out", str(out), "--num-cpus", "2", "--ray-temp-dir",
+            ray_temp]
+    capsys.readouterr()
+    assert main(args) == 1  # the point cloud fails; the two fits finish all the same
+    captured = capsys.readouterr()
+    assert "cloud: failed:" in captured.out and "is a point cloud" in captured.out
+    assert "1 job(s) failed: cloud" in captured.err and "Traceback" not in captured.err
+    summary = {r["job"]: r for r in json.loads((out / "summary.json").read_text())}
+    assert [summary[n]["status"] for n in ("scan_0", "cloud", "scan_1")] == \
+        ["finished", "failed", "finished"]
+    assert "is a point cloud" in summary["cloud"]["error"]
+    assert summary["cloud"]["attempts"] == 1  # a bad input is not retried
+    for i, single in enumerate(singles):
+        run = out / f"scan_{i}"
+        assert (run / "hew_run.json").is_file() and not (out / f"scan_{i}.partial").exists()
+        assert sorted(p.name for p in run.iterdir()) == sorted(p.name for p in single.iterdir())
+        assert _comparable(run) == _comparable(single)
+        np.testing.assert_array_equal(read_obj(run / "avatar.obj")["vertices"],
+                                      read_obj(single / "avatar.obj")["vertices"])
+        assert summary[f"scan_{i}"]["chamfer_relative"] == \
+            _comparable(single)["chamfer"]["relative"]
+        assert summary[f"scan_{i}"]["device"].endswith(":cpu")
+    assert not (out / "cloud").exists()
+    assert _ray_processes(ray_temp) == []
+
+    # a rerun skips the finished runs (untouched) and tries the failing one again
+    mtime = (out / "scan_0" / "hew_run.json").stat().st_mtime_ns
+    assert main(args) == 1
+    text = capsys.readouterr().out
+    assert "scan_0: skipped" in text and "scan_1: skipped" in text and "cloud: failed" in text
+    assert (out / "scan_0" / "hew_run.json").stat().st_mtime_ns == mtime
+    with open(out / "summary.csv", newline="") as fh:
+        rows = {r["job"]: r for r in csv.DictReader(fh)}
+    assert [rows[n]["status"] for n in ("scan_0", "cloud", "scan_1")] == \
+        ["skipped", "failed", "skipped"]
+    assert float(rows["scan_1"]["chamfer_relative"]) == \
+        pytest.approx(_comparable(singles[1])["chamfer"]["relative"])
+    assert _ray_processes(ray_temp) == []
+
+
+def test_jobs_files_in_yaml_csv_and_jsonl_read_alike(tmp_path, rng):
+    steps, seed = (int(x) for x in rng.integers(1, 500, 2))
+    (tmp_path / "jobs.yaml").write_text(
+        f"- {{kind: fit, name: a, target: scan.ply, steps: {steps}, seed: {seed}, "
+        "no_turntable: true}\n- {kind: generate, prompt: a goblin, set: [lr_j=0.02, "
+        "sds_config.guidance_scale=50]}\n")
+    (tmp_path / "jobs.csv").write_text(
+        f"kind,name,target,steps,seed,no-turntable,prompt,set\nfit,a,scan.ply,{steps},{seed},"
+        "true,,\ngenerate,,,,,,a goblin,\"[lr_j=0.02, sds_config.guidance_scale=50]\"\n")
+    (tmp_path / "jobs.jsonl").write_text(
+        json.dumps({"kind": "fit", "name": "a", "target": "scan.ply", "steps": steps,
+                    "seed": seed, "no_turntable": True}) + "\n\n"
+        + json.dumps({"kind": "generate", "prompt": "a goblin",
+                      "set": ["lr_j=0.02", "sds_config.guidance_scale=50"]}) + "\n")
+    read = {s: batch.read_jobs(tmp_path / f"jobs.{s}") for s in ("yaml", "csv", "jsonl")}
+    argvs = {s: [batch.job_argv(j, tmp_path / "o" / j.name) for j in jobs]
+             for s, jobs in read.items()}
+    assert argvs["yaml"] == argvs["csv"] == argvs["jsonl"]
+    assert [j.name for j in read["yaml"]] == ["a", "job_002"]
+    assert "--name" not in argvs["yaml"][0]  # the name is the run folder, not an option
+    assert argvs["yaml"][0][argvs["yaml"][0].index("--steps") + 1] == str(steps)
+    assert argvs["yaml"][1][:2] == ["generate", "a goblin"]
+    assert argvs["yaml"][1].count("--set") == 2
+
+
+@pytest.mark.parametrize("case,line,words", [
+    ("kind", {"kind": "paint"}, "give one of generate, fit, edit, texture"),
+    ("option", {"kind": "fit", "target": "x.ply", "stepz": 3}, "unrecognized arguments"),
+    ("value", {"kind": "fit", "target": "x.ply", "steps": "many"}, "invalid int value"),
+    ("reserved", {"kind": "fit", "target": "x.ply", "out": "elsewhere"}, "set by hew batch"),
+    ("name", {"kind": "fit", "target": "x.ply", "name": "../up"}, "not a plain folder name"),
+    ("row", ["fit"], "a job must be a mapping"),
+])
+def test_bad_jobs_are_refused_before_ray_starts(tmp_path, case, line, words):
+    jobs = tmp_path / "jobs.jsonl"
+    jobs.write_text(json.dumps({"kind": "fit", "target": "y.ply"}) + "\n" + json.dumps(line))
+    with pytest.raises(batch.BatchError, match="jobs.jsonl, line 2") as info:
+        batch.read_jobs(jobs)
+    assert words in str(info.value)
+
+
+def test_duplicate_names_and_empty_files_are_refused(tmp_path):
+    jobs = tmp_path / "jobs.yaml"
+    jobs.write_text("- {kind: fit, name: a, target: x.ply}\n- {kind: fit, name: a, "
+                    "target: y.ply}\n")
+    with pytest.raises(batch.BatchError, match="job 2: name 'a' is used by an earlier job"):
+        batch.read_jobs(jobs)
+    jobs.write_text("[]\n")
+    with pytest.raises(batch.BatchError, match="holds no jobs"):
+        batch.read_jobs(jobs)
