@@ -5,7 +5,11 @@ reported at the end with a non-zero exit, and a rerun skipping the finished jobs
 import csv
 import json
 import os
+import shutil
+import signal
 import tempfile
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -58,21 +62,42 @@ def ray_temp():
     import ray
 
     assert not ray.is_initialized()
-    import shutil
-
     shutil.rmtree(path, ignore_errors=True)
 
 
-def _ray_processes(temp: str) -> list[int]:
-    """Ids of the processes whose command line names Ray's session folder ``temp``."""
-    found = []
-    for pid in os.listdir("/proc"):
+def _descendants(pid: int) -> list[int]:
+    """Live (not zombie) processes below ``pid``: the local Ray cluster's, while it runs."""
+    parent = {}
+    for entry in filter(str.isdigit, os.listdir("/proc")):
         try:
-            if pid.isdigit() and temp.encode() in open(f"/proc/{pid}/cmdline", "rb").read():
-                found.append(int(pid))
-        except OSError:
-            pass
+            stat = open(f"/proc/{entry}/stat").read().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if stat[0] != "Z":
+            parent[int(entry)] = int(stat[1])
+    found, frontier = [], {pid}
+    while frontier:
+        frontier = {p for p, pp in parent.items() if pp in frontier}
+        found += sorted(frontier)
     return found
+
+
+def _kill_the_worker_writing(log: str, out, killed: list) -> None:
+    """SIGKILL the Ray worker that holds ``log`` open (its job under way), once; records
+    (pid, whether the job's run folder existed then)."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not killed:
+        for pid in _descendants(os.getpid()):
+            try:
+                fds = os.listdir(f"/proc/{pid}/fd")
+                if any(os.readlink(f"/proc/{pid}/fd/{fd}") == log for fd in fds):
+                    done = out.exists()
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append((pid, done))
+                    return
+            except OSError:
+                continue
+        time.sleep(0.02)
 
 
 def test_batch_of_fits_equals_the_single_commands_and_reports_a_bad_mesh(
@@ -96,7 +121,14 @@ def test_batch_of_fits_equals_the_single_commands_and_reports_a_bad_mesh(
     args = ["batch", str(jobs), "--out", str(out), "--num-cpus", "2", "--ray-temp-dir",
             ray_temp]
     capsys.readouterr()
+    # the worker running scan_0 is killed mid-job: the job is retried and loses nothing
+    killed: list = []
+    killer = threading.Thread(target=_kill_the_worker_writing,
+                              args=(str(out / "logs" / "scan_0.log"), out / "scan_0", killed))
+    killer.start()
     assert main(args) == 1  # the point cloud fails; the two fits finish all the same
+    killer.join()
+    assert killed and killed[0][1] is False, killed  # killed before its run was finished
     captured = capsys.readouterr()
     assert "cloud: failed:" in captured.out and "is a point cloud" in captured.out
     assert "1 job(s) failed: cloud" in captured.err and "Traceback" not in captured.err
@@ -105,6 +137,7 @@ def test_batch_of_fits_equals_the_single_commands_and_reports_a_bad_mesh(
         ["finished", "failed", "finished"]
     assert "is a point cloud" in summary["cloud"]["error"]
     assert summary["cloud"]["attempts"] == 1  # a bad input is not retried
+    assert summary["scan_0"]["attempts"] == 2 and "scan_0: crashed" in captured.out
     for i, single in enumerate(singles):
         run = out / f"scan_{i}"
         assert (run / "hew_run.json").is_file() and not (out / f"scan_{i}.partial").exists()
@@ -116,7 +149,7 @@ def test_batch_of_fits_equals_the_single_commands_and_reports_a_bad_mesh(
             _comparable(single)["chamfer"]["relative"]
         assert summary[f"scan_{i}"]["device"].endswith(":cpu")
     assert not (out / "cloud").exists()
-    assert _ray_processes(ray_temp) == []
+    assert _descendants(os.getpid()) == []  # Ray's processes ended with the batch
 
     # a rerun skips the finished runs (untouched) and tries the failing one again
     mtime = (out / "scan_0" / "hew_run.json").stat().st_mtime_ns
@@ -130,7 +163,7 @@ def test_batch_of_fits_equals_the_single_commands_and_reports_a_bad_mesh(
         ["skipped", "failed", "skipped"]
     assert float(rows["scan_1"]["chamfer_relative"]) == \
         pytest.approx(_comparable(singles[1])["chamfer"]["relative"])
-    assert _ray_processes(ray_temp) == []
+    assert _descendants(os.getpid()) == []  # Ray's processes ended with the batch
 
 
 def test_jobs_files_in_yaml_csv_and_jsonl_read_alike(tmp_path, rng):
