@@ -1,6 +1,7 @@
 """hew batch: jobs files read and checked against the single commands' options, and a local Ray
-cluster of 2 CPUs running tiny fits whose run folders equal the single command's, a bad mesh
-reported at the end with a non-zero exit, and a rerun skipping the finished jobs."""
+cluster of 2 CPUs running tiny fits and a tiny-model generate whose run folders equal the single
+command's (a fit's worker killed mid-job, the generate resumed from an interrupted run), a bad
+mesh reported at the end with a non-zero exit, and a rerun skipping the finished jobs."""
 
 import csv
 import json
@@ -17,7 +18,7 @@ import trimesh
 
 from hew import batch
 from hew.cli import main
-from hew.io import read_obj
+from hew.io import read_image, read_obj
 
 pytest.importorskip("ray", reason="hew batch needs the batch extra (pip install -e .[batch])")
 
@@ -100,9 +101,35 @@ def _kill_the_worker_writing(log: str, out, killed: list) -> None:
         time.sleep(0.02)
 
 
-def test_batch_of_fits_equals_the_single_commands_and_reports_a_bad_mesh(
+def _interrupted_generate(argv: list[str]) -> None:
+    """``hew generate ARGV`` stopped by Ctrl-C after step 2: a checkpoint in <out>.partial."""
+    from hew import pipeline as P
+    from hew.cli import _generate_config, build_parser
+
+    args = build_parser().parse_args(argv)
+
+    def stop(step, record, pipe):
+        if step == 2:
+            raise KeyboardInterrupt
+
+    cfg = _generate_config(args, "paper", args.out, prompt=args.prompt)
+    with pytest.raises(KeyboardInterrupt):
+        P.generate(args.prompt, args.out, cfg, progress=False, callback=stop)
+
+
+def test_batch_equals_the_single_commands_resumes_and_reports_a_bad_mesh(
         tmp_path, rng, capsys, ray_temp):
+    from tiny_models import build_tiny_models
+
     template, scans, cloud = _scene(tmp_path, rng)
+    models = build_tiny_models(tmp_path / "tiny")
+    goblin = {"prompt": "a goblin", "sd_model": models["base"], "vae": models["vae"],
+              "controlnet": models["controlnet"], "steps": 4, "resolution": 48,
+              "texture_size": 32, "device": "cpu", "checkpoint_every": 2,
+              "seed": int(rng.integers(0, 1000)), "no_turntable": True,
+              "set": ["preview_resolution=32", "turntable_resolution=32"]}
+    goblin_job = batch.Job("goblin", "generate", goblin, "test")
+    assert main(batch.job_argv(goblin_job, tmp_path / "single_goblin")) == 0
     seeds = [int(s) for s in rng.integers(0, 1000, 2)]
     singles = []
     for i, scan in enumerate(scans):
@@ -116,8 +143,12 @@ def test_batch_of_fits_equals_the_single_commands_and_reports_a_bad_mesh(
               "seed": seeds[i], **FIT} for i, scan in enumerate(scans)]
     lines.insert(1, {"kind": "fit", "name": "cloud", "target": cloud, "template": template,
                      **FIT})
+    lines.append({"kind": "generate", "name": "goblin", **goblin})
     jobs.write_text("\n".join(json.dumps(line) for line in lines) + "\n")
     out = tmp_path / "batch"
+    # the generate job was interrupted in an earlier batch: this one resumes it
+    _interrupted_generate(batch.job_argv(goblin_job, out / "goblin"))
+    assert (out / "goblin.partial" / "checkpoints").is_dir()
     args = ["batch", str(jobs), "--out", str(out), "--num-cpus", "2", "--ray-temp-dir",
             ray_temp]
     capsys.readouterr()
@@ -149,6 +180,12 @@ def test_batch_of_fits_equals_the_single_commands_and_reports_a_bad_mesh(
             _comparable(single)["chamfer"]["relative"]
         assert summary[f"scan_{i}"]["device"].endswith(":cpu")
     assert not (out / "cloud").exists()
+    assert "goblin: resumed" in captured.out and summary["goblin"]["status"] == "finished"
+    assert _comparable(out / "goblin") == _comparable(tmp_path / "single_goblin")
+    np.testing.assert_array_equal(read_obj(out / "goblin" / "avatar.obj")["vertices"],
+                                  read_obj(tmp_path / "single_goblin" / "avatar.obj")["vertices"])
+    np.testing.assert_array_equal(read_image(out / "goblin" / "albedo.png"),
+                                  read_image(tmp_path / "single_goblin" / "albedo.png"))
     assert _descendants(os.getpid()) == []  # Ray's processes ended with the batch
 
     # a rerun skips the finished runs (untouched) and tries the failing one again
@@ -156,6 +193,7 @@ def test_batch_of_fits_equals_the_single_commands_and_reports_a_bad_mesh(
     assert main(args) == 1
     text = capsys.readouterr().out
     assert "scan_0: skipped" in text and "scan_1: skipped" in text and "cloud: failed" in text
+    assert "goblin: skipped" in text
     assert (out / "scan_0" / "hew_run.json").stat().st_mtime_ns == mtime
     with open(out / "summary.csv", newline="") as fh:
         rows = {r["job"]: r for r in csv.DictReader(fh)}
