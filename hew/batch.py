@@ -169,11 +169,12 @@ def job_argv(job: Job, out: Path, *, resume: bool = False) -> list[str]:
     return argv
 
 
-def _run_job(argv: list[str], log_path: str) -> dict:
+def hew_batch_job(argv: list[str], log_path: str) -> dict:
     """In a Ray worker: run one single command in this process, its output into ``log_path``.
     Returns {"status": "finished" | "failed", "error", "device", "seconds"}; a user-facing
     failure (the errors ``hew.cli.main`` prints without a traceback) is a result, anything else
-    raises (and the driver retries)."""
+    raises (and the driver retries). Named so that Ray's title for the worker running it,
+    ``ray::hew_batch_job``, tells hew.outputs that a live hew process writes the run."""
     import ray
 
     from hew.cli import build_parser
@@ -296,7 +297,7 @@ def run_batch(jobs_path: str | Path, out: str | Path, *, address: str | None = N
             log(f"ray: {'started' if started else 'joined'} a cluster with "
                 f"{ray.cluster_resources().get('CPU', 0):g} CPUs, {gpus:g} GPUs in "
                 f"{time.perf_counter() - t0:.1f} s; {len(todo)} of {len(jobs)} jobs to run")
-            task = ray.remote(max_retries=0)(_run_job).options(**resources)
+            task = ray.remote(max_retries=0)(hew_batch_job).options(**resources)
             pending: dict = {}
 
             def submit(job: Job) -> None:

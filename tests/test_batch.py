@@ -85,7 +85,7 @@ def _descendants(pid: int) -> list[int]:
 
 def _kill_the_worker_writing(log: str, out, killed: list) -> None:
     """SIGKILL the Ray worker that holds ``log`` open (its job under way), once; records
-    (pid, whether the job's run folder existed then)."""
+    (pid, whether the job's run folder existed then, its command line)."""
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not killed:
         for pid in _descendants(os.getpid()):
@@ -93,8 +93,9 @@ def _kill_the_worker_writing(log: str, out, killed: list) -> None:
                 fds = os.listdir(f"/proc/{pid}/fd")
                 if any(os.readlink(f"/proc/{pid}/fd/{fd}") == log for fd in fds):
                     done = out.exists()
+                    title = open(f"/proc/{pid}/cmdline", "rb").read()
                     os.kill(pid, signal.SIGKILL)
-                    killed.append((pid, done))
+                    killed.append((pid, done, title))
                     return
             except OSError:
                 continue
@@ -160,6 +161,8 @@ def test_batch_equals_the_single_commands_resumes_and_reports_a_bad_mesh(
     assert main(args) == 1  # the point cloud fails; the two fits finish all the same
     killer.join()
     assert killed and killed[0][1] is False, killed  # killed before its run was finished
+    # hew.outputs knows a live writer of a run folder by "hew" in its command line
+    assert b"hew" in killed[0][2], killed
     captured = capsys.readouterr()
     assert "cloud: failed:" in captured.out and "is a point cloud" in captured.out
     assert "1 job(s) failed: cloud" in captured.err and "Traceback" not in captured.err
