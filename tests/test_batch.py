@@ -257,3 +257,21 @@ def test_duplicate_names_and_empty_files_are_refused(tmp_path):
     jobs.write_text("[]\n")
     with pytest.raises(batch.BatchError, match="holds no jobs"):
         batch.read_jobs(jobs)
+
+
+def test_cli_refuses_a_bad_jobs_file_or_out_before_ray_starts(tmp_path, capsys, rng):
+    import ray
+
+    jobs = tmp_path / "jobs.csv"
+    steps = int(rng.integers(2, 50))
+    jobs.write_text(f"kind,target,steps\nfit,x.ply,{steps}\nfit,y.ply,{steps},extra\n")
+    out = tmp_path / "out"
+    assert main(["batch", str(jobs), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "jobs.csv, line 3: more cells than the header has columns" in err, err
+    assert "Traceback" not in err and not out.exists() and not ray.is_initialized()
+    jobs.write_text(f"kind,target,steps\nfit,x.ply,{steps}\n")
+    out.write_text("a file")
+    assert main(["batch", str(jobs), "--out", str(out)]) == 1
+    assert "is a file: give the folder" in capsys.readouterr().err
+    assert not ray.is_initialized()
