@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -78,6 +79,7 @@ def main() -> None:
                  _temp_dir=ray_tmp, logging_level="WARNING")
         ray.shutdown()
         startup = time.perf_counter() - start
+        shutil.rmtree(ray_tmp, ignore_errors=True)
     result = {
         "fits": a.fits, "workers": a.workers, "steps": a.steps, "resolution": a.resolution,
         "template_vertices": 642,
