@@ -30,42 +30,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hew.io import read_glb_template  # noqa: E402
 from hew.metrics import self_intersections  # noqa: E402
 from hew.templates import get_template  # noqa: E402
-from hew.templates.base import TemplateError  # noqa: E402
 from hew.templates.makehuman import arkit_pose  # noqa: E402
-
-
-def read_glb_shapes(path: str | Path, num_vertices: int) -> tuple[np.ndarray, dict]:
-    """Neutral vertices [V,3] and morph targets {name: [V,3]} of a GLB that hew wrote, in the
-    template's vertex order (glTF vertices split at UV seams are welded through
-    ``_HEW_VERTEX``)."""
-    from hew.io import glb_accessor, read_glb
-
-    gltf, blob = read_glb(path)
-    mesh = gltf["meshes"][0]
-    prim = mesh["primitives"][0]
-    names = mesh.get("extras", {}).get("targetNames")
-    if "_HEW_VERTEX" not in prim["attributes"] or not names:
-        raise TemplateError(
-            f"{path}: not a GLB written by hew with morph targets (no _HEW_VERTEX attribute or "
-            "no extras.targetNames); give the avatar.glb of a hew run"
-        )
-    src = glb_accessor(gltf, blob, prim["attributes"]["_HEW_VERTEX"]).reshape(-1).astype(np.int64)
-    if src.max() + 1 != num_vertices:
-        raise TemplateError(
-            f"{path}: has {src.max() + 1} vertices, the template {num_vertices}: give an avatar "
-            "of this template (--template)"
-        )
-
-    def welded(accessor: int) -> np.ndarray:
-        out = np.zeros((num_vertices, 3))
-        out[src] = glb_accessor(gltf, blob, accessor)
-        return out
-
-    neutral = welded(prim["attributes"]["POSITION"])
-    shapes = {n: welded(t["POSITION"]) for n, t in zip(names, prim["targets"], strict=True)}
-    return neutral, shapes
 
 
 def posed(vertices: np.ndarray, shapes: dict, name: str, alone: bool) -> np.ndarray:
@@ -160,9 +128,14 @@ def main() -> None:
         if not path.is_file():
             raise SystemExit(f"no avatar GLB at {path}: give the avatar.glb of a hew run")
         try:
-            neutral, shapes = read_glb_shapes(path, len(template.vertices))
-        except ValueError as exc:  # TemplateError, or read_glb on a file that is not a GLB
+            avatar = read_glb_template(path)
+        except ValueError as exc:  # ExportError: a file hew did not write, or not a GLB
             raise SystemExit(str(exc)) from None
+        if len(avatar.vertices) != len(template.vertices):
+            raise SystemExit(f"{path}: has {len(avatar.vertices)} vertices, the template "
+                             f"{len(template.vertices)}: give an avatar of this template "
+                             "(--template)")
+        neutral, shapes = avatar.vertices.astype(np.float64), avatar.blendshapes
     if args.avatar or args.character:
         if args.transfer:
             from hew.templates import transfer_blendshapes
