@@ -1,7 +1,7 @@
 """Mesh-quality ablation (the paper's Table 2, "Self-Intersection" column): the same fit under
 identical noisy gradients for the four deformation parameterisations.
 
-The problem: the built-in MakeHuman head fitted to the demo character (``hew.demo``), aligned
+The problem: the built-in MakeHuman head fitted to the demo character (``hew.run.demo``), aligned
 once, with the same reference views, cameras, losses, step count and seeds for every mode. SDS
 hands the renderer a per-pixel gradient that is mostly noise (``w(t) (eps_hat - eps)``); it is
 emulated by adding ``sum(noise * normal_image)`` to the loss, with ``noise`` ~ N(0, sigma²) per
@@ -56,7 +56,7 @@ def main(argv=None) -> dict:
     import warp as wp
 
     from hew import fit
-    from hew.demo import demo_character
+    from hew.run.demo import demo_character
     from hew.templates import get_template
 
     wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)

@@ -4,12 +4,12 @@ template and on an avatar, with a contact sheet of the avatar's shapes to look a
     python bench/blendshapes.py                                    # the built-in template
     python bench/blendshapes.py --avatar demo/avatar.glb --sheet sheet.png --json out.json
 
-Self-intersection is ``hew.metrics.self_intersections`` (the faces ``hew eval`` counts, equal to
-libigl's ``remesh_self_intersections``), in percent of the faces. The avatar's shapes are read
-back from its exported GLB (the morph targets a viewer applies, welded to the template's vertex
-order through ``_HEW_VERTEX``); ``--transfer`` carries the template's shapes onto the avatar's
-neutral mesh here instead (``hew.templates.transfer_blendshapes``). ``mouthClose`` is ARKit's
-lip closure over an open jaw, a corrective of ``jawOpen``: it is measured and drawn as
+Self-intersection is ``hew.mesh.quality.self_intersections`` (the faces ``hew eval`` counts,
+equal to libigl's ``remesh_self_intersections``), in percent of the faces. The avatar's shapes
+are read back from its exported GLB (the morph targets a viewer applies, welded to the template's
+vertex order through ``_HEW_VERTEX``); ``--transfer`` carries the template's shapes onto the
+avatar's neutral mesh here instead (``hew.templates.transfer_blendshapes``). ``mouthClose`` is
+ARKit's lip closure over an open jaw, a corrective of ``jawOpen``: it is measured and drawn as
 ``jawOpen + mouthClose`` (alone, at weight 1, it pushes the lower lip up through the upper one
 by the jaw's whole travel; ``--alone`` measures it so).
 
@@ -30,8 +30,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hew.io import read_glb_template  # noqa: E402
-from hew.metrics import self_intersections  # noqa: E402
+from hew.mesh.io import read_glb_template  # noqa: E402
+from hew.mesh.quality import self_intersections  # noqa: E402
 from hew.templates import get_template  # noqa: E402
 from hew.templates.makehuman import arkit_pose  # noqa: E402
 
@@ -61,7 +61,7 @@ def contact_sheet(template, neutral, shapes, names, values, path, *, alone: bool
     the avatar's self-intersection written above."""
     from PIL import Image, ImageDraw
 
-    from hew.outputs import framing_cameras, image_grid, shaded_views
+    from hew.run.outputs import framing_cameras, image_grid, shaded_views
 
     focus = face_vertices(template)
     lo, hi = neutral[focus].min(0), neutral[focus].max(0)
@@ -82,7 +82,7 @@ def contact_sheet(template, neutral, shapes, names, values, path, *, alone: bool
     blank = np.ones_like(tiles[0])
     tiles += [blank] * (-len(tiles) % columns)
     rows = [np.concatenate(tiles[i:i + columns], axis=1) for i in range(0, len(tiles), columns)]
-    from hew.io import write_image
+    from hew.mesh.io import write_image
 
     write_image(path, np.concatenate(rows, axis=0))
     return Path(path)
@@ -94,7 +94,7 @@ def main() -> None:
     ap.add_argument("--avatar", type=Path, help="avatar.glb of a hew run (or its folder)")
     ap.add_argument("--character", action="store_true",
                     help="as avatar, the demo's character on the template's own vertices "
-                    "(hew.demo.demo_head: the fit's ideal result), shapes transferred here")
+                    "(hew.run.demo.demo_head: the fit's ideal result), shapes transferred here")
     ap.add_argument("--transfer", action="store_true",
                     help="transfer the template's shapes onto the avatar's neutral mesh here "
                     "instead of reading the GLB's morph targets")
@@ -119,10 +119,10 @@ def main() -> None:
     if args.avatar and args.character:
         raise SystemExit("give --avatar or --character, not both")
     if args.character:
-        from hew.demo import demo_head
+        from hew.run.demo import demo_head
 
         args.transfer = True
-        path, neutral, shapes = "demo character (hew.demo.demo_head)", demo_head(template), {}
+        path, neutral, shapes = "demo character (hew.run.demo.demo_head)", demo_head(template), {}
     elif args.avatar:
         path = args.avatar / "avatar.glb" if args.avatar.is_dir() else args.avatar
         if not path.is_file():

@@ -1,4 +1,4 @@
-"""Cost of one text-to-avatar iteration (``hew.pipeline.AvatarPipeline.step``) with
+"""Cost of one text-to-avatar iteration (``hew.generate.AvatarPipeline.step``) with
 SD 1.5-architecture UNet, ControlNet and VAE at random init (the arithmetic of Realistic Vision
 5.1 + ControlNetMediaPipeFace; nothing is downloaded) on the built-in MakeHuman head.
 
@@ -58,10 +58,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from generate_guidance import build_models, sync  # noqa: E402
 
-from hew.bench import device_busy_ms  # noqa: E402
+from hew.bench.timing import device_busy_ms  # noqa: E402
+from hew.generate.config import GenerateConfig  # noqa: E402
+from hew.generate.loop import AvatarPipeline  # noqa: E402
 from hew.guidance import SDSConfig, SDSGuidance  # noqa: E402
-from hew.guidance.sds import GroupNormNHWC, _import_diffusion_libraries  # noqa: E402
-from hew.pipeline import AvatarPipeline, GenerateConfig  # noqa: E402
+from hew.guidance.acceleration import GroupNormNHWC  # noqa: E402
+from hew.guidance.weights import _import_diffusion_libraries  # noqa: E402
 from hew.templates import get_template  # noqa: E402
 
 _OFF = {"cuda_graphs": False, "compile": False, "compile_vae": False, "channels_last": False}

@@ -39,7 +39,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hew.guidance import SDSConfig, SDSGuidance, draw_mediapipe_face  # noqa: E402
-from hew.guidance.sds import _import_diffusion_libraries  # noqa: E402
+from hew.guidance.weights import _import_diffusion_libraries  # noqa: E402
 
 VARIANTS = ("eager", "classic_attn", "channels_last", "compile", "compile_cl", "compile_graphs")
 

@@ -1,5 +1,5 @@
-"""Self-intersection benchmark: hew's Warp BVH test (``hew.metrics.self_intersections``) against
-libigl/CGAL's ``remesh_self_intersections(detect_only=True)`` on meshes of about 6k and 100k
+"""Self-intersection benchmark: hew's Warp BVH test (``hew.mesh.quality.self_intersections``)
+against libigl/CGAL's ``remesh_self_intersections(detect_only=True)`` on meshes of about 6k and 100k
 triangles, clean and self-intersecting.
 
     python bench/metrics.py [--device cpu|cuda] [--sizes 6000 100000] [--json out.json]
@@ -28,7 +28,7 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hew.device import resolve_device  # noqa: E402
-from hew.metrics import self_intersections  # noqa: E402
+from hew.mesh.quality import self_intersections  # noqa: E402
 
 
 def ellipsoid(num_faces: int, center=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:

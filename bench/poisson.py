@@ -25,8 +25,8 @@ import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hew.deform import divergence  # noqa: E402
-from hew.model import DeformModel  # noqa: E402
+from hew.geometry.deform import divergence  # noqa: E402
+from hew.geometry.model import DeformModel  # noqa: E402
 
 
 def sphere(num_vertices: int, rng) -> tuple[np.ndarray, np.ndarray]:

@@ -42,10 +42,10 @@ import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hew.bench import device_busy_ms, kernel_times_us  # noqa: E402
-from hew.cameras import orbit_cameras  # noqa: E402
+from hew.bench.timing import device_busy_ms, kernel_times_us  # noqa: E402
 from hew.device import resolve_device  # noqa: E402
-from hew.render import Renderer  # noqa: E402
+from hew.render.cameras import orbit_cameras  # noqa: E402
+from hew.render.renderer import Renderer  # noqa: E402
 
 QUICK = {"resolutions": [128, 256], "views": [1, 4], "triangles": [6400, 10000, 100000]}
 FULL = {"resolutions": [512, 1024], "views": [1, 4], "triangles": [6400, 10000, 100000]}
@@ -263,7 +263,7 @@ def main() -> None:
         type=int,
         default=None,
         help="threads per triangle in the visibility pass (Renderer.raster_splits; default: "
-        "hew.render.default_raster_splits, 4 on CUDA, 1 on the CPU)",
+        "hew.render.ops.default_raster_splits, 4 on CUDA, 1 on the CPU)",
     )
     parser.add_argument(
         "--aa-walk",
@@ -329,7 +329,7 @@ def main() -> None:
                 for name, us in sorted(row.get("kernels_us", {}).items(), key=lambda kv: -kv[1]):
                     print(f"        {us:9.1f} us  {name}")
     if args.json:
-        from hew.render import default_raster_splits
+        from hew.render.ops import default_raster_splits
 
         meta = {
             "device": device.alias,

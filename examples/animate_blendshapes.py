@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hew.io import export_template, write_glb, write_obj
+from hew.mesh.io import export_template, write_glb, write_obj
 from hew.templates import get_template, transfer_blendshapes
 
 # (blendshape, weight at each key time); keys at 0, 1/3, 2/3, 1 of the sequence

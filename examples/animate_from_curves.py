@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from hew.animate import Curves, animate, read_curves, write_weights_csv
-from hew.io import write_glb
+from hew.mesh.io import write_glb
 from hew.templates import get_template
 from hew.templates.makehuman import ARKIT_BLENDSHAPES
 

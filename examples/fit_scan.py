@@ -32,7 +32,7 @@ def main() -> None:
 
     template = get_template("makehuman")  # HeadTemplate: vertices, faces, uv, landmarks, skin...
     if args.demo:
-        from hew.demo import demo_character
+        from hew.run.demo import demo_character
 
         character = demo_character(template)
         vertices, faces = character["vertices"], character["faces"]

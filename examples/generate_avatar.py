@@ -23,7 +23,7 @@ import argparse
 import json
 from pathlib import Path
 
-from hew import pipeline
+from hew import generate as pipeline
 from hew.templates import get_template
 
 

@@ -22,8 +22,8 @@ import trimesh
 import warp as wp
 import warp.autograd
 
-from hew.deform import deform_vertices
-from hew.model import DeformModel
+from hew.geometry.deform import deform_vertices
+from hew.geometry.model import DeformModel
 
 
 @wp.kernel

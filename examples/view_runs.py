@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from hew.io import export_template
+from hew.mesh.io import export_template
 from hew.templates import get_template
 from hew.view import Viewer, load_source
 

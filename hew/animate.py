@@ -261,7 +261,7 @@ def _read_json(path: Path, fps: float | None) -> Curves:
 def read_curves(path: str | Path, fps: float | None = None) -> Curves:
     """Curves from a Live Link Face CSV, a plain CSV or a JSON file (rules in the module
     notes); ``fps`` replaces the file's times with a uniform grid."""
-    from hew.io import input_file
+    from hew.mesh.io import input_file
 
     path = input_file(path, "curves file")
     if fps is not None and not (math.isfinite(fps) and fps > 0):
@@ -363,8 +363,8 @@ def posed_vertices(avatar, weights: np.ndarray, head: np.ndarray | None = None,
 
 def load_avatar_glb(avatar: str | Path):
     """The avatar of a run folder (its ``avatar.glb``) or a GLB hew wrote, as a HeadTemplate
-    with its blendshapes and skin (``hew.io.read_glb_template``)."""
-    from hew.io import ExportError, read_glb_template
+    with its blendshapes and skin (``hew.mesh.io.read_glb_template``)."""
+    from hew.mesh.io import ExportError, read_glb_template
 
     path = Path(avatar).expanduser()
     if path.is_dir():
@@ -386,7 +386,7 @@ def render_frames(avatar, curves: Curves, resolution: int = 256, azimuth: float 
     """Yield [H, W, 3] uint8 renders of ``avatar`` at ``curves.fps`` over its duration (weights
     and head angles interpolated at each video frame), from one camera framing the neutral
     head at ``azimuth`` degrees; textured when the avatar has a texture."""
-    from hew.outputs import framing_cameras, progress_bar, shaded_views
+    from hew.run.outputs import framing_cameras, progress_bar, shaded_views
 
     count = int(math.floor(curves.times[-1] * curves.fps + 1e-6)) + 1
     tex = avatar.material.texture if avatar.uv is not None else None
@@ -409,13 +409,13 @@ def animate(avatar: str | Path, curves: Curves, out: str | Path, *, resolution: 
             video: bool = True, force: bool = False, device=None,
             progress: bool = False) -> dict:
     """Write a run into ``out`` (staged beside it and renamed into place when complete,
-    ``hew.outputs.RunFolder``): ``animation.glb`` (the avatar with a glTF animation of its
+    ``hew.run.outputs.RunFolder``): ``animation.glb`` (the avatar with a glTF animation of its
     morph weights and head joint), ``weights.csv`` (``curves`` as read), with ``video``
     ``animation.mp4`` (H.264 through imageio-ffmpeg's ffmpeg) and ``animation.gif``, and
     ``metrics.json`` (what was written, frame counts, timings, warnings). Refuses a finished
     run in ``out`` unless ``force``. Returns the metrics dict."""
-    from hew.io import GlbAnimation, write_glb
-    from hew.outputs import RunFolder, write_metrics
+    from hew.mesh.io import GlbAnimation, write_glb
+    from hew.run.outputs import RunFolder, write_metrics
 
     started = time.perf_counter()
     inputs = [avatar, curves.source or None]

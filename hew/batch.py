@@ -5,7 +5,7 @@ mapping of that command's options (``{kind: fit, target: scan.ply, steps: 300}``
 turned into the command's own argument list and run by the command's own handler in a Ray
 worker (one Ray task per job), so its settings, config and run folder are exactly the single
 command's: ``DIR/<name>`` with ``<out>.partial`` staging and ``hew_run.json`` written last
-(:mod:`hew.outputs`). A rerun skips finished runs and resumes generate runs from their
+(:mod:`hew.run.outputs`). A rerun skips finished runs and resumes generate runs from their
 checkpoints; a failed attempt is retried (``--retries``), and the batch exits non-zero at the
 end only, after every job had its chance, with ``summary.csv`` and ``summary.json`` in DIR.
 """
@@ -102,7 +102,7 @@ def _read_rows(path: Path) -> list[tuple[str, object]]:
 def read_jobs(path: str | Path) -> list[Job]:
     """The jobs of ``path``, each checked against its command's options (so a typo fails here,
     before Ray starts); names default to ``job_001``, ... and must be unique folder names."""
-    from hew.io import input_file
+    from hew.mesh.io import input_file
 
     path = input_file(path, "jobs file (.yaml, .csv, .jsonl)")
     jobs: list[Job] = []
@@ -174,7 +174,7 @@ def hew_batch_job(argv: list[str], log_path: str) -> dict:
     Returns {"status": "finished" | "failed", "error", "device", "seconds"}; a user-facing
     failure (the errors ``hew.cli.main`` prints without a traceback) is a result, anything else
     raises (and the driver retries). Named so that Ray's title for the worker running it,
-    ``ray::hew_batch_job``, tells hew.outputs that a live hew process writes the run."""
+    ``ray::hew_batch_job``, tells hew.run.outputs that a live hew process writes the run."""
     import ray
 
     from hew.cli import build_parser
@@ -202,7 +202,7 @@ def hew_batch_job(argv: list[str], log_path: str) -> dict:
 def _main_metrics(run: Path) -> dict:
     """The summary's metric columns from a finished run's metrics.json (blank where a kind has
     none)."""
-    from hew.cli import _face_check_text
+    from hew.evaluate.report import _face_check_text
 
     try:
         m = json.loads((run / "metrics.json").read_text())
@@ -265,7 +265,7 @@ def run_batch(jobs_path: str | Path, out: str | Path, *, address: str | None = N
     and ``summary.json``; returns the summary rows (``status``: finished, skipped (finished
     before), failed). ``force`` reruns finished jobs; ``retries`` more attempts per failed job;
     ``jobs_per_gpu`` jobs share a GPU where the cluster has GPUs."""
-    from hew.outputs import _checkpoints, _run_status, partial_dir
+    from hew.run.outputs import _checkpoints, _run_status, partial_dir
 
     if retries < 0 or jobs_per_gpu < 1:
         raise BatchError("--retries must be >= 0 and --jobs-per-gpu >= 1")

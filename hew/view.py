@@ -37,8 +37,8 @@ __all__ = [
 ]
 
 FINISHED_MARKER = "hew_run.json"
-"""``hew.outputs.FINISHED_MARKER`` and ``PARTIAL_SUFFIX`` below (a test keeps them equal):
-not imported from there, because hew.outputs imports torch, seconds that ``hew view`` does not
+"""``hew.run.outputs.FINISHED_MARKER`` and ``PARTIAL_SUFFIX`` below (a test keeps them equal):
+not imported from there, because hew.run.outputs imports torch, seconds that ``hew view`` does not
 need to open."""
 
 PARTIAL_SUFFIX = ".partial"
@@ -99,7 +99,7 @@ class RunProgress:
 
 
 def _glb_mesh(path: Path) -> dict:
-    from hew.io import glb_accessor, read_glb
+    from hew.mesh.io import glb_accessor, read_glb
 
     try:
         gltf, blob = read_glb(path)
@@ -140,7 +140,7 @@ def _glb_mesh(path: Path) -> dict:
 def _glb_morph_animation(gltf: dict, blob: bytes, num_targets: int):
     """The first glTF animation's morph-weight channel of node 0 as (times [T], weights [T,K]),
     or None. Only reads the standard glTF layout; ``hew animate`` writes it."""
-    from hew.io import glb_accessor
+    from hew.mesh.io import glb_accessor
 
     for anim in gltf.get("animations") or []:
         for channel in anim.get("channels", []):
@@ -156,7 +156,7 @@ def _glb_morph_animation(gltf: dict, blob: bytes, num_targets: int):
 
 
 def _obj_mesh(path: Path) -> dict:
-    from hew.io import read_obj
+    from hew.mesh.io import read_obj
 
     data = read_obj(path)
     v, f = np.asarray(data["vertices"], np.float32), np.asarray(data["faces"], np.int64)
@@ -282,7 +282,7 @@ def run_progress(folder: str | Path) -> RunProgress:
     losses: list[dict] = []
     checkpoints = sorted((folder / "checkpoints").glob("step_*.pt")) if folder.is_dir() else []
     if checkpoints:
-        from hew.outputs import OutputError, load_checkpoint
+        from hew.run.outputs import OutputError, load_checkpoint
 
         try:
             losses = list(load_checkpoint(checkpoints[-1]).get("history", []))
@@ -324,7 +324,7 @@ def mesh_glb(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
              colours: np.ndarray | None = None) -> bytes:
     """A minimal GLB of one triangle mesh: positions [N,3], normals [N,3], optionally UVs [N,2]
     (glTF convention) with a base-colour PNG, or vertex colours [N,3] uint8."""
-    from hew.io import _GlbBuilder
+    from hew.mesh.io import _GlbBuilder
 
     g = _GlbBuilder()
     attributes = {"POSITION": g.accessor(np.asarray(vertices, np.float32), "VEC3", bounds=True),
@@ -541,7 +541,7 @@ class Viewer:
     def _show_preview(self, handles: dict, progress: RunProgress) -> None:
         if progress.preview is None or progress.preview == handles["preview_path"]:
             return
-        from hew.io import read_image
+        from hew.mesh.io import read_image
 
         image = read_image(progress.preview)
         if handles["preview"] is None:

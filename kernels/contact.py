@@ -6,7 +6,7 @@ face boxes (``hew_kernels.quality.face_bounds``, grown by float32 rounding). A p
 triangle f within r_v of v.
 
 Nothing here is differentiable: which pairs are near is a discrete choice. The penalty on
-their signed distances (``hew.losses.PenetrationTerm``) carries the gradient.
+their signed distances (``hew.objectives.PenetrationTerm``) carries the gradient.
 """
 
 import warp as wp

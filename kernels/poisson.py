@@ -14,7 +14,7 @@ With the dense inverse M of L (small meshes on a GPU) the solve is iterative ref
 correction summed in float64), and one step from a warm start is usually enough.
 
 These kernels are not meant to be differentiated by the tape: the solve has an explicit adjoint
-(a second solve with the incoming gradient; L is symmetric), see ``hew.deform``.
+(a second solve with the incoming gradient; L is symmetric), see ``hew.geometry.deform``.
 
 The pinning and component-mean kernels handle the Laplacian's null space (one constant per
 connected component): one vertex per component is pinned to make L definite, then each

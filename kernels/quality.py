@@ -17,7 +17,7 @@ compares both). CGAL decides with exact predicates. Here every predicate is eval
 float64 and filtered with Shewchuk's static error bound: a sign outside the bound is certain.
 Inside it (the exact value may be zero or tiny) a test whose answer depends on that sign says
 UNKNOWN, and the pair (or the face's degeneracy) goes to an exact test on the host
-(``hew.metrics``, rational arithmetic). That is rare except on exactly degenerate input
+(``hew.mesh.quality``, rational arithmetic). That is rare except on exactly degenerate input
 (coplanar touching faces, highly regular meshes).
 
 One case is not exact in libigl itself: its detect-only path uses CGAL's Epick kernel (exact

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from hew import animate as anim
-from hew import io as hio
+from hew.mesh import io as hio
 from hew.templates import get_template
 from hew.templates.makehuman import ARKIT_BLENDSHAPES
 
@@ -168,7 +168,7 @@ def test_glb_template_reads_back_what_write_glb_wrote(template_glb):
 
 
 def _check_validator(paths):
-    """Run the Khronos validator on ``paths`` when installed (tests/test_io.py finds it); with
+    """Run the Khronos validator on ``paths`` when installed (tests/mesh/test_io.py finds it); with
     HEW_GLTF_VALIDATOR_PATH set, it must be found."""
     from test_io import _validator
 
@@ -226,7 +226,7 @@ def test_animation_glb_holds_weights_times_and_head_rotation(tmp_path, rng, temp
 
 
 def test_rendered_jaw_open_differs_from_neutral_where_the_chin_is(template_glb):
-    from hew.outputs import framing_cameras
+    from hew.run.outputs import framing_cameras
 
     avatar = anim.load_avatar_glb(template_glb)
     w = np.zeros((2, 52))

@@ -18,7 +18,7 @@ import trimesh
 
 from hew import batch
 from hew.cli import main
-from hew.io import read_image, read_obj
+from hew.mesh.io import read_image, read_obj
 
 pytest.importorskip("ray", reason="hew batch needs the batch extra (pip install -e .[batch])")
 
@@ -104,7 +104,7 @@ def _kill_the_worker_writing(log: str, out, killed: list) -> None:
 
 def _interrupted_generate(argv: list[str]) -> None:
     """``hew generate ARGV`` stopped by Ctrl-C after step 2: a checkpoint in <out>.partial."""
-    from hew import pipeline as P
+    from hew import generate as P
     from hew.cli import _generate_config, build_parser
 
     args = build_parser().parse_args(argv)
@@ -161,7 +161,7 @@ def test_batch_equals_the_single_commands_resumes_and_reports_a_bad_mesh(
     assert main(args) == 1  # the point cloud fails; the two fits finish all the same
     killer.join()
     assert killed and killed[0][1] is False, killed  # killed before its run was finished
-    # hew.outputs knows a live writer of a run folder by "hew" in its command line
+    # hew.run.outputs knows a live writer of a run folder by "hew" in its command line
     assert b"hew" in killed[0][2], killed
     captured = capsys.readouterr()
     assert "cloud: failed:" in captured.out and "is a point cloud" in captured.out

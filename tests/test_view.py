@@ -19,7 +19,7 @@ import pytest
 import trimesh
 
 from hew import view as V
-from hew.io import _GlbBuilder, export_template, write_image
+from hew.mesh.io import _GlbBuilder, export_template, write_image
 from hew.templates import get_template
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,7 +40,7 @@ def head_glb(tmp_path_factory) -> Path:
 
 
 def test_run_folder_names_are_the_outputs_ones():
-    from hew.outputs import FINISHED_MARKER, PARTIAL_SUFFIX
+    from hew.run.outputs import FINISHED_MARKER, PARTIAL_SUFFIX
 
     assert (V.FINISHED_MARKER, V.PARTIAL_SUFFIX) == (FINISHED_MARKER, PARTIAL_SUFFIX)
 
@@ -130,12 +130,12 @@ def test_bad_sources_are_named(tmp_path, head_glb):
 
 
 def _marker(folder: Path, status: str) -> None:
-    """hew_run.json as hew.outputs.RunFolder writes it."""
+    """hew_run.json as hew.run.outputs.RunFolder writes it."""
     (folder / "hew_run.json").write_text(json.dumps({"schema": "hew.run/1", "status": status}))
 
 
 def test_running_run_shows_newest_preview_and_losses(tmp_path, head_glb, rng):
-    from hew.outputs import save_checkpoint
+    from hew.run.outputs import save_checkpoint
 
     partial = tmp_path / "out.partial"  # a run being written, renamed to out/ at its end
     (partial / "previews").mkdir(parents=True)
@@ -368,7 +368,7 @@ def test_obj_and_glb_sources_agree(head_glb, tmp_path):
 
 
 def test_viewer_refreshes_a_running_run(tmp_path, head_glb, rng):
-    from hew.outputs import save_checkpoint
+    from hew.run.outputs import save_checkpoint
 
     partial = tmp_path / "out.partial"
     (partial / "previews").mkdir(parents=True)
@@ -407,7 +407,7 @@ def test_viewer_refreshes_a_running_run(tmp_path, head_glb, rng):
 
 
 def test_a_loaded_animation_plays(head_glb, tmp_path, rng):
-    from hew.io import GlbAnimation, write_glb
+    from hew.mesh.io import GlbAnimation, write_glb
 
     template = get_template("makehuman")
     names = list(template.blendshapes)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-from hew.guidance import sds as sds_mod
+from hew.guidance import weights
 
 
 def bytes_to_unicode() -> list[str]:
@@ -57,7 +57,7 @@ TINY_BLOCKS = {"block_out_channels": (32, 64), "layers_per_block": 1, "norm_num_
 def write_tiny_controlnet(folder: Path, **changes) -> str:
     """A tiny ControlNet matching ``build_tiny_models``' UNet, saved as ``folder/diffusion_sd15``
     (fp16 variant files); ``changes`` override its config (a mismatched one for tests)."""
-    diffusers, _ = sds_mod._import_diffusion_libraries()
+    diffusers, _ = weights._import_diffusion_libraries()
     config = {"in_channels": 4, "cross_attention_dim": 32, "attention_head_dim": 4,
               "down_block_types": ("DownBlock2D", "CrossAttnDownBlock2D"),
               "conditioning_embedding_out_channels": (16, 32), **TINY_BLOCKS, **changes}
@@ -76,7 +76,7 @@ def build_tiny_models(root: Path) -> dict[str, str]:
     """Write tiny random SD-like models under ``root``; returns {"base", "vae", "controlnet"}
     directory paths (the guidance runs at 32 px: UNet sample size 16, VAE scale 2)."""
     root = Path(root)
-    diffusers, transformers = sds_mod._import_diffusion_libraries()
+    diffusers, transformers = weights._import_diffusion_libraries()
     torch.manual_seed(1234)
     vocab_size = write_tiny_clip_tokenizer(root / "base" / "tokenizer")
     text_config = transformers.CLIPTextConfig(

@@ -102,7 +102,7 @@ def nearest_on_loop(v: np.ndarray, loop: np.ndarray, points: np.ndarray
 
 
 def make_table(canonical: Path) -> dict:
-    from hew.landmarks import detect_mesh
+    from hew.landmarks.mesh import detect_mesh
 
     t = build_makehuman_head(with_landmarks=False)
     v, f = t.vertices, t.faces.astype(np.int64)
@@ -122,8 +122,8 @@ def make_table(canonical: Path) -> dict:
     # symmetric about x = 0), then back onto the surface
     partner = mirror_ids(canon)
     p = 0.5 * (p + p[partner] * [-1.0, 1.0, 1.0])
-    from hew.fit import _closest_points
-    from hew.landmarks import _barycentric
+    from hew.fit.align import _closest_points
+    from hew.landmarks.mesh import _barycentric
 
     _, face, p = _closest_points(p, v, f)
     entries = {}
@@ -163,7 +163,7 @@ def make_table(canonical: Path) -> dict:
 
 
 def check(path: Path) -> dict:
-    from hew.landmarks import condition_check, face_check
+    from hew.landmarks.mesh import condition_check, face_check
     from hew.templates.makehuman import load_landmark_table
 
     t = build_makehuman_head(with_landmarks=False)

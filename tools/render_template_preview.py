@@ -67,7 +67,7 @@ def draw_line(img: np.ndarray, a: np.ndarray, b: np.ndarray, colour, width: int 
 
 
 def main() -> None:
-    from hew.io import write_image
+    from hew.mesh.io import write_image
     from hew.templates import get_template
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])

@@ -15,22 +15,24 @@ from hew.guidance.condition import (
     pupil_positions,
 )
 from hew.guidance.sds import (
-    DEFAULT_BASE_MODEL,
-    DEFAULT_CONTROLNET,
-    DEFAULT_CONTROLNET_SUBFOLDER,
     DEFAULT_NEGATIVE_PROMPT,
-    DEFAULT_VAE,
     VIEW_SUFFIXES,
     GuidanceInputError,
-    GuidanceModels,
-    GuidanceUnavailable,
     SDSConfig,
     SDSGuidance,
-    load_components,
     sds_weight,
     timestep_bounds,
     view_direction,
     view_prompt,
+)
+from hew.guidance.weights import (
+    DEFAULT_BASE_MODEL,
+    DEFAULT_CONTROLNET,
+    DEFAULT_CONTROLNET_SUBFOLDER,
+    DEFAULT_VAE,
+    GuidanceModels,
+    GuidanceUnavailable,
+    load_components,
 )
 
 __all__ = [

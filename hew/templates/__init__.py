@@ -68,7 +68,7 @@ def get_template(name_or_path: str | Path, **kwargs) -> HeadTemplate:
             f"unknown template {key!r}; built-in templates: {', '.join(_BUILTIN)}; "
             "or give a path to a FLAME .pkl, a .npz template or a mesh (.obj, .ply, .off, .glb)"
         )
-    from hew.io import input_file
+    from hew.mesh.io import input_file
 
     input_file(path, "template file")  # a directory named like one is refused here
     if suffix == ".pkl":
@@ -83,8 +83,8 @@ def get_template(name_or_path: str | Path, **kwargs) -> HeadTemplate:
 
 
 def transfer_blendshapes(*args, **kwargs):
-    """See ``hew.templates.transfer.transfer_blendshapes`` (imported lazily: it needs
-    ``hew.model``)."""
-    from hew.templates.transfer import transfer_blendshapes as _transfer
+    """See ``hew.geometry.transfer.transfer_blendshapes`` (imported lazily: it needs
+    ``hew.geometry.model``)."""
+    from hew.geometry.transfer import transfer_blendshapes as _transfer
 
     return _transfer(*args, **kwargs)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hew.validate import MeshError, MeshReport, validate_mesh
+from hew.mesh.validate import MeshError, MeshReport, validate_mesh
 
 __all__ = ["HeadTemplate", "Landmarks", "Material", "Skin", "TemplateError"]
 
@@ -257,7 +257,7 @@ class HeadTemplate:
         return len(self.faces)
 
     def validate(self, **kwargs) -> MeshReport:
-        """``hew.validate.validate_mesh`` on the template (raises MeshError)."""
+        """``hew.mesh.validate.validate_mesh`` on the template (raises MeshError)."""
         return validate_mesh(self.vertices, self.faces, **kwargs)
 
     def part_mask(self, names: str | list[str]) -> np.ndarray:
@@ -341,7 +341,7 @@ class HeadTemplate:
         """A template written by ``save_npz``; TemplateError naming what a file lacks."""
         import zipfile
 
-        from hew.io import input_file
+        from hew.mesh.io import input_file
 
         path = input_file(path, "template .npz")
         hint = "not a hew template (write one with `hew template NAME --out FILE.npz`)"

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hew.mesh.validate import connected_components, remove_faces, remove_unreferenced_vertices
 from hew.templates.base import HeadTemplate, Landmarks, Skin, TemplateError
-from hew.validate import connected_components, remove_faces, remove_unreferenced_vertices
 
 __all__ = ["UnsafePickleError", "load_flame", "read_flame_pickle", "read_landmark_embedding"]
 
@@ -238,7 +238,7 @@ class _FlameUnpickler(pickle.Unpickler):
 
 def read_flame_pickle(path: str | Path) -> dict[str, object]:
     """Read a FLAME ``.pkl`` safely; chumpy arrays come back as numpy arrays."""
-    from hew.io import input_file
+    from hew.mesh.io import input_file
 
     path = input_file(path, "FLAME model")
     with open(path, "rb") as fh:
@@ -287,7 +287,7 @@ def _flame_array(data: dict, key: str, path, ndim: int, kind: str) -> np.ndarray
 def read_landmark_embedding(path: str | Path) -> Landmarks:
     """FLAME's MediaPipe landmark embedding (``mediapipe_landmark_embedding.npz``: arrays
     ``lmk_face_idx [L]``, ``lmk_b_coords [L,3]``, ``landmark_indices [L]``)."""
-    from hew.io import input_file
+    from hew.mesh.io import input_file
 
     with np.load(input_file(path, "landmark embedding (.npz)"), allow_pickle=False) as z:
         missing = {"lmk_face_idx", "lmk_b_coords", "landmark_indices"} - set(z.files)
@@ -378,7 +378,7 @@ def load_flame(
 
     uv = uv_faces = None
     if uv_obj is not None:
-        from hew.io import read_obj
+        from hew.mesh.io import read_obj
 
         obj = read_obj(uv_obj)
         if obj["uv"] is None or len(obj["faces"]) != len(f) or not np.array_equal(obj["faces"], f):

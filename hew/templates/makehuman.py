@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hew.mesh.validate import remove_unreferenced_vertices, validate_mesh
 from hew.templates.base import HeadTemplate, Landmarks, Material, Skin, TemplateError
-from hew.validate import remove_unreferenced_vertices, validate_mesh
 
 __all__ = [
     "ARKIT_BLENDSHAPES",

@@ -1,9 +1,9 @@
 """Any triangle mesh as a template: OBJ, PLY, OFF, GLB/glTF through trimesh.
 
 The file's vertex order is kept exactly, so per-vertex data made for the file still lines up:
-OBJ is read by ``hew.io.read_obj`` (per-corner UVs kept, polygons fan-split), the other formats
+OBJ is read by ``hew.mesh.io.read_obj`` (per-corner UVs kept, polygons fan-split), the other formats
 by trimesh with ``process=False`` (no merging or reordering; one UV per vertex there). The mesh is
-validated (``hew.validate``); pass ``repair=True`` to drop unreferenced vertices and degenerate
+validated (``hew.mesh.validate``); pass ``repair=True`` to drop unreferenced vertices and degenerate
 faces and to re-orient inconsistent faces, with the index maps recorded in ``source_vertex`` /
 ``source_face``.
 """
@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hew.templates.base import HeadTemplate, Material, TemplateError
-from hew.validate import (
+from hew.mesh.validate import (
     MeshError,
     degenerate_faces,
     orient_faces_consistently,
@@ -24,6 +23,7 @@ from hew.validate import (
     remove_unreferenced_vertices,
     validate_mesh,
 )
+from hew.templates.base import HeadTemplate, Material, TemplateError
 
 __all__ = ["MESH_SUFFIXES", "load_mesh_template"]
 
@@ -88,7 +88,7 @@ def load_mesh_template(
     """
     import trimesh
 
-    from hew.io import input_file
+    from hew.mesh.io import input_file
 
     path = input_file(path, "mesh file")
     if path.suffix.lower() not in MESH_SUFFIXES:
@@ -98,7 +98,7 @@ def load_mesh_template(
     uv_faces = None
     if path.suffix.lower() == ".obj":
         # Our own reader: trimesh would split vertices at UV seams and renumber them.
-        from hew.io import read_image, read_obj
+        from hew.mesh.io import read_image, read_obj
 
         obj = read_obj(path)  # MeshError naming the file and line of a malformed one
         vertices, faces, uv, uv_faces = obj["vertices"], obj["faces"], obj["uv"], obj["uv_faces"]

@@ -1,0 +1,37 @@
+"""``hew bench``: the benchmarked problem and iterations (``iteration``), timers (``timing``) and
+the report (``report``, ``config``).
+"""
+
+from hew.bench.config import (
+    BenchConfig,
+    BenchError,
+)
+from hew.bench.iteration import (
+    BenchProblem,
+    HewIteration,
+    ReferenceIteration,
+    build_problem,
+    template_jacobians,
+)
+from hew.bench.report import (
+    format_table,
+    run_bench,
+)
+from hew.bench.timing import (
+    device_busy_ms,
+    kernel_times_us,
+)
+
+__all__ = [
+    "BenchConfig",
+    "BenchError",
+    "BenchProblem",
+    "HewIteration",
+    "ReferenceIteration",
+    "build_problem",
+    "device_busy_ms",
+    "format_table",
+    "kernel_times_us",
+    "run_bench",
+    "template_jacobians",
+]

@@ -1,0 +1,483 @@
+"""Rigid alignment of a target to the template: similarity transforms (Umeyama, robust Umeyama,
+ICP), the target mesh's checks, and landmark pairs (from a file or detected on the target).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hew import objectives as L
+
+__all__ = [
+    "FitError",
+    "Similarity",
+    "umeyama",
+    "robust_umeyama",
+    "icp_similarity",
+    "align_similarity",
+    "check_target_mesh",
+    "load_target_landmarks",
+    "detect_target_landmarks",
+]
+
+
+# L_lmk's weight towards a target's landmarks (mean squared distance in the template's units,
+# metres for the built-in head) when none is given; chosen on the demo (README, "Fitting").
+DEFAULT_LANDMARK_WEIGHT = 1000.0
+
+
+class FitError(ValueError):
+    """A target that cannot be fitted (empty, non-finite, degenerate, unreadable) or a bad
+    fitting option."""
+
+
+# --------------------------------------------------------------------------------------------
+# Similarity transforms
+
+
+@dataclass
+class Similarity:
+    """``y = scale * rotation @ x + translation`` (rotation [3, 3] proper, translation [3])."""
+
+    scale: float = 1.0
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        self.scale = float(self.scale)
+        self.rotation = np.asarray(self.rotation, dtype=np.float64).reshape(3, 3)
+        self.translation = np.asarray(self.translation, dtype=np.float64).reshape(3)
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """Transform points [N, 3]."""
+        return self.scale * np.asarray(points, np.float64) @ self.rotation.T + self.translation
+
+    def apply_directions(self, directions: np.ndarray) -> np.ndarray:
+        """Rotate directions [N, 3] (normals stay unit)."""
+        return np.asarray(directions, np.float64) @ self.rotation.T
+
+    def inverse(self) -> Similarity:
+        return Similarity(1.0 / self.scale, self.rotation.T,
+                          -self.rotation.T @ self.translation / self.scale)
+
+    def compose(self, inner: Similarity) -> Similarity:
+        """``self ∘ inner``: first ``inner``, then ``self``."""
+        return Similarity(self.scale * inner.scale, self.rotation @ inner.rotation,
+                          self.scale * self.rotation @ inner.translation + self.translation)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """[4, 4] homogeneous matrix."""
+        m = np.eye(4)
+        m[:3, :3] = self.scale * self.rotation
+        m[:3, 3] = self.translation
+        return m
+
+    def to_json(self) -> dict:
+        return {"scale": self.scale, "rotation": self.rotation.tolist(),
+                "translation": self.translation.tolist(), "matrix": self.matrix.tolist()}
+
+
+def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None,
+            with_scale: bool = True) -> Similarity:
+    """Least-squares similarity with ``target ≈ s R source + t`` for paired points [N, 3]
+    (Umeyama 1991), optionally weighted [N]. Raises FitError for fewer than 3 pairs or
+    collinear points."""
+    src = np.asarray(source, np.float64)
+    dst = np.asarray(target, np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3:
+        raise FitError(f"umeyama needs two [N, 3] arrays of pairs, got {src.shape}, {dst.shape}")
+    if len(src) < 3:
+        raise FitError(f"a similarity needs at least 3 point pairs, got {len(src)}")
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, np.float64)
+    w = w / w.sum()
+    mu_s, mu_d = w @ src, w @ dst
+    xs, xd = src - mu_s, dst - mu_d
+    cov = (xd * w[:, None]).T @ xs
+    u, d, vt = np.linalg.svd(cov)
+    var_s = float(w @ (xs * xs).sum(1))
+    if var_s <= 0 or d[1] <= 1e-12 * max(d[0], 1e-300):
+        raise FitError("the point pairs are (nearly) collinear: a rotation is not determined")
+    e = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        e[2] = -1.0
+    rot = u @ np.diag(e) @ vt
+    scale = float((d * e).sum() / var_s) if with_scale else 1.0
+    return Similarity(scale, rot, mu_d - scale * rot @ mu_s)
+
+
+def robust_umeyama(source: np.ndarray, target: np.ndarray, iterations: int = 10,
+                   threshold: float = 3.0) -> tuple[Similarity, np.ndarray]:
+    """``umeyama`` robust to a few bad pairs (a mislocated landmark): refit on the pairs whose
+    residual is at most ``threshold`` times the median residual (of the last fit) until the
+    inliers stop changing. Returns (transform, inliers [N] bool)."""
+    src = np.asarray(source, np.float64)
+    dst = np.asarray(target, np.float64)
+    keep = np.ones(len(src), dtype=bool)
+    t = umeyama(src, dst)
+    for _ in range(iterations):
+        r = np.linalg.norm(t.apply(src) - dst, axis=1)
+        new = r <= threshold * max(float(np.median(r)), 1e-300)
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+        t = umeyama(src[keep], dst[keep])
+    return t, keep
+
+
+def _signed_permutations() -> list[np.ndarray]:
+    """The 48 matrices that permute and flip the coordinate axes (proper and improper)."""
+    import itertools
+
+    mats = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[np.arange(3), perm] = signs
+            mats.append(m)
+    return mats
+
+
+def _proper_signed_permutations() -> list[np.ndarray]:
+    """The 24 rotation matrices that permute and flip the coordinate axes."""
+    import itertools
+
+    mats = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[np.arange(3), perm] = signs
+            if np.linalg.det(m) > 0:
+                mats.append(m)
+    return mats
+
+
+def icp_similarity(moving: np.ndarray, fixed: np.ndarray, init: Similarity,
+                   iterations: int = 30, with_scale: bool = True, trim: float = 2.5,
+                   moving_landmarks: np.ndarray | None = None,
+                   fixed_landmarks: np.ndarray | None = None, landmark_weight: float = 10.0,
+                   tol: float = 1e-6, moving_mesh: tuple | None = None,
+                   fixed_mesh: tuple | None = None) -> tuple[Similarity, float]:
+    """Refine ``init`` (mapping ``moving`` points [N, 3] onto ``fixed`` points [M, 3]) by
+    symmetric ICP: closest points both ways, pairs farther than ``trim`` times the median
+    distance dropped, a weighted Umeyama step per iteration; landmark pairs (``[L, 3]`` each),
+    when given, join every step with ``landmark_weight`` times the weight of a surface pair.
+    With ``moving_mesh`` / ``fixed_mesh`` ((V, F) of the surfaces the points were sampled
+    from) the closest points are exact points on the other surface instead of its samples,
+    which removes the sampling noise from the estimate. Returns the transform and its RMS
+    residual over the kept pairs (in fixed units)."""
+    from scipy.spatial import cKDTree
+
+    fixed = np.asarray(fixed, np.float64)
+    moving = np.asarray(moving, np.float64)
+    fixed_tree = cKDTree(fixed) if fixed_mesh is None else None
+
+    def pairs(t: Similarity):
+        moved = t.apply(moving)
+        if fixed_mesh is None:
+            d1, i1 = fixed_tree.query(moved)
+            c1 = fixed[i1]
+        else:
+            d1, _, c1 = _closest_points(moved, *fixed_mesh)
+        if moving_mesh is None:
+            d2, i2 = cKDTree(moved).query(fixed)
+            c2 = moving[i2]
+        else:
+            mv = t.apply(moving_mesh[0])
+            d2, _, c2 = _closest_points(fixed, mv, moving_mesh[1])
+            c2 = t.inverse().apply(c2)
+        src = np.concatenate([moving, c2])
+        dst = np.concatenate([c1, fixed])
+        d = np.concatenate([d1, d2])
+        keep = d <= trim * max(np.median(d), 1e-300)
+        return src[keep], dst[keep], d[keep]
+
+    t = init
+    prev = math.inf
+    for _ in range(iterations):
+        src, dst, d = pairs(t)
+        wts = np.ones(len(src))
+        if moving_landmarks is not None and fixed_landmarks is not None:
+            src = np.concatenate([src, moving_landmarks])
+            dst = np.concatenate([dst, fixed_landmarks])
+            wts = np.concatenate([wts, np.full(len(moving_landmarks),
+                                               landmark_weight * len(wts) / 1000.0)])
+        rms = float(np.sqrt(np.mean(d * d)))
+        t = umeyama(src, dst, wts, with_scale)
+        if abs(prev - rms) <= tol * max(rms, 1e-300):
+            break
+        prev = rms
+    _, _, d = pairs(t)
+    return t, float(np.sqrt(np.mean(d * d)))
+
+
+def _icp_point_to_plane(moving: np.ndarray, fixed: np.ndarray, init: Similarity,
+                        moving_mesh: tuple, fixed_mesh: tuple, iterations: int = 150,
+                        trim: float = 2.5, tol: float = 1e-10) -> tuple[Similarity, float]:
+    """Refine ``init`` (mapping ``moving`` samples [N, 3] of ``moving_mesh`` onto ``fixed``
+    samples [M, 3] of ``fixed_mesh``) by symmetric point-to-plane Gauss-Newton: exact closest
+    points both ways, pairs farther than ``trim`` times the median distance dropped, each step
+    the linearised least-squares update of scale, rotation and translation. Returns the
+    transform and the RMS closest-point distance over the kept pairs (in fixed units)."""
+    import igl
+
+    gv, gf = (np.asarray(a) for a in moving_mesh)
+    tv, tf = (np.asarray(a) for a in fixed_mesh)
+    fixed_normals = igl.per_face_normals(tv, tf, np.ones(3) / np.sqrt(3))
+    moving_normals = igl.per_face_normals(gv, gf, np.ones(3) / np.sqrt(3))
+    size = float(np.ptp(fixed, axis=0).max())
+
+    def pairs(t: Similarity):
+        y1 = t.apply(moving)  # moved points, matched to the fixed surface
+        d1, face1, c1 = _closest_points(y1, tv, tf)
+        d2, face2, y2 = _closest_points(fixed, t.apply(gv), gf)  # fixed matched to moved
+        y = np.concatenate([y1, y2])
+        c = np.concatenate([c1, fixed])
+        n = np.concatenate([fixed_normals[face1], t.apply_directions(moving_normals[face2])])
+        d = np.concatenate([d1, d2])
+        keep = d <= trim * max(np.median(d), 1e-300)
+        return y[keep], c[keep], n[keep], d[keep]
+
+    t = init
+    for _ in range(iterations):
+        y, c, n, _ = pairs(t)
+        mu = y.mean(0)
+        yc = y - mu  # linearise about the centroid: better conditioned
+        # residual (y' - c).n with y' = mu + (1 + ds)(yc + w x yc) + dt, to first order
+        a = np.column_stack([(yc * n).sum(1), np.cross(yc, n), n])
+        b = -((y - c) * n).sum(1)
+        x = np.linalg.lstsq(a, b, rcond=None)[0]
+        ds, w, dt = x[0], x[1:4], x[4:]
+        angle = float(np.linalg.norm(w))
+        rot = np.eye(3)
+        if angle > 0:
+            k = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / angle
+            rot = np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
+        step = Similarity(1.0 + ds, rot, mu + dt - (1.0 + ds) * rot @ mu)
+        t = step.compose(t)
+        if angle + abs(ds) + float(np.linalg.norm(dt)) / size <= tol:
+            break
+    _, _, _, d = pairs(t)
+    return t, float(np.sqrt(np.mean(d * d)))
+
+
+def _closest_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
+    import igl
+
+    d2, face, closest = igl.point_mesh_squared_distance(
+        np.ascontiguousarray(points, np.float64), np.ascontiguousarray(vertices, np.float64),
+        np.ascontiguousarray(faces, np.int64))
+    return np.sqrt(np.maximum(d2, 0.0)), face, np.asarray(closest)
+
+
+def check_target_mesh(vertices, faces, what: str = "target") -> tuple[np.ndarray, np.ndarray]:
+    """Validate a target mesh for fitting: non-empty, finite, faces in range, some area, not
+    flat. Returns float64 vertices [V, 3] and int64 faces [F, 3]; FitError says what is
+    wrong."""
+    v = np.asarray(vertices, dtype=np.float64) if vertices is not None else np.zeros((0, 3))
+    f = np.asarray(faces) if faces is not None else np.zeros((0, 3), np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise FitError(f"{what} has no vertices (shape {v.shape}); give a triangle mesh")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise FitError(f"{what} has no triangles (faces shape {f.shape}); a point cloud cannot "
+                       "be rendered: give a triangle mesh")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise FitError(f"{what}: faces must be integer vertex indices, got {f.dtype}")
+    f = f.astype(np.int64)
+    if f.min() < 0 or f.max() >= len(v):
+        raise FitError(f"{what}: face indices must lie in [0, {len(v)}), found "
+                       f"[{f.min()}, {f.max()}]")
+    bad = ~np.all(np.isfinite(v), axis=1)
+    if bad.any():
+        raise FitError(f"{what} has {int(bad.sum())} vertices with non-finite coordinates "
+                       f"(first rows {np.flatnonzero(bad)[:5].tolist()}); repair the file")
+    used = v[np.unique(f)]
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    extent = float(np.linalg.norm(used.max(0) - used.min(0)))
+    if extent <= 0 or area.sum() <= 1e-12 * extent * extent:
+        raise FitError(f"{what} is degenerate: all of its {len(f)} triangles have zero area")
+    sv = np.linalg.svd(used - used.mean(0), compute_uv=False)
+    if sv[2] <= 1e-6 * sv[0]:
+        raise FitError(f"{what} is flat (all vertices on one plane): a head cannot be aligned "
+                       "to it")
+    return v, f
+
+
+def align_similarity(template_vertices: np.ndarray, template_faces: np.ndarray,
+                     target_vertices: np.ndarray, target_faces: np.ndarray, *,
+                     template_landmarks: np.ndarray | None = None,
+                     target_landmarks: np.ndarray | None = None,
+                     samples: int = 4000, rng: np.random.Generator | int | None = 0,
+                     candidates_iterations: int = 8, iterations: int = 40, refine: int = 3,
+                     final_iterations: int = 150,
+                     ) -> tuple[Similarity, dict]:
+    """The similarity that maps the target into the template's frame (see the module notes).
+
+    template_* / target_*: triangle meshes ([V, 3], [F, 3]); optional paired landmarks
+    ``template_landmarks`` / ``target_landmarks`` [L, 3] (same order, L >= 3). Returns
+    ``(transform, info)`` with ``info`` = {"method", "rms" (residual in template units),
+    "candidates"}."""
+    tv, tf = check_target_mesh(template_vertices, template_faces, "template")
+    gv, gf = check_target_mesh(target_vertices, target_faces)
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    fixed = L.surface_points(tv, tf, *L.sample_surface(tv, tf, samples, gen))
+    moving = L.surface_points(gv, gf, *L.sample_surface(gv, gf, samples, gen))
+    if template_landmarks is not None and target_landmarks is not None:
+        lt = np.asarray(template_landmarks, np.float64)
+        lg = np.asarray(target_landmarks, np.float64)
+        if lt.shape != lg.shape or len(lt) < 3:
+            raise FitError(f"landmark alignment needs >= 3 paired landmarks, got {lt.shape} "
+                           f"and {lg.shape}")
+        init, inliers = robust_umeyama(lg, lt)
+        t, rms = icp_similarity(moving, fixed, init, final_iterations,
+                                moving_landmarks=lg[inliers], fixed_landmarks=lt[inliers],
+                                moving_mesh=(gv, gf), fixed_mesh=(tv, tf), tol=1e-9)
+        return t, {"method": "landmarks+icp", "rms": rms, "candidates": 1,
+                   "landmarks": int(len(lg)), "landmark_inliers": int(inliers.sum())}
+
+    def frame(points):
+        mu = points.mean(0)
+        x = points - mu
+        _, vecs = np.linalg.eigh(x.T @ x / len(x))
+        return mu, vecs[:, ::-1], float(np.sqrt((x * x).sum(1).mean()))
+
+    mu_f, e_f, r_f = frame(fixed)
+    mu_m, e_m, r_m = frame(moving)
+    scale = r_f / r_m
+    # Every rotation taking the target's principal axes onto the template's: e_f P e_m^T over
+    # the 48 signed permutations P, keeping the 24 proper ones (eigh's bases may be
+    # left-handed, so P's own determinant does not decide; flipping a world axis instead
+    # would break the axis correspondence).
+    rotations = [r for r in (e_f @ p @ e_m.T for p in _signed_permutations())
+                 if np.linalg.det(r) > 0]
+    rotations += _proper_signed_permutations()
+    # A few cheap ICP iterations on a subsample rank the candidates; the best few are refined
+    # to convergence (a single short run can stop in a neighbouring basin).
+    sub_f, sub_m = fixed[: samples // 3], moving[: samples // 3]
+    # Candidates are ranked by the untrimmed symmetric mean distance: the ICP's own trimmed
+    # residual drops exactly the pairs that tell a near-symmetric shape's flipped poses apart
+    # (a 180-degree turn of an ellipsoid with bumps fits the ellipsoid and trims the bumps).
+    from scipy.spatial import cKDTree
+
+    trees = {len(sub_f): cKDTree(sub_f), len(fixed): cKDTree(fixed)}
+
+    def score(t: Similarity, mov: np.ndarray, fix: np.ndarray) -> float:
+        moved = t.apply(mov)
+        return float(trees[len(fix)].query(moved)[0].mean()
+                     + cKDTree(moved).query(fix)[0].mean())
+
+    ranked = []
+    for rot in rotations:
+        init = Similarity(scale, rot, mu_f - scale * rot @ mu_m)
+        t0, _ = icp_similarity(sub_m, sub_f, init, candidates_iterations)
+        ranked.append((t0, score(t0, sub_m, sub_f)))
+    ranked.sort(key=lambda pair: pair[1])
+    refined = [icp_similarity(moving, fixed, t0, iterations // 2)[0] for t0, _ in ranked[:refine]]
+    t = min(refined, key=lambda t1: score(t1, moving, fixed))
+    # Last, exact closest points on both surfaces (no sampling noise in the estimate), by
+    # point-to-plane Gauss-Newton: point-to-point ICP converges only linearly and stalls
+    # where the surfaces can slide along each other (degrees off after 150 iterations).
+    t, rms = _icp_point_to_plane(moving, fixed, t, (gv, gf), (tv, tf), final_iterations)
+    return t, {"method": "moments+icp", "rms": rms, "candidates": len(rotations)}
+
+
+def _read_json(path: str | Path, what: str):
+    """A user's JSON file, parsed; FitError naming the file when it is missing or not JSON."""
+    from hew.mesh.io import input_file
+
+    try:
+        path = input_file(path, what)
+        return json.loads(path.read_bytes().decode("utf-8-sig"))
+    except FileNotFoundError as exc:
+        raise FitError(str(exc)) from exc
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise FitError(f"{path}: not valid JSON ({exc})") from exc
+
+
+def load_target_landmarks(path: str | Path) -> dict:
+    """A ``--target-landmarks`` file: ``{"ids": [L MediaPipe ids], "positions": [[x, y, z] x
+    L]}`` (``landmarks.json`` as hew writes it qualifies); FitError naming what is wrong."""
+    data = _read_json(path, "landmark JSON file")
+    _check_target_landmarks(data, str(path))
+    return data
+
+
+def _check_target_landmarks(data, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """(ids [L] int64, positions [L, 3] float64) of a target-landmark dict, checked."""
+    form = 'a JSON object {"ids": [L MediaPipe ids], "positions": [[x, y, z], ... L rows]}'
+    if not isinstance(data, dict) or "ids" not in data or "positions" not in data:
+        got = (f"an object with keys {sorted(data)[:6]}" if isinstance(data, dict)
+               else _json_kind(data))
+        raise FitError(f"{where}: target landmarks must be {form}, got {got}")
+    try:
+        ids = np.asarray(data["ids"])
+        pos = np.asarray(data["positions"], dtype=np.float64)
+    except (TypeError, ValueError):
+        ids = pos = np.zeros(0)
+    if ids.ndim != 1 or not (np.issubdtype(ids.dtype, np.integer) or len(ids) == 0):
+        raise FitError(f"{where}: target landmarks' 'ids' must be a list of integer MediaPipe "
+                       f"ids, got {str(data['ids'])[:60]}")
+    if pos.shape != (len(ids), 3) or not np.all(np.isfinite(pos)):
+        raise FitError(f"{where}: target landmarks' 'positions' must be {len(ids)} rows of 3 "
+                       f"finite numbers (one per id), got shape {pos.shape}")
+    return ids.astype(np.int64), pos
+
+
+def _landmark_pairs(template, target_landmarks: dict | None):
+    """(rows into template.landmarks, target positions [L, 3]) of landmarks on the template's
+    surface that the target also has; (None, None) without target landmarks."""
+    if target_landmarks is None:
+        return None, None
+    if template.landmarks is None:
+        raise FitError(f"target landmarks were given but template {template.name!r} has none")
+    ids, pos = _check_target_landmarks(target_landmarks, "target landmarks")
+    row_of = {int(i): r for r, i in enumerate(template.landmarks.ids.tolist())}
+    rows, keep = [], []
+    for j, i in enumerate(ids.tolist()):
+        if i in row_of:
+            rows.append(row_of[i])
+            keep.append(j)
+    if len(rows) < 3:
+        raise FitError(f"target landmarks: only {len(rows)} of their ids are on template "
+                       f"{template.name!r}; need at least 3 (MediaPipe Face Mesh ids)")
+    return np.asarray(rows), pos[keep]
+
+
+def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
+                            ) -> tuple[dict | None, dict]:
+    """MediaPipe's landmarks on a target mesh [V, 3] / [F, 3] (``hew.landmarks.detect_mesh``)
+    as ``fit_mesh``'s ``target_landmarks`` ({"ids", "positions"}: the surface landmarks 0..467
+    whose views agree, spread at most 10 % of the interocular distance; the iris points are
+    left out, they lie in the eyes, which many heads leave open), and what happened
+    ({"found", "landmarks", "views", "confidence", "seconds"}). Where no face is found (or
+    MediaPipe is not installed) it warns and returns (None, info): the fit aligns by moments +
+    ICP instead."""
+    import warnings
+
+    from hew import landmarks as LM
+
+    start = time.perf_counter()
+    try:
+        found = LM.detect_mesh(vertices, faces, what="target")
+    except (LM.NoFaceFound, LM.LandmarksUnavailable) as exc:
+        warnings.warn(f"{exc}. Aligning the target by moments + ICP instead, which can put the "
+                      "face on the back of the head: check preview.png", stacklevel=2)
+        return None, {"found": False, "reason": str(exc),
+                      "seconds": round(time.perf_counter() - start, 3)}
+    keep = (found.ids < 468) & ~(found.spread > 0.1 * found.interocular)
+    return ({"ids": found.ids[keep], "positions": found.positions[keep]},
+            {"found": True, "landmarks": int(keep.sum()), "views": found.views,
+             "views_tried": found.views_tried, "confidence": round(found.confidence, 4),
+             "seconds": round(time.perf_counter() - start, 3)})
+
+
+def _json_kind(value) -> str:
+    """The JSON name of a parsed value's type, for messages about a user's file."""
+    return {dict: "an object", list: "an array", str: "a string", bool: "a boolean",
+            type(None): "null"}.get(type(value), "a number")

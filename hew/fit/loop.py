@@ -1,0 +1,472 @@
+"""Reference-guided fitting: wrap a template (rig, UVs, blendshapes, landmarks kept) onto a
+target mesh of any topology, scale and placement, or onto posed images with masks.
+
+Pipeline:
+
+1. **Similarity alignment** (scale, rotation, translation) of the target into the template's
+   frame, :func:`align_similarity`:
+
+   - with target landmarks (MediaPipe ids matching the template's, at least 3; given, or
+     detected on the target by ``hew.landmarks.detect_mesh``): the closed-form least-squares
+     similarity of the landmark pairs (Umeyama 1991), refitted without the pairs beyond 3x the
+     median residual (:func:`robust_umeyama`), then ICP;
+   - otherwise (no face found: a warning): moment initialisation (centroids, the ratio of RMS
+     radii for the scale) with 48 rotation candidates (the 24 proper rotations between the two
+     principal-axis frames, to cover the sign and order ambiguity of PCA, and the 24 axis-aligned
+     rotations, for files saved z-up or facing another axis), each refined by a few iterations of
+     ICP; the lowest untrimmed symmetric mean distance wins (the trimmed residual cannot tell
+     near-symmetric flips apart) and is refined to convergence. The ICP is symmetric (closest
+     points both ways, pairs beyond 2.5x the median distance dropped) with a similarity Umeyama
+     step per iteration; the last stage is point-to-plane Gauss-Newton on exact closest points
+     (point-to-point converges only linearly and stalls where the surfaces slide).
+   - image targets: :func:`align_to_images` places the template in the cameras' world by
+     triangulating the mask centroids (translation), the mask extents (scale) and the up/front
+     hints (rotation), then refines scale, rotation and translation on the silhouettes by
+     gradient descent through the rasterizer.
+
+2. **Deformation** (:func:`fit_views`): Adam on the Jacobians J (lr 0.01), the per-face scales W
+   (lr 0.015) and the component centroids, against reference views at cameras sampled around
+   the head (renders of the aligned target, or the posed images): antialiased silhouettes,
+   normal images and optionally depth (``hew.objectives.multiview_loss``), plus the regularizers of
+   ``hew.objectives`` (landmarks, evolving contour, symmetry) and an optional 3D chamfer term.
+
+3. **Outputs** (:func:`write_fit_outputs`): ``avatar.obj`` / ``.mtl`` / ``albedo.png``,
+   ``avatar.glb`` with blendshapes carried over by deformation transfer and the skin joints
+   moved with the surface, ``landmarks.json``, ``parts.json``, ``alignment.json``,
+   ``metrics.json``, ``config.yaml``, ``preview.png`` and ``turntable.gif``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from hew import objectives as L
+from hew.device import torch_device
+from hew.fit.align import (
+    DEFAULT_LANDMARK_WEIGHT,
+    FitError,
+    Similarity,
+    _landmark_pairs,
+    align_similarity,
+    check_target_mesh,
+    detect_target_landmarks,
+)
+from hew.run.outputs import (
+    format_terms,
+    progress_bar,
+)
+
+__all__ = [
+    "FitConfig",
+    "FitResult",
+    "ReferenceViews",
+    "head_cameras",
+    "render_reference_views",
+    "fit_views",
+    "fit_mesh",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# Reference views
+
+
+@dataclass
+class ReferenceViews:
+    """Reference images at known cameras, in the template's frame.
+
+    cameras: ``hew.render.cameras.Cameras`` [K]; mask [K, H, W, 1] in [0, 1]; normals [K, H, W, 3]
+    unit world normals (zero outside) or None; depth [K, H, W, 1] distance along the viewing
+    axis or None."""
+
+    cameras: object
+    mask: torch.Tensor
+    normals: torch.Tensor | None = None
+    depth: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return self.mask.shape[0]
+
+    @property
+    def resolution(self) -> tuple[int, int]:
+        return int(self.mask.shape[1]), int(self.mask.shape[2])
+
+    def select(self, index: torch.Tensor) -> tuple[object, dict]:
+        idx = index.to(self.mask.device)
+        cams = self.cameras[idx]
+        ref = {"mask": self.mask[idx],
+               "normals": None if self.normals is None else self.normals[idx],
+               "depth": None if self.depth is None else self.depth[idx]}
+        return cams, ref
+
+
+def head_cameras(vertices: np.ndarray, count: int, rng: np.random.Generator | int | None = 0,
+                 elevation_range: tuple[float, float] = (-15.0, 40.0),
+                 azimuth_range: tuple[float, float] = (-180.0, 180.0), fov: float = 30.0,
+                 device=None):
+    """``count`` orbit cameras around a head [V, 3] (template frame: +y up, face along +z):
+    azimuths stratified over ``azimuth_range`` (jittered), elevations uniform in sin over the
+    range, radius so the bounding sphere fills about 90 % of the field of view."""
+    from hew.render.cameras import orbit_cameras
+
+    v = np.asarray(vertices, np.float64)
+    lo, hi = v.min(0), v.max(0)
+    center = 0.5 * (lo + hi)
+    radius_bound = 0.5 * float(np.linalg.norm(hi - lo))
+    dist = radius_bound / math.sin(math.radians(fov) * 0.5) * 1.05
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    a0, a1 = azimuth_range
+    az = a0 + (a1 - a0) * (np.arange(count) + gen.random(count)) / count
+    s0, s1 = np.sin(np.deg2rad(elevation_range))
+    el = np.rad2deg(np.arcsin(gen.uniform(s0, s1, count)))
+    return orbit_cameras(az, el, dist, fov, center.astype(np.float32),
+                         near=max(dist - 2 * radius_bound, 1e-3 * dist) * 0.5,
+                         far=(dist + 2 * radius_bound) * 2.0, device=device)
+
+
+@torch.no_grad()
+def render_reference_views(vertices: np.ndarray, faces: np.ndarray, cameras, resolution: int,
+                           depth: bool = False, batch: int = 8) -> ReferenceViews:
+    """Render a target mesh (any topology) at ``cameras``: masks, world normals (and depth)."""
+    from hew import render
+
+    dev = cameras.device
+    v = torch.as_tensor(np.asarray(vertices), dtype=torch.float32, device=dev)
+    f = torch.as_tensor(np.asarray(faces), dtype=torch.int32, device=dev)
+    wings = render.edge_wings(f)
+    masks, normals, depths = [], [], []
+    for start in range(0, len(cameras), batch):
+        cams = cameras[start:start + batch]
+        out = L.render_geometry(v, f, cams, resolution, wings=wings, depth=depth)
+        masks.append(out["mask"])
+        # A scan's winding may be inconsistent: orient normals towards the camera.
+        n = out["normals"]
+        origins, dirs = cams.pixel_rays(*out["mask"].shape[1:3])
+        facing = (n * dirs).sum(-1, keepdim=True)
+        normals.append(torch.where(facing > 0, -n, n))
+        if depth:
+            depths.append(out["depth"])
+    return ReferenceViews(cameras, torch.cat(masks), torch.cat(normals),
+                          torch.cat(depths) if depth else None)
+
+
+# --------------------------------------------------------------------------------------------
+# The fit
+
+
+@dataclass
+class FitConfig:
+    """Options of a fit (all have working defaults; ``hew fit --help`` lists them too).
+
+    mode: deformation parameterisation, "jw" (H = W J, the paper's), "s", "j" or
+    "displacement". steps: optimisation steps; views_per_step: cameras per step; views: size of
+    the pool of reference views rendered from a mesh target; resolution: render size.
+    lr_j / lr_w: Adam learning rates of J and W. The paper's 0.01 / 0.015 suit 20,000 noisy SDS
+    steps; a fit's gradients are consistent and a few hundred steps at 0.003 / 0.005 converge
+    without crumpling the closed lips and cavities (0.01 self-intersects there). lr_centroid and
+    lr_offsets are relative to the template's bounding-box diagonal. Weights: silhouette,
+    normal, depth (reference terms), landmark (L_lmk against the target's landmarks when it has
+    them, else the template's; None: ``DEFAULT_LANDMARK_WEIGHT`` with target landmarks,
+    detected or given, and 0 without), contour (L_op, reference refreshed every
+    contour_refresh steps), symmetry (soft loss through the mirror map), chamfer (3D, mesh
+    targets) and penetration (``hew.objectives.PenetrationTerm``: surfaces near each other at
+    rest, the closed lips and the mouth cavity behind them, stay on their side; 0 turns it off).
+    symmetrize: project J, W and centroids onto their mirror-symmetric part every step.
+    detect_landmarks: a mesh target without given landmarks gets MediaPipe's
+    (``hew.landmarks.detect_mesh``) for the alignment and L_lmk.
+    """
+
+    mode: str = "jw"
+    steps: int = 300
+    views_per_step: int = 4
+    views: int = 48
+    resolution: int = 128
+    lr_j: float = 0.003
+    lr_w: float = 0.005
+    lr_centroid: float = 0.005
+    lr_offsets: float = 0.001
+    silhouette: float = 1.0
+    normal: float = 0.5
+    depth: float = 0.0
+    landmark: float | None = None
+    contour: float = 0.0
+    contour_refresh: int = 300
+    symmetry: float = 0.0
+    symmetrize: bool = False
+    chamfer: float = 0.0
+    chamfer_samples: int = 3000
+    penetration: float = 1.0
+    elevation_range: tuple[float, float] = (-15.0, 40.0)
+    azimuth_range: tuple[float, float] = (-180.0, 180.0)
+    fov: float = 30.0
+    decay_start: float = 0.7
+    seed: int = 0
+    device: str | None = None
+    detect_landmarks: bool = True
+
+    def __post_init__(self):
+        from hew.geometry.deform import MODES
+        from hew.run.settings import convert_fields
+
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name, value in convert_fields(FitConfig, values, FitError).items():
+            setattr(self, name, value)  # typed as declared ("1e-3" from a file is a number)
+        if self.mode not in MODES:
+            raise FitError(f"mode must be one of {MODES}, got {self.mode!r}")
+        for name in ("steps", "views_per_step", "views", "resolution", "contour_refresh"):
+            if int(getattr(self, name)) <= 0:
+                raise FitError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "silhouette", "normal",
+                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration"):
+            if name == "landmark" and self.landmark is None:
+                continue
+            value = float(getattr(self, name))
+            if not math.isfinite(value) or value < 0:
+                raise FitError(f"{name} must be a finite number >= 0, got {value}")
+
+    def to_json(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v)
+                for k, v in dataclasses.asdict(self).items()}
+
+    def landmark_weight(self, target_landmarks: bool) -> float:
+        """L_lmk's weight: ``landmark`` when set, else the default for a target with (or
+        without) landmarks."""
+        if self.landmark is not None:
+            return float(self.landmark)
+        return DEFAULT_LANDMARK_WEIGHT if target_landmarks else 0.0
+
+
+@dataclass
+class FitResult:
+    """vertices [V, 3] of the fitted avatar (template frame); state: the DeformationState;
+    history: per-step loss terms; alignment: target -> template similarity (None when the
+    target was given in the template frame); seconds: wall time of the optimisation."""
+
+    vertices: np.ndarray
+    state: object
+    history: list[dict]
+    alignment: Similarity | None = None
+    alignment_info: dict = field(default_factory=dict)
+    seconds: float = 0.0
+    reference: ReferenceViews | None = None
+
+
+def fit_views(
+    template,
+    reference: ReferenceViews,
+    config: FitConfig | None = None,
+    *,
+    target_landmarks: np.ndarray | None = None,
+    landmark_rows: np.ndarray | None = None,
+    target_points: np.ndarray | None = None,
+    model=None,
+    gradient_hook: Callable[[int, dict], None] | None = None,
+    extra_loss: Callable[[int, dict, object], torch.Tensor] | None = None,
+    progress: bool = True,
+) -> FitResult:
+    """Deform ``template`` (a ``HeadTemplate``) to match ``reference`` views (template frame).
+
+    target_landmarks [L, 3] with landmark_rows [L] (rows of ``template.landmarks``): L_lmk pulls
+    those landmarks onto the target's; without them the landmark term (if weighted) holds the
+    template's landmarks. target_points [N, 3]: surface samples of the target for the chamfer
+    term. gradient_hook(step, parameters) runs after backward and before the optimiser step
+    (the ablation adds noise there). extra_loss(step, rendered, cameras) adds a term computed
+    from this step's render (``hew.objectives.render_geometry``'s dict; ``bench/ablation.py`` adds
+    SDS-like image-space noise through it). Returns a FitResult."""
+    from hew.geometry.deform import DeformationState
+    from hew.geometry.model import DeformModel
+    from hew.render.ops import edge_wings
+
+    cfg = config or FitConfig()
+    dev = reference.mask.device
+    if model is None:
+        model = DeformModel(template.vertices, template.faces, device=_wp_alias(dev),
+                            dtype="float32")
+    state = DeformationState(model, cfg.mode)
+    params = state.parameters()
+    diag = float(np.linalg.norm(template.vertices.max(0) - template.vertices.min(0)))
+    groups = []
+    if cfg.mode == "displacement":
+        groups.append({"params": [params["offsets"]], "lr": cfg.lr_offsets * diag})
+    else:
+        groups.append({"params": [params["j"]], "lr": cfg.lr_j})
+        groups.append({"params": [params["centroids"]], "lr": cfg.lr_centroid * diag})
+        if "w" in params:
+            groups.append({"params": [params["w"]], "lr": cfg.lr_w})
+    for g in groups:
+        for p in g["params"]:
+            p.requires_grad_(True)
+        g["initial_lr"] = g["lr"]
+    opt = torch.optim.Adam(groups)
+
+    faces = torch.as_tensor(template.faces, dtype=torch.int32, device=dev)
+    wings = edge_wings(faces)
+    weights = {"silhouette": cfg.silhouette, "normal": cfg.normal, "depth": cfg.depth}
+    need_depth = cfg.depth > 0 and reference.depth is not None
+    lmk = None
+    landmark_weight = cfg.landmark_weight(target_landmarks is not None)
+    if landmark_weight > 0:
+        lmk = L.LandmarkRegularizer(template, reference=target_landmarks, rows=landmark_rows,
+                                    device=dev)
+    contour = None
+    if cfg.contour > 0:
+        contour = L.EvolvingContour(torch.as_tensor(template.vertices, device=dev), faces,
+                                    cfg.contour_refresh)
+    mirror = None
+    face_mirror = None
+    if cfg.symmetry > 0 or cfg.symmetrize:
+        if template.mirror is None:
+            raise FitError(f"template {template.name!r} has no mirror map: symmetry is not "
+                           "available; drop --symmetry/--symmetrize")
+        mirror = torch.as_tensor(template.mirror, device=dev).long()
+        center = float(np.mean(template.vertices[:, 0] + template.vertices[template.mirror, 0])
+                       / 2.0)
+        face_mirror = torch.as_tensor(  # on the device once: no per-step copy
+            template.mirror if cfg.mode == "displacement"
+            else L.mirror_faces(template.faces, template.mirror), device=dev).long()
+    chamfer_target = None
+    if cfg.chamfer > 0:
+        if target_points is None:
+            raise FitError("the chamfer term needs a target mesh (it is not available for "
+                           "image targets)")
+        chamfer_target = torch.as_tensor(target_points, dtype=torch.float32, device=dev)
+        sample_faces, sample_bary = L.sample_surface(template.vertices, template.faces,
+                                                     cfg.chamfer_samples, cfg.seed)
+
+    penetration = None
+    if cfg.penetration > 0:
+        penetration = L.PenetrationTerm(template.vertices, template.faces, device=dev)
+
+    gen = torch.Generator().manual_seed(cfg.seed)
+    k = min(cfg.views_per_step, len(reference))
+    history: list[dict] = []
+    bar = _progress(cfg.steps, progress, "fit")
+    start = time.perf_counter()
+    for step in range(cfg.steps):
+        # Cosine decay of every learning rate over the last part of the run.
+        frac = step / max(cfg.steps - 1, 1)
+        if frac > cfg.decay_start:
+            u = (frac - cfg.decay_start) / max(1.0 - cfg.decay_start, 1e-9)
+            factor = 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * u))
+            for g in opt.param_groups:
+                g["lr"] = g["initial_lr"] * factor
+        opt.zero_grad(set_to_none=True)
+        index = torch.randperm(len(reference), generator=gen)[:k]
+        cams, ref = reference.select(index)
+        verts = state.vertices().float()
+        out = L.render_geometry(verts, faces, cams, reference.resolution, wings=wings,
+                                depth=need_depth)
+        terms = L.multiview_loss(out, ref, weights)
+        loss = terms.pop("total")
+        if lmk is not None:
+            terms["landmark"] = landmark_weight * lmk(verts)
+        if contour is not None:
+            terms["contour"] = cfg.contour * contour.loss(out["mask"], cams, reference.resolution,
+                                                          step, verts)
+        if cfg.symmetry > 0:
+            terms["symmetry"] = cfg.symmetry * L.symmetry_loss(verts, mirror, 0, center) / (
+                diag * diag)
+        if chamfer_target is not None:
+            pts = L.surface_points(verts, template.faces, sample_faces, sample_bary)
+            terms["chamfer"] = cfg.chamfer * L.chamfer_loss(pts, chamfer_target) / (diag * diag)
+        if penetration is not None:
+            terms["penetration"] = cfg.penetration * penetration(verts, step)
+        if extra_loss is not None:
+            terms["extra"] = extra_loss(step, out, cams)
+        loss = sum(terms.values())
+        if not torch.isfinite(loss):
+            raise FitError(f"the loss became non-finite at step {step} ({_fmt(terms)}); lower "
+                           "the learning rates")
+        loss.backward()
+        if gradient_hook is not None:
+            gradient_hook(step, params)
+        opt.step()
+        if face_mirror is not None and cfg.symmetrize:
+            L.symmetrize_deformation(state, face_mirror, 0, center)
+        record = {k2: float(v.detach()) for k2, v in terms.items()}
+        record["total"] = float(loss.detach())
+        history.append(record)
+        if bar is not None:
+            bar.set_postfix_str(_fmt(record), refresh=False)
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    seconds = time.perf_counter() - start
+    with torch.no_grad():
+        final = state.vertices().double().cpu().numpy()
+    return FitResult(final, state, history, seconds=seconds, reference=reference)
+
+
+def _wp_alias(dev: torch.device) -> str:
+    return "cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}"
+
+
+def _fmt(terms: dict) -> str:
+    return format_terms(terms)
+
+
+def _progress(total: int, enabled: bool, desc: str):
+    return progress_bar(total, enabled, desc)
+
+
+def fit_mesh(
+    template,
+    target_vertices: np.ndarray,
+    target_faces: np.ndarray,
+    config: FitConfig | None = None,
+    *,
+    target_landmarks: dict | None = None,
+    align: bool = True,
+    progress: bool = True,
+    gradient_hook: Callable[[int, dict], None] | None = None,
+) -> FitResult:
+    """Fit ``template`` to a target mesh of any topology, scale and placement.
+
+    target_landmarks: optional {"ids": [L] MediaPipe ids, "positions": [L, 3] in the target's
+    frame} (used for the alignment and as L_lmk's reference); without them, and with
+    ``config.detect_landmarks``, MediaPipe's are detected on the target
+    (:func:`detect_target_landmarks`; moments + ICP with a warning where no face is found).
+    align=False takes the target as already in the template's frame. The result's
+    ``alignment`` maps the target into the template frame, where the avatar lives."""
+    cfg = config or FitConfig()
+    tv, tf = check_target_mesh(target_vertices, target_faces)
+    detection = None
+    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
+        target_landmarks, detection = detect_target_landmarks(tv, tf)
+    rows, lm_target = _landmark_pairs(template, target_landmarks)
+    alignment, info = Similarity(), {"method": "none"}
+    if align:
+        lm_template = None if rows is None else template.landmark_positions()[rows]
+        alignment, info = align_similarity(template.vertices, template.faces, tv, tf,
+                                           template_landmarks=lm_template,
+                                           target_landmarks=lm_target, rng=cfg.seed)
+    if detection is not None:
+        info["landmark_detection"] = detection
+    aligned = alignment.apply(tv)
+    lm_aligned = None if lm_target is None else alignment.apply(lm_target)
+    if detection is not None and lm_aligned is not None:
+        # L_lmk pulls towards the landmarks the aligned pairs agree on (a detection can
+        # misplace a few, and the template's and the target's faces differ)
+        r = np.linalg.norm(lm_aligned - template.landmark_positions()[rows], axis=1)
+        keep = r <= 3.0 * np.median(r)
+        rows, lm_aligned = rows[keep], lm_aligned[keep]
+    dev = torch_device(cfg.device)
+    cams = head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, cfg.seed,
+                        cfg.elevation_range, cfg.azimuth_range, cfg.fov, device=dev)
+    reference = render_reference_views(aligned, tf, cams, cfg.resolution, depth=cfg.depth > 0)
+    points = None
+    if cfg.chamfer > 0:
+        points = L.surface_points(aligned, tf, *L.sample_surface(aligned, tf,
+                                                                 cfg.chamfer_samples, cfg.seed))
+    result = fit_views(template, reference, cfg, target_landmarks=lm_aligned,
+                       landmark_rows=rows, target_points=points, progress=progress,
+                       gradient_hook=gradient_hook)
+    result.alignment, result.alignment_info = alignment, info
+    return result

@@ -1,0 +1,3 @@
+"""Meshes: validation and repair (``validate``), files in and out (``io``: OBJ/MTL/PNG, GLB) and
+quality measures (``quality``: self-intersections, triangle quality).
+"""

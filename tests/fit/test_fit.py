@@ -1,0 +1,421 @@
+"""hew.fit: alignment, target checks, a fit to a known deformation, the image-target format and
+the CLI outputs. Small meshes keep this on the CPU in well under a minute per test."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from hew import fit
+from hew import objectives as L
+from hew.fit import images as image_target
+from hew.fit import outputs as fit_outputs
+from hew.templates import HeadTemplate
+
+
+def _random_rotation(rng) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def _lumpy(subdivisions: int = 3):
+    """An asymmetric closed surface (an ellipsoid with two bumps): orientation is unique."""
+    s = trimesh.creation.icosphere(subdivisions)
+    v = np.asarray(s.vertices) * [1.0, 1.4, 0.8]
+    for centre, height in (([0.6, 0.8, 0.3], 0.35), ([-0.5, -0.2, 0.7], 0.2)):
+        c = np.asarray(centre) / np.linalg.norm(centre)
+        v = v + height * np.exp(-8 * np.sum((np.asarray(s.vertices) - c) ** 2, 1))[:, None] * c
+    return v, np.asarray(s.faces, np.int64)
+
+
+def _relative_chamfer(template, vertices, tv, tf) -> float:
+    c = L.chamfer_distance(vertices, template.faces, tv, tf, samples=4000)
+    return c["chamfer"] / float(np.ptp(tv[:, 1]))
+
+
+def test_umeyama_recovers_a_similarity_exactly(rng):
+    p = rng.normal(size=(30, 3))
+    truth = fit.Similarity(rng.uniform(0.2, 5), _random_rotation(rng), rng.normal(size=3))
+    got = fit.umeyama(p, truth.apply(p))
+    assert got.scale == pytest.approx(truth.scale, rel=1e-10)
+    np.testing.assert_allclose(got.rotation, truth.rotation, atol=1e-10)
+    np.testing.assert_allclose(got.translation, truth.translation, atol=1e-10)
+    np.testing.assert_allclose(got.inverse().apply(truth.apply(p)), p, atol=1e-10)
+    with pytest.raises(fit.FitError):
+        fit.umeyama(p[:2], p[:2])
+    line = np.outer(np.arange(5.0), [1, 2, 3])
+    with pytest.raises(fit.FitError):
+        fit.umeyama(line, line)
+
+
+def test_alignment_recovers_scale_rotation_and_translation(rng):
+    v, f = _lumpy(3)
+    truth = fit.Similarity(rng.uniform(0.3, 30.0), _random_rotation(rng), rng.normal(size=3) * 5)
+    target = truth.inverse().apply(v)  # the target sits elsewhere; truth maps it back
+    got, info = fit.align_similarity(v, f, target, f, samples=2000, rng=rng)
+    assert info["method"] == "moments+icp"
+    assert got.scale == pytest.approx(truth.scale, rel=0.01)
+    angle = np.degrees(np.arccos(np.clip((np.trace(got.rotation.T @ truth.rotation) - 1) / 2,
+                                         -1, 1)))
+    assert angle < 1.0
+    size = np.ptp(v, axis=0).max()
+    assert np.abs(got.apply(target) - v).max() < 0.02 * size
+
+
+def test_alignment_with_landmarks(rng):
+    v, f = _lumpy(3)
+    truth = fit.Similarity(2.5, _random_rotation(rng), [1.0, -2.0, 3.0])
+    target = truth.inverse().apply(v)
+    rows = rng.choice(len(v), 8, replace=False)
+    got, info = fit.align_similarity(v, f, target, f, template_landmarks=v[rows],
+                                     target_landmarks=target[rows], rng=rng)
+    assert info["method"] == "landmarks+icp"
+    assert np.abs(got.apply(target) - v).max() < 0.01 * np.ptp(v, axis=0).max()
+
+
+@pytest.mark.parametrize("case", ["empty", "no_faces", "nan", "degenerate", "flat", "range"])
+def test_bad_targets_get_a_clear_error(case):
+    v, f = _lumpy(1)
+    if case == "empty":
+        v, f = np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    elif case == "no_faces":
+        f = np.zeros((0, 3), np.int64)
+    elif case == "nan":
+        v = v.copy()
+        v[3] = np.nan
+    elif case == "degenerate":
+        v = np.zeros_like(v)
+    elif case == "flat":
+        v = v.copy()
+        v[:, 2] = 0.0
+    elif case == "range":
+        f = f.copy()
+        f[0, 0] = len(v)
+    template = HeadTemplate("lumpy", *_lumpy(1))
+    with pytest.raises(fit.FitError) as err:
+        fit.fit_mesh(template, v, f, fit.FitConfig(steps=1), progress=False)
+    words = {"empty": "no vertices", "no_faces": "no triangles", "nan": "non-finite",
+             "degenerate": "degenerate", "flat": "flat", "range": "face indices"}
+    assert words[case] in str(err.value)
+
+
+def test_fit_config_rejects_bad_options():
+    with pytest.raises(fit.FitError):
+        fit.FitConfig(mode="bogus")
+    with pytest.raises(fit.FitError):
+        fit.FitConfig(steps=0)
+    with pytest.raises(fit.FitError):
+        fit.FitConfig(normal=-1.0)
+
+
+def test_fit_config_fields_take_their_declared_types():
+    """Values as a YAML file gives them (1e-3 is a string there) become the declared types;
+    what cannot be converted is refused naming the field, the value and the type."""
+    cfg = fit.FitConfig(lr_j="1e-3", steps="3e2", symmetrize="on", azimuth_range=[-90, "9e1"])
+    assert (cfg.lr_j, cfg.steps, cfg.symmetrize, cfg.azimuth_range) == \
+        (0.001, 300, True, (-90.0, 90.0))
+    assert type(cfg.lr_j) is float and type(cfg.steps) is int
+    with pytest.raises(fit.FitError, match=r"lr_w is 'fast' \(str\): expected a number"):
+        fit.FitConfig(lr_w="fast")
+    with pytest.raises(fit.FitError, match=r"views is 2\.5 \(float\): expected an integer"):
+        fit.FitConfig(views=2.5)
+
+
+
+def test_fit_to_a_known_deformation_converges(rng):
+    """The sphere-like template fitted to a known smooth deformation of itself (target given in
+    the template frame): relative chamfer from ~4 % to below 1 %, without self-intersections."""
+    v, f = _lumpy(3)
+    template = HeadTemplate("lumpy", v, f)
+    x = v / np.linalg.norm(v, axis=1, keepdims=True)
+    target = v * [1.15, 0.9, 1.1] + 0.12 * np.exp(-6 * np.sum((x - [0, 0, 1]) ** 2, 1))[:, None] * x
+    start = _relative_chamfer(template, v, target, f)
+    cfg = fit.FitConfig(steps=80, resolution=64, views=24, lr_j=0.01, lr_w=0.015, seed=1)
+    result = fit.fit_mesh(template, target, f, cfg, align=False, progress=False)
+    end = _relative_chamfer(template, result.vertices, target, f)
+    assert start > 0.03
+    assert end < 0.01, (start, end)
+    assert result.history[-1]["total"] < 0.3 * result.history[0]["total"]
+    from hew.mesh import quality
+
+    assert quality.self_intersection_ratio(result.vertices, f) == 0.0
+
+
+def _write_image_target(tmp_path, vertices, faces, convention="opencv", size=(40, 48)):
+    """Render masks and camera-space normals of a mesh at 6 cameras into the documented
+    format (cameras.json + PNGs), with OpenCV intrinsics."""
+    from hew.mesh.io import write_image
+    from hew.render.cameras import orbit_cameras
+
+    h, w = size
+    fy = fx = 0.5 * h / np.tan(np.radians(20.0))
+    cx, cy = w / 2.0, h / 2.0
+    cams = orbit_cameras([0.0, 60.0, 120.0, 180.0, 240.0, 300.0], [5.0, 20, -10, 5, 25, 0],
+                         6.0, 40.0, aspect=w / h)
+    proj = image_target._intrinsics_projection(fx, fy, cx, cy, w, h, 0.1, 100.0)
+    from hew.render.cameras import Cameras
+
+    cams = Cameras(cams.view, torch.as_tensor(proj, dtype=torch.float32).expand(6, 4, 4),
+                   cams.eye)
+    out = L.render_geometry(torch.as_tensor(vertices, dtype=torch.float32),
+                            torch.as_tensor(faces, dtype=torch.int32), cams, (h, w))
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    views = []
+    (tmp_path / "masks").mkdir()
+    (tmp_path / "normals").mkdir()
+    for k in range(6):
+        view_gl = cams.view[k].numpy().astype(np.float64)
+        w2c = flip @ view_gl if convention == "opencv" else view_gl
+        n_world = out["normals"][k].numpy()
+        n_cam = n_world @ view_gl[:3, :3].T
+        if convention == "opencv":
+            n_cam = n_cam * [1.0, -1.0, -1.0]
+        write_image(tmp_path / "masks" / f"{k}.png", out["mask"][k].numpy())
+        write_image(tmp_path / "normals" / f"{k}.png", np.clip(n_cam * 0.5 + 0.5, 0, 1))
+        views.append({"mask": f"masks/{k}.png", "normal": f"normals/{k}.png", "fx": fx,
+                      "fy": fy, "cx": cx, "cy": cy, "world_to_camera": w2c.tolist()})
+    spec = {"convention": convention, "up": [0, 1, 0], "views": views}
+    (tmp_path / "cameras.json").write_text(json.dumps(spec))
+    return cams
+
+
+def test_image_target_format_reads_back_the_rendered_views(tmp_path):
+    v, f = _lumpy(2)
+    cams = _write_image_target(tmp_path, v, f)
+    target = fit.load_image_target(tmp_path, resolution=48)
+    ref = target["views"]
+    assert ref.mask.shape == (6, 40, 48, 1)
+    again = L.render_geometry(torch.as_tensor(v, dtype=torch.float32),
+                              torch.as_tensor(f, dtype=torch.int32), ref.cameras, (40, 48))
+    # Same cameras back from the file: the silhouettes agree up to PNG quantisation.
+    assert float((again["mask"] - ref.mask).abs().max()) < 0.01
+    torch.testing.assert_close(ref.cameras.view, cams.view, atol=1e-5, rtol=0)
+    inside = (ref.mask[..., 0] > 0.99) & (again["coverage"][..., 0] > 0)
+    cos = (ref.normals[inside] * again["normals"][inside]).sum(-1)
+    assert float(cos.min()) > 0.98
+
+
+def test_image_target_errors(tmp_path):
+    with pytest.raises(fit.FitError, match="cameras.json"):
+        fit.load_image_target(tmp_path)
+    (tmp_path / "cameras.json").write_text(json.dumps({"views": []}))
+    with pytest.raises(fit.FitError, match="non-empty"):
+        fit.load_image_target(tmp_path)
+    (tmp_path / "cameras.json").write_text(json.dumps({"views": [{"mask": "m.png"}]}))
+    with pytest.raises(fit.FitError, match="lacks"):
+        fit.load_image_target(tmp_path)
+
+
+def _edit_spec(tmp_path, change):
+    spec = json.loads((tmp_path / "cameras.json").read_text())
+    spec = change(spec) or spec
+    (tmp_path / "cameras.json").write_text(json.dumps(spec))
+
+
+def _set(view_index, key, value):
+    def change(spec):
+        spec["views"][view_index][key] = value
+
+    return change
+
+
+def _looking_away(spec):
+    # each camera turned 180 degrees about its own vertical axis: it faces away from the head
+    turn = np.diag([-1.0, 1.0, -1.0, 1.0])
+    for v in spec["views"]:
+        v["world_to_camera"] = (turn @ np.asarray(v["world_to_camera"])).tolist()
+
+
+@pytest.mark.parametrize("case, change, message", [
+    ("list", lambda spec: spec["views"], r"must hold a JSON object .*got an array"),
+    ("view not an object", lambda spec: {"views": ["masks/0.png"]},
+     r"views\[0\] must be an object with mask, .*got a string"),
+    ("string fx", _set(2, "fx", "800"), r"views\[2\]: 'fx' must be a finite positive number, "
+                                        r"got a string"),
+    ("bad matrix", _set(1, "world_to_camera", [[1, 0], [0, 1]]),
+     r"'world_to_camera' must be 4 x 4"),
+    ("string near", lambda spec: {**spec, "near": "0.1"}, r"'near' must be a finite positive"),
+    ("parent path", _set(3, "mask", "../outside.png"), r"views\[3\]: 'mask' '../outside.png' "
+                                                       r"points outside"),
+    ("absolute path", _set(0, "normal", "/etc/passwd"), r"'normal' '/etc/passwd' points outside"),
+    ("single view", lambda spec: {**spec, "views": spec["views"][:1]},
+     r"1 view: one silhouette does not fix"),
+    ("one direction", lambda spec: {**spec, "views": [spec["views"][0]] * 3},
+     r"along nearly one direction"),
+    ("looking away", _looking_away, r"view 0 \(0\): .* lies behind it: the camera looks away"),
+])  # fmt: skip
+def test_image_target_refuses_what_cannot_be_fitted(tmp_path, case, change, message):
+    v, f = _lumpy(1)
+    _write_image_target(tmp_path, v, f)
+    (tmp_path.parent / "outside.png").write_bytes((tmp_path / "masks" / "0.png").read_bytes())
+    _edit_spec(tmp_path, change)
+    with pytest.raises(fit.FitError, match=message):
+        fit.load_image_target(tmp_path, resolution=24)
+
+
+def test_image_target_refuses_black_masks_links_out_and_folders(tmp_path, rng):
+    from hew.mesh.io import write_image
+
+    v, f = _lumpy(1)
+    _write_image_target(tmp_path, v, f)
+    k = int(rng.integers(0, 6))
+    write_image(tmp_path / "masks" / f"{k}.png", np.zeros((40, 48)))
+    with pytest.raises(fit.FitError, match=rf"views\[{k}\]: the mask masks/{k}.png has no "
+                                           "foreground"):
+        fit.load_image_target(tmp_path, resolution=24)
+    outside = tmp_path.parent / "secret.png"
+    write_image(outside, rng.random((40, 48)))
+    (tmp_path / "masks" / f"{k}.png").unlink()
+    (tmp_path / "masks" / f"{k}.png").symlink_to(outside)
+    with pytest.raises(fit.FitError, match="points outside"):
+        fit.load_image_target(tmp_path, resolution=24)
+    (tmp_path / "cameras.json").unlink()
+    (tmp_path / "cameras.json").mkdir()
+    with pytest.raises(fit.FitError, match="is a directory, not cameras.json"):
+        fit.load_image_target(tmp_path, resolution=24)
+
+
+def test_image_target_refuses_unreadable_npy_maps(tmp_path, rng):
+    v, f = _lumpy(1)
+    _write_image_target(tmp_path, v, f)
+    np.save(tmp_path / "pickled.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    np.save(tmp_path / "line.npy", rng.random(40))
+    for name, words in (("pickled.npy", "as a numeric .npy array"),
+                        ("line.npy", r"must be \[H, W\] or \[H, W, C\], got \(40,\)")):
+        _edit_spec(tmp_path, _set(0, "depth", name))
+        with pytest.raises(fit.FitError, match=words):
+            fit.load_image_target(tmp_path, resolution=24)
+
+
+def test_fit_images_places_and_fits_the_template(tmp_path):
+    """The template (at the origin, unit size) fitted to views of a moved, scaled and deformed
+    copy: the alignment finds the placement and the fit improves the silhouettes."""
+    v, f = _lumpy(2)
+    template = HeadTemplate("lumpy", v, f)
+    placed = fit.Similarity(1.8, np.eye(3), [0.3, -0.2, 0.1])
+    x = v / np.linalg.norm(v, axis=1, keepdims=True)
+    target = placed.apply(v * [1.1, 0.95, 1.05] + 0.1 * np.exp(-5 * np.sum(
+        (x - [1, 0, 0]) ** 2, 1))[:, None] * x)
+    _write_image_target(tmp_path, target, f, convention="opengl")
+    cfg = fit.FitConfig(steps=40, resolution=48, lr_j=0.01, lr_w=0.015)
+    result = fit.fit_images(template, tmp_path, cfg, progress=False)
+    to_world = result.alignment.inverse()
+    assert to_world.scale == pytest.approx(1.8 * 1.03, rel=0.08)
+    np.testing.assert_allclose(to_world.translation, placed.translation, atol=0.15)
+    iou = fit_outputs._silhouette_iou(template, result.vertices, result.reference)
+    iou0 = fit_outputs._silhouette_iou(template, template.vertices, result.reference)
+    assert iou > 0.95 and iou >= iou0
+    assert _relative_chamfer(template, to_world.apply(result.vertices), target, f) < 0.02
+
+
+def test_cli_fit_writes_every_output(tmp_path):
+    from hew.cli import main
+
+    v, f = _lumpy(2)
+    trimesh.Trimesh(v, f, process=False).export(tmp_path / "template.obj")
+    moved = fit.Similarity(3.0, _random_rotation(np.random.default_rng(3)), [1, 2, 3])
+    trimesh.Trimesh(moved.apply(v * [1.1, 1, 1]), f, process=False).export(tmp_path / "scan.ply")
+    out = tmp_path / "out"
+    args = ["fit", "--target", str(tmp_path / "scan.ply"), "--template",
+            str(tmp_path / "template.obj"), "--out", str(out), "--steps", "5",
+            "--resolution", "48", "--quiet"]
+    assert main(args) == 0
+    for name in ("avatar.obj", "avatar.mtl", "avatar.glb", "metrics.json", "alignment.json",
+                 "preview.png", "turntable.gif", "config.yaml"):
+        assert (out / name).exists(), name
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["chamfer"]["relative"] < 0.05
+    assert m["self_intersection"]["ratio"] == 0.0
+    assert 0.9 < m["normal_consistency"] <= 1.0
+    assert main(args) == 1  # a finished run is not overwritten without --force
+    assert main([*args, "--force", "--no-turntable"]) == 0
+
+
+@pytest.mark.parametrize("case", ["directory obj", "npz without keys", "landmarks wrong shape",
+                                  "landmarks not an object", "point cloud", "cameras list",
+                                  "cameras directory"])
+def test_cli_reports_bad_inputs_without_traceback(tmp_path, capsys, rng, case):
+    """Expected failures end in one message and exit 1 (an exception escaping main() would be
+    a traceback)."""
+    from hew.cli import main
+
+    v, f = _lumpy(1)
+    trimesh.Trimesh(v, f, process=False).export(tmp_path / "template.obj")
+    scan = tmp_path / "scan.ply"
+    trimesh.Trimesh(v * rng.uniform(0.9, 1.1, 3), f, process=False).export(scan)
+    fit_args = ["fit", "--template", str(tmp_path / "template.obj"), "--out",
+                str(tmp_path / "out"), "--steps", "1", "--resolution", "24", "--quiet"]
+    if case == "directory obj":
+        (tmp_path / "x.obj").mkdir()
+        argv, words = [*fit_args, "--target", str(tmp_path / "x.obj")], "is a directory"
+    elif case == "npz without keys":
+        np.savez(tmp_path / "t.npz", vertices=v)
+        argv, words = ["eval", str(tmp_path / "t.npz")], "lacks the arrays ['faces', 'meta_json']"
+    elif case.startswith("landmarks"):
+        lm = tmp_path / "lm.json"
+        data = (rng.normal(size=(5, 3)).tolist() if case.endswith("object")
+                else {"ids": [1, 4, 33], "positions": rng.normal(size=(3, 2)).tolist()})
+        lm.write_text(json.dumps(data))
+        argv = [*fit_args, "--target", str(scan), "--target-landmarks", str(lm)]
+        words = "must be a JSON object" if case.endswith("object") else "3 rows of 3 finite"
+    elif case == "point cloud":
+        trimesh.PointCloud(v).export(tmp_path / "cloud.ply")
+        argv, words = [*fit_args, "--target", str(tmp_path / "cloud.ply")], "is a point cloud"
+    else:
+        target = tmp_path / "views"
+        target.mkdir()
+        if case == "cameras list":
+            (target / "cameras.json").write_text(json.dumps([{"mask": "m.png"}]))
+            words = "must hold a JSON object"
+        else:
+            (target / "cameras.json").mkdir()
+            words = "is a directory, not cameras.json"
+        argv = [*fit_args, "--target-images", str(target)]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err, err
+
+
+def test_cli_warns_at_a_low_final_silhouette_iou(capsys, rng):
+    from hew.cli import _print_fit_summary
+
+    low = float(rng.uniform(0.0, 0.7))
+    _print_fit_summary({"silhouette_iou": low}, "out")
+    err = capsys.readouterr().err
+    assert f"warning: the avatar's silhouettes overlap the reference views by IoU {low:.2f}" in err
+    assert "check the cameras" in err
+    # a mesh target (it has a chamfer) has no cameras: the advice is about the mesh
+    (warning,) = fit.fit_warnings({"silhouette_iou": low, "chamfer": {"relative": 0.01}})
+    assert "more than a head" in warning and "cameras" not in warning, warning
+    _print_fit_summary({"silhouette_iou": float(rng.uniform(0.9, 1.0))}, "out")
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_short_demo_fit_keeps_the_closed_lips_apart(rng):
+    """The built-in head fitted to the demo character (in the template's frame) for a few
+    steps: without the penetration term the closed lips and the mouth cavity behind them press
+    through each other within 20 steps; with it (the default) they stay apart."""
+    from hew.mesh import quality
+    from hew.run.demo import demo_character
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    character = demo_character(template)
+    target = character["template_frame"].apply(character["vertices"])
+    seed = int(rng.integers(1 << 16))
+    ratios = {}
+    for name, extra in (("off", {"penetration": 0.0}), ("default", {})):
+        cfg = fit.FitConfig(steps=20, resolution=64, views=16, symmetrize=True, seed=seed,
+                            **extra)
+        result = fit.fit_mesh(template, target, character["faces"], cfg, align=False,
+                              progress=False)
+        mask = quality.self_intersecting_faces(result.vertices, template.faces)
+        ratios[name] = float(mask.mean())
+        if name == "off":
+            mouth = template.part_mask(["lips", "mouth_interior"])
+            assert mask[mouth].sum() > 0.8 * mask.sum()  # the case this test is about
+    assert ratios["off"] > 0.005, ratios
+    assert ratios["default"] < 0.001, ratios

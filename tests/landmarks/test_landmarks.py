@@ -1,0 +1,304 @@
+"""hew.landmarks: MediaPipe face-mesh landmarks on images and meshes (any pose and scale), the
+lifting of 2D points onto a surface through the rasterizer, the robust fusion, the built-in
+template's detected table, and fits that find the face first."""
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from hew import fit
+from hew import landmarks as LM
+from hew import objectives as L
+from hew.fit import align as fit_align
+from hew.landmarks import detect as lm_detect
+from hew.landmarks import mesh as lm_mesh
+from hew.templates import get_template
+
+needs_mediapipe = pytest.mark.skipif(
+    importlib.util.find_spec("mediapipe") is None,
+    reason="mediapipe is not installed (pip install -e '.[landmarks]')")
+
+
+@pytest.fixture(scope="module")
+def head():
+    return get_template("makehuman")
+
+
+def _random_rotation(rng) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def _pose(rng, kind: str) -> fit.Similarity:
+    """A random placement: one of the 24 axis-aligned turns or a random rotation, a scale from
+    1 (metres) to 1000 (millimetres), a translation of a few head sizes."""
+    if kind == "turn":
+        turns = fit_align._proper_signed_permutations()
+        rot = turns[rng.integers(len(turns))]
+    else:
+        rot = _random_rotation(rng)
+    scale = 10.0 ** rng.uniform(0.0, 3.0)
+    return fit.Similarity(scale, rot, rng.normal(size=3) * scale * 0.5)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
+
+
+def test_rotate_back_undoes_quarter_turns(rng):
+    size = 32
+    img = np.zeros((size, size))
+    r, c = rng.integers(0, size, 2)
+    img[r, c] = 1.0
+    for k in range(4):
+        rr, cc = np.argwhere(np.rot90(img, k))[0]
+        back = lm_detect._rotate_back(np.array([[cc + 0.5, rr + 0.5]]), k, size)
+        np.testing.assert_allclose(back[0], [c + 0.5, r + 0.5])
+
+
+def test_lift_points_recovers_known_surface_points(head, rng):
+    """Surface points of the posed head, projected into a view and lifted back: the same face
+    and the same point wherever the view sees that face at the point's pixel."""
+    pose = _pose(rng, "random")
+    v = pose.apply(head.vertices)
+    f = head.faces
+    fid, bary = L.sample_surface(v, f, 400, rng)
+    pts = L.surface_points(v, f, fid, bary)
+    eye_dir = pose.apply_directions(np.array([[0.0, 0.3, 1.0]]))[0]
+    center = v.mean(0)
+    dist = 3.0 * np.ptp(v, axis=0).max()
+    cams = lm_mesh._cameras(center[None] + dist * eye_dir[None] / np.linalg.norm(eye_dir), center,
+                       pose.apply_directions(np.array([[0.0, 1.0, 0.0]])), dist, 30.0)
+    _, rast = LM.render_shaded(v, f, cams, 256)
+    px = lm_mesh._project(cams, 0, pts, 256)
+    tri = rast[0, ..., 3].round().long().numpy() - 1
+    col, row = np.floor(px).astype(int).T
+    inside = (col >= 0) & (col < 256) & (row >= 0) & (row < 256)
+    seen = np.zeros(len(pts), bool)
+    seen[inside] = tri[row[inside], col[inside]] == fid[inside]
+    assert seen.sum() > 50  # the front half of the samples, roughly
+    got_f, got_b, got_p, cosine = LM.lift_points(v, f, cams, 0, rast, px, search=0)
+    assert np.array_equal(got_f[seen], fid[seen])
+    size = np.ptp(v, axis=0).max()
+    assert np.abs(got_p[seen] - pts[seen]).max() < 1e-4 * size
+    np.testing.assert_allclose(got_b[seen], bary[seen], atol=1e-3)
+    assert np.all((cosine[seen] >= 0) & (cosine[seen] <= 1))
+    # a point off the mesh, far from any covered pixel, is not lifted
+    f2, *_ = LM.lift_points(v, f, cams, 0, rast, np.array([[0.5, 0.5]]), search=3)
+    assert f2[0] == -1
+
+
+def test_fusion_rejects_outliers_and_reports_the_spread(rng):
+    truth = rng.normal(size=(20, 3))
+    noise = 0.01
+    obs = truth[None] + rng.normal(size=(9, 20, 3)) * noise
+    bad = rng.random((9, 20)) < 0.15
+    obs[bad] += rng.normal(size=(bad.sum(), 3)) * 5.0  # mislocated observations
+    valid = rng.random((9, 20)) > 0.1
+    valid[0] = True  # every landmark seen at least once
+    fused, spread, kept = LM.fuse_observations(obs, valid, floor=0.005)
+    err = np.linalg.norm(fused - truth, axis=1)
+    good, wrong = (valid & ~bad).sum(0), (valid & bad).sum(0)
+    clear = (good >= 4) & (good >= 2 * wrong)  # a clear majority of good observations
+    assert clear.sum() >= 12
+    assert err[clear].max() < 4 * noise
+    assert not np.any(kept & ~valid)
+    assert not np.any((kept & bad)[:, clear])
+    assert np.all(spread[clear] < 4 * noise)
+
+
+def test_robust_umeyama_ignores_a_few_bad_pairs(rng):
+    p = rng.normal(size=(60, 3))
+    truth = fit.Similarity(rng.uniform(0.1, 10), _random_rotation(rng), rng.normal(size=3))
+    q = truth.apply(p)
+    bad = rng.choice(60, 6, replace=False)
+    q[bad] += rng.normal(size=(6, 3)) * 3 * truth.scale
+    got, inliers = fit.robust_umeyama(p, q)
+    assert _angle(got.rotation, truth.rotation) < 0.01
+    assert got.scale == pytest.approx(truth.scale, rel=1e-6)
+    assert not inliers[bad].any() and inliers.sum() == 54
+    plain = fit.umeyama(p, q)
+    assert _angle(plain.rotation, truth.rotation) > 0.1  # the bad pairs do move a plain fit
+
+
+@needs_mediapipe
+def test_detect_image_finds_the_face_in_a_front_render_only(head):
+    cams, _ = lm_mesh._head_orbit(head.vertices, (0.0, 180.0), 0.0)
+    images, _ = LM.render_shaded(head.vertices, head.faces, cams, 256)
+    front = LM.detect_image(images[0])
+    assert front is not None and front.points.shape == (478, 2)
+    assert front.confidence >= LM.MIN_CONFIDENCE
+    # the subject's left eye (263) on the image's right, the chin (152) below the nose (4)
+    assert front.points[263, 0] > front.points[33, 0]
+    assert front.points[152, 1] > front.points[4, 1]
+    assert LM.detect_image(images[1]) is None
+    with pytest.raises(LM.LandmarkError, match="must be"):
+        LM.detect_image(np.zeros((8, 8, 3)))
+
+
+@needs_mediapipe
+@pytest.mark.parametrize("kind", ["turn", "random"])
+def test_detect_mesh_in_any_pose_and_scale(head, rng, kind):
+    """The head turned (24 axis-aligned turns or at random) and scaled from metres to
+    millimetres: the face's frame is found and the landmarks land where the template's table
+    puts them (the table was detected on the head upright: this checks pose independence)."""
+    pose = _pose(rng, kind)
+    found = LM.detect_mesh(pose.apply(head.vertices), head.faces)
+    back = pose.inverse()
+    front = back.apply_directions(found.front[None])[0]
+    up = back.apply_directions(found.up[None])[0]
+    assert np.degrees(np.arccos(front @ [0, 0, 1])) < 20
+    assert np.degrees(np.arccos(up @ [0, 1, 0])) < 20
+    table = head.landmark_positions()
+    row = {int(i): k for k, i in enumerate(head.landmarks.ids)}
+    common = [k for k, i in enumerate(found.ids) if i < 468 and int(i) in row]
+    assert len(common) > 440
+    d = np.linalg.norm(back.apply(found.positions[common])
+                       - table[[row[int(found.ids[k])] for k in common]], axis=1)
+    interocular = found.interocular / pose.scale
+    assert np.median(d) < 0.1 * interocular, np.median(d) / interocular
+    np.testing.assert_allclose(found.barycentric.sum(1), 1.0)
+
+
+@needs_mediapipe
+def test_detect_mesh_on_the_face_only(head, rng):
+    """A scan without the back of its head: the faces in front of the ears only."""
+    v, f = head.vertices, head.faces
+    keep = v[f].mean(1)[:, 2] > np.percentile(v[:, 2], 55)
+    used, faces = np.unique(f[keep], return_inverse=True)
+    pose = _pose(rng, "random")
+    found = LM.detect_mesh(pose.apply(v[used]), faces.reshape(-1, 3))
+    front = pose.inverse().apply_directions(found.front[None])[0]
+    assert np.degrees(np.arccos(front @ [0, 0, 1])) < 20
+    assert len(found.ids) > 400
+
+
+@needs_mediapipe
+def test_no_face_is_a_clear_error(rng):
+    import trimesh
+
+    s = trimesh.creation.icosphere(3)
+    v = np.asarray(s.vertices) * rng.uniform(0.5, 2.0, 3)
+    with pytest.raises(LM.NoFaceFound, match="no face found"):
+        LM.detect_mesh(v, np.asarray(s.faces), what="blob.obj")
+
+
+@needs_mediapipe
+def test_builtin_table_draws_the_face_in_front_and_nothing_behind(head):
+    cond = LM.condition_check(head)
+    assert cond["front"]["oval_shown"] == cond["front"]["oval"]  # the whole face oval
+    assert cond["back"]["drawn_pixels"] == 0
+    check = LM.face_check(head, azimuths=(0.0,))
+    assert check["face_found"]
+    assert check["views"][0]["error_median"] < 0.03  # of the interocular distance
+
+
+@needs_mediapipe
+@pytest.mark.parametrize("kind", ["turn", "random"])
+def test_alignment_from_detected_landmarks_recovers_the_pose(head, rng, kind):
+    pose = _pose(rng, "turn" if kind == "turn" else "random")
+    tv = pose.apply(head.vertices)
+    target, info = fit.detect_target_landmarks(tv, head.faces)
+    assert info["found"]
+    rows, lm_target = fit_align._landmark_pairs(head, target)
+    got, ainfo = fit.align_similarity(head.vertices, head.faces, tv, head.faces,
+                                      template_landmarks=head.landmark_positions()[rows],
+                                      target_landmarks=lm_target, rng=rng)
+    assert ainfo["method"] == "landmarks+icp"
+    truth = pose.inverse()
+    assert _angle(got.rotation, truth.rotation) < 2.0
+    assert got.scale == pytest.approx(truth.scale, rel=0.02)
+
+
+@needs_mediapipe
+def test_fit_never_puts_the_face_on_the_back_of_the_head(head, rng):
+    """A MakeHuman character of other topology (the demo's), turned and scaled at random: the
+    fit detects its face, aligns by it, and the avatar's face check finds a face in front."""
+    from hew.run.demo import demo_character
+
+    pose = _pose(rng, "turn" if rng.random() < 0.5 else "random")
+    ch = demo_character(head, faces=4000, frame={"scale": 1.0, "axis": [0, 1, 0],
+                                                 "angle_degrees": 0.0,
+                                                 "translation": [0, 0, 0]})
+    tv = pose.apply(ch["vertices"])
+    cfg = fit.FitConfig(steps=4, views=8, resolution=48, seed=1)
+    result = fit.fit_mesh(head, tv, ch["faces"], cfg, progress=False)
+    assert result.alignment_info["method"] == "landmarks+icp"
+    assert result.alignment_info["landmark_detection"]["found"]
+    truth = pose.inverse()
+    assert _angle(result.alignment.rotation, truth.rotation) < 2.0
+    assert result.history[0]["landmark"] > 0  # L_lmk on by default towards the detection
+    check = LM.face_check(head, result.vertices, azimuths=(0.0,), resolution=256)
+    assert check["face_found"]
+
+
+@needs_mediapipe
+def test_fit_falls_back_to_moments_with_a_warning_where_no_face_is_found(head, rng):
+    import trimesh
+
+    s = trimesh.creation.icosphere(3)
+    v = np.asarray(s.vertices) * [0.09, 0.12, 0.1] * rng.uniform(0.8, 1.2)
+    cfg = fit.FitConfig(steps=1, views=4, resolution=32)
+    with pytest.warns(UserWarning, match="moments"):
+        result = fit.fit_mesh(head, v, np.asarray(s.faces), cfg, progress=False)
+    assert result.alignment_info["method"] == "moments+icp"
+    assert not result.alignment_info["landmark_detection"]["found"]
+    assert "landmark" not in result.history[0]
+
+
+def test_missing_mediapipe_is_a_clear_error(monkeypatch):
+    import builtins
+
+    real = builtins.__import__
+
+    def no_mediapipe(name, *args, **kwargs):
+        if name == "mediapipe":
+            raise ImportError("No module named 'mediapipe'")
+        return real(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_mediapipe)
+    monkeypatch.setattr(lm_detect, "_DETECTORS", {})
+    with pytest.raises(LM.LandmarksUnavailable, match=r"pip install 'mediapipe==0\.10\.14'"):
+        LM.detect_image(np.full((32, 32, 3), 0.5))
+
+
+@needs_mediapipe
+def test_face_check_finds_the_face_in_front_and_fails_where_it_is_behind(head, tmp_path):
+    from hew.evaluate.report import evaluate_mesh, format_eval_table
+    from hew.mesh.io import write_obj
+
+    good = fit.fit_metrics(head, head.vertices)["face_check"]
+    assert good["face_found"] and good["error"] < 0.15
+    assert all(v["face_found"] for v in good["views"])
+    # the same topology turned 180 degrees about its up axis: the front views see the back
+    turned = head.vertices * [-1.0, 1.0, -1.0] + [0.0, 0.0, 2 * head.vertices[:, 2].mean()]
+    path = tmp_path / "turned.obj"
+    write_obj(head, path, vertices=turned)
+    report = evaluate_mesh(str(path), template="makehuman")
+    bad = report["template"]["face_check"]
+    assert bad["face_found"] is False and bad["error"] is None
+    assert "NOT found" in format_eval_table(report)
+
+
+@needs_mediapipe
+def test_detection_prints_nothing_on_stderr(tmp_path):
+    """MediaPipe's native graphs log their start-up (TensorFlow Lite, absl) to stderr: a quiet
+    command prints what its user needs, so detection on a front render writes nothing there."""
+    import subprocess
+    import sys
+
+    script = (
+        "import numpy as np\n"
+        "from hew import landmarks as LM\n"
+        "from hew.templates import get_template\n"
+        "t = get_template('makehuman')\n"
+        "cams, _ = lm_mesh._head_orbit(t.vertices, [0.0], 0.0)\n"
+        "image = LM.render_shaded(t.vertices, t.faces, cams, 256)[0][0]\n"
+        "print(LM.detect_image(image).confidence > 0.6)\n")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip().splitlines()[-1] == "True"
+    assert run.stderr == "", run.stderr
