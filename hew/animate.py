@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hew.errors import HewError
 from hew.templates.makehuman import ARKIT_BLENDSHAPES
 
 __all__ = [
@@ -43,7 +44,7 @@ TIMECODE_RATES = (24, 25, 30, 48, 50, 60, 120)
 _TIMECODE = re.compile(r"^(\d+):(\d\d):(\d\d)[:;](\d+(?:\.\d+)?)$")
 
 
-class AnimateError(ValueError):
+class AnimateError(HewError, ValueError):
     """A curves file or an avatar that cannot be animated (the message names the file, the
     line or frame, the column and what to do)."""
 

@@ -25,6 +25,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hew.errors import HewError
+
 __all__ = ["BatchError", "Job", "KINDS", "read_jobs", "job_argv", "run_batch"]
 
 KINDS = ("generate", "fit", "edit", "texture")
@@ -39,7 +41,7 @@ SUMMARY_FIELDS = ("job", "kind", "status", "attempts", "wall_seconds", "device",
                   "face_check", "error")
 
 
-class BatchError(ValueError):
+class BatchError(HewError, ValueError):
     """A jobs file or batch option that cannot be run as given (the CLI shows the message)."""
 
 

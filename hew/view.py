@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hew.errors import HewError
+
 __all__ = [
     "ViewError",
     "ViewMesh",
@@ -51,7 +53,7 @@ PART_COLOURS = np.array([
 ], dtype=np.uint8)  # fmt: skip
 
 
-class ViewError(ValueError):
+class ViewError(HewError, ValueError):
     """A source that cannot be shown: names the path, what is wrong and what to give instead."""
 
 

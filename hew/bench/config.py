@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from hew.errors import HewError
+
 SCHEMA = "hew.bench/1"
 
 FORWARD_STAGES = ("jacobians", "divergence", "poisson_forward", "raster", "regularizers")
@@ -32,7 +34,7 @@ GOAL_GRAPH_MS = 1.5
 GOAL_SPEEDUP = 3.0
 
 
-class BenchError(ValueError):
+class BenchError(HewError, ValueError):
     """The benchmark cannot run as asked (device, sizes, missing pieces)."""
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from hew import objectives as L
+from hew.errors import HewError
 
 __all__ = [
     "FitError",
@@ -32,7 +33,7 @@ __all__ = [
 DEFAULT_LANDMARK_WEIGHT = 1000.0
 
 
-class FitError(ValueError):
+class FitError(HewError, ValueError):
     """A target that cannot be fitted (empty, non-finite, degenerate, unreadable) or a bad
     fitting option."""
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from hew.errors import HewError
 from hew.run import outputs
 from hew.run.settings import convert_fields
 
@@ -32,11 +33,11 @@ DEFAULT_TEXTURE_SIZE = 1024  # a new avatar's albedo map; edit and texture keep 
 NUM_CONDITION_LANDMARKS = 478  # MediaPipe's refined face mesh: the pupils are 468 and 473
 
 
-class GenerateError(ValueError):
+class GenerateError(HewError, ValueError):
     """A generation setting or input that cannot be used (the message says which and why)."""
 
 
-class NonFiniteLossError(RuntimeError):
+class NonFiniteLossError(HewError, RuntimeError):
     """The loss or a gradient became NaN/Inf; the last good state was saved."""
 
 

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from hew.errors import HewError
 from hew.mesh.quality import MetricsInputError, _mesh_arrays, _numpy
 
 __all__ = [
@@ -19,7 +20,7 @@ __all__ = [
 ]
 
 
-class ClipWeightsUnavailable(ValueError):
+class ClipWeightsUnavailable(HewError, ValueError):
     """The CLIP weights named are not on this machine (and hew does not download at run time)."""
 
 

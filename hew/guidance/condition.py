@@ -23,6 +23,7 @@ import torch
 import warp as wp
 
 from hew.device import device_constant, torch_stream_scope, warp_device_of, warp_view
+from hew.errors import HewError
 from hew_kernels import draw
 
 # The FACEMESH_CONTOURS groups (MediaPipe face_mesh_connections, Apache-2.0) as the annotator uses
@@ -76,7 +77,7 @@ NUM_LANDMARKS = 468
 NUM_LANDMARKS_REFINED = 478
 
 
-class ConditionInputError(ValueError):
+class ConditionInputError(HewError, ValueError):
     """Landmarks, visibility or image size given to the condition drawer are malformed."""
 
 

@@ -20,6 +20,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from hew.errors import HewError
 from hew.guidance.acceleration import (
     CapturedCall,
     CompiledOrEager,
@@ -40,7 +41,7 @@ ANNEAL_SCHEDULES = ("none", "linear", "sqrt")
 WEIGHTINGS = ("sds", "sqrt_alpha", "uniform")
 
 
-class GuidanceInputError(ValueError):
+class GuidanceInputError(HewError, ValueError):
     """Images, conditions, cameras or settings given to the guidance are malformed."""
 
 

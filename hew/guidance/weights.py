@@ -18,6 +18,8 @@ from urllib.parse import urlparse
 
 import torch
 
+from hew.errors import HewError
+
 DEFAULT_BASE_MODEL = "SG161222/Realistic_Vision_V5.1_noVAE"
 DEFAULT_VAE = "stabilityai/sd-vae-ft-mse"
 DEFAULT_CONTROLNET = "CrucibleAI/ControlNetMediaPipeFace"
@@ -30,7 +32,7 @@ ENV_CONTROLNET = "HEW_CONTROLNET"
 ENV_ALLOW_DOWNLOAD = "HEW_ALLOW_DOWNLOAD"  # "1": fetch missing weights from the hub
 
 
-class GuidanceUnavailable(RuntimeError):
+class GuidanceUnavailable(HewError, RuntimeError):
     """The diffusion model's weights (or the libraries to run it) cannot be loaded here."""
 
 

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hew.errors import HewError
+
 __all__ = [
     "LandmarkError",
     "LandmarksUnavailable",
@@ -34,7 +36,7 @@ LEFT_EYE_CONTOUR = (263, 249, 390, 373, 374, 380, 381, 382, 362, 466, 388, 387, 
                     398)  # fmt: skip
 
 
-class LandmarkError(ValueError):
+class LandmarkError(HewError, ValueError):
     """Landmarks cannot be detected: bad input, or no face found."""
 
 

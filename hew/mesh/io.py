@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from hew.errors import HewError
+
 if TYPE_CHECKING:  # hew.templates imports this module's readers; no import cycle at run time
     from hew.templates.base import HeadTemplate
 
@@ -40,7 +42,7 @@ __all__ = [
 ]
 
 
-class ExportError(ValueError):
+class ExportError(HewError, ValueError):
     """A template that cannot be written as asked."""
 
 

@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from hew.errors import HewError
+
 __all__ = [
     "MetricsInputError",
     "SelfIntersections",
@@ -28,7 +30,7 @@ __all__ = [
 ]
 
 
-class MetricsInputError(ValueError):
+class MetricsInputError(HewError, ValueError):
     """Input a metric cannot measure (wrong shape, indices out of range, NaN, ...)."""
 
 

@@ -18,6 +18,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components as _csgraph_components
 
+from hew.errors import HewError
+
 __all__ = [
     "MeshError",
     "MeshReport",
@@ -44,7 +46,7 @@ __all__ = [
 _LIST_AT_MOST = 10
 
 
-class MeshError(ValueError):
+class MeshError(HewError, ValueError):
     """A mesh that hew cannot use. ``problems`` maps a problem name (``"degenerate_faces"``,
     ``"non_manifold_edges"``, ...) to the offending element indices (int64 arrays)."""
 

@@ -23,6 +23,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from hew.errors import HewError
+
 __all__ = [
     "LossInputError",
     "opacity_loss",
@@ -40,7 +42,7 @@ __all__ = [
 ]
 
 
-class LossInputError(ValueError):
+class LossInputError(HewError, ValueError):
     """A loss got inputs it cannot use: wrong shape, mismatched batch, empty or non-finite."""
 
 

@@ -24,8 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from hew.errors import HewError
 
-class CameraError(ValueError):
+
+class CameraError(HewError, ValueError):
     """A camera parameter is out of range (non-finite, non-positive radius, bad field of view)."""
 
 

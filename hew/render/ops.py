@@ -47,6 +47,7 @@ import torch
 import warp as wp
 
 from hew.device import torch_stream_scope, warp_device_of, warp_view
+from hew.errors import HewError
 from hew_kernels import raster as K
 
 __all__ = [
@@ -62,7 +63,7 @@ __all__ = [
 MAX_TRIANGLES = 1 << 24  # triangle ids travel as float32 in rast[..., 3]
 
 
-class RenderInputError(ValueError):
+class RenderInputError(HewError, ValueError):
     """Bad input to a render op: wrong shape or dtype, empty mesh, out-of-range triangle index,
     non-finite positions or an empty image."""
 

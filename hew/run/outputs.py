@@ -32,6 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hew.errors import HewError
+
 __all__ = [
     "OutputError",
     "FINISHED_MARKER",
@@ -63,7 +65,7 @@ CHECKPOINT_DIR = "checkpoints"
 """Where a run in progress keeps its checkpoints (``step_*.pt``), inside its folder."""
 
 
-class OutputError(ValueError):
+class OutputError(HewError, ValueError):
     """An output directory that cannot be written as asked (a finished run without ``force``),
     or a checkpoint that cannot be read."""
 

@@ -15,12 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
+from hew.errors import HewError
 from hew.mesh.validate import MeshError, MeshReport, validate_mesh
 
 __all__ = ["HeadTemplate", "Landmarks", "Material", "Skin", "TemplateError"]
 
 
-class TemplateError(ValueError):
+class TemplateError(HewError, ValueError):
     """A template file or attribute that hew cannot use."""
 
 
