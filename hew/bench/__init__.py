@@ -3,6 +3,8 @@ the report (``report``, ``config``).
 """
 
 from hew.bench.config import (
+    STAGE_LABELS,
+    STAGES,
     BenchConfig,
     BenchError,
 )
@@ -28,6 +30,8 @@ __all__ = [
     "BenchProblem",
     "HewIteration",
     "ReferenceIteration",
+    "STAGES",
+    "STAGE_LABELS",
     "build_problem",
     "device_busy_ms",
     "format_table",

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
+import warp as wp
 
 from hew import bench
 from hew.cli import main
@@ -114,7 +115,7 @@ def test_staged_tapes_and_one_tape_agree(rng):
     template = _mirrored_spheres(rng)
     cfg = bench.BenchConfig.quick(resolution=32, w_noise=0.1)
     problem = bench.build_problem(template, cfg, torch.device("cpu"))
-    it = bench.HewIteration(problem, bench.wp.get_device("cpu"), solver="cholesky")
+    it = bench.HewIteration(problem, wp.get_device("cpu"), solver="cholesky")
     it.iteration()
     one_tape = it.grad_w()
     timer: dict = {}
