@@ -40,7 +40,7 @@ class CompiledOrEager:
     breaking the step's backward. Errors after a first successful call propagate."""
 
     # Inductor options: 1x1 convolutions as matmuls (diffusers' advice for SD; a few per cent
-    # of a step on an H100, bench/generate.py)
+    # of a step, docs/benchmarks.md)
     OPTIONS = {"conv_1x1_as_mm": True}
 
     def __init__(self, fn: Callable[..., Any], name: str) -> None:
@@ -91,7 +91,7 @@ def group_norm_nhwc(
     channels_last x stays channels_last without a copy: Inductor lowers F.group_norm through
     an [N, G, C/G, H W] reshape, which for channels_last memory is a copy, and the backward
     then hands NCHW gradients to cuDNN's channels_last convolution backward, which copies them
-    back (on an H100 about 2.8 ms of the SDS step's VAE backward). Statistics in float32 (or
+    back (docs/benchmarks.md has the cost). Statistics in float32 (or
     the input's wider type)."""
     n, c = x.shape[:2]
     last = (0, *range(2, x.ndim), 1)  # channels last: a view of channels_last memory

@@ -71,26 +71,24 @@ class SDSConfig:
         forward and backward (the SDS step's largest activations: fused group norms and SiLUs
         at the full render resolution); channels_last: channels-last weights and VAE input.
         None (the defaults): on for CUDA when Triton is installed, off on the CPU. Together
-        with the CUDA graphs they halve the guidance's GPU time on an H100 (bench/generate.py:
-        22 against 40 ms per step); the first step compiles, a minute or two, less once
-        Inductor's on-disk cache holds the kernels. A compilation that fails warns and runs
-        that network uncompiled.
+        with the CUDA graphs they halve the guidance's GPU time (docs/benchmarks.md); the first
+        step compiles, a minute or two, less once Inductor's on-disk cache holds the kernels.
+        A compilation that fails warns and runs that network uncompiled.
     vae_math_attention: run the VAE's attention (one head of width 512 over every latent
         pixel) as plain matmuls + softmax instead of scaled_dot_product_attention: flash
         attention does not take that head width, and the memory-efficient kernel SDPA falls
-        back to spent 6.2 ms per step on its backward alone on an H100 (SD 1.5 VAE, 512²),
-        while the matmuls' score matrix is only [4096, 4096] per view.
+        back to is slow in its backward (docs/benchmarks.md), while the matmuls' score matrix
+        is only [4096, 4096] per view.
     vae_group_norm_nhwc: compute the VAE encoder's group norms on the NHWC view of their
         channels_last input (group_norm_nhwc). Inductor otherwise lowers them through an
         NCHW reshape, and cuDNN's channels_last convolution backward then copies every
-        gradient it receives back to channels_last: on an H100 the step's GPU time went from
-        22.3 to 19.4 ms with it (bench/generate.py, default against default_no_gn). None (the
-        default): on where channels_last and compile_vae both are (where it was measured).
+        gradient it receives back to channels_last; avoiding those copies shortens the step
+        (docs/benchmarks.md, default against default_no_gn). None (the default): on where
+        channels_last and compile_vae both are (where it was measured).
     cuda_graphs: on CUDA, replay the ControlNet + UNet noise prediction and the VAE encoder
         (forward and backward) as CUDA graphs, one per input shape, captured on first use: an
         eager step issues a few thousand small kernels from Python and the GPU waits on them
-        (a geometry step of the generate loop on an H100: 47 ms against 90 eager,
-        bench/generate.py). With ``compile`` / ``compile_vae`` the compiled functions are
+        (docs/benchmarks.md). With ``compile`` / ``compile_vae`` the compiled functions are
         captured once compiled (the warm-up before each capture compiles them), so the fused
         kernels replay without Python in between. None (the default): on for CUDA. Ignored
         on the CPU.

@@ -217,9 +217,8 @@ _w = warp_view
 
 def default_raster_splits(device) -> int:
     """Threads per triangle of the visibility pass: 4 on CUDA, where one thread per triangle
-    leaves the GPU short of threads and serialises large triangles (4 x 1024², 9,600
-    triangles on an H100: the pass took 1.26 ms with 1, 0.8 ms with 4), 1 on the CPU (Warp
-    runs a CPU launch on one core: more threads only repeat the set-up, 5 % slower)."""
+    leaves the GPU short of threads and serialises large triangles, 1 on the CPU (Warp runs a
+    CPU launch on one core: more threads only repeat the set-up). Timings: docs/benchmarks.md."""
     return 4 if wp.get_device(device).is_cuda else 1
 
 

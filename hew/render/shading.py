@@ -41,7 +41,7 @@ def vertex_normals(vertices: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
     v = vertices if batched else vertices[None]
     t = tri.long()
     # index_select, not v[:, t[:, k]]: its backward is an index_add (atomics on CUDA), where
-    # advanced indexing's sorts the indices (0.7 ms each in a generate step on an H100).
+    # advanced indexing's sorts the indices (slower; docs/benchmarks.md).
     a, b, c = (v.index_select(1, t[:, k]) for k in range(3))
     face = torch.cross(b - a, c - a, dim=-1)  # length = twice the area: area weighting
     n = torch.zeros_like(v)
