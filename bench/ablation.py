@@ -56,6 +56,7 @@ def main(argv=None) -> dict:
     import warp as wp
 
     from hew import fit
+    from hew.device import torch_device
     from hew.run.demo import demo_character
     from hew.templates import get_template
 
@@ -65,7 +66,7 @@ def main(argv=None) -> dict:
     tv, tf = fit.check_target_mesh(character["vertices"], character["faces"])
     alignment, _ = fit.align_similarity(template.vertices, template.faces, tv, tf, rng=args.seed)
     aligned = alignment.apply(tv)
-    dev = fit.torch_device(args.device)
+    dev = torch_device(args.device)
     base = fit.FitConfig(steps=args.steps, resolution=args.resolution,
                          views_per_step=args.views_per_step, lr_j=args.lr_j, lr_w=args.lr_w,
                          lr_offsets=args.lr_offsets, penetration=args.penetration,
