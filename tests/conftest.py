@@ -10,6 +10,17 @@ import zlib
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+# The tests mirror hew's packages in folders without __init__.py; some import helpers from a
+# test module of another folder (tests/fit/test_fit.py's shapes, tests/mesh/test_io.py's glTF
+# validator). pytest puts only the folders of the files it collects on sys.path, so a run of one
+# file would miss them: put every test folder there (test file names are unique).
+for _folder in sorted(Path(__file__).resolve().parent.iterdir()):
+    if _folder.is_dir() and _folder.name[0] not in "_." and str(_folder) not in sys.path:
+        sys.path.append(str(_folder))
+
 import numpy as np  # noqa: E402 (after the thread settings)
 import pytest  # noqa: E402
 
