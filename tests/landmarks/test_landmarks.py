@@ -292,6 +292,7 @@ def test_detection_prints_nothing_on_stderr(tmp_path):
     script = (
         "import numpy as np\n"
         "from hew import landmarks as LM\n"
+        "from hew.landmarks import mesh as lm_mesh\n"
         "from hew.templates import get_template\n"
         "t = get_template('makehuman')\n"
         "cams, _ = lm_mesh._head_orbit(t.vertices, [0.0], 0.0)\n"
