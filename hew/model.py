@@ -1,7 +1,9 @@
-"""The static deformation model of a template mesh: topology, differential operators,
-connected components and the Poisson solver, built once (Newton-style ``Model``).
+"""The static deformation model of a template mesh: topology, the per-face gradient operator,
+the cotangent Laplacian, areas and connected components, built once (Newton-style ``Model``).
 
-Per-step quantities (Jacobians, the vector field W, vertices) live in ``hew.deform``.
+The per-step buffers are a ``hew.state.DeformState`` (``model.state()``); the Poisson solvers
+are their own objects built from a model (``hew.poisson.SolverCG``, ``SolverCholesky``,
+``make_solver``); ``hew.deform.deform(model, solver, state)`` runs the map.
 """
 
 from __future__ import annotations
@@ -11,8 +13,10 @@ import scipy.sparse as sp
 import warp as wp
 import warp.sparse as wps
 
+from hew.deform import deform, jacobians
 from hew.device import resolve_device
-from hew.poisson import CholeskySolver, PoissonSolver, dtype_types
+from hew.poisson import INVERSE_MAX_BYTES, dtype_types, make_solver
+from hew.state import DeformState
 from hew_kernels import jacobian as jk
 from hew_kernels import poisson as pk
 
@@ -26,18 +30,11 @@ class DeformModel:
             components allowed, each solved with its own constraint).
         device: Warp device (default: CUDA when present, else CPU).
         dtype: "float64" or "float32" for every operator and the solve.
-        solver: "cg" (Warp conjugate gradients: any device, warm-started, CUDA-graph
-            capturable in fixed-iteration mode), "cholesky" (prefactored CHOLMOD through
-            cholespy: exact, fastest on the CPU, synchronises on CUDA), or "auto" (cholesky on
-            the CPU, cg on CUDA).
-        preconditioner: "jacobi" (CG), "inverse" (refinement with the dense exact inverse,
-            kept in float64: one step from a warm start, memory ``8 V²`` bytes), "factor"
-            (refinement with a sparse LU factor applied by substitution in one Warp thread:
-            the CPU's Warp solve, within 2x of CHOLMOD there; slow on a GPU) or "auto"
-            (inverse on CUDA up to 512 MB, else jacobi; factor on the CPU).
-        With ``solver="auto"``: CG with the dense inverse on CUDA when it takes at most
-        ``INVERSE_MAX_BYTES``, else the prefactored Cholesky (always on the CPU).
-        tol, max_iters, check_every: CG stopping rule (see ``hew.poisson.PoissonSolver``).
+        solver, preconditioner, tol, max_iters, check_every: the default solver kept as
+            ``model.solver`` for the callers that still read it (stage 2 of issue 17 removes
+            it: build ``hew.poisson.make_solver(model, ...)``, ``SolverCG(model, ...)`` or
+            ``SolverCholesky(model)`` instead). ``solver=None`` builds none. "auto" is
+            ``hew.poisson.choose_solver``'s rule; the solvers' own docstrings give the modes.
 
     Attributes:
         face_grads: ``[F]`` mat33, rows = hat-function gradients of the face's corners.
@@ -49,7 +46,7 @@ class DeformModel:
         centroids: ``[C, 3]`` per-component vertex means of the template (numpy).
     """
 
-    INVERSE_MAX_BYTES = 512 * 2**20  # largest dense inverse "auto" builds
+    INVERSE_MAX_BYTES = INVERSE_MAX_BYTES  # hew.poisson's, read by choose_solver only
 
     def __init__(
         self,
@@ -106,25 +103,25 @@ class DeformModel:
         self.pinned = wp.array(pinned, dtype=wp.int32, device=dev)
 
         self.laplacian = self._assemble_laplacian()
-        offsets, columns, values = self._pinned_csr()
-        if solver == "auto":
-            # CG with the dense exact inverse where it fits (fastest, capturable); else the
-            # prefactored Cholesky: Jacobi CG needs hundreds of iterations on these systems.
-            fits = self.num_vertices**2 * 8 <= self.INVERSE_MAX_BYTES  # kept in float64
-            solver = "cg" if self.device.is_cuda and fits else "cholesky"
-            if solver == "cg" and preconditioner == "auto":
-                preconditioner = "inverse"
-        if solver == "cholesky":
-            self.solver = CholeskySolver(offsets, columns, values, dtype=dtype)
-        elif solver == "cg":
-            if tol is None:
-                tol = 1e-10 if dtype == "float64" else 1e-6
-            self.solver = PoissonSolver(offsets, columns, values, dtype=dtype, tol=tol,
-                                        max_iters=max_iters, check_every=check_every,
-                                        preconditioner=preconditioner)
-        else:
-            raise ValueError(f"solver must be 'auto', 'cg' or 'cholesky', got {solver!r}")
-        self.solver_method = solver
+        self._pinned_system = self._pinned_csr()
+        # Stage-2 removal: the default solver (callers build their own with make_solver).
+        self.solver = None
+        self.solver_method = None
+        if solver is not None:
+            self.solver = make_solver(self, solver, preconditioner, tol=tol,
+                                      max_iters=max_iters, check_every=check_every)
+            self.solver_method = self.solver.method
+
+    def state(self, mode: str = "jw", **initial) -> DeformState:
+        """A ``DeformState`` with every buffer of ``mode`` preallocated (``initial``: ``j``,
+        ``w``, ``centroids`` or ``offsets`` start values; default the template's)."""
+        return DeformState(self, mode, **initial)
+
+    def pinned_laplacian(self) -> tuple[wp.array, wp.array, wp.array]:
+        """CSR ``(offsets [V+1], columns [nnz], values [nnz])`` of L with each component's
+        pinned row and column replaced by the identity's: the solvers' system (shared, do not
+        write)."""
+        return self._pinned_system
 
     # -- operators ---------------------------------------------------------------------------
 
@@ -189,8 +186,6 @@ class DeformModel:
     def jacobians(self, vertices: np.ndarray) -> np.ndarray:
         """Per-face Jacobians ``J_f = ∇_f X`` of positions ``[V, 3]`` -> ``[F, 3, 3]``
         (``J[f, c, d] = dX_c / dp_d`` over the template's triangles)."""
-        from hew.deform import jacobians
-
         x = self.to_vec3(self._check_vertices(vertices))
         return jacobians(self, x).numpy().astype(np.float64)
 
@@ -203,9 +198,8 @@ class DeformModel:
 
     def solve(self, H: np.ndarray, centroids: np.ndarray | None = None) -> np.ndarray:
         """Vertices ``[V, 3]`` minimising ``sum_f |f| ||∇_f X - H_f||²`` for ``H [F, 3, 3]``,
-        each component's vertex mean placed at ``centroids [C, 3]`` (default: the template's)."""
-        from hew.deform import poisson_vertices
-
+        each component's vertex mean placed at ``centroids [C, 3]`` (default: the template's),
+        by ``model.solver``."""
         H = np.asarray(H, dtype=np.float64)
         if H.shape != (self.num_faces, 3, 3) or not np.all(np.isfinite(H)):
             raise ValueError(f"H must be a finite [{self.num_faces}, 3, 3] array, got {H.shape}")
@@ -213,8 +207,12 @@ class DeformModel:
         if c.shape != (self.num_components, 3):
             raise ValueError(f"centroids must be [{self.num_components}, 3] (one per connected "
                              f"component), got {c.shape}")
-        x = poisson_vertices(self, self.to_mat33(H), self.to_vec3(c))
-        return x.numpy().astype(np.float64)
+        if self.solver is None:
+            raise ValueError("this DeformModel was built with solver=None: solve with "
+                             "hew.deform.deform(model, solver, model.state('j', j=H))")
+        state = self.state("j", j=H, centroids=c)
+        deform(self, self.solver, state)
+        return state.vertices.numpy().astype(np.float64)
 
     def _check_vertices(self, vertices: np.ndarray) -> np.ndarray:
         v = np.asarray(vertices, dtype=np.float64)

@@ -32,6 +32,10 @@ from hew_kernels import poisson as pk
 # is padded to a multiple of it.
 REDUCE_BLOCK = 256
 
+# The largest dense inverse that "auto" builds (the inverse is kept in float64: 8 V² bytes,
+# so about 8.2k vertices). The one limit; ``choose_solver`` is the one place that reads it.
+INVERSE_MAX_BYTES = 512 * 2**20
+
 DTYPES = {
     "float32": (wp.float32, wp.vec3f, wp.mat33f, np.float32),
     "float64": (wp.float64, wp.vec3d, wp.mat33d, np.float64),
@@ -100,7 +104,7 @@ class _TapedSolve(ABC):
         if b.grad is None or out.grad is None:
             raise ValueError("solve_recorded needs b and out created with requires_grad=True")
 
-        lam = wp.zeros_like(out, requires_grad=False)
+        lam = self.adjoint_buffer(out)
 
         def adjoint():
             self.solve(out.grad, lam, "adjoint")
@@ -109,6 +113,18 @@ class _TapedSolve(ABC):
 
         tape.record_func(adjoint, arrays=[b, out])
 
+    def adjoint_buffer(self, like: wp.array) -> wp.array:
+        """The adjoint solve's output ``[n]`` (like ``like``), allocated on first use and kept,
+        so a recorded solve allocates nothing per call (a captured graph may not allocate)."""
+        lam = getattr(self, "_lam", None)
+        if lam is None or lam.dtype != like.dtype or lam.shape != like.shape:
+            lam = self._lam = wp.zeros(like.shape, dtype=like.dtype, device=self.device)
+        return lam
+
+    @property
+    def capturable(self) -> bool:
+        """Whether a solve can run inside a CUDA graph: no host synchronisation (overridden)."""
+        return False
 
 
 class PoissonSolver(_TapedSolve):
@@ -150,7 +166,7 @@ class PoissonSolver(_TapedSolve):
         check_every: int | None = None,
         warm_start: bool = True,
         preconditioner: str = "jacobi",
-        inverse_max_bytes: int = 512 * 2**20,
+        inverse_max_bytes: int = INVERSE_MAX_BYTES,
         inverse_dtype: str = "float64",
     ):
         self.scalar, self.vec3, _, _ = dtype_types(dtype)
@@ -168,15 +184,9 @@ class PoissonSolver(_TapedSolve):
         dtype_types(inverse_dtype)
         self.inverse_dtype = inverse_dtype
         itemsize = 8 if inverse_dtype == "float64" else 4
-        if preconditioner == "auto":
-            fits = n * n * itemsize <= inverse_max_bytes
-            if not dev.is_cuda:
-                preconditioner = "factor"
-            else:
-                preconditioner = "inverse" if fits else "jacobi"
-        if preconditioner not in ("jacobi", "inverse", "factor"):
-            raise ValueError(f"preconditioner must be 'jacobi', 'inverse', 'factor' or 'auto', "
-                             f"got {preconditioner!r}")
+        _, preconditioner = choose_solver(dev, n, "cg", preconditioner,
+                                          inverse_bytes=n * n * itemsize,
+                                          max_bytes=inverse_max_bytes)
         self.preconditioner = preconditioner
         self._minv = self._dense_inverse() if preconditioner == "inverse" else None
         self._factor = self._sparse_factor() if preconditioner == "factor" else None
@@ -295,6 +305,12 @@ class PoissonSolver(_TapedSolve):
     def reset_warm_start(self) -> None:
         for x in self._x.values():
             x.zero_()
+
+    @property
+    def capturable(self) -> bool:
+        """CUDA and fixed mode (no read-back) with the Jacobi or dense-inverse steps; the
+        factor's one-thread substitution is the CPU's preconditioner."""
+        return self.device.is_cuda and self.check_every <= 0 and self._factor is None
 
     # -- the solve ---------------------------------------------------------------------------
 
@@ -526,3 +542,85 @@ def _free_memory_bytes(device) -> int | None:
         return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
         return None
+
+
+# --------------------------------------------------------------------------------------------
+# Solvers built from a DeformModel, and the one rule for "auto"
+
+SOLVERS = ("auto", "cg", "cholesky")
+PRECONDITIONERS = ("auto", "jacobi", "inverse", "factor")
+
+
+def choose_solver(device: wp.Device, num_vertices: int, solver: str = "auto",
+                  preconditioner: str = "auto", *, inverse_bytes: int | None = None,
+                  max_bytes: int = INVERSE_MAX_BYTES) -> tuple[str, str | None]:
+    """The one rule for "auto": ``(solver, preconditioner)`` with both resolved.
+
+    On CUDA, CG with the dense exact inverse (one refinement step from a warm start, CUDA-graph
+    capturable) where the inverse takes at most ``max_bytes`` (``inverse_bytes``, default
+    ``8 V²``: kept in float64), else Jacobi CG when CG was asked for and the prefactored
+    Cholesky when "auto" was (Jacobi CG needs hundreds of iterations on these systems). On the
+    CPU the prefactored Cholesky, or for CG the sparse factor applied in Warp. The
+    preconditioner of the Cholesky solver is None.
+    """
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be 'auto', 'cg' or 'cholesky', got {solver!r}")
+    if preconditioner not in PRECONDITIONERS:
+        raise ValueError(f"preconditioner must be 'jacobi', 'inverse', 'factor' or 'auto', "
+                         f"got {preconditioner!r}")
+    need = 8 * num_vertices**2 if inverse_bytes is None else int(inverse_bytes)
+    fits = need <= max_bytes
+    if solver == "auto":
+        solver = "cg" if device.is_cuda and fits else "cholesky"
+    if solver == "cholesky":
+        return solver, None
+    if preconditioner == "auto":
+        preconditioner = ("inverse" if fits else "jacobi") if device.is_cuda else "factor"
+    return solver, preconditioner
+
+
+class SolverCG(PoissonSolver):
+    """The pinned Poisson system of a ``DeformModel`` solved by CG or refinement (see
+    ``PoissonSolver`` for the modes and the stopping rule). Owns its workspace, the adjoint's
+    output and the forward and adjoint warm starts.
+
+    Args:
+        model: the ``DeformModel`` (its pinned Laplacian, device and dtype).
+        preconditioner: "jacobi", "inverse", "factor" or "auto" (``choose_solver``).
+        tol: per-column relative residual (default 1e-10 in float64, 1e-6 in float32).
+        max_iters, check_every: as ``PoissonSolver``; ``check_every=0`` is the fixed mode a
+            CUDA graph can capture.
+    """
+
+    def __init__(self, model, *, preconditioner: str = "auto", tol: float | None = None,
+                 max_iters: int = 5000, check_every: int | None = None,
+                 warm_start: bool = True, inverse_dtype: str = "float64"):
+        if tol is None:
+            tol = 1e-10 if model.dtype == "float64" else 1e-6
+        offsets, columns, values = model.pinned_laplacian()
+        super().__init__(offsets, columns, values, dtype=model.dtype, tol=tol,
+                         max_iters=max_iters, check_every=check_every, warm_start=warm_start,
+                         preconditioner=preconditioner, inverse_dtype=inverse_dtype)
+        self.method = "cg"
+
+
+class SolverCholesky(CholeskySolver):
+    """The pinned Poisson system of a ``DeformModel`` prefactored by CHOLMOD (cholespy): exact,
+    the CPU's fastest; on CUDA it synchronises, so it is not capturable."""
+
+    def __init__(self, model):
+        offsets, columns, values = model.pinned_laplacian()
+        super().__init__(offsets, columns, values, dtype=model.dtype)
+        self.method = "cholesky"
+        self.preconditioner = None
+
+
+def make_solver(model, solver: str = "auto", preconditioner: str = "auto",
+                **cg_options) -> SolverCG | SolverCholesky:
+    """The solver ``choose_solver`` picks for ``model`` (``cg_options``: ``tol``,
+    ``max_iters``, ``check_every``, ... of ``SolverCG``; ignored by the Cholesky solver)."""
+    method, preconditioner = choose_solver(model.device, model.num_vertices, solver,
+                                           preconditioner)
+    if method == "cholesky":
+        return SolverCholesky(model)
+    return SolverCG(model, preconditioner=preconditioner, **cg_options)
