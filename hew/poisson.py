@@ -146,7 +146,8 @@ class PoissonSolver(_TapedSolve):
             by SuperLU with a fill-reducing symmetric ordering, applied by forward and backward
             substitution in one sequential Warp thread, as refinement like "inverse": for the
             CPU, where it runs about as fast as CHOLMOD's solve; on a GPU one thread is slow),
-            or "auto" ("inverse" on CUDA when it takes at most ``inverse_max_bytes``, else
+            or "auto" (``choose_solver``: "inverse" on CUDA when it takes at most
+            ``inverse_max_bytes`` (default ``INVERSE_MAX_BYTES``), else
             "jacobi"; "factor" on the CPU).
         inverse_dtype: storage of the dense inverse. "float64" (default) even for float32
             solves: a float32 inverse limits refinement to about 1e-4 relative residual on a 5k
@@ -166,7 +167,7 @@ class PoissonSolver(_TapedSolve):
         check_every: int | None = None,
         warm_start: bool = True,
         preconditioner: str = "jacobi",
-        inverse_max_bytes: int = INVERSE_MAX_BYTES,
+        inverse_max_bytes: int | None = None,
         inverse_dtype: str = "float64",
     ):
         self.scalar, self.vec3, _, _ = dtype_types(dtype)
@@ -553,7 +554,7 @@ PRECONDITIONERS = ("auto", "jacobi", "inverse", "factor")
 
 def choose_solver(device: wp.Device, num_vertices: int, solver: str = "auto",
                   preconditioner: str = "auto", *, inverse_bytes: int | None = None,
-                  max_bytes: int = INVERSE_MAX_BYTES) -> tuple[str, str | None]:
+                  max_bytes: int | None = None) -> tuple[str, str | None]:
     """The one rule for "auto": ``(solver, preconditioner)`` with both resolved.
 
     On CUDA, CG with the dense exact inverse (one refinement step from a warm start, CUDA-graph
@@ -569,7 +570,7 @@ def choose_solver(device: wp.Device, num_vertices: int, solver: str = "auto",
         raise ValueError(f"preconditioner must be 'jacobi', 'inverse', 'factor' or 'auto', "
                          f"got {preconditioner!r}")
     need = 8 * num_vertices**2 if inverse_bytes is None else int(inverse_bytes)
-    fits = need <= max_bytes
+    fits = need <= (INVERSE_MAX_BYTES if max_bytes is None else max_bytes)
     if solver == "auto":
         solver = "cg" if device.is_cuda and fits else "cholesky"
     if solver == "cholesky":
