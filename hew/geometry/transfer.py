@@ -64,7 +64,7 @@ def transfer_blendshapes(
         template: a HeadTemplate with ``blendshapes`` ({name: [V,3] offsets}).
         avatar_vertices: ``[V,3]`` the deformed avatar.
         names: which blendshapes (default all).
-        model: a ``hew.model.DeformModel`` of the template (built here when None; pass one to
+        model: a ``DeformModel`` of the template (built here when None; pass one to
             reuse its factorisation).
         static_tol: a vertex whose template offset is at most ``static_tol`` times the template's
             bounding-box diagonal counts as untouched and anchors the translation.
