@@ -208,7 +208,7 @@ class GeometryIteration:
         return self.vertices.detach().clone()
 
 
-# -- building blocks from hew.objectives (as fit_views uses them) -----------------------------------
+# -- building blocks from hew.objectives (as fit_views uses them) --
 
 
 def geometry_renderer(faces: torch.Tensor, resolution, *, wings: torch.Tensor | None = None,
