@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import itertools
 import json
 import math
 import re
@@ -407,13 +408,15 @@ def render_frames(avatar, curves: Curves, resolution: int = 256, azimuth: float 
 
 def animate(avatar: str | Path, curves: Curves, out: str | Path, *, resolution: int = 256,
             video: bool = True, force: bool = False, device=None,
-            progress: bool = False) -> dict:
+            progress: bool = False, beside=None, extra: dict | None = None) -> dict:
     """Write a run into ``out`` (staged beside it and renamed into place when complete,
     ``hew.outputs.RunFolder``): ``animation.glb`` (the avatar with a glTF animation of its
     morph weights and head joint), ``weights.csv`` (``curves`` as read), with ``video``
     ``animation.mp4`` (H.264 through imageio-ffmpeg's ffmpeg) and ``animation.gif``, and
     ``metrics.json`` (what was written, frame counts, timings, warnings). Refuses a finished
-    run in ``out`` unless ``force``. Returns the metrics dict."""
+    run in ``out`` unless ``force``. ``beside``: an iterator of source frames [H, W, 3] uint8
+    (one a curves frame, ``hew.capture.read_video``'s) shown left of the renders in the MP4 and
+    GIF; ``extra``: more entries for ``metrics.json`` (a capture's). Returns the metrics dict."""
     from hew.io import GlbAnimation, write_glb
     from hew.outputs import RunFolder, write_metrics
 
@@ -441,34 +444,56 @@ def animate(avatar: str | Path, curves: Curves, out: str | Path, *, resolution: 
         frames = 0
         resolution += resolution % 2  # H.264 in yuv420p needs an even size
         if video:
-            frames = _write_video(head_model, curves, folder, resolution, device, progress)
+            frames = _write_video(head_model, curves, folder, resolution, device, progress,
+                                  beside)
             written += ["animation.mp4", "animation.gif"]
         metrics = {"source": curves.source, "frames": len(curves.times), "fps": curves.fps,
                    "duration_seconds": float(curves.times[-1]), "video_frames": frames,
                    "blendshapes": len(names), "head_rotation": curves.head is not None,
                    "resolution": resolution if video else None, "files": written,
                    "warnings": warnings,
-                   "timings": {"total_seconds": time.perf_counter() - started}}
+                   "timings": {"total_seconds": time.perf_counter() - started}, **(extra or {})}
         write_metrics(folder, metrics)
     return metrics
 
 
+def _side_by_side(source: np.ndarray, image: np.ndarray) -> np.ndarray:
+    """``source`` [H, W, 3] scaled to ``image``'s height (an even width), left of ``image``."""
+    from PIL import Image
+
+    size = image.shape[0]
+    width = max(2, int(round(source.shape[1] * size / source.shape[0] / 2)) * 2)
+    scaled = np.asarray(Image.fromarray(np.ascontiguousarray(source[..., :3])).resize(
+        (width, size), Image.BILINEAR))
+    return np.concatenate([scaled, image], axis=1)
+
+
 def _write_video(avatar, curves: Curves, folder: Path, resolution: int, device,
-                 progress: bool) -> int:
-    """``animation.mp4`` and ``animation.gif`` of the rendered frames; returns their count."""
+                 progress: bool, beside=None) -> int:
+    """``animation.mp4`` and ``animation.gif`` of the rendered frames (with ``beside``'s frames
+    left of them); returns their count."""
     import imageio_ffmpeg
     from PIL import Image
 
+    images = render_frames(avatar, curves, resolution, device=device, progress=progress)
+    width = resolution
+    if beside is not None:
+        beside = iter(beside)
+        first = next(beside, None)
+        if first is None:
+            raise AnimateError("the source video gave no frames to show beside the renders")
+        sources = itertools.chain([first], beside)
+        images = (_side_by_side(next(sources, first), image) for image in images)
+        width = _side_by_side(first, np.zeros((resolution, resolution, 3), np.uint8)).shape[1]
     # macro_block_size=1: the size as asked, not rounded up to 16
-    writer = imageio_ffmpeg.write_frames(str(folder / "animation.mp4"), (resolution, resolution),
+    writer = imageio_ffmpeg.write_frames(str(folder / "animation.mp4"), (width, resolution),
                                          fps=curves.fps, codec="libx264",
                                          pix_fmt_out="yuv420p", macro_block_size=1,
                                          output_params=["-crf", "18"])
     writer.send(None)
     gif = []
     try:
-        for image in render_frames(avatar, curves, resolution, device=device,
-                                   progress=progress):
+        for image in images:
             writer.send(np.ascontiguousarray(image))
             gif.append(Image.fromarray(image))
     finally:

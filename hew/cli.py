@@ -755,15 +755,39 @@ Curves files:
 """
 
 
-@_command("animate", "Animate an avatar from ARKit curves: a GLB animation, MP4, GIF and CSV.")
+ANIMATE_VIDEO_DOC = """\
+Video (--video FILE.mp4 or a folder of images, sorted by name; a folder needs --fps):
+MediaPipe's face mesh per frame (video mode), the head pose from the forehead, nose and
+eye-corner landmarks against the avatar's own, the 52 weights per frame by bounded least
+squares against the avatar's blendshapes at its landmarks (its landmarks.json, or the
+<stem>.landmarks.json beside a GLB), smoothed (Savitzky-Golay, --smooth seconds). The neutral
+face is the avatar's own render; for a person's face give a frame where it rests
+(--neutral-frame). weights.csv reads back with --curves. Notes: hew.capture.
+"""
+
+
+@_command("animate", "Animate an avatar from ARKit curves or a video of a face: a GLB "
+          "animation, MP4, GIF and CSV.")
 def _add_animate(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
-    p.epilog = ANIMATE_FILES_DOC
+    p.epilog = ANIMATE_FILES_DOC + "\n" + ANIMATE_VIDEO_DOC
     p.add_argument("avatar", metavar="AVATAR",
                    help="a run folder with avatar.glb (hew fit, demo, generate) or a GLB hew "
                    "wrote (hew template makehuman --out head.glb)")
-    p.add_argument("--curves", required=True, metavar="FILE",
-                   help="Live Link Face CSV, or a plain CSV / JSON of ARKit weights per frame")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--curves", metavar="FILE",
+                        help="Live Link Face CSV, or a plain CSV / JSON of ARKit weights per "
+                        "frame")
+    source.add_argument("--video", metavar="FILE_OR_DIR",
+                        help="a video of a face (.mp4, ...) or a folder of its frames")
+    p.add_argument("--side-by-side", action="store_true",
+                   help="--video: the source frames left of the renders in the MP4 and GIF")
+    p.add_argument("--fov", type=float, default=40.0,
+                   help="--video: the camera's vertical field of view, degrees (40; 0: none)")
+    p.add_argument("--neutral-frame", type=int, metavar="K",
+                   help="--video: frame K (from 0) shows the face at rest")
+    p.add_argument("--smooth", type=float, default=0.15, metavar="SECONDS",
+                   help="--video: the smoothing window (0.15 s; 0: none)")
     p.add_argument("--fps", type=float, help="frame rate (replaces the file's times)")
     p.add_argument("--out", help="output folder (default: AVATAR's folder + _animate_<curves>)")
     p.add_argument("--force", action="store_true",
@@ -782,20 +806,46 @@ def _run_animate(args: argparse.Namespace) -> int:
     from hew.outputs import check_output_dir
 
     avatar = Path(args.avatar)
+    given = args.curves or args.video
     base = str(avatar if avatar.is_dir() else avatar.with_suffix(""))
-    out = args.out or _default_out(base, "animate " + Path(args.curves).stem)
+    out = args.out or _default_out(base, "animate " + Path(given).stem)
+    if args.curves and (args.side_by_side or args.neutral_frame is not None):
+        raise AnimateError("--side-by-side and --neutral-frame go with --video, not --curves")
     check_output_dir(out, args.force, "animation", AnimateError,
-                     inputs=[args.avatar, args.curves])  # before any work
-    curves = read_curves(args.curves, fps=args.fps)
+                     inputs=[args.avatar, given])  # before any work
+    beside, extra = None, None
+    if args.video:
+        curves, beside, extra = _capture_video(args, avatar)
+    else:
+        curves = read_curves(args.curves, fps=args.fps)
     for warning in curves.warnings:
         print(f"hew: warning: {warning}", file=sys.stderr)
     m = animate(avatar, curves, out, resolution=args.resolution, video=not args.no_video,
-                force=args.force, device=args.device, progress=not args.quiet)
+                force=args.force, device=args.device, progress=not args.quiet, beside=beside,
+                extra=extra)
     for warning in m["warnings"][len(curves.warnings):]:
         print(f"hew: warning: {warning}", file=sys.stderr)
     print(f"{m['frames']} frames at {m['fps']:g} fps ({m['duration_seconds']:.2f} s); wrote "
           f"{out}/{', '.join(m['files'])}, metrics.json")
     return 0
+
+
+def _capture_video(args: argparse.Namespace, avatar):
+    """(curves, the source frames to show beside the renders or None, metrics entries) of
+    ``hew animate --video``."""
+    from hew.capture import capture, read_video
+
+    timings: dict = {}
+    curves = capture(avatar, args.video, args.fps, fov=args.fov or None,
+                     neutral_frame=args.neutral_frame, smooth_seconds=args.smooth,
+                     progress=not args.quiet, timings=timings)
+    beside = read_video(args.video, curves.fps)[0] if args.side_by_side else None
+    frames = max(timings["frames"], 1)
+    analysis = timings["detect_seconds"] + timings["solve_seconds"]
+    extra = {"capture": {**timings, "fov": args.fov, "neutral_frame": args.neutral_frame,
+                         "smooth_seconds": args.smooth,
+                         "analysis_fps": frames / analysis if analysis > 0 else None}}
+    return curves, beside, extra
 
 
 # ---- hew bench -------------------------------------------------------------------------------

@@ -1,0 +1,558 @@
+"""``hew animate --video``: performance capture from a video (or a folder of frames) of a face,
+with nothing but the avatar: MediaPipe face-mesh landmarks per frame, the head pose from the
+rigid landmarks, the 52 ARKit weights by bounded least squares against the avatar's own
+blendshapes at its landmarks, smoothed in time; the result is a ``hew.animate.Curves`` that
+``hew.animate.animate`` turns into the GLB animation, the renders and ``weights.csv``.
+
+Per frame (:func:`solve_frame`):
+
+1. Landmarks: MediaPipe's face mesh in its video (tracking) mode, one graph a video: the face
+   detector runs on the first frame and where tracking is lost, the landmark model follows the
+   face from the previous frame (faster and steadier than detecting every frame). A landmark's
+   pixel x, y and MediaPipe's relative depth z (x's scale) make a point in the camera's frame
+   (x right, y up, z towards the camera; right-handed as the avatar's frame is).
+2. Pose: the similarity (scale s, rotation R, translation t; Umeyama's Procrustes) that maps
+   the avatar's rigid landmarks onto the frame's: forehead, nose bridge and eye corners, the
+   landmarks of ``RIGID_CANDIDATES`` that none of the avatar's blendshapes moves by more than
+   ``RIGID_MOTION`` of the interocular distance. R is the head's rotation, read as yaw, pitch,
+   roll with R = R_y(yaw) R_x(pitch) R_z(roll), the convention of the curves files.
+3. Weights: the frame's landmarks brought into the head's frame (``R^T (p - t) / s``) minus the
+   neutral face, against the avatar's blendshape deltas at its landmarks (the landmark table's
+   vertex combinations): ``min |W (B w - d)|^2 + lambda |w|^2`` over 0 <= w <= 1
+   (``scipy.optimize.lsq_linear``), in interocular units, the depth weighted by
+   ``DEPTH_WEIGHT`` (MediaPipe's z is an estimate from one image, x and y are seen).
+
+The neutral face is the detector's view of the avatar itself: the avatar rendered at rest,
+facing the camera, lit from the camera (as ``hew.landmarks`` renders for detection), its
+detected landmarks brought into the head frame. This removes what the detector adds of its own
+(MediaPipe's z of a chin is not the mesh's), so the avatar's own renders give weights near 0 at
+rest. For another person's face, ``neutral_frame`` takes the neutral from a frame where the
+person's face is at rest instead (their face is not the avatar's).
+
+In time: frames without a face take the weights and pose of their neighbours (linearly), then
+a Savitzky-Golay filter (``smooth_seconds`` wide, quadratic) smooths weights and angles. It is
+chosen over a One-Euro filter because the whole take is known: the centred window adds no lag,
+and a local quadratic keeps the height of a short peak (a blink of 4-5 frames), which a causal
+low-pass flattens and delays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from hew.animate import AnimateError, Curves
+from hew.templates.makehuman import ARKIT_BLENDSHAPES
+
+__all__ = [
+    "FaceRig",
+    "VideoTracker",
+    "avatar_landmark_weights",
+    "face_rig",
+    "read_video",
+    "similarity",
+    "solve_frame",
+    "smooth_curves",
+    "capture",
+    "synthetic_clip",
+]
+
+NUM_MESH = 468  # the face mesh without irises (refine_landmarks off: the iris model is unused)
+# forehead (10, 151, 9, 8, 109, 338, 67, 297), nose bridge and tip (168, 6, 197, 195, 5, 4, 1),
+# eye corners (33, 133, 362, 263). Not the face's outline (127, 234, ...): MediaPipe keeps those
+# on the silhouette, so they slide over the surface as the head turns.
+RIGID_CANDIDATES = (10, 151, 9, 8, 109, 338, 67, 297, 168, 6, 197, 195, 5, 4, 1, 33, 133, 362,
+                    263)  # fmt: skip
+RIGID_MOTION = 0.08  # most a rigid landmark may move under any one blendshape, x interocular
+RIGHT_EYE_OUTER, LEFT_EYE_OUTER = 33, 263
+DEPTH_WEIGHT = 0.0  # the closed loop: 0 gave the smallest angle errors of 0, 0.3, 0.5, 1
+REGULARIZER = 1e-3  # lambda, per landmark, in interocular units squared per unit weight
+VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
+DEFAULT_FOV = 40.0  # degrees, vertical: a webcam's or a phone's front camera, roughly
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+# ----------------------------------------------------------------------------------------------
+# The avatar's landmark rig
+
+
+@dataclasses.dataclass
+class FaceRig:
+    """The avatar at its landmarks: ``ids [L]`` MediaPipe ids (< 468), ``neutral [L, 3]`` the
+    neutral face in the head's frame (avatar units), ``basis [L, 3, S]`` the blendshape deltas
+    there, ``names [S]`` the ARKit names of the basis (ARKIT_BLENDSHAPES order, those the
+    avatar has), ``rigid [K]`` rows of ``ids`` for the pose, ``interocular`` (avatar units)."""
+
+    ids: np.ndarray
+    neutral: np.ndarray
+    basis: np.ndarray
+    names: list[str]
+    rigid: np.ndarray
+    interocular: float
+    table: np.ndarray  # [L, 3] the landmark table's points on the avatar at rest
+
+    @property
+    def gram(self) -> tuple[np.ndarray, np.ndarray]:
+        """(sum_l B_l^T B_l [S, S], sum_l B_l[j]^T B_l[k] [3, 3, S, S]) in interocular units."""
+        if getattr(self, "_gram", None) is None or self._gram[2] is not self.basis:
+            b = self.basis / self.interocular
+            cross = np.einsum("ljs,lkt->jkst", b, b)
+            self._gram = (np.einsum("jjst->st", cross), cross, self.basis)
+        return self._gram[0], self._gram[1]
+    warnings: list[str] = dataclasses.field(default_factory=list)
+
+    def row(self, mediapipe_id: int) -> int:
+        return int(np.flatnonzero(self.ids == mediapipe_id)[0])
+
+
+def avatar_landmark_weights(avatar: str | Path, vertices: int
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The landmark table beside an avatar: a run folder's ``landmarks.json`` or a GLB's
+    ``<stem>.landmarks.json`` (as hew writes them). Returns (ids [L], vertex_ids [L, K], vertex
+    weights [L, K]) with landmark l at ``sum_k w[l, k] V[vertex_ids[l, k]]``."""
+    import json
+
+    path = Path(avatar).expanduser()
+    table = path / "landmarks.json" if path.is_dir() else path.with_name(
+        path.stem + ".landmarks.json")
+    if not table.exists():
+        raise AnimateError(
+            f"no landmark table for {path} (looked for {table}): --video fits the avatar's own "
+            "blendshapes at its landmarks; give a hew run folder (it has landmarks.json) or keep "
+            "the <stem>.landmarks.json that hew template --out writes beside the GLB")
+    try:
+        data = json.loads(table.read_text(encoding="utf-8"))
+        ids = np.asarray(data["ids"], np.int64)
+        idx = np.asarray(data["vertex_ids"], np.int64)
+        w = np.asarray(data["vertex_weights"], np.float64)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise AnimateError(f"{table}: not a landmark table as hew writes it (ids, vertex_ids, "
+                           f"vertex_weights): {exc}") from exc
+    if idx.shape != w.shape or idx.ndim != 2 or len(idx) != len(ids):
+        raise AnimateError(f"{table}: vertex_ids {list(idx.shape)} and vertex_weights "
+                           f"{list(w.shape)} must both be [L, K] for the {len(ids)} ids")
+    if idx.size and (idx.max() >= vertices or idx.min() < 0):
+        raise AnimateError(f"{table}: vertex_ids reach {idx.max()}, past the {vertices} "
+                           "vertices of the avatar; it belongs to another mesh: export both again")
+    return ids, idx, w
+
+
+def face_rig(avatar, ids: np.ndarray, vertex_ids: np.ndarray, weights: np.ndarray,
+             calibrate: bool = True, resolution: int = 512) -> FaceRig:
+    """The :class:`FaceRig` of ``avatar`` (a HeadTemplate with blendshapes) from its landmark
+    table (``avatar_landmark_weights``). With ``calibrate`` the neutral face is the detector's
+    view of the avatar's own frontal render (module notes); without it, the table's points."""
+    keep = np.flatnonzero(ids < NUM_MESH)
+    ids, vertex_ids, weights = ids[keep], vertex_ids[keep], weights[keep]
+    for need in (RIGHT_EYE_OUTER, LEFT_EYE_OUTER):
+        if need not in ids:
+            raise AnimateError(f"the avatar's landmark table lacks landmark {need} (an eye "
+                               "corner), which the pose needs")
+
+    def at(v: np.ndarray) -> np.ndarray:
+        return (v[vertex_ids] * weights[..., None]).sum(1)
+
+    names = [n for n in ARKIT_BLENDSHAPES if n in avatar.blendshapes]
+    table = at(avatar.vertices)
+    basis = np.stack([at(avatar.blendshapes[n]) for n in names], -1)  # [L, 3, S]
+    rows = {int(i): r for r, i in enumerate(ids)}
+    interocular = float(np.linalg.norm(table[rows[LEFT_EYE_OUTER]] - table[rows[RIGHT_EYE_OUTER]]))
+    motion = np.linalg.norm(basis, axis=1).max(1) / interocular  # [L]
+    rigid = np.array([rows[i] for i in RIGID_CANDIDATES
+                      if i in rows and motion[rows[i]] <= RIGID_MOTION])
+    if len(rigid) < 6:
+        raise AnimateError(f"only {len(rigid)} of the avatar's forehead, nose and eye-corner "
+                           "landmarks stay still under its blendshapes; the head pose needs 6")
+    rig = FaceRig(ids, table.copy(), basis, names, rigid, interocular, table)
+    if calibrate:
+        _calibrate(rig, avatar, resolution)
+    return rig
+
+
+def _calibrate(rig: FaceRig, avatar, resolution: int) -> None:
+    """Replace ``rig.neutral`` by the detector's landmarks on the avatar's frontal render at
+    rest (lit from the camera, as ``hew.landmarks`` renders for detection), brought into the
+    head's frame; a warning and the table's points where no face is found. (Detecting each
+    blendshape's render the same way, to fit detections against detections, took 52 s on the
+    2-core CPU and did not raise the closed loop's correlations overall.)"""
+    from hew.landmarks import _head_orbit, render_shaded
+
+    cams, _ = _head_orbit(avatar.vertices, (0.0,), 0.0)
+    image, _ = render_shaded(avatar.vertices, avatar.faces, cams, resolution)
+    frame = np.round(255 * image[0]).astype(np.uint8)
+    # in video mode, as the frames will be read: its landmarks differ from the static mode's
+    # by a few degrees of pitch; a few passes let the tracking settle on the face
+    tracker = VideoTracker()
+    try:
+        for _ in range(4):
+            points = tracker(frame)
+    finally:
+        tracker.close()
+    if points is None:
+        rig.warnings.append("no face found on the avatar's own frontal render: the neutral "
+                            "face is its landmark table's (weights may carry an offset)")
+        return
+    rig.neutral = _neutral_from(rig, points)
+
+
+def _neutral_from(rig: FaceRig, points: np.ndarray) -> np.ndarray:
+    """A neutral face [L, 3]: one frame's landmarks at rest brought into the head's frame by
+    the similarity of the table's rigid landmarks onto them (depth included: it is the
+    detector's depth of this face, as later frames' will be)."""
+    obs = points[rig.ids]
+    s, rot, t = similarity(rig.table[rig.rigid], obs[rig.rigid])
+    return (obs - t) @ rot / s
+
+
+# ----------------------------------------------------------------------------------------------
+# Frames in, landmarks out
+
+
+class VideoTracker:
+    """MediaPipe's face mesh on a sequence of RGB frames: ``tracker(frame)`` gives the 468
+    landmarks [468, 3] in the camera's frame (pixels from the image's centre; x right, y up, z
+    towards the camera) or None. ``static=False`` is MediaPipe's video mode (tracking from
+    frame to frame); use one tracker per video."""
+
+    def __init__(self, static: bool = False, min_confidence: float = 0.5) -> None:
+        from hew.device import native_stderr_without
+        from hew.landmarks import _MEDIAPIPE_NOISE, _mediapipe
+
+        mp = _mediapipe()
+        with native_stderr_without(_MEDIAPIPE_NOISE):
+            self.mesh = mp.solutions.face_mesh.FaceMesh(
+                static_image_mode=static, refine_landmarks=False, max_num_faces=1,
+                min_detection_confidence=min_confidence, min_tracking_confidence=min_confidence)
+
+    def __call__(self, frame: np.ndarray) -> np.ndarray | None:
+        from hew.landmarks import _as_uint8_rgb, _process
+
+        img = _as_uint8_rgb(frame)
+        res = _process(self.mesh, img)
+        if not res.multi_face_landmarks:
+            return None
+        h, w = img.shape[:2]
+        xyz = np.array([(p.x, p.y, p.z) for p in res.multi_face_landmarks[0].landmark[:NUM_MESH]])
+        # from the image's centre, where the camera's axis is (the off-axis correction's origin)
+        return np.stack([xyz[:, 0] * w - 0.5 * w, 0.5 * h - xyz[:, 1] * h, -xyz[:, 2] * w], 1)
+
+    def close(self) -> None:
+        self.mesh.close()
+
+
+def read_video(path: str | Path, fps: float | None = None
+               ) -> tuple[Iterator[np.ndarray], float, int | None, str]:
+    """(frames: an iterator of [H, W, 3] uint8 RGB, fps, frame count or None where unknown,
+    what was read) of a video file (through imageio-ffmpeg's ffmpeg; its frame rate unless
+    ``fps``) or a folder of images (sorted by name; ``fps`` required)."""
+    import imageio_ffmpeg
+
+    path = Path(path).expanduser()
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise AnimateError(f"--fps must be a positive number, got {fps}")
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise AnimateError(f"{path} holds no images ({', '.join(IMAGE_SUFFIXES)}): give a "
+                               "folder of frames or a video file")
+        if fps is None:
+            raise AnimateError(f"{path} is a folder of images, which has no frame rate: pass "
+                               "--fps")
+
+        def images() -> Iterator[np.ndarray]:
+            from hew.io import read_image
+
+            for f in files:
+                try:
+                    yield read_image(f)[..., :3]
+                except FileNotFoundError as exc:
+                    raise AnimateError(f"{f}: cannot read the image ({exc})") from exc
+
+        return images(), float(fps), len(files), f"{path} ({len(files)} images)"
+    if not path.exists():
+        raise AnimateError(f"no video at {path}: give a video file ({', '.join(VIDEO_SUFFIXES)}) "
+                           "or a folder of images")
+    try:
+        reader = imageio_ffmpeg.read_frames(str(path), pix_fmt="rgb24")
+        meta = reader.__next__()
+    except (OSError, RuntimeError, StopIteration) as exc:
+        raise AnimateError(f"{path}: ffmpeg cannot read it as a video ({exc}); give an MP4 or "
+                           "a folder of images") from exc
+    rate = fps if fps is not None else meta.get("fps")
+    if not rate or not math.isfinite(rate) or rate <= 0:
+        raise AnimateError(f"{path}: the video states no frame rate: pass --fps")
+    w, h = meta["size"]
+    count = meta.get("duration", 0) and int(round(meta["duration"] * meta.get("fps", rate)))
+
+    def frames() -> Iterator[np.ndarray]:
+        for data in reader:
+            yield np.frombuffer(data, np.uint8).reshape(h, w, 3)
+
+    return frames(), float(rate), count or None, str(path)
+
+
+# ----------------------------------------------------------------------------------------------
+# Solving
+
+
+def similarity(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R [3, 3], t [3]) minimising |s R a_i + t - b_i|^2 over points ``a, b [N, 3]``
+    (Umeyama 1991; R a proper rotation)."""
+    ma, mb = a.mean(0), b.mean(0)
+    x, y = a - ma, b - mb
+    u, sig, vt = np.linalg.svd(y.T @ x)
+    d = np.ones(3)
+    d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
+    rot = (u * d) @ vt
+    s = float((sig * d).sum() / (x * x).sum())
+    return s, rot, mb - s * rot @ ma
+
+
+def _angles(rot: np.ndarray) -> np.ndarray:
+    """(yaw, pitch, roll) radians with rot = R_y(yaw) R_x(pitch) R_z(roll)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(rot).as_euler("YXZ")
+
+
+def _skew(a: np.ndarray) -> np.ndarray:
+    """[N, 3, 3] cross-product matrices of ``a [N, 3]``."""
+    z = np.zeros(len(a))
+    return np.stack([z, -a[:, 2], a[:, 1], a[:, 2], z, -a[:, 0], -a[:, 1], a[:, 0], z],
+                    1).reshape(-1, 3, 3)
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """[3, 3] the rotation of rotation vector ``w [3]``."""
+    angle = float(np.linalg.norm(w))
+    k = _skew(w[None] / max(angle, 1e-300))[0]
+    return np.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
+
+
+def head_pose(model: np.ndarray, points: np.ndarray, depth_weight: float = DEPTH_WEIGHT,
+              iterations: int = 5) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R [3, 3], t [3]) of the head: model points [K, 3] (head frame) onto a frame's points
+    [K, 3] (``VideoTracker``'s), minimising ``|D (s R a + t - b)|^2`` with D = diag(1, 1,
+    ``depth_weight``): Umeyama's similarity first, then Gauss-Newton. MediaPipe's depth is an
+    estimate from one image, x and y are seen: the depth counts less (scaled orthographic)."""
+    s, rot, t = similarity(model, points)
+    dw = np.array([1.0, 1.0, depth_weight])
+    sk = _skew(model)
+    eye = np.broadcast_to(np.eye(3), (len(model), 3, 3))
+    for _ in range(iterations):
+        ra = model @ rot.T
+        r = ((s * ra + t - points) * dw).reshape(-1)
+        # d(R exp([w]x) a)/dw at w = 0 is -R [a]x
+        jw = -s * np.einsum("ij,njk->nik", rot, sk)
+        jac = (np.concatenate([jw, ra[:, :, None], eye], 2) * dw[None, :, None]).reshape(-1, 7)
+        step = np.linalg.solve(jac.T @ jac + 1e-12 * np.eye(7), -jac.T @ r)
+        rot = rot @ _rodrigues(step[:3])
+        s += step[3]
+        t = t + step[4:]
+        if np.abs(step[:4]).max() < 1e-7:
+            break
+    return s, rot, t
+
+
+def off_axis(points: np.ndarray, focal: float | None) -> np.ndarray:
+    """[3, 3] the rotation from the camera's axis to its ray through the centroid of
+    ``points [K, 2+]`` (pixels from the image's centre) with ``focal`` length in pixels
+    (identity for None). A face beside the axis is seen from the side: a camera of field of view
+    30 degrees sees a head turned 19 degrees, whose face swings 7 cm aside, turned 24 degrees in
+    a scaled orthographic fit; its rotation is this one times the fitted one."""
+    from scipy.spatial.transform import Rotation
+
+    if not focal:
+        return np.eye(3)
+    c = points[:, :2].mean(0)
+    ray = np.array([c[0], c[1], -focal]) / math.sqrt(c @ c + focal * focal)
+    axis = np.cross([0.0, 0.0, -1.0], ray)
+    sin = float(np.linalg.norm(axis))
+    if sin < 1e-12:
+        return np.eye(3)
+    return Rotation.from_rotvec(axis / sin * math.atan2(sin, -ray[2])).as_matrix()
+
+
+def focal_pixels(fov: float | None, height: int) -> float | None:
+    """The focal length in pixels of a camera of vertical field of view ``fov`` degrees whose
+    image is ``height`` pixels high (None for None or 0: no off-axis correction)."""
+    if not fov:
+        return None
+    return 0.5 * height / math.tan(math.radians(fov) * 0.5)
+
+
+def solve_frame(rig: FaceRig, points: np.ndarray, neutral: np.ndarray | None = None,
+                regularizer: float = REGULARIZER, focal: float | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(weights [S] in [0, 1] over ``rig.names``, head angles [3] yaw, pitch, roll) of one frame's
+    landmarks ``points [468, 3]`` (``VideoTracker``'s), against ``neutral [L, 3]`` (default
+    ``rig.neutral``), a camera of ``focal`` length in pixels (``focal_pixels``); the steps are the
+    module notes'."""
+    from scipy.optimize import lsq_linear
+
+    neutral = rig.neutral if neutral is None else neutral
+    obs = points[rig.ids]
+    s, rot, t = head_pose(neutral[rig.rigid], obs[rig.rigid])
+    # the pose removed in the image plane: what the shapes must explain, in interocular units
+    d = (obs[:, :2] - (s * neutral @ rot.T + t)[:, :2]) / (s * rig.interocular)  # [L, 2]
+    # the normal equations of |A w - d|^2 + lambda |w|^2 with A = P R B (P drops the depth):
+    # A^T A = sum_l B_l^T (I - r r^T) B_l, r the depth row of R, from sums kept in the rig
+    # (no [2L, S] products per frame: they cost more than the rest, with BLAS threads on a
+    # busy CPU)
+    r = rot[2]
+    gram = rig.gram[0] - np.einsum("j,k,jkst->st", r, r, rig.gram[1])
+    gram += regularizer * len(rig.ids) * np.eye(len(rig.names))
+    rhs = np.einsum("lj,ljs->s", d @ rot[:2], rig.basis) / rig.interocular
+    # bounded least squares on the S rows of the Cholesky factor: |C^T w - C^-1 A^T d|^2 differs
+    # from the problem's by a constant
+    chol = np.linalg.cholesky(gram)
+    w = lsq_linear(chol.T, np.linalg.solve(chol, rhs), bounds=(0.0, 1.0), method="bvls").x
+    return np.clip(w, 0.0, 1.0), _angles(off_axis(obs[rig.rigid], focal) @ rot)
+
+
+def smooth_curves(values: np.ndarray, fps: float, seconds: float) -> np.ndarray:
+    """``values [T, C]`` smoothed along T by a Savitzky-Golay filter (quadratic, the odd window
+    nearest ``seconds``, at least 5 frames; unchanged where the take is shorter or
+    ``seconds`` is 0)."""
+    from scipy.signal import savgol_filter
+
+    window = int(round(seconds * fps)) // 2 * 2 + 1
+    if seconds <= 0 or window < 5 or len(values) < window:
+        return values
+    return savgol_filter(values, window, 2, axis=0, mode="interp")
+
+
+def _fill_gaps(values: np.ndarray, found: np.ndarray) -> np.ndarray:
+    """Rows of ``values [T, C]`` where ``found`` is False, linear between the found ones."""
+    if found.all():
+        return values
+    k = np.arange(len(values))
+    return np.stack([np.interp(k, k[found], c[found]) for c in values.T], 1)
+
+
+def capture(avatar: str | Path, video: str | Path, fps: float | None = None, *,
+            fov: float | None = DEFAULT_FOV, neutral_frame: int | None = None,
+            smooth_seconds: float = 0.15, regularizer: float = REGULARIZER, progress: bool = False,
+            timings: dict | None = None) -> Curves:
+    """Curves (the 52 ARKit weights and the head's yaw, pitch, roll per frame) captured from
+    ``video`` (a video file or a folder of images) for ``avatar`` (a run folder or a GLB hew
+    wrote, with its landmark table beside it). ``neutral_frame``: the frame whose face is at
+    rest (default: the avatar's own render, module notes). ``fov``: the camera's vertical
+    field of view in degrees, for the off-axis correction (``off_axis``; None: none).
+    ``timings`` (a dict) gets the
+    seconds spent reading and detecting, solving, and the frame count."""
+    from hew.animate import load_avatar_glb
+    from hew.outputs import progress_bar
+
+    frames, rate, count, what = read_video(video, fps)  # bad input refused before any work
+    start = time.perf_counter()
+    model = load_avatar_glb(avatar)
+    rig = face_rig(model, *avatar_landmark_weights(avatar, len(model.vertices)),
+                   calibrate=neutral_frame is None)
+    clock_rig = time.perf_counter() - start
+    tracker = VideoTracker()
+    bar = progress_bar(count or 0, progress, "track")
+    points, clock, height = [], {"detect_seconds": 0.0, "solve_seconds": 0.0}, 0
+    try:
+        start = time.perf_counter()
+        for frame in frames:
+            height = frame.shape[0]
+            points.append(tracker(frame))
+            if bar is not None:
+                bar.update(1)
+        clock["detect_seconds"] = time.perf_counter() - start
+    finally:
+        tracker.close()
+        if bar is not None:
+            bar.close()
+    found = np.array([p is not None for p in points])
+    if not len(points):
+        raise AnimateError(f"{what}: no frames")
+    if not found.any():
+        raise AnimateError(f"{what}: no face found in any of its {len(points)} frames; give a "
+                           "video of a face seen from the front, lit, filling a fair part of "
+                           "the frame")
+    neutral = None
+    if neutral_frame is not None:
+        if not (0 <= neutral_frame < len(points)) or points[neutral_frame] is None:
+            raise AnimateError(f"--neutral-frame {neutral_frame}: the video has {len(points)} "
+                               "frames (from 0) and the neutral frame must show a face")
+        neutral = _neutral_from(rig, points[neutral_frame])
+    start = time.perf_counter()
+    solved = np.zeros((len(points), len(rig.names) + 3))
+    focal = focal_pixels(fov, height)
+    for k in np.flatnonzero(found):
+        w, angles = solve_frame(rig, points[k], neutral, regularizer, focal)
+        solved[k] = np.concatenate([w, angles])
+    solved[:, -3:] = np.unwrap(solved[:, -3:], axis=0)
+    solved = smooth_curves(_fill_gaps(solved, found), rate, smooth_seconds)
+    clock["solve_seconds"] = time.perf_counter() - start
+    weights = np.zeros((len(points), len(ARKIT_BLENDSHAPES)))
+    weights[:, [ARKIT_BLENDSHAPES.index(n) for n in rig.names]] = np.clip(solved[:, :-3], 0, 1)
+    warnings = list(rig.warnings)
+    if not found.all():
+        warnings.append(f"{what}: no face in {int((~found).sum())} of {len(points)} frames "
+                        f"(the first at frame {int(np.argmin(found))}): their weights and pose "
+                        "are interpolated from the frames beside them")
+    if timings is not None:
+        timings.update(clock, rig_seconds=clock_rig, frames=len(points),
+                       faces_found=int(found.sum()))
+    return Curves(weights, np.arange(len(points)) / rate, rate, solved[:, -3:], source=str(video),
+                  warnings=warnings)
+
+
+# ----------------------------------------------------------------------------------------------
+# The closed loop's clip
+
+
+def synthetic_clip(avatar, curves: Curves, resolution: int = 512) -> Iterator[np.ndarray]:
+    """Yield [R, R, 3] uint8 frames of ``avatar`` (a HeadTemplate) posed by ``curves`` frame by
+    frame (``hew.animate.posed_vertices``), grey, lit from the camera as ``hew.landmarks``
+    renders for detection, from one camera in front of the neutral head: a face whose true
+    weights and head angles are known."""
+    from hew.animate import posed_vertices
+    from hew.landmarks import _head_orbit, render_shaded
+
+    cams, _ = _head_orbit(avatar.vertices, (0.0,), 0.0)
+    for k in range(len(curves.times)):
+        head = None if curves.head is None else curves.head[k]
+        v = posed_vertices(avatar, curves.weights[k], head)
+        image, _ = render_shaded(v, avatar.faces, cams, resolution)
+        yield np.round(255 * image[0]).astype(np.uint8)
+
+
+CLOSED_LOOP_SHAPES = ("jawOpen", "mouthSmileLeft", "mouthSmileRight", "eyeBlinkLeft",
+                      "eyeBlinkRight", "browInnerUp", "mouthPucker")
+
+
+def closed_loop_curves(fps: float = 30.0, hold: float = 0.6, mixes: int = 3, seed: int = 0,
+                       turns: tuple[float, float, float] = (0.35, 0.15, 0.08)) -> Curves:
+    """Known curves for the closed loop: each of ``CLOSED_LOOP_SHAPES`` alone in turn (up to a
+    peak of 0.6-0.9 and back, ``hold`` seconds each), then ``mixes`` random mixes of them
+    (``seed``), while the head turns (yaw, pitch, roll up to ``turns`` radians, slow sines of
+    different periods)."""
+    rng = np.random.default_rng(seed)
+    steps = max(int(round(hold * fps)), 4)
+    ramp = np.sin(np.linspace(0.0, math.pi, steps)) ** 2  # 0 -> 1 -> 0
+    blocks = []
+    for name in CLOSED_LOOP_SHAPES:
+        w = np.zeros((steps, len(ARKIT_BLENDSHAPES)))
+        w[:, ARKIT_BLENDSHAPES.index(name)] = rng.uniform(0.6, 0.9) * ramp
+        blocks.append(w)
+    for _ in range(mixes):
+        w = np.zeros((steps, len(ARKIT_BLENDSHAPES)))
+        for name in CLOSED_LOOP_SHAPES:
+            w[:, ARKIT_BLENDSHAPES.index(name)] = rng.uniform(0.0, 0.8) * ramp
+        blocks.append(w)
+    weights = np.concatenate(blocks)
+    t = np.arange(len(weights)) / fps
+    span = max(t[-1], 1e-6)
+    head = np.stack([turns[0] * np.sin(2 * math.pi * t / span),
+                     turns[1] * np.sin(4 * math.pi * t / span + 0.5),
+                     turns[2] * np.sin(6 * math.pi * t / span + 1.0)], 1)
+    return Curves(weights, t, fps, head, source="closed loop")
