@@ -71,7 +71,11 @@ RIGID_CANDIDATES = (10, 151, 9, 8, 109, 338, 67, 297, 168, 6, 197, 195, 5, 4, 1,
 RIGID_MOTION = 0.08  # most a rigid landmark may move under any one blendshape, x interocular
 RIGHT_EYE_OUTER, LEFT_EYE_OUTER = 33, 263
 DEPTH_WEIGHT = 0.0  # the closed loop: 0 gave the smallest angle errors of 0, 0.3, 0.5, 1
-REGULARIZER = 1e-3  # lambda, per landmark, in interocular units squared per unit weight
+# lambda, per landmark, in interocular units squared per unit weight. Strong: on exact
+# landmarks it shrinks the weights (by 0.3-0.7 at 1e-3, under 0.04 at 1e-9), but on MediaPipe's
+# landmarks of the closed loop smaller ones (1e-4 to 1e-6) let nearly alike shapes take up the
+# detector's own motion and lowered every shape's correlation.
+REGULARIZER = 1e-3
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
 DEFAULT_FOV = 40.0  # degrees, vertical: a webcam's or a phone's front camera, roughly
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -387,32 +391,38 @@ def focal_pixels(fov: float | None, height: int) -> float | None:
 
 
 def solve_frame(rig: FaceRig, points: np.ndarray, neutral: np.ndarray | None = None,
-                regularizer: float = REGULARIZER, focal: float | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
+                regularizer: float = REGULARIZER, focal: float | None = None,
+                rounds: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """(weights [S] in [0, 1] over ``rig.names``, head angles [3] yaw, pitch, roll) of one frame's
     landmarks ``points [468, 3]`` (``VideoTracker``'s), against ``neutral [L, 3]`` (default
     ``rig.neutral``), a camera of ``focal`` length in pixels (``focal_pixels``); the steps are the
-    module notes'."""
+    module notes', ``rounds`` times (the pose of the face shaped by the last round's weights)."""
     from scipy.optimize import lsq_linear
 
     neutral = rig.neutral if neutral is None else neutral
     obs = points[rig.ids]
-    s, rot, t = head_pose(neutral[rig.rigid], obs[rig.rigid])
-    # the pose removed in the image plane: what the shapes must explain, in interocular units
-    d = (obs[:, :2] - (s * neutral @ rot.T + t)[:, :2]) / (s * rig.interocular)  # [L, 2]
-    # the normal equations of |A w - d|^2 + lambda |w|^2 with A = P R B (P drops the depth):
-    # A^T A = sum_l B_l^T (I - r r^T) B_l, r the depth row of R, from sums kept in the rig
-    # (no [2L, S] products per frame: they cost more than the rest, with BLAS threads on a
-    # busy CPU)
-    r = rot[2]
-    gram = rig.gram[0] - np.einsum("j,k,jkst->st", r, r, rig.gram[1])
-    gram += regularizer * len(rig.ids) * np.eye(len(rig.names))
-    rhs = np.einsum("lj,ljs->s", d @ rot[:2], rig.basis) / rig.interocular
-    # bounded least squares on the S rows of the Cholesky factor: |C^T w - C^-1 A^T d|^2 differs
-    # from the problem's by a constant
-    chol = np.linalg.cholesky(gram)
-    w = lsq_linear(chol.T, np.linalg.solve(chol, rhs), bounds=(0.0, 1.0), method="bvls").x
-    return np.clip(w, 0.0, 1.0), _angles(off_axis(obs[rig.rigid], focal) @ rot)
+    gram = rig.gram[0] + regularizer * len(rig.ids) * np.eye(len(rig.names))
+    w = np.zeros(len(rig.names))
+    for _ in range(rounds):
+        # the rigid landmarks move a little with the shapes (up to RIGID_MOTION): the pose of
+        # the face as the last weights shape it
+        face = neutral + rig.basis @ w
+        s, rot, t = head_pose(face[rig.rigid], obs[rig.rigid])
+        # the pose removed in the image plane: what the shapes must explain, interocular units
+        d = (obs[:, :2] - (s * neutral @ rot.T + t)[:, :2]) / (s * rig.interocular)  # [L, 2]
+        # the normal equations of |A w - d|^2 + lambda |w|^2 with A = P R B (P drops the
+        # depth): A^T A = sum_l B_l^T (I - r r^T) B_l, r the depth row of R, from sums kept in
+        # the rig (no [2L, S] products per frame: with BLAS threads on a busy CPU they cost
+        # more than the rest)
+        r = rot[2]
+        normal = gram - np.einsum("j,k,jkst->st", r, r, rig.gram[1])
+        rhs = np.einsum("lj,ljs->s", d @ rot[:2], rig.basis) / rig.interocular
+        # bounded least squares on the S rows of the Cholesky factor C: |C^T w - C^-1 A^T d|^2
+        # differs from the problem's by a constant
+        chol = np.linalg.cholesky(normal)
+        w = lsq_linear(chol.T, np.linalg.solve(chol, rhs), bounds=(0.0, 1.0), method="bvls").x
+        w = np.clip(w, 0.0, 1.0)
+    return w, _angles(off_axis(obs[rig.rigid], focal) @ rot)
 
 
 def smooth_curves(values: np.ndarray, fps: float, seconds: float) -> np.ndarray:
@@ -556,3 +566,24 @@ def closed_loop_curves(fps: float = 30.0, hold: float = 0.6, mixes: int = 3, see
                      turns[1] * np.sin(4 * math.pi * t / span + 0.5),
                      turns[2] * np.sin(6 * math.pi * t / span + 1.0)], 1)
     return Curves(weights, t, fps, head, source="closed loop")
+
+
+def write_clip(frames: Iterator[np.ndarray], path: str | Path, fps: float) -> Path:
+    """An H.264 MP4 of ``frames`` ([H, W, 3] uint8, H and W even) at ``fps`` (imageio-ffmpeg's
+    ffmpeg): a synthetic clip for ``hew animate --video``."""
+    import imageio_ffmpeg
+
+    frames = iter(frames)
+    first = next(frames)
+    h, w = first.shape[:2]
+    writer = imageio_ffmpeg.write_frames(str(path), (w, h), fps=fps, codec="libx264",
+                                         pix_fmt_out="yuv420p", macro_block_size=1,
+                                         output_params=["-crf", "16"])
+    writer.send(None)
+    try:
+        writer.send(np.ascontiguousarray(first))
+        for frame in frames:
+            writer.send(np.ascontiguousarray(frame))
+    finally:
+        writer.close()
+    return Path(path)

@@ -1,0 +1,150 @@
+"""hew animate --video (hew.capture): the pose and weight solve on exact landmarks, the closed
+loop (the built-in head rendered with known weights and head turns, read back through
+MediaPipe), the command's outputs and their round trip through --curves, and clear errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hew import animate as anim
+from hew import capture as cap
+from hew import io as hio
+from hew.templates import get_template
+from hew.templates.makehuman import ARKIT_BLENDSHAPES
+
+
+@pytest.fixture(scope="module")
+def avatar_glb(tmp_path_factory):
+    """The built-in head as ``hew template makehuman --out`` writes it (with its
+    ``head.landmarks.json``)."""
+    path = tmp_path_factory.mktemp("avatar") / "head.glb"
+    hio.export_template(get_template("makehuman"), path)
+    return path
+
+
+def _rig(avatar_glb):
+    model = anim.load_avatar_glb(avatar_glb)
+    return cap.face_rig(model, *cap.avatar_landmark_weights(avatar_glb, len(model.vertices)),
+                        calibrate=False)
+
+
+def test_solve_frame_recovers_weights_and_pose_from_exact_landmarks(avatar_glb, rng):
+    """Landmarks made by the model itself (s R (neutral + B w) + t) give back w and the angles:
+    the pose, the image-plane residual and the bounded solve agree on their conventions."""
+    rig = _rig(avatar_glb)
+    truth = np.zeros(len(rig.names))
+    for name in cap.CLOSED_LOOP_SHAPES:
+        truth[rig.names.index(name)] = rng.uniform(0.1, 0.9)
+    angles = rng.uniform(-0.3, 0.3, size=3)
+    rot = anim._rotation_matrices(angles[None])[0]
+    s, t = rng.uniform(500, 900), rng.uniform(-40, 40, size=3)
+    face = rig.neutral + rig.basis @ truth
+    points = np.zeros((cap.NUM_MESH, 3))
+    points[rig.ids] = s * face @ rot.T + t
+    w, got = cap.solve_frame(rig, points, regularizer=1e-9)
+    # under 0.3 degrees: the second round poses the face its weights shape (one round: 1.1)
+    assert np.abs(got - angles).max() < 0.005
+    # the shapes set; the others stay free (some pairs are nearly alike at the landmarks)
+    rows = [rig.names.index(n) for n in cap.CLOSED_LOOP_SHAPES]
+    assert np.abs(w[rows] - truth[rows]).max() < 0.05
+    # the bounds hold: pushed past 1, the weight stops there
+    jaw = rig.names.index("jawOpen")
+    truth[jaw] = 1.6
+    points[rig.ids] = s * (rig.neutral + rig.basis @ truth) @ rot.T + t
+    w, _ = cap.solve_frame(rig, points, regularizer=1e-9)
+    assert w.min() >= 0.0 and w.max() <= 1.0
+    assert w[jaw] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_off_axis_face_is_seen_turned_by_the_ray_angle():
+    """A face beside the camera's axis: the correction turns by the angle of the ray to it."""
+    focal = cap.focal_pixels(30.0, 512)
+    rot = cap.off_axis(np.array([[100.0, 0.0], [120.0, 0.0]]), focal)
+    yaw = cap._angles(rot)[0]
+    assert yaw == pytest.approx(-np.arctan2(110.0, focal), abs=1e-9)
+    assert np.allclose(cap.off_axis(np.zeros((2, 2)), focal), np.eye(3))
+
+
+def test_closed_loop_recovers_jaw_and_head_angles(tmp_path, rng, avatar_glb):
+    """The built-in head rendered with known weights and head turns (shaded, lit from the
+    camera), written to an MP4 and captured back. jawOpen and the head angles meet the bounds
+    asserted here; the other shapes do not reach correlation 0.8 on these renders (the bench,
+    bench/animate_video.py, reports them)."""
+    truth = cap.closed_loop_curves(fps=12.0, hold=0.5, mixes=1, seed=int(rng.integers(2**31)))
+    clip = cap.write_clip(cap.synthetic_clip(get_template("makehuman"), truth, 256),
+                          tmp_path / "clip.mp4", truth.fps)
+    timings = {}
+    got = cap.capture(avatar_glb, clip, fov=30.0, timings=timings)
+    assert timings["faces_found"] == len(truth.times) == len(got.times)
+    assert got.fps == truth.fps
+    jaw = ARKIT_BLENDSHAPES.index("jawOpen")
+    assert np.corrcoef(got.weights[:, jaw], truth.weights[:, jaw])[0, 1] >= 0.8
+    error = np.degrees(np.abs(got.head - truth.head))  # [T, 3] yaw, pitch, roll
+    assert error.mean(0).max() <= 3.0
+    assert error.max() <= 8.0
+
+
+def test_cli_video_writes_outputs_that_round_trip_through_curves(tmp_path, rng, avatar_glb,
+                                                                   capsys):
+    """A folder of frames (--fps) with --side-by-side: every output, the source left of the
+    render in the MP4, and weights.csv read back by --curves gives the same animation."""
+    import imageio_ffmpeg
+
+    from hew.cli import main
+    from hew.io import write_image
+
+    truth = cap.closed_loop_curves(fps=10.0, hold=0.4, mixes=0, seed=int(rng.integers(2**31)))
+    truth = anim.Curves(truth.weights[:6], truth.times[:6], truth.fps, truth.head[:6])
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k, image in enumerate(cap.synthetic_clip(get_template("makehuman"), truth, 192)):
+        write_image(frames / f"f{k:03d}.png", image)
+    out = tmp_path / "anim"
+    argv = ["animate", str(avatar_glb), "--video", str(frames), "--fps", "10", "--out",
+            str(out), "--side-by-side", "--fov", "30", "--resolution", "64", "--quiet"]
+    assert main(argv) == 0, capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == [
+        "animation.gif", "animation.glb", "animation.mp4", "hew_run.json", "metrics.json",
+        "weights.csv"]
+    reader = imageio_ffmpeg.read_frames(str(out / "animation.mp4"))
+    assert next(reader)["size"] == (128, 64)  # the 192^2 source scaled to 64, then the render
+    assert sum(1 for _ in reader) == 6
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["capture"]["faces_found"] == 6 and metrics["head_rotation"]
+    curves = anim.read_curves(out / "weights.csv")
+    assert curves.weights.shape == (6, len(ARKIT_BLENDSHAPES)) and curves.head is not None
+    again = tmp_path / "again"
+    assert main(["animate", str(avatar_glb), "--curves", str(out / "weights.csv"), "--out",
+                 str(again), "--no-video", "--quiet"]) == 0
+
+    def samplers(path):
+        gltf, blob = hio.read_glb(path)
+        (animation,) = gltf["animations"]
+        return [hio.glb_accessor(gltf, blob, s[k]) for s in animation["samplers"]
+                for k in ("input", "output")]
+
+    for a, b in zip(samplers(out / "animation.glb"), samplers(again / "animation.glb"),
+                    strict=True):
+        assert np.array_equal(a, b)
+
+
+def test_bad_video_inputs_are_refused_with_what_to_do(tmp_path, avatar_glb):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    with pytest.raises(anim.AnimateError, match="holds no images"):
+        cap.capture(avatar_glb, frames, fps=10)
+    for k in range(3):  # a face-less take: uniform grey frames
+        hio.write_image(frames / f"{k}.png", np.full((64, 64, 3), 128, np.uint8))
+    with pytest.raises(anim.AnimateError, match="folder of images, which has no frame rate"):
+        cap.capture(avatar_glb, frames)
+    with pytest.raises(anim.AnimateError, match="no face found in any of its 3 frames"):
+        cap.capture(avatar_glb, frames, fps=10)
+    bare = tmp_path / "bare.glb"  # a GLB without its landmark table beside it
+    hio.write_glb(get_template("makehuman"), bare)
+    with pytest.raises(anim.AnimateError, match=r"no landmark table .*bare\.landmarks\.json"):
+        cap.capture(bare, frames, fps=10)
+    not_video = tmp_path / "notes.mp4"
+    not_video.write_text("not a video")
+    with pytest.raises(anim.AnimateError, match="ffmpeg cannot read it as a video"):
+        cap.capture(avatar_glb, not_video)
