@@ -1,0 +1,123 @@
+"""The closed loop of ``hew animate --video`` and its speed.
+
+The built-in head (makehuman, its ARKit shapes) is rendered animated with known weights (each of
+jawOpen, mouthSmileLeft/Right, eyeBlinkLeft/Right, browInnerUp, mouthPucker alone, then random
+mixes) and known head turns, grey and lit from the camera (``hew.capture.synthetic_clip``),
+written to an MP4 and captured back (``hew.capture.capture``). Reported: per shape the
+correlation and mean absolute error of the recovered weight against the truth, the other 45
+shapes' mean weight (truth 0), the head angles' errors in degrees, and the time split: the rig
+(the avatar read, its landmark rig and its neutral render detected), detection (reading the
+video and MediaPipe's face mesh), solve (pose and weights per frame, smoothing) and render
+(``hew.animate.render_frames`` of the result at the same size, the MP4/GIF side).
+
+    python bench/animate_video.py                     # 512^2, 30 fps, 180 frames
+    python bench/animate_video.py --resolution 256 --hold 0.4 --mixes 1 --out /tmp/av.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hew import animate as anim
+from hew import capture as cap
+from hew.io import export_template
+from hew.templates import get_template
+from hew.templates.makehuman import ARKIT_BLENDSHAPES
+
+GOALS = {"correlation_min": 0.8, "angle_error_max_degrees": 3.0, "analysis_fps_min": 10.0}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--resolution", type=int, default=512)
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--hold", type=float, default=0.6, help="seconds per shape and per mix")
+    p.add_argument("--mixes", type=int, default=3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--render-frames", type=int, default=30,
+                   help="frames of the result rendered for the render timing")
+    p.add_argument("--out", default="bench/results/animate_video_cpu.json")
+    args = p.parse_args(argv)
+
+    work = Path(tempfile.mkdtemp(prefix="hew_bench_video_"))
+    template = get_template("makehuman")
+    avatar = work / "head.glb"
+    export_template(template, avatar)  # with head.landmarks.json beside it
+    truth = cap.closed_loop_curves(args.fps, args.hold, args.mixes, args.seed)
+    start = time.perf_counter()
+    clip = cap.write_clip(cap.synthetic_clip(template, truth, args.resolution),
+                          work / "clip.mp4", args.fps)
+    clip_seconds = time.perf_counter() - start
+
+    timings: dict = {}
+    got = cap.capture(avatar, clip, fov=30.0, timings=timings)
+    shapes = {}
+    for name in cap.CLOSED_LOOP_SHAPES:
+        k = ARKIT_BLENDSHAPES.index(name)
+        shapes[name] = {
+            "correlation": round(float(np.corrcoef(got.weights[:, k], truth.weights[:, k])[0, 1]),
+                                 3),
+            "mean_abs_error": round(float(np.abs(got.weights[:, k] - truth.weights[:, k]).mean()),
+                                    3),
+            "meets_correlation": bool(np.corrcoef(got.weights[:, k], truth.weights[:, k])[0, 1]
+                                      >= GOALS["correlation_min"])}
+    others = [k for k, n in enumerate(ARKIT_BLENDSHAPES) if n not in cap.CLOSED_LOOP_SHAPES]
+    error = np.degrees(np.abs(got.head - truth.head))
+    angles = {n: {"max": round(float(error[:, k].max()), 2),
+                  "mean": round(float(error[:, k].mean()), 2)}
+              for k, n in enumerate(("yaw", "pitch", "roll"))}
+
+    model = anim.load_avatar_glb(avatar)
+    part = anim.Curves(got.weights[:args.render_frames], got.times[:args.render_frames], got.fps,
+                       got.head[:args.render_frames])
+    start = time.perf_counter()
+    rendered = sum(1 for _ in anim.render_frames(model, part, args.resolution))
+    render_seconds = time.perf_counter() - start
+
+    frames = timings["frames"]
+    analysis = timings["detect_seconds"] + timings["solve_seconds"]
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    result = {
+        "schema": "hew.bench.animate_video/1",
+        "date": datetime.date.today().isoformat(), "commit": commit,
+        "device": f"{os.cpu_count()}-core CPU", "load_average": [round(x, 2) for x in
+                                                                  os.getloadavg()],
+        "config": vars(args), "frames": frames, "faces_found": timings["faces_found"],
+        "shapes": shapes,
+        "other_shapes_mean_weight": round(float(got.weights[:, others].mean()), 4),
+        "head_angle_error_degrees": angles,
+        "seconds": {"synthetic_clip": round(clip_seconds, 2),
+                    "rig": round(timings["rig_seconds"], 2),
+                    "detect": round(timings["detect_seconds"], 2),
+                    "solve": round(timings["solve_seconds"], 2),
+                    "render_per_frame": round(render_seconds / max(rendered, 1), 4)},
+        "fps": {"detect": round(frames / timings["detect_seconds"], 1),
+                "solve": round(frames / timings["solve_seconds"], 1),
+                "analysis": round(frames / analysis, 1),
+                "render": round(rendered / render_seconds, 1)},
+        "goals": GOALS,
+    }
+    result["goals_met"] = {
+        "correlation": [n for n, s in shapes.items() if s["meets_correlation"]],
+        "angles": all(a["max"] <= GOALS["angle_error_max_degrees"] for a in angles.values()),
+        "analysis_fps": result["fps"]["analysis"] >= GOALS["analysis_fps_min"]}
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
