@@ -14,20 +14,25 @@ Per frame (:func:`solve_frame`):
 2. Pose: the similarity (scale s, rotation R, translation t; Umeyama's Procrustes) that maps
    the avatar's rigid landmarks onto the frame's: forehead, nose bridge and eye corners, the
    landmarks of ``RIGID_CANDIDATES`` that none of the avatar's blendshapes moves by more than
-   ``RIGID_MOTION`` of the interocular distance. R is the head's rotation, read as yaw, pitch,
-   roll with R = R_y(yaw) R_x(pitch) R_z(roll), the convention of the curves files.
-3. Weights: the frame's landmarks brought into the head's frame (``R^T (p - t) / s``) minus the
-   neutral face, against the avatar's blendshape deltas at its landmarks (the landmark table's
-   vertex combinations): ``min |W (B w - d)|^2 + lambda |w|^2`` over 0 <= w <= 1
-   (``scipy.optimize.lsq_linear``), in interocular units, the depth weighted by
-   ``DEPTH_WEIGHT`` (MediaPipe's z is an estimate from one image, x and y are seen).
+   ``RIGID_MOTION`` of the interocular distance; then refined by Gauss-Newton on the residual
+   with the depth weighted by ``DEPTH_WEIGHT`` (0: the image plane only; MediaPipe's z is an
+   estimate from one image, x and y are seen). A face beside the camera's axis is seen from
+   the side: ``off_axis`` turns the fitted rotation by the ray's angle (``focal_pixels`` of the
+   camera's field of view). R is the head's rotation, read as yaw, pitch, roll with
+   R = R_y(yaw) R_x(pitch) R_z(roll), the convention of the curves files.
+3. Weights: the frame's landmarks minus the posed neutral face, in the image plane, against the
+   avatar's blendshape deltas at its landmarks (the landmark table's vertex combinations),
+   posed and projected the same way: ``min |P R B w - d|^2 + lambda |w|^2`` over 0 <= w <= 1
+   (``scipy.optimize.lsq_linear``), in interocular units. Steps 2 and 3 run twice, the second
+   pose fitted to the face the first weights shape (the rigid landmarks move a little).
 
 The neutral face is the detector's view of the avatar itself: the avatar rendered at rest,
 facing the camera, lit from the camera (as ``hew.landmarks`` renders for detection), its
 detected landmarks brought into the head frame. This removes what the detector adds of its own
-(MediaPipe's z of a chin is not the mesh's), so the avatar's own renders give weights near 0 at
-rest. For another person's face, ``neutral_frame`` takes the neutral from a frame where the
-person's face is at rest instead (their face is not the avatar's).
+(MediaPipe's z of a chin is not the mesh's; on the built-in head's frontal render its landmarks
+are pitched 4.5 degrees from the table's, 5.4 in video mode). For another person's face,
+``neutral_frame`` takes the neutral from a frame where the person's face is at rest instead
+(their face is not the avatar's).
 
 In time: frames without a face take the weights and pose of their neighbours (linearly), then
 a Savitzky-Golay filter (``smooth_seconds`` wide, quadratic) smooths weights and angles. It is
