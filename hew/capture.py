@@ -464,6 +464,12 @@ def capture(avatar: str | Path, video: str | Path, fps: float | None = None, *,
     from hew.animate import load_avatar_glb
     from hew.outputs import progress_bar
 
+    if fov is not None and not (0.0 <= fov < 180.0):
+        raise AnimateError(f"--fov must be the camera's vertical field of view in degrees, "
+                           f"0 < fov < 180 (0: no off-axis correction), got {fov}")
+    if not (math.isfinite(smooth_seconds) and smooth_seconds >= 0):
+        raise AnimateError(f"--smooth must be seconds >= 0 (0: no smoothing), got "
+                           f"{smooth_seconds}")
     frames, rate, count, what = read_video(video, fps)  # bad input refused before any work
     start = time.perf_counter()
     model = load_avatar_glb(avatar)

@@ -136,6 +136,10 @@ def test_bad_video_inputs_are_refused_with_what_to_do(tmp_path, avatar_glb):
         cap.capture(avatar_glb, frames, fps=10)
     for k in range(3):  # a face-less take: uniform grey frames
         hio.write_image(frames / f"{k}.png", np.full((64, 64, 3), 128, np.uint8))
+    with pytest.raises(anim.AnimateError, match="--fov must be the camera's vertical field"):
+        cap.capture(avatar_glb, frames, fps=10, fov=-30.0)
+    with pytest.raises(anim.AnimateError, match="--smooth must be seconds >= 0"):
+        cap.capture(avatar_glb, frames, fps=10, smooth_seconds=-1.0)
     with pytest.raises(anim.AnimateError, match="folder of images, which has no frame rate"):
         cap.capture(avatar_glb, frames)
     with pytest.raises(anim.AnimateError, match="no face found in any of its 3 frames"):
