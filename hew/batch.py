@@ -36,7 +36,7 @@ POSITIONAL = {"generate": "prompt", "edit": "avatar", "texture": "avatar"}
 SUMMARY_FIELDS = ("job", "kind", "status", "attempts", "wall_seconds", "device", "out",
                   "chamfer_relative", "normal_consistency", "silhouette_iou",
                   "self_intersection_ratio", "landmark_error_relative", "landmark_drift_relative",
-                  "face_check", "error")
+                  "face_check", "error", "worker", "guidance_loads")
 
 
 class BatchError(ValueError):
@@ -183,8 +183,7 @@ def hew_batch_job(argv: list[str], log_path: str) -> dict:
     device = f"{socket.gethostname()}:{'cuda:' + ','.join(map(str, gpus)) if gpus else 'cpu'}"
     start = time.perf_counter()
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
-    with open(log_path, "a") as log, contextlib.redirect_stdout(log), \
-            contextlib.redirect_stderr(log):
+    with open(log_path, "a") as log, _job_output(log):
         print(f"$ hew {' '.join(argv)}", flush=True)
         args = build_parser().parse_args(argv)
         import hew.device  # noqa: F401  (Warp's log level, as hew.cli.main sets it)
@@ -197,6 +196,84 @@ def hew_batch_job(argv: list[str], log_path: str) -> dict:
                     "seconds": time.perf_counter() - start}
     return {"status": "finished", "error": "", "device": device,
             "seconds": time.perf_counter() - start}
+
+
+class _ThreadStreams(io.TextIOBase):
+    """sys.stdout / sys.stderr of a worker running several jobs at once in threads: each
+    thread's writes go to its own job's log (``contextlib.redirect_stdout`` swaps the stream
+    for the whole process, so two jobs would write into one log)."""
+
+    def __init__(self, fallback) -> None:
+        import threading
+
+        self.fallback, self.local = fallback, threading.local()
+
+    def target(self):
+        return getattr(self.local, "stream", None) or self.fallback
+
+    def write(self, text: str) -> int:
+        return self.target().write(text)
+
+    def flush(self) -> None:
+        self.target().flush()
+
+    def isatty(self) -> bool:
+        return False
+
+
+@contextlib.contextmanager
+def _job_output(log):
+    """This job's stdout and stderr into ``log``: per thread where the worker installed
+    _ThreadStreams, else for the process."""
+    if isinstance(sys.stdout, _ThreadStreams) and isinstance(sys.stderr, _ThreadStreams):
+        sys.stdout.local.stream = sys.stderr.local.stream = log
+        try:
+            yield
+        finally:
+            sys.stdout.local.stream = sys.stderr.local.stream = None
+    else:
+        with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+            yield
+
+
+class HewBatchWorker:
+    """The Ray actor that runs jobs (:func:`hew_batch_job`): one per worker slot on the CPU,
+    one per GPU (``slots`` jobs at once in threads, ``--jobs-per-gpu``). It keeps the guidance's
+    loaded models (``hew.guidance.sds.KeptComponents``) for every generate / edit / texture job
+    after the first, so they load once per worker, not once per job; each job still builds its
+    own guidance (its seed and prompt) over them, so its output is the single command's.
+    ``threads``: torch's intra-op threads (the worker's share of the CPUs, so that workers do
+    not oversubscribe them). Ray titles the process ``ray::HewBatchWorker.hew_job`` while a
+    job runs: "hew" in it tells hew.outputs that a live hew process writes the run."""
+
+    def __init__(self, slots: int = 1, threads: int | None = None) -> None:
+        from hew.guidance.sds import KeptComponents
+
+        self.kept = KeptComponents()
+        if threads:
+            import torch
+
+            torch.set_num_threads(threads)
+        if slots > 1:
+            sys.stdout, sys.stderr = _ThreadStreams(sys.stdout), _ThreadStreams(sys.stderr)
+        warm_up_worker()
+
+    def hew_job(self, argv: list[str], log_path: str) -> dict:
+        from hew.guidance import sds
+
+        with sds.keep_components(self.kept):
+            result = hew_batch_job(argv, log_path)
+        # loads from disk in this worker so far (the summary shows them; the test counts them)
+        result.update(guidance_loads=sds.LOADS, worker=f"{socket.gethostname()}:{os.getpid()}")
+        return result
+
+
+def warm_up_worker() -> None:
+    """What every job of a worker would otherwise set up on its own first: hew's modules
+    imported and Warp initialised (its kernel modules load from Warp's disk cache on first
+    use)."""
+    import hew.cli  # noqa: F401
+    import hew.device  # noqa: F401  (Warp's log level, as hew.cli.main sets it)
 
 
 def _main_metrics(run: Path) -> dict:
@@ -260,12 +337,13 @@ def _ray_init(address: str | None, num_cpus: int | None, temp_dir: str | None) -
 def run_batch(jobs_path: str | Path, out: str | Path, *, address: str | None = None,
               num_cpus: int | None = None, jobs_per_gpu: int = 1, retries: int = 1,
               force: bool = False, temp_dir: str | None = None,
-              log: Callable[[str], None] = print) -> list[dict]:
+              log: Callable[[str], None] = print, progress: bool = True) -> list[dict]:
     """Run every job of ``jobs_path`` into ``out/<name>`` on Ray and write ``out/summary.csv``
     and ``summary.json``; returns the summary rows (``status``: finished, skipped (finished
     before), failed). ``force`` reruns finished jobs; ``retries`` more attempts per failed job;
-    ``jobs_per_gpu`` jobs share a GPU where the cluster has GPUs."""
-    from hew.outputs import _checkpoints, _run_status, partial_dir
+    ``jobs_per_gpu`` jobs share a GPU where the cluster has GPUs; ``progress``: a bar for the
+    whole batch on stderr (the state lines go to ``log`` all the same)."""
+    from hew.outputs import _run_status
 
     if retries < 0 or jobs_per_gpu < 1:
         raise BatchError("--retries must be >= 0 and --jobs-per-gpu >= 1")
@@ -289,59 +367,9 @@ def run_batch(jobs_path: str | Path, out: str | Path, *, address: str | None = N
         if todo:
             t0 = time.perf_counter()
             started = _ray_init(address, num_cpus, temp_dir)
-            import ray
-
-            gpus = ray.cluster_resources().get("GPU", 0)
-            resources = {"num_gpus": 1 / jobs_per_gpu, "num_cpus": 1} if gpus else \
-                {"num_cpus": 1}
-            log(f"ray: {'started' if started else 'joined'} a cluster with "
-                f"{ray.cluster_resources().get('CPU', 0):g} CPUs, {gpus:g} GPUs in "
-                f"{time.perf_counter() - t0:.1f} s; {len(todo)} of {len(jobs)} jobs to run")
-            task = ray.remote(max_retries=0)(hew_batch_job).options(**resources)
-            pending: dict = {}
-
-            def submit(job: Job) -> None:
-                run = out / job.name
-                resume = (job.kind != "fit" and not force
-                          and _run_status(partial_dir(run)) is not None
-                          and bool(_checkpoints(partial_dir(run))))
-                rows[job.name]["attempts"] += 1
-                argv = job_argv(job, run, resume=resume)
-                if force:
-                    argv.append("--force")
-                ref = task.remote(argv, str(out / "logs" / f"{job.name}.log"))
-                pending[ref] = (job, time.perf_counter())
-                log(f"{job.name}: {'resumed' if resume else 'started'} "
-                    f"(attempt {rows[job.name]['attempts']})")
-
-            for job in todo:
-                submit(job)
-            done = 0
-            while pending:
-                (ref,), _ = ray.wait(list(pending), num_returns=1)
-                job, t_start = pending.pop(ref)
-                row = rows[job.name]
-                try:
-                    result = ray.get(ref)
-                    retry = False
-                except Exception as exc:  # a worker crash or an unexpected error: worth a retry
-                    result = {"status": "failed", "error": str(exc).strip().splitlines()[-1],
-                              "device": "", "seconds": time.perf_counter() - t_start}
-                    retry = row["attempts"] <= retries
-                row.update(status=result["status"], error=result["error"],
-                           device=result["device"], wall_seconds=round(result["seconds"], 3))
-                if retry:
-                    log(f"{job.name}: crashed ({row['error']}); retrying")
-                    submit(job)
-                    continue
-                done += 1
-                if result["status"] == "finished":
-                    row.update(_main_metrics(out / job.name))
-                    log(f"[{done}/{len(todo)}] {job.name}: finished in "
-                        f"{result['seconds']:.1f} s on {result['device']}")
-                else:
-                    log(f"[{done}/{len(todo)}] {job.name}: failed: {result['error']} "
-                        f"(log: {out / 'logs' / (job.name + '.log')})")
+            _run_on_workers(todo, out, rows, started=started, ray_seconds=time.perf_counter() - t0,
+                            jobs_per_gpu=jobs_per_gpu, retries=retries, force=force, log=log,
+                            progress=progress)
     finally:
         if started:
             import ray
@@ -352,11 +380,110 @@ def run_batch(jobs_path: str | Path, out: str | Path, *, address: str | None = N
     return summary
 
 
+def _start_workers(ray, jobs: int, jobs_per_gpu: int) -> list:
+    """The batch's HewBatchWorker actors, one entry per job slot (an actor with several
+    slots appears that many times): one actor per GPU with ``jobs_per_gpu`` slots where the
+    cluster has GPUs, else one per CPU with one slot; never more than the jobs need. A
+    killed actor is restarted by Ray (its job is reported crashed and retried by the driver)."""
+    resources = ray.cluster_resources()
+    gpus, cpus = int(resources.get("GPU", 0)), int(resources.get("CPU", 0))
+    if gpus:
+        count, slots = min(gpus, -(-jobs // jobs_per_gpu)), jobs_per_gpu
+        options = {"num_gpus": 1, "num_cpus": 1}
+    else:
+        count, slots = max(1, min(cpus, jobs)), 1
+        options = {"num_cpus": 1}
+    actor = ray.remote(HewBatchWorker).options(max_restarts=-1, max_task_retries=0,
+                                               max_concurrency=slots, **options)
+    # Ray gives a one-CPU worker OMP_NUM_THREADS=1; torch is told the same explicitly, so a
+    # worker never runs more threads than its share of the machine's cores
+    workers = [actor.remote(slots, threads=1 if not gpus else None) for _ in range(count)]
+    return [w for w in workers for _ in range(slots)]
+
+
+def _run_on_workers(todo: list[Job], out: Path, rows: dict, *, started: bool,
+                    ray_seconds: float, jobs_per_gpu: int, retries: int, force: bool,
+                    log: Callable[[str], None], progress: bool) -> None:
+    """Run ``todo`` on the batch's workers (Ray is up), updating ``rows``: each job on a free
+    worker slot, a crashed one again (``retries`` times) and then reported."""
+    from collections import deque
+
+    from tqdm import tqdm
+
+    from hew.outputs import _checkpoints, _run_status, partial_dir
+
+    bar = tqdm(total=len(todo), desc="hew batch", unit="job", file=sys.stderr,
+               disable=not progress, dynamic_ncols=True)
+
+    def say(line: str) -> None:  # a state line, with the bar cleared and drawn again
+        with tqdm.external_write_mode(nolock=True):
+            log(line)
+
+    try:
+        import ray
+
+        resources = ray.cluster_resources()
+        say(f"ray: {'started' if started else 'joined'} a cluster with "
+            f"{resources.get('CPU', 0):g} CPUs, {resources.get('GPU', 0):g} GPUs in "
+            f"{ray_seconds:.1f} s; {len(todo)} of {len(rows)} jobs to run")
+        free = _start_workers(ray, len(todo), jobs_per_gpu)
+        queue, pending = deque(todo), {}
+
+        def submit(job: Job, worker) -> None:
+            run = out / job.name
+            resume = (job.kind != "fit" and not force
+                      and _run_status(partial_dir(run)) is not None
+                      and bool(_checkpoints(partial_dir(run))))
+            rows[job.name]["attempts"] += 1
+            argv = job_argv(job, run, resume=resume)
+            if force:
+                argv.append("--force")
+            ref = worker.hew_job.remote(argv, str(out / "logs" / f"{job.name}.log"))
+            pending[ref] = (job, time.perf_counter(), worker)
+            say(f"{job.name}: {'resumed' if resume else 'started'} "
+                f"(attempt {rows[job.name]['attempts']})")
+
+        done = 0
+        while queue or pending:
+            while queue and free:
+                submit(queue.popleft(), free.pop(0))
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            job, t_start, worker = pending.pop(ref)
+            free.append(worker)  # a crashed actor is restarted; its next job waits for it
+            row = rows[job.name]
+            try:
+                result = ray.get(ref)
+                retry = False
+            except Exception as exc:  # a worker crash or an unexpected error: worth a retry
+                result = {"status": "failed", "error": str(exc).strip().splitlines()[-1],
+                          "device": "", "seconds": time.perf_counter() - t_start}
+                retry = row["attempts"] <= retries
+            row.update(status=result["status"], error=result["error"],
+                       device=result["device"], wall_seconds=round(result["seconds"], 3),
+                       worker=result.get("worker", ""),
+                       guidance_loads=result.get("guidance_loads"))
+            if retry:
+                say(f"{job.name}: crashed ({row['error']}); retrying")
+                queue.appendleft(job)
+                continue
+            done += 1
+            bar.update(1)
+            if result["status"] == "finished":
+                row.update(_main_metrics(out / job.name))
+                say(f"[{done}/{len(todo)}] {job.name}: finished in "
+                    f"{result['seconds']:.1f} s on {result['device']}")
+            else:
+                say(f"[{done}/{len(todo)}] {job.name}: failed: {result['error']} "
+                    f"(log: {out / 'logs' / (job.name + '.log')})")
+    finally:
+        bar.close()
+
+
 def main_batch(args) -> int:
     """``hew batch``'s handler: 1 when any job failed (after all ran), else 0."""
     summary = run_batch(args.jobs, args.out, address=args.address, num_cpus=args.num_cpus,
                         jobs_per_gpu=args.jobs_per_gpu, retries=args.retries, force=args.force,
-                        temp_dir=args.ray_temp_dir)
+                        temp_dir=args.ray_temp_dir, progress=not args.quiet)
     failed = [r["job"] for r in summary if r["status"] == "failed"]
     counts = {s: sum(r["status"] == s for r in summary) for s in ("finished", "skipped",
                                                                    "failed")}

@@ -722,6 +722,8 @@ def _add_batch(p: argparse.ArgumentParser) -> None:
                    "reported at once")
     p.add_argument("--force", action="store_true", help="rerun finished jobs too")
     p.add_argument("--ray-temp-dir", help="Ray's session folder (default: Ray's, /tmp/ray)")
+    p.add_argument("--quiet", action="store_true", help="no bar for the whole batch (the "
+                   "per-job state lines stay)")
     p.set_defaults(run=_run_batch)
 
 

@@ -275,3 +275,47 @@ def test_cli_refuses_a_bad_jobs_file_or_out_before_ray_starts(tmp_path, capsys, 
     assert main(["batch", str(jobs), "--out", str(out)]) == 1
     assert "is a file: give the folder" in capsys.readouterr().err
     assert not ray.is_initialized()
+
+
+def test_generate_jobs_on_one_worker_load_the_guidance_once(tmp_path, rng, capsys, ray_temp):
+    """Three tiny-model generate jobs on a cluster of one CPU: one worker runs them all, loads
+    the weights once, and each run equals its single command (other prompt, other seed)."""
+    from tiny_models import build_tiny_models
+
+    models = build_tiny_models(tmp_path / "tiny")
+    prompts = ["a goblin", "an elf", "the ogre"]
+    seeds = [int(s) for s in rng.choice(1000, 3, replace=False)]
+    jobs = []
+    for i, (prompt, seed) in enumerate(zip(prompts, seeds, strict=True)):
+        options = {"prompt": prompt, "sd_model": models["base"], "vae": models["vae"],
+                   "controlnet": models["controlnet"], "steps": 2, "resolution": 32,
+                   "texture_size": 16, "device": "cpu", "seed": seed, "no_turntable": True,
+                   "set": ["preview_resolution=16", "turntable_resolution=16"]}
+        jobs.append({"kind": "generate", "name": f"head_{i}", **options})
+        single = batch.job_argv(batch.Job(f"head_{i}", "generate", options, "test"),
+                                tmp_path / f"single_{i}")
+        assert main(single) == 0
+    path = tmp_path / "jobs.jsonl"
+    path.write_text("".join(json.dumps(job) + "\n" for job in jobs))
+    out = tmp_path / "batch"
+    capsys.readouterr()
+    assert main(["batch", str(path), "--out", str(out), "--num-cpus", "1", "--ray-temp-dir",
+                 ray_temp]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads((out / "summary.json").read_text())
+    assert [r["status"] for r in summary] == ["finished"] * 3
+    assert len({r["worker"] for r in summary}) == 1, summary  # one worker ran all three
+    # the worker's count of loads from disk after each job: the first loaded, the rest reused
+    assert [r["guidance_loads"] for r in summary] == [1, 1, 1], summary
+    assert "hew batch: 100%" in captured.err and "3/3" in captured.err  # the batch's bar
+    for i in range(3):
+        run, single = out / f"head_{i}", tmp_path / f"single_{i}"
+        assert _comparable(run) == _comparable(single)
+        np.testing.assert_array_equal(read_obj(run / "avatar.obj")["vertices"],
+                                      read_obj(single / "avatar.obj")["vertices"])
+        np.testing.assert_array_equal(read_image(run / "albedo.png"),
+                                      read_image(single / "albedo.png"))
+    # differing seeds and prompts made differing heads: the equality above is not vacuous
+    assert not np.array_equal(read_image(out / "head_0" / "albedo.png"),
+                              read_image(out / "head_1" / "albedo.png"))
+    assert _descendants(os.getpid()) == []

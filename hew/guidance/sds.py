@@ -322,12 +322,19 @@ def _check_tokenizer(tokenizer) -> str | None:
     return None
 
 
+LOADS = 0
+"""How many times this process called :func:`load_components` (read weights from disk): the
+batch test counts them per worker."""
+
+
 def load_components(
     models: GuidanceModels | None = None, dtype: torch.dtype = torch.float32
 ) -> dict[str, Any]:
     """Load unet, vae, text_encoder, tokenizer, scheduler and controlnet (None when
     ``models.controlnet`` is None) on the CPU in ``dtype``. Raises GuidanceUnavailable, having
     loaded nothing usable, when any of them cannot be had."""
+    global LOADS
+    LOADS += 1
     models = models or GuidanceModels()
     diffusers, transformers = _import_diffusion_libraries()
     base = models.base
@@ -725,6 +732,51 @@ def _graph_key(args: tuple) -> tuple:
     return tuple(None if a is None else (tuple(a.shape), a.dtype) for a in args)
 
 
+class KeptComponents:
+    """Loaded components kept for every later guidance of this process (a ``hew batch``
+    worker runs many jobs): keyed by the resolved model sources, the dtype, the device and the
+    settings with which SDSGuidance changes the modules in place (channels-last, compiled,
+    the VAE's attention and group norm), so a guidance built from kept components is the one a
+    fresh load builds. Thread-safe (several jobs share a
+    GPU's worker); the guidance itself is not shared: each job builds its own (its seed, its
+    prompt), over the same frozen modules."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self._parts: dict[tuple, dict[str, Any]] = {}
+        self._lock = threading.Lock()
+
+    def components(self, models: GuidanceModels | None, dtype: torch.dtype,
+                   device: torch.device, config: SDSConfig) -> dict[str, Any]:
+        models = models or GuidanceModels()
+        channels_last = _on_by_default(config.channels_last, device)
+        compile_vae = _on_by_default(config.compile_vae, device)
+        key = (repr(dataclasses.asdict(models.resolved())), str(dtype), str(device),
+               channels_last, _on_by_default(config.compile, device), compile_vae,
+               config.vae_math_attention,
+               config.vae_group_norm_nhwc if config.vae_group_norm_nhwc is not None
+               else channels_last and compile_vae)
+        with self._lock:
+            if key not in self._parts:
+                self._parts[key] = load_components(models, dtype)
+            return dict(self._parts[key])
+
+
+_KEPT: list[KeptComponents] = []
+
+
+@contextlib.contextmanager
+def keep_components(kept: KeptComponents):
+    """Within this block, ``SDSGuidance.from_pretrained`` (so ``hew.pipeline.load_guidance``)
+    takes its components from ``kept``, loading each set from disk once."""
+    _KEPT.append(kept)
+    try:
+        yield kept
+    finally:
+        _KEPT.remove(kept)
+
+
 class SDSGuidance:
     """Score distillation from a ControlNet-conditioned Stable Diffusion model.
 
@@ -833,7 +885,11 @@ class SDSGuidance:
             dtype = getattr(torch, config.dtype)
         else:
             dtype = torch.float16 if device.type == "cuda" else torch.float32
-        parts = load_components(models, dtype)
+        kept = _KEPT[-1] if _KEPT else None
+        if kept is None:
+            parts = load_components(models, dtype)
+        else:
+            parts = kept.components(models, dtype, device, config)
         return cls(config=config, device=device, **parts)
 
     # ---- prompts
