@@ -894,8 +894,9 @@ def _run_bench(args: argparse.Namespace) -> int:
 @_command("view", "Look at runs or meshes side by side in the browser (viser), blendshapes live.")
 def _add_view(p: argparse.ArgumentParser) -> None:
     p.add_argument("sources", nargs="+", metavar="DIR_OR_MESH",
-                   help="run folders (hew demo / fit / generate --out; a running one refreshes) "
-                   "or mesh files (.glb with morph targets, .obj, .ply, ...)")
+                   help="run folders (hew demo / fit / generate --out; a running one refreshes), "
+                   "hew batch --out folders (every finished job) or mesh files (.glb with "
+                   "morph targets, .obj, .ply, ...)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (127.0.0.1: this machine only; 0.0.0.0 shares it)")
     p.add_argument("--port", type=int, default=8080, help="port (8080)")
@@ -905,13 +906,13 @@ def _add_view(p: argparse.ArgumentParser) -> None:
 def _run_view(args: argparse.Namespace) -> int:
     import time
 
-    from hew.view import Viewer, load_source
+    from hew.view import Viewer, load_sources
 
-    sources = [load_source(s) for s in args.sources]
+    sources, jobs = load_sources(args.sources)  # a hew batch folder: its finished jobs
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         print(f"hew view: warning: serving on {args.host}: anyone who can reach this machine "
               "can see these avatars", file=sys.stderr)
-    viewer = Viewer(sources, host=args.host, port=args.port)
+    viewer = Viewer(sources, host=args.host, port=args.port, jobs=jobs)
     taken = "" if viewer.server.get_port() == args.port else f"; port {args.port} was taken"
     print(f"hew view: {viewer.url} (Ctrl-C to stop{taken})", flush=True)
     try:

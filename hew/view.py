@@ -29,6 +29,8 @@ __all__ = [
     "ViewMesh",
     "RunProgress",
     "load_source",
+    "load_sources",
+    "batch_rows",
     "run_progress",
     "posed_vertices",
     "vertex_normals",
@@ -82,6 +84,7 @@ class ViewMesh:
     metrics: dict | None = None
     animation: tuple[np.ndarray, np.ndarray] | None = None
     run_folder: Path | None = None
+    batch_row: dict | None = None  # its job's row of a hew batch summary.json
 
 
 @dataclasses.dataclass
@@ -260,6 +263,82 @@ def load_source(path: str | Path) -> ViewMesh:
     return mesh
 
 
+BATCH_SUMMARY = "summary.json"
+"""What marks a ``hew batch --out`` folder (hew.batch writes it last, after every job)."""
+
+BATCH_SHOWN = ("finished", "skipped")
+"""The summary statuses whose run folders hold a finished avatar ("skipped": finished by an
+earlier batch)."""
+
+
+def batch_rows(folder: str | Path) -> list[dict] | None:
+    """The job rows of a ``hew batch`` output folder's summary.json, or None where ``folder``
+    is not one (a run folder holds an avatar mesh, a batch folder a summary.json)."""
+    folder = Path(folder).expanduser()
+    summary = folder / BATCH_SUMMARY
+    if not folder.is_dir() or not summary.is_file() or _run_mesh_file(folder) is not None:
+        return None
+    rows = _side_json(summary)
+    if not isinstance(rows, list) or not all(isinstance(r, dict) and "job" in r for r in rows):
+        raise ViewError(f"{summary}: not a hew batch summary (a list of rows with 'job', "
+                        "'status', ...); rerun hew batch, or give the run folders themselves")
+    return rows
+
+
+def load_sources(paths: list[str | Path]) -> tuple[list[ViewMesh], list[dict]]:
+    """The sources to show for the command line's paths: a ``hew batch`` folder becomes every
+    finished job's avatar (named by its job, with its summary row), the rest as
+    :func:`load_source`. Returns (sources, every batch job's row, shown or not)."""
+    sources: list[ViewMesh] = []
+    jobs: list[dict] = []
+    for path in paths:
+        rows = batch_rows(path)
+        if rows is None:
+            sources.append(load_source(path))
+            continue
+        jobs += rows
+        for row in rows:
+            if row.get("status") not in BATCH_SHOWN:
+                continue
+            run = Path(path).expanduser() / str(row["job"])
+            if not run.is_dir() and row.get("out"):
+                run = Path(row["out"])  # the batch wrote elsewhere and the folder was moved
+            mesh = load_source(run)
+            mesh.name, mesh.batch_row = str(row["job"]), row
+            sources.append(mesh)
+        if not any(r.get("status") in BATCH_SHOWN for r in rows):
+            raise ViewError(f"{path}: the batch has no finished job to show ("
+                            + ", ".join(f"{r['job']}: {r.get('status')}" for r in rows)
+                            + "); see its logs/ and rerun hew batch")
+    return sources, jobs
+
+
+BATCH_COLUMNS = (("job", "job"), ("status", "status"), ("wall_seconds", "wall s"),
+                 ("chamfer_relative", "chamfer"), ("self_intersection_ratio", "self-int."))
+"""The table's columns (narrow: the GUI panel is ~300 px); each head's folder has the rest."""
+
+
+def batch_markdown(rows: list[dict]) -> str:
+    """A batch's jobs as Markdown: counts, a table (status, wall time, main metrics) and each
+    failed job's error on its own line."""
+    def cell(value) -> str:
+        if value is None or value == "":
+            return ""
+        return (f"{value:.3g}" if isinstance(value, float) else str(value)).replace("|", "/")
+
+    counts = {s: sum(r.get("status") == s for r in rows) for s in ("finished", "skipped",
+                                                                    "failed")}
+    lines = [f"**{counts['finished']} finished, {counts['skipped']} finished earlier, "
+             f"{counts['failed']} failed** of {len(rows)} jobs", "",
+             "| " + " | ".join(t for _, t in BATCH_COLUMNS) + " |",
+             "| " + " | ".join("---" for _ in BATCH_COLUMNS) + " |"]
+    lines += ["| " + " | ".join(cell(r.get(k)) for k, _ in BATCH_COLUMNS) + " |" for r in rows]
+    failed = [r for r in rows if r.get("status") == "failed"]
+    if failed:
+        lines += [""] + [f"- {r['job']}: {r.get('error') or 'failed'}" for r in failed]
+    return "\n".join(lines)
+
+
 def run_finished(folder: Path) -> bool:
     """Whether a run folder is finished: its ``hew_run.json`` says so, or (a run written before
     hew_run.json existed) it has none and has ``metrics.json``, written last then."""
@@ -401,6 +480,15 @@ def metrics_markdown(metrics: dict | None) -> str:
     return "| metric | value |\n| --- | --- |\n" + "\n".join(rows)
 
 
+def _job_markdown(row: dict) -> str:
+    """A batch job's state line: status, attempts, wall time, device."""
+    wall = row.get("wall_seconds")
+    return (f"**{row.get('status')}** ({row.get('kind', 'job')}, attempt "
+            f"{row.get('attempts', 1)}"
+            + (f", {wall:.1f} s" if isinstance(wall, (int, float)) else "")
+            + (f" on {row['device']}" if row.get("device") else "") + ")")
+
+
 def _losses_markdown(progress: RunProgress) -> str:
     state = "finished" if progress.finished else "running"
     if not progress.losses:
@@ -416,7 +504,7 @@ class Viewer:
     blendshape name shared by the sources that have it."""
 
     def __init__(self, sources: list[ViewMesh], host: str = "127.0.0.1", port: int = 8080,
-                 refresh_seconds: float = 2.0) -> None:
+                 refresh_seconds: float = 2.0, jobs: list[dict] | None = None) -> None:
         try:
             import viser
         except ImportError as exc:
@@ -444,6 +532,9 @@ class Viewer:
         self.server.scene.add_light_ambient("/light/fill", intensity=1.2)
         self.server.scene.add_light_point("/light/head", intensity=2.0, decay=0.0,
                                           position=tuple(self.camera_position))
+        if jobs:  # a hew batch folder: every job's state, shown or not, above the controls
+            with self.server.gui.add_folder("batch"):
+                self.batch_handle = self.server.gui.add_markdown(batch_markdown(jobs))
         self._build_gui()
         for i in range(len(sources)):
             self._add_source(i)
@@ -456,21 +547,28 @@ class Viewer:
         return f"http://{self.server.get_host()}:{self.server.get_port()}"
 
     def _place_sources(self) -> None:
-        # side by side along x with a gap of a tenth of the widest; the camera frames them all
+        # side by side along x with a gap of a tenth of the widest, in rows where there are
+        # more than 4 (a batch's heads): a near-square grid; the camera frames them all
         lo = [s.vertices.min(0) for s in self.sources]
         hi = [s.vertices.max(0) for s in self.sources]
         width = max(float((h - low)[0]) for low, h in zip(lo, hi, strict=True))
-        self.offsets, x = [], 0.0
-        for low, h in zip(lo, hi, strict=True):
+        height = max(float((h - low)[1]) for low, h in zip(lo, hi, strict=True))
+        n = len(self.sources)
+        columns = n if n <= 4 else int(np.ceil(np.sqrt(n)))
+        rows = -(-n // columns)
+        self.offsets = []
+        for k, (low, h) in enumerate(zip(lo, hi, strict=True)):
             centre = (low + h) / 2
-            self.offsets.append(np.array([x - centre[0], -centre[1], -centre[2]], np.float32))
-            x += 1.1 * width
+            x, y = 1.1 * width * (k % columns), -1.1 * height * (k // columns)
+            self.offsets.append(np.array([x - centre[0], y - centre[1], -centre[2]], np.float32))
         self.extent = max(float(np.max(h - low)) for low, h in zip(lo, hi, strict=True))
-        mid, span = (x - 1.1 * width) / 2, max(self.extent, x)
+        x, y = 1.1 * width * columns, 1.1 * height * rows
+        mid, span = (x - 1.1 * width) / 2, max(self.extent, x, y)
+        mid_y = -(y - 1.1 * height) / 2
         # from the front (+z), far enough that the row fills about 3/4 of the view's height
         self.camera_fov = float(np.deg2rad(40.0))
-        self.camera_look_at = np.array([mid, 0.0, 0.0])
-        self.camera_position = np.array([mid, 0.0, 0.7 * span / np.tan(self.camera_fov / 2)])
+        self.camera_look_at = np.array([mid, mid_y, 0.0])
+        self.camera_position = np.array([mid, mid_y, 0.7 * span / np.tan(self.camera_fov / 2)])
         cam = self.server.initial_camera
         cam.look_at, cam.position = tuple(self.camera_look_at), tuple(self.camera_position)
         cam.fov = self.camera_fov
@@ -527,6 +625,8 @@ class Viewer:
         handles: dict = {"glb_key": None}
         handles["folder"] = gui.add_folder(f"{i}: {s.name}", expand_by_default=i == 0)
         with handles["folder"]:
+            if s.batch_row is not None:
+                handles["job"] = gui.add_markdown(_job_markdown(s.batch_row))
             handles["metrics"] = gui.add_markdown(metrics_markdown(s.metrics))
             if s.run_folder is not None:
                 progress = run_progress(s.run_folder)
@@ -536,6 +636,12 @@ class Viewer:
                 handles["finished"] = progress.finished
         if s.run_folder is not None:
             self._show_preview(handles, progress)  # enters the folder itself
+        if s.batch_row is not None:  # a batch's head: its job's name under it
+            low, high = s.vertices.min(0), s.vertices.max(0)
+            under = self.offsets[i] + np.array([(low[0] + high[0]) / 2, low[1], high[2]])
+            handles["label"] = self.server.scene.add_label(
+                f"/label{i}", f"{s.name}: {s.batch_row.get('status')}", position=tuple(under),
+                anchor="top-center")
         self._handles.append(handles)
 
     def _show_preview(self, handles: dict, progress: RunProgress) -> None:

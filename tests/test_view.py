@@ -461,3 +461,106 @@ def test_finished_run_opens_with_its_preview_and_metrics(tmp_path, head_glb, rng
         assert f"| chamfer.ratio | {chamfer:.4g} |" in h["metrics"].content
     finally:
         viewer.stop()
+
+
+def _batch_folder(tmp_path: Path, head_glb: Path, rng, finished: int) -> tuple[Path, list]:
+    """A hew batch --out folder: ``finished`` run folders (the head moved and stretched, its
+    metrics) and one failed job without one, its summary written by hew.batch's own writer."""
+    from hew.batch import _write_summary
+    from hew.io import read_glb_template
+
+    out = tmp_path / "batch"
+    out.mkdir()
+    template = read_glb_template(head_glb)
+    rows = []
+    for k in range(finished):
+        run = out / f"head_{k}"
+        run.mkdir()
+        scale = rng.uniform(0.85, 1.15, 3)
+        export_template(template.with_vertices(template.vertices * scale), run / "avatar.glb")
+        metrics = {"chamfer": {"relative": float(rng.uniform(0.001, 0.01))}}
+        (run / "metrics.json").write_text(json.dumps(metrics))
+        _marker(run, "finished")
+        rows.append({"job": run.name, "kind": "fit", "status": "finished", "attempts": 1,
+                     "wall_seconds": float(rng.uniform(5, 50)), "device": "host:cpu",
+                     "out": str(run), "chamfer_relative": metrics["chamfer"]["relative"]})
+    rows.insert(1, {"job": "cloud", "kind": "fit", "status": "failed", "attempts": 1,
+                    "error": "cloud.ply is a point cloud: give a triangle mesh",
+                    "out": str(out / "cloud")})
+    _write_summary(out, rows)
+    return out, rows
+
+
+def test_batch_folder_opens_as_its_finished_jobs(tmp_path, head_glb, rng):
+    out, rows = _batch_folder(tmp_path, head_glb, rng, 3)
+    sources, jobs = V.load_sources([out, head_glb])
+    assert [s.name for s in sources] == ["head_0", "head_1", "head_2", "head.glb"]
+    assert [r["job"] for r in jobs] == [r["job"] for r in rows]
+    assert sources[1].batch_row["wall_seconds"] == rows[2]["wall_seconds"]
+    assert sources[1].metrics["chamfer"]["relative"] == rows[2]["chamfer_relative"]
+    table = V.batch_markdown(jobs)
+    assert "3 finished, 0 finished earlier, 1 failed" in table and "point cloud" in table
+    # a batch with nothing finished, and a summary.json that is no batch's, are named
+    _write_summary_rows = json.loads((out / "summary.json").read_text())
+    for row in _write_summary_rows:
+        row["status"] = "failed"
+    (out / "summary.json").write_text(json.dumps(_write_summary_rows))
+    with pytest.raises(V.ViewError, match="no finished job to show"):
+        V.load_sources([out])
+    (out / "summary.json").write_text(json.dumps({"job": 1}))
+    with pytest.raises(V.ViewError, match="not a hew batch summary"):
+        V.load_sources([out])
+
+
+@pytest.mark.skipif(CHROMIUM is None or CHROMEDRIVER is None,
+                    reason="no chromium / chromedriver installed (Debian: apt-get install -y "
+                    "chromium chromium-driver); CI installs them")
+def test_batch_page_shows_every_finished_head_and_the_jobs(head_glb, tmp_path, rng):
+    from PIL import Image
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    from selenium.webdriver.common.by import By
+
+    out, rows = _batch_folder(tmp_path, head_glb, rng, 5)
+    sources, jobs = V.load_sources([out])
+    viewer = V.Viewer(sources, port=_free_port(), jobs=jobs)
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
+                "--window-size=1200,700", "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader"):
+        options.add_argument(arg)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    try:
+        driver.set_page_load_timeout(30)
+        driver.get(viewer.url)
+        height, width = _screenshot(driver).shape[:2]
+        masks = []
+        for mesh, offset in zip(sources, viewer.offsets, strict=True):
+            px = np.round(_project(mesh.vertices + offset, viewer, width, height)).astype(int)
+            assert (px.min(0) > 0).all() and px[:, 0].max() < width and \
+                px[:, 1].max() < height, "every head is framed inside the canvas"
+            mask = np.zeros((height, width), bool)
+            mask[px[:, 1], px[:, 0]] = True
+            masks.append(mask)
+        assert not np.any(np.sum(masks, 0) > 1), "the heads do not overlap"
+
+        def every_head_shown(image):
+            differs = np.abs(image - image[height // 2, 4]).max(2) > 20
+            return all(differs[m].mean() > 0.9 for m in masks)
+
+        shown, waited = _wait_for(driver, every_head_shown, 60)
+        print(f"{len(sources)} heads drawn {waited:.2f} s after the page loaded")
+        path = tmp_path / "view_batch.png"
+        Image.fromarray(shown.astype(np.uint8)).save(path)
+        print(f"screenshot: {path}")
+        # the jobs' table, the failed one with its error, and each head's own state line
+        page = driver.find_element(By.TAG_NAME, "body").text
+        assert "5 finished, 0 finished earlier, 1 failed" in page, page
+        assert "cloud.ply is a point cloud" in page
+        errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+        assert not errors, errors
+    finally:
+        driver.quit()
+        viewer.stop()
