@@ -14,7 +14,13 @@ Times, each from one ``hew view`` process started here:
   process and printed to stderr by ``HEW_VIEW_TIMING=1``), and ``shown_ms``, the key press until
   a screenshot of the canvas differs (an upper bound: a screenshot also waits for a frame;
   ``screenshot_ms`` is what one costs with nothing changing, ``frame_ms`` the page's own
-  interval between animation frames).
+  interval between animation frames); ``long_frames_ms``: per change, the page's animation
+  frames that took over 50 ms (the page busy: the GLB's parse, the texture's upload, software
+  WebGL's drawing), whose sum is the browser's part of ``shown_ms``.
+
+``--checkout DIR`` (repeatable) times ``hew view`` from other checkouts of hew (another
+commit, e.g. ``git worktree add /tmp/before COMMIT``) in the same run and browser, one after
+another, so that before and after are measured side by side on the same load.
 """
 
 from __future__ import annotations
@@ -40,42 +46,25 @@ def _shot(driver) -> np.ndarray:
                       dtype=np.int16)
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("source", help="run folder or mesh file with a jawOpen morph target")
-    ap.add_argument("--changes", type=int, default=10, help="slider changes to time (10)")
-    ap.add_argument("--size", default="1200,700", help="browser window (1200,700)")
-    ap.add_argument("--json", help="write the numbers here")
-    args = ap.parse_args()
-    chromium, driver_path = shutil.which("chromium"), shutil.which("chromedriver")
-    if chromium is None or driver_path is None:
-        print("needs chromium and chromedriver: apt-get install -y chromium chromium-driver",
-              file=sys.stderr)
-        return 2
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
+def _measure(driver, args, port: int, checkout: str | None) -> dict:
+    """One ``hew view`` process (from ``checkout``, else this one) timed in ``driver``."""
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    options = webdriver.ChromeOptions()
-    options.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
-                f"--window-size={args.size}", "--use-angle=swiftshader",
-                "--enable-unsafe-swiftshader"):
-        options.add_argument(arg)
-    t0 = time.perf_counter()
-    driver = webdriver.Chrome(service=Service(driver_path), options=options)
-    driver.get("about:blank")
-    browser_s = time.perf_counter() - t0
     env = dict(os.environ, PYTHONUNBUFFERED="1", HEW_VIEW_TIMING="1")
+    cwd = None
+    if checkout is not None:  # its hew first on the path; run from there as a user would
+        cwd = os.path.abspath(checkout)
+        env["PYTHONPATH"] = cwd + os.pathsep + env.get("PYTHONPATH", "")
+    commit = subprocess.run(["git", "-C", cwd or os.getcwd(), "rev-parse", "--short", "HEAD"],
+                            capture_output=True, text=True).stdout.strip()
+    driver.get("about:blank")
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "hew", "view", args.source, "--port",
-                             str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)
-    report: dict = {"source": args.source, "browser_s": browser_s}
+    proc = subprocess.Popen([sys.executable, "-m", "hew", "view", os.path.abspath(args.source),
+                             "--port", str(port)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
+    report: dict = {"source": args.source, "checkout": checkout or os.getcwd(),
+                    "commit": commit or None}
     try:
         url = None
         for line in proc.stdout:
@@ -114,27 +103,80 @@ def main() -> int:
             function tick(now) { t.push(now); if (t.length < 11) requestAnimationFrame(tick);
                                  else done(t.slice(1).map((x, i) => x - t[i])); }
             requestAnimationFrame(tick);""")
-        shown = []
+        shown, long_frames = [], []
         for i in range(args.changes):
             before = _shot(driver)[region]
+            driver.execute_script(FRAMES_START)
             start = time.perf_counter()
             thumb.send_keys(Keys.END if i % 2 == 0 else Keys.HOME)
             while (np.abs(_shot(driver)[region] - before).max(2) > 30).sum() < 200:
                 if time.perf_counter() - start > 30:
                     raise SystemExit("a slider change did not show within 30 s")
             shown.append((time.perf_counter() - start) * 1e3)
-            time.sleep(0.5)
+            time.sleep(1.0)  # the change's frames all drawn
+            long_frames.append(driver.execute_script(FRAMES_READ))
         report["shown_ms"] = shown
+        report["long_frames_ms"] = long_frames
+        report["long_frames_sum_ms"] = [round(sum(f), 1) for f in long_frames]
     finally:
-        driver.quit()
         proc.send_signal(signal.SIGINT)
         proc.wait(30)
     server = [float(line.split()[-2]) for line in proc.stderr.read().splitlines()
               if line.startswith("hew view: update")]
     report["server_ms"] = server
-    for key in ("shown_ms", "server_ms", "screenshot_ms", "frame_ms"):
+    for key in ("shown_ms", "server_ms", "screenshot_ms", "frame_ms", "long_frames_sum_ms"):
         if report[key]:
             report[key + "_median"] = float(np.median(report[key]))
+    return report
+
+
+# animation frames of the page after a change: those over 50 ms are the page at work
+FRAMES_START = """window.__hewFrames = []; const tick = (now) => { window.__hewFrames.push(now);
+    if (window.__hewFrames.length < 5000) requestAnimationFrame(tick); };
+    requestAnimationFrame(tick);"""
+FRAMES_READ = """const f = window.__hewFrames; window.__hewFrames = [];
+    return f.slice(1).map((x, i) => Math.round(x - f[i])).filter((g) => g > 50);"""
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("source", help="run folder or mesh file with a jawOpen morph target")
+    ap.add_argument("--changes", type=int, default=10, help="slider changes to time (10)")
+    ap.add_argument("--size", default="1200,700", help="browser window (1200,700)")
+    ap.add_argument("--json", help="write the numbers here")
+    ap.add_argument("--checkout", action="append", default=[], metavar="DIR",
+                    help="also time hew view from this checkout of hew, in the same browser")
+    args = ap.parse_args()
+    chromium, driver_path = shutil.which("chromium"), shutil.which("chromedriver")
+    if chromium is None or driver_path is None:
+        print("needs chromium and chromedriver: apt-get install -y chromium chromium-driver",
+              file=sys.stderr)
+        return 2
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    options = webdriver.ChromeOptions()
+    options.binary_location = chromium
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
+                f"--window-size={args.size}", "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader"):
+        options.add_argument(arg)
+    t0 = time.perf_counter()
+    driver = webdriver.Chrome(service=Service(driver_path), options=options)
+    driver.get("about:blank")
+    browser_s = time.perf_counter() - t0
+    reports = []
+    try:
+        for checkout in [None, *args.checkout]:
+            report = _measure(driver, args, port, checkout)
+            report["browser_s"] = browser_s
+            reports.append(report)
+    finally:
+        driver.quit()
+    report = reports[0] if len(reports) == 1 else {"runs": reports}
     print(json.dumps(report, indent=1))
     if args.json:
         with open(args.json, "w") as fh:

@@ -705,6 +705,7 @@ class Viewer:
                                       receive_shadow=False)
         else:
             h["mesh"].glb_data = data
+        self._keep_shader(i, data, "colours" if colours is not None else "texture")
         if self.wire_handle.value:
             if h.get("wire") is None:
                 h["wire"] = scene.add_mesh_simple(f"/source{i}/wire", v, s.faces,
@@ -727,6 +728,28 @@ class Viewer:
         elif h.get("landmarks") is not None:
             h["landmarks"].remove()
             h["landmarks"] = None
+
+    def _keep_shader(self, i: int, data: bytes, variant: str) -> None:
+        """Keep the mesh's shader program alive across slider changes: viser's client disposes
+        the old GLB's material before the new one is drawn, and three.js then deletes the
+        program and compiles and links it again for the new one (0.3-0.7 s a change in
+        software WebGL, most of a change's time). A copy of the mesh with the same material,
+        shrunk to a point inside the head and drawn with every frame (sub-pixel, hidden by the
+        head), holds the program; it is sent again only when the material changes (texture
+        or vertex colours)."""
+        h = self._handles[i]
+        if h.get("keeper_variant") == variant:
+            return
+        s = self.sources[i]
+        centre = (s.vertices.min(0) + s.vertices.max(0)) / 2
+        position = tuple(self.offsets[i] + centre * (1 - 1e-3))
+        if h.get("keeper") is None:
+            h["keeper"] = self.server.scene.add_glb(
+                f"/source{i}/keeper", data, position=position, scale=1e-3, cast_shadow=False,
+                receive_shadow=False)
+        else:
+            h["keeper"].glb_data = data
+        h["keeper_variant"] = variant
 
     def _watch(self) -> None:
         """Refresh the running runs: newest preview, losses, and the mesh once finished."""
