@@ -380,11 +380,12 @@ def run_batch(jobs_path: str | Path, out: str | Path, *, address: str | None = N
     return summary
 
 
-def _start_workers(ray, jobs: int, jobs_per_gpu: int) -> list:
-    """The batch's HewBatchWorker actors, one entry per job slot (an actor with several
-    slots appears that many times): one actor per GPU with ``jobs_per_gpu`` slots where the
-    cluster has GPUs, else one per CPU with one slot; never more than the jobs need. A
-    killed actor is restarted by Ray (its job is reported crashed and retried by the driver)."""
+def _start_workers(ray, jobs: int, jobs_per_gpu: int) -> tuple[Callable[[], object], list]:
+    """The batch's HewBatchWorker actors: ``(start_one, slots)``, one entry in ``slots`` per
+    job slot (an actor with several slots appears that many times): one actor per GPU with
+    ``jobs_per_gpu`` slots where the cluster has GPUs, else one per CPU with one slot; never
+    more than the jobs need. ``start_one()`` starts another (a killed one's replacement: Ray's
+    own restart would fail the jobs sent to it meanwhile as "the actor is restarting")."""
     resources = ray.cluster_resources()
     gpus, cpus = int(resources.get("GPU", 0)), int(resources.get("CPU", 0))
     if gpus:
@@ -393,12 +394,16 @@ def _start_workers(ray, jobs: int, jobs_per_gpu: int) -> list:
     else:
         count, slots = max(1, min(cpus, jobs)), 1
         options = {"num_cpus": 1}
-    actor = ray.remote(HewBatchWorker).options(max_restarts=-1, max_task_retries=0,
+    actor = ray.remote(HewBatchWorker).options(max_restarts=0, max_task_retries=0,
                                                max_concurrency=slots, **options)
-    # Ray gives a one-CPU worker OMP_NUM_THREADS=1; torch is told the same explicitly, so a
-    # worker never runs more threads than its share of the machine's cores
-    workers = [actor.remote(slots, threads=1 if not gpus else None) for _ in range(count)]
-    return [w for w in workers for _ in range(slots)]
+
+    def start_one():
+        # Ray gives a one-CPU worker OMP_NUM_THREADS=1; torch is told the same explicitly, so
+        # a worker never runs more threads than its share of the machine's cores
+        return actor.remote(slots, threads=1 if not gpus else None)
+
+    workers = [start_one() for _ in range(count)]
+    return start_one, [w for w in workers for _ in range(slots)]
 
 
 def _run_on_workers(todo: list[Job], out: Path, rows: dict, *, started: bool,
@@ -426,8 +431,16 @@ def _run_on_workers(todo: list[Job], out: Path, rows: dict, *, started: bool,
         say(f"ray: {'started' if started else 'joined'} a cluster with "
             f"{resources.get('CPU', 0):g} CPUs, {resources.get('GPU', 0):g} GPUs in "
             f"{ray_seconds:.1f} s; {len(todo)} of {len(rows)} jobs to run")
-        free = _start_workers(ray, len(todo), jobs_per_gpu)
-        queue, pending = deque(todo), {}
+        start_one, free = _start_workers(ray, len(todo), jobs_per_gpu)
+        queue, pending, replaced = deque(todo), {}, {}
+
+        def replacement(worker):
+            """The worker that takes a dead actor's slots (one per dead actor)."""
+            key = worker._actor_id.hex()
+            if key not in replaced:
+                ray.kill(worker, no_restart=True)
+                replaced[key] = start_one()
+            return replaced[key]
 
         def submit(job: Job, worker) -> None:
             run = out / job.name
@@ -449,15 +462,17 @@ def _run_on_workers(todo: list[Job], out: Path, rows: dict, *, started: bool,
                 submit(queue.popleft(), free.pop(0))
             (ref,), _ = ray.wait(list(pending), num_returns=1)
             job, t_start, worker = pending.pop(ref)
-            free.append(worker)  # a crashed actor is restarted; its next job waits for it
             row = rows[job.name]
             try:
                 result = ray.get(ref)
                 retry = False
             except Exception as exc:  # a worker crash or an unexpected error: worth a retry
+                if isinstance(exc, ray.exceptions.RayActorError):  # the worker died
+                    worker = replacement(worker)
                 result = {"status": "failed", "error": str(exc).strip().splitlines()[-1],
                           "device": "", "seconds": time.perf_counter() - t_start}
                 retry = row["attempts"] <= retries
+            free.append(worker)
             row.update(status=result["status"], error=result["error"],
                        device=result["device"], wall_seconds=round(result["seconds"], 3),
                        worker=result.get("worker", ""),
