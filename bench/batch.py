@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -39,9 +40,16 @@ def _scene(folder: Path, fits: int, seed: int) -> tuple[str, list[str]]:
     return str(folder / "template.obj"), scans
 
 
-def _timed(argv: list[str]) -> float:
+def _timed(argv: list[str], checkout: str | None = None) -> float:
+    """Seconds of one ``hew ARGV`` process, from ``checkout``'s hew where given (run from
+    there, its hew first on the path; Ray's local workers inherit the environment)."""
+    env, cwd = None, None
+    if checkout is not None:
+        cwd = os.path.abspath(checkout)
+        env = dict(os.environ, PYTHONPATH=cwd + os.pathsep + os.environ.get("PYTHONPATH", ""))
     start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "hew", *argv], check=True, stdout=subprocess.DEVNULL)
+    subprocess.run([sys.executable, "-m", "hew", *argv], check=True, stdout=subprocess.DEVNULL,
+                   env=env, cwd=cwd)
     return time.perf_counter() - start
 
 
@@ -52,6 +60,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--resolution", type=int, default=64)
     p.add_argument("--json", help="also write the result here")
+    p.add_argument("--checkout", action="append", default=[], metavar="DIR",
+                   help="also time the batch from this checkout of hew (another commit), in "
+                   "the same run")
     a = p.parse_args()
     with tempfile.TemporaryDirectory(prefix="hewbench") as tmp:
         folder = Path(tmp)
@@ -70,8 +81,15 @@ def main() -> None:
             "no_detect_landmarks": True}) + "\n" for i, scan in enumerate(scans)))
         ray_tmp = tempfile.mkdtemp(prefix="hewray", dir="/tmp")
         batch = _timed(["batch", str(jobs), "--out", str(folder / "batch"), "--num-cpus",
-                        str(a.workers), "--ray-temp-dir", ray_tmp])
+                        str(a.workers), "--ray-temp-dir", ray_tmp, "--quiet"])
         rows = json.loads((folder / "batch" / "summary.json").read_text())
+        others = {}
+        for k, checkout in enumerate(a.checkout):  # the same batch from other checkouts
+            seconds = _timed(["batch", str(jobs), "--out", str(folder / f"batch_{k}"),
+                              "--num-cpus", str(a.workers), "--ray-temp-dir", ray_tmp],
+                             checkout)
+            others[checkout] = {"batch_total": round(seconds, 2),
+                                "ratio": round(seconds / sum(serial), 3)}
         import ray
 
         start = time.perf_counter()
@@ -90,6 +108,8 @@ def main() -> None:
         "ratio": round(batch / sum(serial), 3),
         "ray_start_and_shutdown_seconds": round(startup, 2),
     }
+    if others:
+        result["checkouts"] = others
     print(json.dumps(result, indent=2))
     if a.json:
         Path(a.json).write_text(json.dumps(result, indent=2) + "\n")
