@@ -407,8 +407,11 @@ def _add_fit_options(p: argparse.ArgumentParser, steps: int) -> None:
                    "DEFAULT_LANDMARK_WEIGHT towards the target's landmarks, detected or "
                    "--target-landmarks; 0 without any)")
     p.add_argument("--no-detect-landmarks", action="store_true",
-                   help="do not detect the target mesh's landmarks (MediaPipe): align by "
-                   "moments + ICP")
+                   help="do not detect the target's landmarks (MediaPipe): align a mesh by "
+                   "moments + ICP, images by their masks and up/front")
+    p.add_argument("--landmark-2d", type=float, default=None,
+                   help="weight of the image target's 2D landmark term (default: "
+                   "hew.image_landmarks.DEFAULT_IMAGE_LANDMARK_WEIGHT; 0: off)")
     p.add_argument("--symmetrize", action="store_true",
                    help="project J, W and centroids onto their mirror-symmetric part each step")
     p.add_argument("--no-turntable", action="store_true", help="skip turntable.gif")
@@ -426,7 +429,8 @@ def _fit_config(args: argparse.Namespace):
                      landmark=args.landmark, contour=args.contour, symmetry=args.symmetry,
                      chamfer=args.chamfer, penetration=args.penetration,
                      symmetrize=args.symmetrize, seed=args.seed, device=args.device,
-                     detect_landmarks=not args.no_detect_landmarks)
+                     detect_landmarks=not args.no_detect_landmarks,
+                     **({} if args.landmark_2d is None else {"landmark_2d": args.landmark_2d}))
 
 
 def _face_check_rows(metrics: dict) -> list[str]:

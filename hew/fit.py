@@ -51,6 +51,7 @@ import torch
 
 from hew import losses as L
 from hew.device import torch_device
+from hew.image_landmarks import DEFAULT_IMAGE_LANDMARK_WEIGHT
 from hew.outputs import (
     RunFolder,
     avatar_template,
@@ -559,7 +560,11 @@ class FitConfig:
     rest, the closed lips and the mouth cavity behind them, stay on their side; 0 turns it off).
     symmetrize: project J, W and centroids onto their mirror-symmetric part every step.
     detect_landmarks: a mesh target without given landmarks gets MediaPipe's
-    (``hew.landmarks.detect_mesh``) for the alignment and L_lmk.
+    (``hew.landmarks.detect_mesh``) for the alignment and L_lmk; an image target's images are
+    detected (``hew.image_landmarks``) for the placement and the 2D landmark term, weighted by
+    landmark_2d (mean squared pixel distance over the target's interocular distance squared).
+    The depth weight multiplies the mean squared depth error over the template's
+    bounding-box diagonal squared, so it does not depend on the units.
     """
 
     mode: str = "jw"
@@ -589,6 +594,7 @@ class FitConfig:
     seed: int = 0
     device: str | None = None
     detect_landmarks: bool = True
+    landmark_2d: float = DEFAULT_IMAGE_LANDMARK_WEIGHT
 
     def __post_init__(self):
         from hew.deform import MODES
@@ -603,7 +609,8 @@ class FitConfig:
             if int(getattr(self, name)) <= 0:
                 raise FitError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "silhouette", "normal",
-                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration"):
+                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration",
+                     "landmark_2d"):
             if name == "landmark" and self.landmark is None:
                 continue
             value = float(getattr(self, name))
@@ -635,6 +642,7 @@ class FitResult:
     alignment_info: dict = field(default_factory=dict)
     seconds: float = 0.0
     reference: ReferenceViews | None = None
+    metrics: dict = field(default_factory=dict)  # merged into metrics.json (image targets)
 
 
 def fit_views(
@@ -648,6 +656,7 @@ def fit_views(
     model=None,
     gradient_hook: Callable[[int, dict], None] | None = None,
     extra_loss: Callable[[int, dict, object], torch.Tensor] | None = None,
+    vertex_loss: Callable[[int, torch.Tensor], torch.Tensor] | None = None,
     progress: bool = True,
 ) -> FitResult:
     """Deform ``template`` (a ``HeadTemplate``) to match ``reference`` views (template frame).
@@ -658,7 +667,8 @@ def fit_views(
     term. gradient_hook(step, parameters) runs after backward and before the optimiser step
     (the ablation adds noise there). extra_loss(step, rendered, cameras) adds a term computed
     from this step's render (``hew.losses.render_geometry``'s dict; ``bench/ablation.py`` adds
-    SDS-like image-space noise through it). Returns a FitResult."""
+    SDS-like image-space noise through it). vertex_loss(step, vertices) adds a term of this
+    step's vertices (an image target's 2D landmarks). Returns a FitResult."""
     from hew.deform import DeformationState
     from hew.model import DeformModel
     from hew.render import edge_wings
@@ -687,7 +697,9 @@ def fit_views(
 
     faces = torch.as_tensor(template.faces, dtype=torch.int32, device=dev)
     wings = edge_wings(faces)
-    weights = {"silhouette": cfg.silhouette, "normal": cfg.normal, "depth": cfg.depth}
+    # depth errors in the template's units: over its size squared, as symmetry and chamfer
+    weights = {"silhouette": cfg.silhouette, "normal": cfg.normal,
+               "depth": cfg.depth / (diag * diag)}
     need_depth = cfg.depth > 0 and reference.depth is not None
     lmk = None
     landmark_weight = cfg.landmark_weight(target_landmarks is not None)
@@ -759,6 +771,8 @@ def fit_views(
             terms["penetration"] = cfg.penetration * penetration(verts, step)
         if extra_loss is not None:
             terms["extra"] = extra_loss(step, out, cams)
+        if vertex_loss is not None:
+            terms["landmark_2d"] = vertex_loss(step, verts)
         loss = sum(terms.values())
         if not torch.isfinite(loss):
             raise FitError(f"the loss became non-finite at step {step} ({_fmt(terms)}); lower "
@@ -972,8 +986,12 @@ def _resize(image: np.ndarray, height: int, width: int, nearest: bool = False) -
 
 
 def _intrinsics_projection(fx, fy, cx, cy, width, height, near, far) -> np.ndarray:
-    """OpenGL projection [4, 4] of a pinhole camera in pixels (OpenCV intrinsics, pixel
-    centres at half-integers) with hew's image convention (row 0 at the top)."""
+    """OpenGL projection [4, 4] of a pinhole camera in pixels with hew's image convention (row
+    0 at the top). ``cx``, ``cy`` as OpenCV (and COLMAP's OPENCV/PINHOLE models) give them:
+    pixel centres on whole numbers, so the first pixel's centre is (0, 0) and an image's
+    centre is ((W - 1) / 2, (H - 1) / 2). hew's continuous pixel coordinates put pixel
+    centres at half-integers (``Cameras.project``): u_hew = u_opencv + 0.5."""
+    cx, cy = cx + 0.5, cy + 0.5
     p = np.zeros((4, 4))
     p[0, 0] = 2.0 * fx / width
     p[0, 2] = 1.0 - 2.0 * cx / width
@@ -1034,6 +1052,32 @@ def _view_file(directory: Path, value, where: str, key: str) -> Path:
 
 
 MIN_VIEW_SPREAD_DEGREES = 5.0
+
+
+def _mask_channel(image: np.ndarray) -> np.ndarray:
+    """The mask [H, W, 1] of a mask file [H, W, C]: its alpha channel (grey + alpha, RGBA)
+    when the alpha carries a silhouette, else its grey level (the mean of the colour
+    channels). A fully opaque alpha carries nothing (many tools save grey masks as RGBA with
+    alpha 1 everywhere), so the grey wins there."""
+    c = image.shape[-1]
+    if c in (2, 4):
+        alpha = image[..., c - 1:]
+        if float(alpha.min()) < 1.0:
+            return alpha
+        image = image[..., : c - 1]
+    return image.mean(-1, keepdims=True)
+
+
+def _view_image(directory: Path, value, where: str, size: tuple[int, int]) -> np.ndarray:
+    """A view's photograph (or shaded render) [H, W, 3] in [0, 1], for landmark detection."""
+    img = _read_float_image(_view_file(directory, value, where, "image"))
+    if img.shape[:2] != size:
+        raise FitError(f"{where}: the image {value} is {img.shape[1]}x{img.shape[0]}, its mask "
+                       f"{size[1]}x{size[0]}; give them the same size")
+    if img.shape[-1] in (2, 4):
+        img = img[..., :-1]  # alpha dropped
+    img = img[..., :3] if img.shape[-1] >= 3 else np.repeat(img[..., :1], 3, axis=-1)
+    return np.clip(img, 0.0, 1.0)
 
 
 def _mask_centroid_rays(ref: ReferenceViews) -> tuple[np.ndarray, np.ndarray]:
@@ -1131,6 +1175,7 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
     flip = np.diag([1.0, -1.0, -1.0, 1.0]) if convention == "opencv" else np.eye(4)
     dev = torch_device(device)
     masks, normals, depths, view_m, proj_m, eyes, names = [], [], [], [], [], [], []
+    images: list[np.ndarray] = []
     size = None
     near = _spec_number(spec, "near", str(spec_path), 1e-3, positive=True)
     far = _spec_number(spec, "far", str(spec_path), 1e4, positive=True)
@@ -1144,8 +1189,8 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
                 raise FitError(f"{where} lacks {key!r}")
         fx, fy = (_spec_number(v, k, where, positive=True) for k in ("fx", "fy"))
         cx, cy = (_spec_number(v, k, where) for k in ("cx", "cy"))
-        mask = _read_float_image(_view_file(directory, v["mask"], where, "mask"))
-        mask = mask[..., 3:4] if mask.shape[-1] == 4 else mask[..., :1]
+        mask = _mask_channel(_read_float_image(_view_file(directory, v["mask"], where,
+                                                          "mask")))
         if not float(mask.max()) > 0.5:
             raise FitError(f"{where}: the mask {v['mask']} has no foreground (no pixel > 0.5): "
                            "a view that does not show the subject cannot be fitted; fix the mask "
@@ -1177,12 +1222,20 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
         hh, ww = max(1, round(h * scale)), max(1, round(w * scale))
         m = _resize(mask, hh, ww)
         masks.append(np.clip(m, 0.0, 1.0))
+        if v.get("image"):
+            images.append(_view_image(directory, v["image"], where, (h, w)))
         if v.get("normal"):
             n = _read_float_image(_view_file(directory, v["normal"], where, "normal"))
+            if n.shape[:2] != (h, w) or n.shape[-1] < 3:
+                raise FitError(f"{where}: the normal map {v['normal']} must be RGB of the "
+                               f"mask's size {w}x{h}, got {n.shape[1]}x{n.shape[0]}x{n.shape[2]}")
             n = n[..., :3] * 2.0 - 1.0
             n = n @ flip[:3, :3]  # to OpenGL camera axes (flip is its own inverse)
             n = n @ rot  # camera to world: R^T n, row vectors
-            n = _resize(n, hh, ww)
+            # averaged over the foreground only: the map's background (often black, which
+            # decodes to (-1, -1, -1)) must not bleed into the silhouette's pixels
+            fg = (mask > 0.5).astype(np.float32)
+            n = _resize(n * fg, hh, ww) / np.maximum(_resize(fg, hh, ww), 1e-6)
             n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
             normals.append(n * (m > 0.5))
         if v.get("depth"):
@@ -1192,9 +1245,10 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
         proj_m.append(proj)
         eyes.append(eye)
         names.append(str(v.get("name", Path(v["mask"]).stem)))
-    for kind, lst in (("normal", normals), ("depth", depths)):
+    for kind, lst in (("a normal map", normals), ("a depth map", depths),
+                      ("an image", images)):
         if lst and len(lst) != len(views):
-            raise FitError(f"{spec_path}: give a {kind} map for every view or for none")
+            raise FitError(f"{spec_path}: give {kind} for every view or for none")
 
     def tens(a):
         return torch.as_tensor(np.stack(a), dtype=torch.float32, device=dev)
@@ -1208,7 +1262,8 @@ def load_image_target(directory: str | Path, resolution: int = 128, device=None)
         if value is not None and np.linalg.norm(value) == 0:
             raise FitError(f"{spec_path}: {key!r} must be a non-zero direction")
     check_image_views(ref, names, str(spec_path))
-    return {"views": ref, "up": up, "front": front, "names": names}
+    return {"views": ref, "up": up, "front": front, "names": names,
+            "images": images or None}
 
 
 def _views_in_frame(views: ReferenceViews, world_to_frame: Similarity) -> ReferenceViews:
@@ -1256,11 +1311,40 @@ def _rotation_from_axis_angle(v: torch.Tensor) -> torch.Tensor:
     return torch.eye(3, dtype=v.dtype) + torch.sin(theta) * kx + (1 - torch.cos(theta)) * kx @ kx
 
 
-def align_to_images(template, target: dict, steps: int = 150, progress: bool = True
-                    ) -> tuple[Similarity, dict]:
-    """Place the template in the cameras' world: the similarity template -> world that makes
-    its silhouettes match the masks (see the module notes). Returns ``(transform, info)``."""
-    ref: ReferenceViews = target["views"]
+# The 2D landmark term's weight in the placement's silhouette refinement (the silhouettes
+# alone let a near-symmetric head roll or pitch; the landmarks hold the face's frame).
+ALIGN_LANDMARK_WEIGHT = 1.0
+
+
+def _landmark_placement(template, ref: ReferenceViews, lm) -> tuple[Similarity | None, dict]:
+    """The template -> world similarity from MediaPipe's landmarks in the views: triangulated
+    per landmark across the views (``hew.image_landmarks.triangulate_landmarks``), then the
+    robust similarity from the template's landmarks to those. (None, info) where fewer than 2
+    views have a face or too few landmarks triangulate."""
+    from hew.image_landmarks import triangulate_landmarks
+
+    info: dict = {"views_with_face": int(lm.found.sum()), "views": len(lm.found)}
+    if lm.found.sum() < 2:
+        return None, info
+    points, inlier = triangulate_landmarks(ref.cameras, lm)
+    ids = np.asarray(template.landmarks.ids)
+    rows = np.flatnonzero(ids < len(points))
+    rows = rows[np.isfinite(points[ids[rows], 0])]
+    info.update({"views_agreeing": int(inlier.any(1).sum()), "triangulated": int(len(rows))})
+    if len(rows) < 6:
+        return None, info
+    src = template.landmark_positions()[rows]
+    t, keep = robust_umeyama(src, points[ids[rows]])
+    r = np.linalg.norm(t.apply(src[keep]) - points[ids[rows]][keep], axis=1)
+    info.update({"pairs_kept": int(keep.sum()),
+                 "residual_median_relative": float(np.median(r)) / (
+                     t.scale * float(np.ptp(template.vertices[:, 1])))})
+    return t, info
+
+
+def _mask_placement(template, ref: ReferenceViews, target: dict) -> Similarity:
+    """The template -> world similarity from the masks (see the module notes) and the up/front
+    hints: the fallback where the images show no face."""
     cams = ref.cameras
     h, w = ref.resolution
     # Translation: the point closest to the rays through the mask centroids.
@@ -1291,8 +1375,44 @@ def align_to_images(template, target: dict, steps: int = 150, progress: bool = T
     front /= np.linalg.norm(front)
     rot0 = np.stack([np.cross(up, front), up, front], axis=1)  # columns: x, y, z images
     t_center = 0.5 * (tv.min(0) + tv.max(0))
-    init = Similarity(scale, rot0, center - scale * rot0 @ t_center)
-    cams = _with_depth_range(cams, center, scale * float(np.linalg.norm(tv.max(0) - tv.min(0))))
+    return Similarity(scale, rot0, center - scale * rot0 @ t_center)
+
+
+def align_to_images(template, target: dict, steps: int = 150, progress: bool = True
+                    ) -> tuple[Similarity, dict]:
+    """Place the template in the cameras' world: the similarity template -> world that makes
+    its silhouettes match the masks (see the module notes). With ``target["landmarks"]`` (a
+    ``hew.image_landmarks.ViewLandmarks``) the start is the landmark placement, and the
+    refinement keeps the landmarks on the detected ones; where fewer than 2 views have a face
+    it warns and starts from the masks and up/front. Returns ``(transform, info)``."""
+    import warnings
+
+    from hew.image_landmarks import ImageLandmarkTerm
+
+    ref: ReferenceViews = target["views"]
+    h, w = ref.resolution
+    lm = target.get("landmarks")
+    init, info = None, {"method": "silhouettes"}
+    if lm is not None:
+        init, info["landmarks"] = _landmark_placement(template, ref, lm)
+        if init is None:
+            warnings.warn(f"a face was found in {int(lm.found.sum())} of the {len(lm.found)} "
+                          "views' images (2 are needed to triangulate its landmarks): placing "
+                          "the head from the masks and cameras.json's up/front instead, which "
+                          "can turn it upside down or backwards; check preview.png", stacklevel=2)
+        else:
+            info["method"] = "landmarks+silhouettes"
+    if init is None:
+        init = _mask_placement(template, ref, target)
+    tv = template.vertices
+    t_center = 0.5 * (tv.min(0) + tv.max(0))
+    center = init.apply(t_center[None])[0]
+    scale = init.scale
+    cams = _with_depth_range(ref.cameras, center,
+                             scale * float(np.linalg.norm(tv.max(0) - tv.min(0))))
+    term = None
+    if info["method"] == "landmarks+silhouettes":
+        term = ImageLandmarkTerm(template, cams, lm, device=ref.mask.device)
 
     # Silhouette refinement of log-scale, axis-angle and translation.
     dev = ref.mask.device
@@ -1304,21 +1424,25 @@ def align_to_images(template, target: dict, steps: int = 150, progress: bool = T
     log_s = torch.tensor(math.log(scale), requires_grad=True)
     aa = torch.full((3,), 1e-6, requires_grad=True)
     trans = torch.tensor(center, dtype=torch.float32, requires_grad=True)
-    base = torch.as_tensor(rot0, dtype=torch.float32)
-    size = scale * t_height
+    base = torch.as_tensor(init.rotation, dtype=torch.float32)
+    size = scale * float(tv[:, 1].max() - tv[:, 1].min())
     opt = torch.optim.Adam([{"params": [log_s], "lr": 0.01}, {"params": [aa], "lr": 0.01},
                             {"params": [trans], "lr": 0.01 * size}])
     bar = _progress(steps, progress, "align")
-    loss_value = math.nan
+    loss_value = lmk_value = math.nan
     for _ in range(steps):
         opt.zero_grad()
         rot = _rotation_from_axis_angle(aa) @ base
         v = (torch.exp(log_s) * verts0 @ rot.T + trans).to(dev)
         out = L.render_geometry(v, faces, cams, (h, w), wings=wings)
         loss = L.silhouette_loss(out["mask"], ref.mask)
+        loss_value = float(loss.detach())
+        if term is not None:
+            lmk = ALIGN_LANDMARK_WEIGHT * term(v)
+            lmk_value = float(lmk.detach())
+            loss = loss + lmk
         loss.backward()
         opt.step()
-        loss_value = float(loss.detach())
         if bar is not None:
             bar.set_postfix_str(f"silhouette={loss_value:.4g}", refresh=False)
             bar.update(1)
@@ -1328,26 +1452,78 @@ def align_to_images(template, target: dict, steps: int = 150, progress: bool = T
         rot = (_rotation_from_axis_angle(aa) @ base).double().numpy()
         s = float(torch.exp(log_s))
         t = trans.double().numpy() - s * rot @ t_center
-    return Similarity(s, rot, t), {"method": "silhouettes", "initial": init.to_json(),
-                                   "silhouette": loss_value}
+    info.update({"initial": init.to_json(), "silhouette": loss_value})
+    if term is not None:
+        info["landmark_2d"] = lmk_value
+    return Similarity(s, rot, t), info
+
+
+def detect_image_target_landmarks(target: dict) -> tuple[object | None, dict]:
+    """MediaPipe's landmarks in an image target's images (``load_image_target``'s dict) on the
+    fit's grid: (``hew.image_landmarks.ViewLandmarks`` or None, info). None, with a warning,
+    where the views have no images or MediaPipe is not installed."""
+    import warnings
+
+    from hew import landmarks as LM
+    from hew.image_landmarks import detect_view_landmarks
+
+    start = time.perf_counter()
+    if not target.get("images"):
+        warnings.warn("cameras.json names no 'image' per view: no face landmarks to place the "
+                      "head by; placing it from the masks and up/front, which can turn it upside "
+                      "down or backwards (add the photographs or renders, README.md 'Fitting "
+                      "from images')", stacklevel=2)
+        return None, {"found": False, "reason": "no images"}
+    try:
+        lm = detect_view_landmarks(target["images"], target["views"].resolution)
+    except LM.LandmarksUnavailable as exc:
+        warnings.warn(f"{exc}. Placing the head from the masks and up/front instead",
+                      stacklevel=2)
+        return None, {"found": False, "reason": str(exc)}
+    return lm, {"found": bool(lm.found.any()), "views_with_face": int(lm.found.sum()),
+                "seconds": round(time.perf_counter() - start, 3)}
 
 
 def fit_images(template, directory: str | Path, config: FitConfig | None = None, *,
                progress: bool = True) -> FitResult:
     """Fit ``template`` to posed images with masks (README.md, "Fitting from images"). The
-    result's ``alignment`` maps the cameras' world into the template frame."""
+    result's ``alignment`` maps the cameras' world into the template frame. With images in the
+    views and ``config.detect_landmarks``, MediaPipe's landmarks place the head and pull the
+    template's landmarks in 2D (``config.landmark_2d``); the result's ``metrics`` hold their
+    reprojection error (``metrics.json``: ``landmark_reprojection``)."""
+    from hew.image_landmarks import ImageLandmarkTerm, reprojection_error
+
     cfg = config or FitConfig()
+    if cfg.chamfer > 0:
+        raise FitError("the chamfer term needs a target mesh; set it to 0 for image targets")
     target = load_image_target(directory, cfg.resolution, cfg.device)
+    lm, detection = None, None
+    if cfg.detect_landmarks and template.landmarks is not None:
+        lm, detection = detect_image_target_landmarks(target)
+    target["landmarks"] = lm
     template_to_world, info = align_to_images(template, target, progress=progress)
+    if detection is not None:
+        info["landmark_detection"] = detection
     world_to_template = template_to_world.inverse()
     views = _views_in_frame(target["views"], world_to_template)
     tv = template.vertices
     views.cameras = _with_depth_range(views.cameras, 0.5 * (tv.min(0) + tv.max(0)),
                                       float(np.linalg.norm(tv.max(0) - tv.min(0))))
-    if cfg.chamfer > 0:
-        raise FitError("the chamfer term needs a target mesh; set it to 0 for image targets")
-    result = fit_views(template, views, cfg, progress=progress)
+    placed = lm is not None and lm.inlier is not None and bool(lm.inlier.any())
+    vertex_loss = None
+    if placed and cfg.landmark_2d > 0:
+        term = ImageLandmarkTerm(template, views.cameras, lm, device=views.mask.device)
+
+        def vertex_loss(step: int, verts: torch.Tensor) -> torch.Tensor:
+            return cfg.landmark_2d * term(verts)
+
+    result = fit_views(template, views, cfg, progress=progress, vertex_loss=vertex_loss)
     result.alignment, result.alignment_info = world_to_template, info
+    if placed:
+        rep = reprojection_error(template, result.vertices, views.cameras, lm, target["names"])
+        before = reprojection_error(template, tv, views.cameras, lm)
+        rep["template_error_median"] = before.get("error_median")
+        result.metrics["landmark_reprojection"] = rep
     return result
 
 
@@ -1509,6 +1685,7 @@ def _write_fit_files(result: FitResult, template, out: Path, config, target, tru
     t0 = time.perf_counter()
     m = fit_metrics(template, result.vertices, target=target, reference=result.reference,
                     true_landmarks=true_landmarks, alignment=result.alignment)
+    m.update(result.metrics)
     m["final_losses"] = result.history[-1] if result.history else {}
     m["alignment"] = {"target_to_template": None if result.alignment is None
                       else result.alignment.to_json(), **result.alignment_info}

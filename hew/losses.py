@@ -367,9 +367,10 @@ def multiview_loss(rendered: dict, reference: dict, weights: dict) -> dict[str, 
     """The fitting terms between a render (:func:`render_geometry`) and reference views with the
     same cameras: "silhouette" (:func:`silhouette_loss` on the masks), "normal"
     (:func:`normal_loss` where both are covered), "depth" (:func:`depth_loss` where both are
-    covered). ``reference`` holds "mask" and optionally "normals" and "depth"; ``weights`` maps
-    term names to multipliers (terms with weight 0 or no reference data are skipped). Returns
-    the weighted terms and their sum under "total"."""
+    covered and the reference depth is positive: 0 marks no data). ``reference`` holds "mask"
+    and optionally "normals" and "depth"; ``weights`` maps term names to multipliers (terms
+    with weight 0 or no reference data are skipped). Returns the weighted terms and their sum
+    under "total"."""
     terms: dict[str, torch.Tensor] = {}
     both = rendered["coverage"] * (reference["mask"] > 0.5).to(rendered["coverage"].dtype)
     if weights.get("silhouette", 0.0):
@@ -381,8 +382,10 @@ def multiview_loss(rendered: dict, reference: dict, weights: dict) -> dict[str, 
     if weights.get("depth", 0.0) and reference.get("depth") is not None:
         if "depth" not in rendered:
             raise LossInputError("a depth term needs render_geometry(..., depth=True)")
+        # depth 0 is "no data" (a depth map's holes), not a surface at the camera
+        has_depth = (reference["depth"] > 0).to(both.dtype)
         terms["depth"] = weights["depth"] * depth_loss(rendered["depth"], reference["depth"],
-                                                       both)
+                                                       both * has_depth)
     if not terms:
         raise LossInputError("no multi-view term is active: give a positive weight to "
                              "'silhouette', 'normal' or 'depth' with matching reference data")

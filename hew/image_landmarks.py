@@ -1,0 +1,268 @@
+"""Face landmarks of a posed-image target (``hew fit --target-images``): MediaPipe's 2D
+landmarks detected in each view's image, triangulated across the calibrated views into 3D
+(for the placement), the 2D reprojection term of the fit, and its reprojection figures.
+
+- :func:`detect_view_landmarks`: ``hew.landmarks.detect_image`` in each view (faces below its
+  ``MIN_CONFIDENCE`` rejected), points scaled to the fit's image grid.
+- :func:`triangulate_landmarks`: per landmark, the linear (DLT) triangulation over the views
+  that saw it, robust to bad views: every pair of views proposes a point, the one that most
+  views reproject within a threshold wins and is refitted on those views; then views whose
+  observations mostly disagree (a face "found" on the back of a head, a mirrored detection)
+  are dropped as a whole and the rest triangulated again.
+- :class:`ImageLandmarkTerm`: the fit's 2D landmark term, the template's landmarks projected
+  by each view's camera against the observations the triangulation kept (hidden landmarks,
+  which MediaPipe places on the silhouette, disagree across views and are left out).
+- :func:`reprojection_error`: the same distances as figures for ``metrics.json``.
+
+Pixel coordinates are continuous, x right and y down, pixel (row, col) covering [col, col + 1)
+x [row, row + 1), as ``hew.cameras.Cameras.project`` and ``hew.landmarks`` use them.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = [
+    "DEFAULT_IMAGE_LANDMARK_WEIGHT",
+    "ViewLandmarks",
+    "detect_view_landmarks",
+    "pixel_matrices",
+    "triangulate_landmarks",
+    "ImageLandmarkTerm",
+    "reprojection_error",
+]
+
+# Weight of the fit's 2D landmark term (mean squared distance over the target's median
+# interocular distance); chosen on bench/image_fit.py (README, "Fitting from images").
+DEFAULT_IMAGE_LANDMARK_WEIGHT = 1.0
+# An observation agrees with a triangulated landmark when it reprojects within this fraction
+# of the target's median interocular distance (MediaPipe's own scatter across views is a few
+# per cent; hidden landmarks it puts on the silhouette land tens of per cent away).
+INLIER_FRACTION = 0.08
+# A view whose observations mostly disagree with the others' is dropped as a whole.
+MIN_VIEW_AGREEMENT = 0.5
+
+
+@dataclass
+class ViewLandmarks:
+    """MediaPipe's landmarks in K views, on the fit's image grid (``size`` = (H, W)).
+
+    points [K, 478, 2] pixels (NaN in views without a face); found [K] bool; confidence [K];
+    interocular [K] pixels (NaN without a face); scale: the median interocular distance over
+    the views with a face (the unit of the 2D term); inlier [K, 478] bool, the observations the
+    triangulation kept (set by :func:`triangulate_landmarks`, else all found)."""
+
+    points: np.ndarray
+    found: np.ndarray
+    confidence: np.ndarray
+    interocular: np.ndarray
+    size: tuple[int, int]
+    inlier: np.ndarray | None = None
+
+    @property
+    def scale(self) -> float:
+        io = self.interocular[self.found]
+        return float(np.median(io)) if len(io) else float("nan")
+
+    @property
+    def used(self) -> np.ndarray:
+        """[K, 478] bool: the observations that take part (inliers, else every found one)."""
+        if self.inlier is not None:
+            return self.inlier
+        return np.repeat(self.found[:, None], self.points.shape[1], axis=1)
+
+
+def detect_view_landmarks(images: list[np.ndarray | None], size: tuple[int, int]
+                          ) -> ViewLandmarks:
+    """Detect the face's 478 landmarks in each image [H, W, 3] (None: a view without an image)
+    and scale them from the image's pixels to the fit's grid ``size`` (H', W')."""
+    from hew import landmarks as LM
+
+    k = len(images)
+    points = np.full((k, LM.NUM_LANDMARKS, 2), np.nan)
+    found = np.zeros(k, dtype=bool)
+    conf = np.zeros(k)
+    io = np.full(k, np.nan)
+    for i, image in enumerate(images):
+        if image is None:
+            continue
+        h, w = image.shape[:2]
+        conf[i] = LM.face_confidence(image)
+        det = LM.detect_image(image)
+        if det is None:
+            continue
+        # continuous pixel coordinates scale exactly with the grid (pixel edges at integers)
+        points[i] = det.points * [size[1] / w, size[0] / h]
+        found[i] = True
+        io[i] = float(np.linalg.norm(points[i, LM.LEFT_PUPIL] - points[i, LM.RIGHT_PUPIL]))
+    return ViewLandmarks(points, found, conf, io, size)
+
+
+def pixel_matrices(cameras, height: int, width: int) -> np.ndarray:
+    """[K, 3, 4] float64 projection matrices from world points to continuous pixel coordinates
+    (``Cameras.project``'s convention): ``(u w, v w, w) = P (x, y, z, 1)``."""
+    mvp = cameras.view_projection.detach().cpu().double().numpy()
+    p = np.empty((len(mvp), 3, 4))
+    p[:, 0] = 0.5 * width * (mvp[:, 0] + mvp[:, 3])
+    p[:, 1] = 0.5 * height * (mvp[:, 3] - mvp[:, 1])
+    p[:, 2] = mvp[:, 3]
+    return p
+
+
+def _project(p: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels [K, N, 2] and homogeneous depth [K, N] (> 0 in front) of points [N, 3]."""
+    h = np.einsum("kij,nj->kni", p, np.c_[x, np.ones(len(x))])
+    w = h[..., 2]
+    return h[..., :2] / np.where(np.abs(w) > 1e-300, w, 1e-300)[..., None], w
+
+
+def _dlt(p: np.ndarray, points: np.ndarray, use: np.ndarray) -> np.ndarray:
+    """Linear triangulation of N points over K views: p [K, 3, 4], points [K, N, 2], use
+    [K, N] bool (at least 2 per point). Returns [N, 3] (NaN where fewer than 2 views)."""
+    # Rows u P3 - P1 and v P3 - P2 per view, each normalised (pixels and world units differ).
+    pts = np.nan_to_num(points)
+    a1 = pts[..., 0:1] * p[:, None, 2] - p[:, None, 0]  # [K, N, 4]
+    a2 = pts[..., 1:2] * p[:, None, 2] - p[:, None, 1]
+    rows = np.concatenate([a1, a2], axis=0)  # [2K, N, 4]
+    rows = rows / np.maximum(np.linalg.norm(rows, axis=-1, keepdims=True), 1e-300)
+    rows = rows * np.concatenate([use, use], axis=0)[..., None]
+    a = np.transpose(rows, (1, 0, 2))  # [N, 2K, 4]
+    _, _, vt = np.linalg.svd(np.einsum("nki,nkj->nij", a, a))
+    x = vt[:, -1]
+    out = x[:, :3] / np.where(np.abs(x[:, 3:]) > 1e-300, x[:, 3:], 1e-300)
+    out[use.sum(0) < 2] = np.nan
+    return out
+
+
+def triangulate_landmarks(cameras, views: ViewLandmarks, threshold: float | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """3D landmarks [478, 3] (world; NaN where fewer than 2 views agree) and the inlier mask
+    [K, 478] (also stored in ``views.inlier``). ``threshold``: pixels within which an
+    observation agrees (default ``INLIER_FRACTION`` x ``views.scale``)."""
+    h, w = views.size
+    p = pixel_matrices(cameras, h, w)
+    tau = INLIER_FRACTION * views.scale if threshold is None else threshold
+    found = views.found.copy()
+    n = views.points.shape[1]
+    for _ in range(3):
+        x, inlier = _ransac_pairs(p, views.points, found, tau)
+        agree = np.array([inlier[k].mean() if found[k] else 0.0 for k in range(len(found))])
+        bad = found & (agree < MIN_VIEW_AGREEMENT)
+        if not bad.any() or found.sum() - bad.sum() < 2:
+            break
+        found = found & ~bad
+    if found.sum() < 2:
+        x, inlier = np.full((n, 3), np.nan), np.zeros((len(found), n), dtype=bool)
+    views.inlier = inlier
+    return x, inlier
+
+
+def _ransac_pairs(p: np.ndarray, points: np.ndarray, found: np.ndarray, tau: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    k, n = points.shape[:2]
+    idx = np.flatnonzero(found)
+    best_count = np.zeros(n, dtype=np.int64)
+    best_err = np.full(n, np.inf)
+    best = np.zeros((k, n), dtype=bool)
+    for a, b in itertools.combinations(idx.tolist(), 2):
+        use = np.zeros((k, n), dtype=bool)
+        use[[a, b]] = True
+        x = _dlt(p, points, use)
+        inl, err = _agreement(p, points, found, x, tau)
+        count = inl.sum(0)
+        better = (count > best_count) | ((count == best_count) & (err < best_err))
+        best_count = np.where(better, count, best_count)
+        best_err = np.where(better, err, best_err)
+        best[:, better] = inl[:, better]
+    # refit each landmark on its inliers, then take the inliers of the refit
+    x = _dlt(p, points, best & (best_count >= 2))
+    inl, _ = _agreement(p, points, found, x, tau)
+    inl &= (inl.sum(0) >= 2)[None]
+    x[inl.sum(0) < 2] = np.nan
+    return x, inl
+
+
+def _agreement(p, points, found, x, tau):
+    """(inlier [K, N], mean inlier error [N]) of points [N, 3] against the observations."""
+    proj, depth = _project(p, np.nan_to_num(x))
+    d = np.linalg.norm(proj - points, axis=-1)
+    ok = found[:, None] & (depth > 0) & np.isfinite(d) & np.isfinite(x[:, 0])[None]
+    inl = ok & (d <= tau)
+    err = np.where(inl, d, 0.0).sum(0) / np.maximum(inl.sum(0), 1)
+    return inl, err
+
+
+class ImageLandmarkTerm:
+    """The fit's 2D landmark term: mean over the kept observations of the squared pixel
+    distance between the template's landmark (projected by the view's camera) and MediaPipe's,
+    over the target's median interocular distance squared (so it does not depend on the image
+    size or the units). ``cameras`` in the frame of the vertices the term is called with."""
+
+    def __init__(self, template, cameras, views: ViewLandmarks, device=None):
+        ids = np.asarray(template.landmarks.ids)
+        rows = np.flatnonzero(ids < views.points.shape[1])
+        vid, wts = template.landmarks.vertex_weights(template.faces)
+        used = views.used[:, ids[rows]]  # [K, L]
+        keep = used.any(0)
+        rows = rows[keep]
+        self.rows = rows
+        self.ids = ids[rows]
+        self.vertex_ids = torch.as_tensor(vid[rows], device=device)
+        self.weights = torch.as_tensor(wts[rows], dtype=torch.float32, device=device)
+        self.target = torch.as_tensor(np.nan_to_num(views.points[:, self.ids]),
+                                      dtype=torch.float32, device=device)
+        self.mask = torch.as_tensor(used[:, keep], dtype=torch.float32, device=device)
+        self.cameras = cameras
+        self.size = views.size
+        self.scale = views.scale
+
+    def __len__(self) -> int:
+        return int(self.mask.sum())
+
+    def pixels(self, vertices: torch.Tensor) -> torch.Tensor:
+        """[K, L, 2] the template's landmarks on ``vertices`` [V, 3] in each view."""
+        pos = (vertices[self.vertex_ids] * self.weights[..., None].to(vertices.dtype)).sum(1)
+        return self.cameras.project(pos.float(), *self.size)
+
+    def __call__(self, vertices: torch.Tensor) -> torch.Tensor:
+        d2 = (self.pixels(vertices) - self.target).square().sum(-1)
+        return (d2 * self.mask).sum() / self.mask.sum().clamp_min(1.0) / (self.scale ** 2)
+
+
+def reprojection_error(template, vertices: np.ndarray, cameras, views: ViewLandmarks,
+                       names: list[str] | None = None) -> dict:
+    """The template's landmarks on ``vertices`` (projected by ``cameras``, the vertices'
+    frame) against the kept detections: per view and overall, pixels of the fit's grid and
+    the fraction of the interocular distance (the view's own, and overall the target's
+    median)."""
+    term = ImageLandmarkTerm(template, cameras, views)
+    with torch.no_grad():
+        px = term.pixels(torch.as_tensor(np.asarray(vertices), dtype=torch.float32)).numpy()
+    d = np.linalg.norm(px - term.target.numpy(), axis=-1)
+    used = term.mask.numpy() > 0
+    per_view = []
+    for k in range(len(d)):
+        entry = {"view": names[k] if names else k, "face_found": bool(views.found[k]),
+                 "confidence": round(float(views.confidence[k]), 4)}
+        if views.found[k]:
+            entry["interocular_px"] = round(float(views.interocular[k]), 3)
+            entry["landmarks"] = int(used[k].sum())
+            if used[k].any():
+                med = float(np.median(d[k, used[k]]))
+                entry["error_px_median"] = round(med, 3)
+                entry["error_median"] = round(med / float(views.interocular[k]), 4)
+        per_view.append(entry)
+    out = {"views_with_face": int(views.found.sum()), "views": per_view,
+           "resolution": list(views.size), "observations": int(used.sum())}
+    if used.any():
+        all_d = d[used]
+        out.update({"error_px_median": round(float(np.median(all_d)), 3),
+                    "error_px_p90": round(float(np.percentile(all_d, 90)), 3),
+                    "interocular_px": round(views.scale, 3),
+                    "error_median": round(float(np.median(all_d)) / views.scale, 4),
+                    "error_p90": round(float(np.percentile(all_d, 90)) / views.scale, 4)})
+    return out
