@@ -1378,13 +1378,15 @@ def _mask_placement(template, ref: ReferenceViews, target: dict) -> Similarity:
     return Similarity(scale, rot0, center - scale * rot0 @ t_center)
 
 
-def align_to_images(template, target: dict, steps: int = 150, progress: bool = True
-                    ) -> tuple[Similarity, dict]:
+def align_to_images(template, target: dict, steps: int = 150, progress: bool = True,
+                    views_per_step: int = 4, seed: int = 0) -> tuple[Similarity, dict]:
     """Place the template in the cameras' world: the similarity template -> world that makes
     its silhouettes match the masks (see the module notes). With ``target["landmarks"]`` (a
     ``hew.image_landmarks.ViewLandmarks``) the start is the landmark placement, and the
     refinement keeps the landmarks on the detected ones; where fewer than 2 views have a face
-    it warns and starts from the masks and up/front. Returns ``(transform, info)``."""
+    it warns and starts from the masks and up/front. Each refinement step renders
+    ``views_per_step`` views (a seeded random choice; the landmark term sees all of them).
+    Returns ``(transform, info)``."""
     import warnings
 
     from hew.image_landmarks import ImageLandmarkTerm
@@ -1430,12 +1432,15 @@ def align_to_images(template, target: dict, steps: int = 150, progress: bool = T
                             {"params": [trans], "lr": 0.01 * size}])
     bar = _progress(steps, progress, "align")
     loss_value = lmk_value = math.nan
+    gen = torch.Generator().manual_seed(seed)
+    batch = min(max(int(views_per_step), 1), len(ref))
     for _ in range(steps):
         opt.zero_grad()
         rot = _rotation_from_axis_angle(aa) @ base
         v = (torch.exp(log_s) * verts0 @ rot.T + trans).to(dev)
-        out = L.render_geometry(v, faces, cams, (h, w), wings=wings)
-        loss = L.silhouette_loss(out["mask"], ref.mask)
+        index = torch.randperm(len(ref), generator=gen)[:batch].to(dev)
+        out = L.render_geometry(v, faces, cams[index], (h, w), wings=wings)
+        loss = L.silhouette_loss(out["mask"], ref.mask[index])
         loss_value = float(loss.detach())
         if term is not None:
             lmk = ALIGN_LANDMARK_WEIGHT * term(v)
@@ -1485,7 +1490,7 @@ def detect_image_target_landmarks(target: dict) -> tuple[object | None, dict]:
 
 
 def fit_images(template, directory: str | Path, config: FitConfig | None = None, *,
-               progress: bool = True) -> FitResult:
+               progress: bool = True, align_steps: int = 150) -> FitResult:
     """Fit ``template`` to posed images with masks (README.md, "Fitting from images"). The
     result's ``alignment`` maps the cameras' world into the template frame. With images in the
     views and ``config.detect_landmarks``, MediaPipe's landmarks place the head and pull the
@@ -1501,7 +1506,8 @@ def fit_images(template, directory: str | Path, config: FitConfig | None = None,
     if cfg.detect_landmarks and template.landmarks is not None:
         lm, detection = detect_image_target_landmarks(target)
     target["landmarks"] = lm
-    template_to_world, info = align_to_images(template, target, progress=progress)
+    template_to_world, info = align_to_images(template, target, align_steps, progress,
+                                              cfg.views_per_step, cfg.seed)
     if detection is not None:
         info["landmark_detection"] = detection
     world_to_template = template_to_world.inverse()
