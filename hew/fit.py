@@ -1480,7 +1480,9 @@ def detect_image_target_landmarks(target: dict) -> tuple[object | None, dict]:
                       "from images')", stacklevel=2)
         return None, {"found": False, "reason": "no images"}
     try:
-        lm = detect_view_landmarks(target["images"], target["views"].resolution)
+        ref = target["views"]
+        lm = detect_view_landmarks(target["images"], ref.resolution,
+                                   ref.mask[..., 0].cpu().numpy())
     except LM.LandmarksUnavailable as exc:
         warnings.warn(f"{exc}. Placing the head from the masks and up/front instead",
                       stacklevel=2)

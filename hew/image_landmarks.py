@@ -76,10 +76,34 @@ class ViewLandmarks:
         return np.repeat(self.found[:, None], self.points.shape[1], axis=1)
 
 
-def detect_view_landmarks(images: list[np.ndarray | None], size: tuple[int, int]
-                          ) -> ViewLandmarks:
+def _crops(mask: np.ndarray, shape: tuple[int, int]) -> list[tuple[int, int, int, int]]:
+    """Image regions (x0, y0, x1, y1) to look for a face in when the whole image shows none:
+    the subject framed (a square around the mask's extent) and its top (squares of the mask's
+    width and of 0.6 of it at its top: a bust or a body seen whole leaves the face small). ``mask``
+    [h, w] on any grid; regions in the image's pixels ``shape`` (H, W), images upright."""
+    ys, xs = np.nonzero(mask > 0.5)
+    if len(xs) == 0:
+        return []
+    sy, sx = shape[0] / mask.shape[0], shape[1] / mask.shape[1]
+    x0, x1, y0, y1 = xs.min() * sx, (xs.max() + 1) * sx, ys.min() * sy, (ys.max() + 1) * sy
+    out = []
+    wide = x1 - x0
+    for side, cy in ((1.1 * max(wide, y1 - y0), 0.5 * (y0 + y1)),
+                     (1.1 * wide, y0 + 0.5 * wide), (0.6 * wide, y0 + 0.3 * wide)):
+        cx = 0.5 * (x0 + x1)
+        box = (int(max(0, cx - side / 2)), int(max(0, cy - side / 2)),
+               int(min(shape[1], cx + side / 2)), int(min(shape[0], cy + side / 2)))
+        if box[2] - box[0] >= 16 and box[3] - box[1] >= 16 and box not in out:
+            out.append(box)
+    return out
+
+
+def detect_view_landmarks(images: list[np.ndarray | None], size: tuple[int, int],
+                          masks: np.ndarray | None = None) -> ViewLandmarks:
     """Detect the face's 478 landmarks in each image [H, W, 3] (None: a view without an image)
-    and scale them from the image's pixels to the fit's grid ``size`` (H', W')."""
+    and scale them from the image's pixels to the fit's grid ``size`` (H', W'). With ``masks``
+    [K, h, w] (any grid), a view whose whole image shows no face is tried again on crops of
+    the subject (:func:`_crops`)."""
     from hew import landmarks as LM
 
     k = len(images)
@@ -92,11 +116,18 @@ def detect_view_landmarks(images: list[np.ndarray | None], size: tuple[int, int]
             continue
         h, w = image.shape[:2]
         conf[i] = LM.face_confidence(image)
-        det = LM.detect_image(image)
+        det, offset = LM.detect_image(image), (0, 0)
+        boxes = [] if det is not None or masks is None else _crops(masks[i], (h, w))
+        for x0, y0, x1, y1 in boxes:
+            det = LM.detect_image(np.ascontiguousarray(image[y0:y1, x0:x1]))
+            if det is not None:
+                offset = (x0, y0)
+                conf[i] = det.confidence
+                break
         if det is None:
             continue
         # continuous pixel coordinates scale exactly with the grid (pixel edges at integers)
-        points[i] = det.points * [size[1] / w, size[0] / h]
+        points[i] = (det.points + offset) * [size[1] / w, size[0] / h]
         found[i] = True
         io[i] = float(np.linalg.norm(points[i, LM.LEFT_PUPIL] - points[i, LM.RIGHT_PUPIL]))
     return ViewLandmarks(points, found, conf, io, size)
