@@ -6,9 +6,9 @@ landmarks detected in each view's image, triangulated across the calibrated view
   ``MIN_CONFIDENCE`` rejected), points scaled to the fit's image grid.
 - :func:`triangulate_landmarks`: per landmark, the linear (DLT) triangulation over the views
   that saw it, robust to bad views: every pair of views proposes a point, the one that most
-  views reproject within a threshold wins and is refitted on those views; then views whose
-  observations mostly disagree (a face "found" on the back of a head, a mirrored detection)
-  are dropped as a whole and the rest triangulated again.
+  views reproject within a threshold wins and is refitted on those views; views whose
+  observations mostly disagree with the best pair of views (a face "found" on the back of a
+  head, a mirrored detection) are dropped as a whole first.
 - :class:`ImageLandmarkTerm`: the fit's 2D landmark term, the template's landmarks projected
   by each view's camera against the observations the triangulation kept (hidden landmarks,
   which MediaPipe places on the silhouette, disagree across views and are left out).
@@ -43,8 +43,9 @@ DEFAULT_IMAGE_LANDMARK_WEIGHT = 1.0
 # of the target's median interocular distance (MediaPipe's own scatter across views is a few
 # per cent; hidden landmarks it puts on the silhouette land tens of per cent away).
 INLIER_FRACTION = 0.08
-# A view whose observations mostly disagree with the others' is dropped as a whole.
-MIN_VIEW_AGREEMENT = 0.5
+# A view that agrees with the best pair of views on fewer landmarks than this is dropped as a
+# whole (a view at 60 degrees still sees about half of them where the others do).
+MIN_VIEW_AGREEMENT = 0.3
 
 
 @dataclass
@@ -177,19 +178,35 @@ def triangulate_landmarks(cameras, views: ViewLandmarks, threshold: float | None
     h, w = views.size
     p = pixel_matrices(cameras, h, w)
     tau = INLIER_FRACTION * views.scale if threshold is None else threshold
-    found = views.found.copy()
     n = views.points.shape[1]
-    for _ in range(3):
-        x, inlier = _ransac_pairs(p, views.points, found, tau)
-        agree = np.array([inlier[k].mean() if found[k] else 0.0 for k in range(len(found))])
-        bad = found & (agree < MIN_VIEW_AGREEMENT)
-        if not bad.any() or found.sum() - bad.sum() < 2:
-            break
-        found = found & ~bad
+    found = _consensus_views(p, views.points, views.found, tau)
     if found.sum() < 2:
         x, inlier = np.full((n, 3), np.nan), np.zeros((len(found), n), dtype=bool)
+    else:
+        x, inlier = _ransac_pairs(p, views.points, found, tau)
     views.inlier = inlier
     return x, inlier
+
+
+def _consensus_views(p: np.ndarray, points: np.ndarray, found: np.ndarray, tau: float
+                     ) -> np.ndarray:
+    """[K] bool: the views that agree with the best pair of views, the pair whose
+    triangulation of every landmark the most observations reproject onto. Views that agree on
+    fewer than ``MIN_VIEW_AGREEMENT`` of the landmarks are dropped as a whole: a face "found"
+    on the back or the side of a head agrees on almost none, and several such views can
+    agree with each other on a few landmarks, enough to outvote per landmark."""
+    idx = np.flatnonzero(found)
+    best_score, best = -1, None
+    for a, b in itertools.combinations(idx.tolist(), 2):
+        use = np.zeros(points.shape[:2], dtype=bool)
+        use[[a, b]] = True
+        inl, _ = _agreement(p, points, found, _dlt(p, points, use), tau)
+        score = int(inl.sum())
+        if score > best_score:
+            best_score, best = score, inl
+    if best is None:
+        return found.copy()
+    return found & (best.mean(1) >= MIN_VIEW_AGREEMENT)
 
 
 def _ransac_pairs(p: np.ndarray, points: np.ndarray, found: np.ndarray, tau: float

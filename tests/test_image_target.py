@@ -226,32 +226,64 @@ def test_triangulation_recovers_landmarks_despite_a_bad_view(rng):
 
 
 def test_upside_down_head_at_a_random_placement_is_placed_right_side_up(tmp_path, rng):
-    """The built-in head turned upside down (and yawed, tilted, moved, scaled to centimetres)
-    in the cameras' world, its 8 views' images carrying no up/front: the landmark placement
-    and the refinement that fit_images runs come out within 5 degrees, and the aligned
-    template's reprojection error is small."""
+    """The built-in head turned upside down (and turned, moved, scaled to centimetres) in the
+    cameras' world, its 8 views' images and no up/front: fit_images (what ``hew fit
+    --target-images`` runs; a short alignment and fit) places it within 5 degrees, and its
+    metrics hold the landmark reprojection per view."""
     from hew.synthetic_target import write_image_target
     from hew.templates import get_template
 
     template = get_template("makehuman")
     flip = np.diag([1.0, -1.0, -1.0])  # upside down
-    tilt = _random_rotation(rng)
-    yaw = np.linalg.svd(np.eye(3) + 0.2 * (tilt - tilt.T))[0]  # some rotation
-    rot = yaw @ flip if np.linalg.det(yaw) > 0 else -yaw @ flip
+    rot = _random_rotation(rng)
+    rot = rot if _angle(rot @ flip, np.eye(3)) > 120 else rot @ flip
+    rot = rot if _angle(rot, np.eye(3)) > 120 else flip
     truth = fit.Similarity(100.0 * rng.uniform(0.7, 1.3), rot, rng.normal(size=3) * 50)
     cams = fit.head_cameras(template.vertices, 8, int(rng.integers(1 << 16)), (-10.0, 25.0),
                             (-120.0, 120.0))
     write_image_target(tmp_path, template.vertices, template.faces, cams, 256, to_world=truth,
                        normals=False)
     assert "up" not in json.loads((tmp_path / "cameras.json").read_text())
-    target = fit.load_image_target(tmp_path, resolution=48)
-    lm, info = fit.detect_image_target_landmarks(target)
-    assert info["views_with_face"] >= 2, info
-    target["landmarks"] = lm
-    got, align = fit.align_to_images(template, target, steps=10, progress=False)
-    assert align["method"] == "landmarks+silhouettes"
+    cfg = fit.FitConfig(steps=2, resolution=48, views_per_step=2)
+    result = fit.fit_images(template, tmp_path, cfg, progress=False, align_steps=10)
+    got = result.alignment.inverse()  # template -> world
+    assert result.alignment_info["method"] == "landmarks+silhouettes"
     assert _angle(got.rotation, truth.rotation) < 5.0
     assert got.scale == pytest.approx(truth.scale, rel=0.05)
-    views = fit._views_in_frame(target["views"], got.inverse())
-    rep = IL.reprojection_error(template, template.vertices, views.cameras, lm)
-    assert rep["error_median"] < 0.1, rep
+    rep = result.metrics["landmark_reprojection"]
+    assert len(rep["views"]) == 8 and rep["views_with_face"] >= 2
+    assert rep["error_median"] < 0.1 and rep["template_error_median"] < 0.1, rep
+
+
+def test_views_without_images_fall_back_to_the_masks_with_a_warning(tmp_path, rng):
+    _sphere_target(tmp_path, rng, "opengl", size=16)
+    target = fit.load_image_target(tmp_path, resolution=16)
+    with pytest.warns(UserWarning, match="names no 'image' per view"):
+        lm, info = fit.detect_image_target_landmarks(target)
+    assert lm is None and info["found"] is False
+
+
+def test_a_face_small_in_the_frame_is_found_on_a_crop_of_the_subject(rng):
+    """The built-in head far from the camera (a bust or a body seen whole leaves the face as
+    small): MediaPipe finds no face in the whole image, and finds it on the subject's crop;
+    the points come back in the whole image's pixels, on the head's projected landmarks."""
+    from hew import landmarks as LM
+    from hew import render
+    from hew.templates import get_template
+
+    t = get_template("makehuman")
+    c = 0.5 * (t.vertices.min(0) + t.vertices.max(0))
+    cams = orbit_cameras([float(rng.uniform(-15, 15))], float(rng.uniform(-5, 10)),
+                         float(rng.uniform(2.5, 3.5)), 30.0, c.astype(np.float32), near=0.1,
+                         far=10.0)
+    img, rast = LM.render_shaded(t.vertices, t.faces, cams, 256)
+    mask = render.coverage(rast)[..., 0].numpy()
+    whole = IL.detect_view_landmarks(list(img), (256, 256))
+    assert not whole.found[0]  # the case this test is about
+    got = IL.detect_view_landmarks(list(img), (256, 256), mask[:, ::2, ::2])
+    assert got.found[0]
+    ids, pixels, visible = LM.projected_landmarks(t, t.vertices, cams, rast)
+    sel = visible[0] & (ids < 468)
+    d = np.linalg.norm(got.points[0, ids[sel]] - pixels[0, sel], axis=1)
+    # (a crop's offset lost would put them tens of pixels away; the face is 8 px wide here)
+    assert np.median(d) < 0.25 * got.interocular[0], (np.median(d), got.interocular[0])
