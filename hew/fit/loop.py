@@ -58,6 +58,7 @@ from hew.fit.align import (
     check_target_mesh,
     detect_target_landmarks,
 )
+from hew.fit.image_landmarks import DEFAULT_IMAGE_LANDMARK_WEIGHT
 from hew.run.outputs import (
     format_terms,
     progress_bar,
@@ -180,7 +181,11 @@ class FitConfig:
     rest, the closed lips and the mouth cavity behind them, stay on their side; 0 turns it off).
     symmetrize: project J, W and centroids onto their mirror-symmetric part every step.
     detect_landmarks: a mesh target without given landmarks gets MediaPipe's
-    (``hew.landmarks.detect_mesh``) for the alignment and L_lmk.
+    (``hew.landmarks.detect_mesh``) for the alignment and L_lmk; an image target's images are
+    detected (``hew.fit.image_landmarks``) for the placement and the 2D landmark term, weighted by
+    landmark_2d (mean squared pixel distance over the target's interocular distance squared).
+    The depth weight multiplies the mean squared depth error over the template's
+    bounding-box diagonal squared, so it does not depend on the units.
     """
 
     mode: str = "jw"
@@ -210,6 +215,7 @@ class FitConfig:
     seed: int = 0
     device: str | None = None
     detect_landmarks: bool = True
+    landmark_2d: float = DEFAULT_IMAGE_LANDMARK_WEIGHT
 
     def __post_init__(self):
         from hew.geometry.deform import MODES
@@ -224,7 +230,8 @@ class FitConfig:
             if int(getattr(self, name)) <= 0:
                 raise FitError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "silhouette", "normal",
-                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration"):
+                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration",
+                     "landmark_2d"):
             if name == "landmark" and self.landmark is None:
                 continue
             value = float(getattr(self, name))
@@ -256,6 +263,7 @@ class FitResult:
     alignment_info: dict = field(default_factory=dict)
     seconds: float = 0.0
     reference: ReferenceViews | None = None
+    metrics: dict = field(default_factory=dict)  # merged into metrics.json (image targets)
 
 
 def fit_views(
@@ -269,6 +277,7 @@ def fit_views(
     model=None,
     gradient_hook: Callable[[int, dict], None] | None = None,
     extra_loss: Callable[[int, dict, object], torch.Tensor] | None = None,
+    vertex_loss: Callable[[int, torch.Tensor], torch.Tensor] | None = None,
     progress: bool = True,
 ) -> FitResult:
     """Deform ``template`` (a ``HeadTemplate``) to match ``reference`` views (template frame).
@@ -279,7 +288,8 @@ def fit_views(
     term. gradient_hook(step, parameters) runs after backward and before the optimiser step
     (the ablation adds noise there). extra_loss(step, rendered, cameras) adds a term computed
     from this step's render (``hew.objectives.render_geometry``'s dict; ``bench/ablation.py`` adds
-    SDS-like image-space noise through it). Returns a FitResult."""
+    SDS-like image-space noise through it). vertex_loss(step, vertices) adds a term of this
+    step's vertices (an image target's 2D landmarks). Returns a FitResult."""
     from hew.geometry.deform import DeformationState
     from hew.geometry.model import DeformModel
     from hew.render.ops import edge_wings
@@ -308,7 +318,9 @@ def fit_views(
 
     faces = torch.as_tensor(template.faces, dtype=torch.int32, device=dev)
     wings = edge_wings(faces)
-    weights = {"silhouette": cfg.silhouette, "normal": cfg.normal, "depth": cfg.depth}
+    # depth errors in the template's units: over its size squared, as symmetry and chamfer
+    weights = {"silhouette": cfg.silhouette, "normal": cfg.normal,
+               "depth": cfg.depth / (diag * diag)}
     need_depth = cfg.depth > 0 and reference.depth is not None
     lmk = None
     landmark_weight = cfg.landmark_weight(target_landmarks is not None)
@@ -380,6 +392,8 @@ def fit_views(
             terms["penetration"] = cfg.penetration * penetration(verts, step)
         if extra_loss is not None:
             terms["extra"] = extra_loss(step, out, cams)
+        if vertex_loss is not None:
+            terms["landmark_2d"] = vertex_loss(step, verts)
         loss = sum(terms.values())
         if not torch.isfinite(loss):
             raise FitError(f"the loss became non-finite at step {step} ({_fmt(terms)}); lower "

@@ -192,6 +192,7 @@ def _write_fit_files(result: FitResult, template, out: Path, config, target, tru
     t0 = time.perf_counter()
     m = fit_metrics(template, result.vertices, target=target, reference=result.reference,
                     true_landmarks=true_landmarks, alignment=result.alignment)
+    m.update(result.metrics)
     m["final_losses"] = result.history[-1] if result.history else {}
     m["alignment"] = {"target_to_template": None if result.alignment is None
                       else result.alignment.to_json(), **result.alignment_info}
