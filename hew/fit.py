@@ -882,7 +882,33 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
     return ({"ids": found.ids[keep], "positions": found.positions[keep]},
             {"found": True, "landmarks": int(keep.sum()), "views": found.views,
              "views_tried": found.views_tried, "confidence": round(found.confidence, 4),
+             "front": found.front.tolist(), "up": found.up.tolist(),
              "seconds": round(time.perf_counter() - start, 3)})
+
+
+def align_target_mesh(template, target_vertices: np.ndarray, target_faces: np.ndarray,
+                      config: FitConfig | None = None, *, target_landmarks: dict | None = None,
+                      align: bool = True):
+    """The first stage of :func:`fit_mesh`: the target's landmarks (given, or detected with
+    ``config.detect_landmarks``) and the similarity mapping the target [V, 3] / [F, 3] into the
+    template's frame. Returns ``(alignment, info, rows, target_positions, detection)``: rows
+    into ``template.landmarks`` and the paired target landmarks [L, 3] (target frame; both
+    None without landmarks), and the detection's info (None when nothing was detected)."""
+    cfg = config or FitConfig()
+    tv, tf = check_target_mesh(target_vertices, target_faces)
+    detection = None
+    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
+        target_landmarks, detection = detect_target_landmarks(tv, tf)
+    rows, lm_target = _landmark_pairs(template, target_landmarks)
+    alignment, info = Similarity(), {"method": "none"}
+    if align:
+        lm_template = None if rows is None else template.landmark_positions()[rows]
+        alignment, info = align_similarity(template.vertices, template.faces, tv, tf,
+                                           template_landmarks=lm_template,
+                                           target_landmarks=lm_target, rng=cfg.seed)
+    if detection is not None:
+        info["landmark_detection"] = detection
+    return alignment, info, rows, lm_target, detection
 
 
 def fit_mesh(
@@ -906,18 +932,8 @@ def fit_mesh(
     ``alignment`` maps the target into the template frame, where the avatar lives."""
     cfg = config or FitConfig()
     tv, tf = check_target_mesh(target_vertices, target_faces)
-    detection = None
-    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
-        target_landmarks, detection = detect_target_landmarks(tv, tf)
-    rows, lm_target = _landmark_pairs(template, target_landmarks)
-    alignment, info = Similarity(), {"method": "none"}
-    if align:
-        lm_template = None if rows is None else template.landmark_positions()[rows]
-        alignment, info = align_similarity(template.vertices, template.faces, tv, tf,
-                                           template_landmarks=lm_template,
-                                           target_landmarks=lm_target, rng=cfg.seed)
-    if detection is not None:
-        info["landmark_detection"] = detection
+    alignment, info, rows, lm_target, detection = align_target_mesh(
+        template, tv, tf, cfg, target_landmarks=target_landmarks, align=align)
     aligned = alignment.apply(tv)
     lm_aligned = None if lm_target is None else alignment.apply(lm_target)
     if detection is not None and lm_aligned is not None:
