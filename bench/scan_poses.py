@@ -74,13 +74,17 @@ def angle(a: np.ndarray, b: np.ndarray) -> float:
     return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
-def align_once(template, v, f, cfg) -> tuple[fit.Similarity, dict, float]:
+def align_once(template, v, f, cfg) -> tuple[fit.Similarity, dict, float, dict | None]:
+    """The alignment, its info, its seconds and the landmarks it used ({"ids", "positions"})."""
     start = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        alignment, info, _, _, _ = fit.align_target_mesh(template, v, f, cfg)
+        alignment, info, rows, positions, _ = fit.align_target_mesh(template, v, f, cfg)
     info["warnings"] = [str(w.message) for w in caught]
-    return alignment, info, time.perf_counter() - start
+    used = None
+    if rows is not None:
+        used = {"ids": template.landmarks.ids[rows], "positions": positions}
+    return alignment, info, time.perf_counter() - start, used
 
 
 def main() -> int:
@@ -89,9 +93,14 @@ def main() -> int:
     p.add_argument("--poses", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fit", default="", help="pose indices to fit in full, e.g. 0,1")
+    p.add_argument("--fit-only", action="store_true", help="skip the poses not fitted")
     p.add_argument("--steps", type=int, default=None, help="fit steps (hew fit's 300)")
     p.add_argument("--json", help="write the per-pose rows here (updated after each pose)")
+    p.add_argument("--table", action="store_true", help="print --json's table and stop")
     args = p.parse_args()
+    if args.table:
+        print_table(json.loads(Path(args.json).read_text()))
+        return 0
     import trimesh
 
     template = get_template("makehuman")
@@ -101,25 +110,45 @@ def main() -> int:
         cfg = fit.FitConfig(steps=args.steps)
     fit_at = {int(i) for i in args.fit.split(",") if i.strip()}
     rows = []
+    if args.json and Path(args.json).is_file():  # resume: keep the rows already measured
+        rows = json.loads(Path(args.json).read_text())
+    done = {(r["mesh"], r["pose"]) for r in rows}
+    meshes = {}
     for path in args.meshes:
         name = Path(path).stem
         mesh = trimesh.load(path, process=False, force="mesh")
         v0, f = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
-        diagonal = float(np.linalg.norm(np.ptp(v0, axis=0)))
-        a0, info0, sec0 = align_once(template, v0, f, cfg)
-        det0 = info0.get("landmark_detection", {})
-        if not det0.get("found"):
+        ref = next((r for r in rows if r["mesh"] == name and r["pose"] == "reference"), None)
+        if ref is None:
+            a0, info0, sec0, lm0 = align_once(template, v0, f, cfg)
+            det0 = info0.get("landmark_detection", {})
+            ref = {"mesh": name, "pose": "reference", "found": bool(det0.get("found")),
+                   "method": info0["method"], "seconds": sec0,
+                   "detect_seconds": det0.get("seconds"),
+                   "detector_runs": det0.get("views_tried"), "front": det0.get("front"),
+                   "alignment": a0.to_json(),
+                   "landmarks": None if lm0 is None else {
+                       "ids": lm0["ids"].tolist(), "positions": lm0["positions"].tolist()}}
+            rows.append(ref)
+            print(f"{name}: reference {info0['method']}, {sec0:.1f} s (detection "
+                  f"{det0.get('seconds')} s, {det0.get('views_tried')} detector runs)",
+                  flush=True)
+        if not ref["found"]:
             print(f"{name}: no face found at the reference pose; skipped")
-            rows.append({"mesh": name, "pose": "reference", "found": False})
             continue
-        front0 = np.asarray(det0["front"])
-        # the mesh's own landmarks at the reference pose (the landmark error's reference)
-        lm0 = fit.detect_target_landmarks(v0, f)[0] if fit_at else None
-        print(f"{name}: reference {info0['method']}, {sec0:.1f} s "
-              f"(detection {det0['seconds']:.1f} s, {det0['views_tried']} detector runs)")
-        for i, pose in enumerate(random_poses(args.poses, diagonal, args.seed)):
+        a = ref["alignment"]
+        meshes[name] = (v0, f, fit.Similarity(a["scale"], a["rotation"], a["translation"]),
+                        np.asarray(ref["front"]), ref["landmarks"],
+                        random_poses(args.poses, float(np.linalg.norm(np.ptp(v0, axis=0))),
+                                     args.seed))
+    # pose by pose over the meshes, so that a run cut short covers every mesh alike
+    for i in range(args.poses):
+        for name, (v0, f, a0, front0, lm0, poses) in meshes.items():
+            pose = poses[i]
+            if (name, i) in done or (args.fit_only and i not in fit_at):
+                continue
             v = pose.apply(v0)
-            a, info, sec = align_once(template, v, f, cfg)
+            a, info, sec, _ = align_once(template, v, f, cfg)
             det = info.get("landmark_detection", {})
             expected = a0.compose(pose.inverse())
             front = pose.apply_directions(front0[None])[0]
@@ -167,14 +196,49 @@ def main() -> int:
                   flush=True)
             if args.json:
                 Path(args.json).write_text(json.dumps(rows, indent=1, default=str))
+    print_table(rows)
+    return 0
+
+
+def face_check_text(check: dict) -> str:
+    if not check.get("face_found"):
+        return "not found"
+    return f"found, {100 * check['error']:.1f} % of the interocular distance"
+
+
+def print_table(rows: list[dict]) -> None:
+    """The per-mesh summary as a Markdown table. "face on the face": the face found and the
+    recovered similarity within 10 degrees of the reference pose's (whose own face_deg, the
+    template's front against the detected face's, is given apart)."""
+    ref = {r["mesh"]: r for r in rows if r.get("pose") == "reference"}
     done = [r for r in rows if r.get("pose") != "reference"]
+    print("| mesh | poses | face found | face on the face | rotation error median / max | "
+          "scale error max | shift / head height max | reference face_deg | detection s median |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for name in dict.fromkeys(r["mesh"] for r in done):
         rs = [r for r in done if r["mesh"] == name]
-        ok = sum(r["face_deg"] <= 10.0 for r in rs)
-        print(f"{name}: face on the face {ok}/{len(rs)}, rot median "
-              f"{np.median([r['rot_deg'] for r in rs]):.2f} max {max(r['rot_deg'] for r in rs):.2f}"
-              f" deg, detection {np.median([r['detect_seconds'] or 0 for r in rs]):.1f} s median")
-    return 0
+        rot = [r["rot_deg"] for r in rs]
+        ok = sum(r["found"] and r["rot_deg"] <= 10.0 for r in rs)
+        print(f"| {name} | {len(rs)} | {sum(r['found'] for r in rs)} | {ok} | "
+              f"{np.median(rot):.2f}° / {max(rot):.2f}° | {max(r['scale_err'] for r in rs):.4f} | "
+              f"{max(r['shift'] for r in rs):.4f} | "
+              f"{min(r['face_deg'] for r in rs):.1f}-{max(r['face_deg'] for r in rs):.1f}° | "
+              f"{np.median([r['detect_seconds'] or 0 for r in rs]):.1f} "
+              f"(reference {ref.get(name, {}).get('detect_seconds')}) |")
+    fits = [r for r in done if "chamfer_rel" in r]
+    if fits:
+        print("\n| mesh | pose | chamfer / head height (template) | landmark error (template) | "
+              "self-intersection | silhouette IoU | face check | fit wall s (detection s) |")
+        print("| --- | ---: | ---: | ---: | ---: | ---: | --- | ---: |")
+        for r in fits:
+            fc = r.get("face_check") or {}
+            print(f"| {r['mesh']} | {r['pose']} | {100 * r['chamfer_rel']:.3f} % "
+                  f"({100 * r['chamfer_template_rel']:.3f} %) | "
+                  f"{100 * r['landmark_error_rel']:.2f} % "
+                  f"({100 * r['landmark_error_template_rel']:.2f} %) | "
+                  f"{100 * r['self_intersection']:.2f} % | {r['silhouette_iou']:.3f} | "
+                  f"{face_check_text(fc)} | {r['fit_wall_seconds']:.0f} "
+                  f"({r['fit_detect_seconds']}) |")
 
 
 if __name__ == "__main__":
