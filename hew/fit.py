@@ -911,6 +911,23 @@ def align_target_mesh(template, target_vertices: np.ndarray, target_faces: np.nd
     return alignment, info, rows, lm_target, detection
 
 
+def detected_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """Which detected target landmarks L_lmk pulls towards: ``rows`` [L] into
+    ``template.landmarks`` and the target's landmarks [L, 3] in the template's frame ->
+    the subset kept. Left out: the eye and inner-lip contours (``OPENING_CONTOURS``: a
+    detection lifts them into the socket or mouth behind the rim, the table has them on the
+    rim), and the pairs the alignment disagrees with (beyond 3x the median distance: a
+    detection can misplace a few, and the template's and the target's faces differ)."""
+    from hew.landmarks import OPENING_CONTOURS
+
+    ids = template.landmarks.ids[rows]
+    keep = ~np.isin(ids, list(OPENING_CONTOURS))
+    r = np.linalg.norm(aligned - template.landmark_positions()[rows], axis=1)
+    keep &= r <= 3.0 * np.median(r[keep])
+    return rows[keep], aligned[keep]
+
+
 def fit_mesh(
     template,
     target_vertices: np.ndarray,
@@ -937,11 +954,7 @@ def fit_mesh(
     aligned = alignment.apply(tv)
     lm_aligned = None if lm_target is None else alignment.apply(lm_target)
     if detection is not None and lm_aligned is not None:
-        # L_lmk pulls towards the landmarks the aligned pairs agree on (a detection can
-        # misplace a few, and the template's and the target's faces differ)
-        r = np.linalg.norm(lm_aligned - template.landmark_positions()[rows], axis=1)
-        keep = r <= 3.0 * np.median(r)
-        rows, lm_aligned = rows[keep], lm_aligned[keep]
+        rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned)
     dev = torch_device(cfg.device)
     cams = head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, cfg.seed,
                         cfg.elevation_range, cfg.azimuth_range, cfg.fov, device=dev)

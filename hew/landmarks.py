@@ -70,6 +70,14 @@ RIGHT_EYE_CONTOUR = (33, 7, 163, 144, 145, 153, 154, 155, 133, 246, 161, 160, 15
                      173)  # fmt: skip
 LEFT_EYE_CONTOUR = (263, 249, 390, 373, 374, 380, 381, 382, 362, 466, 388, 387, 386, 385, 384,
                     398)  # fmt: skip
+INNER_LIP_CONTOUR = (78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308, 95, 88, 178, 87, 14, 317,
+                     402, 318, 324)  # fmt: skip
+# Landmarks on the rims of the eye and mouth openings. A detection lifts them onto whatever the
+# ray through the 2D point hits (the lid, or the socket or mouth behind the rim), whereas the
+# built-in table has them snapped onto the rims (tools/make_makehuman_landmarks.py): on the
+# demo character the detected eye contours lie 2.2 % of the head height from the table's (in
+# front of and below them), the inner lips 5.4 % (behind them).
+OPENING_CONTOURS = frozenset(RIGHT_EYE_CONTOUR + LEFT_EYE_CONTOUR + INNER_LIP_CONTOUR)
 
 
 class LandmarkError(ValueError):

@@ -417,3 +417,35 @@ def test_short_demo_fit_keeps_the_closed_lips_apart(rng):
             assert mask[mouth].sum() > 0.8 * mask.sum()  # the case this test is about
     assert ratios["off"] > 0.005, ratios
     assert ratios["default"] < 0.001, ratios
+
+
+def test_detected_eye_and_lip_contours_do_not_pull_the_rims(rng, monkeypatch):
+    """A detection lifts the eye and inner-lip contours off the rims (into the socket or mouth
+    behind, or onto the lid: 2.2 % of the head height on the demo character's eyes) while the
+    built-in table has them on the rims, and the alignment's 3x-median filter lets such
+    offsets through: L_lmk must not pull the template's rims after them. Target: the template
+    itself, its "detected" landmarks the table's own with 2 mm noise, the opening contours
+    pushed 3-5 mm into the head."""
+    from hew.landmarks import OPENING_CONTOURS
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    ids = template.landmarks.ids
+    on = template.landmarks.faces >= 0
+    pos = template.landmark_positions()[on] + rng.normal(scale=2e-3, size=(int(on.sum()), 3))
+    rim = np.isin(ids[on], list(OPENING_CONTOURS))
+    assert rim.sum() == len(OPENING_CONTOURS)
+    push = rng.uniform(0.003, 0.005, size=int(rim.sum()))
+    pos[rim, 2] -= push
+
+    def detected(vertices, faces):
+        return {"ids": ids[on], "positions": pos}, {"found": True, "seconds": 0.0}
+
+    monkeypatch.setattr(fit, "detect_target_landmarks", detected)
+    cfg = fit.FitConfig(steps=12, resolution=64, views=16, seed=int(rng.integers(1 << 16)))
+    result = fit.fit_mesh(template, template.vertices, template.faces, cfg, align=False,
+                          progress=False)
+    pulled = -(template.landmark_positions(result.vertices)[on]
+               - template.landmark_positions()[on])[rim, 2].mean()
+    # measured (seed 1): pulled in by 49 % of the push when L_lmk used them, 28 % without
+    assert pulled < 0.4 * push.mean(), (pulled, push.mean())
