@@ -475,6 +475,7 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
     return ({"ids": found.ids[keep], "positions": found.positions[keep]},
             {"found": True, "landmarks": int(keep.sum()), "views": found.views,
              "views_tried": found.views_tried, "confidence": round(found.confidence, 4),
+             "front": found.front.tolist(), "up": found.up.tolist(),
              "seconds": round(time.perf_counter() - start, 3)})
 
 

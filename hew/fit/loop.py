@@ -430,6 +430,50 @@ def _progress(total: int, enabled: bool, desc: str):
     return progress_bar(total, enabled, desc)
 
 
+def align_target_mesh(template, target_vertices: np.ndarray, target_faces: np.ndarray,
+                      config: FitConfig | None = None, *, target_landmarks: dict | None = None,
+                      align: bool = True):
+    """The first stage of :func:`fit_mesh`: the target's landmarks (given, or detected with
+    ``config.detect_landmarks``) and the similarity mapping the target [V, 3] / [F, 3] into the
+    template's frame. Returns ``(alignment, info, rows, target_positions, detection)``: rows
+    into ``template.landmarks`` and the paired target landmarks [L, 3] (target frame; both
+    None without landmarks), and the detection's info (None when nothing was detected)."""
+    cfg = config or FitConfig()
+    tv, tf = check_target_mesh(target_vertices, target_faces)
+    detection = None
+    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
+        target_landmarks, detection = detect_target_landmarks(tv, tf)
+    rows, lm_target = _landmark_pairs(template, target_landmarks)
+    alignment, info = Similarity(), {"method": "none"}
+    if align:
+        lm_template = None if rows is None else template.landmark_positions()[rows]
+        alignment, info = align_similarity(template.vertices, template.faces, tv, tf,
+                                           template_landmarks=lm_template,
+                                           target_landmarks=lm_target, rng=cfg.seed)
+    if detection is not None:
+        info["landmark_detection"] = detection
+    return alignment, info, rows, lm_target, detection
+
+
+
+def detected_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """Which detected target landmarks L_lmk pulls towards: ``rows`` [L] into
+    ``template.landmarks`` and the target's landmarks [L, 3] in the template's frame ->
+    the subset kept. Left out: the eye and inner-lip contours (``OPENING_CONTOURS``: a
+    detection lifts them into the socket or mouth behind the rim, the table has them on the
+    rim), and the pairs the alignment disagrees with (beyond 3x the median distance: a
+    detection can misplace a few, and the template's and the target's faces differ)."""
+    from hew.landmarks.detect import OPENING_CONTOURS
+
+    ids = template.landmarks.ids[rows]
+    keep = ~np.isin(ids, list(OPENING_CONTOURS))
+    r = np.linalg.norm(aligned - template.landmark_positions()[rows], axis=1)
+    keep &= r <= 3.0 * np.median(r[keep])
+    return rows[keep], aligned[keep]
+
+
+
 def fit_mesh(
     template,
     target_vertices: np.ndarray,
@@ -451,26 +495,12 @@ def fit_mesh(
     ``alignment`` maps the target into the template frame, where the avatar lives."""
     cfg = config or FitConfig()
     tv, tf = check_target_mesh(target_vertices, target_faces)
-    detection = None
-    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
-        target_landmarks, detection = detect_target_landmarks(tv, tf)
-    rows, lm_target = _landmark_pairs(template, target_landmarks)
-    alignment, info = Similarity(), {"method": "none"}
-    if align:
-        lm_template = None if rows is None else template.landmark_positions()[rows]
-        alignment, info = align_similarity(template.vertices, template.faces, tv, tf,
-                                           template_landmarks=lm_template,
-                                           target_landmarks=lm_target, rng=cfg.seed)
-    if detection is not None:
-        info["landmark_detection"] = detection
+    alignment, info, rows, lm_target, detection = align_target_mesh(
+        template, tv, tf, cfg, target_landmarks=target_landmarks, align=align)
     aligned = alignment.apply(tv)
     lm_aligned = None if lm_target is None else alignment.apply(lm_target)
     if detection is not None and lm_aligned is not None:
-        # L_lmk pulls towards the landmarks the aligned pairs agree on (a detection can
-        # misplace a few, and the template's and the target's faces differ)
-        r = np.linalg.norm(lm_aligned - template.landmark_positions()[rows], axis=1)
-        keep = r <= 3.0 * np.median(r)
-        rows, lm_aligned = rows[keep], lm_aligned[keep]
+        rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned)
     dev = torch_device(cfg.device)
     cams = head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, cfg.seed,
                         cfg.elevation_range, cfg.azimuth_range, cfg.fov, device=dev)
