@@ -359,7 +359,9 @@ class GlbAnimation:
     """One glTF animation: ``times [T]`` seconds (strictly increasing), morph-target
     ``weights [T, K]`` for the targets ``names [K]`` (targets not named stay at 0), and
     optionally ``rotations [T, 4]`` unit quaternions (x, y, z, w, glTF's order) of the skin
-    joint ``joint`` in its parent's frame (hew's joints rest unrotated). Keys are linear."""
+    joint ``joint`` in its parent's frame (hew's joints rest unrotated), and ``eyes [T, 4]``
+    eye angles in radians (left yaw, pitch, right yaw, pitch) that turn the eye accessories
+    instead of the eyeLook weights (``hew.templates.accessories``). Keys are linear."""
 
     times: np.ndarray
     names: list[str]
@@ -367,6 +369,7 @@ class GlbAnimation:
     rotations: np.ndarray | None = None
     joint: str = "head"
     name: str = "animation"
+    eyes: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.times = np.asarray(self.times, np.float64)
@@ -382,6 +385,11 @@ class GlbAnimation:
             if self.rotations.shape != (t, 4):
                 raise ExportError(f"animation rotations must be [{t}, 4], got "
                                   f"{list(self.rotations.shape)}")
+        if self.eyes is not None:
+            self.eyes = np.asarray(self.eyes, np.float64)
+            if self.eyes.shape != (t, 4):
+                raise ExportError(f"animation eyes must be [{t}, 4] (left yaw, pitch, right "
+                                  f"yaw, pitch), got {list(self.eyes.shape)}")
 
 
 def write_glb(
@@ -398,7 +406,9 @@ def write_glb(
     blendshapes as morph targets (names in ``mesh.extras.targetNames``; ``blendshapes``
     overrides the template's, e.g. offsets transferred to an avatar) and the skin when present.
     ``morph_weights`` sets the default weights of named targets (0 otherwise); ``animation``
-    adds a glTF animation of the morph weights (and a joint's rotation)."""
+    adds a glTF animation of the morph weights (and a joint's rotation). The template's
+    accessories (eyes, teeth, tongue) become meshes of their own on nodes under the head joint,
+    turned by the animation (``hew.templates.accessories.add_accessories_glb``)."""
     import trimesh
 
     path = Path(path)
@@ -509,9 +519,20 @@ def write_glb(
         ]  # fmt: skip
         gltf["nodes"][0]["skin"] = 0
 
+    gltf["meshes"] = [mesh]
+    accessory_nodes = []
+    if template.accessories:
+        from hew.templates.accessories import add_accessories_glb
+
+        accessory_nodes = add_accessories_glb(g, gltf, template.accessories, skin)
     if animation is not None:
         gltf["animations"] = [_animation_json(g, gltf, mesh, animation, skin)]
-    gltf["meshes"] = [mesh]
+        if accessory_nodes:
+            from hew.templates.accessories import accessory_animation_glb
+
+            accessory_animation_glb(g, gltf["animations"][0], template.accessories,
+                                    accessory_nodes, animation.names, animation.weights,
+                                    animation.eyes)
     gltf["bufferViews"] = g.views
     gltf["accessors"] = g.accessors
     while len(g.blob) % 4:
@@ -635,7 +656,8 @@ def read_glb_template(path: str | Path, name: str | None = None) -> HeadTemplate
         parents = np.full(len(joints), -1)
         for j, node in enumerate(joints):
             for child in nodes[node].get("children", []):
-                parents[joints.index(child)] = j
+                if child in joints:  # the head joint also carries the accessories' nodes
+                    parents[joints.index(child)] = j
         positions = np.zeros((len(joints), 3))
         for j, node in enumerate(joints):  # parents come first (write_glb's order)
             local = np.asarray(nodes[node].get("translation", [0.0, 0.0, 0.0]), np.float64)
@@ -644,9 +666,12 @@ def read_glb_template(path: str | Path, name: str | None = None) -> HeadTemplate
         skin = Skin([nodes[n].get("name", f"joint{j}") for j, n in enumerate(joints)], parents,
                     positions, welded(acc(attrs["JOINTS_0"]).astype(np.float64)).astype(np.int64),
                     welded(acc(attrs["WEIGHTS_0"])))
+    from hew.templates.accessories import accessories_from_glb
+
     return HeadTemplate(name or gltf["nodes"][0].get("name", path.stem),
                         welded(acc(attrs["POSITION"])), src[tris], uv=uv, uv_faces=uv_faces,
-                        blendshapes=shapes, skin=skin, material=material)
+                        blendshapes=shapes, skin=skin, material=material,
+                        accessories=accessories_from_glb(gltf, blob))
 
 
 # ----------------------------------------------------------------------------------------------

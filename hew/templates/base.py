@@ -171,6 +171,8 @@ class HeadTemplate:
     int32 indexing part_names; mirror [V] int32 (the mirror vertex, itself on the midline, -1
     where unknown); blendshapes {name: [V,3] offsets}; skin; material.
     ``source_vertex [V]`` and ``source_face [F]`` map back to the file the template came from.
+    ``accessories``: eyes, teeth, tongue as separate rigid meshes
+    (``hew.templates.accessories.Accessory``), outside the deformed head mesh.
     """
 
     name: str
@@ -191,6 +193,7 @@ class HeadTemplate:
     source_vertex: np.ndarray | None = None
     source_face: np.ndarray | None = None
     metadata: dict = field(default_factory=dict)
+    accessories: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.vertices = np.asarray(self.vertices, dtype=np.float64)
@@ -283,15 +286,23 @@ class HeadTemplate:
     ) -> HeadTemplate:
         """A copy with new vertex positions (a deformed avatar): same topology and attributes.
         Blendshapes are kept as given unless ``blendshapes`` replaces them (see
-        ``hew.templates.transfer_blendshapes`` for offsets that follow the new shape)."""
+        ``hew.templates.transfer_blendshapes`` for offsets that follow the new shape). The
+        accessories follow the new surface (``hew.templates.accessories.place_accessories``)."""
         vertices = np.asarray(vertices, dtype=np.float64)
         if vertices.shape != self.vertices.shape:
             raise TemplateError(f"vertices must be {self.vertices.shape}, got {vertices.shape}")
+        shapes = dict(self.blendshapes if blendshapes is None else blendshapes)
+        accessories = []
+        if self.accessories:
+            from hew.templates.accessories import place_accessories
+
+            accessories = place_accessories(self, vertices, shapes)
         return dataclasses.replace(
             self,
             vertices=vertices,
             name=name or self.name,
-            blendshapes=dict(self.blendshapes if blendshapes is None else blendshapes),
+            blendshapes=shapes,
+            accessories=accessories,
         )
 
     # ------------------------------------------------------------------------------------
@@ -330,6 +341,10 @@ class HeadTemplate:
             arrays["skin_joint_positions"] = self.skin.joint_positions
             arrays["skin_vertex_joints"] = self.skin.vertex_joints
             arrays["skin_vertex_weights"] = self.skin.vertex_weights
+        if self.accessories:
+            meta["accessories"] = [a.to_json() for a in self.accessories]
+            for i, acc in enumerate(self.accessories):
+                arrays.update({f"accessory{i}_{k}": x for k, x in acc.arrays().items()})
         arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
@@ -380,6 +395,14 @@ class HeadTemplate:
             m["name"], tuple(m["base_color"]), a.pop("texture", None), m["roughness"], m["metallic"]
         )
         landmarks = Landmarks.from_json(meta["landmarks"]) if "landmarks" in meta else None
+        accessories = []
+        if meta.get("accessories"):
+            from hew.templates.accessories import Accessory
+
+            for i, entry in enumerate(meta["accessories"]):
+                prefix = f"accessory{i}_"
+                parts = {k[len(prefix):]: a.pop(k) for k in list(a) if k.startswith(prefix)}
+                accessories.append(Accessory.from_parts(entry, parts))
         return cls(
             name=meta["name"],
             vertices=a["vertices"],
@@ -399,6 +422,7 @@ class HeadTemplate:
             source_vertex=a.get("source_vertex"),
             source_face=a.get("source_face"),
             metadata=meta["metadata"],
+            accessories=accessories,
         )
 
 

@@ -18,6 +18,8 @@ What the builder does, and why:
   skin weights;
 - skin: the default rig's weights folded onto the joints neck01, neck02, neck03, head, jaw (a
   removed bone's weight goes to its nearest kept ancestor; a bone with none, to neck01);
+- eyes, teeth and tongue as separate meshes (``hew.templates.accessories``) from the
+  ``helper-*`` groups, not part of the head mesh;
 - landmarks from ``hew/data/makehuman_landmarks.json`` (made by
   ``tools/make_makehuman_landmarks.py``: MediaPipe's face mesh on the head's own renders).
 """
@@ -31,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hew.templates.accessories import makehuman_accessories
 from hew.templates.base import HeadTemplate, Landmarks, Material, Skin, TemplateError
 from hew.validate import remove_unreferenced_vertices, validate_mesh
 
@@ -46,7 +49,7 @@ __all__ = [
     "read_base_mesh",
 ]
 
-BUILDER_VERSION = 2
+BUILDER_VERSION = 3
 DECIMETRE = 0.1
 SKIN_JOINTS = ["neck01", "neck02", "neck03", "head", "jaw"]
 # Part map colours (body_parts_segmentation.yaml) kept for the head.
@@ -421,6 +424,9 @@ def build_makehuman_head(data: Path | None = None, with_landmarks: bool = True) 
         },
     )
     validate_mesh(template.vertices, template.faces)
+    template.accessories = makehuman_accessories(
+        base, template.vertices, template.faces, template.part_of_face, template.part_names,
+        blendshapes["jawOpen"], DECIMETRE)
     if with_landmarks:
         template.landmarks = load_landmark_table(template)
     return template
