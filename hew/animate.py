@@ -37,6 +37,9 @@ __all__ = [
 ]
 
 HEAD_ANGLES = ("headYaw", "headPitch", "headRoll")
+# Eye angles (radians; yaw positive towards the subject's left, pitch positive down, as the head's)
+# that turn the avatar's eye accessories; Live Link Face writes them capitalised (LeftEyeYaw).
+EYE_ANGLES = ("leftEyeYaw", "leftEyePitch", "rightEyeYaw", "rightEyePitch")
 LIVE_LINK_EYES = tuple(f"{side}Eye{a}" for side in ("Left", "Right")
                        for a in ("Yaw", "Pitch", "Roll"))
 TIMECODE_RATES = (24, 25, 30, 48, 50, 60, 120)
@@ -52,7 +55,8 @@ class AnimateError(ValueError):
 class Curves:
     """``weights [T, 52]`` (ARKIT_BLENDSHAPES order, in [0, 1]), ``times [T]`` seconds from 0
     (strictly increasing), ``fps`` (the rate the video is rendered at), ``head [T, 3]`` yaw,
-    pitch, roll in radians or None; ``warnings`` says what reading changed (clamping)."""
+    pitch, roll in radians or None; ``warnings`` says what reading changed (clamping);
+    ``eyes [T, 4]`` the eye angles (``EYE_ANGLES``, radians) or None."""
 
     weights: np.ndarray
     times: np.ndarray
@@ -60,6 +64,7 @@ class Curves:
     head: np.ndarray | None = None
     source: str = ""
     warnings: list[str] = dataclasses.field(default_factory=list)
+    eyes: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.weights = np.asarray(self.weights, np.float64)
@@ -70,6 +75,8 @@ class Curves:
                                f"times, got {list(self.weights.shape)} and {t}")
         if self.head is not None:
             self.head = np.asarray(self.head, np.float64).reshape(t, 3)
+        if self.eyes is not None:
+            self.eyes = np.asarray(self.eyes, np.float64).reshape(t, 4)
         if not (math.isfinite(self.fps) and self.fps > 0):
             raise AnimateError(f"the frame rate must be a positive number, got {self.fps}")
 
@@ -83,6 +90,12 @@ class Curves:
         h = None if self.head is None else np.array([np.interp(t, self.times, c)
                                                     for c in self.head.T])
         return w, h
+
+    def eyes_at(self, t: float) -> np.ndarray | None:
+        """Eye angles [4] (``EYE_ANGLES``) at time ``t``, linear between frames, or None."""
+        if self.eyes is None:
+            return None
+        return np.array([np.interp(t, self.times, c) for c in self.eyes.T])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -106,7 +119,7 @@ def _uniform_fps(times: np.ndarray) -> float:
 
 
 def _finish(path: Path, weights: np.ndarray, times: np.ndarray | None, head, fps: float | None,
-            where) -> Curves:
+            where, eyes: np.ndarray | None = None) -> Curves:
     """Clamp the weights (one warning), settle the times and the frame rate."""
     warnings = []
     bad = (weights < 0) | (weights > 1)
@@ -129,7 +142,8 @@ def _finish(path: Path, weights: np.ndarray, times: np.ndarray | None, head, fps
             raise AnimateError(f"{path}: {where(k, None)}: the time does not increase from the "
                                "frame before; sort the frames or pass --fps")
         fps = _uniform_fps(times)
-    return Curves(weights, times, float(fps), head, source=str(path), warnings=warnings)
+    return Curves(weights, times, float(fps), head, source=str(path), warnings=warnings,
+                  eyes=eyes)
 
 
 def _timecode_seconds(rows: list[tuple[int, str]], path: Path, column: str,
@@ -168,14 +182,17 @@ def _read_csv(path: Path, fps: float | None) -> Curves:
     live_link = "timecode" in [h.lower() for h in header]
     arkit = {n.lower(): k for k, n in enumerate(ARKIT_BLENDSHAPES)}
     heads = {n.lower(): k for k, n in enumerate(HEAD_ANGLES)}
-    ignored = {"blendshapecount", *(e.lower() for e in LIVE_LINK_EYES)} if live_link else set()
+    eye_keys = {n.lower(): k for k, n in enumerate(EYE_ANGLES)}
+    ignored = {"blendshapecount", *(e.lower() for e in LIVE_LINK_EYES if e.lower() not in
+                                    eye_keys)} if live_link else set()
     time_name = "timecode" if live_link else "time"
     columns, time_col = {}, None
     for c, name in enumerate(header):
         key = name.lower()
         # Live Link capitalises the names; a plain file spells them as ARKIT_BLENDSHAPES does
         known = (key in arkit and (live_link or name == ARKIT_BLENDSHAPES[arkit[key]])) or (
-            key in heads and (live_link or name == HEAD_ANGLES[heads[key]]))
+            key in heads and (live_link or name == HEAD_ANGLES[heads[key]])) or (
+            key in eye_keys and (live_link or name == EYE_ANGLES[eye_keys[key]]))
         if key == time_name:
             time_col = c
         elif known:
@@ -185,10 +202,11 @@ def _read_csv(path: Path, fps: float | None) -> Curves:
         elif key not in ignored:
             hint = (f"did you mean {ARKIT_BLENDSHAPES[arkit[key]]}?" if key in arkit else
                     f"the columns are time, the ARKit names ({ARKIT_BLENDSHAPES[0]}, ...) and "
-                    f"{', '.join(HEAD_ANGLES)}")
+                    f"{', '.join(HEAD_ANGLES)}, {', '.join(EYE_ANGLES)}")
             raise AnimateError(f"{path}:1: column {c + 1}: unknown name {name!r}; {hint}")
     weights = np.zeros((len(body), len(ARKIT_BLENDSHAPES)))
     head = np.zeros((len(body), 3)) if any(k in columns for k in heads) else None
+    eyes = np.zeros((len(body), 4)) if any(k in columns for k in eye_keys) else None
     for r, (line, row) in enumerate(body):
         if len(row) != len(header):
             raise AnimateError(f"{path}:{line}: {len(row)} cells, the header has {len(header)}")
@@ -196,6 +214,8 @@ def _read_csv(path: Path, fps: float | None) -> Curves:
             value = _number(row[c], f"{path}:{line}: column {c + 1} ({header[c]})")
             if key in arkit:
                 weights[r, arkit[key]] = value
+            elif key in eye_keys:
+                eyes[r, eye_keys[key]] = value
             else:
                 head[r, heads[key]] = value
     times = None
@@ -214,7 +234,7 @@ def _read_csv(path: Path, fps: float | None) -> Curves:
         name = ARKIT_BLENDSHAPES[k]
         return f"line {line}, column {columns[name.lower()] + 1} ({header[columns[name.lower()]]})"
 
-    return _finish(path, weights, times, head, fps, where_of)
+    return _finish(path, weights, times, head, fps, where_of, eyes)
 
 
 def _read_json(path: Path, fps: float | None) -> Curves:
@@ -276,15 +296,18 @@ def read_curves(path: str | Path, fps: float | None = None) -> Curves:
 
 def write_weights_csv(curves: Curves, path: str | Path) -> Path:
     """A plain CSV of ``curves`` (``time``, the 52 names, the head angles when present) that
-    :func:`read_curves` reads back exactly (shortest round-trip float formatting)."""
+    :func:`read_curves` reads back exactly (shortest round-trip float formatting), and the eye
+    angles when present."""
     path = Path(path)
-    names = ["time", *ARKIT_BLENDSHAPES, *(HEAD_ANGLES if curves.head is not None else ())]
+    names = ["time", *ARKIT_BLENDSHAPES, *(HEAD_ANGLES if curves.head is not None else ()),
+             *(EYE_ANGLES if curves.eyes is not None else ())]
     with open(path, "w", newline="") as fh:
         out = csv.writer(fh)
         out.writerow(names)
         for k in range(len(curves.times)):
             row = [curves.times[k], *curves.weights[k]]
             row += [] if curves.head is None else list(curves.head[k])
+            row += [] if curves.eyes is None else list(curves.eyes[k])
             out.writerow([repr(float(x)) for x in row])
     return path
 

@@ -738,11 +738,13 @@ ANIMATE_FILES_DOC = """\
 Curves files:
 - Live Link Face CSV: a ``Timecode`` column ``HH:MM:SS:FF.mmm`` (FF the frame of the second,
   .mmm its fraction), ``BlendShapeCount``, the 52 names capitalised (``EyeBlinkLeft``), then
-  ``HeadYaw, HeadPitch, HeadRoll`` and the eyes' yaw / pitch / roll (read, not used yet: the
-  avatar has no eyeballs). The timecode's frame rate is the largest FF + 1 rounded up to a
-  standard rate (24, 25, 30, 48, 50, 60, 120); a take that never crosses a second needs ``--fps``.
+  ``HeadYaw, HeadPitch, HeadRoll`` and the eyes' yaw / pitch / roll (yaw and pitch, radians,
+  turn the avatar's eyeballs; then the eyeLook weights only move the lids; roll is ignored).
+  The timecode's frame rate is the largest FF + 1 rounded up to a standard rate (24, 25, 30,
+  48, 50, 60, 120); a take that never crosses a second needs ``--fps``.
 - Plain CSV: a header of ARKit names as ``ARKIT_BLENDSHAPES`` spells them, optionally ``time``
-  (seconds) and ``headYaw, headPitch, headRoll``; without ``time``, ``--fps`` is required.
+  (seconds), ``headYaw, headPitch, headRoll`` and ``leftEyeYaw, leftEyePitch, rightEyeYaw,
+  rightEyePitch``; without ``time``, ``--fps`` is required.
 - JSON: ``{"fps": 30, "times": [...], "frames": [{"jawOpen": 0.4, "headYaw": 0.1, ...}, ...]}``
   (``fps`` or ``times``; names a frame leaves out are 0).
 - Names not known are refused, as are cells that are not finite numbers, with the file, line

@@ -445,11 +445,21 @@ def framing_cameras(vertices: np.ndarray, azimuths: Sequence[float], elevation: 
 
 @torch.no_grad()
 def shaded_views(vertices, faces, cameras, resolution: int, *, uv=None, uv_faces=None,
-                 texture=None, background: float = 1.0) -> np.ndarray:
+                 texture=None, background: float = 1.0, accessories=None) -> np.ndarray:
     """[B, H, W, 3] float32 renders of a mesh (``vertices`` [V, 3], or [B, V, 3]: one pose a
     camera) at ``cameras``: a uniform albedo, or ``texture`` [Ht, Wt, 3] through ``uv`` [U, 2]
-    / ``uv_faces`` [F, 3] when given; lit from the camera's side and a little above."""
+    / ``uv_faces`` [F, 3] when given; lit from the camera's side and a little above.
+    ``accessories``: ``(vertices [N, 3] or [B, N, 3], faces, colors [N, 3])`` parts (eyes,
+    teeth; ``hew.templates.accessories.display_parts``) drawn with the head in their colours."""
     from hew import render
+
+    if accessories:
+        from hew.templates.accessories import display_mesh
+
+        d = display_mesh(vertices, faces, list(accessories), uv=uv, uv_faces=uv_faces,
+                         texture=texture)
+        vertices, faces, uv, uv_faces, texture = (d[k] for k in ("vertices", "faces", "uv",
+                                                                 "uv_faces", "texture"))
 
     dev = cameras.device
     v = torch.as_tensor(np.asarray(vertices), dtype=torch.float32, device=dev)
@@ -484,9 +494,10 @@ def image_grid(rows: Sequence[np.ndarray]) -> np.ndarray:
 
 def render_turntable(vertices: np.ndarray, faces: np.ndarray, path: str | Path,
                      frames: int = 36, resolution: int = 256, fps: int = 12, *, uv=None,
-                     uv_faces=None, texture=None, device=None) -> Path:
+                     uv_faces=None, texture=None, device=None, accessories=None) -> Path:
     """An animated GIF of the mesh turning once (uniform albedo, or ``texture`` through
-    ``uv`` / ``uv_faces``; light from the camera side), written with Pillow."""
+    ``uv`` / ``uv_faces``; light from the camera side), written with Pillow; ``accessories`` as
+    :func:`shaded_views` takes them."""
     from PIL import Image
 
     v = np.asarray(vertices, np.float64)
@@ -495,7 +506,7 @@ def render_turntable(vertices: np.ndarray, faces: np.ndarray, path: str | Path,
     for start in range(0, frames, 8):
         cams = framing_cameras(v, az[start:start + 8], device=device)
         images.append(shaded_views(v, faces, cams, resolution, uv=uv, uv_faces=uv_faces,
-                                   texture=texture))
+                                   texture=texture, accessories=accessories))
     frames_u8 = [Image.fromarray(np.round(255 * im).astype(np.uint8))
                  for im in np.concatenate(images)]
     frames_u8[0].save(path, save_all=True, append_images=frames_u8[1:],

@@ -56,9 +56,10 @@ ACCESSORY_COLOURS = {
     "teeth": (0.92, 0.89, 0.80),
     "tongue": (0.80, 0.42, 0.45),
 }
-# Real eye proportions (a 12 mm eye radius): iris radius 6 mm, pupil radius 2 mm.
-IRIS_RADIUS_FRACTION = 0.5
-PUPIL_RADIUS_FRACTION = 1.0 / 6.0
+# Iris and pupil radii as fractions of the eye radius: about 6 mm and 2 mm on the 15 mm
+# MakeHuman eye.
+IRIS_RADIUS_FRACTION = 0.42
+PUPIL_RADIUS_FRACTION = 0.15
 DRIVERS = ("eye_left", "eye_right", "jaw", "")
 
 
@@ -474,3 +475,68 @@ def accessories_from_glb(gltf: dict, blob: bytes) -> list:
                                                "colors": colors,
                                                "anchors": np.asarray(meta.get("anchors", []))}))
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Display: the head and its accessories as one textured mesh for the renderer
+
+SWATCH = 8  # texels a side of each colour swatch in the display atlas
+
+
+def display_mesh(vertices: np.ndarray, faces: np.ndarray, parts: list, *, uv=None,
+                 uv_faces=None, texture=None, grey: float = 0.8) -> dict[str, np.ndarray]:
+    """The head (``vertices [V,3]`` or ``[B,V,3]``, ``faces``, its ``uv``/``uv_faces``/
+    ``texture`` or a uniform ``grey``) and ``parts``, a list of ``(vertices [N,3] or [B,N,3],
+    faces [M,3], colors [N,3])``, concatenated for display only: returns ``vertices``,
+    ``faces``, ``uv``, ``uv_faces`` and a float ``texture`` that is the head's texture with a
+    strip of colour swatches below it (each accessory face samples its colour's swatch)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if texture is None or uv is None:
+        tex = np.full((SWATCH, SWATCH, 3), grey, np.float32)
+        uv = np.full((1, 2), 0.5)
+        uv_faces = np.zeros_like(f)
+    else:
+        tex = np.asarray(texture)
+        tex = tex.astype(np.float32) / 255.0 if tex.dtype == np.uint8 else tex.astype(np.float32)
+        tex = tex[..., :3]
+    palette: list[tuple] = []
+    face_colour = []
+    for _, pf, pc in parts:
+        first = np.asarray(pc, np.float64)[np.asarray(pf, np.int64)[:, 0]]
+        keys = [tuple(np.round(c, 4)) for c in first]
+        for key in keys:
+            if key not in palette:
+                palette.append(key)
+        face_colour.append(np.array([palette.index(k) for k in keys], np.int64))
+    h, w = tex.shape[:2]
+    width = max(w, SWATCH * max(len(palette), 1))
+    atlas = np.full((h + SWATCH, width, 3), grey, np.float32)
+    atlas[:h, :w] = tex
+    for k, c in enumerate(palette):
+        atlas[h:, k * SWATCH:(k + 1) * SWATCH] = c
+    # uv runs up (row 0 is the image top): the head keeps its texels in the top h rows
+    head_uv = np.stack([np.asarray(uv)[:, 0] * w / width,
+                        (SWATCH + np.asarray(uv)[:, 1] * h) / (h + SWATCH)], 1)
+    swatch_uv = np.stack([(np.arange(len(palette)) + 0.5) * SWATCH / width,
+                          np.full(len(palette), 0.5 * SWATCH / (h + SWATCH))], 1)
+    all_v, all_f, all_uf = [v], [f], [np.asarray(uv_faces, np.int64)]
+    offset = v.shape[-2]
+    for (pv, pf, _), fc in zip(parts, face_colour, strict=True):
+        pv = np.asarray(pv, np.float64)
+        if v.ndim == 3 and pv.ndim == 2:
+            pv = np.broadcast_to(pv, (v.shape[0], *pv.shape))
+        all_v.append(pv)
+        all_f.append(np.asarray(pf, np.int64) + offset)
+        all_uf.append(np.repeat((len(head_uv) + fc)[:, None], 3, 1))
+        offset += pv.shape[-2]
+    return {"vertices": np.concatenate(all_v, axis=-2), "faces": np.concatenate(all_f),
+            "uv": np.concatenate([head_uv, swatch_uv]), "uv_faces": np.concatenate(all_uf),
+            "texture": atlas}
+
+
+def display_parts(accessories: list, posed: list[np.ndarray] | None = None) -> list[tuple]:
+    """``(vertices, faces, colors)`` of each accessory for ``display_mesh`` /
+    ``hew.outputs.shaded_views``: rest positions, or ``posed`` ones (``pose_accessories``)."""
+    vs = [a.vertices for a in accessories] if posed is None else posed
+    return [(v, a.faces, a.colors) for v, a in zip(vs, accessories, strict=True)]
