@@ -31,6 +31,7 @@ __all__ = [
     "write_weights_json",
     "head_quaternions",
     "posed_vertices",
+    "posed_accessories",
     "load_avatar_glb",
     "render_frames",
     "animate",
@@ -380,6 +381,27 @@ def posed_vertices(avatar, weights: np.ndarray, head: np.ndarray | None = None,
     return v + share * (moved - v)
 
 
+def posed_accessories(avatar, weights: np.ndarray, head: np.ndarray | None = None,
+                      eyes: np.ndarray | None = None, joint: str = "head") -> list[np.ndarray]:
+    """Vertices [N_i, 3] of each of the avatar's accessories (eyes, teeth, tongue) with ARKit
+    ``weights [52]`` (eyeLook turns the eyes unless ``eyes [4]`` gives their angles, jawOpen
+    the lower teeth and tongue) and the head turned by ``head [3]`` about ``joint``, which
+    carries them whole (they hang from the head joint in the GLB)."""
+    from hew.templates.accessories import pose_accessories
+
+    named = dict(zip(ARKIT_BLENDSHAPES, np.asarray(weights, np.float64).tolist(), strict=True))
+    posed = pose_accessories(avatar.accessories, named, eyes)
+    if head is None or not np.any(head) or not posed:
+        return posed
+    skin = avatar.skin
+    if skin is None or joint not in skin.joint_names:
+        raise AnimateError(f"the avatar has no {joint!r} joint to turn the head with; animate "
+                           "without head angles")
+    rot = _rotation_matrices(np.asarray(head, np.float64)[None])[0]
+    pivot = skin.joint_positions[skin.joint_names.index(joint)]
+    return [(p - pivot) @ rot.T + pivot for p in posed]
+
+
 # ----------------------------------------------------------------------------------------------
 # The avatar, the renders, the run
 
@@ -408,8 +430,10 @@ def render_frames(avatar, curves: Curves, resolution: int = 256, azimuth: float 
                   device=None, progress: bool = False):
     """Yield [H, W, 3] uint8 renders of ``avatar`` at ``curves.fps`` over its duration (weights
     and head angles interpolated at each video frame), from one camera framing the neutral
-    head at ``azimuth`` degrees; textured when the avatar has a texture."""
+    head at ``azimuth`` degrees; textured when the avatar has a texture; its accessories (eyes,
+    teeth) drawn posed with it."""
     from hew.outputs import framing_cameras, progress_bar, shaded_views
+    from hew.templates.accessories import display_parts
 
     count = int(math.floor(curves.times[-1] * curves.fps + 1e-6)) + 1
     tex = avatar.material.texture if avatar.uv is not None else None
@@ -418,9 +442,15 @@ def render_frames(avatar, curves: Curves, resolution: int = 256, azimuth: float 
     for start in range(0, count, batch):
         ks = range(start, min(start + batch, count))
         poses = np.stack([posed_vertices(avatar, *curves.at(k / curves.fps)) for k in ks])
+        parts = None
+        if avatar.accessories:  # each part [B, N, 3]: one pose a frame
+            posed = [posed_accessories(avatar, *curves.at(k / curves.fps),
+                                       curves.eyes_at(k / curves.fps)) for k in ks]
+            parts = display_parts(avatar.accessories,
+                                  [np.stack(p) for p in zip(*posed, strict=True)])
         cams = framing_cameras(avatar.vertices, [azimuth] * len(ks), device=device)
         images = shaded_views(poses, avatar.faces, cams, resolution, uv=avatar.uv,
-                              uv_faces=avatar.uv_faces, texture=tex)
+                              uv_faces=avatar.uv_faces, texture=tex, accessories=parts)
         if bar is not None:
             bar.update(len(ks))
         yield from np.round(255 * images).astype(np.uint8)
@@ -455,7 +485,7 @@ def animate(avatar: str | Path, curves: Curves, out: str | Path, *, resolution: 
         raise AnimateError("the curves turn the head but the avatar has no 'head' joint")
     columns = [ARKIT_BLENDSHAPES.index(n) for n in names]
     anim = GlbAnimation(curves.times, names, curves.weights[:, columns], rotations,
-                        name=Path(curves.source).stem or "curves")
+                        name=Path(curves.source).stem or "curves", eyes=curves.eyes)
     with RunFolder(out, "animation", force=force, inputs=inputs, error=AnimateError) as run:
         folder = run.path
         write_glb(head_model, folder / "animation.glb", animation=anim)

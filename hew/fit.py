@@ -1453,8 +1453,12 @@ def _silhouette_iou(template, vertices: np.ndarray, reference: ReferenceViews) -
     return float(torch.cat(ious).mean())
 
 
-def _shaded(vertices: np.ndarray, faces: np.ndarray, cams, resolution: int) -> np.ndarray:
-    return shaded_views(vertices, faces, cams, resolution)
+def _shaded(vertices: np.ndarray, faces: np.ndarray, cams, resolution: int,
+            accessories: list | None = None) -> np.ndarray:
+    from hew.templates.accessories import display_parts
+
+    parts = display_parts(accessories) if accessories else None
+    return shaded_views(vertices, faces, cams, resolution, accessories=parts)
 
 
 def render_preview(template, vertices: np.ndarray, target: tuple | None, path: Path,
@@ -1468,7 +1472,7 @@ def render_preview(template, vertices: np.ndarray, target: tuple | None, path: P
     dist = 0.5 * float(np.linalg.norm(hi - lo)) / math.sin(math.radians(15.0)) * 1.05
     cams = orbit_cameras([0.0, 40.0, 90.0, 180.0], 10.0, dist, 30.0,
                          (0.5 * (lo + hi)).astype(np.float32), near=dist * 0.2, far=dist * 4)
-    rows = [_shaded(template.vertices, template.faces, cams, resolution)]
+    rows = [_shaded(template.vertices, template.faces, cams, resolution, template.accessories)]
     if target is not None:
         rows.append(_shaded(target[0], target[1], cams, resolution))
     elif reference is not None:
@@ -1478,7 +1482,12 @@ def render_preview(template, vertices: np.ndarray, target: tuple | None, path: P
         row = np.ones((1, resolution, resolution * 4, 3), np.float32)
         row[0, :, : resolution * k] = 1.0 - 0.7 * m
         rows.append(row.reshape(1, resolution, 4, resolution, 3).transpose(0, 2, 1, 3, 4)[0])
-    rows.append(_shaded(vertices, template.faces, cams, resolution))
+    placed = None
+    if template.accessories:  # the eyes and teeth follow the avatar (display only)
+        from hew.templates.accessories import place_accessories
+
+        placed = place_accessories(template, vertices)
+    rows.append(_shaded(vertices, template.faces, cams, resolution, placed))
     grid = np.concatenate([np.concatenate(list(r), axis=1) for r in rows], axis=0)
     write_image(path, grid)
     return path
@@ -1504,7 +1513,8 @@ def write_fit_outputs(result: FitResult, template, out: str | Path, *,
 def _write_fit_files(result: FitResult, template, out: Path, config, target, true_landmarks,
                      turntable: bool, extra, started, files) -> dict:
     t0 = time.perf_counter()
-    write_avatar(avatar_template(template, result.vertices), out)
+    avatar = avatar_template(template, result.vertices)
+    write_avatar(avatar, out)
     export_seconds = time.perf_counter() - t0
     t0 = time.perf_counter()
     m = fit_metrics(template, result.vertices, target=target, reference=result.reference,
@@ -1525,7 +1535,10 @@ def _write_fit_files(result: FitResult, template, out: Path, config, target, tru
     render_preview(template, result.vertices, render_target, out / "preview.png",
                    reference=result.reference if target is None else None)
     if turntable:
-        render_turntable(result.vertices, template.faces, out / "turntable.gif")
+        from hew.templates.accessories import display_parts
+
+        render_turntable(result.vertices, template.faces, out / "turntable.gif",
+                         accessories=display_parts(avatar.accessories))
     m["timings"]["preview_seconds"] = time.perf_counter() - t0
     if started is not None:
         m["timings"]["total_seconds"] = time.perf_counter() - started

@@ -55,6 +55,7 @@ from hew import losses as L
 from hew import outputs
 from hew.device import device_constant, to_device, torch_device
 from hew.settings import convert_fields
+from hew.templates.accessories import display_parts, place_accessories
 
 if TYPE_CHECKING:
     from hew.model import DeformModel
@@ -1040,14 +1041,18 @@ class AvatarPipeline:
         cams = outputs.framing_cameras(verts.cpu().numpy(), [0.0, 40.0, 90.0, 180.0],
                                        device=self.device)
         v_np = verts.cpu().numpy()
+        parts = None
+        if self.template.accessories:  # eyes and teeth follow the head, for display only
+            parts = display_parts(place_accessories(self.template, v_np.astype(np.float64)))
         normals = render.shade(verts, self.faces, cams, res, "normal_camera", self.wings,
                                background=1.0)
         rows = [normals["image"].clamp(0, 1).cpu().numpy(),
-                outputs.shaded_views(v_np, self.template.faces, cams, res)]
+                outputs.shaded_views(v_np, self.template.faces, cams, res, accessories=parts)]
         if self.texture_logits is not None:
             rows.append(outputs.shaded_views(v_np, self.template.faces, cams, res,
                                              uv=self.template.uv, uv_faces=self.template.uv_faces,
-                                             texture=self.albedo().cpu().numpy()))
+                                             texture=self.albedo().cpu().numpy(),
+                                             accessories=parts))
         cond = self.condition(verts, cams, normals["rast"])
         if cond.shape[1] != res:
             cond = torch.nn.functional.interpolate(cond.permute(0, 3, 1, 2), (res, res),
@@ -1168,7 +1173,8 @@ class AvatarPipeline:
                                      cfg.turntable_frames, cfg.turntable_resolution,
                                      uv=self.template.uv if texture is not None else None,
                                      uv_faces=self.template.uv_faces, texture=texture,
-                                     device=self.device)
+                                     device=self.device,
+                                     accessories=display_parts(avatar.accessories))
         preview_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         f = self.template.faces
