@@ -19,10 +19,12 @@ Posing (``pose_accessories``):
   the vertices it moves most (the chin), as an axis, an angle per unit weight and a point.
 
 The MakeHuman helpers: ``helper-l-eye`` / ``helper-r-eye`` are 72-vertex proxy spheres, too
-coarse to show an iris, so each eye is a UV sphere fitted to its helper's centre and radius
-(least-squares sphere: radius 14.95 mm in MakeHuman's default adult), with rings at the pupil
-and iris edges so that per-vertex colours draw them sharply. The teeth (68 vertices each) and
-the tongue (226) helpers are used as they are: proxy shapes, but they read as teeth and tongue.
+coarse to show an iris, so each eye is a UV sphere at its helper's centre (least-squares sphere
+fit), with rings at the pupil and iris edges so that per-vertex colours draw them sharply. The
+helper's radius (14.95 mm) bulges up to 2.8 mm through the lid margins of the head, so the
+eyeball's radius is the distance to the nearest lid-margin vertex less 0.2 mm: 11.93 mm. The
+teeth (68 vertices each) and tongue (226) helpers are used as they are: proxy shapes, but they
+read as teeth and tongue.
 """
 
 from __future__ import annotations
@@ -56,11 +58,11 @@ ACCESSORY_COLOURS = {
     "teeth": (0.92, 0.89, 0.80),
     "tongue": (0.80, 0.42, 0.45),
 }
-# Iris and pupil radii as fractions of the eye radius: about 6 mm and 2 mm on the 15 mm
-# MakeHuman eye.
-IRIS_RADIUS_FRACTION = 0.42
-PUPIL_RADIUS_FRACTION = 0.15
+# Iris and pupil radii as fractions of the eye radius: a human eye's 6 mm and 2 mm of 12 mm.
+IRIS_RADIUS_FRACTION = 0.5
+PUPIL_RADIUS_FRACTION = 0.17
 DRIVERS = ("eye_left", "eye_right", "jaw", "")
+RIM_CLEARANCE = 2e-4  # metres between the eyeball and the nearest lid-margin vertex
 
 
 @dataclass
@@ -184,13 +186,15 @@ def fit_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
     return centre, float(math.sqrt(sol[3] + centre @ centre))
 
 
-def jaw_hinge(vertices: np.ndarray, jaw_offsets: np.ndarray, fraction: float = 0.5
+def jaw_hinge(vertices: np.ndarray, jaw_offsets: np.ndarray, fraction: float = 0.7
               ) -> tuple[np.ndarray, np.ndarray, float]:
     """The jaw hinge of a ``jawOpen`` displacement field ``jaw_offsets [V,3]`` on ``vertices
     [V,3]``: ``(point [3], axis [3] unit, angle)`` with the moved vertices ~ the rest ones turned
     by ``angle`` radians about ``axis`` through ``point``. Fitted (rigid ``umeyama``) to the
     vertices moved at least ``fraction`` of the largest offset (the chin, whose motion is the
-    jaw's; the lips' own shaping moves less)."""
+    jaw's; the lips' own shaping moves less). On MakeHuman, 0.7 (156 vertices) turns the lower
+    teeth helper within 3.1 mm of where its own jawOpen target moves it (30 mm travel); 0.5
+    gives 4.3 mm, 0.3 gives 7.9 mm."""
     from scipy.spatial.transform import Rotation
 
     from hew.fit import umeyama
@@ -244,8 +248,15 @@ def makehuman_accessories(base: dict, vertices: np.ndarray,
 
     out = []
     socket = part_vertices(["eye_sockets", "eyes"])
+    # the lid margins: where the eyelids meet the closed socket (the eye opening's rim)
+    rim = np.intersect1d(part_vertices(["eye_sockets"]), part_vertices(["eyes"]))
     for side, driver in (("l", "eye_left"), ("r", "eye_right")):
         centre, radius = fit_sphere(bv[group_vertices(f"helper-{side}-eye")])
+        # The helper (radius 14.95 mm) bulges up to 2.8 mm through the lid margins; the eyeball
+        # keeps the helper's centre and shrinks to rest just behind the nearest margin vertex
+        # (the upper and lower lids; 11.9 mm, a human eye's 12), so that the lids lie on it.
+        gap = np.linalg.norm(vertices[rim] - centre, axis=1)
+        radius = min(radius, float(gap[gap < 2 * radius].min()) - RIM_CLEARANCE)
         vs, fs, cs = uv_sphere_eye(centre, radius)
         near = socket[np.linalg.norm(vertices[socket] - centre, axis=1) < 2.0 * radius]
         out.append(Accessory(f"eye_{side.upper()}", vs, fs, cs, centre, np.eye(3), 0.0, driver,

@@ -1,0 +1,269 @@
+"""Eyes, teeth and tongue of the built-in head: sizes, sockets, following the avatar, eyeLook
+and jawOpen, the GLB node tree, and a render that shows the eye whites."""
+
+import math
+
+import numpy as np
+import pytest
+
+from hew.templates import get_template
+from hew.templates.accessories import (
+    ACCESSORY_COLOURS,
+    EYE_LOOK_DEGREES,
+    accessory_rotations,
+    fit_sphere,
+    place_accessories,
+    pose_accessories,
+)
+
+NAMES = ["eye_L", "eye_R", "teeth_upper", "teeth_lower", "tongue"]
+
+
+@pytest.fixture(scope="module")
+def makehuman(tmp_path_factory):
+    import os
+
+    old = os.environ.get("HEW_CACHE_DIR")
+    os.environ["HEW_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
+    try:
+        yield get_template("makehuman")
+    finally:
+        if old is None:
+            os.environ.pop("HEW_CACHE_DIR")
+        else:
+            os.environ["HEW_CACHE_DIR"] = old
+
+
+def _by_name(accessories) -> dict:
+    return {a.name: a for a in accessories}
+
+
+def _pupil_direction(acc, vertices: np.ndarray) -> np.ndarray:
+    """Unit direction from the eye centre to the pupil's centre (the pupil-coloured vertices)."""
+    pupil = np.all(np.isclose(acc.colors, ACCESSORY_COLOURS["pupil"]), axis=1)
+    d = vertices[pupil].mean(0) - acc.pivot
+    return d / np.linalg.norm(d)
+
+
+def _similarity(rng):
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    return float(rng.uniform(0.5, 2.0)), q, rng.normal(size=3)
+
+
+def test_accessories_load_with_sane_sizes_and_colours(makehuman):
+    t = makehuman
+    acc = _by_name(t.accessories)
+    assert list(acc) == NAMES
+    head_width = float(np.ptp(t.vertices[:, 0]))
+    for side in ("eye_L", "eye_R"):
+        centre, radius = fit_sphere(acc[side].vertices)
+        assert np.allclose(centre, acc[side].pivot, atol=1e-9)
+        # 11.93 mm (a human eye's ~12 mm), 6.8 % of the head's width (12 mm of ~15-18 cm)
+        assert 0.011 < radius < 0.013
+        assert 0.06 < radius / head_width < 0.085
+        colours = {tuple(c) for c in np.round(acc[side].colors, 6)}
+        assert colours == {tuple(np.round(ACCESSORY_COLOURS[k], 6))
+                           for k in ("sclera", "iris", "pupil")}
+        # at rest the pupil looks forward (+z)
+        assert _pupil_direction(acc[side], acc[side].vertices) @ [0, 0, 1] > 0.999
+        # not part of the head mesh, and no head vertex (the lid margins) inside the eyeball
+        assert np.linalg.norm(t.vertices - centre, axis=1).min() > radius
+    distance = np.linalg.norm(acc["eye_L"].pivot - acc["eye_R"].pivot)
+    assert 0.055 < distance < 0.07  # interpupillary distance ~ 6.3 cm
+    assert acc["eye_L"].pivot[0] > 0 > acc["eye_R"].pivot[0]  # left eye on the subject's left
+    for name in ("teeth_upper", "teeth_lower"):
+        assert 0.04 < np.ptp(acc[name].vertices[:, 0]) < 0.07  # the dental arch's width
+        assert np.allclose(acc[name].colors, ACCESSORY_COLOURS["teeth"])
+    tongue = acc["tongue"].colors[0]
+    assert tongue[0] > tongue[1] + 0.2  # pink
+    assert [a.driver for a in t.accessories] == ["eye_left", "eye_right", "", "jaw", "jaw"]
+
+
+def test_accessories_sit_inside_their_sockets(makehuman):
+    from scipy.spatial import ConvexHull
+
+    t = makehuman
+    hull = ConvexHull(t.vertices)
+    lids = np.unique(t.faces[t.part_mask("eyes")])
+    rim = np.intersect1d(lids, np.unique(t.faces[t.part_mask("eye_sockets")]))
+    for acc in t.accessories:
+        outside = (acc.vertices @ hull.equations[:, :3].T + hull.equations[:, 3]).max(1)
+        assert outside.max() < 0.5e-3, acc.name  # inside the head's hull
+    for acc in t.accessories[:2]:
+        side = lids[np.sign(t.vertices[lids, 0]) == np.sign(acc.pivot[0])]
+        # every eye vertex behind the front of its eyelids (the eye does not poke through)
+        assert acc.vertices[:, 2].max() < t.vertices[side, 2].max()
+        # the lids rest on the eye: the lid margins lie 0.1 to 3 mm outside the eyeball
+        radius = np.linalg.norm(acc.vertices - acc.pivot, axis=1).max()
+        margin = rim[np.sign(t.vertices[rim, 0]) == np.sign(acc.pivot[0])]
+        gap = np.linalg.norm(t.vertices[margin] - acc.pivot, axis=1) - radius
+        assert 0.1e-3 < gap.min() < 0.5e-3 and gap.max() < 3e-3
+
+
+def test_npz_keeps_the_accessories(makehuman, tmp_path):
+    from hew.templates import HeadTemplate
+
+    makehuman.save_npz(tmp_path / "t.npz")
+    back = HeadTemplate.load_npz(tmp_path / "t.npz")
+    assert [a.name for a in back.accessories] == NAMES
+    for a, b in zip(makehuman.accessories, back.accessories, strict=True):
+        assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+        assert np.array_equal(a.anchors, b.anchors) and a.driver == b.driver
+        assert np.array_equal(a.frame, b.frame) and a.angle_per_weight == b.angle_per_weight
+
+
+def test_accessories_follow_a_similarity_exactly(makehuman, rng):
+    t = makehuman
+    s, r, shift = _similarity(rng)
+    moved = s * t.vertices @ r.T + shift
+    shapes = {k: s * off @ r.T for k, off in t.blendshapes.items()}  # offsets turn with the head
+    avatar = t.with_vertices(moved, blendshapes=shapes)
+    w = {"jawOpen": float(rng.uniform(0.3, 1.0)), "eyeLookUpLeft": float(rng.uniform(0.3, 1.0))}
+    for a, b, pa, pb in zip(t.accessories, avatar.accessories, pose_accessories(t.accessories, w),
+                            pose_accessories(avatar.accessories, w), strict=True):
+        assert np.allclose(b.vertices, s * a.vertices @ r.T + shift, atol=1e-9), a.name
+        assert np.allclose(pb, s * pa @ r.T + shift, atol=1e-7 * s), a.name
+
+
+def test_accessories_follow_a_reshaped_head(makehuman, rng):
+    """A head reshaped away from the face (bumps of up to 5 mm on the scalp and the back of the
+    head), a little noise (0.1 mm) everywhere, then a similarity: each accessory lands within
+    0.3 mm (times the scale) of where the similarity puts it, whatever the far reshaping."""
+    t = makehuman
+    s, r, shift = _similarity(rng)
+    v = t.vertices
+    centre = v.mean(0)
+    far = np.flatnonzero((v[:, 2] < centre[2] - 0.05) | (v[:, 1] > v[:, 1].max() - 0.04))
+    bump = np.zeros_like(v)
+    for c in v[rng.choice(far, 6, replace=False)]:
+        bump += 5e-3 * rng.uniform(-1, 1, size=3) * np.exp(-np.sum((v - c) ** 2, 1)
+                                                          / 0.03**2)[:, None]
+    noisy = v + bump + 1e-4 * rng.normal(size=v.shape)
+    placed = place_accessories(t, s * noisy @ r.T + shift)
+    assert np.abs(bump).max() > 2e-3
+    for a, b in zip(t.accessories, placed, strict=True):
+        error = np.linalg.norm(b.vertices - (s * a.vertices @ r.T + shift), axis=1).max()
+        assert error < 0.3e-3 * s, (a.name, error / s)
+    # a similarity fitted to the whole head instead would not do: the reshaping shifts it
+    from hew.fit import umeyama
+
+    whole = umeyama(v, s * noisy @ r.T + shift)
+    eye = t.accessories[0].vertices
+    assert np.linalg.norm(whole.apply(eye) - (s * eye @ r.T + shift), axis=1).max() > 0.3e-3 * s
+
+
+def test_eyes_turn_by_the_mapped_angles(makehuman, rng):
+    t = makehuman
+    left, right = t.accessories[0], t.accessories[1]
+    w = float(rng.uniform(0.2, 1.0))
+    cases = [("eyeLookOutLeft", left, "out", [1, 0, 0]), ("eyeLookInLeft", left, "in", [-1, 0, 0]),
+             ("eyeLookUpRight", right, "up", [0, 1, 0]),
+             ("eyeLookDownRight", right, "down", [0, -1, 0])]
+    for name, eye, key, towards in cases:
+        posed = pose_accessories(t.accessories, {name: w})
+        k = t.accessories.index(eye)
+        d = _pupil_direction(eye, posed[k])
+        angle = math.degrees(math.acos(np.clip(d @ [0, 0, 1], -1, 1)))
+        assert angle == pytest.approx(w * EYE_LOOK_DEGREES[key], abs=1e-6), name
+        assert d @ towards > 0, name
+        other = posed[1 - k]  # the other eye stays
+        assert np.allclose(other, t.accessories[1 - k].vertices)
+    # explicit eye angles (Live Link's yaw / pitch, radians) replace the eyeLook weights
+    yaw, pitch = rng.uniform(-0.4, 0.4, size=2)
+    posed = pose_accessories(t.accessories, {"eyeLookOutLeft": 1.0},
+                             np.array([yaw, pitch, 0.0, 0.0]))
+    d = _pupil_direction(left, posed[0])
+    assert np.allclose(d, [math.sin(yaw) * math.cos(pitch), -math.sin(pitch),
+                           math.cos(yaw) * math.cos(pitch)], atol=1e-9)
+    assert np.allclose(posed[1], right.vertices)
+
+
+def test_lower_teeth_move_with_jaw_open_as_makehuman_moves_them(makehuman, rng):
+    """The lower teeth turn about the hinge fitted to the head's jawOpen field; MakeHuman's own
+    jawOpen target moves its lower-teeth helper, which is the truth to compare with."""
+    from hew.templates.makehuman import _read_target, anny_data_dir, read_base_mesh
+
+    t = makehuman
+    data = anny_data_dir()
+    base = read_base_mesh(data)
+    ids = np.unique(base["quads"][base["groups"] == "helper-lower-teeth"])
+    idx, off = _read_target(data / "faceunits01" / "targets" / "faceunits" / "jawOpen.target")
+    offsets = np.zeros_like(base["vertices"])
+    offsets[idx] = off
+    w = float(rng.uniform(0.3, 1.0))
+    truth = (base["vertices"][ids] + w * offsets[ids]) * 0.1
+    posed = pose_accessories(t.accessories, {"jawOpen": w})
+    lower, upper = posed[NAMES.index("teeth_lower")], posed[NAMES.index("teeth_upper")]
+    travel = np.linalg.norm(truth - t.accessories[3].vertices, axis=1).max()
+    assert travel > 0.2 * 0.03
+    assert np.linalg.norm(lower - truth, axis=1).max() < 0.12 * travel
+    assert np.array_equal(upper, t.accessories[2].vertices)  # the upper teeth stay
+    assert not np.allclose(posed[NAMES.index("tongue")], t.accessories[4].vertices)
+    # the lower teeth open downwards
+    assert lower[:, 1].mean() < t.accessories[3].vertices[:, 1].mean() - 0.3 * travel
+
+
+def test_glb_holds_the_accessories_and_turns_them(makehuman, tmp_path, rng):
+    from scipy.spatial.transform import Rotation
+
+    from hew.io import GlbAnimation, glb_accessor, read_glb, read_glb_template, write_glb
+
+    t = makehuman
+    names = ["jawOpen", "eyeLookOutLeft", "eyeLookDownRight"]
+    frames = 4
+    weights = rng.uniform(0, 1, size=(frames, len(names)))
+    anim = GlbAnimation(np.arange(frames) / 10.0, names, weights,
+                        np.tile([0.0, 0.0, 0.0, 1.0], (frames, 1)))
+    path = write_glb(t, tmp_path / "a.glb", animation=anim)
+    gltf, blob = read_glb(path)
+    nodes = gltf["nodes"]
+    head = next(i for i, n in enumerate(nodes) if n.get("name") == "head" and "mesh" not in n)
+    children = [nodes[c]["name"] for c in nodes[head]["children"] if "mesh" in nodes[c]]
+    assert children == NAMES
+    channels = {nodes[c["target"]["node"]]["name"]: c for c in gltf["animations"][0]["channels"]
+                if c["target"]["path"] == "rotation" and "mesh" in nodes[c["target"]["node"]]}
+    assert sorted(channels) == sorted(["eye_L", "eye_R", "teeth_lower", "tongue"])
+    for k in range(frames):
+        want = accessory_rotations(t.accessories, dict(zip(names, weights[k], strict=True)))
+        for name, channel in channels.items():
+            sampler = gltf["animations"][0]["samplers"][channel["sampler"]]
+            q = glb_accessor(gltf, blob, sampler["output"])[k]
+            got = Rotation.from_quat(q).as_matrix()
+            assert np.allclose(got, want[NAMES.index(name)], atol=1e-6), (name, k)
+    back = read_glb_template(path)
+    assert [a.name for a in back.accessories] == NAMES
+    for a, b in zip(t.accessories, back.accessories, strict=True):
+        assert np.allclose(a.vertices, b.vertices, atol=1e-6) and a.driver == b.driver
+        assert np.allclose(a.colors, b.colors, atol=1e-6)
+        assert np.array_equal(a.anchors, b.anchors)
+
+
+def test_front_render_shows_eye_whites_and_irises(makehuman):
+    import torch
+
+    from hew.outputs import framing_cameras, shaded_views
+    from hew.templates.accessories import display_parts
+
+    t = makehuman
+    cams = framing_cameras(t.vertices, [0.0])
+    res = 256
+    kwargs = {"uv": t.uv, "uv_faces": t.uv_faces, "texture": t.material.texture}
+    with_eyes = shaded_views(t.vertices, t.faces, cams, res,
+                             accessories=display_parts(t.accessories), **kwargs)[0]
+    without = shaded_views(t.vertices, t.faces, cams, res, **kwargs)[0]
+    for acc in t.accessories[:2]:
+        clip = cams.clip_positions(torch.as_tensor(acc.pivot[None], dtype=torch.float32))
+        ndc = (clip[0, 0, :2] / clip[0, 0, 3]).numpy()
+        col, row = int((ndc[0] * 0.5 + 0.5) * res), int((0.5 - ndc[1] * 0.5) * res)
+        window = (slice(row - 6, row + 7), slice(col - 12, col + 13))
+
+        def counts(image, window=window):
+            p = image[window].reshape(-1, 3)
+            white = (p.min(1) > 0.5) & (p.max(1) - p.min(1) < 0.1)  # lit sclera, not skin
+            blue = p[:, 2] > p[:, 0] + 0.1
+            return int(white.sum()), int(blue.sum())
+
+        white, blue = counts(with_eyes)
+        assert white >= 10 and blue >= 10, (acc.name, white, blue)
+        assert counts(without) == (0, 0), acc.name
