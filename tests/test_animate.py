@@ -198,7 +198,9 @@ def test_animation_glb_holds_weights_times_and_head_rotation(tmp_path, rng, temp
     acc = lambda i: hio.glb_accessor(gltf, blob, i)  # noqa: E731
     (animation,) = gltf["animations"]
     names = gltf["meshes"][0]["extras"]["targetNames"]
-    by_path = {c["target"]["path"]: c for c in animation["channels"]}
+    by_path = {}  # the first of each: the head's rotation comes before the eyes' and jaw's
+    for c in animation["channels"]:
+        by_path.setdefault(c["target"]["path"], c)
     weights = animation["samplers"][by_path["weights"]["sampler"]]
     assert by_path["weights"]["target"]["node"] == 0 and gltf["nodes"][0]["mesh"] == 0
     assert np.array_equal(acc(weights["input"])[:, 0], curves.times.astype(np.float32))
@@ -280,3 +282,45 @@ def test_cli_animate_writes_every_output(tmp_path, rng, template_glb, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["animation.glb", "hew_run.json",
                                                      "metrics.json", "weights.csv"]
     _check_validator([out / "animation.glb"])
+
+
+def test_eye_angles_are_read_round_trip_and_turn_the_eyes(tmp_path, rng, template_glb):
+    """Live Link's eye yaw / pitch columns are read (roll ignored), a plain CSV keeps them
+    exactly, and the animation turns the eye nodes by them (the eyeLook weights then only move
+    the lids)."""
+    import csv
+
+    from scipy.spatial.transform import Rotation
+
+    from hew.templates.accessories import accessory_rotations
+
+    _live_link_csv(tmp_path / "take.csv", rng, frames=20)
+    rows = list(csv.reader(open(tmp_path / "take.csv")))
+    cols = [rows[0].index(n) for n in ("LeftEyeYaw", "LeftEyePitch", "RightEyeYaw",
+                                       "RightEyePitch")]
+    expect = np.array([[float(r[c]) for c in cols] for r in rows[1:]])
+    curves = anim.read_curves(tmp_path / "take.csv")
+    assert np.array_equal(curves.eyes, expect)
+    anim.write_weights_csv(curves, tmp_path / "plain.csv")
+    back = anim.read_curves(tmp_path / "plain.csv")
+    assert np.array_equal(back.eyes, curves.eyes) and np.array_equal(back.head, curves.head)
+
+    anim.animate(template_glb, curves, tmp_path / "run", video=False)
+    gltf, blob = hio.read_glb(tmp_path / "run" / "animation.glb")
+    nodes = gltf["nodes"]
+    (animation,) = gltf["animations"]
+    avatar = hio.read_glb_template(template_glb)
+    for channel in animation["channels"]:
+        name = nodes[channel["target"]["node"]].get("name")
+        if name not in ("eye_L", "eye_R"):
+            continue
+        q = hio.glb_accessor(gltf, blob, animation["samplers"][channel["sampler"]]["output"])
+        k = [a.name for a in avatar.accessories].index(name)
+        for t in range(len(curves.times)):
+            weights = dict(zip(ARKIT_BLENDSHAPES, curves.weights[t], strict=True))
+            want = accessory_rotations(avatar.accessories, weights, curves.eyes[t])[k]
+            assert np.allclose(Rotation.from_quat(q[t]).as_matrix(), want, atol=1e-6)
+            # yaw about the eye's up axis: the left eye's yaw alone sets its rotation's y part
+            side = 0 if name == "eye_L" else 2
+            assert np.allclose(Rotation.from_matrix(want).as_euler("YXZ")[:2],
+                               curves.eyes[t, side:side + 2], atol=1e-9)

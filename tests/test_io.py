@@ -1,5 +1,6 @@
 """Exports: OBJ round trip (exact UVs), GLB contents read back, the Khronos glTF validator."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -223,3 +224,52 @@ def test_glb_passes_khronos_validator(tmp_path, rng):
     for r in reports:
         assert r["errors"] == 0, r
     assert run.returncode == 0
+
+
+def _with_accessories(t: HeadTemplate, rng) -> HeadTemplate:
+    """``t`` with an eye (per-vertex colours) and a jaw part (one colour), a 'head' joint."""
+    from hew.templates.accessories import Accessory, uv_sphere_eye
+
+    t.skin.joint_names = ["root", "head", "tip"]
+    centre = rng.normal(size=3) * 0.01
+    v, f, c = uv_sphere_eye(centre, 0.012)
+    box = trimesh.creation.box([0.03, 0.01, 0.02])
+    anchors = rng.choice(len(t.vertices), 6, replace=False)
+    t.accessories = [
+        Accessory("eye_L", v, f, c, centre, driver="eye_left", anchors=anchors),
+        Accessory("teeth_lower", box.vertices, box.faces, np.tile([0.9, 0.9, 0.8], (8, 1)),
+                  rng.normal(size=3) * 0.01, angle_per_weight=0.4, driver="jaw",
+                  anchors=anchors),
+    ]
+    return t
+
+
+@pytest.mark.skipif(
+    _validator() is None, reason="node with the npm package gltf-validator is absent"
+)
+def test_glb_with_accessories_passes_khronos_validator(tmp_path, rng):
+    """Eyes and teeth as their own meshes, materials and nodes (under the head joint, or scene
+    roots without a skin), turned by the animation: 0 errors, 0 warnings."""
+    cmd, node_path = _validator()
+    t = _with_accessories(_template(rng), rng)
+    frames = 5
+    anim = hio.GlbAnimation(np.arange(frames) / 24.0, ["up"], rng.uniform(size=(frames, 1)),
+                            np.tile([0.0, 0.0, 0.0, 1.0], (frames, 1)), joint="head",
+                            eyes=rng.uniform(-0.3, 0.3, size=(frames, 4)))
+    files = [hio.write_glb(t, tmp_path / "skinned.glb", animation=anim),
+             hio.write_glb(t, tmp_path / "bare.glb", include_skin=False,
+                           animation=dataclasses.replace(anim, rotations=None))]
+    run = subprocess.run(cmd + [str(p) for p in files], capture_output=True, text=True,
+                         env={**os.environ, "NODE_PATH": node_path}, timeout=120)
+    reports = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
+    assert len(reports) == 2, run.stdout + run.stderr
+    for r in reports:
+        assert r["errors"] == 0 and r["warnings"] == 0, r
+    gltf, _ = hio.read_glb(files[0])
+    head = gltf["nodes"][2]  # the joints follow the mesh node: root, head, tip
+    assert head["name"] == "head"
+    assert [gltf["nodes"][c]["name"] for c in head["children"] if "mesh" in gltf["nodes"][c]] \
+        == ["eye_L", "teeth_lower"]
+    back = hio.read_glb_template(files[1])
+    assert [a.name for a in back.accessories] == ["eye_L", "teeth_lower"]
+    assert np.allclose(back.accessories[0].vertices, t.accessories[0].vertices, atol=1e-6)
