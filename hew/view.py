@@ -65,7 +65,8 @@ class ViewMesh:
     albedo's PNG bytes or None, blendshapes [K,N,3] float32 offsets named by
     ``blendshape_names``, part_of_face [F] int or None, landmarks: (vertex ids [L,k] into the
     welded mesh, weights [L,k]) or None, animation: (times [T], weights [T,K]) from a glTF
-    animation of the morph weights, or None."""
+    animation of the morph weights, or None; accessories: the eyes, teeth and tongue of a GLB
+    hew wrote (``hew.templates.accessories.Accessory``), posed by the sliders."""
 
     name: str
     path: Path
@@ -82,6 +83,7 @@ class ViewMesh:
     metrics: dict | None = None
     animation: tuple[np.ndarray, np.ndarray] | None = None
     run_folder: Path | None = None
+    accessories: list = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
@@ -134,6 +136,13 @@ def _glb_mesh(path: Path) -> dict:
         out["blendshapes"] = np.stack(
             [glb_accessor(gltf, blob, t["POSITION"]) for t in targets]).astype(np.float32)
         out["animation"] = _glb_morph_animation(gltf, blob, len(targets))
+    from hew.templates.accessories import accessories_from_glb
+
+    try:
+        out["accessories"] = accessories_from_glb(gltf, blob)
+    except (KeyError, IndexError, ValueError) as exc:
+        raise ViewError(f"{path}: its eye / teeth nodes are damaged (missing {exc}); export "
+                        "the avatar again") from exc
     return out
 
 
@@ -321,9 +330,11 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, vertex_ids: np.ndarr
 
 def mesh_glb(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
              uv: np.ndarray | None = None, texture_png: bytes | None = None,
-             colours: np.ndarray | None = None) -> bytes:
+             colours: np.ndarray | None = None, parts: tuple | None = None) -> bytes:
     """A minimal GLB of one triangle mesh: positions [N,3], normals [N,3], optionally UVs [N,2]
-    (glTF convention) with a base-colour PNG, or vertex colours [N,3] uint8."""
+    (glTF convention) with a base-colour PNG, or vertex colours [N,3] uint8; ``parts``
+    ``(vertices, faces, normals, colours uint8)`` adds a second, vertex-coloured primitive
+    (the eyes and teeth), in the same GLB so that the browser reloads both at once."""
     from hew.io import _GlbBuilder
 
     g = _GlbBuilder()
@@ -347,6 +358,19 @@ def mesh_glb(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
     gltf["meshes"] = [{"primitives": [{"attributes": attributes, "indices": indices,
                                        "material": 0, "mode": 4}]}]
     gltf["materials"] = [{"pbrMetallicRoughness": pbr, "doubleSided": True}]
+    if parts is not None:
+        pv, pf, pn, pc = parts
+        extra = {"POSITION": g.accessor(np.asarray(pv, np.float32), "VEC3", bounds=True),
+                 "NORMAL": g.accessor(np.asarray(pn, np.float32), "VEC3"),
+                 "COLOR_0": g.accessor(np.asarray(pc, np.uint8), "VEC3")}
+        g.accessors[-1]["normalized"] = True
+        gltf["meshes"][0]["primitives"].append(
+            {"attributes": extra, "mode": 4, "material": 1,
+             "indices": g.accessor(np.asarray(pf, np.uint32).reshape(-1), "SCALAR",
+                                   target=34963)})
+        gltf["materials"].append({"pbrMetallicRoughness": {
+            "baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0,
+            "roughnessFactor": 0.4}, "doubleSided": True})
     while len(g.blob) % 4:
         g.blob.append(0)
     gltf.update(bufferViews=g.views, accessors=g.accessors, buffers=[{"byteLength": len(g.blob)}])
@@ -590,7 +614,12 @@ class Viewer:
             colours = vertex_part_colours(s)
         elif mode == "grey" or s.texture_png is None:
             colours = np.full((len(v), 3), 200, np.uint8)
-        data = mesh_glb(v, s.faces, n, uv=s.uv, texture_png=s.texture_png, colours=colours)
+        parts = None
+        if s.accessories:
+            parts = self._posed_accessories(i, dict(zip(s.blendshape_names, weights.tolist(),
+                                                        strict=True)), mode == "normals")
+        data = mesh_glb(v, s.faces, n, uv=s.uv, texture_png=s.texture_png, colours=colours,
+                        parts=parts)
         name, position = f"/source{i}/mesh", tuple(self.offsets[i])
         if h.get("mesh") is None:
             # no shadow maps: with them each frame took 0.7-1.1 s in software WebGL (2-core
@@ -621,6 +650,22 @@ class Viewer:
         elif h.get("landmarks") is not None:
             h["landmarks"].remove()
             h["landmarks"] = None
+
+    def _posed_accessories(self, i: int, weights: dict[str, float], normals: bool) -> tuple:
+        """The source's eyes, teeth and tongue as one vertex-coloured part (``mesh_glb``'s
+        ``parts``), posed by the eyeLook and jawOpen sliders
+        (``hew.templates.accessories.pose_accessories``)."""
+        from hew.templates.accessories import pose_accessories
+
+        s = self.sources[i]
+        posed = pose_accessories(s.accessories, weights)
+        offsets = np.cumsum([0] + [len(p) for p in posed])
+        v = np.concatenate(posed).astype(np.float32)
+        f = np.concatenate([a.faces + o for a, o in zip(s.accessories, offsets, strict=False)])
+        n = vertex_normals(v, f, np.arange(len(v)))
+        colours = (np.round((n + 1) * 127.5) if normals else
+                   np.round(255 * np.concatenate([a.colors for a in s.accessories])))
+        return v, f, n, colours.astype(np.uint8)
 
     def _watch(self) -> None:
         """Refresh the running runs: newest preview, losses, and the mesh once finished."""

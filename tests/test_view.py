@@ -317,6 +317,13 @@ def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path):
         viewer.stop()
 
 
+def _sent(viewer, i: int) -> list:
+    """The meshes of the GLB last sent for source ``i``: the head, then its eyes and teeth."""
+    scene = trimesh.load(io.BytesIO(viewer._handles[i]["mesh"].glb_data), file_type="glb",
+                         process=False)
+    return list(scene.geometry.values())
+
+
 def test_slider_values_pose_the_sent_mesh(head_glb, rng):
     import runpy
 
@@ -331,14 +338,12 @@ def test_slider_values_pose_the_sent_mesh(head_glb, rng):
         for name, value in zip(names, values, strict=True):
             weights[mesh.blendshape_names.index(name)] = value
         for i in range(2):
-            sent = trimesh.load(io.BytesIO(viewer._handles[i]["mesh"].glb_data),
-                                file_type="glb", force="mesh", process=False)
+            sent = _sent(viewer, i)[0]
             np.testing.assert_allclose(sent.vertices, V.posed_vertices(mesh, weights),
                                        atol=1e-6)
         viewer._reset()
         assert not viewer.weights.any()
-        sent = trimesh.load(io.BytesIO(viewer._handles[0]["mesh"].glb_data), file_type="glb",
-                            force="mesh", process=False)
+        sent = _sent(viewer, 0)[0]
         np.testing.assert_allclose(sent.vertices, mesh.vertices, atol=1e-6)
     finally:
         viewer.stop()
@@ -459,5 +464,41 @@ def test_finished_run_opens_with_its_preview_and_metrics(tmp_path, head_glb, rng
         assert h["finished"] and h["preview_path"] == run / "preview.png"
         assert h["preview"]._impl.parent_container_id == h["folder"]._impl.uuid
         assert f"| chamfer.ratio | {chamfer:.4g} |" in h["metrics"].content
+    finally:
+        viewer.stop()
+
+
+def test_sliders_turn_the_eyes_and_open_the_teeth(head_glb, rng, tmp_path):
+    """The GLB's eyes, teeth and tongue are shown as one vertex-coloured mesh, posed by the
+    eyeLook and jawOpen sliders as ``pose_accessories`` poses them."""
+    from hew.templates.accessories import pose_accessories
+
+    mesh = V.load_source(head_glb)
+    assert [a.name for a in mesh.accessories] == ["eye_L", "eye_R", "teeth_upper",
+                                                  "teeth_lower", "tongue"]
+    viewer = V.Viewer([mesh], port=_free_port(), refresh_seconds=60)
+    try:
+        def sent():
+            return _sent(viewer, 0)[1]
+
+        rest = sent()
+        np.testing.assert_allclose(rest.vertices, np.concatenate(
+            [a.vertices for a in mesh.accessories]), atol=1e-6)
+        # white sclera among the vertex colours
+        from hew.io import glb_accessor, read_glb
+
+        path = tmp_path / "sent.glb"
+        path.write_bytes(viewer._handles[0]["mesh"].glb_data)
+        gltf, blob = read_glb(path)
+        part = gltf["meshes"][0]["primitives"][1]["attributes"]
+        colours = glb_accessor(gltf, blob, part["COLOR_0"])
+        assert (colours.min(1) > 220).sum() > 100 and len(colours) == len(rest.vertices)
+        values = {"eyeLookOutLeft": float(rng.uniform(0.3, 1.0)),
+                  "jawOpen": float(rng.uniform(0.3, 1.0))}
+        for name, value in values.items():
+            viewer.sliders[name].value = value
+        expect = np.concatenate(pose_accessories(mesh.accessories, values))
+        np.testing.assert_allclose(sent().vertices, expect, atol=1e-5)
+        assert np.abs(expect - rest.vertices).max() > 1e-3
     finally:
         viewer.stop()
