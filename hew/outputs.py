@@ -392,13 +392,18 @@ def avatar_template(template, vertices: np.ndarray, name: str = "avatar",
 
 def write_avatar(avatar, out: str | Path) -> list[Path]:
     """Write ``avatar.obj`` / ``avatar.mtl`` (and ``albedo.png`` when the avatar has a texture
-    and UVs), ``avatar.glb`` (morph targets, skin, texture), ``landmarks.json`` and
+    and UVs), ``accessories.obj`` / ``.mtl`` (its eyes, teeth and tongue, ``o eye_L`` ...),
+    ``avatar.glb`` (morph targets, skin, texture, accessories), ``landmarks.json`` and
     ``parts.json`` (when the avatar has them) into ``out``. Returns the written paths."""
     from hew.io import write_glb, write_landmarks_json, write_obj, write_parts_json
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = list(write_obj(avatar, out / "avatar.obj", texture_name="albedo.png"))
+    if avatar.accessories:  # a file of their own: avatar.obj keeps the template's vertices
+        from hew.templates.accessories import write_accessories_obj
+
+        written += write_accessories_obj(avatar.accessories, out / "accessories.obj")
     written.append(write_glb(avatar, out / "avatar.glb"))
     if avatar.landmarks is not None:
         written.append(write_landmarks_json(avatar, out / "landmarks.json"))

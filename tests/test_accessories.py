@@ -267,3 +267,29 @@ def test_front_render_shows_eye_whites_and_irises(makehuman):
         white, blue = counts(with_eyes)
         assert white >= 10 and blue >= 10, (acc.name, white, blue)
         assert counts(without) == (0, 0), acc.name
+
+
+def test_avatar_files_carry_the_accessories(makehuman, tmp_path, rng):
+    """write_avatar: accessories.obj holds one object per accessory (the avatar.obj keeps the
+    template's vertices), avatar.glb the accessories' nodes, both placed on the avatar."""
+    import trimesh
+
+    from hew.io import read_glb_template, read_obj
+    from hew.outputs import write_avatar
+
+    t = makehuman
+    s, r, shift = _similarity(rng)
+    avatar = t.with_vertices(s * t.vertices @ r.T + shift)
+    written = {p.name for p in write_avatar(avatar, tmp_path)}
+    assert {"accessories.obj", "accessories.mtl", "avatar.obj", "avatar.glb"} <= written
+    assert len(read_obj(tmp_path / "avatar.obj")["vertices"]) == t.num_vertices
+    text = (tmp_path / "accessories.obj").read_text()
+    assert [line[2:] for line in text.splitlines() if line.startswith("o ")] == NAMES
+    scene = trimesh.load(tmp_path / "accessories.obj", process=False)
+    points = np.concatenate([g.vertices for g in scene.geometry.values()])
+    expect = np.concatenate([a.vertices for a in avatar.accessories])
+    assert len(np.unique(points.round(6), axis=0)) == len(np.unique(expect.round(6), axis=0))
+    assert np.abs(np.sort(points, 0) - np.sort(expect, 0)).max() < 1e-6
+    back = read_glb_template(tmp_path / "avatar.glb")
+    for a, b in zip(avatar.accessories, back.accessories, strict=True):
+        assert np.allclose(a.vertices, b.vertices, atol=1e-6 * max(s, 1.0) + 1e-5)

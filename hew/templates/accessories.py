@@ -551,3 +551,41 @@ def display_parts(accessories: list, posed: list[np.ndarray] | None = None) -> l
     ``hew.outputs.shaded_views``: rest positions, or ``posed`` ones (``pose_accessories``)."""
     vs = [a.vertices for a in accessories] if posed is None else posed
     return [(v, a.faces, a.colors) for v, a in zip(vs, accessories, strict=True)]
+
+
+# ----------------------------------------------------------------------------------------------
+# OBJ
+
+COLOUR_NAMES = {tuple(np.round(c, 4)): name for name, c in ACCESSORY_COLOURS.items()}
+
+
+def write_accessories_obj(accessories: list, path, vertices: list[np.ndarray] | None = None
+                          ) -> list:
+    """``path`` (.obj) with one object per accessory (``o eye_L`` ...) and a .mtl beside it with
+    one material per colour (sclera, iris, pupil, teeth, tongue; faces grouped by colour, as
+    OBJ has no standard vertex colours). ``vertices`` replaces the rest positions (posed).
+    A file of its own beside the head's OBJ, so that the head's vertex order stays the
+    template's. Returns the written paths."""
+    from pathlib import Path
+
+    path = Path(path)
+    mtl = path.with_suffix(".mtl")
+    colours: dict[tuple, str] = {}
+    lines = [f"# hew accessories: {', '.join(a.name for a in accessories)}",
+             f"mtllib {mtl.name}"]
+    offset = 1
+    for k, acc in enumerate(accessories):
+        v = acc.vertices if vertices is None else np.asarray(vertices[k], np.float64)
+        lines.append(f"o {acc.name}")
+        lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
+        face_colour = [tuple(np.round(c, 4)) for c in acc.colors[acc.faces[:, 0]]]
+        for key in dict.fromkeys(face_colour):
+            name = colours.setdefault(key, COLOUR_NAMES.get(key, f"colour{len(colours)}"))
+            lines.append(f"usemtl {name}")
+            rows = acc.faces[[c == key for c in face_colour]] + offset
+            lines += [f"f {a} {b} {c}" for a, b, c in rows]
+        offset += len(v)
+    path.write_text("\n".join(lines) + "\n")
+    mtl.write_text("".join(f"newmtl {name}\nKa 0 0 0\nKd {c[0]:.4g} {c[1]:.4g} {c[2]:.4g}\n"
+                           "Ks 0 0 0\nd 1\nillum 1\n" for c, name in colours.items()))
+    return [path, mtl]
