@@ -98,7 +98,14 @@ def _load_eval_mesh(path: str) -> dict:
     import trimesh
 
     try:
-        loaded = trimesh.load(str(file), process=False, maintain_order=True, force="mesh")
+        if suffix == ".glb":  # a hew GLB's eyes and teeth are not part of the measured head
+            from hew.templates.accessories import drop_glb_accessories
+
+            loaded = trimesh.load(str(file), process=False, maintain_order=True)
+            if isinstance(loaded, trimesh.Scene):
+                loaded = drop_glb_accessories(loaded, file).to_mesh()
+        else:
+            loaded = trimesh.load(str(file), process=False, maintain_order=True, force="mesh")
     except Exception as exc:  # trimesh raises many types for unreadable files
         raise ValueError(f"{file}: trimesh could not read it ({exc})") from exc
     if len(loaded.faces) == 0:  # force="mesh" drops a point cloud's points: say what it is

@@ -293,3 +293,13 @@ def test_avatar_files_carry_the_accessories(makehuman, tmp_path, rng):
     back = read_glb_template(tmp_path / "avatar.glb")
     for a, b in zip(avatar.accessories, back.accessories, strict=True):
         assert np.allclose(a.vertices, b.vertices, atol=1e-6 * max(s, 1.0) + 1e-5)
+
+
+def test_mesh_readers_take_the_head_without_its_accessories(makehuman, tmp_path):
+    """A hew GLB read as a plain mesh (a template file, ``hew eval``) is its head alone."""
+    from hew.cli import _load_eval_mesh
+    from hew.io import write_glb
+
+    path = write_glb(makehuman, tmp_path / "head.glb")
+    assert get_template(str(path)).num_faces == makehuman.num_faces
+    assert len(_load_eval_mesh(str(path))["faces"]) == makehuman.num_faces

@@ -19,7 +19,11 @@ def face_colours(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> n
     whose faces must be ``faces`` [F, 3] of ``vertices`` [V, 3] in order (checked)."""
     # No maintain_order: trimesh then splits vertices along UV seams (with it, a vertex keeps one
     # of its UVs and the faces across a seam read the wrong texels).
-    mesh = trimesh.load(str(path), process=False, force="mesh")
+    from hew.templates.accessories import drop_glb_accessories
+
+    mesh = trimesh.load(str(path), process=False)
+    if isinstance(mesh, trimesh.Scene):  # a GLB: the head, without its eyes and teeth
+        mesh = drop_glb_accessories(mesh, path).to_mesh()
     assert len(mesh.faces) == len(faces), f"{path}: {len(mesh.faces)} faces, not {len(faces)}"
     np.testing.assert_allclose(mesh.vertices[mesh.faces].mean(1), vertices[faces].mean(1),
                                atol=1e-5 * np.ptp(vertices), err_msg=f"{path}: other faces")

@@ -589,3 +589,26 @@ def write_accessories_obj(accessories: list, path, vertices: list[np.ndarray] | 
     mtl.write_text("".join(f"newmtl {name}\nKa 0 0 0\nKd {c[0]:.4g} {c[1]:.4g} {c[2]:.4g}\n"
                            "Ks 0 0 0\nd 1\nillum 1\n" for c, name in colours.items()))
     return [path, mtl]
+
+
+def drop_glb_accessories(scene, path):
+    """A trimesh ``Scene`` loaded from the GLB ``path`` without the accessories' meshes that
+    ``add_accessories_glb`` wrote (the nodes marked in their extras), so that readers wanting
+    the one head mesh get it. Other scenes come back unchanged."""
+    from pathlib import Path
+
+    from hew.io import read_glb
+
+    if Path(path).suffix.lower() != ".glb" or not hasattr(scene, "geometry"):
+        return scene
+    try:
+        gltf, _ = read_glb(path)
+    except (OSError, ValueError):
+        return scene  # trimesh read it; what it is not, the caller says
+    meshes = gltf.get("meshes", [])
+    names = {meshes[n["mesh"]].get("name") for n in gltf.get("nodes", [])
+             if GLB_EXTRAS_KEY in n.get("extras", {}) and n.get("mesh", -1) < len(meshes)}
+    for name in names:
+        if name in scene.geometry:
+            scene.delete_geometry(name)
+    return scene

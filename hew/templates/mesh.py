@@ -110,7 +110,9 @@ def load_mesh_template(
             loaded = trimesh.load(str(path), process=False, maintain_order=True)
         except Exception as exc:  # trimesh raises many types for malformed files
             raise TemplateError(f"{path}: trimesh could not read it ({exc})") from exc
-        mesh = _as_single_mesh(loaded, path)
+        from hew.templates.accessories import drop_glb_accessories
+
+        mesh = _as_single_mesh(drop_glb_accessories(loaded, path), path)
         vertices = np.asarray(mesh.vertices, dtype=np.float64)
         faces = np.asarray(mesh.faces, dtype=np.int64)
         uv, material = _texture_of(mesh)
