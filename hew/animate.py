@@ -33,12 +33,16 @@ __all__ = [
     "write_weights_json",
     "head_quaternions",
     "posed_vertices",
+    "posed_accessories",
     "load_avatar_glb",
     "render_frames",
     "animate",
 ]
 
 HEAD_ANGLES = ("headYaw", "headPitch", "headRoll")
+# Eye angles (radians; yaw positive towards the subject's left, pitch positive down, as the head's)
+# that turn the avatar's eye accessories; Live Link Face writes them capitalised (LeftEyeYaw).
+EYE_ANGLES = ("leftEyeYaw", "leftEyePitch", "rightEyeYaw", "rightEyePitch")
 LIVE_LINK_EYES = tuple(f"{side}Eye{a}" for side in ("Left", "Right")
                        for a in ("Yaw", "Pitch", "Roll"))
 TIMECODE_RATES = (24, 25, 30, 48, 50, 60, 120)
@@ -54,7 +58,8 @@ class AnimateError(HewError, ValueError):
 class Curves:
     """``weights [T, 52]`` (ARKIT_BLENDSHAPES order, in [0, 1]), ``times [T]`` seconds from 0
     (strictly increasing), ``fps`` (the rate the video is rendered at), ``head [T, 3]`` yaw,
-    pitch, roll in radians or None; ``warnings`` says what reading changed (clamping)."""
+    pitch, roll in radians or None; ``warnings`` says what reading changed (clamping);
+    ``eyes [T, 4]`` the eye angles (``EYE_ANGLES``, radians) or None."""
 
     weights: np.ndarray
     times: np.ndarray
@@ -62,6 +67,7 @@ class Curves:
     head: np.ndarray | None = None
     source: str = ""
     warnings: list[str] = dataclasses.field(default_factory=list)
+    eyes: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.weights = np.asarray(self.weights, np.float64)
@@ -72,6 +78,8 @@ class Curves:
                                f"times, got {list(self.weights.shape)} and {t}")
         if self.head is not None:
             self.head = np.asarray(self.head, np.float64).reshape(t, 3)
+        if self.eyes is not None:
+            self.eyes = np.asarray(self.eyes, np.float64).reshape(t, 4)
         if not (math.isfinite(self.fps) and self.fps > 0):
             raise AnimateError(f"the frame rate must be a positive number, got {self.fps}")
 
@@ -85,6 +93,12 @@ class Curves:
         h = None if self.head is None else np.array([np.interp(t, self.times, c)
                                                     for c in self.head.T])
         return w, h
+
+    def eyes_at(self, t: float) -> np.ndarray | None:
+        """Eye angles [4] (``EYE_ANGLES``) at time ``t``, linear between frames, or None."""
+        if self.eyes is None:
+            return None
+        return np.array([np.interp(t, self.times, c) for c in self.eyes.T])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -108,7 +122,7 @@ def _uniform_fps(times: np.ndarray) -> float:
 
 
 def _finish(path: Path, weights: np.ndarray, times: np.ndarray | None, head, fps: float | None,
-            where) -> Curves:
+            where, eyes: np.ndarray | None = None) -> Curves:
     """Clamp the weights (one warning), settle the times and the frame rate."""
     warnings = []
     bad = (weights < 0) | (weights > 1)
@@ -131,7 +145,8 @@ def _finish(path: Path, weights: np.ndarray, times: np.ndarray | None, head, fps
             raise AnimateError(f"{path}: {where(k, None)}: the time does not increase from the "
                                "frame before; sort the frames or pass --fps")
         fps = _uniform_fps(times)
-    return Curves(weights, times, float(fps), head, source=str(path), warnings=warnings)
+    return Curves(weights, times, float(fps), head, source=str(path), warnings=warnings,
+                  eyes=eyes)
 
 
 def _timecode_seconds(rows: list[tuple[int, str]], path: Path, column: str,
@@ -170,14 +185,17 @@ def _read_csv(path: Path, fps: float | None) -> Curves:
     live_link = "timecode" in [h.lower() for h in header]
     arkit = {n.lower(): k for k, n in enumerate(ARKIT_BLENDSHAPES)}
     heads = {n.lower(): k for k, n in enumerate(HEAD_ANGLES)}
-    ignored = {"blendshapecount", *(e.lower() for e in LIVE_LINK_EYES)} if live_link else set()
+    eye_keys = {n.lower(): k for k, n in enumerate(EYE_ANGLES)}
+    ignored = {"blendshapecount", *(e.lower() for e in LIVE_LINK_EYES if e.lower() not in
+                                    eye_keys)} if live_link else set()
     time_name = "timecode" if live_link else "time"
     columns, time_col = {}, None
     for c, name in enumerate(header):
         key = name.lower()
         # Live Link capitalises the names; a plain file spells them as ARKIT_BLENDSHAPES does
         known = (key in arkit and (live_link or name == ARKIT_BLENDSHAPES[arkit[key]])) or (
-            key in heads and (live_link or name == HEAD_ANGLES[heads[key]]))
+            key in heads and (live_link or name == HEAD_ANGLES[heads[key]])) or (
+            key in eye_keys and (live_link or name == EYE_ANGLES[eye_keys[key]]))
         if key == time_name:
             time_col = c
         elif known:
@@ -187,10 +205,11 @@ def _read_csv(path: Path, fps: float | None) -> Curves:
         elif key not in ignored:
             hint = (f"did you mean {ARKIT_BLENDSHAPES[arkit[key]]}?" if key in arkit else
                     f"the columns are time, the ARKit names ({ARKIT_BLENDSHAPES[0]}, ...) and "
-                    f"{', '.join(HEAD_ANGLES)}")
+                    f"{', '.join(HEAD_ANGLES)}, {', '.join(EYE_ANGLES)}")
             raise AnimateError(f"{path}:1: column {c + 1}: unknown name {name!r}; {hint}")
     weights = np.zeros((len(body), len(ARKIT_BLENDSHAPES)))
     head = np.zeros((len(body), 3)) if any(k in columns for k in heads) else None
+    eyes = np.zeros((len(body), 4)) if any(k in columns for k in eye_keys) else None
     for r, (line, row) in enumerate(body):
         if len(row) != len(header):
             raise AnimateError(f"{path}:{line}: {len(row)} cells, the header has {len(header)}")
@@ -198,6 +217,8 @@ def _read_csv(path: Path, fps: float | None) -> Curves:
             value = _number(row[c], f"{path}:{line}: column {c + 1} ({header[c]})")
             if key in arkit:
                 weights[r, arkit[key]] = value
+            elif key in eye_keys:
+                eyes[r, eye_keys[key]] = value
             else:
                 head[r, heads[key]] = value
     times = None
@@ -216,7 +237,7 @@ def _read_csv(path: Path, fps: float | None) -> Curves:
         name = ARKIT_BLENDSHAPES[k]
         return f"line {line}, column {columns[name.lower()] + 1} ({header[columns[name.lower()]]})"
 
-    return _finish(path, weights, times, head, fps, where_of)
+    return _finish(path, weights, times, head, fps, where_of, eyes)
 
 
 def _read_json(path: Path, fps: float | None) -> Curves:
@@ -278,15 +299,18 @@ def read_curves(path: str | Path, fps: float | None = None) -> Curves:
 
 def write_weights_csv(curves: Curves, path: str | Path) -> Path:
     """A plain CSV of ``curves`` (``time``, the 52 names, the head angles when present) that
-    :func:`read_curves` reads back exactly (shortest round-trip float formatting)."""
+    :func:`read_curves` reads back exactly (shortest round-trip float formatting), and the eye
+    angles when present."""
     path = Path(path)
-    names = ["time", *ARKIT_BLENDSHAPES, *(HEAD_ANGLES if curves.head is not None else ())]
+    names = ["time", *ARKIT_BLENDSHAPES, *(HEAD_ANGLES if curves.head is not None else ()),
+             *(EYE_ANGLES if curves.eyes is not None else ())]
     with open(path, "w", newline="") as fh:
         out = csv.writer(fh)
         out.writerow(names)
         for k in range(len(curves.times)):
             row = [curves.times[k], *curves.weights[k]]
             row += [] if curves.head is None else list(curves.head[k])
+            row += [] if curves.eyes is None else list(curves.eyes[k])
             out.writerow([repr(float(x)) for x in row])
     return path
 
@@ -359,6 +383,27 @@ def posed_vertices(avatar, weights: np.ndarray, head: np.ndarray | None = None,
     return v + share * (moved - v)
 
 
+def posed_accessories(avatar, weights: np.ndarray, head: np.ndarray | None = None,
+                      eyes: np.ndarray | None = None, joint: str = "head") -> list[np.ndarray]:
+    """Vertices [N_i, 3] of each of the avatar's accessories (eyes, teeth, tongue) with ARKit
+    ``weights [52]`` (eyeLook turns the eyes unless ``eyes [4]`` gives their angles, jawOpen
+    the lower teeth and tongue) and the head turned by ``head [3]`` about ``joint``, which
+    carries them whole (they hang from the head joint in the GLB)."""
+    from hew.templates.accessories import pose_accessories
+
+    named = dict(zip(ARKIT_BLENDSHAPES, np.asarray(weights, np.float64).tolist(), strict=True))
+    posed = pose_accessories(avatar.accessories, named, eyes)
+    if head is None or not np.any(head) or not posed:
+        return posed
+    skin = avatar.skin
+    if skin is None or joint not in skin.joint_names:
+        raise AnimateError(f"the avatar has no {joint!r} joint to turn the head with; animate "
+                           "without head angles")
+    rot = _rotation_matrices(np.asarray(head, np.float64)[None])[0]
+    pivot = skin.joint_positions[skin.joint_names.index(joint)]
+    return [(p - pivot) @ rot.T + pivot for p in posed]
+
+
 # ----------------------------------------------------------------------------------------------
 # The avatar, the renders, the run
 
@@ -387,8 +432,10 @@ def render_frames(avatar, curves: Curves, resolution: int = 256, azimuth: float 
                   device=None, progress: bool = False):
     """Yield [H, W, 3] uint8 renders of ``avatar`` at ``curves.fps`` over its duration (weights
     and head angles interpolated at each video frame), from one camera framing the neutral
-    head at ``azimuth`` degrees; textured when the avatar has a texture."""
+    head at ``azimuth`` degrees; textured when the avatar has a texture; its accessories (eyes,
+    teeth) drawn posed with it."""
     from hew.run.outputs import framing_cameras, progress_bar, shaded_views
+    from hew.templates.accessories import display_parts
 
     count = int(math.floor(curves.times[-1] * curves.fps + 1e-6)) + 1
     tex = avatar.material.texture if avatar.uv is not None else None
@@ -397,9 +444,15 @@ def render_frames(avatar, curves: Curves, resolution: int = 256, azimuth: float 
     for start in range(0, count, batch):
         ks = range(start, min(start + batch, count))
         poses = np.stack([posed_vertices(avatar, *curves.at(k / curves.fps)) for k in ks])
+        parts = None
+        if avatar.accessories:  # each part [B, N, 3]: one pose a frame
+            posed = [posed_accessories(avatar, *curves.at(k / curves.fps),
+                                       curves.eyes_at(k / curves.fps)) for k in ks]
+            parts = display_parts(avatar.accessories,
+                                  [np.stack(p) for p in zip(*posed, strict=True)])
         cams = framing_cameras(avatar.vertices, [azimuth] * len(ks), device=device)
         images = shaded_views(poses, avatar.faces, cams, resolution, uv=avatar.uv,
-                              uv_faces=avatar.uv_faces, texture=tex)
+                              uv_faces=avatar.uv_faces, texture=tex, accessories=parts)
         if bar is not None:
             bar.update(len(ks))
         yield from np.round(255 * images).astype(np.uint8)
@@ -436,7 +489,7 @@ def animate(avatar: str | Path, curves: Curves, out: str | Path, *, resolution: 
         raise AnimateError("the curves turn the head but the avatar has no 'head' joint")
     columns = [ARKIT_BLENDSHAPES.index(n) for n in names]
     anim = GlbAnimation(curves.times, names, curves.weights[:, columns], rotations,
-                        name=Path(curves.source).stem or "curves")
+                        name=Path(curves.source).stem or "curves", eyes=curves.eyes)
     with RunFolder(out, "animation", force=force, inputs=inputs, error=AnimateError) as run:
         folder = run.path
         write_glb(head_model, folder / "animation.glb", animation=anim)
