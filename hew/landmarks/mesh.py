@@ -3,13 +3,16 @@
 - :func:`detect_image`: the 478 landmarks of the refined face mesh in one RGB image, with the
   face detector's confidence (``None`` where no face reaches ``min_confidence``).
 - :func:`detect_mesh`: the landmarks of a head mesh in any orientation, scale and units.
-  (1) A sweep: shaded renders from 20 directions spread over the sphere, each at 8 image rolls
-  (two camera rolls, four quarter turns of the image each), rank the views by the detector's
-  confidence. (2) The best view is
-  rendered upright and its landmarks are lifted onto the surface, which gives the face's frame
-  (front, up) and size. (3) A spread of views around that front (the face framed to fill the
-  image), each detected; every 2D landmark is lifted onto the surface through the rasterizer
-  (the triangle under it, the camera ray through the landmark intersected with that triangle).
+  (1) A sweep: shaded renders from 20 directions spread over the sphere (taken in
+  farthest-point order, 4 at a time), each at 8 image rolls (two camera rolls, four quarter
+  turns of the image each), rank the views by the detector's confidence; it stops once two
+  views from nearby directions agree on a confident, upright face. (2) The best view is
+  rendered upright, read at its four quarter turns (the most confident reading kept: MediaPipe
+  reads a face upside down as upright with its labels turned), and its landmarks are lifted
+  onto the surface, which gives the face's frame (front, up) and size. (3) A spread of views
+  around that front (the face framed to fill the image), each detected; every 2D landmark is
+  lifted onto the surface through the rasterizer (the triangle under it, the camera ray through
+  the landmark intersected with that triangle).
   (4) Per landmark, the views' surface points are fused: observations where the surface is
   seen at a grazing angle are dropped (MediaPipe also places landmarks the head hides, on the
   silhouette), then the coordinate-wise median, observations farther than 3 median absolute
@@ -229,6 +232,92 @@ def _cameras(eyes: np.ndarray, target: np.ndarray, ups: np.ndarray, dist: float,
     return Cameras(view, proj, eye)
 
 
+def _spread_order(dirs: np.ndarray) -> np.ndarray:
+    """``dirs`` [N, 3] in farthest-point order (each next direction the one farthest from those
+    before it), starting from the first."""
+    order = [0]
+    nearest = dirs @ dirs[0]
+    for _ in range(len(dirs) - 1):
+        nearest[order] = np.inf
+        nxt = int(np.argmin(nearest))
+        order.append(nxt)
+        nearest = np.maximum(nearest, dirs @ dirs[nxt])
+    return dirs[order]
+
+
+def _turned_up(sweep_views: list, row: int, k: int) -> np.ndarray:
+    """The world direction at the top of sweep view ``row``'s image after ``k`` quarter turns:
+    np.rot90 turns counter-clockwise, so the top then shows what lay towards cos(k 90) up +
+    sin(k 90) right."""
+    _, right, up = next(entry for entry in sweep_views if entry[0] == row)
+    angle = math.radians(90.0 * k)
+    return math.cos(angle) * up + math.sin(angle) * right
+
+
+def _ranked_views(scores: np.ndarray) -> list[tuple[int, int, float]]:
+    """(row, best quarter turn, its score) of each swept view [R, 4], best first."""
+    turn = scores.argmax(1)
+    return [(int(r), int(turn[r]), float(scores[r, turn[r]])) for r in np.argsort(-scores.max(1))]
+
+
+def _sweep_settled(scores: np.ndarray, dirs: np.ndarray, sweep_views: list,
+                   min_confidence: float) -> bool:
+    """Whether the sweep so far has seen the face for sure: two views from different
+    directions (within 90 degrees of each other) at ``min_confidence`` or more whose upright
+    turns agree within 60 degrees. One confident view alone may be a false hit (on hair or a
+    crown); the rest of the sweep is then run so that the real face gets its turn."""
+    confident = [(r, k) for r, k, s in _ranked_views(scores) if s >= min_confidence]
+    for a, (ra, ka) in enumerate(confident):
+        for rb, kb in confident[a + 1:]:
+            da, db = dirs[ra % len(dirs)], dirs[rb % len(dirs)]
+            if ra % len(dirs) == rb % len(dirs) or da @ db < 0.0:
+                continue
+            if _turned_up(sweep_views, ra, ka) @ _turned_up(sweep_views, rb, kb) > 0.5:
+                return True
+    return False
+
+
+# A reading whose shape disagrees with the surface it lies on is a misreading: MediaPipe's
+# predicted depth of the 468 surface landmarks against the rendered depth at their lifted
+# points correlates 0.90-0.96 for readings of a face upright (igea, nefertiti, the built-in
+# head) and 0.71 for the Nefertiti bust read upside down with its labels turned.
+MIN_DEPTH_AGREEMENT = 0.8
+
+
+def _depth_agreement(vertices, faces, cameras, rast: torch.Tensor, read) -> float:
+    """Correlation between MediaPipe's predicted relative depth of the 468 surface landmarks of
+    ``read`` (view 0 of ``cameras``) and the distance from the camera of the surface points they
+    lift onto: near 1 where the reading's shape is the mesh's."""
+    fid, _, pts, _ = lift_points(vertices, faces, cameras, 0, rast, read.points[:468], search=0)
+    ok = fid >= 0
+    if ok.sum() < 100:
+        return 0.0
+    depth = np.linalg.norm(pts[ok] - cameras.eye[0].double().numpy(), axis=1)
+    return float(np.corrcoef(read.z[:468][ok], depth)[0, 1])
+
+
+def _read_turns(image: np.ndarray, threshold: float, agreement, min_agreement: float):
+    """The landmarks of ``image`` [R, R, 3] read at the quarter turns the detector scores at
+    ``threshold`` or more, most confident first, points turned back into the image: the first
+    reading with ``agreement(reading) >= min_agreement``, or None; and the detector runs."""
+    from hew.landmarks.detect import ImageLandmarks, _rotate_back
+
+    scores = [face_confidence(np.rot90(image, k)) for k in range(4)]
+    runs = 4
+    for k in np.argsort(scores)[::-1]:
+        if scores[k] < threshold:
+            break
+        found = detect_image(np.rot90(image, int(k)), threshold)
+        runs += 1
+        if found is None:
+            continue
+        read = ImageLandmarks(_rotate_back(found.points, int(k), image.shape[0]), found.z,
+                              found.confidence)
+        if agreement(read) >= min_agreement:
+            return read, runs
+    return None, runs
+
+
 @dataclass
 class MeshLandmarks:
     """Landmarks detected on a mesh.
@@ -281,7 +370,7 @@ def _detect_views(vertices, faces, cameras, resolution: int, min_confidence: flo
 
 
 def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 512,
-                min_confidence: float = MIN_CONFIDENCE, sweep: int = 20,
+                min_confidence: float = MIN_CONFIDENCE, sweep: int = 20, sweep_batch: int = 4,
                 spread_degrees: tuple[float, ...] = (0.0, 20.0, 40.0),
                 front: np.ndarray | None = None, up: np.ndarray | None = None,
                 what: str = "mesh") -> MeshLandmarks:
@@ -290,8 +379,11 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
 
     resolution: size of the detection renders; sweep: directions tried to find the face
     (skipped when ``front`` and ``up``, the face's direction and up in the mesh's frame, are
-    given); spread_degrees: the fused views' angles off the front (0, and rings of 6 views at
-    each further angle, elevations squeezed to two thirds). Raises NoFaceFound where no view
+    given; ``up`` may be off by quarter turns), rendered ``sweep_batch`` at a time until the
+    face is settled; spread_degrees: the fused views' angles off the front (0, and rings of 6
+    views at each further angle, elevations squeezed to two thirds; where none of them reaches
+    ``min_confidence``, those at the sweep's threshold are fused and ``info["low_confidence"]``
+    says so). Raises NoFaceFound where no view
     shows a face the detector is confident about; ``what`` names the mesh in messages.
     """
     v = np.asarray(vertices, np.float64)
@@ -312,23 +404,34 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
 
     # 1. the sweep: which directions, and which quarter turns of the image, show a face
     candidates = []  # (front, up, sweep confidence), best first
+    sweep_views = []  # (score row, camera right [3], camera up [3]) of each view swept
     best = None
     if front is None or up is None:
-        dirs = _fibonacci_directions(sweep)
-        ups = np.where(np.abs(dirs[:, 1:2]) > 0.9, [[0.0, 0.0, 1.0]], [[0.0, 1.0, 0.0]])
-        # two camera rolls 45 degrees apart, each image at its 4 quarter turns: the face is
-        # within 22.5 degrees of upright in one of the 8 (the detector tolerates about that)
-        tilted = np.cross(dirs, ups)
-        ups = np.concatenate([ups, (ups + tilted / np.linalg.norm(tilted, axis=1,
-                                                                   keepdims=True))])
-        dirs2 = np.concatenate([dirs, dirs])
-        cams = _cameras(center + dist * dirs2, center, ups, dist, fov)
-        images, _ = render_shaded(v, f, cams, SWEEP_RESOLUTION)
-        scores = np.zeros((len(dirs2), 4))
-        for i, im in enumerate(images):
-            for k in range(4):
-                scores[i, k] = face_confidence(np.rot90(im, k))
-        tried += scores.size
+        # Farthest-point order: the first few directions already cover the sphere coarsely,
+        # so a sweep stopped early has looked all round the mesh.
+        dirs = _spread_order(_fibonacci_directions(sweep))
+        scores = np.zeros((2 * len(dirs), 4))  # rows: each direction at its two camera rolls
+        for start in range(0, len(dirs), sweep_batch):
+            idx = np.arange(start, min(start + sweep_batch, len(dirs)))
+            block = dirs[idx]
+            ups = np.where(np.abs(block[:, 1:2]) > 0.9, [[0.0, 0.0, 1.0]], [[0.0, 1.0, 0.0]])
+            # two camera rolls 45 degrees apart, each image at its 4 quarter turns: the face
+            # is within 22.5 degrees of upright in one of the 8 (the detector tolerates that)
+            tilted = np.cross(block, ups)
+            ups = np.concatenate([ups, ups + tilted / np.linalg.norm(tilted, axis=1,
+                                                                      keepdims=True)])
+            cams = _cameras(center + dist * np.concatenate([block, block]), center, ups, dist,
+                            fov)
+            images, _ = render_shaded(v, f, cams, SWEEP_RESOLUTION)
+            for j, im in enumerate(images):
+                row = idx[j % len(idx)] + (len(dirs) if j >= len(idx) else 0)
+                for k in range(4):
+                    scores[row, k] = face_confidence(np.rot90(im, k))
+                view = cams.view[j].double().numpy()
+                sweep_views.append((row, view[0, :3], view[1, :3]))
+            tried += 8 * len(idx)
+            if _sweep_settled(scores, dirs, sweep_views, min_confidence):
+                break
         best = round(float(scores.max()), 2)
         # the sweep only ranks: every candidate is verified upright at full resolution below
         if best < SWEEP_CONFIDENCE:
@@ -339,17 +442,10 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
                 "give the landmarks yourself (--target-landmarks)")
         # the best turn of each view, the 8 best views (a false hit, on hair or a crown, scores
         # in one view: the real face must still get its turn)
-        turn = scores.argmax(1)
-        for i in np.argsort(-scores.max(1))[:8]:
-            k = int(turn[i])
-            if scores[i, k] < SWEEP_CONFIDENCE:
+        for row, k, score in _ranked_views(scores)[:8]:
+            if score < SWEEP_CONFIDENCE:
                 break
-            view = cams.view[i].double().numpy()
-            # np.rot90 turns the image counter-clockwise: after k turns the image's top shows
-            # what lay towards cos(k 90) up + sin(k 90) right.
-            angle = math.radians(90.0 * k)
-            candidates.append((dirs2[i], math.cos(angle) * view[1, :3]
-                               + math.sin(angle) * view[0, :3], float(scores[i, k])))
+            candidates.append((dirs[row % len(dirs)], _turned_up(sweep_views, row, k), score))
     else:
         candidates.append((np.asarray(front, np.float64), np.asarray(up, np.float64), None))
 
@@ -357,18 +453,25 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
     # sweep's best candidates in turn: a low-resolution hit may not hold up)
     frame_ids = [RIGHT_EYE_OUTER, LEFT_EYE_OUTER, FOREHEAD, CHIN]
 
-    def face_frame(front: np.ndarray, up: np.ndarray, threshold: float):
+    def face_frame(front: np.ndarray, up: np.ndarray, threshold: float, min_agreement: float):
         """(front, up, right, lifted frame points) of the face seen upright from ``front``."""
         nonlocal tried
         front = front / np.linalg.norm(front)
         up = up - (up @ front) * front
         up = up / np.linalg.norm(up)
         cams = _cameras(center[None] + dist * front[None], center, up[None], dist, fov)
-        _, rast, found = _detect_views(v, f, cams, resolution, threshold)
-        tried += 1
-        if found[0] is None:
+        images, rast = render_shaded(v, f, cams, resolution)
+        # The view's up is a guess (the sweep's, or the caller's): the face may lie turned by a
+        # quarter or a half turn in the image, and MediaPipe reads a face upside down as an
+        # upright one with its labels turned (a frame 180 degrees off). Each quarter turn of
+        # the image is read, most confident first, until a reading's shape agrees with the
+        # surface; its points are turned back.
+        read, runs = _read_turns(images[0], threshold,
+                                 lambda r: _depth_agreement(v, f, cams, rast, r), min_agreement)
+        tried += runs
+        if read is None:
             return None
-        fid, _, pts, _ = lift_points(v, f, cams, 0, rast, found[0].points[frame_ids])
+        fid, _, pts, _ = lift_points(v, f, cams, 0, rast, read.points[frame_ids])
         if (fid < 0).any():
             return None
         face_front, face_up, face_right = _face_frame(dict(zip(frame_ids, pts, strict=True)))
@@ -378,41 +481,73 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
 
     # The sweep's best view may see the face three-quarters (the detector is less sure there):
     # its frame is taken at the sweep's threshold, then refined once from straight in front.
-    for cand_front, cand_up, _ in candidates:
-        frame = face_frame(cand_front, cand_up, SWEEP_CONFIDENCE)
-        if frame is not None:
-            break
-    else:
-        raise NoFaceFound(
-            f"{what}: no face found: the sweep's {len(candidates)} best views (confidence up to "
-            f"{best}) show none upright at {resolution} px (or its eyes, forehead or chin are "
-            "not on the surface); the mesh may not be a head with a face, or give the "
-            "landmarks yourself (--target-landmarks)")
-    if best is not None:  # a frame found by the sweep; a given front and up are kept
-        frame = face_frame(frame[0], frame[1], min_confidence) or frame
-    face_front, face_up, face_right, pts = frame
-    face_center = pts.mean(0)
-    face_size = float(np.linalg.norm(pts[2] - pts[3]))  # forehead to chin
+    # Readings that disagree with the surface are passed over while any candidate gives one
+    # that agrees; a stylised face may agree with none, and then the first readings are taken.
+    def frames():
+        for min_agreement in (MIN_DEPTH_AGREEMENT, -1.0):
+            for cand_front, cand_up, _ in candidates:
+                frame = face_frame(cand_front, cand_up, SWEEP_CONFIDENCE, min_agreement)
+                if frame is None:
+                    continue
+                if best is not None:  # a frame found by the sweep; a given front and up are kept
+                    frame = face_frame(frame[0], frame[1], min_confidence, min_agreement) or frame
+                yield frame, min_agreement > 0
 
     # 3. a spread of views around the front, the face framed to fill about 60 % of the image
-    fdist = 0.5 * face_size / 0.6 / math.tan(math.radians(fov) * 0.5) * 1.4
-    basis = np.stack([face_right, face_up, face_front], 1)
-    eyes, ups = [], []
-    for ring in spread_degrees:
-        for az in (0.0,) if ring == 0 else np.arange(6) * 60.0 + 30.0:
-            a, b = math.radians(ring) * math.cos(math.radians(az)), math.radians(
-                ring) * math.sin(math.radians(az)) * 2.0 / 3.0
-            d = basis @ np.array([math.sin(a) * math.cos(b), math.sin(b),
-                                  math.cos(a) * math.cos(b)])
-            eyes.append(face_center + fdist * d)
-            ups.append(face_up)
-    cams = _cameras(np.asarray(eyes), face_center, np.asarray(ups), fdist, fov)
-    _, rast, found = _detect_views(v, f, cams, resolution, min_confidence)
-    tried += len(eyes)
-    confident = [i for i, d in enumerate(found) if d is not None]
+    relaxed = min(SWEEP_CONFIDENCE, min_confidence)
+
+    def fused_views(frame):
+        nonlocal tried
+        face_front, face_up, face_right, pts = frame
+        face_center = pts.mean(0)
+        face_size = float(np.linalg.norm(pts[2] - pts[3]))  # forehead to chin
+        fdist = 0.5 * face_size / 0.6 / math.tan(math.radians(fov) * 0.5) * 1.4
+        basis = np.stack([face_right, face_up, face_front], 1)
+        eyes, ups = [], []
+        for ring in spread_degrees:
+            for az in (0.0,) if ring == 0 else np.arange(6) * 60.0 + 30.0:
+                a, b = math.radians(ring) * math.cos(math.radians(az)), math.radians(
+                    ring) * math.sin(math.radians(az)) * 2.0 / 3.0
+                d = basis @ np.array([math.sin(a) * math.cos(b), math.sin(b),
+                                      math.cos(a) * math.cos(b)])
+                eyes.append(face_center + fdist * d)
+                ups.append(face_up)
+        cams = _cameras(np.asarray(eyes), face_center, np.asarray(ups), fdist, fov)
+        views, rast, found = _detect_views(v, f, cams, resolution, relaxed)
+        tried += len(eyes)
+        confident = [i for i, d in enumerate(found)
+                     if d is not None and d.confidence >= min_confidence]
+        low_confidence = not confident
+        if low_confidence:
+            # A stylised or worn face (a sculpt, a bust) may score under min_confidence in
+            # every view although its frame was found: these views all look at that face from
+            # within 40 degrees, where no false hit on the back of a head can come in, so the
+            # views at the sweep's threshold are fused (reported as low_confidence).
+            confident = [i for i, d in enumerate(found) if d is not None]
+        return cams, rast, found, confident, low_confidence, face_size, views
+
+    # A frame whose views around it show no face (a misread frame lifted askew) gives way to
+    # the next candidate's, up to three frames.
+    attempts = 0
+    for tried_frame in frames():
+        frame, agreed = tried_frame
+        attempts += 1
+        cams, rast, found, confident, low_confidence, face_size, views = fused_views(frame)
+        if confident or attempts == 3:
+            break
+    if attempts == 0:
+        raise NoFaceFound(
+            f"{what}: no face found: the sweep's {len(candidates)} best views (confidence up to "
+            f"{best}) show none at {resolution} px at any quarter turn (or its eyes, forehead "
+            "or chin are not on the surface); the mesh may not be a head with a face, or give "
+            "the landmarks yourself (--target-landmarks)")
     if not confident:
-        raise NoFaceFound(f"{what}: no confident face in the {len(eyes)} views around the "
-                          "face's front")
+        raise NoFaceFound(f"{what}: no face in the {len(found)} views around the face's front "
+                          f"reaches the detector confidence {relaxed} (the best "
+                          f"{max(face_confidence(im) for im in views):.2f}, {attempts} face "
+                          "frames tried); the face may be too stylised or worn for MediaPipe: "
+                          "give the landmarks yourself (--target-landmarks)")
+    face_front, face_up = frame[0], frame[1]
 
     # 4. lift each view's landmarks and fuse
     obs = np.zeros((len(confident), NUM_LANDMARKS, 3))
@@ -461,7 +596,11 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
         positions=positions, spread=spread[good], observations=kept.sum(0)[good],
         views=len(confident), views_tried=tried, confidence=conf, front=face_front,
         up=face_up, interocular=interocular,
-        info={"sweep_confidence": best, "fused_views": len(eyes), "face_size": face_size})
+        info={"sweep_confidence": best, "fused_views": len(found), "face_size": face_size,
+              "low_confidence": low_confidence, "depth_agreement": agreed,
+              "frames_tried": attempts,
+              "fused_confidence": [None if d is None else round(d.confidence, 3)
+                                   for d in found]})
 
 
 def template_landmarks(template, **kwargs):

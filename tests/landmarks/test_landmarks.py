@@ -160,6 +160,51 @@ def test_detect_mesh_in_any_pose_and_scale(head, rng, kind):
     interocular = found.interocular / pose.scale
     assert np.median(d) < 0.1 * interocular, np.median(d) / interocular
     np.testing.assert_allclose(found.barycentric.sum(1), 1.0)
+    # the sweep stops once two nearby views agree on the face (all 20 directions x 8 rolls,
+    # the face frame and the 13 fused views were 175 detector runs)
+    assert found.views_tried <= 120, found.views_tried
+
+
+@needs_mediapipe
+@pytest.mark.parametrize("turn", [90, 180, 270])
+def test_detect_mesh_rights_a_view_that_sees_the_face_turned(head, rng, turn):
+    """The face's frame taken from a view whose up is a quarter or half turn off (the sweep's
+    guess, or the caller's): the renders see the face sideways or upside down, which MediaPipe
+    misses or reads with its labels turned; every turn of the image is read and the face's own
+    up comes out."""
+    pose = _pose(rng, "random")
+    a = np.radians(turn)
+    wrong_up = np.array([np.sin(a), np.cos(a), 0.0])
+    found = LM.detect_mesh(pose.apply(head.vertices), head.faces,
+                           front=pose.apply_directions(np.array([[0.0, 0.0, 1.0]]))[0],
+                           up=pose.apply_directions(wrong_up[None])[0])
+    up = pose.inverse().apply_directions(found.up[None])[0]
+    assert np.degrees(np.arccos(up @ [0, 1, 0])) < 20
+    table = head.landmark_positions()
+    row = {int(i): k for k, i in enumerate(head.landmarks.ids)}
+    common = [k for k, i in enumerate(found.ids) if i < 468 and int(i) in row]
+    d = np.linalg.norm(pose.inverse().apply(found.positions[common])
+                       - table[[row[int(found.ids[k])] for k in common]], axis=1)
+    assert np.median(d) < 0.1 * found.interocular / pose.scale
+
+
+@needs_mediapipe
+def test_detect_mesh_fuses_a_face_that_no_view_is_sure_of(head, rng):
+    """A face whose frame is found at the sweep's threshold but that no view around it scores
+    at min_confidence (a stylised sculpt, a worn bust; here: a threshold above what any render
+    of the head reaches): the views at the sweep's threshold are fused, flagged low_confidence,
+    and the landmarks still land where the table puts them."""
+    pose = _pose(rng, "turn")
+    found = LM.detect_mesh(pose.apply(head.vertices), head.faces, min_confidence=0.995)
+    assert found.info["low_confidence"] and found.views >= 3
+    assert found.confidence < 0.995
+    table = head.landmark_positions()
+    row = {int(i): k for k, i in enumerate(head.landmarks.ids)}
+    common = [k for k, i in enumerate(found.ids) if i < 468 and int(i) in row]
+    assert len(common) > 400
+    d = np.linalg.norm(pose.inverse().apply(found.positions[common])
+                       - table[[row[int(found.ids[k])] for k in common]], axis=1)
+    assert np.median(d) < 0.1 * found.interocular / pose.scale
 
 
 @needs_mediapipe
