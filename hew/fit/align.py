@@ -456,9 +456,10 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
     as ``fit_mesh``'s ``target_landmarks`` ({"ids", "positions"}: the surface landmarks 0..467
     whose views agree, spread at most 10 % of the interocular distance; the iris points are
     left out, they lie in the eyes, which many heads leave open), and what happened
-    ({"found", "landmarks", "views", "confidence", "seconds"}). Where no face is found (or
-    MediaPipe is not installed) it warns and returns (None, info): the fit aligns by moments +
-    ICP instead."""
+    ({"found", "landmarks", "views", "confidence", "low_confidence" (no view reached
+    min_confidence: views at the sweep's threshold were fused), "seconds"}). Where no face is
+    found (or MediaPipe is not installed) it warns and returns (None, info): the fit aligns by
+    moments + ICP instead."""
     import warnings
 
     from hew import landmarks as LM
@@ -475,6 +476,7 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
     return ({"ids": found.ids[keep], "positions": found.positions[keep]},
             {"found": True, "landmarks": int(keep.sum()), "views": found.views,
              "views_tried": found.views_tried, "confidence": round(found.confidence, 4),
+             "low_confidence": bool(found.info.get("low_confidence")),
              "front": found.front.tolist(), "up": found.up.tolist(),
              "seconds": round(time.perf_counter() - start, 3)})
 
