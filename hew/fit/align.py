@@ -450,6 +450,11 @@ def _landmark_pairs(template, target_landmarks: dict | None):
     return np.asarray(rows), pos[keep]
 
 
+# Fewer detected landmarks than this that agree across the views place no face (the landmark
+# similarity wants many pairs to be robust to a few bad ones)
+MIN_DETECTED_LANDMARKS = 20
+
+
 def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
                             ) -> tuple[dict | None, dict]:
     """MediaPipe's landmarks on a target mesh [V, 3] / [F, 3] (``hew.landmarks.detect_mesh``)
@@ -467,12 +472,19 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
     start = time.perf_counter()
     try:
         found = LM.detect_mesh(vertices, faces, what="target")
+        keep = (found.ids < 468) & ~(found.spread > 0.1 * found.interocular)
+        if keep.sum() < MIN_DETECTED_LANDMARKS:
+            # views that disagree everywhere (a stylised face read at low confidence): too few
+            # landmarks for a robust similarity
+            raise LM.NoFaceFound(
+                f"target: only {int(keep.sum())} of the {len(found.ids)} detected landmarks "
+                f"agree across the {found.views} views (spread within 10 % of the interocular "
+                f"distance; at least {MIN_DETECTED_LANDMARKS} needed)")
     except (LM.NoFaceFound, LM.LandmarksUnavailable) as exc:
         warnings.warn(f"{exc}. Aligning the target by moments + ICP instead, which can put the "
                       "face on the back of the head: check preview.png", stacklevel=2)
         return None, {"found": False, "reason": str(exc),
                       "seconds": round(time.perf_counter() - start, 3)}
-    keep = (found.ids < 468) & ~(found.spread > 0.1 * found.interocular)
     return ({"ids": found.ids[keep], "positions": found.positions[keep]},
             {"found": True, "landmarks": int(keep.sum()), "views": found.views,
              "views_tried": found.views_tried, "confidence": round(found.confidence, 4),
