@@ -282,6 +282,10 @@ def _sweep_settled(scores: np.ndarray, dirs: np.ndarray, sweep_views: list,
 # points correlates 0.90-0.96 for readings of a face upright (igea, nefertiti, the built-in
 # head) and 0.71 for the Nefertiti bust read upside down with its labels turned.
 MIN_DEPTH_AGREEMENT = 0.8
+# The sweep stops early only on views this confident (frontal renders of the scans score
+# 0.8-0.9): on the ogre, two views at 0.6-0.74 stopped it before its best view (0.81) came,
+# and the frame from them was 70-170 degrees off (ogre_head poses 2 and 6).
+SWEEP_SETTLE_CONFIDENCE = 0.8
 
 
 def _depth_agreement(vertices, faces, cameras, rast: torch.Tensor, read) -> float:
@@ -296,15 +300,19 @@ def _depth_agreement(vertices, faces, cameras, rast: torch.Tensor, read) -> floa
     return float(np.corrcoef(read.z[:468][ok], depth)[0, 1])
 
 
-def _read_turns(image: np.ndarray, threshold: float, agreement, min_agreement: float):
-    """The landmarks of ``image`` [R, R, 3] read at the quarter turns the detector scores at
-    ``threshold`` or more, most confident first, points turned back into the image: the first
-    reading with ``agreement(reading) >= min_agreement``, or None; and the detector runs."""
+def _read_turns(image: np.ndarray, threshold: float, agreement, min_agreement: float,
+                turns: tuple[int, ...] = (0, 1, 2, 3)):
+    """The landmarks of ``image`` [R, R, 3] read at those of its quarter ``turns`` the detector
+    scores at ``threshold`` or more, most confident first, points turned back into the image:
+    the first reading with ``agreement(reading) >= min_agreement``, or None; and the detector
+    runs."""
     from hew.landmarks.detect import ImageLandmarks, _rotate_back
 
-    scores = [face_confidence(np.rot90(image, k)) for k in range(4)]
-    runs = 4
-    for k in np.argsort(scores)[::-1]:
+    scores = np.full(4, -1.0)
+    for k in turns:
+        scores[k] = face_confidence(np.rot90(image, k))
+    runs = len(turns)
+    for k in np.argsort(-scores)[:len(turns)]:
         if scores[k] < threshold:
             break
         found = detect_image(np.rot90(image, int(k)), threshold)
@@ -430,7 +438,8 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
                 view = cams.view[j].double().numpy()
                 sweep_views.append((row, view[0, :3], view[1, :3]))
             tried += 8 * len(idx)
-            if _sweep_settled(scores, dirs, sweep_views, min_confidence):
+            if _sweep_settled(scores, dirs, sweep_views, max(min_confidence,
+                                                             SWEEP_SETTLE_CONFIDENCE)):
                 break
         best = round(float(scores.max()), 2)
         # the sweep only ranks: every candidate is verified upright at full resolution below
@@ -453,7 +462,8 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
     # sweep's best candidates in turn: a low-resolution hit may not hold up)
     frame_ids = [RIGHT_EYE_OUTER, LEFT_EYE_OUTER, FOREHEAD, CHIN]
 
-    def face_frame(front: np.ndarray, up: np.ndarray, threshold: float, min_agreement: float):
+    def face_frame(front: np.ndarray, up: np.ndarray, threshold: float, min_agreement: float,
+                   turns: tuple[int, ...]):
         """(front, up, right, lifted frame points) of the face seen upright from ``front``."""
         nonlocal tried
         front = front / np.linalg.norm(front)
@@ -467,7 +477,8 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
         # the image is read, most confident first, until a reading's shape agrees with the
         # surface; its points are turned back.
         read, runs = _read_turns(images[0], threshold,
-                                 lambda r: _depth_agreement(v, f, cams, rast, r), min_agreement)
+                                 lambda r: _depth_agreement(v, f, cams, rast, r), min_agreement,
+                                 turns)
         tried += runs
         if read is None:
             return None
@@ -482,15 +493,17 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
     # The sweep's best view may see the face three-quarters (the detector is less sure there):
     # its frame is taken at the sweep's threshold, then refined once from straight in front.
     # Readings that disagree with the surface are passed over while any candidate gives one
-    # that agrees; a stylised face may agree with none, and then the first readings are taken.
+    # that agrees; a stylised face may agree with none (the ogre: under 0.8), and then each
+    # view is read as the sweep turned it only, as before the turns were read.
     def frames():
-        for min_agreement in (MIN_DEPTH_AGREEMENT, -1.0):
+        for min_agreement, turns in ((MIN_DEPTH_AGREEMENT, (0, 1, 2, 3)), (-1.0, (0,))):
             for cand_front, cand_up, _ in candidates:
-                frame = face_frame(cand_front, cand_up, SWEEP_CONFIDENCE, min_agreement)
+                frame = face_frame(cand_front, cand_up, SWEEP_CONFIDENCE, min_agreement, turns)
                 if frame is None:
                     continue
                 if best is not None:  # a frame found by the sweep; a given front and up are kept
-                    frame = face_frame(frame[0], frame[1], min_confidence, min_agreement) or frame
+                    frame = face_frame(frame[0], frame[1], min_confidence, min_agreement,
+                                       turns) or frame
                 yield frame, min_agreement > 0
 
     # 3. a spread of views around the front, the face framed to fill about 60 % of the image
