@@ -301,18 +301,19 @@ def _depth_agreement(vertices, faces, cameras, rast: torch.Tensor, read) -> floa
 
 
 def _read_turns(image: np.ndarray, threshold: float, agreement, min_agreement: float,
-                turns: tuple[int, ...] = (0, 1, 2, 3)):
-    """The landmarks of ``image`` [R, R, 3] read at those of its quarter ``turns`` the detector
-    scores at ``threshold`` or more, most confident first, points turned back into the image:
-    the first reading with ``agreement(reading) >= min_agreement``, or None; and the detector
-    runs."""
+                upright_first: bool = False):
+    """The landmarks of ``image`` [R, R, 3] read at those of its quarter turns the detector
+    scores at ``threshold`` or more, most confident first (the image as it is first where
+    ``upright_first``), points turned back into the image: the first reading with
+    ``agreement(reading) >= min_agreement``, or None; and the detector runs."""
     from hew.landmarks.detect import ImageLandmarks, _rotate_back
 
-    scores = np.full(4, -1.0)
-    for k in turns:
-        scores[k] = face_confidence(np.rot90(image, k))
-    runs = len(turns)
-    for k in np.argsort(-scores)[:len(turns)]:
+    scores = np.array([face_confidence(np.rot90(image, k)) for k in range(4)])
+    runs = 4
+    order = np.argsort(-scores)
+    if upright_first:
+        order = np.r_[0, order[order != 0]]
+    for k in order:
         if scores[k] < threshold:
             break
         found = detect_image(np.rot90(image, int(k)), threshold)
@@ -463,7 +464,7 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
     frame_ids = [RIGHT_EYE_OUTER, LEFT_EYE_OUTER, FOREHEAD, CHIN]
 
     def face_frame(front: np.ndarray, up: np.ndarray, threshold: float, min_agreement: float,
-                   turns: tuple[int, ...]):
+                   upright_first: bool):
         """(front, up, right, lifted frame points) of the face seen upright from ``front``."""
         nonlocal tried
         front = front / np.linalg.norm(front)
@@ -478,7 +479,7 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
         # surface; its points are turned back.
         read, runs = _read_turns(images[0], threshold,
                                  lambda r: _depth_agreement(v, f, cams, rast, r), min_agreement,
-                                 turns)
+                                 upright_first)
         tried += runs
         if read is None:
             return None
@@ -494,16 +495,17 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
     # its frame is taken at the sweep's threshold, then refined once from straight in front.
     # Readings that disagree with the surface are passed over while any candidate gives one
     # that agrees; a stylised face may agree with none (the ogre: under 0.8), and then each
-    # view is read as the sweep turned it only, as before the turns were read.
+    # view is read as the sweep turned it first, its other turns only where that reads none.
     def frames():
-        for min_agreement, turns in ((MIN_DEPTH_AGREEMENT, (0, 1, 2, 3)), (-1.0, (0,))):
+        for min_agreement, upright_first in ((MIN_DEPTH_AGREEMENT, False), (-1.0, True)):
             for cand_front, cand_up, _ in candidates:
-                frame = face_frame(cand_front, cand_up, SWEEP_CONFIDENCE, min_agreement, turns)
+                frame = face_frame(cand_front, cand_up, SWEEP_CONFIDENCE, min_agreement,
+                                   upright_first)
                 if frame is None:
                     continue
                 if best is not None:  # a frame found by the sweep; a given front and up are kept
                     frame = face_frame(frame[0], frame[1], min_confidence, min_agreement,
-                                       turns) or frame
+                                       upright_first) or frame
                 yield frame, min_agreement > 0
 
     # 3. a spread of views around the front, the face framed to fill about 60 % of the image
