@@ -94,6 +94,7 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fit", default="", help="pose indices to fit in full, e.g. 0,1")
     p.add_argument("--fit-only", action="store_true", help="skip the poses not fitted")
+    p.add_argument("--only", default="", help="run only these pose indices, e.g. 6,11")
     p.add_argument("--steps", type=int, default=None, help="fit steps (hew fit's 300)")
     p.add_argument("--json", help="write the per-pose rows here (updated after each pose)")
     p.add_argument("--table", action="store_true", help="print --json's table and stop")
@@ -109,6 +110,7 @@ def main() -> int:
     if args.steps is not None:
         cfg = fit.FitConfig(steps=args.steps)
     fit_at = {int(i) for i in args.fit.split(",") if i.strip()}
+    only = {int(i) for i in args.only.split(",") if i.strip()}
     rows = []
     if args.json and Path(args.json).is_file():  # resume: keep the rows already measured
         rows = json.loads(Path(args.json).read_text())
@@ -145,7 +147,7 @@ def main() -> int:
     for i in range(args.poses):
         for name, (v0, f, a0, front0, lm0, poses) in meshes.items():
             pose = poses[i]
-            if (name, i) in done or (args.fit_only and i not in fit_at):
+            if (name, i) in done or (args.fit_only and i not in fit_at) or (only and i not in only):
                 continue
             v = pose.apply(v0)
             a, info, sec, _ = align_once(template, v, f, cfg)

@@ -548,6 +548,10 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
         frame, agreed = tried_frame
         attempts += 1
         cams, rast, found, confident, low_confidence, face_size, views = fused_views(frame)
+        # a later candidate's frame must show the face in 3 views or more: ogre_head pose 8's
+        # second frame had 2 (at 0.82-0.85) and was 180 degrees off
+        if attempts > 1 and len(confident) < 3:
+            confident = []
         if confident or attempts == 3:
             break
     if attempts == 0:
