@@ -136,14 +136,6 @@ def _silhouette_iou(template, vertices: np.ndarray, reference: ReferenceViews) -
     return float(torch.cat(ious).mean())
 
 
-def _shaded(vertices: np.ndarray, faces: np.ndarray, cams, resolution: int,
-            accessories: list | None = None) -> np.ndarray:
-    from hew.templates.accessories import display_parts
-
-    parts = display_parts(accessories) if accessories else None
-    return shaded_views(vertices, faces, cams, resolution, accessories=parts)
-
-
 def render_preview(template, vertices: np.ndarray, target: tuple | None, path: Path,
                    resolution: int = 256, reference: ReferenceViews | None = None) -> Path:
     """A grid PNG: the template, the target (or the reference masks) and the avatar from the
@@ -155,9 +147,12 @@ def render_preview(template, vertices: np.ndarray, target: tuple | None, path: P
     dist = 0.5 * float(np.linalg.norm(hi - lo)) / math.sin(math.radians(15.0)) * 1.05
     cams = orbit_cameras([0.0, 40.0, 90.0, 180.0], 10.0, dist, 30.0,
                          (0.5 * (lo + hi)).astype(np.float32), near=dist * 0.2, far=dist * 4)
-    rows = [_shaded(template.vertices, template.faces, cams, resolution, template.accessories)]
+    from hew.templates.accessories import display_parts
+
+    parts = display_parts(template.accessories) if template.accessories else None
+    rows = [shaded_views(template.vertices, template.faces, cams, resolution, accessories=parts)]
     if target is not None:
-        rows.append(_shaded(target[0], target[1], cams, resolution))
+        rows.append(shaded_views(target[0], target[1], cams, resolution))
     elif reference is not None:
         k = min(4, len(reference))
         m = reference.mask[:k].cpu().numpy()
@@ -169,8 +164,8 @@ def render_preview(template, vertices: np.ndarray, target: tuple | None, path: P
     if template.accessories:  # the eyes and teeth follow the avatar (display only)
         from hew.templates.accessories import place_accessories
 
-        placed = place_accessories(template, vertices)
-    rows.append(_shaded(vertices, template.faces, cams, resolution, placed))
+        placed = display_parts(place_accessories(template, vertices))
+    rows.append(shaded_views(vertices, template.faces, cams, resolution, accessories=placed))
     grid = np.concatenate([np.concatenate(list(r), axis=1) for r in rows], axis=0)
     write_image(path, grid)
     return path

@@ -81,12 +81,11 @@ def render_shaded(vertices: np.ndarray, faces: np.ndarray, cameras, resolution: 
 
     v = torch.as_tensor(np.asarray(vertices), dtype=torch.float32)
     f = torch.as_tensor(np.asarray(faces), dtype=torch.int32)
-    rast = render.rasterize(cameras.clip_positions(v), f, resolution)
-    normals = render.interpolate(render.vertex_normals(v, f), rast, f)
-    normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    g = render.raster_normals(v, f, cameras, resolution)
+    rast, covered = g["rast"], g["coverage"]
+    normals = g["normals"] / g["normals"].norm(dim=-1, keepdim=True).clamp_min(1e-12)
     to_camera = torch.nn.functional.normalize(cameras.eye - v.mean(0), dim=-1)
     cos = torch.einsum("bhwi,bi->bhw", normals, to_camera).abs()[..., None]
-    covered = render.coverage(rast)
     grey = 0.8 * (0.2 + 0.8 * cos)
     image = covered * grey + (1.0 - covered) * background
     return image.expand(*image.shape[:3], 3).numpy(), rast

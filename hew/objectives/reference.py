@@ -127,12 +127,10 @@ def render_geometry(vertices: torch.Tensor, faces: torch.Tensor, cameras, resolu
     tri = faces.to(torch.int32)
     if wings is None:
         wings = render.edge_wings(tri)
-    pos = cameras.clip_positions(v)
-    rast = render.rasterize(pos, tri, resolution, validate=validate)
-    cov = render.coverage(rast)
+    g = render.raster_normals(v, tri, cameras, resolution, validate=validate)
+    pos, rast, cov = g["pos"], g["rast"], g["coverage"]
     mask = render.antialias(cov, rast, pos, tri, wings, validate=False)
-    n = render.interpolate(render.vertex_normals(v, tri).contiguous(), rast, tri,
-                           validate=validate)
+    n = g["normals"]
     n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12) * cov
     out = {"mask": mask, "coverage": cov, "normals": n, "rast": rast}
     if depth:

@@ -20,6 +20,7 @@ from hew.render.shading import (
     lambertian,
     normal_image,
     random_light_directions,
+    raster_normals,
     shade,
     vertex_normals,
 )
@@ -36,6 +37,7 @@ __all__ = [
     "lambertian",
     "normal_image",
     "random_light_directions",
+    "raster_normals",
     "rasterize",
     "shade",
     "texture",

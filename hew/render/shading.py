@@ -26,6 +26,7 @@ __all__ = [
     "lambertian",
     "random_light_directions",
     "composite",
+    "raster_normals",
     "shade",
 ]
 
@@ -163,6 +164,28 @@ def composite(
     return mask * foreground + (1.0 - mask) * bg
 
 
+def raster_normals(
+    vertices: torch.Tensor,
+    tri: torch.Tensor,
+    cameras,
+    resolution: int | Sequence[int],
+    normals: torch.Tensor | None = None,
+    validate: bool = True,
+) -> dict[str, torch.Tensor]:
+    """The geometry pass every shading shares (:func:`shade`, the fit's reference renders,
+    the landmark detector's grey renders): clip positions "pos" [B, V, 4], "rast" [B, H, W, 4],
+    hard "coverage" [B, H, W, 1] and "normals" [B, H, W, 3], the interpolated world vertex
+    normals (``normals`` [V, 3] or [B, V, 3], default :func:`vertex_normals`; not
+    renormalised: callers that need unit normals divide). Differentiable in ``vertices``
+    (world [V, 3] or [B, V, 3]); ``tri`` int32 [T, 3]."""
+    pos = cameras.clip_positions(vertices)
+    rast = rasterize(pos, tri, resolution, validate=validate)
+    if normals is None:
+        normals = vertex_normals(vertices, tri)
+    n_img = interpolate(normals.contiguous(), rast, tri, validate=validate)
+    return {"pos": pos, "rast": rast, "coverage": coverage(rast), "normals": n_img}
+
+
 def shade(
     vertices: torch.Tensor,
     tri: torch.Tensor,
@@ -191,13 +214,10 @@ def shade(
     to :func:`random_light_directions`. Returns "image" [B, H, W, 3], "mask" [B, H, W, 1]
     (antialiased opacity), "rast" and "normals" (interpolated world normals [B, H, W, 3]).
     """
-    pos = cameras.clip_positions(vertices)
-    rast = rasterize(pos, tri, resolution, validate=validate)
+    g = raster_normals(vertices, tri, cameras, resolution, normals=normals, validate=validate)
+    pos, rast, n_img = g["pos"], g["rast"], g["normals"]
     if wings is None:
         wings = edge_wings(tri)
-    if normals is None:
-        normals = vertex_normals(vertices, tri)
-    n_img = interpolate(normals.contiguous(), rast, tri, validate=validate)
     if mode in ("normal_world", "normal_camera"):
         view = cameras.view if mode == "normal_camera" else None
         nrm = n_img / n_img.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -220,7 +240,7 @@ def shade(
         raise RenderInputError(f"unknown shading mode {mode!r}")
     # Antialias the premultiplied colour and the coverage together (one pass) so silhouettes
     # carry coverage gradients, then composite over the background.
-    cov = coverage(rast)
+    cov = g["coverage"]
     both = antialias(torch.cat([color * cov, cov], -1), rast, pos, tri, wings, validate=False)
     color, mask = both[..., :-1], both[..., -1:]
     image = color + (1.0 - mask) * _background(background, color, rng)

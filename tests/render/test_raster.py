@@ -1022,3 +1022,29 @@ def test_torch_renderer_matches_torch_ops(device, rng):
     v = verts.clone().requires_grad_(True)
     tr0(v, m, attr)[0].sum().backward()
     assert m.grad is None and v.grad.abs().max() > 0
+
+
+def test_shadings_share_one_geometry_pass(rng):
+    """shade, the fit's reference renders (render_geometry) and the landmark detector's grey
+    renders all rasterize through raster_normals: the same silhouette, coverage and normals."""
+    from hew.landmarks.mesh import render_shaded
+    from hew.objectives.reference import render_geometry
+
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v = sphere.vertices * (1.0 + 0.1 * rng.standard_normal((len(sphere.vertices), 1)))
+    vt = torch.as_tensor(v, dtype=torch.float32)
+    tri = torch.as_tensor(sphere.faces, dtype=torch.int32)
+    cams = orbit_cameras(rng.uniform(-180, 180, 3), rng.uniform(-30, 30, 3), 3.5, 40.0)
+    g = R.raster_normals(vt, tri, cams, 32)
+    shaded = R.shade(vt, tri, cams, 32, rng=1)
+    geo = render_geometry(vt, tri, cams, 32)
+    assert 0.2 < float(g["coverage"].mean()) < 0.8
+    torch.testing.assert_close(shaded["normals"], g["normals"], rtol=0, atol=0)
+    torch.testing.assert_close(geo["coverage"], g["coverage"], rtol=0, atol=0)
+    torch.testing.assert_close(geo["mask"], shaded["mask"], rtol=0, atol=1e-6)
+    unit = g["normals"] / g["normals"].norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    torch.testing.assert_close(geo["normals"], unit * g["coverage"], rtol=0, atol=0)
+    grey, rast = render_shaded(v, sphere.faces, cams, 32)
+    torch.testing.assert_close(rast, g["rast"], rtol=0, atol=0)
+    covered = g["coverage"][..., 0].numpy() > 0
+    assert np.all(grey[~covered] == 0.5) and np.all(grey[covered] >= 0.8 * 0.2 - 1e-6)
