@@ -275,6 +275,7 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
     import numpy as np
 
     from hew import objectives as L
+    from hew.templates.base import mirror_plane
 
     cfg = config
     dev = reference.mask.device
@@ -315,7 +316,7 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
         if template.mirror is None:
             raise IterationError(f"template {template.name!r} has no mirror map: drop "
                                  "symmetry/symmetrize")
-        center = float(np.mean(v[:, 0] + v[template.mirror, 0]) / 2.0)
+        center = mirror_plane(v, template.mirror)
         if cfg.symmetry > 0:
             terms["symmetry"] = symmetry_term(torch.as_tensor(template.mirror, device=dev).long(),
                                               cfg.symmetry, center, diag * diag)

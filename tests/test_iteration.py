@@ -29,7 +29,7 @@ from hew.iteration import (
     geometry_renderer,
     reference_terms,
 )
-from hew.templates import HeadTemplate
+from hew.templates import HeadTemplate, TemplateError, mirror_plane
 
 
 def _multi(rng):
@@ -296,3 +296,30 @@ def test_captured_iteration_replays_the_eager_steps(rng):
         np.testing.assert_allclose(p1[k], p0[k], rtol=0, atol=1e-5)
     for a, b in zip(h0, h1, strict=True):
         assert a == pytest.approx(b, rel=1e-4)
+
+
+def test_symmetry_plane_leaves_out_unknown_mirror_entries(rng):
+    """A template whose mirror map has -1 entries (FLAME's reflection match leaves them): the
+    symmetry plane is the known pairs' midplane, so a symmetric template has zero symmetry
+    loss. Indexing with the -1 entries would read the last vertex, set far off the plane."""
+    s = trimesh.creation.icosphere(2)
+    base = np.asarray(s.vertices)
+    v = base * rng.uniform(0.8, 1.2, 3) + [rng.uniform(-0.3, 0.3), 0.0, 0.0]
+    reflected = base * [-1, 1, 1]
+    mirror = np.argmin(((reflected[:, None] - base[None]) ** 2).sum(-1), axis=1)
+    unknown = rng.choice(np.flatnonzero(mirror != np.arange(len(mirror))), 6, replace=False)
+    unknown = np.unique(np.r_[unknown, mirror[unknown], len(v) - 1, mirror[len(v) - 1]])
+    mirror[unknown] = -1
+    v[-1, 0] += 3.0  # an unpaired vertex far out on one side
+    template = HeadTemplate("half-known", v, np.asarray(s.faces, np.int64), mirror=mirror)
+    cams = fit.head_cameras(v, 4, rng, device="cpu")
+    reference = fit.render_reference_views(v, template.faces, cams, 24)
+    cfg = fit.FitConfig(steps=2, views_per_step=2, resolution=24, symmetry=1.0, seed=1)
+    model = DeformModel(v, template.faces, device="cpu", dtype="float32", solver=None)
+    it = fit_iteration(template, reference, cfg, model=model, solver=make_solver(model))
+    _, terms, _ = it.forward(0)
+    assert float(terms["symmetry"]) < 1e-9
+    known = mirror >= 0
+    assert mirror_plane(v, mirror) == pytest.approx(float(np.mean(v[known, 0])), abs=1e-12)
+    with pytest.raises(TemplateError, match="no known pairs"):
+        mirror_plane(v, np.full(len(v), -1))

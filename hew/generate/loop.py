@@ -51,6 +51,7 @@ from hew import objectives as L
 from hew.device import to_device, torch_device
 from hew.run import outputs
 from hew.templates.accessories import display_parts, place_accessories
+from hew.templates.base import mirror_plane
 
 if TYPE_CHECKING:
     from hew.geometry.model import DeformModel
@@ -187,8 +188,7 @@ class AvatarPipeline:
         # Symmetry through the template's mirror map (faces for J/W, vertices for offsets).
         self.face_mirror = None
         if cfg.symmetrize and template.mirror is not None:
-            self.mirror_center = float(np.mean(
-                0.5 * (v0[:, 0] + v0[template.mirror, 0])[template.mirror >= 0]))
+            self.mirror_center = mirror_plane(v0, template.mirror)
             self.face_mirror = torch.as_tensor(  # on the device once: no per-step copy
                 template.mirror if cfg.mode == "displacement"
                 else L.mirror_faces(template.faces, template.mirror), device=dev).long()

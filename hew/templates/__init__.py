@@ -12,7 +12,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from hew.templates.base import HeadTemplate, Landmarks, Material, Skin, TemplateError
+from hew.templates.base import (
+    HeadTemplate,
+    Landmarks,
+    Material,
+    Skin,
+    TemplateError,
+    mirror_plane,
+)
 
 __all__ = [
     "HeadTemplate",
@@ -21,6 +28,7 @@ __all__ = [
     "Skin",
     "TemplateError",
     "get_template",
+    "mirror_plane",
     "list_templates",
     "register_template",
     "transfer_blendshapes",

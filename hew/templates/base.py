@@ -18,7 +18,14 @@ import numpy as np
 from hew.errors import HewError
 from hew.mesh.validate import MeshError, MeshReport, validate_mesh
 
-__all__ = ["HeadTemplate", "Landmarks", "Material", "Skin", "TemplateError"]
+__all__ = [
+    "HeadTemplate",
+    "Landmarks",
+    "Material",
+    "Skin",
+    "TemplateError",
+    "mirror_plane",
+]
 
 
 class TemplateError(HewError, ValueError):
@@ -161,6 +168,25 @@ class Material:
     texture: np.ndarray | None = None
     roughness: float = 0.8
     metallic: float = 0.0
+
+
+def mirror_plane(vertices: np.ndarray, mirror: np.ndarray | None, axis: int = 0) -> float:
+    """The coordinate ``c`` of the mirror plane ``x_axis = c`` of ``vertices`` [V, 3] under the
+    vertex mirror map ``mirror`` [V] (-1 where unknown): the mean midpoint of the known pairs.
+    The -1 entries are left out (indexing with them would read the last vertex). The one place
+    fit, generate and the iteration take their symmetry plane from."""
+    if mirror is None:
+        raise TemplateError("the template has no mirror map: a symmetry plane needs one (drop "
+                            "symmetry/symmetrize, or give the template a mirror map)")
+    v = np.asarray(vertices, dtype=np.float64)
+    m = np.asarray(mirror, dtype=np.int64)
+    if m.shape != (len(v),):
+        raise TemplateError(f"mirror must be [V]={len(v)}, got {m.shape}")
+    known = m >= 0
+    if not np.any(known):
+        raise TemplateError("the mirror map has no known pairs (every entry is -1): a symmetry "
+                            "plane needs at least one; drop symmetry/symmetrize")
+    return float(np.mean(0.5 * (v[known, axis] + v[m[known], axis])))
 
 
 @dataclass
