@@ -39,7 +39,6 @@ engine, not only a timing.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -59,6 +58,7 @@ from hew.bench.config import (
 )
 from hew.bench.iteration import HewIteration, ReferenceIteration, build_problem
 from hew.bench.timing import _median_ms, _staged_medians, kernel_times_us
+from hew.run.outputs import json_safe
 
 
 def _relative(a: np.ndarray, b: np.ndarray) -> float:
@@ -173,7 +173,7 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
             "grad_w_rel_diff": _relative(graph_grad, hew_grad),
         }
     if not cfg.reference:
-        return _finite(report)
+        return json_safe(report)
 
     say("reference: set-up (igl.grad, Cholesky factorisation)")
     t0 = time.perf_counter()
@@ -212,20 +212,7 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
         "same_rasterizer": ref._dr is None,
     }
     report["goals"]["speedup_met"] = None if speedup is None else bool(speedup >= GOAL_SPEEDUP)
-    return _finite(report)
-
-
-def _finite(x):
-    """JSON-safe copy: numpy scalars to Python, non-finite floats to None."""
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    return x
+    return json_safe(report)
 
 
 def format_table(report: dict) -> str:

@@ -89,22 +89,6 @@ def _load_eval_mesh(path: str) -> dict:
             "uv": uv, "uv_faces": faces if uv is not None else None, "texture": texture}
 
 
-def _json_safe(x):
-    import math
-
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    return x
-
-
 def evaluate_mesh(
     mesh_path: str,
     template: str | None = None,
@@ -204,7 +188,9 @@ def evaluate_mesh(
                 else None
             ),
         }
-    return _json_safe(report)
+    from hew.run.outputs import json_safe
+
+    return json_safe(report)
 
 
 def _face_check_text(check: dict) -> str:

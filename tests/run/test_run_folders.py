@@ -371,3 +371,19 @@ def test_generate_interrupted_force_rerun_keeps_the_old_run_and_resumes(tiny_mod
     assert main(["edit", str(out), "--prompt", "a goblin with a long nose", "--parts", "nose",
                  "--out", str(out), "--force", "--quiet"]) == 1
     assert f"the input {out} lies in --out {out}" in capsys.readouterr().err
+
+
+def test_json_safe_is_strict_json(rng):
+    """One JSON cleaner for run metrics, eval reports and bench reports: numpy scalars, bools
+    and arrays become Python values, non-finite floats None, so json.dumps(allow_nan=False)
+    takes the result."""
+    a = rng.standard_normal(3).astype(np.float32)
+    k = int(rng.integers(1, 100))
+    raw = {"x": np.float32(a[0]), k: (np.int64(k), np.bool_(a[1] > a[2])), "arr": a,
+           "bad": [np.float64("nan"), float("inf")], "nested": {"b": np.bool_(True)}}
+    clean = outputs.json_safe(raw)
+    text = json.dumps(clean, allow_nan=False)
+    back = json.loads(text)
+    assert back["x"] == pytest.approx(float(a[0]))
+    assert back[str(k)] == [k, bool(a[1] > a[2])] and back["nested"] == {"b": True}
+    assert back["arr"] == pytest.approx(a.tolist()) and back["bad"] == [None, None]
