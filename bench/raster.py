@@ -158,11 +158,11 @@ def bench_torch(device, verts, faces, cams, res, repeats, nvdiffrast=False, walk
     import torch
 
     from hew import render as R
+    from hew.device import torch_device
 
-    dev = "cpu" if device.is_cpu else f"cuda:{device.ordinal}"
-    if dev != "cpu" and not torch.cuda.is_available():
+    if device.is_cuda and not torch.cuda.is_available():
         return {"torch_ms": None, "bridge_ms": None}
-    tdev = torch.device(dev)
+    tdev = torch_device(device)
     v = torch.as_tensor(verts, device=tdev).requires_grad_(True)
     tri = torch.as_tensor(faces, device=tdev)
     wings = R.edge_wings(tri)

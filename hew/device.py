@@ -7,6 +7,8 @@ import os
 
 import warp as wp
 
+from hew.errors import HewError
+
 _initialised = False
 
 # Warp logs its start-up banner and every module load at INFO on stdout, which would bury a
@@ -85,11 +87,36 @@ def devices_to_test() -> list[str]:
     return ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 
 
+class DeviceError(HewError, ValueError):
+    """A device that this machine's Warp or torch build cannot run on."""
+
+
 def torch_device(device=None):
-    """The torch device matching ``resolve_device(device)`` (e.g. ``torch.device("cuda:0")``)."""
+    """The torch device matching ``resolve_device(device)`` (e.g. ``torch.device("cuda:0")``):
+    the one mapping from hew's device names to torch's. With ``device`` None: CUDA when both
+    Warp and torch have it, else the CPU. DeviceError when a CUDA device is asked for and
+    torch is a CPU build (the tensors and the Warp kernels must share the device)."""
     import torch
 
-    return torch.device(resolve_device(device).alias)
+    if device is None:
+        init_warp()
+        cuda = wp.get_cuda_device_count() > 0 and torch.cuda.is_available()
+        return torch.device("cuda:0" if cuda else "cpu")
+    wdev = resolve_device(device)
+    if wdev.is_cuda and not torch.cuda.is_available():
+        raise DeviceError(f"device {wdev.alias} needs a CUDA build of torch (this one is a CPU "
+                          "build); install the CUDA build for this machine from pytorch.org, "
+                          "or pass --device cpu")
+    return torch.device(wdev.alias)
+
+
+def warp_alias(device) -> str:
+    """The Warp name (``"cpu"``, ``"cuda:N"``) of a torch device, a tensor's device or a device
+    name; torch's ``"cuda"`` without an index is ``"cuda:0"``."""
+    import torch
+
+    dev = torch.device(getattr(device, "device", device))
+    return "cpu" if dev.type == "cpu" else f"{dev.type}:{dev.index or 0}"
 
 
 # --------------------------------------------------------------------------------------------

@@ -35,3 +35,25 @@ def test_device_constant_built_once(device, rng):
     b = device_constant(name, device, build)
     assert a is b and len(calls) == 1
     np.testing.assert_array_equal(a.cpu().numpy(), value)
+
+
+def test_one_device_name_mapping(device, monkeypatch):
+    """hew.device holds the one mapping between Warp's and torch's device names, both ways, and
+    a CUDA device asked of a CPU build of torch is refused with what to do."""
+    import pytest
+
+    from hew import HewError
+    from hew.device import DeviceError, resolve_device, torch_device, warp_alias
+
+    t = torch_device(device)
+    assert t == torch.device(resolve_device(device).alias)
+    assert warp_alias(t) == warp_alias(torch.zeros(1, device=t)) == resolve_device(device).alias
+    assert warp_alias(torch.device("cuda")) == "cuda:0" and warp_alias("cpu") == "cpu"
+    assert torch_device().type == ("cuda" if torch.cuda.is_available()
+                                   and resolve_device().is_cuda else "cpu")
+    if resolve_device(device).is_cuda:
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+        with pytest.raises(DeviceError, match="CUDA build of torch.*--device cpu") as err:
+            torch_device(device)
+        assert isinstance(err.value, HewError) and isinstance(err.value, ValueError)
+        assert torch_device().type == "cpu"

@@ -54,7 +54,6 @@ from hew.bench.config import (
     STAGE_LABELS,
     STAGES,
     BenchConfig,
-    BenchError,
 )
 from hew.bench.iteration import HewIteration, ReferenceIteration, build_problem
 from hew.bench.timing import _median_ms, _staged_medians, kernel_times_us
@@ -68,18 +67,6 @@ def _relative(a: np.ndarray, b: np.ndarray) -> float:
     return diff / nb if nb > 0 else diff
 
 
-def _torch_device(device) -> torch.device:
-    if device.is_cuda:
-        if not torch.cuda.is_available():
-            raise BenchError(
-                f"{device.alias} needs a CUDA build of torch (the Poisson solver's inverse "
-                "preconditioner and the reference run in torch); install one, or pass "
-                "--device cpu"
-            )
-        return torch.device(f"cuda:{device.ordinal}")
-    return torch.device("cpu")
-
-
 def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
               log: Callable[[str], None] | None = None) -> dict:
     """Run the benchmark and return the report (keys: ``hew.cli.BENCH_JSON_DOC``, ``hew bench -h``).
@@ -87,13 +74,13 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
     ``template``: a ``HeadTemplate`` (default: ``get_template(cfg.template)``); ``log``: called
     with a line per phase (progress on stderr in the CLI).
     """
-    from hew.device import resolve_device
+    from hew.device import resolve_device, torch_device
 
     cfg = cfg or BenchConfig()
     cfg.check()
     say = log or (lambda _msg: None)
     dev = resolve_device(device)
-    tdev = _torch_device(dev)
+    tdev = torch_device(dev)
     if template is None:
         from hew.templates import get_template
 

@@ -166,15 +166,15 @@ def evaluate_mesh(
 
             report["template"]["face_check"] = face_check_or_reason(t, v)
     if prompt is not None:
-        torch_device = device
+        tdev = device
         if device is not None:
-            from hew.device import resolve_device
+            from hew.device import torch_device
 
-            torch_device = resolve_device(device).alias  # "cpu" or "cuda:N", as torch names them
-        scorer = clip_metrics.load_clip(clip, device=torch_device)
+            tdev = torch_device(device)
+        scorer = clip_metrics.load_clip(clip, device=tdev)
         images = clip_metrics.clip_views(
             v, f, views=views, resolution=resolution, uv=mesh["uv"], uv_faces=mesh["uv_faces"],
-            texture=mesh["texture"], device=torch_device,
+            texture=mesh["texture"], device=tdev,
         )
         report["clip"] = {
             "model": str(clip),

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 from hew import objectives as L
-from hew.device import torch_device
+from hew.device import torch_device, warp_alias
 from hew.fit.align import (
     DEFAULT_LANDMARK_WEIGHT,
     FitError,
@@ -418,8 +418,8 @@ def fit_views(
     return FitResult(final, state, history, seconds=seconds, reference=reference)
 
 
-def _wp_alias(dev: torch.device) -> str:
-    return "cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}"
+# fit_views' name for hew.device.warp_alias (the one torch -> Warp device-name mapping).
+_wp_alias = warp_alias
 
 
 def _fmt(terms: dict) -> str:

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 from hew import objectives as L
-from hew.device import to_device, torch_device
+from hew.device import to_device, torch_device, warp_alias
 from hew.run import outputs
 from hew.templates.accessories import display_parts, place_accessories
 from hew.templates.base import mirror_plane
@@ -157,7 +157,7 @@ class AvatarPipeline:
                                 "ControlNet condition and L_lmk need them")
         if model is None:
             model = DeformModel(template.vertices, template.faces,
-                                device="cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}",
+                                device=warp_alias(dev),
                                 dtype="float32")
             use_one_refinement_step(model)
         self.model = model

@@ -105,9 +105,9 @@ def load_clip(model: str, device: str | None = None, local_files_only: bool = Tr
     CLIPModel, CLIPProcessor = transformers.CLIPModel, transformers.CLIPProcessor
 
     if device is None:
-        import torch
+        from hew.device import torch_device
 
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+        device = torch_device()
     model = os.path.expanduser(str(model))
     # A hub id is "name" or "owner/name"; anything else that names no directory is a path.
     looks_like_path = (
@@ -179,7 +179,9 @@ def clip_views(
     if views < 1 or resolution < 8:
         raise MetricsInputError(f"need views >= 1 and resolution >= 8, got {views}, {resolution}")
     if device is None:
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+        from hew.device import torch_device
+
+        device = torch_device()
     used = v[np.unique(f)]
     lo, hi = used.min(0), used.max(0)
     center = (lo + hi) / 2

@@ -21,6 +21,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from hew.device import torch_device
 from hew.errors import HewError
 from hew.guidance.acceleration import (
     CapturedCall,
@@ -206,10 +207,6 @@ def view_prompt(prompt: str, view: int) -> str:
     return f"{prompt}, {VIEW_SUFFIXES[view]}"
 
 
-def _default_device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
 class KeptComponents:
     """Loaded components kept for every later guidance of this process (a ``hew batch``
     worker runs many jobs): keyed by the resolved model sources, the dtype, the device and the
@@ -282,7 +279,7 @@ class SDSGuidance:
     ) -> None:
         self.config = config or SDSConfig()
         self.config.validate()
-        self.device = torch.device(device) if device is not None else _default_device()
+        self.device = torch.device(device) if device is not None else torch_device()
         if self.config.dtype is not None:
             self.dtype = getattr(torch, self.config.dtype)
         else:
@@ -358,7 +355,7 @@ class SDSGuidance:
         GuidanceUnavailable before anything is moved to the device when weights are missing."""
         config = config or SDSConfig()
         config.validate()
-        device = torch.device(device) if device is not None else _default_device()
+        device = torch.device(device) if device is not None else torch_device()
         if config.dtype is not None:
             dtype = getattr(torch, config.dtype)
         else:
