@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hew import fit  # noqa: E402
+from hew.evaluate.drift import landmark_error  # noqa: E402
 from hew.run.demo import demo_character  # noqa: E402
 from hew.templates import get_template  # noqa: E402
 
@@ -73,16 +74,17 @@ def main() -> int:
     row_of = {int(i): r for r, i in enumerate(template.landmarks.ids.tolist())}
     rows = np.array([row_of[int(i)] for i in truth_ids])
     true_t = alignment.apply(truth)
-    err = {"template": np.linalg.norm(template.landmark_positions()[rows] - true_t, axis=1)}
+    def dist(points, truth):  # per landmark, NaN where a detection is missing
+        return landmark_error(points, truth, height)["per_landmark"]
+
+    err = {"template": dist(template.landmark_positions()[rows], true_t)}
     if args.run:
         avatar = read_obj(Path(args.run) / "avatar.obj")["vertices"]
-        err["avatar"] = np.linalg.norm(template.landmark_positions(avatar)[rows] - true_t,
-                                       axis=1)
+        err["avatar"] = dist(template.landmark_positions(avatar)[rows], true_t)
     det_t = np.array([det[int(i)] if int(i) in det else np.full(3, np.nan) for i in truth_ids])
-    err["detected"] = np.linalg.norm(det_t - true_t, axis=1)
+    err["detected"] = dist(det_t, true_t)
     if args.run:  # how closely the fit followed the detection
-        err["avatar-det"] = np.linalg.norm(template.landmark_positions(avatar)[rows] - det_t,
-                                           axis=1)
+        err["avatar-det"] = dist(template.landmark_positions(avatar)[rows], det_t)
     groups = landmark_groups()
     grouped = set().union(*groups.values())
     groups["other"] = set(truth_ids.tolist()) - grouped

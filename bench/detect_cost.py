@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hew import landmarks as LM  # noqa: E402
+from hew.landmarks import mesh as LM  # noqa: E402
 from hew.templates import get_template  # noqa: E402
 
 

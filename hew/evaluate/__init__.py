@@ -4,6 +4,7 @@
 
 from hew.evaluate.drift import (
     landmark_drift,
+    landmark_error,
     landmark_positions,
 )
 from hew.evaluate.report import (
@@ -15,5 +16,6 @@ __all__ = [
     "evaluate_mesh",
     "format_eval_table",
     "landmark_drift",
+    "landmark_error",
     "landmark_positions",
 ]

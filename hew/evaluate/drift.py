@@ -11,6 +11,7 @@ from hew.mesh.quality import MetricsInputError, _mesh_arrays, _numpy, _same_topo
 __all__ = [
     "landmark_positions",
     "landmark_drift",
+    "landmark_error",
 ]
 
 
@@ -79,3 +80,27 @@ def landmark_drift(
         "rms_relative": rms / diag,
         "max_relative": mx / diag,
     }
+
+
+def landmark_error(points: Any, truth: Any, scale: float) -> dict[str, Any]:
+    """Landmark positions ``points`` [N, D] against where they should be, ``truth`` [N, D]
+    (D = 3 in mesh units over the head height, or D = 2 in pixels over the interocular
+    distance): ``per_landmark`` [N] distances (NaN where a row is), their ``mean``, ``median``,
+    ``p90`` and ``max``, and each over ``scale`` as ``*_relative``. The one landmark error of
+    fit metrics, the face check, image-fit reprojection and the landmark benches. The arrays
+    keep their dtype (a float32 detection is measured in float32, as it was made)."""
+    p, t = np.asarray(points), np.asarray(truth)
+    if p.ndim != 2 or p.shape != t.shape or p.shape[1] not in (2, 3):
+        raise MetricsInputError(f"landmark points and truth must both be [N, 2] or [N, 3], got "
+                                f"{p.shape} and {t.shape}")
+    if not (np.isfinite(scale) and scale > 0):
+        raise MetricsInputError(f"the landmark error's scale (head height or interocular "
+                                f"distance) must be positive, got {scale}")
+    d = np.linalg.norm(p - t, axis=1)
+    out: dict[str, Any] = {"per_landmark": d}
+    if len(d):
+        stats = {"mean": float(d.mean()), "median": float(np.median(d)),
+                 "p90": float(np.percentile(d, 90)), "max": float(d.max())}
+        out.update(stats)
+        out.update({f"{k}_relative": v / scale for k, v in stats.items()})
+    return out

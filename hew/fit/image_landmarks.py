@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from hew.evaluate.drift import landmark_error
+
 __all__ = [
     "DEFAULT_IMAGE_LANDMARK_WEIGHT",
     "ViewLandmarks",
@@ -105,7 +107,7 @@ def detect_view_landmarks(images: list[np.ndarray | None], size: tuple[int, int]
     and scale them from the image's pixels to the fit's grid ``size`` (H', W'). With ``masks``
     [K, h, w] (any grid), a view whose whole image shows no face is tried again on crops of
     the subject (:func:`_crops`)."""
-    from hew import landmarks as LM
+    from hew.landmarks import detect as LM
 
     k = len(images)
     points = np.full((k, LM.NUM_LANDMARKS, 2), np.nan)
@@ -290,27 +292,28 @@ def reprojection_error(template, vertices: np.ndarray, cameras, views: ViewLandm
     term = ImageLandmarkTerm(template, cameras, views)
     with torch.no_grad():
         px = term.pixels(torch.as_tensor(np.asarray(vertices), dtype=torch.float32)).numpy()
-    d = np.linalg.norm(px - term.target.numpy(), axis=-1)
+    target = term.target.numpy()
     used = term.mask.numpy() > 0
     per_view = []
-    for k in range(len(d)):
+    for k in range(len(px)):
         entry = {"view": names[k] if names else k, "face_found": bool(views.found[k]),
                  "confidence": round(float(views.confidence[k]), 4)}
         if views.found[k]:
             entry["interocular_px"] = round(float(views.interocular[k]), 3)
             entry["landmarks"] = int(used[k].sum())
             if used[k].any():
-                med = float(np.median(d[k, used[k]]))
-                entry["error_px_median"] = round(med, 3)
-                entry["error_median"] = round(med / float(views.interocular[k]), 4)
+                e = landmark_error(px[k, used[k]], target[k, used[k]],
+                                   float(views.interocular[k]))
+                entry["error_px_median"] = round(e["median"], 3)
+                entry["error_median"] = round(e["median_relative"], 4)
         per_view.append(entry)
     out = {"views_with_face": int(views.found.sum()), "views": per_view,
            "resolution": list(views.size), "observations": int(used.sum())}
     if used.any():
-        all_d = d[used]
-        out.update({"error_px_median": round(float(np.median(all_d)), 3),
-                    "error_px_p90": round(float(np.percentile(all_d, 90)), 3),
+        e = landmark_error(px[used], target[used], views.scale)
+        out.update({"error_px_median": round(e["median"], 3),
+                    "error_px_p90": round(e["p90"], 3),
                     "interocular_px": round(views.scale, 3),
-                    "error_median": round(float(np.median(all_d)) / views.scale, 4),
-                    "error_p90": round(float(np.percentile(all_d, 90)) / views.scale, 4)})
+                    "error_median": round(e["median_relative"], 4),
+                    "error_p90": round(e["p90_relative"], 4)})
     return out

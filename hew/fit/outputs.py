@@ -84,12 +84,12 @@ def fit_metrics(template, vertices: np.ndarray, *, target: tuple | None = None,
                 pos = alignment.apply(pos)
             got = template.landmark_positions(v)[rows]
             start = template.landmark_positions()[rows]
-            err = np.linalg.norm(got - pos, axis=1)
-            err0 = np.linalg.norm(start - pos, axis=1)
             height = out.get("chamfer", {}).get("head_height", float(np.ptp(v[:, 1])))
-            out["landmark_error"] = {"mean": float(err.mean()), "max": float(err.max()),
-                                     "mean_relative": float(err.mean() / height),
-                                     "template_mean_relative": float(err0.mean() / height)}
+            err = drift.landmark_error(got, pos, height)
+            err0 = drift.landmark_error(start, pos, height)
+            out["landmark_error"] = {"mean": err["mean"], "max": err["max"],
+                                     "mean_relative": err["mean_relative"],
+                                     "template_mean_relative": err0["mean_relative"]}
     if reference is not None:
         out["silhouette_iou"] = _silhouette_iou(template, v, reference)
     if template.landmarks is not None:

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from hew.evaluate.drift import landmark_error
 from hew.landmarks.detect import (
     CHIN,
     FOREHEAD,
@@ -543,14 +544,14 @@ def face_check(template, vertices: np.ndarray | None = None,
                  not None, "confidence": round(face_confidence(images[b]), 4)}
         if found is not None:
             sel = visible[b] & (ids < NUM_LANDMARKS)
-            d = np.linalg.norm(found.points[ids[sel]] - pixels[b, sel], axis=1)
             io = found.interocular
+            e = landmark_error(found.points[ids[sel]], pixels[b, sel], io)
             entry.update({
                 "landmarks": int(sel.sum()), "interocular_px": round(io, 2),
-                "error_px_median": round(float(np.median(d)), 3),
-                "error_px_p90": round(float(np.percentile(d, 90)), 3),
-                "error_median": round(float(np.median(d)) / io, 4),
-                "error_p90": round(float(np.percentile(d, 90)) / io, 4),
+                "error_px_median": round(e["median"], 3),
+                "error_px_p90": round(e["p90"], 3),
+                "error_median": round(e["median_relative"], 4),
+                "error_p90": round(e["p90_relative"], 4),
             })
         views.append(entry)
     ok = all(e["face_found"] for e in views)

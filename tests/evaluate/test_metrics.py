@@ -605,3 +605,27 @@ def test_near_vertex_faces_matches_brute_force(device, rng):
     assert np.array_equal(got, _brute_near_vertex_faces(V, F, np.full(len(V), 0.8)))
     with pytest.raises(MetricsInputError, match="radius"):
         mesh_quality.near_vertex_faces(V, F, -1.0, device)
+
+
+def test_landmark_error_is_the_one_summary(rng):
+    """hew.evaluate.landmark_error, which fit metrics, the face check and the image fit's
+    reprojection report: distances and their summaries over the scale, 2D and 3D; bad shapes
+    or a scale <= 0 are refused."""
+    from hew.evaluate import landmark_error
+    from hew.mesh.quality import MetricsInputError
+
+    for dim in (2, 3):
+        truth = rng.standard_normal((40, dim))
+        points = truth + 0.1 * rng.standard_normal((40, dim))
+        scale = float(rng.uniform(0.5, 2.0))
+        e = landmark_error(points, truth, scale)
+        d = np.sqrt(((points - truth) ** 2).sum(1))
+        np.testing.assert_allclose(e["per_landmark"], d, rtol=1e-12)
+        for name, want in (("mean", d.mean()), ("median", np.median(d)),
+                           ("p90", np.percentile(d, 90)), ("max", d.max())):
+            assert e[name] == pytest.approx(want, rel=1e-12)
+            assert e[f"{name}_relative"] == pytest.approx(want / scale, rel=1e-12)
+    with pytest.raises(MetricsInputError, match=r"\[N, 2\] or \[N, 3\]"):
+        landmark_error(np.zeros((4, 3)) + 1.0, np.ones((5, 3)), 1.0)
+    with pytest.raises(MetricsInputError, match="must be positive"):
+        landmark_error(truth, truth, 0.0)

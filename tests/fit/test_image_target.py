@@ -267,8 +267,8 @@ def test_a_face_small_in_the_frame_is_found_on_a_crop_of_the_subject(rng):
     """The built-in head far from the camera (a bust or a body seen whole leaves the face as
     small): MediaPipe finds no face in the whole image, and finds it on the subject's crop;
     the points come back in the whole image's pixels, on the head's projected landmarks."""
-    from hew import landmarks as LM
     from hew import render
+    from hew.landmarks import mesh as LM
     from hew.templates import get_template
 
     t = get_template("makehuman")
