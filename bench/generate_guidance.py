@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -38,6 +37,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hew.bench.timing import device_sync, median_ms  # noqa: E402
 from hew.guidance import SDSConfig, SDSGuidance, draw_mediapipe_face  # noqa: E402
 from hew.guidance.weights import _import_diffusion_libraries  # noqa: E402
 
@@ -96,21 +96,14 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def median_ms(fn, device, warmup: int, repeats: int) -> tuple[float, float]:
-    """(median ms over repeats, seconds spent in warm-up)."""
+def timed(fn, device, warmup: int, repeats: int) -> tuple[float, float]:
+    """(median ms over repeats, hew.bench.timing.median_ms; seconds spent in warm-up)."""
     t0 = time.perf_counter()
     for _ in range(warmup):
         fn()
     sync(device)
     warm_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        sync(device)
-        t = time.perf_counter()
-        fn()
-        sync(device)
-        times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times), warm_s
+    return median_ms(fn, device_sync(device), repeats), warm_s
 
 
 def random_landmarks(batch: int, res: int, device) -> torch.Tensor:
@@ -138,7 +131,7 @@ def measure(guidance: SDSGuidance, variant: str, views: int, args, device) -> di
     try:
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
-        ms, warm_s = median_ms(step, device, args.warmup, args.repeats)
+        ms, warm_s = timed(step, device, args.warmup, args.repeats)
         row.update(step_ms=round(ms, 2), warmup_s=round(warm_s, 1))
         row["min_per_20k"] = round(ms * 20000 / 6e4, 1)
         if device.type == "cuda":
@@ -161,7 +154,7 @@ def measure(guidance: SDSGuidance, variant: str, views: int, args, device) -> di
             draw_mediapipe_face(landmarks, None, res, res)
 
         for name, fn in (("vae_ms", vae_only), ("unet_ms", unet_only), ("cond_ms", cond_only)):
-            row[name] = round(median_ms(fn, device, 2, args.repeats)[0], 2)
+            row[name] = round(timed(fn, device, 2, args.repeats)[0], 2)
     except Exception as exc:  # noqa: BLE001 - report the failure in the table, keep going
         row["error"] = f"{type(exc).__name__}: {str(exc)[:300]}"
     return row

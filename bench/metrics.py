@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import igl.copyleft.cgal as igl_cgal
@@ -27,6 +25,7 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hew.bench.timing import median_ms  # noqa: E402
 from hew.device import resolve_device  # noqa: E402
 from hew.mesh.quality import self_intersections  # noqa: E402
 
@@ -48,13 +47,8 @@ def meshes(num_faces: int, rng) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 
 def timed(fn, repeats: int) -> tuple[float, object]:
-    result = fn()  # warm-up: kernel compile, BVH code paths
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        result = fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times), result
+    result = fn()  # warm-up: kernel compile, BVH code paths (and the result to report)
+    return median_ms(fn, repeats=repeats), result
 
 
 def main() -> None:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from hew.bench.timing import median_ms  # noqa: E402
 from hew.geometry.deform import divergence  # noqa: E402
 from hew.geometry.model import DeformModel  # noqa: E402
 
@@ -38,15 +38,7 @@ def sphere(num_vertices: int, rng) -> tuple[np.ndarray, np.ndarray]:
 
 
 def timed(fn, repeats: int, sync) -> float:
-    fn()
-    sync()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        sync()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+    return median_ms(fn, sync, repeats, warmup=1)
 
 
 def bench_size(nv: int, device: str, dtype: str, tol: float, repeats: int, rng,

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -42,7 +41,12 @@ import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hew.bench.timing import device_busy_ms, kernel_times_us  # noqa: E402
+from hew.bench.timing import (  # noqa: E402
+    device_busy_ms,
+    device_sync,
+    kernel_times_us,
+    median_ms,
+)
 from hew.device import resolve_device  # noqa: E402
 from hew.render.cameras import orbit_cameras  # noqa: E402
 from hew.render.renderer import Renderer  # noqa: E402
@@ -62,14 +66,7 @@ def sphere(num_faces: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _median_ms(fn, repeats: int, device) -> float:
-    times = []
-    for _ in range(repeats):
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        fn()
-        wp.synchronize_device(device)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+    return median_ms(fn, device_sync(device), repeats)
 
 
 def bench_case(
@@ -193,26 +190,16 @@ def bench_torch(device, verts, faces, cams, res, repeats, nvdiffrast=False, walk
         img, _ = bridge(v, mvp, normals)
         img.sum().backward()
 
-    def median_ms(fn):
-        fn()  # warm-up (and, for the bridge on CUDA, graph capture)
-        times = []
-        for _ in range(repeats):
-            if tdev.type == "cuda":
-                torch.cuda.synchronize(tdev)
-            t0 = time.perf_counter()
-            fn()
-            if tdev.type == "cuda":
-                torch.cuda.synchronize(tdev)
-            times.append((time.perf_counter() - t0) * 1e3)
-        return statistics.median(times)
+    def timed(fn):  # one warm-up call (and, for the bridge on CUDA, graph capture)
+        return median_ms(fn, device_sync(tdev), repeats, warmup=1)
 
-    result = {"torch_ms": median_ms(step), "bridge_ms": median_ms(bridge_step)}
+    result = {"torch_ms": timed(step), "bridge_ms": timed(bridge_step)}
     if nvdiffrast and tdev.type == "cuda":
-        result.update(bench_nvdiffrast(v, tri, cams, normals, res, median_ms))
+        result.update(bench_nvdiffrast(v, tri, cams, normals, res, timed))
     return result
 
 
-def bench_nvdiffrast(v, tri, cams, normals, res, median_ms) -> dict:
+def bench_nvdiffrast(v, tri, cams, normals, res, timed) -> dict:
     """The same chain through nvdiffrast, if it is importable (build it from its public source
     for the measurement; hew neither ships nor builds it). Also the fraction of pixels where
     both rasterizers see the same triangle (nvdiffrast's rows flipped to hew's convention)."""
@@ -233,7 +220,7 @@ def bench_nvdiffrast(v, tri, cams, normals, res, median_ms) -> dict:
         out, _ = dr.interpolate(normals, rast, tri)
         dr.antialias(out, rast, pos, tri, topology_hash=topo).sum().backward()
 
-    ms = median_ms(step)
+    ms = timed(step)
     busy = device_busy_ms(step, 10)
     with torch.no_grad():
         pos = cams.clip_positions(v)

@@ -15,7 +15,16 @@ from hew.bench.config import STAGES
 # Timing and the report
 
 
-def _median_ms(fn: Callable[[], None], sync: Callable[[], None], repeats: int) -> float:
+def median_ms(fn: Callable[[], object], sync: Callable[[], None] | None = None,
+              repeats: int = 10, warmup: int = 0) -> float:
+    """The median wall time of ``fn()`` in milliseconds over ``repeats`` calls, after
+    ``warmup`` calls that are not counted (compiles, captures, caches). Each timed call sits
+    between two ``sync()`` calls (e.g. :func:`device_sync`), so it holds the call's whole
+    device work and none of the previous call's. The one timer of ``hew bench`` and
+    ``bench/*.py``."""
+    sync = sync or (lambda: None)
+    for _ in range(warmup):
+        fn()
     times = []
     for _ in range(repeats):
         sync()
@@ -24,6 +33,26 @@ def _median_ms(fn: Callable[[], None], sync: Callable[[], None], repeats: int) -
         sync()
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
+
+
+_median_ms = median_ms  # the name hew.bench.report and hew.bench.iteration import
+
+
+def device_sync(device) -> Callable[[], None]:
+    """A ``sync()`` for :func:`median_ms` that waits for ``device``'s work, Warp's and torch's
+    (a ``wp.Device``, a ``torch.device`` or a name); does nothing on the CPU."""
+    from hew.device import warp_alias
+
+    name = device.alias if isinstance(device, wp.Device) else warp_alias(device)
+    if name == "cpu":
+        return lambda: None
+
+    def sync() -> None:
+        wp.synchronize_device(name)
+        if torch.cuda.is_available():
+            torch.cuda.synchronize(torch.device(name))
+
+    return sync
 
 
 def kernel_times_us(fn: Callable[[], None], repeats: int = 10) -> dict[str, float]:

@@ -3,6 +3,7 @@ iteration (Warp tapes; on CUDA one graph) and the TextDeformer-style reference (
 igl.grad, cholespy) compute the same vertices, loss and d loss / d W. Not a timing test."""
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -131,3 +132,23 @@ def test_bad_settings_are_reported(capsys):
         bench.run_bench(bench.BenchConfig(resolution=0), "cpu")
     code, _, err = _bench_cli(capsys, "--device", "cpu", "--repeats", 0)
     assert code == 1 and "repeats must be positive" in err
+
+
+def test_median_ms_is_the_one_timer(rng):
+    """hew.bench.timing.median_ms (hew bench and bench/*.py): warm-up calls run first and are
+    not timed, every timed call sits between two syncs, the median is taken."""
+    from hew.bench.timing import device_sync, median_ms
+
+    events, sleeps = [], list(rng.uniform(0.001, 0.004, 5))
+    warm, repeats = 2, len(sleeps)
+    schedule = [0.03] * warm + sleeps  # the warm-up calls are slow: they must not count
+
+    def fn():
+        events.append("fn")
+        time.sleep(schedule[len([e for e in events if e == "fn"]) - 1])
+
+    ms = median_ms(fn, lambda: events.append("sync"), repeats, warmup=warm)
+    assert events[:warm] == ["fn"] * warm
+    assert events[warm:] == ["sync", "fn", "sync"] * repeats
+    assert 1e3 * np.median(sleeps) <= ms < 1e3 * np.median(sleeps) + 10.0
+    device_sync("cpu")()  # the CPU has nothing to wait for
