@@ -428,7 +428,7 @@ def test_detected_eye_and_lip_contours_do_not_pull_the_rims(rng, monkeypatch):
     offsets through: L_lmk must not pull the template's rims after them. Target: the template
     itself, its "detected" landmarks the table's own with 2 mm noise, the opening contours
     pushed 3-5 mm into the head."""
-    from hew.landmarks import OPENING_CONTOURS
+    from hew.landmarks.detect import OPENING_CONTOURS
     from hew.templates import get_template
 
     template = get_template("makehuman")
