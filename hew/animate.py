@@ -37,6 +37,7 @@ __all__ = [
     "load_avatar_glb",
     "render_frames",
     "animate",
+    "run_animate",
 ]
 
 HEAD_ANGLES = ("headYaw", "headPitch", "headRoll")
@@ -555,3 +556,50 @@ def _write_video(avatar, curves: Curves, folder: Path, resolution: int, device,
     gif[0].save(folder / "animation.gif", save_all=True, append_images=gif[1:],
                 duration=max(int(round(1000 / curves.fps)), 20), loop=0)
     return len(gif)
+
+
+def run_animate(avatar: str | Path, out: str | Path, *, curves: str | Path | None = None,
+                video: str | Path | None = None, fps: float | None = None,
+                fov: float | None = 40.0, neutral_frame: int | None = None,
+                smooth: float = 0.15, side_by_side: bool = False,
+                resolution: int = 256, write_video: bool = True, force: bool = False,
+                device=None, progress: bool = False,
+                warn=None) -> dict:
+    """``hew animate`` as one function: ``avatar`` (a run folder or a GLB) driven by a
+    ``curves`` file (:func:`read_curves`) or a face ``video`` (``hew.capture.capture``: ``fov``
+    vertical degrees, 0 or None for none; ``neutral_frame``; ``smooth`` seconds, 0 for none;
+    ``side_by_side`` shows its frames
+    beside the renders), written into ``out`` by :func:`animate`. ``out`` is checked before any
+    work. ``warn(message)`` gets each warning as soon as it is known (the curves' before the
+    render). Returns the metrics dict."""
+    from hew.run.outputs import check_output_dir
+
+    if (curves is None) == (video is None):
+        raise AnimateError("give one source: --curves FILE or --video FILE")
+    if curves is not None and (side_by_side or neutral_frame is not None):
+        raise AnimateError("--side-by-side and --neutral-frame go with --video, not --curves")
+    check_output_dir(out, force, "animation", AnimateError,
+                     inputs=[avatar, curves or video])  # before any work
+    warn = warn or (lambda _message: None)
+    beside, extra = None, None
+    if video is not None:
+        from hew.capture import capture, read_video
+
+        timings: dict = {}
+        got = capture(avatar, video, fps, fov=fov or None, neutral_frame=neutral_frame,
+                      smooth_seconds=smooth, progress=progress, timings=timings)
+        beside = read_video(video, got.fps)[0] if side_by_side else None
+        frames = max(timings["frames"], 1)
+        analysis = timings["detect_seconds"] + timings["solve_seconds"]
+        extra = {"capture": {**timings, "fov": fov, "neutral_frame": neutral_frame,
+                             "smooth_seconds": smooth,
+                             "analysis_fps": frames / analysis if analysis > 0 else None}}
+    else:
+        got = read_curves(curves, fps=fps)
+    for message in got.warnings:
+        warn(message)
+    m = animate(avatar, got, out, resolution=resolution, video=write_video, force=force,
+                device=device, progress=progress, beside=beside, extra=extra)
+    for message in m["warnings"][len(got.warnings):]:
+        warn(message)
+    return m

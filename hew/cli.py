@@ -10,7 +10,6 @@ from collections.abc import Callable
 from hew.evaluate.report import (
     EVAL_JSON_DOC,
     _face_check_text,
-    _load_eval_mesh,
     evaluate_mesh,
     format_eval_table,
 )
@@ -111,27 +110,11 @@ def _add_template(p: argparse.ArgumentParser) -> None:
 
 
 def _run_template(args: argparse.Namespace) -> int:
-    from hew.templates import get_template, list_templates
+    from hew.run.template import run_template
 
-    if args.list:
-        for name, desc in list_templates().items():
-            print(f"{name:12s} {desc}")
-        return 0
-    if not args.template:
-        raise ValueError("give a template name or path (or --list)")
-    kwargs = {"landmark_embedding": args.landmark_embedding} if args.landmark_embedding else {}
-    template = get_template(args.template, **kwargs)
-    parts = ", ".join(template.part_names) or "none"
-    print(
-        f"{template.name}: {template.num_vertices} vertices, {template.num_faces} triangles, "
-        f"{len(template.blendshapes)} blendshapes, "
-        f"{0 if template.landmarks is None else len(template.landmarks)} landmarks, parts: {parts}"
-    )
-    if args.out:
-        from hew.mesh.io import export_template
-
-        for path in export_template(template, args.out):
-            print(f"wrote {path}")
+    for line in run_template(args.template, list_all=args.list, out=args.out,
+                             landmark_embedding=args.landmark_embedding):
+        print(line)
     return 0
 
 
@@ -240,38 +223,16 @@ def _add_fit(p: argparse.ArgumentParser) -> None:
 
 
 def _run_fit(args: argparse.Namespace) -> int:
-    import time
-    from pathlib import Path
-
     import warp as wp
 
-    from hew import fit
-    from hew.run.outputs import check_output_dir
-    from hew.templates import get_template
+    from hew.fit.api import run_fit
 
     wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
-    start = time.perf_counter()
-    out = Path(args.out)
-    inputs = [args.target, args.target_images, args.target_landmarks, args.template]
-    check_output_dir(out, args.force, "fit", fit.FitError, inputs=inputs)  # before any work
-    cfg = _fit_config(args)
-    template = get_template(args.template)
-    target = landmarks = None
-    if args.target:
-        mesh = _load_eval_mesh(args.target)
-        landmarks = None
-        if args.target_landmarks:
-            landmarks = fit.load_target_landmarks(args.target_landmarks)
-        result = fit.fit_mesh(template, mesh["vertices"], mesh["faces"], cfg,
-                              target_landmarks=landmarks, align=not args.no_align,
-                              progress=not args.quiet)
-        target = (mesh["vertices"], mesh["faces"])
-    else:
-        result = fit.fit_images(template, args.target_images, cfg, progress=not args.quiet)
-    metrics = fit.write_fit_outputs(result, template, out, config=cfg, target=target,
-                                    true_landmarks=landmarks, turntable=not args.no_turntable,
-                                    force=args.force, started=start, inputs=inputs)
-    _print_fit_summary(metrics, str(out))
+    metrics = run_fit(args.out, _fit_config(args), template=args.template, target=args.target,
+                      target_images=args.target_images, target_landmarks=args.target_landmarks,
+                      align=not args.no_align, turntable=not args.no_turntable,
+                      force=args.force, progress=not args.quiet)
+    _print_fit_summary(metrics, args.out)
     return 0
 
 
@@ -566,50 +527,20 @@ def _add_animate(p: argparse.ArgumentParser) -> None:
 def _run_animate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from hew.animate import AnimateError, animate, read_curves
-    from hew.run.outputs import check_output_dir
+    from hew.animate import run_animate
 
     avatar = Path(args.avatar)
-    given = args.curves or args.video
     base = str(avatar if avatar.is_dir() else avatar.with_suffix(""))
-    out = args.out or _default_out(base, "animate " + Path(given).stem)
-    if args.curves and (args.side_by_side or args.neutral_frame is not None):
-        raise AnimateError("--side-by-side and --neutral-frame go with --video, not --curves")
-    check_output_dir(out, args.force, "animation", AnimateError,
-                     inputs=[args.avatar, given])  # before any work
-    beside, extra = None, None
-    if args.video:
-        curves, beside, extra = _capture_video(args, avatar)
-    else:
-        curves = read_curves(args.curves, fps=args.fps)
-    for warning in curves.warnings:
-        print(f"hew: warning: {warning}", file=sys.stderr)
-    m = animate(avatar, curves, out, resolution=args.resolution, video=not args.no_video,
-                force=args.force, device=args.device, progress=not args.quiet, beside=beside,
-                extra=extra)
-    for warning in m["warnings"][len(curves.warnings):]:
-        print(f"hew: warning: {warning}", file=sys.stderr)
+    out = args.out or _default_out(base, "animate " + Path(args.curves or args.video).stem)
+    m = run_animate(avatar, out, curves=args.curves, video=args.video, fps=args.fps,
+                    fov=args.fov, neutral_frame=args.neutral_frame, smooth=args.smooth,
+                    side_by_side=args.side_by_side, resolution=args.resolution,
+                    write_video=not args.no_video, force=args.force, device=args.device,
+                    progress=not args.quiet,
+                    warn=lambda message: print(f"hew: warning: {message}", file=sys.stderr))
     print(f"{m['frames']} frames at {m['fps']:g} fps ({m['duration_seconds']:.2f} s); wrote "
           f"{out}/{', '.join(m['files'])}, metrics.json")
     return 0
-
-
-def _capture_video(args: argparse.Namespace, avatar):
-    """(curves, the source frames to show beside the renders or None, metrics entries) of
-    ``hew animate --video``."""
-    from hew.capture import capture, read_video
-
-    timings: dict = {}
-    curves = capture(avatar, args.video, args.fps, fov=args.fov or None,
-                     neutral_frame=args.neutral_frame, smooth_seconds=args.smooth,
-                     progress=not args.quiet, timings=timings)
-    beside = read_video(args.video, curves.fps)[0] if args.side_by_side else None
-    frames = max(timings["frames"], 1)
-    analysis = timings["detect_seconds"] + timings["solve_seconds"]
-    extra = {"capture": {**timings, "fov": args.fov, "neutral_frame": args.neutral_frame,
-                         "smooth_seconds": args.smooth,
-                         "analysis_fps": frames / analysis if analysis > 0 else None}}
-    return curves, beside, extra
 
 
 # ---- hew bench -------------------------------------------------------------------------------
@@ -677,27 +608,17 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
 
 def _run_bench(args: argparse.Namespace) -> int:
     import json
-    from pathlib import Path
 
-    from hew.bench.config import BenchConfig
-    from hew.bench.report import format_table, run_bench
-    from hew.device import resolve_device
+    from hew.bench.report import bench_command, format_table
 
-    device = resolve_device(args.device)
-    quick = args.quick or device.is_cpu
-    flags = {"template": args.template, "views": args.views, "resolution": args.resolution,
-             "repeats": args.repeats, "warmup": args.warmup, "solver": args.solver,
-             "cg_iterations": args.cg_iterations, "preconditioner": args.preconditioner,
-             "antialias_walk": args.antialias_walk, "seed": args.seed}
-    flags = {k: v for k, v in flags.items() if v is not None}
-    flags["reference"] = not args.no_reference
-    flags["nvdiffrast"] = not args.no_nvdiffrast
-    cfg = BenchConfig.quick(**flags) if quick else BenchConfig(**flags)
-    report = run_bench(cfg, device, log=lambda line: print(line, file=sys.stderr, flush=True))
-    text = json.dumps(report, indent=2)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    print(text if args.json else format_table(report))
+    settings = {"template": args.template, "views": args.views, "resolution": args.resolution,
+                "repeats": args.repeats, "warmup": args.warmup, "solver": args.solver,
+                "cg_iterations": args.cg_iterations, "preconditioner": args.preconditioner,
+                "antialias_walk": args.antialias_walk, "seed": args.seed,
+                "reference": not args.no_reference, "nvdiffrast": not args.no_nvdiffrast}
+    report = bench_command(args.device, settings, quick=args.quick, out=args.out,
+                           log=lambda line: print(line, file=sys.stderr, flush=True))
+    print(json.dumps(report, indent=2) if args.json else format_table(report))
     return 0
 
 
@@ -717,24 +638,9 @@ def _add_view(p: argparse.ArgumentParser) -> None:
 
 
 def _run_view(args: argparse.Namespace) -> int:
-    import time
+    from hew.view import serve
 
-    from hew.view import Viewer, load_sources
-
-    sources, jobs = load_sources(args.sources)  # a hew batch folder: its finished jobs
-    if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"hew view: warning: serving on {args.host}: anyone who can reach this machine "
-              "can see these avatars", file=sys.stderr)
-    viewer = Viewer(sources, host=args.host, port=args.port, jobs=jobs)
-    taken = "" if viewer.server.get_port() == args.port else f"; port {args.port} was taken"
-    print(f"hew view: {viewer.url} (Ctrl-C to stop{taken})", flush=True)
-    try:
-        while True:
-            time.sleep(3600)
-    except KeyboardInterrupt:
-        return 130  # the shell's code for Ctrl-C, without a traceback
-    finally:
-        viewer.stop()
+    return serve(args.sources, host=args.host, port=args.port)
 
 
 if __name__ == "__main__":

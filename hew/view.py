@@ -38,6 +38,7 @@ __all__ = [
     "vertex_normals",
     "mesh_glb",
     "Viewer",
+    "serve",
 ]
 
 FINISHED_MARKER = "hew_run.json"
@@ -828,3 +829,23 @@ class Viewer:
             if thread is not None:
                 thread.join(timeout=5)
         self.server.stop()
+
+
+def serve(paths: list[str | Path], host: str = "127.0.0.1", port: int = 8080) -> int:
+    """``hew view`` as one function: load ``paths`` (run folders, batch folders, mesh files),
+    serve them until Ctrl-C (130, the shell's code for it, without a traceback). Says where on
+    stdout, and warns on stderr when ``host`` shares the avatars beyond this machine."""
+    sources, jobs = load_sources(paths)  # a hew batch folder: its finished jobs
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"hew view: warning: serving on {host}: anyone who can reach this machine "
+              "can see these avatars", file=sys.stderr)
+    viewer = Viewer(sources, host=host, port=port, jobs=jobs)
+    taken = "" if viewer.server.get_port() == port else f"; port {port} was taken"
+    print(f"hew view: {viewer.url} (Ctrl-C to stop{taken})", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        viewer.stop()

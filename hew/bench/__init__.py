@@ -16,6 +16,7 @@ from hew.bench.iteration import (
     template_jacobians,
 )
 from hew.bench.report import (
+    bench_command,
     format_table,
     run_bench,
 )
@@ -32,6 +33,7 @@ __all__ = [
     "ReferenceIteration",
     "STAGES",
     "STAGE_LABELS",
+    "bench_command",
     "build_problem",
     "device_busy_ms",
     "format_table",

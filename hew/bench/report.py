@@ -42,6 +42,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -200,6 +201,25 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
     }
     report["goals"]["speedup_met"] = None if speedup is None else bool(speedup >= GOAL_SPEEDUP)
     return json_safe(report)
+
+
+def bench_command(device=None, settings: dict | None = None, *, quick: bool = False,
+                  out: str | Path | None = None,
+                  log: Callable[[str], None] | None = None) -> dict:
+    """``hew bench`` as one function: ``settings`` (BenchConfig fields; None values are left
+    at their defaults) on ``device``, the quick sizes with ``quick`` or on the CPU; the report
+    is written as JSON to ``out`` when given. Returns the report (:func:`run_bench`)."""
+    import json
+
+    from hew.device import resolve_device
+
+    dev = resolve_device(device)
+    flags = {k: v for k, v in (settings or {}).items() if v is not None}
+    cfg = BenchConfig.quick(**flags) if quick or dev.is_cpu else BenchConfig(**flags)
+    report = run_bench(cfg, dev, log=log)
+    if out:
+        Path(out).write_text(json.dumps(report, indent=2) + "\n")
+    return report
 
 
 def format_table(report: dict) -> str:

@@ -13,6 +13,7 @@ from hew.fit.align import (
     robust_umeyama,
     umeyama,
 )
+from hew.fit.api import run_fit
 from hew.fit.images import (
     align_to_images,
     check_image_views,
@@ -66,6 +67,7 @@ __all__ = [
     "load_target_landmarks",
     "render_preview",
     "render_reference_views",
+    "run_fit",
     "render_turntable",
     "robust_umeyama",
     "umeyama",

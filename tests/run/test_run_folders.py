@@ -23,6 +23,7 @@ from tiny_models import build_tiny_models
 from hew import fit
 from hew import generate as P
 from hew.cli import main
+from hew.fit import api as fit_api
 from hew.fit import outputs as fit_outputs
 from hew.generate import api as gen_api
 from hew.generate import config as gen_config
@@ -140,7 +141,7 @@ def test_force_replaces_the_whole_run(scan, old_run):
 
 def test_input_among_the_outputs_is_refused(scan, old_run, monkeypatch, capsys):
     """`hew fit --target DIR/avatar.obj --out DIR --force` would replace the scan it fits."""
-    monkeypatch.setattr(fit, "fit_mesh", _work_started)
+    monkeypatch.setattr(fit_api, "fit_mesh", _work_started)
     before = _snapshot(old_run)
     args = fit_args(scan, old_run, "--force")
     args[args.index("--target") + 1] = str(old_run / "avatar.obj")
@@ -158,7 +159,7 @@ def test_input_among_the_outputs_is_refused(scan, old_run, monkeypatch, capsys):
 
 def test_a_folder_hew_did_not_write_is_refused(scan, tmp_path, rng, monkeypatch, capsys):
     """Not empty and not a hew run: refused before the fit, even with --force, untouched."""
-    monkeypatch.setattr(fit, "fit_mesh", _work_started)
+    monkeypatch.setattr(fit_api, "fit_mesh", _work_started)
     out = tmp_path / "mine"
     out.mkdir()
     (out / "avatar.obj").write_bytes(rng.bytes(64))
@@ -173,7 +174,7 @@ def test_a_folder_hew_did_not_write_is_refused(scan, tmp_path, rng, monkeypatch,
 
 @pytest.mark.parametrize("case", ["file", "under_a_file", "unwritable"])
 def test_out_is_checked_before_any_work(scan, tmp_path, case, monkeypatch, capsys):
-    monkeypatch.setattr(fit, "fit_mesh", _work_started)
+    monkeypatch.setattr(fit_api, "fit_mesh", _work_started)
     (tmp_path / "a_file").write_text("not a folder")
     if case == "file":
         out, says = tmp_path / "a_file", "is a file"
@@ -387,3 +388,32 @@ def test_json_safe_is_strict_json(rng):
     assert back["x"] == pytest.approx(float(a[0]))
     assert back[str(k)] == [k, bool(a[1] > a[2])] and back["nested"] == {"b": True}
     assert back["arr"] == pytest.approx(a.tolist()) and back["bad"] == [None, None]
+
+
+def test_cli_calls_one_function_per_command(tmp_path, rng, monkeypatch, capsys):
+    """hew template / fit are argparse over hew.run.template.run_template and
+    hew.fit.api.run_fit: the command prints what the function returns, and the function
+    refuses a call without a target (or a name) itself."""
+    from hew.fit.api import run_fit
+    from hew.run import template as run_template_module
+    from hew.templates import TemplateError
+
+    lines = [f"line {k} {rng.integers(1 << 30)}" for k in range(3)]
+    seen = {}
+
+    def fake(name, **kwargs):
+        seen.update(name=name, **kwargs)
+        return lines
+
+    monkeypatch.setattr(run_template_module, "run_template", fake)
+    assert main(["template", "flame", "--out", str(tmp_path / "t")]) == 0
+    assert capsys.readouterr().out.splitlines() == lines
+    assert seen["name"] == "flame" and seen["out"] == str(tmp_path / "t") and not seen["list_all"]
+    monkeypatch.undo()
+    listed = run_template_module.run_template(list_all=True)
+    assert any(line.startswith("makehuman") for line in listed)
+    with pytest.raises(TemplateError, match="give a template name"):
+        run_template_module.run_template()
+    with pytest.raises(fit.FitError, match="give one target"):
+        run_fit(tmp_path / "run", fit.FitConfig(steps=1))
+    assert not (tmp_path / "run").exists()

@@ -297,7 +297,7 @@ def test_avatar_files_carry_the_accessories(makehuman, tmp_path, rng):
 
 def test_mesh_readers_take_the_head_without_its_accessories(makehuman, tmp_path):
     """A hew GLB read as a plain mesh (a template file, ``hew eval``) is its head alone."""
-    from hew.cli import _load_eval_mesh
+    from hew.evaluate.report import _load_eval_mesh
     from hew.mesh.io import write_glb
 
     path = write_glb(makehuman, tmp_path / "head.glb")
