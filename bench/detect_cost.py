@@ -21,14 +21,16 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hew import landmarks as LM  # noqa: E402
+from hew.landmarks import detect as LM_detect  # noqa: E402
+from hew.landmarks import mesh as LM_mesh  # noqa: E402
 from hew.templates import get_template  # noqa: E402
 
 
 def main() -> int:
     template = get_template("makehuman")
     v, f = template.vertices, template.faces
-    cams, _ = LM._head_orbit(v, [0.0, 20.0, -20.0, 40.0, -40.0], 0.0)
-    for res in (512, LM.SWEEP_RESOLUTION):
+    cams, _ = LM_mesh._head_orbit(v, [0.0, 20.0, -20.0, 40.0, -40.0], 0.0)
+    for res in (512, LM_detect.SWEEP_RESOLUTION):
         images, _ = LM.render_shaded(v, f, cams, res)
         LM.detect_image(images[0])  # MediaPipe's start-up, not counted
         times = []

@@ -126,7 +126,7 @@ def main(argv=None) -> int:
                     "reprojection_median": rep.get("error_median"),
                     "reprojection_px": rep.get("error_px_median"),
                     "template_reprojection_median": rep.get("template_error_median"),
-                    "silhouette_iou": fit._silhouette_iou(template, res.vertices,
+                    "silhouette_iou": fit.outputs._silhouette_iou(template, res.vertices,
                                                           res.reference),
                     "seconds": secs, "mesh_seconds": mesh_s,
                     "mesh_face_found": mesh_face.get("face_found"),

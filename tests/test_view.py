@@ -287,8 +287,20 @@ def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path):
                                        + viewer.offsets[0], viewer, width, height)])
         lo, hi = box.min(0) - 8, box.max(0) + 8
 
+        x0, x1 = px[:, 0].min() - 20, px[:, 0].max() + 20
+
+        def jaw_changes(image):
+            """(count, fraction inside the jaw's box) of the pixels that changed around the head."""
+            ys, xs = np.nonzero(np.abs(image[:, x0:x1] - shown[:, x0:x1]).max(2) > 30)
+            xs = xs + x0
+            inside = (xs >= lo[0]) & (xs <= hi[0]) & (ys >= lo[1]) & (ys <= hi[1])
+            return len(ys), inside.mean() if len(ys) else 0.0
+
         def changed(image):
-            return (np.abs(image - shown).max(2) > 30).sum() > 200
+            # the browser reloads the GLB on a change and may draw a frame or two without the
+            # head while it does: wait for the new head, not for the first frame that differs
+            count, inside = jaw_changes(image)
+            return count > 200 and inside > 0.9
 
         opened, waited = _wait_for(driver, changed, 20)
         print(f"jawOpen = 1 drawn {waited * 1e3:.0f} ms after the key press (screenshot polling)")
@@ -300,7 +312,6 @@ def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path):
             print(f"screenshot: {path}")
         # changes in the canvas around the head (the GUI panel on the right moves its slider)
         diff = np.abs(opened - shown).max(2) > 30
-        x0, x1 = px[:, 0].min() - 20, px[:, 0].max() + 20
         ys, xs = np.nonzero(diff[:, x0:x1])
         xs = xs + x0
         within = (xs >= lo[0]) & (xs <= hi[0]) & (ys >= lo[1]) & (ys <= hi[1])

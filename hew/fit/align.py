@@ -122,9 +122,12 @@ def robust_umeyama(source: np.ndarray, target: np.ndarray, iterations: int = 10,
     dst = np.asarray(target, np.float64)
     keep = np.ones(len(src), dtype=bool)
     t = umeyama(src, dst)
+    # residuals this far below the target's size are round-off: without the floor an exact fit
+    # (median ~1e-16) would reject good pairs whose round-off happens to be 3x the median
+    floor = 1e-9 * max(float(np.sqrt(((dst - dst.mean(0)) ** 2).sum(1).mean())), 1e-300)
     for _ in range(iterations):
         r = np.linalg.norm(t.apply(src) - dst, axis=1)
-        new = r <= threshold * max(float(np.median(r)), 1e-300)
+        new = r <= threshold * max(float(np.median(r)), floor)
         if new.sum() < 3 or np.array_equal(new, keep):
             break
         keep = new

@@ -105,7 +105,7 @@ def detect_view_landmarks(images: list[np.ndarray | None], size: tuple[int, int]
     and scale them from the image's pixels to the fit's grid ``size`` (H', W'). With ``masks``
     [K, h, w] (any grid), a view whose whole image shows no face is tried again on crops of
     the subject (:func:`_crops`)."""
-    from hew import landmarks as LM
+    from hew.landmarks import detect as LM
 
     k = len(images)
     points = np.full((k, LM.NUM_LANDMARKS, 2), np.nan)

@@ -2,13 +2,16 @@
 """
 
 from hew.landmarks.detect import (
+    INNER_LIP_CONTOUR,
     MIN_CONFIDENCE,
     NUM_LANDMARKS,
+    OPENING_CONTOURS,
     ImageLandmarks,
     LandmarkError,
     LandmarksUnavailable,
     NoFaceFound,
     detect_image,
+    face_confidence,
 )
 from hew.landmarks.mesh import (
     MeshLandmarks,
@@ -23,6 +26,7 @@ from hew.landmarks.mesh import (
 )
 
 __all__ = [
+    "INNER_LIP_CONTOUR",
     "ImageLandmarks",
     "LandmarkError",
     "LandmarksUnavailable",
@@ -30,9 +34,11 @@ __all__ = [
     "MeshLandmarks",
     "NUM_LANDMARKS",
     "NoFaceFound",
+    "OPENING_CONTOURS",
     "condition_check",
     "detect_image",
     "detect_mesh",
+    "face_confidence",
     "face_check",
     "face_check_or_reason",
     "fuse_observations",

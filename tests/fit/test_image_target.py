@@ -18,7 +18,7 @@ from hew.mesh.io import write_image
 from hew.render.cameras import orbit_cameras
 from hew.templates import HeadTemplate
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 
 
 def _random_rotation(rng) -> np.ndarray:
@@ -114,7 +114,7 @@ def test_normal_maps_read_in_the_conventions_camera_axes(tmp_path, rng, conventi
 
 def test_a_grey_mask_saved_with_an_opaque_alpha_is_read_by_its_grey(tmp_path, rng):
     _sphere_target(tmp_path, rng, "opencv", size=24)
-    grey = fit._read_float_image(tmp_path / "masks" / "1.png")[..., :1]
+    grey = fit.images._read_float_image(tmp_path / "masks" / "1.png")[..., :1]
     noise = rng.uniform(0.0, 0.3, grey.shape)
     rgba = np.concatenate([np.repeat(grey, 3, -1) * 0.7 + noise, np.ones_like(grey)], -1)
     write_image(tmp_path / "masks" / "1.png", np.clip(rgba, 0, 1))
@@ -259,7 +259,7 @@ def test_views_without_images_fall_back_to_the_masks_with_a_warning(tmp_path, rn
     _sphere_target(tmp_path, rng, "opengl", size=16)
     target = fit.load_image_target(tmp_path, resolution=16)
     with pytest.warns(UserWarning, match="names no 'image' per view"):
-        lm, info = fit.detect_image_target_landmarks(target)
+        lm, info = fit.images.detect_image_target_landmarks(target)
     assert lm is None and info["found"] is False
 
 
@@ -267,8 +267,8 @@ def test_a_face_small_in_the_frame_is_found_on_a_crop_of_the_subject(rng):
     """The built-in head far from the camera (a bust or a body seen whole leaves the face as
     small): MediaPipe finds no face in the whole image, and finds it on the subject's crop;
     the points come back in the whole image's pixels, on the head's projected landmarks."""
-    from hew import landmarks as LM
     from hew import render
+    from hew.landmarks import mesh as LM
     from hew.templates import get_template
 
     t = get_template("makehuman")
