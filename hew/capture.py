@@ -189,7 +189,8 @@ def _calibrate(rig: FaceRig, avatar, resolution: int) -> None:
     head's frame; a warning and the table's points where no face is found. (Detecting each
     blendshape's render the same way, to fit detections against detections, took 52 s on the
     2-core CPU and did not raise the closed loop's correlations overall.)"""
-    from hew.landmarks.mesh import _head_orbit, render_shaded
+    from hew.landmarks import render_shaded
+    from hew.landmarks.mesh import _head_orbit
 
     cams, _ = _head_orbit(avatar.vertices, (0.0,), 0.0)
     image, _ = render_shaded(avatar.vertices, avatar.faces, cams, resolution)
@@ -537,7 +538,8 @@ def synthetic_clip(avatar, curves: Curves, resolution: int = 512) -> Iterator[np
     renders for detection, from one camera in front of the neutral head: a face whose true
     weights and head angles are known."""
     from hew.animate import posed_vertices
-    from hew.landmarks.mesh import _head_orbit, render_shaded
+    from hew.landmarks import render_shaded
+    from hew.landmarks.mesh import _head_orbit
 
     cams, _ = _head_orbit(avatar.vertices, (0.0,), 0.0)
     for k in range(len(curves.times)):
