@@ -189,7 +189,7 @@ def _calibrate(rig: FaceRig, avatar, resolution: int) -> None:
     head's frame; a warning and the table's points where no face is found. (Detecting each
     blendshape's render the same way, to fit detections against detections, took 52 s on the
     2-core CPU and did not raise the closed loop's correlations overall.)"""
-    from hew.landmarks import _head_orbit, render_shaded
+    from hew.landmarks.mesh import _head_orbit, render_shaded
 
     cams, _ = _head_orbit(avatar.vertices, (0.0,), 0.0)
     image, _ = render_shaded(avatar.vertices, avatar.faces, cams, resolution)
@@ -230,7 +230,7 @@ class VideoTracker:
 
     def __init__(self, static: bool = False, min_confidence: float = 0.5) -> None:
         from hew.device import native_stderr_without
-        from hew.landmarks import _MEDIAPIPE_NOISE, _mediapipe
+        from hew.landmarks.detect import _MEDIAPIPE_NOISE, _mediapipe
 
         mp = _mediapipe()
         with native_stderr_without(_MEDIAPIPE_NOISE):
@@ -239,7 +239,7 @@ class VideoTracker:
                 min_detection_confidence=min_confidence, min_tracking_confidence=min_confidence)
 
     def __call__(self, frame: np.ndarray) -> np.ndarray | None:
-        from hew.landmarks import _as_uint8_rgb, _process
+        from hew.landmarks.detect import _as_uint8_rgb, _process
 
         img = _as_uint8_rgb(frame)
         res = _process(self.mesh, img)
@@ -537,7 +537,7 @@ def synthetic_clip(avatar, curves: Curves, resolution: int = 512) -> Iterator[np
     renders for detection, from one camera in front of the neutral head: a face whose true
     weights and head angles are known."""
     from hew.animate import posed_vertices
-    from hew.landmarks import _head_orbit, render_shaded
+    from hew.landmarks.mesh import _head_orbit, render_shaded
 
     cams, _ = _head_orbit(avatar.vertices, (0.0,), 0.0)
     for k in range(len(curves.times)):
