@@ -82,6 +82,12 @@ DEPTH_WEIGHT = 0.0  # the closed loop: 0 gave the smallest angle errors of 0, 0.
 # detector's own motion and lowered every shape's correlation.
 REGULARIZER = 1e-3
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
+# Head turns (yaw, pitch, roll radians) of the avatar's calibration renders: the detector's
+# landmarks at rest and turned 15 degrees either way in yaw and 10 in pitch, from which the
+# neutral face is triangulated in 3D (``_calibrate``).
+CALIBRATION_TURNS = ((0.0, 0.0, 0.0), (0.26, 0.0, 0.0), (-0.26, 0.0, 0.0), (0.0, 0.17, 0.0),
+                     (0.0, -0.17, 0.0))
+DETECTION_FOV = 30.0  # degrees: hew.landmarks' detection camera (_head_orbit), front_renders'
 DEFAULT_FOV = 40.0  # degrees, vertical: a webcam's or a phone's front camera, roughly
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -114,6 +120,8 @@ class FaceRig:
             self._gram = (np.einsum("jjst->st", cross), cross, self.basis)
         return self._gram[0], self._gram[1]
     warnings: list[str] = dataclasses.field(default_factory=list)
+    # yaw, pitch, roll: the detector's gain under known turns (``_calibrate``), 1 uncalibrated
+    angle_gain: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(3))
 
     def row(self, mediapipe_id: int) -> int:
         return int(np.flatnonzero(self.ids == mediapipe_id)[0])
@@ -152,10 +160,12 @@ def avatar_landmark_weights(avatar: str | Path, vertices: int
 
 
 def face_rig(avatar, ids: np.ndarray, vertex_ids: np.ndarray, weights: np.ndarray,
-             calibrate: bool = True, resolution: int = 512) -> FaceRig:
+             calibrate: bool = True, resolution: int = 512,
+             turns: tuple = CALIBRATION_TURNS) -> FaceRig:
     """The :class:`FaceRig` of ``avatar`` (a HeadTemplate with blendshapes) from its landmark
     table (``avatar_landmark_weights``). With ``calibrate`` the neutral face is the detector's
-    view of the avatar's own frontal render (module notes); without it, the table's points."""
+    view of the avatar's own renders at head ``turns`` (yaw, pitch, roll radians; the first at
+    rest; module notes); without it, the table's points."""
     keep = np.flatnonzero(ids < NUM_MESH)
     ids, vertex_ids, weights = ids[keep], vertex_ids[keep], weights[keep]
     for need in (RIGHT_EYE_OUTER, LEFT_EYE_OUTER):
@@ -179,34 +189,86 @@ def face_rig(avatar, ids: np.ndarray, vertex_ids: np.ndarray, weights: np.ndarra
                            "landmarks stay still under its blendshapes; the head pose needs 6")
     rig = FaceRig(ids, table.copy(), basis, names, rigid, interocular, table)
     if calibrate:
-        _calibrate(rig, avatar, resolution)
+        _calibrate(rig, avatar, resolution, turns=turns)
     return rig
 
 
-def _calibrate(rig: FaceRig, avatar, resolution: int) -> None:
-    """Replace ``rig.neutral`` by the detector's landmarks on the avatar's frontal render at
-    rest (lit from the camera, as ``hew.landmarks`` renders for detection), brought into the
-    head's frame; a warning and the table's points where no face is found. (Detecting each
-    blendshape's render the same way, to fit detections against detections, took 52 s on the
-    2-core CPU and did not raise the closed loop's correlations overall.)"""
-    from hew.landmarks.mesh import _head_orbit, render_shaded
+def _calibrate(rig: FaceRig, avatar, resolution: int, turns: tuple = CALIBRATION_TURNS
+               ) -> None:
+    """Replace ``rig.neutral`` by the face as the detector places it: the avatar rendered at
+    rest and at the known head ``turns`` (``front_renders``), detected, and each landmark
+    triangulated in the head's frame from its image points over the views (``_triangulate``).
+    MediaPipe's landmarks do not sit on the mesh's surface points: on the frontal render alone
+    (the neutral's x, y and MediaPipe's own z) the closed loop's pitch came out 0.8 times the
+    truth's (the rigid points' depths too shallow), and a head turn left a residual that the
+    weights took up. A warning and the table's points where no face is found."""
+    from hew.animate import _rotation_matrices
 
-    cams, _ = _head_orbit(avatar.vertices, (0.0,), 0.0)
-    image, _ = render_shaded(avatar.vertices, avatar.faces, cams, resolution)
-    frame = np.round(255 * image[0]).astype(np.uint8)
-    # in video mode, as the frames will be read: its landmarks differ from the static mode's
-    # by a few degrees of pitch; a few passes let the tracking settle on the face
-    tracker = VideoTracker()
-    try:
-        for _ in range(4):
-            points = tracker(frame)
-    finally:
-        tracker.close()
-    if points is None:
+    frames = list(front_renders(avatar, np.zeros((len(turns), len(ARKIT_BLENDSHAPES))),
+                                np.asarray(turns, np.float64), resolution))
+    views = []
+    for frame in frames:
+        # in video mode, as the frames will be read: its landmarks differ from the static
+        # mode's by a few degrees of pitch; a few passes let the tracking settle on the face
+        tracker = VideoTracker()
+        try:
+            for _ in range(4):
+                points = tracker(frame)
+        finally:
+            tracker.close()
+        views.append(points)
+    if views[0] is None:
         rig.warnings.append("no face found on the avatar's own frontal render: the neutral "
                             "face is its landmark table's (weights may carry an offset)")
         return
-    rig.neutral = _neutral_from(rig, points)
+    focal = focal_pixels(DETECTION_FOV, resolution)
+    # The render faces the camera: the neutral is its detection unturned (not turned onto the
+    # table's points as _neutral_from does for a person's frame, whose head may be turned: the
+    # detector's landmarks are pitched 3-5 degrees from the table's, and every frame's angles
+    # carried that turn), and turned back by the camera's ray (the face is below the axis:
+    # off_axis turns even a face at rest by a degree of pitch)
+    obs = views[0][rig.ids]
+    s, _, t = similarity(rig.table[rig.rigid], obs[rig.rigid])
+    rig.neutral = (obs - t) / s @ off_axis(obs[rig.rigid], focal).T
+    seen = [k for k, v in enumerate(views) if v is not None]
+    if len(seen) >= 3:
+        rots = _rotation_matrices(np.asarray(turns, np.float64)[seen])
+        rig.neutral = _triangulate(rig, [views[k] for k in seen], rots, focal)
+        # MediaPipe's landmarks follow a pitch by about 2/3 of it and no 3D face explains
+        # that (the triangulated face's pose of the 10-degree views reads 6): the gain of
+        # each of yaw and pitch, measured on these views, scales the frames' angles
+        got = np.array([_angles(off_axis(views[k][rig.ids][rig.rigid], focal) @ head_pose(
+            rig.neutral[rig.rigid], views[k][rig.ids][rig.rigid])[1]) for k in seen])
+        true = np.asarray(turns, np.float64)[seen]
+        for axis in (0, 1):
+            dot = float(got[:, axis] @ got[:, axis])
+            if dot > 1e-6:
+                rig.angle_gain[axis] = float(np.clip(got[:, axis] @ true[:, axis] / dot, 0.5, 2))
+
+
+def _triangulate(rig: FaceRig, views: list[np.ndarray], rotations: np.ndarray,
+                 focal: float | None, iterations: int = 3) -> np.ndarray:
+    """[L, 3] the landmarks in the head's frame that best explain their image points in
+    ``views`` (``VideoTracker``'s [468, 3]) of the head turned by the known ``rotations [K, 3,
+    3]``, as ``solve_frame`` poses a face (scaled orthographic, turned by the camera's ray,
+    ``off_axis``): alternately each view's scale and shift from the rigid rows, then each
+    landmark's point by linear least squares over the views' x and y. Starts from
+    ``rig.neutral``."""
+    obs = np.stack([v[rig.ids][:, :2] for v in views])  # [K, L, 2]
+    seen = np.stack([off_axis(v[rig.ids][rig.rigid], focal).T for v in views]) @ rotations
+    x = rig.neutral.copy()
+    for _ in range(iterations):
+        rows = []
+        for k in range(len(views)):
+            p = (x @ seen[k].T)[:, :2]  # [L, 2] the model turned, before scale and shift
+            q = p[rig.rigid] - p[rig.rigid].mean(0)
+            o = obs[k][rig.rigid] - obs[k][rig.rigid].mean(0)
+            s = float((q * o).sum() / (q * q).sum())
+            rows.append((s, obs[k][rig.rigid].mean(0) - s * p[rig.rigid].mean(0)))
+        a = np.concatenate([s * seen[k][:2] for k, (s, _) in enumerate(rows)])  # [2K, 3]
+        b = np.concatenate([(obs[k] - t).T for k, (_, t) in enumerate(rows)])  # [2K, L]
+        x = np.linalg.lstsq(a, b, rcond=None)[0].T
+    return x
 
 
 def _neutral_from(rig: FaceRig, points: np.ndarray) -> np.ndarray:
@@ -427,7 +489,7 @@ def solve_frame(rig: FaceRig, points: np.ndarray, neutral: np.ndarray | None = N
         chol = np.linalg.cholesky(normal)
         w = lsq_linear(chol.T, np.linalg.solve(chol, rhs), bounds=(0.0, 1.0), method="bvls").x
         w = np.clip(w, 0.0, 1.0)
-    return w, _angles(off_axis(obs[rig.rigid], focal) @ rot)
+    return w, rig.angle_gain * _angles(off_axis(obs[rig.rigid], focal) @ rot)
 
 
 def smooth_curves(values: np.ndarray, fps: float, seconds: float) -> np.ndarray:
@@ -453,14 +515,15 @@ def _fill_gaps(values: np.ndarray, found: np.ndarray) -> np.ndarray:
 def capture(avatar: str | Path, video: str | Path, fps: float | None = None, *,
             fov: float | None = DEFAULT_FOV, neutral_frame: int | None = None,
             smooth_seconds: float = 0.15, regularizer: float = REGULARIZER, progress: bool = False,
-            timings: dict | None = None) -> Curves:
+            timings: dict | None = None, calibration_turns: tuple = CALIBRATION_TURNS) -> Curves:
     """Curves (the 52 ARKit weights and the head's yaw, pitch, roll per frame) captured from
     ``video`` (a video file or a folder of images) for ``avatar`` (a run folder or a GLB hew
     wrote, with its landmark table beside it). ``neutral_frame``: the frame whose face is at
     rest (default: the avatar's own render, module notes). ``fov``: the camera's vertical
     field of view in degrees, for the off-axis correction (``off_axis``; None: none).
-    ``timings`` (a dict) gets the
-    seconds spent reading and detecting, solving, and the frame count."""
+    ``timings`` (a dict) gets the seconds spent reading and detecting, solving, and the frame
+    count. ``calibration_turns``: the head turns of the avatar's calibration renders
+    (``face_rig``; ``((0, 0, 0),)``: the frontal render only)."""
     from hew.animate import load_avatar_glb
     from hew.run.outputs import progress_bar
 
@@ -474,7 +537,7 @@ def capture(avatar: str | Path, video: str | Path, fps: float | None = None, *,
     start = time.perf_counter()
     model = load_avatar_glb(avatar)
     rig = face_rig(model, *avatar_landmark_weights(avatar, len(model.vertices)),
-                   calibrate=neutral_frame is None)
+                   calibrate=neutral_frame is None, turns=calibration_turns)
     clock_rig = time.perf_counter() - start
     tracker = VideoTracker()
     bar = progress_bar(count or 0, progress, "track")
@@ -531,20 +594,53 @@ def capture(avatar: str | Path, video: str | Path, fps: float | None = None, *,
 # The closed loop's clip
 
 
-def synthetic_clip(avatar, curves: Curves, resolution: int = 512) -> Iterator[np.ndarray]:
-    """Yield [R, R, 3] uint8 frames of ``avatar`` (a HeadTemplate) posed by ``curves`` frame by
-    frame (``hew.animate.posed_vertices``), grey, lit from the camera as ``hew.landmarks``
-    renders for detection, from one camera in front of the neutral head: a face whose true
-    weights and head angles are known."""
-    from hew.animate import posed_vertices
+def front_renders(avatar, weights: np.ndarray, head: np.ndarray | None = None,
+                  resolution: int = 512, grey: bool = False, batch: int = 8
+                  ) -> Iterator[np.ndarray]:
+    """Yield [R, R, 3] uint8 renders of ``avatar`` (a HeadTemplate) with ARKit ``weights [T,
+    52]`` and head angles ``head [T, 3]`` (or None), from one camera in front of the neutral head
+    (``hew.landmarks``' detection camera), ``batch`` poses a render call. Textured (its albedo)
+    with its eyes, teeth and tongue posed per frame (``hew.animate.posed_accessories``), lit from
+    the camera's side (``hew.run.outputs.shaded_views``) where the avatar has them: a blink over
+    an empty socket is not a face MediaPipe was trained on, and its eyelid landmarks barely
+    follow it. ``grey``: the untextured, accessory-less render of ``hew.landmarks``."""
+    from hew.animate import posed_accessories, posed_vertices
     from hew.landmarks.mesh import _head_orbit, render_shaded
+    from hew.run.outputs import shaded_views
+    from hew.templates.accessories import display_parts
 
-    cams, _ = _head_orbit(avatar.vertices, (0.0,), 0.0)
-    for k in range(len(curves.times)):
-        head = None if curves.head is None else curves.head[k]
-        v = posed_vertices(avatar, curves.weights[k], head)
-        image, _ = render_shaded(v, avatar.faces, cams, resolution)
-        yield np.round(255 * image[0]).astype(np.uint8)
+    weights = np.asarray(weights, np.float64)
+    tex = avatar.material.texture if avatar.uv is not None else None
+    for start in range(0, len(weights), batch):
+        ks = range(start, min(start + batch, len(weights)))
+        heads = [None if head is None else head[k] for k in ks]
+        poses = np.stack([posed_vertices(avatar, weights[k], h) for k, h in zip(ks, heads,
+                                                                              strict=True)])
+        cams, _ = _head_orbit(avatar.vertices, [0.0] * len(ks), 0.0)
+        if grey:
+            one, _ = _head_orbit(avatar.vertices, (0.0,), 0.0)
+            images = np.concatenate([render_shaded(v, avatar.faces, one, resolution)[0]
+                                     for v in poses])
+        else:
+            parts = None
+            if avatar.accessories:  # each part [B, N, 3]: one pose a frame
+                posed = [posed_accessories(avatar, weights[k], h) for k, h in zip(ks, heads,
+                                                                                  strict=True)]
+                parts = display_parts(avatar.accessories,
+                                      [np.stack(p) for p in zip(*posed, strict=True)])
+            images = shaded_views(poses, avatar.faces, cams, resolution, uv=avatar.uv,
+                                  uv_faces=avatar.uv_faces, texture=tex, background=0.5,
+                                  accessories=parts)
+        yield from np.round(255 * images).astype(np.uint8)
+
+
+def synthetic_clip(avatar, curves: Curves, resolution: int = 512, grey: bool = False
+                   ) -> Iterator[np.ndarray]:
+    """Yield [R, R, 3] uint8 frames of ``avatar`` (a HeadTemplate) posed by ``curves`` frame by
+    frame (``hew.animate.posed_vertices``), from one camera in front of the neutral head
+    (``front_renders``: textured with its eyes and teeth, or ``grey``): a face whose true
+    weights and head angles are known."""
+    yield from front_renders(avatar, curves.weights, curves.head, resolution, grey)
 
 
 CLOSED_LOOP_SHAPES = ("jawOpen", "mouthSmileLeft", "mouthSmileRight", "eyeBlinkLeft",
