@@ -2,12 +2,15 @@
 
 The built-in head (makehuman, its ARKit shapes) is rendered animated with known weights (each of
 jawOpen, mouthSmileLeft/Right, eyeBlinkLeft/Right, browInnerUp, mouthPucker alone, then random
-mixes) and known head turns, grey and lit from the camera (``hew.capture.synthetic_clip``),
-written to an MP4 and captured back (``hew.capture.capture``). Reported: per shape the
-correlation and mean absolute error of the recovered weight against the truth, the other 45
-shapes' mean weight (truth 0), the head angles' errors in degrees, and the time split: the rig
-(the avatar read, its landmark rig and its neutral render detected), detection (reading the
-video and MediaPipe's face mesh), solve (pose and weights per frame, smoothing) and render
+mixes) and known head turns, textured with its eyes and teeth posed per frame
+(``hew.capture.synthetic_clip``; ``--grey`` also the grey, eyeless renders of
+``hew.landmarks``), written to an MP4 and captured back (``hew.capture.capture``) twice on the
+same clip: with the avatar calibrated at rest and turned (``CALIBRATION_TURNS``, the default)
+and from its frontal render only. Reported per run: per shape the correlation and mean
+absolute error of the recovered weight against the truth, the other 45 shapes' mean weight
+(truth 0), the head angles' errors in degrees, and the time split: the rig (the avatar read,
+its landmark rig and its calibration renders detected), detection (reading the video and
+MediaPipe's face mesh), solve (pose and weights per frame, smoothing); and the render
 (``hew.animate.render_frames`` of the result at the same size, the MP4/GIF side).
 
     python bench/animate_video.py                     # 512^2, 30 fps, 180 frames
@@ -45,6 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--render-frames", type=int, default=30,
                    help="frames of the result rendered for the render timing")
+    p.add_argument("--grey", action="store_true",
+                   help="also the grey, eyeless clip of hew.landmarks' renders")
     p.add_argument("--out", default="bench/results/animate_video_cpu.json")
     args = p.parse_args(argv)
 
@@ -53,70 +58,80 @@ def main(argv: list[str] | None = None) -> int:
     avatar = work / "head.glb"
     export_template(template, avatar)  # with head.landmarks.json beside it
     truth = cap.closed_loop_curves(args.fps, args.hold, args.mixes, args.seed)
-    start = time.perf_counter()
-    clip = cap.write_clip(cap.synthetic_clip(template, truth, args.resolution),
-                          work / "clip.mp4", args.fps)
-    clip_seconds = time.perf_counter() - start
-
-    timings: dict = {}
-    got = cap.capture(avatar, clip, fov=30.0, timings=timings)
-    shapes = {}
-    for name in cap.CLOSED_LOOP_SHAPES:
-        k = ARKIT_BLENDSHAPES.index(name)
-        shapes[name] = {
-            "correlation": round(float(np.corrcoef(got.weights[:, k], truth.weights[:, k])[0, 1]),
-                                 3),
-            "mean_abs_error": round(float(np.abs(got.weights[:, k] - truth.weights[:, k]).mean()),
-                                    3),
-            "meets_correlation": bool(np.corrcoef(got.weights[:, k], truth.weights[:, k])[0, 1]
-                                      >= GOALS["correlation_min"])}
-    others = [k for k, n in enumerate(ARKIT_BLENDSHAPES) if n not in cap.CLOSED_LOOP_SHAPES]
-    error = np.degrees(np.abs(got.head - truth.head))
-    angles = {n: {"max": round(float(error[:, k].max()), 2),
-                  "mean": round(float(error[:, k].mean()), 2)}
-              for k, n in enumerate(("yaw", "pitch", "roll"))}
-
     model = anim.load_avatar_glb(avatar)
-    part = anim.Curves(got.weights[:args.render_frames], got.times[:args.render_frames], got.fps,
-                       got.head[:args.render_frames])
-    start = time.perf_counter()
-    rendered = sum(1 for _ in anim.render_frames(model, part, args.resolution))
-    render_seconds = time.perf_counter() - start
-
-    frames = timings["frames"]
-    analysis = timings["detect_seconds"] + timings["solve_seconds"]
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     result = {
-        "schema": "hew.bench.animate_video/1",
+        "schema": "hew.bench.animate_video/2",
         "date": datetime.date.today().isoformat(), "commit": commit,
-        "device": f"{os.cpu_count()}-core CPU", "load_average": [round(x, 2) for x in
-                                                                  os.getloadavg()],
-        "config": vars(args), "frames": frames, "faces_found": timings["faces_found"],
-        "shapes": shapes,
-        "other_shapes_mean_weight": round(float(got.weights[:, others].mean()), 4),
-        "head_angle_error_degrees": angles,
-        "seconds": {"synthetic_clip": round(clip_seconds, 2),
-                    "rig": round(timings["rig_seconds"], 2),
-                    "detect": round(timings["detect_seconds"], 2),
-                    "solve": round(timings["solve_seconds"], 2),
-                    "render_per_frame": round(render_seconds / max(rendered, 1), 4)},
-        "fps": {"detect": round(frames / timings["detect_seconds"], 1),
-                "solve": round(frames / timings["solve_seconds"], 1),
-                "analysis": round(frames / analysis, 1),
-                "render": round(rendered / render_seconds, 1)},
-        "goals": GOALS,
-    }
-    result["goals_met"] = {
-        "correlation": [n for n, s in shapes.items() if s["meets_correlation"]],
-        "angles": all(a["max"] <= GOALS["angle_error_max_degrees"] for a in angles.values()),
-        "analysis_fps": result["fps"]["analysis"] >= GOALS["analysis_fps_min"]}
+        "device": f"{os.cpu_count()}-core CPU", "config": vars(args), "goals": GOALS, "runs": {}}
+    clips = ("textured", "grey") if args.grey else ("textured",)
+    for look in clips:
+        start = time.perf_counter()
+        clip = cap.write_clip(cap.synthetic_clip(template, truth, args.resolution,
+                                                 grey=look == "grey"),
+                              work / f"clip_{look}.mp4", args.fps)
+        clip_seconds = time.perf_counter() - start
+        for calibration, turns in (("turns", cap.CALIBRATION_TURNS),
+                                   ("frontal", ((0.0, 0.0, 0.0),))):
+            timings: dict = {}
+            got = cap.capture(avatar, clip, fov=30.0, timings=timings,
+                              calibration_turns=turns)
+            run = _scores(got, truth, timings)
+            run["seconds"]["synthetic_clip"] = round(clip_seconds, 2)
+            result["runs"][f"{look}_clip/{calibration}_calibration"] = run
+            if look == "textured" and calibration == "turns":
+                kept = got
+    result["load_average"] = [round(x, 2) for x in os.getloadavg()]
+
+    part = anim.Curves(kept.weights[:args.render_frames], kept.times[:args.render_frames],
+                       kept.fps, kept.head[:args.render_frames])
+    start = time.perf_counter()
+    rendered = sum(1 for _ in anim.render_frames(model, part, args.resolution))
+    render_seconds = time.perf_counter() - start
+    result["render"] = {"seconds_per_frame": round(render_seconds / max(rendered, 1), 4),
+                        "fps": round(rendered / render_seconds, 1)}
     text = json.dumps(result, indent=1)
     print(text)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text + "\n")
     return 0
+
+
+def _scores(got: anim.Curves, truth: anim.Curves, timings: dict) -> dict:
+    """Per shape correlation and mean error, the other shapes' mean weight, the head angles'
+    errors (degrees), the times and frames a second, the goals met, of one capture."""
+    shapes = {}
+    for name in cap.CLOSED_LOOP_SHAPES:
+        k = ARKIT_BLENDSHAPES.index(name)
+        corr = float(np.corrcoef(got.weights[:, k], truth.weights[:, k])[0, 1])
+        shapes[name] = {"correlation": round(corr, 3),
+                        "mean_abs_error": round(float(np.abs(got.weights[:, k]
+                                                             - truth.weights[:, k]).mean()), 3),
+                        "meets_correlation": bool(corr >= GOALS["correlation_min"])}
+    others = [k for k, n in enumerate(ARKIT_BLENDSHAPES) if n not in cap.CLOSED_LOOP_SHAPES]
+    error = np.degrees(np.abs(got.head - truth.head))
+    angles = {n: {"max": round(float(error[:, k].max()), 2),
+                  "mean": round(float(error[:, k].mean()), 2)}
+              for k, n in enumerate(("yaw", "pitch", "roll"))}
+    frames = timings["frames"]
+    analysis = timings["detect_seconds"] + timings["solve_seconds"]
+    fps = {"detect": round(frames / timings["detect_seconds"], 1),
+           "solve": round(frames / timings["solve_seconds"], 1),
+           "analysis": round(frames / analysis, 1)}
+    return {
+        "frames": frames, "faces_found": timings["faces_found"], "shapes": shapes,
+        "other_shapes_mean_weight": round(float(got.weights[:, others].mean()), 4),
+        "head_angle_error_degrees": angles,
+        "seconds": {"rig": round(timings["rig_seconds"], 2),
+                    "detect": round(timings["detect_seconds"], 2),
+                    "solve": round(timings["solve_seconds"], 2)},
+        "fps": fps,
+        "goals_met": {
+            "correlation": [n for n, s in shapes.items() if s["meets_correlation"]],
+            "angles": all(a["max"] <= GOALS["angle_error_max_degrees"] for a in angles.values()),
+            "analysis_fps": fps["analysis"] >= GOALS["analysis_fps_min"]}}
 
 
 if __name__ == "__main__":
