@@ -57,6 +57,50 @@ def test_solve_frame_recovers_weights_and_pose_from_exact_landmarks(avatar_glb, 
     assert w[jaw] == pytest.approx(1.0, abs=1e-6)
 
 
+def test_triangulate_recovers_the_face_from_known_turns(avatar_glb, rng):
+    """Image points of a face (the table's with its depths changed) turned by the calibration's
+    known turns, scaled and shifted per view: the triangulation starts from the table's depths
+    and recovers the face's, as the pose fit sees it (x, y only)."""
+    from hew.animate import _rotation_matrices
+
+    rig = _rig(avatar_glb)
+    face = rig.table + rng.normal(0.0, 0.1 * rig.interocular, rig.table.shape) * [0, 0, 1]
+    rots = _rotation_matrices(np.asarray(cap.CALIBRATION_TURNS))
+    views = []
+    for rot in rots:
+        points = np.zeros((cap.NUM_MESH, 3))
+        points[rig.ids] = rng.uniform(500, 900) * face @ rot.T + rng.uniform(-40, 40, 3)
+        views.append(points)
+    rig.neutral = rig.table.copy()
+    got = cap._triangulate(rig, views, rots, None, iterations=10)
+    s, rot, t = cap.similarity(got, face)
+    assert np.allclose(rot, np.eye(3), atol=1e-3)
+    error = np.linalg.norm(s * got @ rot.T + t - face, axis=1) / rig.interocular
+    before = np.linalg.norm(rig.table - rig.table.mean(0) - face + face.mean(0), axis=1)
+    assert error.max() < 0.01 < before.max() / rig.interocular
+
+
+def test_calibrated_rig_reads_the_avatar_at_rest_and_turned(avatar_glb):
+    """The avatar's own renders at rest and turned (not the calibration's turns) read back
+    within 1.5 degrees: at rest the neutral is not pitched by the detector's tilt against the
+    table (it read 3-4 degrees) nor by the camera's ray, and a pitch is read at its size
+    (MediaPipe's landmarks follow about 2/3 of it: angle_gain)."""
+    model = anim.load_avatar_glb(avatar_glb)
+    rig = cap.face_rig(model, *cap.avatar_landmark_weights(avatar_glb, len(model.vertices)),
+                       resolution=256)
+    assert not rig.warnings and (1.2 < rig.angle_gain[:, 1]).all()
+    turns = np.array([[0.0, 0.0, 0.0], [0.0, 0.12, 0.0], [0.0, -0.12, 0.0], [0.2, 0.06, 0.0]])
+    focal = cap.focal_pixels(cap.DETECTION_FOV, 256)
+    for frame, truth in zip(cap.front_renders(model, np.zeros((4, 52)), turns, 256), turns,
+                            strict=True):
+        tracker = cap.VideoTracker()
+        for _ in range(3):
+            points = tracker(frame)
+        tracker.close()
+        _, angles = cap.solve_frame(rig, points, focal=focal)
+        assert np.degrees(np.abs(angles - truth)).max() < 1.5, (truth, angles)
+
+
 def test_off_axis_face_is_seen_turned_by_the_ray_angle():
     """A face beside the camera's axis: the correction turns by the angle of the ray to it."""
     focal = cap.focal_pixels(30.0, 512)
