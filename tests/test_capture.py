@@ -110,11 +110,13 @@ def test_off_axis_face_is_seen_turned_by_the_ray_angle():
     assert np.allclose(cap.off_axis(np.zeros((2, 2)), focal), np.eye(3))
 
 
-def test_closed_loop_recovers_jaw_and_head_angles(tmp_path, rng, avatar_glb):
-    """The built-in head rendered with known weights and head turns (shaded, lit from the
-    camera), written to an MP4 and captured back. jawOpen and the head angles meet the bounds
-    asserted here; the other shapes do not reach correlation 0.8 on these renders (the bench,
-    bench/animate_video.py, reports them)."""
+def test_closed_loop_recovers_jaw_blink_brow_and_head_angles(tmp_path, rng, avatar_glb):
+    """The built-in head rendered with known weights and head turns (textured, its eyes and
+    teeth posed), written to an MP4 and captured back. jawOpen, eyeBlinkLeft, browInnerUp
+    and the head angles meet the bounds asserted here (on 256^2 frames at 12 fps; two other
+    seeds gave jawOpen 0.87-0.88, eyeBlinkLeft 0.82-0.86, browInnerUp 0.68-0.77, yaw and roll
+    within 3.0, pitch within 6.1 degrees); the smiles, eyeBlinkRight and mouthPucker do not
+    reach 0.8 (the bench, bench/animate_video.py, reports them)."""
     truth = cap.closed_loop_curves(fps=12.0, hold=0.5, mixes=1, seed=int(rng.integers(2**31)))
     clip = cap.write_clip(cap.synthetic_clip(get_template("makehuman"), truth, 256),
                           tmp_path / "clip.mp4", truth.fps)
@@ -122,10 +124,16 @@ def test_closed_loop_recovers_jaw_and_head_angles(tmp_path, rng, avatar_glb):
     got = cap.capture(avatar_glb, clip, fov=30.0, timings=timings)
     assert timings["faces_found"] == len(truth.times) == len(got.times)
     assert got.fps == truth.fps
-    jaw = ARKIT_BLENDSHAPES.index("jawOpen")
-    assert np.corrcoef(got.weights[:, jaw], truth.weights[:, jaw])[0, 1] >= 0.8
+
+    def correlation(name):
+        k = ARKIT_BLENDSHAPES.index(name)
+        return np.corrcoef(got.weights[:, k], truth.weights[:, k])[0, 1]
+
+    assert correlation("jawOpen") >= 0.8
+    assert correlation("eyeBlinkLeft") >= 0.5 and correlation("browInnerUp") >= 0.5
     error = np.degrees(np.abs(got.head - truth.head))  # [T, 3] yaw, pitch, roll
     assert error.mean(0).max() <= 3.0
+    assert error[:, [0, 2]].max() <= 3.5  # yaw 4.5 before the calibration's turns
     assert error.max() <= 8.0
 
 
