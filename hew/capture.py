@@ -26,13 +26,17 @@ Per frame (:func:`solve_frame`):
    (``scipy.optimize.lsq_linear``), in interocular units. Steps 2 and 3 run twice, the second
    pose fitted to the face the first weights shape (the rigid landmarks move a little).
 
-The neutral face is the detector's view of the avatar itself: the avatar rendered at rest,
-facing the camera, lit from the camera (as ``hew.landmarks`` renders for detection), its
-detected landmarks brought into the head frame. This removes what the detector adds of its own
-(MediaPipe's z of a chin is not the mesh's; on the built-in head's frontal render its landmarks
-are pitched 4.5 degrees from the table's, 5.4 in video mode). For another person's face,
-``neutral_frame`` takes the neutral from a frame where the person's face is at rest instead
-(their face is not the avatar's).
+The neutral face is the detector's view of the avatar itself (``_calibrate``): the avatar
+rendered facing the camera (``front_renders``: textured with its albedo, its eyes and teeth in
+place, as the closed loop's clip is) at rest and turned 15 degrees either way in yaw and 10 in
+pitch (``CALIBRATION_TURNS``), detected, each landmark triangulated in the head's frame over
+those known turns. This removes what the detector adds of its own (MediaPipe's z of a chin is
+not the mesh's; on the built-in head's frontal render its landmarks are pitched 3-5 degrees
+from the table's). MediaPipe's landmarks follow a pitch by about 2/3 of it, which no 3D face
+explains: the gain of yaw and pitch either way, measured on the same renders
+(``FaceRig.angle_gain``), scales the angles. For another person's face, ``neutral_frame`` takes
+the neutral from a frame where the person's face is at rest instead (their face is not the
+avatar's; no turns, no gain).
 
 In time: frames without a face take the weights and pose of their neighbours (linearly), then
 a Savitzky-Golay filter (``smooth_seconds`` wide, quadratic) smooths weights and angles. It is
