@@ -33,7 +33,7 @@ pitch (``CALIBRATION_TURNS``), detected, each landmark triangulated in the head'
 those known turns. This removes what the detector adds of its own (MediaPipe's z of a chin is
 not the mesh's; on the built-in head's frontal render its landmarks are pitched 3-5 degrees
 from the table's). MediaPipe's landmarks follow a pitch by about 2/3 of it, which no 3D face
-explains: the gain of yaw and pitch either way, measured on the same renders
+explains: the gain of yaw and pitch, measured on the same renders
 (``FaceRig.angle_gain``), scales the angles. For another person's face, ``neutral_frame`` takes
 the neutral from a frame where the person's face is at rest instead (their face is not the
 avatar's; no turns, no gain).
@@ -124,9 +124,8 @@ class FaceRig:
             self._gram = (np.einsum("jjst->st", cross), cross, self.basis)
         return self._gram[0], self._gram[1]
     warnings: list[str] = dataclasses.field(default_factory=list)
-    # [2, 3] yaw, pitch, roll below and above 0: the detector's gain under known turns
-    # (``_calibrate``), 1 uncalibrated
-    angle_gain: np.ndarray = dataclasses.field(default_factory=lambda: np.ones((2, 3)))
+    # yaw, pitch, roll: the detector's gain under known turns (``_calibrate``), 1 uncalibrated
+    angle_gain: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(3))
 
     def row(self, mediapipe_id: int) -> int:
         return int(np.flatnonzero(self.ids == mediapipe_id)[0])
@@ -239,20 +238,18 @@ def _calibrate(rig: FaceRig, avatar, resolution: int, turns: tuple = CALIBRATION
     if len(seen) >= 3:
         rots = _rotation_matrices(np.asarray(turns, np.float64)[seen])
         rig.neutral = _triangulate(rig, [views[k] for k in seen], rots, focal)
-        # MediaPipe's landmarks follow a pitch by about 2/3 of it (less downwards than
-        # upwards), and no 3D face explains that (the triangulated face's pose of the
-        # 10-degree views reads 5-6): the gain of each of yaw and pitch, either way, measured
-        # on these views, scales the frames' angles
+        # MediaPipe's landmarks follow a pitch by about 2/3 of it, and no 3D face explains
+        # that (the triangulated face's pose of the 10-degree views reads 5-6): the gain of
+        # each of yaw and pitch, measured on these views, scales the frames' angles (one gain
+        # both ways: a gain for each way, though MediaPipe follows a pitch down less than one
+        # up, raised the 512^2 closed loop's largest pitch error from 5.2 to 8.2 degrees)
         got = np.array([_angles(off_axis(views[k][rig.ids][rig.rigid], focal) @ head_pose(
             rig.neutral[rig.rigid], views[k][rig.ids][rig.rigid])[1]) for k in seen])
         true = np.asarray(turns, np.float64)[seen]
-        for side, sign in enumerate((-1.0, 1.0)):
-            for axis in (0, 1):
-                use = sign * true[:, axis] > 0
-                dot = float(got[use, axis] @ got[use, axis])
-                if dot > 1e-6:
-                    rig.angle_gain[side, axis] = float(np.clip(
-                        got[use, axis] @ true[use, axis] / dot, 0.5, 2.0))
+        for axis in (0, 1):
+            dot = float(got[:, axis] @ got[:, axis])
+            if dot > 1e-6:
+                rig.angle_gain[axis] = float(np.clip(got[:, axis] @ true[:, axis] / dot, 0.5, 2))
 
 
 def _triangulate(rig: FaceRig, views: list[np.ndarray], rotations: np.ndarray,
@@ -498,8 +495,7 @@ def solve_frame(rig: FaceRig, points: np.ndarray, neutral: np.ndarray | None = N
         chol = np.linalg.cholesky(normal)
         w = lsq_linear(chol.T, np.linalg.solve(chol, rhs), bounds=(0.0, 1.0), method="bvls").x
         w = np.clip(w, 0.0, 1.0)
-    angles = _angles(off_axis(obs[rig.rigid], focal) @ rot)
-    return w, angles * np.where(angles < 0, rig.angle_gain[0], rig.angle_gain[1])
+    return w, rig.angle_gain * _angles(off_axis(obs[rig.rigid], focal) @ rot)
 
 
 def smooth_curves(values: np.ndarray, fps: float, seconds: float) -> np.ndarray:

@@ -82,13 +82,13 @@ def test_triangulate_recovers_the_face_from_known_turns(avatar_glb, rng):
 
 def test_calibrated_rig_reads_the_avatar_at_rest_and_turned(avatar_glb):
     """The avatar's own renders at rest and turned (not the calibration's turns) read back
-    within 1.5 degrees: at rest the neutral is not pitched by the detector's tilt against the
+    within 2 degrees: at rest the neutral is not pitched by the detector's tilt against the
     table (it read 3-4 degrees) nor by the camera's ray, and a pitch is read at its size
     (MediaPipe's landmarks follow about 2/3 of it: angle_gain)."""
     model = anim.load_avatar_glb(avatar_glb)
     rig = cap.face_rig(model, *cap.avatar_landmark_weights(avatar_glb, len(model.vertices)),
                        resolution=256)
-    assert not rig.warnings and (1.2 < rig.angle_gain[:, 1]).all()
+    assert not rig.warnings and 1.2 < rig.angle_gain[1] < 2.0
     turns = np.array([[0.0, 0.0, 0.0], [0.0, 0.12, 0.0], [0.0, -0.12, 0.0], [0.2, 0.06, 0.0]])
     focal = cap.focal_pixels(cap.DETECTION_FOV, 256)
     for frame, truth in zip(cap.front_renders(model, np.zeros((4, 52)), turns, 256), turns,
@@ -98,7 +98,7 @@ def test_calibrated_rig_reads_the_avatar_at_rest_and_turned(avatar_glb):
             points = tracker(frame)
         tracker.close()
         _, angles = cap.solve_frame(rig, points, focal=focal)
-        assert np.degrees(np.abs(angles - truth)).max() < 1.5, (truth, angles)
+        assert np.degrees(np.abs(angles - truth)).max() < 2.0, (truth, angles)
 
 
 def test_off_axis_face_is_seen_turned_by_the_ray_angle():
