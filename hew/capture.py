@@ -72,10 +72,12 @@ __all__ = [
 ]
 
 NUM_MESH = 468  # the face mesh without irises (refine_landmarks off: the iris model is unused)
-# forehead (10, 151, 9, 8, 109, 338, 67, 297), nose bridge and tip (168, 6, 197, 195, 5, 4, 1),
-# eye corners (33, 133, 362, 263). Not the face's outline (127, 234, ...): MediaPipe keeps those
-# on the silhouette, so they slide over the surface as the head turns.
-RIGID_CANDIDATES = (10, 151, 9, 8, 109, 338, 67, 297, 168, 6, 197, 195, 5, 4, 1, 33, 133, 362,
+# forehead (10, 151, 9, 8, 109, 338, 67, 297), nose bridge (168, 6, 197, 195), eye corners
+# (33, 133, 362, 263). Not the face's outline (127, 234, ...): MediaPipe keeps those on the
+# silhouette, so they slide over the surface as the head turns. Nor the nose tip (5, 4, 1):
+# without it the closed loop's largest pitch error fell from 5.2 to 3.9 degrees at 512^2 (and
+# by 0.4-0.8 degrees on two 256^2 clips), yaw's rose from 2.3 to 2.7.
+RIGID_CANDIDATES = (10, 151, 9, 8, 109, 338, 67, 297, 168, 6, 197, 195, 33, 133, 362,
                     263)  # fmt: skip
 RIGID_MOTION = 0.08  # most a rigid landmark may move under any one blendshape, x interocular
 RIGHT_EYE_OUTER, LEFT_EYE_OUTER = 33, 263
