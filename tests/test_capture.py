@@ -113,10 +113,10 @@ def test_off_axis_face_is_seen_turned_by_the_ray_angle():
 def test_closed_loop_recovers_jaw_blink_brow_and_head_angles(tmp_path, rng, avatar_glb):
     """The built-in head rendered with known weights and head turns (textured, its eyes and
     teeth posed), written to an MP4 and captured back. jawOpen, eyeBlinkLeft, browInnerUp
-    and the head angles meet the bounds asserted here (on 256^2 frames at 12 fps; two other
-    seeds gave jawOpen 0.87-0.88, eyeBlinkLeft 0.82-0.86, browInnerUp 0.68-0.77, yaw and roll
-    within 3.0, pitch within 6.1 degrees); the smiles, eyeBlinkRight and mouthPucker do not
-    reach 0.8 (the bench, bench/animate_video.py, reports them)."""
+    and the head angles meet the bounds asserted here (on 256^2 frames at 12 fps; seeds 1 and
+    2 gave jawOpen 0.88-0.90, eyeBlinkLeft 0.81-0.85, browInnerUp 0.66-0.76, yaw within 3.5,
+    roll 2.4, pitch 4.3 degrees); the smiles, eyeBlinkRight and mouthPucker do not reach 0.8
+    (the bench, bench/animate_video.py, reports them)."""
     truth = cap.closed_loop_curves(fps=12.0, hold=0.5, mixes=1, seed=int(rng.integers(2**31)))
     clip = cap.write_clip(cap.synthetic_clip(get_template("makehuman"), truth, 256),
                           tmp_path / "clip.mp4", truth.fps)
