@@ -57,6 +57,50 @@ def test_solve_frame_recovers_weights_and_pose_from_exact_landmarks(avatar_glb, 
     assert w[jaw] == pytest.approx(1.0, abs=1e-6)
 
 
+def test_triangulate_recovers_the_face_from_known_turns(avatar_glb, rng):
+    """Image points of a face (the table's with its depths changed) turned by the calibration's
+    known turns, scaled and shifted per view: the triangulation starts from the table's depths
+    and recovers the face's, as the pose fit sees it (x, y only)."""
+    from hew.animate import _rotation_matrices
+
+    rig = _rig(avatar_glb)
+    face = rig.table + rng.normal(0.0, 0.1 * rig.interocular, rig.table.shape) * [0, 0, 1]
+    rots = _rotation_matrices(np.asarray(cap.CALIBRATION_TURNS))
+    views = []
+    for rot in rots:
+        points = np.zeros((cap.NUM_MESH, 3))
+        points[rig.ids] = rng.uniform(500, 900) * face @ rot.T + rng.uniform(-40, 40, 3)
+        views.append(points)
+    rig.neutral = rig.table.copy()
+    got = cap._triangulate(rig, views, rots, None, iterations=10)
+    s, rot, t = cap.similarity(got, face)
+    assert np.allclose(rot, np.eye(3), atol=1e-3)
+    error = np.linalg.norm(s * got @ rot.T + t - face, axis=1) / rig.interocular
+    before = np.linalg.norm(rig.table - rig.table.mean(0) - face + face.mean(0), axis=1)
+    assert error.max() < 0.01 < before.max() / rig.interocular
+
+
+def test_calibrated_rig_reads_the_avatar_at_rest_and_turned(avatar_glb):
+    """The avatar's own renders at rest and turned (not the calibration's turns) read back
+    within 2 degrees: at rest the neutral is not pitched by the detector's tilt against the
+    table (it read 3-4 degrees) nor by the camera's ray, and a pitch is read at its size
+    (MediaPipe's landmarks follow about 2/3 of it: angle_gain)."""
+    model = anim.load_avatar_glb(avatar_glb)
+    rig = cap.face_rig(model, *cap.avatar_landmark_weights(avatar_glb, len(model.vertices)),
+                       resolution=256)
+    assert not rig.warnings and 1.2 < rig.angle_gain[1] < 2.0
+    turns = np.array([[0.0, 0.0, 0.0], [0.0, 0.12, 0.0], [0.0, -0.12, 0.0], [0.2, 0.06, 0.0]])
+    focal = cap.focal_pixels(cap.DETECTION_FOV, 256)
+    for frame, truth in zip(cap.front_renders(model, np.zeros((4, 52)), turns, 256), turns,
+                            strict=True):
+        tracker = cap.VideoTracker()
+        for _ in range(3):
+            points = tracker(frame)
+        tracker.close()
+        _, angles = cap.solve_frame(rig, points, focal=focal)
+        assert np.degrees(np.abs(angles - truth)).max() < 2.0, (truth, angles)
+
+
 def test_off_axis_face_is_seen_turned_by_the_ray_angle():
     """A face beside the camera's axis: the correction turns by the angle of the ray to it."""
     focal = cap.focal_pixels(30.0, 512)
@@ -66,11 +110,13 @@ def test_off_axis_face_is_seen_turned_by_the_ray_angle():
     assert np.allclose(cap.off_axis(np.zeros((2, 2)), focal), np.eye(3))
 
 
-def test_closed_loop_recovers_jaw_and_head_angles(tmp_path, rng, avatar_glb):
-    """The built-in head rendered with known weights and head turns (shaded, lit from the
-    camera), written to an MP4 and captured back. jawOpen and the head angles meet the bounds
-    asserted here; the other shapes do not reach correlation 0.8 on these renders (the bench,
-    bench/animate_video.py, reports them)."""
+def test_closed_loop_recovers_jaw_blink_brow_and_head_angles(tmp_path, rng, avatar_glb):
+    """The built-in head rendered with known weights and head turns (textured, its eyes and
+    teeth posed), written to an MP4 and captured back. jawOpen, eyeBlinkLeft, browInnerUp
+    and the head angles meet the bounds asserted here (on 256^2 frames at 12 fps; seeds 1 and
+    2 gave jawOpen 0.88-0.90, eyeBlinkLeft 0.81-0.85, browInnerUp 0.66-0.76, yaw within 3.5,
+    roll 2.4, pitch 4.3 degrees); the smiles, eyeBlinkRight and mouthPucker do not reach 0.8
+    (the bench, bench/animate_video.py, reports them)."""
     truth = cap.closed_loop_curves(fps=12.0, hold=0.5, mixes=1, seed=int(rng.integers(2**31)))
     clip = cap.write_clip(cap.synthetic_clip(get_template("makehuman"), truth, 256),
                           tmp_path / "clip.mp4", truth.fps)
@@ -78,10 +124,16 @@ def test_closed_loop_recovers_jaw_and_head_angles(tmp_path, rng, avatar_glb):
     got = cap.capture(avatar_glb, clip, fov=30.0, timings=timings)
     assert timings["faces_found"] == len(truth.times) == len(got.times)
     assert got.fps == truth.fps
-    jaw = ARKIT_BLENDSHAPES.index("jawOpen")
-    assert np.corrcoef(got.weights[:, jaw], truth.weights[:, jaw])[0, 1] >= 0.8
+
+    def correlation(name):
+        k = ARKIT_BLENDSHAPES.index(name)
+        return np.corrcoef(got.weights[:, k], truth.weights[:, k])[0, 1]
+
+    assert correlation("jawOpen") >= 0.8
+    assert correlation("eyeBlinkLeft") >= 0.5 and correlation("browInnerUp") >= 0.5
     error = np.degrees(np.abs(got.head - truth.head))  # [T, 3] yaw, pitch, roll
     assert error.mean(0).max() <= 3.0
+    assert error[:, [0, 2]].max() <= 3.5  # yaw 4.5 before the calibration's turns
     assert error.max() <= 8.0
 
 
