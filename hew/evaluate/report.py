@@ -89,22 +89,6 @@ def _load_eval_mesh(path: str) -> dict:
             "uv": uv, "uv_faces": faces if uv is not None else None, "texture": texture}
 
 
-def _json_safe(x):
-    import math
-
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    return x
-
-
 def evaluate_mesh(
     mesh_path: str,
     template: str | None = None,
@@ -182,15 +166,15 @@ def evaluate_mesh(
 
             report["template"]["face_check"] = face_check_or_reason(t, v)
     if prompt is not None:
-        torch_device = device
+        tdev = device
         if device is not None:
-            from hew.device import resolve_device
+            from hew.device import torch_device
 
-            torch_device = resolve_device(device).alias  # "cpu" or "cuda:N", as torch names them
-        scorer = clip_metrics.load_clip(clip, device=torch_device)
+            tdev = torch_device(device)
+        scorer = clip_metrics.load_clip(clip, device=tdev)
         images = clip_metrics.clip_views(
             v, f, views=views, resolution=resolution, uv=mesh["uv"], uv_faces=mesh["uv_faces"],
-            texture=mesh["texture"], device=torch_device,
+            texture=mesh["texture"], device=tdev,
         )
         report["clip"] = {
             "model": str(clip),
@@ -204,7 +188,9 @@ def evaluate_mesh(
                 else None
             ),
         }
-    return _json_safe(report)
+    from hew.run.outputs import json_safe
+
+    return json_safe(report)
 
 
 def _face_check_text(check: dict) -> str:

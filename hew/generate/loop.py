@@ -48,9 +48,10 @@ import numpy as np
 import torch
 
 from hew import objectives as L
-from hew.device import to_device, torch_device
+from hew.device import to_device, torch_device, warp_alias
 from hew.run import outputs
 from hew.templates.accessories import display_parts, place_accessories
+from hew.templates.base import mirror_plane
 
 if TYPE_CHECKING:
     from hew.geometry.model import DeformModel
@@ -156,7 +157,7 @@ class AvatarPipeline:
                                 "ControlNet condition and L_lmk need them")
         if model is None:
             model = DeformModel(template.vertices, template.faces,
-                                device="cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}",
+                                device=warp_alias(dev),
                                 dtype="float32")
             use_one_refinement_step(model)
         self.model = model
@@ -187,8 +188,7 @@ class AvatarPipeline:
         # Symmetry through the template's mirror map (faces for J/W, vertices for offsets).
         self.face_mirror = None
         if cfg.symmetrize and template.mirror is not None:
-            self.mirror_center = float(np.mean(
-                0.5 * (v0[:, 0] + v0[template.mirror, 0])[template.mirror >= 0]))
+            self.mirror_center = mirror_plane(v0, template.mirror)
             self.face_mirror = torch.as_tensor(  # on the device once: no per-step copy
                 template.mirror if cfg.mode == "displacement"
                 else L.mirror_faces(template.faces, template.mirror), device=dev).long()

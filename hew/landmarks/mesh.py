@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from hew.evaluate.drift import landmark_error
 from hew.landmarks.detect import (
     CHIN,
     FOREHEAD,
@@ -84,12 +85,11 @@ def render_shaded(vertices: np.ndarray, faces: np.ndarray, cameras, resolution: 
 
     v = torch.as_tensor(np.asarray(vertices), dtype=torch.float32)
     f = torch.as_tensor(np.asarray(faces), dtype=torch.int32)
-    rast = render.rasterize(cameras.clip_positions(v), f, resolution)
-    normals = render.interpolate(render.vertex_normals(v, f), rast, f)
-    normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    g = render.raster_normals(v, f, cameras, resolution)
+    rast, covered = g["rast"], g["coverage"]
+    normals = g["normals"] / g["normals"].norm(dim=-1, keepdim=True).clamp_min(1e-12)
     to_camera = torch.nn.functional.normalize(cameras.eye - v.mean(0), dim=-1)
     cos = torch.einsum("bhwi,bi->bhw", normals, to_camera).abs()[..., None]
-    covered = render.coverage(rast)
     grey = 0.8 * (0.2 + 0.8 * cos)
     image = covered * grey + (1.0 - covered) * background
     return image.expand(*image.shape[:3], 3).numpy(), rast
@@ -702,14 +702,14 @@ def face_check(template, vertices: np.ndarray | None = None,
                  not None, "confidence": round(face_confidence(images[b]), 4)}
         if found is not None:
             sel = visible[b] & (ids < NUM_LANDMARKS)
-            d = np.linalg.norm(found.points[ids[sel]] - pixels[b, sel], axis=1)
             io = found.interocular
+            e = landmark_error(found.points[ids[sel]], pixels[b, sel], io)
             entry.update({
                 "landmarks": int(sel.sum()), "interocular_px": round(io, 2),
-                "error_px_median": round(float(np.median(d)), 3),
-                "error_px_p90": round(float(np.percentile(d, 90)), 3),
-                "error_median": round(float(np.median(d)) / io, 4),
-                "error_p90": round(float(np.percentile(d, 90)) / io, 4),
+                "error_px_median": round(e["median"], 3),
+                "error_px_p90": round(e["p90"], 3),
+                "error_median": round(e["median_relative"], 4),
+                "error_p90": round(e["p90_relative"], 4),
             })
         views.append(entry)
     ok = all(e["face_found"] for e in views)

@@ -23,6 +23,7 @@ from tiny_models import build_tiny_models
 from hew import fit
 from hew import generate as P
 from hew.cli import main
+from hew.fit import api as fit_api
 from hew.fit import outputs as fit_outputs
 from hew.generate import api as gen_api
 from hew.generate import config as gen_config
@@ -140,7 +141,7 @@ def test_force_replaces_the_whole_run(scan, old_run):
 
 def test_input_among_the_outputs_is_refused(scan, old_run, monkeypatch, capsys):
     """`hew fit --target DIR/avatar.obj --out DIR --force` would replace the scan it fits."""
-    monkeypatch.setattr(fit, "fit_mesh", _work_started)
+    monkeypatch.setattr(fit_api, "fit_mesh", _work_started)
     before = _snapshot(old_run)
     args = fit_args(scan, old_run, "--force")
     args[args.index("--target") + 1] = str(old_run / "avatar.obj")
@@ -158,7 +159,7 @@ def test_input_among_the_outputs_is_refused(scan, old_run, monkeypatch, capsys):
 
 def test_a_folder_hew_did_not_write_is_refused(scan, tmp_path, rng, monkeypatch, capsys):
     """Not empty and not a hew run: refused before the fit, even with --force, untouched."""
-    monkeypatch.setattr(fit, "fit_mesh", _work_started)
+    monkeypatch.setattr(fit_api, "fit_mesh", _work_started)
     out = tmp_path / "mine"
     out.mkdir()
     (out / "avatar.obj").write_bytes(rng.bytes(64))
@@ -173,7 +174,7 @@ def test_a_folder_hew_did_not_write_is_refused(scan, tmp_path, rng, monkeypatch,
 
 @pytest.mark.parametrize("case", ["file", "under_a_file", "unwritable"])
 def test_out_is_checked_before_any_work(scan, tmp_path, case, monkeypatch, capsys):
-    monkeypatch.setattr(fit, "fit_mesh", _work_started)
+    monkeypatch.setattr(fit_api, "fit_mesh", _work_started)
     (tmp_path / "a_file").write_text("not a folder")
     if case == "file":
         out, says = tmp_path / "a_file", "is a file"
@@ -371,3 +372,48 @@ def test_generate_interrupted_force_rerun_keeps_the_old_run_and_resumes(tiny_mod
     assert main(["edit", str(out), "--prompt", "a goblin with a long nose", "--parts", "nose",
                  "--out", str(out), "--force", "--quiet"]) == 1
     assert f"the input {out} lies in --out {out}" in capsys.readouterr().err
+
+
+def test_json_safe_is_strict_json(rng):
+    """One JSON cleaner for run metrics, eval reports and bench reports: numpy scalars, bools
+    and arrays become Python values, non-finite floats None, so json.dumps(allow_nan=False)
+    takes the result."""
+    a = rng.standard_normal(3).astype(np.float32)
+    k = int(rng.integers(1, 100))
+    raw = {"x": np.float32(a[0]), k: (np.int64(k), np.bool_(a[1] > a[2])), "arr": a,
+           "bad": [np.float64("nan"), float("inf")], "nested": {"b": np.bool_(True)}}
+    clean = outputs.json_safe(raw)
+    text = json.dumps(clean, allow_nan=False)
+    back = json.loads(text)
+    assert back["x"] == pytest.approx(float(a[0]))
+    assert back[str(k)] == [k, bool(a[1] > a[2])] and back["nested"] == {"b": True}
+    assert back["arr"] == pytest.approx(a.tolist()) and back["bad"] == [None, None]
+
+
+def test_cli_calls_one_function_per_command(tmp_path, rng, monkeypatch, capsys):
+    """hew template / fit are argparse over hew.run.template.run_template and
+    hew.fit.api.run_fit: the command prints what the function returns, and the function
+    refuses a call without a target (or a name) itself."""
+    from hew.fit.api import run_fit
+    from hew.run import template as run_template_module
+    from hew.templates import TemplateError
+
+    lines = [f"line {k} {rng.integers(1 << 30)}" for k in range(3)]
+    seen = {}
+
+    def fake(name, **kwargs):
+        seen.update(name=name, **kwargs)
+        return lines
+
+    monkeypatch.setattr(run_template_module, "run_template", fake)
+    assert main(["template", "flame", "--out", str(tmp_path / "t")]) == 0
+    assert capsys.readouterr().out.splitlines() == lines
+    assert seen["name"] == "flame" and seen["out"] == str(tmp_path / "t") and not seen["list_all"]
+    monkeypatch.undo()
+    listed = run_template_module.run_template(list_all=True)
+    assert any(line.startswith("makehuman") for line in listed)
+    with pytest.raises(TemplateError, match="give a template name"):
+        run_template_module.run_template()
+    with pytest.raises(fit.FitError, match="give one target"):
+        run_fit(tmp_path / "run", fit.FitConfig(steps=1))
+    assert not (tmp_path / "run").exists()
