@@ -47,7 +47,7 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _load(path: str) -> tuple[np.ndarray, np.ndarray]:
-    from hew.cli import _load_eval_mesh
+    from hew.evaluate.report import _load_eval_mesh
 
     m = _load_eval_mesh(path)
     return np.asarray(m["vertices"], np.float64), np.asarray(m["faces"], np.int64)
