@@ -23,11 +23,12 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
+from hew.errors import HewError
 from hew.geometry.deform import deform_backward, deform_recorded, torch_stream_scope
 from hew.geometry.state import DeformState
 
 
-class IterationError(ValueError):
+class IterationError(HewError, ValueError):
     """A GeometryIteration was given something it cannot run (the message says what to do)."""
 
 
@@ -263,18 +264,40 @@ def symmetry_term(mirror: torch.Tensor, weight: float, center: float, scale: flo
     return lambda x: weight * L.symmetry_loss(x.vertices.float(), mirror, axis, center) / scale
 
 
+def adam_groups(parameters: Mapping[str, torch.Tensor], *, lr_j: float, lr_w: float,
+                lr_centroid: float, lr_offsets: float, diag: float) -> list[dict]:
+    """The Adam parameter groups of a deformation, for fit and generate alike: ``j`` at
+    ``lr_j``, ``w`` at ``lr_w``, ``centroids`` at ``lr_centroid * diag`` and ``offsets`` at
+    ``lr_offsets * diag`` (positions move in units of the template's bounding-box diagonal
+    ``diag``), in that order (the order of a checkpoint's optimiser state), for the names
+    present in ``parameters`` (``state.torch_parameters()``, less those not learned). Each
+    group keeps its ``initial_lr`` for a schedule."""
+    rates = {"j": lr_j, "w": lr_w, "centroids": lr_centroid * diag, "offsets": lr_offsets * diag}
+    groups = [{"params": [parameters[name]], "lr": lr, "initial_lr": lr}
+              for name, lr in rates.items() if name in parameters]
+    if not groups:
+        raise IterationError("adam_groups: no deformation parameter given (expected j, w, "
+                             f"centroids or offsets, got {sorted(parameters)})")
+    return groups
+
+
 def fit_iteration(template, reference, config, *, model, solver, target_landmarks=None,
-                  landmark_rows=None, target_points=None) -> GeometryIteration:
+                  landmark_rows=None, target_points=None,
+                  gradient_hook: Callable[[int, dict], None] | None = None,
+                  extra_loss: Callable[[int, dict, object], torch.Tensor] | None = None
+                  ) -> GeometryIteration:
     """The step of ``hew.fit.fit_views`` (``config`` a ``FitConfig``) as a GeometryIteration:
     its reference terms (silhouette, normal, depth), landmark, contour, symmetry, chamfer
     (``target_points [N, 3]``) and penetration terms, Adam with its parameter groups, its view
-    draw and learning-rate decay, and ``symmetrize``. Its ``gradient_hook`` / ``extra_loss``
-    map to ``before_update`` / an extra entry of ``terms`` (set them on the result)."""
+    draw and learning-rate decay, and ``symmetrize``; ``gradient_hook(step, parameters)`` runs
+    after the backward, before the update, and ``extra_loss(step, rendered, cameras)`` is the
+    "extra" term. Raises ``hew.fit.FitError`` for what the fit cannot do."""
     import math
 
     import numpy as np
 
     from hew import objectives as L
+    from hew.fit.align import FitError
 
     cfg = config
     dev = reference.mask.device
@@ -289,16 +312,9 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
         return reference.select(torch.randperm(len(reference), generator=gen)[:k])
 
     def optimizer(p: dict) -> torch.optim.Optimizer:
-        if cfg.mode == "displacement":
-            groups = [{"params": [p["offsets"]], "lr": cfg.lr_offsets * diag}]
-        else:
-            groups = [{"params": [p["j"]], "lr": cfg.lr_j},
-                      {"params": [p["centroids"]], "lr": cfg.lr_centroid * diag}]
-            if "w" in p:
-                groups.append({"params": [p["w"]], "lr": cfg.lr_w})
-        for g in groups:
-            g["initial_lr"] = g["lr"]
-        return torch.optim.Adam(groups)
+        return torch.optim.Adam(adam_groups(p, lr_j=cfg.lr_j, lr_w=cfg.lr_w,
+                                            lr_centroid=cfg.lr_centroid,
+                                            lr_offsets=cfg.lr_offsets, diag=diag))
 
     terms: dict[str, Term] = {"reference": reference_terms(
         {"silhouette": cfg.silhouette, "normal": cfg.normal, "depth": cfg.depth})}
@@ -313,8 +329,8 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
     center, face_mirror = 0.0, None
     if cfg.symmetry > 0 or cfg.symmetrize:
         if template.mirror is None:
-            raise IterationError(f"template {template.name!r} has no mirror map: drop "
-                                 "symmetry/symmetrize")
+            raise FitError(f"template {template.name!r} has no mirror map: symmetry is not "
+                           "available; drop --symmetry/--symmetrize")
         center = float(np.mean(v[:, 0] + v[template.mirror, 0]) / 2.0)
         if cfg.symmetry > 0:
             terms["symmetry"] = symmetry_term(torch.as_tensor(template.mirror, device=dev).long(),
@@ -325,8 +341,8 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
 
     if cfg.chamfer > 0:
         if target_points is None:
-            raise IterationError("the chamfer term needs target_points (a target mesh's "
-                                 "surface samples); set chamfer=0 for image targets")
+            raise FitError("the chamfer term needs a target mesh (it is not available for "
+                           "image targets): set chamfer=0")
         target = torch.as_tensor(target_points, dtype=torch.float32, device=dev)
         sample_faces, sample_bary = L.sample_surface(v, template.faces, cfg.chamfer_samples,
                                                      cfg.seed)
@@ -337,6 +353,8 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
         penetration = L.PenetrationTerm(v, template.faces, device=dev)
         terms["penetration"] = lambda x: cfg.penetration * penetration(x.vertices.float(),
                                                                         x.step)
+    if extra_loss is not None:
+        terms["extra"] = lambda x: extra_loss(x.step, x.rendered, x.cameras)
 
     it: GeometryIteration
 
@@ -348,10 +366,12 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
             factor = 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * u))
             for g in it.optimizer.param_groups:
                 g["lr"] = g["initial_lr"] * factor
+        if gradient_hook is not None:
+            gradient_hook(step, params)
 
     symmetrize = None
     if face_mirror is not None and cfg.symmetrize:
-        view = _TorchStateView(state)
+        view = TorchStateView(state)
 
         def symmetrize(step: int) -> None:
             L.symmetrize_deformation(view, face_mirror, 0, center)
@@ -365,9 +385,9 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
     return it
 
 
-class _TorchStateView:
-    """``mode``, ``j``, ``w``, ``centroids``, ``offsets`` as torch views of a DeformState (what
-    ``hew.objectives.symmetrize_deformation`` edits in place)."""
+class TorchStateView:
+    """``mode``, ``j``, ``w``, ``centroids``, ``offsets`` as torch views of a DeformState, no
+    gradient attached (what ``hew.objectives.symmetrize_deformation`` edits in place)."""
 
     def __init__(self, state: DeformState):
         p = {k: wp.to_torch(a, requires_grad=False) for k, a in state.parameters().items()}

@@ -3,6 +3,7 @@ references: scipy's direct solve of the constrained Poisson system, central fini
 differences, the current fit step (hew.fit.fit_views), and on CUDA graph replay against eager."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ import trimesh
 import warp as wp
 
 from hew import fit
-from hew.geometry.deform import DeformationState, deform, deform_backward, deform_recorded
+from hew.geometry.deform import deform, deform_backward, deform_recorded
 from hew.geometry.model import DeformModel
 from hew.geometry.solvers import (
     INVERSE_MAX_BYTES,
@@ -25,7 +26,6 @@ from hew.geometry.solvers import (
 from hew.iteration import (
     GeometryIteration,
     IterationError,
-    fit_iteration,
     geometry_renderer,
     reference_terms,
 )
@@ -83,7 +83,7 @@ def _random_state(model, rng, mode="jw"):
 @pytest.mark.parametrize("mode", ["jw", "s", "j"])
 def test_deform_matches_scipy_direct_solve(rng, method, mode):
     V, F = _multi(rng)
-    model = DeformModel(V, F, device="cpu", dtype="float64", solver=None)
+    model = DeformModel(V, F, device="cpu", dtype="float64")
     solver = SolverCholesky(model) if method == "cholesky" else \
         SolverCG(model, preconditioner=method, tol=1e-13)
     state = _random_state(model, rng, mode)
@@ -98,7 +98,7 @@ def test_deform_gradients_match_finite_differences(rng):
     """deform_backward's gradients of <R, X> against central differences of the scipy solve
     along a random direction of (J, W, t)."""
     V, F = _multi(rng)
-    model = DeformModel(V, F, device="cpu", dtype="float64", solver=None)
+    model = DeformModel(V, F, device="cpu", dtype="float64")
     solver = SolverCG(model, preconditioner="factor", tol=1e-14)
     state = _random_state(model, rng)
     R = rng.standard_normal((model.num_vertices, 3))
@@ -128,7 +128,7 @@ def test_deform_gradients_match_finite_differences(rng):
 def test_deform_records_on_the_users_tape(rng):
     """Warp tape debugging: deform on the caller's tape gives the same gradients."""
     V, F = _multi(rng)
-    model = DeformModel(V, F, device="cpu", dtype="float64", solver=None)
+    model = DeformModel(V, F, device="cpu", dtype="float64")
     solver = make_solver(model)
     state = _random_state(model, rng)
     R = rng.standard_normal((model.num_vertices, 3))
@@ -158,24 +158,22 @@ def _count_warp_arrays(monkeypatch) -> list:
 
 @pytest.mark.parametrize("method", ["cholesky", "factor"])
 def test_engine_step_allocates_no_warp_array(rng, monkeypatch, method):
-    """After the first call the engine's forward and backward create no Warp array at all (the
-    old per-call path created a dozen: states, seeds, the adjoint's buffer)."""
+    """After the first step a GeometryIteration step (engine forward and backward, the torch
+    term, the update) creates no Warp array at all (the old per-call path created a dozen:
+    states, seeds, the adjoint's buffer)."""
     V, F = _multi(rng)
-    model = DeformModel(V, F, device="cpu", dtype="float32", solver=None)
+    model = DeformModel(V, F, device="cpu", dtype="float32")
     solver = SolverCholesky(model) if method == "cholesky" else SolverCG(
         model, preconditioner="factor", max_iters=1, check_every=0)
-    ds = DeformationState(model, "jw", solver=solver)
-    for p in ds.parameters().values():
-        p.requires_grad_(True)
+    it = GeometryIteration(
+        model, solver, model.state("jw"), render=lambda x, cams: {}, views=(None, None),
+        terms={"r": lambda s: (s.vertices * R).sum()},
+        optimizer=lambda p: torch.optim.SGD(list(p.values()), lr=1e-3))
     R = torch.as_tensor(rng.standard_normal((model.num_vertices, 3)), dtype=torch.float32)
-    (ds.vertices() * R).sum().backward()  # first call: modules, the adjoint buffer
-    seed = wp.from_torch(R, dtype=wp.vec3f)
+    it.step()  # first call: modules, the adjoint buffer
     made = _count_warp_arrays(monkeypatch)
     for _ in range(3):
-        deform_recorded(model, solver, ds.engine)
-        wp.copy(ds.engine.vertices.grad, seed)
-        deform_backward(ds.engine)
-        (ds.vertices() * R).sum().backward()  # the torch bridge
+        it.step()  # the engine and the torch side of a step
     assert made == []
 
 
@@ -216,35 +214,139 @@ def _lumpy_template(rng):
     return HeadTemplate("lumpy", v, np.asarray(s.faces, np.int64), mirror=mirror)
 
 
-def test_iteration_equals_the_fit_step(rng):
-    """Four steps of hew.iteration.fit_iteration (silhouette, normal, symmetry, symmetrize;
-    Adam with the fit's groups, view draw and decay) land on the vertices and the loss terms
-    of hew.fit.fit_views."""
+class _Deform(torch.autograd.Function):
+    """The test's own torch bridge: vertices of a DeformState's parameters (copied in), the
+    gradients returned by value (torch accumulates them into the leaves)."""
+
+    @staticmethod
+    def forward(ctx, model, solver, state, j, w, c):
+        for name, t in (("j", j), ("w", w), ("centroids", c)):
+            wp.to_torch(getattr(state, name), requires_grad=False).copy_(t.detach())
+        deform_recorded(model, solver, state)
+        ctx.state = state
+        return wp.to_torch(state.vertices, requires_grad=False).clone()
+
+    @staticmethod
+    def backward(ctx, grad_x):
+        state = ctx.state
+        wp.to_torch(state.vertices.grad, requires_grad=False).copy_(grad_x)
+        deform_backward(state)
+        return (None, None, None,
+                *(wp.to_torch(a.grad, requires_grad=False).clone()
+                  for a in (state.j, state.w, state.centroids)))
+
+
+def _reference_fit(template, reference, cfg):
+    """The fit step written out as one loop (the loop fit_views had before it ran on
+    GeometryIteration): torch leaves, the test's bridge, hew.objectives' terms, Adam with the
+    fit's rates, the view draw, the cosine decay, symmetrize. jw mode, the terms of
+    ``test_fit_views_runs_the_reference_fit_step``'s config."""
+    from hew import objectives as L
+
+    v = template.vertices
+    model = DeformModel(v, template.faces, device="cpu", dtype="float32")
+    solver, state = make_solver(model), model.state("jw")
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    j = torch.as_tensor(model.jacobians(v), dtype=torch.float32).requires_grad_(True)
+    w = torch.ones(model.num_faces, 3).requires_grad_(True)
+    c = torch.as_tensor(model.centroids, dtype=torch.float32).requires_grad_(True)
+    opt = torch.optim.Adam([{"params": [j], "lr": cfg.lr_j},
+                            {"params": [c], "lr": cfg.lr_centroid * diag},
+                            {"params": [w], "lr": cfg.lr_w}])
+    initial = [g["lr"] for g in opt.param_groups]
+    faces = torch.as_tensor(template.faces, dtype=torch.int32)
+    mirror = torch.as_tensor(template.mirror).long()
+    center = float(np.mean(v[:, 0] + v[template.mirror, 0]) / 2.0)
+    face_mirror = torch.as_tensor(L.mirror_faces(template.faces, template.mirror)).long()
+    penetration = L.PenetrationTerm(v, template.faces, device="cpu")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    k = min(cfg.views_per_step, len(reference))
+    history = []
+    for step in range(cfg.steps):
+        frac = step / max(cfg.steps - 1, 1)
+        if frac > cfg.decay_start:
+            u = (frac - cfg.decay_start) / (1.0 - cfg.decay_start)
+            for g, lr in zip(opt.param_groups, initial, strict=True):
+                g["lr"] = lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * u)))
+        opt.zero_grad(set_to_none=True)
+        cams, ref = reference.select(torch.randperm(len(reference), generator=gen)[:k])
+        x = _Deform.apply(model, solver, state, j, w, c)
+        out = L.render_geometry(x, faces, cams, reference.resolution)
+        terms = L.multiview_loss(out, ref, {"silhouette": cfg.silhouette,
+                                            "normal": cfg.normal, "depth": 0.0})
+        terms.pop("total")
+        terms["symmetry"] = cfg.symmetry * L.symmetry_loss(x, mirror, 0, center) / diag ** 2
+        terms["penetration"] = cfg.penetration * penetration(x, step)
+        loss = sum(terms.values())
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            L.symmetrize_deformation(SimpleNamespace(mode="jw", j=j, w=w, centroids=c,
+                                                     offsets=None), face_mirror, 0, center)
+        history.append({**{n: float(t.detach()) for n, t in terms.items()},
+                        "total": float(loss.detach())})
+    with torch.no_grad():
+        x = _Deform.apply(model, solver, state, j, w, c)
+    return x.double().numpy(), history
+
+
+def test_fit_views_runs_the_reference_fit_step(rng):
+    """Four steps of hew.fit.fit_views (now GeometryIteration.step through fit_iteration:
+    silhouette, normal, symmetry, penetration, symmetrize; Adam with the fit's groups, view
+    draw and decay) land on the vertices and the loss terms of the fit step written out as
+    one loop (_reference_fit)."""
     template = _lumpy_template(rng)
     v = template.vertices
     target = v * rng.uniform(0.9, 1.1, 3) + 0.02 * rng.standard_normal(v.shape)
     cams = fit.head_cameras(v, 6, rng, device="cpu")
     reference = fit.render_reference_views(target, template.faces, cams, 32)
     cfg = fit.FitConfig(steps=4, views_per_step=3, resolution=32, symmetry=0.5,
-                        symmetrize=True, seed=3, lr_j=0.01, lr_w=0.02)
-    want = fit.fit_views(template, reference, cfg, progress=False)
-    model = DeformModel(v, template.faces, device="cpu", dtype="float32", solver=None)
-    it = fit_iteration(template, reference, cfg, model=model, solver=make_solver(model))
-    history = [it.step() for _ in range(cfg.steps)]
-    got = it.current_vertices().double().numpy()
-    moved = np.abs(want.vertices - v).max()
+                        symmetrize=True, seed=3, lr_j=0.01, lr_w=0.02, decay_start=0.5)
+    got = fit.fit_views(template, reference, cfg, progress=False)
+    want, history = _reference_fit(template, reference, cfg)
+    moved = np.abs(want - v).max()
     assert moved > 1e-3  # the fit did move: the comparison means something
-    assert np.abs(got - want.vertices).max() <= 1e-4 * moved
-    for mine, theirs in zip(history, want.history, strict=True):
+    assert np.abs(got.vertices - want).max() <= 1e-4 * moved
+    for mine, theirs in zip(got.history, history, strict=True):
         assert set(mine) == set(theirs)
         for name, value in theirs.items():
-            assert float(mine[name]) == pytest.approx(value, rel=1e-4, abs=1e-7)
+            assert mine[name] == pytest.approx(value, rel=1e-4, abs=1e-7)
+
+
+def test_fit_views_steps_are_geometry_iteration_steps(rng, monkeypatch):
+    """Every step of fit_views is a GeometryIteration.step (the one fit step); its
+    gradient_hook sees the parameters' gradients before the update (zeroing them leaves the
+    parameters where they were) and extra_loss is the "extra" term."""
+    calls = []
+    step = GeometryIteration.step
+    monkeypatch.setattr(GeometryIteration, "step",
+                        lambda self: calls.append(self.step_index) or step(self))
+    template = _lumpy_template(rng)
+    v = template.vertices
+    cams = fit.head_cameras(v, 4, rng, device="cpu")
+    reference = fit.render_reference_views(v * rng.uniform(0.9, 1.1, 3), template.faces,
+                                           cams, 24)
+    cfg = fit.FitConfig(steps=2, views_per_step=2, resolution=24, penetration=0.0, seed=1)
+    seen = []
+
+    def hook(step, params):
+        seen.append(float(params["w"].grad.abs().sum()))
+        for p in params.values():
+            p.grad.zero_()
+
+    weight = float(rng.uniform(0.5, 2.0))
+    result = fit.fit_views(template, reference, cfg, progress=False, gradient_hook=hook,
+                           extra_loss=lambda step, out, cams: weight * out["mask"].mean())
+    assert calls == [0, 1]
+    assert len(seen) == 2 and min(seen) > 0
+    np.testing.assert_allclose(result.vertices, v, atol=1e-4)  # Adam on zero gradients
+    assert all(h["extra"] > 0 for h in result.history)
 
 
 def test_iteration_refuses_bad_input(rng):
     V, F = _multi(rng)
-    model = DeformModel(V, F, device="cpu", dtype="float32", solver=None)
-    other = DeformModel(V, F, device="cpu", dtype="float32", solver=None)
+    model = DeformModel(V, F, device="cpu", dtype="float32")
+    other = DeformModel(V, F, device="cpu", dtype="float32")
     kw = {"render": lambda x, c: {}, "views": (None, None),
           "terms": {"t": lambda x: x.vertices.sum()},
           "optimizer": lambda p: torch.optim.SGD(list(p.values()), lr=0.1)}
@@ -273,7 +375,7 @@ def test_captured_iteration_replays_the_eager_steps(rng):
     faces = torch.as_tensor(template.faces, dtype=torch.int32, device="cuda")
     runs = []
     for captured in (False, True):
-        model = DeformModel(v, template.faces, device="cuda:0", dtype="float32", solver=None)
+        model = DeformModel(v, template.faces, device="cuda:0", dtype="float32")
         solver = SolverCG(model, preconditioner="inverse", max_iters=1, check_every=0)
         it = GeometryIteration(
             model, solver, model.state("jw"), render=geometry_renderer(faces, 32,

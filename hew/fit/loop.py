@@ -245,7 +245,7 @@ class FitConfig:
 
 @dataclass
 class FitResult:
-    """vertices [V, 3] of the fitted avatar (template frame); state: the DeformationState;
+    """vertices [V, 3] of the fitted avatar (template frame); state: its ``DeformState``;
     history: per-step loss terms; alignment: target -> template similarity (None when the
     target was given in the template frame); seconds: wall time of the optimisation."""
 
@@ -280,118 +280,36 @@ def fit_views(
     (the ablation adds noise there). extra_loss(step, rendered, cameras) adds a term computed
     from this step's render (``hew.objectives.render_geometry``'s dict; ``bench/ablation.py`` adds
     SDS-like image-space noise through it). Returns a FitResult."""
-    from hew.geometry.deform import DeformationState
     from hew.geometry.model import DeformModel
-    from hew.render.ops import edge_wings
+    from hew.geometry.solvers import make_solver, use_one_refinement_step
+    from hew.iteration import IterationError, fit_iteration
 
     cfg = config or FitConfig()
     dev = reference.mask.device
     if model is None:
         model = DeformModel(template.vertices, template.faces, device=_wp_alias(dev),
                             dtype="float32")
-    state = DeformationState(model, cfg.mode)
-    params = state.parameters()
-    diag = float(np.linalg.norm(template.vertices.max(0) - template.vertices.min(0)))
-    groups = []
-    if cfg.mode == "displacement":
-        groups.append({"params": [params["offsets"]], "lr": cfg.lr_offsets * diag})
-    else:
-        groups.append({"params": [params["j"]], "lr": cfg.lr_j})
-        groups.append({"params": [params["centroids"]], "lr": cfg.lr_centroid * diag})
-        if "w" in params:
-            groups.append({"params": [params["w"]], "lr": cfg.lr_w})
-    for g in groups:
-        for p in g["params"]:
-            p.requires_grad_(True)
-        g["initial_lr"] = g["lr"]
-    opt = torch.optim.Adam(groups)
-
-    faces = torch.as_tensor(template.faces, dtype=torch.int32, device=dev)
-    wings = edge_wings(faces)
-    weights = {"silhouette": cfg.silhouette, "normal": cfg.normal, "depth": cfg.depth}
-    need_depth = cfg.depth > 0 and reference.depth is not None
-    lmk = None
-    landmark_weight = cfg.landmark_weight(target_landmarks is not None)
-    if landmark_weight > 0:
-        lmk = L.LandmarkRegularizer(template, reference=target_landmarks, rows=landmark_rows,
-                                    device=dev)
-    contour = None
-    if cfg.contour > 0:
-        contour = L.EvolvingContour(torch.as_tensor(template.vertices, device=dev), faces,
-                                    cfg.contour_refresh)
-    mirror = None
-    face_mirror = None
-    if cfg.symmetry > 0 or cfg.symmetrize:
-        if template.mirror is None:
-            raise FitError(f"template {template.name!r} has no mirror map: symmetry is not "
-                           "available; drop --symmetry/--symmetrize")
-        mirror = torch.as_tensor(template.mirror, device=dev).long()
-        center = float(np.mean(template.vertices[:, 0] + template.vertices[template.mirror, 0])
-                       / 2.0)
-        face_mirror = torch.as_tensor(  # on the device once: no per-step copy
-            template.mirror if cfg.mode == "displacement"
-            else L.mirror_faces(template.faces, template.mirror), device=dev).long()
-    chamfer_target = None
-    if cfg.chamfer > 0:
-        if target_points is None:
-            raise FitError("the chamfer term needs a target mesh (it is not available for "
-                           "image targets)")
-        chamfer_target = torch.as_tensor(target_points, dtype=torch.float32, device=dev)
-        sample_faces, sample_bary = L.sample_surface(template.vertices, template.faces,
-                                                     cfg.chamfer_samples, cfg.seed)
-
-    penetration = None
-    if cfg.penetration > 0:
-        penetration = L.PenetrationTerm(template.vertices, template.faces, device=dev)
-
-    gen = torch.Generator().manual_seed(cfg.seed)
-    k = min(cfg.views_per_step, len(reference))
+    # The one fit step (hew.iteration.fit_iteration). On CUDA the dense-inverse refinement
+    # runs one step per solve with no read-back (float32 rounding: as generate does), so the
+    # engine part is captured and replayed as CUDA graphs; the CPU (Cholesky) runs the same
+    # code eagerly.
+    solver = make_solver(model)
+    use_one_refinement_step(solver)
+    it = fit_iteration(template, reference, cfg, model=model, solver=solver,
+                       target_landmarks=target_landmarks, landmark_rows=landmark_rows,
+                       target_points=target_points, gradient_hook=gradient_hook,
+                       extra_loss=extra_loss)
+    if it.capturable:
+        it.capture()
     history: list[dict] = []
     bar = _progress(cfg.steps, progress, "fit")
     start = time.perf_counter()
-    for step in range(cfg.steps):
-        # Cosine decay of every learning rate over the last part of the run.
-        frac = step / max(cfg.steps - 1, 1)
-        if frac > cfg.decay_start:
-            u = (frac - cfg.decay_start) / max(1.0 - cfg.decay_start, 1e-9)
-            factor = 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * u))
-            for g in opt.param_groups:
-                g["lr"] = g["initial_lr"] * factor
-        opt.zero_grad(set_to_none=True)
-        index = torch.randperm(len(reference), generator=gen)[:k]
-        cams, ref = reference.select(index)
-        verts = state.vertices().float()
-        out = L.render_geometry(verts, faces, cams, reference.resolution, wings=wings,
-                                depth=need_depth)
-        terms = L.multiview_loss(out, ref, weights)
-        loss = terms.pop("total")
-        if lmk is not None:
-            terms["landmark"] = landmark_weight * lmk(verts)
-        if contour is not None:
-            terms["contour"] = cfg.contour * contour.loss(out["mask"], cams, reference.resolution,
-                                                          step, verts)
-        if cfg.symmetry > 0:
-            terms["symmetry"] = cfg.symmetry * L.symmetry_loss(verts, mirror, 0, center) / (
-                diag * diag)
-        if chamfer_target is not None:
-            pts = L.surface_points(verts, template.faces, sample_faces, sample_bary)
-            terms["chamfer"] = cfg.chamfer * L.chamfer_loss(pts, chamfer_target) / (diag * diag)
-        if penetration is not None:
-            terms["penetration"] = cfg.penetration * penetration(verts, step)
-        if extra_loss is not None:
-            terms["extra"] = extra_loss(step, out, cams)
-        loss = sum(terms.values())
-        if not torch.isfinite(loss):
-            raise FitError(f"the loss became non-finite at step {step} ({_fmt(terms)}); lower "
-                           "the learning rates")
-        loss.backward()
-        if gradient_hook is not None:
-            gradient_hook(step, params)
-        opt.step()
-        if face_mirror is not None and cfg.symmetrize:
-            L.symmetrize_deformation(state, face_mirror, 0, center)
-        record = {k2: float(v.detach()) for k2, v in terms.items()}
-        record["total"] = float(loss.detach())
+    for _ in range(cfg.steps):
+        try:
+            terms = it.step()
+        except IterationError as exc:  # the non-finite loss: the fit's own error type
+            raise FitError(str(exc)) from exc
+        record = {name: float(v) for name, v in terms.items()}
         history.append(record)
         if bar is not None:
             bar.set_postfix_str(_fmt(record), refresh=False)
@@ -399,9 +317,8 @@ def fit_views(
     if bar is not None:
         bar.close()
     seconds = time.perf_counter() - start
-    with torch.no_grad():
-        final = state.vertices().double().cpu().numpy()
-    return FitResult(final, state, history, seconds=seconds, reference=reference)
+    final = it.current_vertices().double().cpu().numpy()
+    return FitResult(final, it.state, history, seconds=seconds, reference=reference)
 
 
 def _wp_alias(dev: torch.device) -> str:

@@ -52,7 +52,7 @@ from hew.device import to_device, torch_device
 from hew.run import outputs
 
 if TYPE_CHECKING:
-    from hew.geometry.model import DeformModel
+    from hew.iteration import StepInputs
 from hew.generate.condition import landmark_condition, part_faces_of, uv_region_mask
 from hew.generate.config import (
     CHECKPOINT_DIR,
@@ -109,18 +109,6 @@ def _logit(x: torch.Tensor) -> torch.Tensor:
     return torch.log(x) - torch.log1p(-x)
 
 
-def use_one_refinement_step(model: DeformModel) -> bool:
-    """Where ``model`` solves by refinement with an exact preconditioner (the dense inverse or
-    the sparse factor), make every solve one step with no stopping test: that step reaches
-    float32 rounding (tests/geometry/test_deform.py), and the test reads the residual back from the
-    device, stalling the step twice per solve. Returns whether it changed the solver."""
-    solver = getattr(model, "solver", None)
-    if getattr(solver, "preconditioner", None) not in ("inverse", "factor"):
-        return False
-    solver.set_iterations(max_iters=1, check_every=0)
-    return True
-
-
 class AvatarPipeline:
     """The optimisation of one avatar (see the module notes).
 
@@ -134,8 +122,8 @@ class AvatarPipeline:
 
     def __init__(self, template, guidance, config: GenerateConfig, *,
                  start: dict | None = None, model=None):
-        from hew.geometry.deform import DeformationState
         from hew.geometry.model import DeformModel
+        from hew.geometry.solvers import make_solver, use_one_refinement_step
         from hew.render.ops import edge_wings
 
         start = start or {}
@@ -157,15 +145,19 @@ class AvatarPipeline:
             model = DeformModel(template.vertices, template.faces,
                                 device="cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}",
                                 dtype="float32")
-            use_one_refinement_step(model)
         self.model = model
+        self.solver = None
+        if cfg.mode != "displacement":
+            self.solver = make_solver(model)
+            use_one_refinement_step(self.solver)
         kw = {"device": dev, "dtype": torch.float32}
         take = {k: start[k].to(**kw).clone() for k in ("j", "w", "centroids", "offsets")
                 if start.get(k) is not None}
         if "mode" in start and start["mode"] != cfg.mode:
             raise GenerateError(f"the avatar was made with mode {start['mode']!r}; an edit must "
                                 f"keep it (got {cfg.mode!r})")
-        self.state = DeformationState(model, cfg.mode, **take)
+        self.state = model.state(cfg.mode, **take)
+        self.iteration = None  # the geometry step, built below once its terms are
         self.faces = torch.as_tensor(template.faces, dtype=torch.int32, device=dev)
         self.wings = edge_wings(self.faces)
         v0 = template.vertices
@@ -173,8 +165,7 @@ class AvatarPipeline:
         self.center = 0.5 * (v0.min(0) + v0.max(0))
         self.radius = 0.5 * self.diag
 
-        with torch.no_grad():
-            start_vertices = self.state.vertices().float()
+        start_vertices = self._deformed()
         ids, wts = template.landmarks.vertex_weights(template.faces)
         self.lm_ids = torch.as_tensor(ids, device=dev)  # on the device once: no per-step copy
         self.lm_weights = torch.as_tensor(wts, dtype=torch.float32, device=dev)
@@ -215,7 +206,8 @@ class AvatarPipeline:
         self.texture_start = (None if self.texture_logits is None
                               else self.texture_logits.detach().clone())
 
-        self.geometry_optimizer = self._geometry_optimizer() if self.geometry_enabled else None
+        self.iteration = self._geometry_iteration() if self.geometry_enabled else None
+        self.geometry_optimizer = None if self.iteration is None else self.iteration.optimizer
         self.texture_optimizer = None
         if self.texture_enabled:
             self.texture_logits.requires_grad_(True)
@@ -233,41 +225,70 @@ class AvatarPipeline:
 
     # ---- parameters
 
+    def parameters(self) -> dict[str, torch.Tensor]:
+        """The deformation's parameters by name: zero-copy torch views of ``self.state``'s
+        Warp buffers (``DeformState.torch_parameters``; writing them moves the state)."""
+        return self.state.torch_parameters()
+
     def _geometry_params(self) -> dict[str, torch.Tensor]:
-        p = self.state.parameters()
+        p = dict(self.parameters())
         if self.config.lr_centroid <= 0 or self.frozen is not None:
             p.pop("centroids", None)  # the head stays where it is (and an edit moves nothing)
         return p
 
-    def _geometry_groups(self) -> list[tuple[torch.Tensor, float]]:
-        """(parameter, learning rate) of each geometry optimiser group, in group order."""
+    def _geometry_groups(self) -> list[dict]:
+        """The geometry optimiser's groups (``hew.iteration.adam_groups``), in group order."""
+        from hew.iteration import adam_groups
+
         cfg = self.config
-        p = self._geometry_params()
-        if cfg.mode == "displacement":
-            return [(p["offsets"], cfg.lr_offsets * self.diag)]
-        groups = [(p["j"], cfg.lr_j)]
-        if "w" in p:
-            groups.append((p["w"], cfg.lr_w))
-        if "centroids" in p:
-            groups.append((p["centroids"], cfg.lr_centroid * self.diag))
-        return groups
+        return adam_groups(self._geometry_params(), lr_j=cfg.lr_j, lr_w=cfg.lr_w,
+                           lr_centroid=cfg.lr_centroid, lr_offsets=cfg.lr_offsets,
+                           diag=self.diag)
 
     def _set_learning_rates(self) -> None:
         """The config's learning rates on the optimisers (a checkpoint's optimiser state
         brings the rates it was saved with; a resumed run may have changed them)."""
         if self.geometry_optimizer is not None:
-            for group, (_, lr) in zip(self.geometry_optimizer.param_groups,
-                                      self._geometry_groups(), strict=True):
-                group["lr"] = lr
+            for group, want in zip(self.geometry_optimizer.param_groups,
+                                   self._geometry_groups(), strict=True):
+                group["lr"] = want["lr"]
         if self.texture_optimizer is not None:
             self.texture_optimizer.param_groups[0]["lr"] = self.config.lr_texture
 
-    def _geometry_optimizer(self) -> torch.optim.Adam:
-        groups = [{"params": [t], "lr": lr} for t, lr in self._geometry_groups()]
-        for g in groups:
-            for t in g["params"]:
-                t.requires_grad_(True)
-        return torch.optim.Adam(groups, fused=self._fused_adam())
+    def _geometry_iteration(self):
+        """The geometry step as a ``hew.iteration.GeometryIteration``: the step's views and
+        render (``_geometry_render``), the SDS, landmark and contour terms, Adam over
+        ``_geometry_groups``, the edit's gradient mask before the update and the symmetry and
+        frozen faces after it. On CUDA with a capturable solver its engine part is captured
+        (CUDA graphs replayed every step); on the CPU the same code runs eagerly."""
+        from hew.iteration import GeometryIteration
+
+        cfg = self.config
+        terms = {"sds": self._sds_term}
+        if cfg.landmark > 0:
+            terms["landmark"] = lambda x: cfg.landmark * self.landmarks(x.vertices)
+        if cfg.contour > 0:
+            terms["contour"] = lambda x: cfg.contour * self.contour.loss(
+                x.rendered["mask"], x.cameras, cfg.resolution, x.step, x.vertices)
+        it = GeometryIteration(
+            self.model, self.solver, self.state, render=self._geometry_render,
+            views=lambda step: self._views, terms=terms,
+            optimizer=lambda p: torch.optim.Adam(self._geometry_groups(),
+                                                 fused=self._fused_adam()),
+            before_update=self._before_geometry_update, after_update=self._after_geometry_update)
+        if it.capturable:
+            it.capture()
+        return it
+
+    def _deformed(self) -> torch.Tensor:
+        """The vertices [V, 3] of the current parameters (a copy, no gradient)."""
+        from hew.geometry.deform import deform, torch_stream_scope
+
+        if self.iteration is not None:
+            return self.iteration.current_vertices()
+        with torch_stream_scope(self.model.device):
+            deform(self.model, self.solver, self.state)
+        return self.state.vertices_torch().clone()
 
     def _fused_adam(self) -> bool | None:
         # On CUDA one fused kernel updates every parameter (the default, foreach, issues about
@@ -298,8 +319,7 @@ class AvatarPipeline:
 
     def vertices(self) -> torch.Tensor:
         """The current vertices [V, 3] (no gradient)."""
-        with torch.no_grad():
-            return self.state.vertices().float()
+        return self._deformed()
 
     # ---- schedule and cameras
 
@@ -382,7 +402,7 @@ class AvatarPipeline:
     def _stage_state(self, stage: str):
         """The parameters a ``stage`` step changes (by name) and their optimiser."""
         if stage == "geometry":
-            return dict(self.state.parameters()), self.geometry_optimizer
+            return dict(self.parameters()), self.geometry_optimizer
         return {"texture": self.texture_logits}, self.texture_optimizer
 
     def rewind(self, keep_pending: bool = False) -> None:
@@ -436,104 +456,154 @@ class AvatarPipeline:
         self.contour.reference, self.contour.refreshed_at = snapshot["contour"]
 
     def _run_step(self) -> dict:
-        """Issue one iteration (forward, SDS, backward, update); returns what ``_finish`` reads
-        back: the loss terms and the finiteness flag on the device, copied to the host without
-        waiting."""
+        """Issue one iteration (views, forward, SDS, backward, update); returns what
+        ``_finish`` reads back: the loss terms and the finiteness flag on the device, copied to
+        the host without waiting."""
+        step = self.step_index
+        stage = self.stage_of(step)
+        t_start = time.perf_counter()
+        self._draw_views(stage)
+        if stage == "geometry":
+            terms = self._geometry_step()
+        else:
+            terms = self._texture_step(step)
+        pending = self._issue_readback(step, stage, terms)
+        self._sync()
+        t_end = time.perf_counter()
+        t_guidance, t_engine = self._guidance_window
+        self.timing["guidance"] += t_engine - t_guidance
+        self.timing["engine"] += (t_guidance - t_start) + (t_end - t_engine)
+        self.timing["steps"] += 1
+        self.step_index += 1
+        return pending
+
+    # the stages of one iteration
+
+    def _draw_views(self, stage: str) -> None:
+        """The step's cameras and lights, and for geometry the render's kind (normal or
+        Lambertian): every random draw of a step's views, in this order."""
         from hew import render
 
         cfg = self.config
-        step = self.step_index
-        stage = self.stage_of(step)
-        geometry = stage == "geometry"
-        t_start = time.perf_counter()
         cams = self.sample_cameras(cfg.views_per_step)
         light = render.random_light_directions(cams, self.rng, cfg.light_angle)
-        cams, light = cams.to(self.device), to_device(light, self.device)
-        if geometry:
-            self.geometry_optimizer.zero_grad(set_to_none=True)
-            verts = self.state.vertices().float()
-            self._fixed_vertices = None
-            if self.rng.random() < cfg.normal_probability:
-                out = render.shade(verts, self.faces, cams, cfg.resolution, "normal_camera",
-                                   self.wings, background=cfg.background, validate=False)
-            else:
-                out = render.shade(verts, self.faces, cams, cfg.resolution, "lambertian",
-                                   self.wings, albedo=cfg.albedo, light_dir=light,
-                                   ambient=cfg.ambient, background=cfg.background,
-                                   validate=False)
-        else:
-            self.texture_optimizer.zero_grad(set_to_none=True)
-            if self._fixed_vertices is None:
-                self._fixed_vertices = self.vertices()
-            verts = self._fixed_vertices
-            out = render.shade(verts, self.faces, cams, cfg.resolution, "textured", self.wings,
-                               uv=self._uv(), uv_tri=self._uv_faces(), tex=self.albedo(),
-                               light_dir=light, ambient=cfg.texture_ambient,
-                               background=cfg.background, validate=False)
-        images = out["image"]
-        condition = self.condition(verts.detach(), cams, out["rast"])
+        normal = stage == "geometry" and bool(self.rng.random() < cfg.normal_probability)
+        self._views = (cams.to(self.device), {"light": to_device(light, self.device),
+                                              "normal": normal})
+
+    def _geometry_render(self, vertices: torch.Tensor, cams) -> dict:
+        """The geometry step's render of ``vertices [V, 3]``: camera-space normals or a
+        Lambertian shading with a uniform albedo (``_draw_views`` chose)."""
+        from hew import render
+
+        cfg, draw = self.config, self._views[1]
+        if draw["normal"]:
+            return render.shade(vertices, self.faces, cams, cfg.resolution, "normal_camera",
+                                self.wings, background=cfg.background, validate=False)
+        return render.shade(vertices, self.faces, cams, cfg.resolution, "lambertian",
+                            self.wings, albedo=cfg.albedo, light_dir=draw["light"],
+                            ambient=cfg.ambient, background=cfg.background, validate=False)
+
+    def _guide(self, images: torch.Tensor, vertices: torch.Tensor, cams, rast: torch.Tensor,
+               step: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """SDS on ``images [B, R, R, 3]``: ``(sds, pull-back)``, the loss value (detached) and
+        ``(images * dSDS/dimages).sum()``, whose backward takes the SDS gradient through the
+        engine. The guidance runs on a detached copy, so its time and the engine's split
+        exactly (``_guidance_window``); its diagnostics go to ``_guidance_info``."""
+        cfg = self.config
+        condition = self.condition(vertices.detach(), cams, rast)
         self._sync()
         t_guidance = time.perf_counter()
         leaf = images.detach().requires_grad_(True)
-        sds, info = self.guidance(leaf, condition, cams.azimuth, cams.elevation, step, cfg.steps)
+        sds, self._guidance_info = self.guidance(leaf, condition, cams.azimuth, cams.elevation,
+                                                 step, cfg.steps)
         (cfg.sds * sds).backward()
         self._sync()
-        t_engine = time.perf_counter()
-        terms = {"sds": sds.detach()}
-        total = (images * leaf.grad).sum()  # the SDS gradient, pulled back through the engine
-        if geometry:
-            if cfg.landmark > 0:
-                terms["landmark"] = cfg.landmark * self.landmarks(verts)
-            if cfg.contour > 0:
-                terms["contour"] = cfg.contour * self.contour.loss(
-                    out["mask"], cams, cfg.resolution, step, verts)
-            for k in ("landmark", "contour"):
-                if k in terms:
-                    total = total + terms[k]
-        total.backward()
-        params = self._geometry_params() if geometry else {"texture": self.texture_logits}
-        checks = [torch.isfinite(v).all() for v in terms.values()]
-        checks += [torch.isfinite(p.grad).all() for p in params.values() if p.grad is not None]
-        # one read-back per step: the terms, the finiteness check, the SDS diagnostics
+        self._guidance_window = (t_guidance, time.perf_counter())
+        return sds.detach(), (images * leaf.grad).sum()
+
+    def _sds_term(self, x: StepInputs) -> torch.Tensor:
+        """The geometry step's SDS term: the SDS value, with the gradient of the pull-back
+        (its value adds exactly zero)."""
+        sds, pull = self._guide(x.rendered["image"], x.vertices, x.cameras, x.rendered["rast"],
+                                x.step)
+        return (pull - pull.detach()) + sds
+
+    def _before_geometry_update(self, step: int, params: dict) -> None:
+        """After the backward: the finiteness check of the gradients (read back with the
+        terms), then an edit's frozen faces get no gradient."""
+        learned = self._geometry_params()
+        self._grad_checks = [torch.isfinite(p.grad).all() for p in learned.values()
+                             if p.grad is not None]
+        if self.frozen is not None:
+            for p in learned.values():
+                if p.grad is not None:
+                    p.grad[~self.free] = 0
+
+    @torch.no_grad()
+    def _after_geometry_update(self, step: int) -> None:
+        """After the update: symmetry through the mirror map, an edit's frozen faces put
+        back exactly."""
+        from hew.iteration import TorchStateView
+
+        if self.face_mirror is not None:
+            L.symmetrize_deformation(TorchStateView(self.state), self.face_mirror, 0,
+                                     self.mirror_center)
+        if self.frozen is not None:
+            for name, p in self._geometry_params().items():
+                p[~self.free] = self.frozen[name][~self.free]
+
+    def _geometry_step(self) -> dict[str, torch.Tensor]:
+        """One geometry iteration (``self.iteration``); its loss terms on the device."""
+        self._fixed_vertices = None
+        terms = self.iteration.step()
+        terms.pop("total")
+        return terms
+
+    def _texture_step(self, step: int) -> dict[str, torch.Tensor]:
+        """One texture iteration on the fixed mesh; its loss terms on the device."""
+        from hew import render
+
+        cfg = self.config
+        cams, draw = self._views
+        self.texture_optimizer.zero_grad(set_to_none=True)
+        if self._fixed_vertices is None:
+            self._fixed_vertices = self.vertices()
+        verts = self._fixed_vertices
+        out = render.shade(verts, self.faces, cams, cfg.resolution, "textured", self.wings,
+                           uv=self._uv(), uv_tri=self._uv_faces(), tex=self.albedo(),
+                           light_dir=draw["light"], ambient=cfg.texture_ambient,
+                           background=cfg.background, validate=False)
+        sds, pull = self._guide(out["image"], verts, cams, out["rast"], step)
+        pull.backward()
+        self._grad_checks = [torch.isfinite(self.texture_logits.grad).all()]
+        # The update goes ahead before the check is read: a non-finite step is undone from
+        # the snapshot when it is (see step_async).
+        if self.texture_region is not None:
+            self.texture_logits.grad.mul_(self.texture_region)
+        self.texture_optimizer.step()
+        if self.texture_region is not None:
+            with torch.no_grad():
+                keep = self.texture_region <= 0
+                self.texture_logits[keep.expand_as(self.texture_logits)] = \
+                    self.texture_start[keep.expand_as(self.texture_start)]
+        return {"sds": sds}
+
+    def _issue_readback(self, step: int, stage: str, terms: dict[str, torch.Tensor]) -> dict:
+        """One read-back per step, issued without waiting: the terms, the finiteness check of
+        the terms and the gradients, the SDS diagnostics."""
+        info = self._guidance_info
+        checks = [torch.isfinite(v).all() for v in terms.values()] + self._grad_checks
         extra_keys = [k for k in ("grad_norm", "timesteps") if k in info]
         extra = [torch.as_tensor(info[k], device=self.device).reshape(-1)[0].float()
                  for k in extra_keys]
         values = torch.stack([*(v.detach().float() for v in terms.values()),
                               torch.stack(checks).all().float(), *extra])
-        # The update goes ahead before the check is read: a non-finite step is undone from
-        # the snapshot when it is (see step_async).
-        if geometry:
-            if self.frozen is not None:
-                for p in params.values():
-                    if p.grad is not None:
-                        p.grad[~self.free] = 0
-            self.geometry_optimizer.step()
-            with torch.no_grad():
-                if self.face_mirror is not None:
-                    L.symmetrize_deformation(self.state, self.face_mirror, 0, self.mirror_center)
-                if self.frozen is not None:
-                    for name, p in params.items():
-                        p[~self.free] = self.frozen[name][~self.free]
-        else:
-            if self.texture_region is not None:
-                self.texture_logits.grad.mul_(self.texture_region)
-            self.texture_optimizer.step()
-            if self.texture_region is not None:
-                with torch.no_grad():
-                    keep = self.texture_region <= 0
-                    self.texture_logits[keep.expand_as(self.texture_logits)] = \
-                        self.texture_start[keep.expand_as(self.texture_start)]
         host = values.to("cpu", non_blocking=True)
         event = None
         if self.device.type == "cuda":
             event = torch.cuda.Event()
             event.record()
-        self._sync()
-        t_end = time.perf_counter()
-        self.timing["guidance"] += t_engine - t_guidance
-        self.timing["engine"] += (t_guidance - t_start) + (t_end - t_engine)
-        self.timing["steps"] += 1
-        self.step_index += 1
         return {"step": step, "stage": stage, "terms": list(terms), "extra": extra_keys,
                 "values": host, "event": event}
 
@@ -574,7 +644,7 @@ class AvatarPipeline:
 
     def state_dict(self) -> dict:
         """Everything the run needs to continue exactly (see ``load_state_dict``)."""
-        params = {k: v.detach().clone() for k, v in self.state.parameters().items()}
+        params = {k: v.detach().clone() for k, v in self.parameters().items()}
         if self.texture_logits is not None:
             params["texture"] = self.texture_logits.detach().clone()
         return {
@@ -609,7 +679,7 @@ class AvatarPipeline:
         if data["mode"] != self.config.mode:
             raise GenerateError(f"the checkpoint has mode {data['mode']!r}, this run "
                                 f"{self.config.mode!r}")
-        for k, v in self.state.parameters().items():
+        for k, v in self.parameters().items():
             v.copy_(data["params"][k].to(v.device))
         if self.texture_logits is not None and "texture" in data["params"]:
             self.texture_logits.copy_(data["params"]["texture"].to(self.device))
@@ -798,7 +868,7 @@ class AvatarPipeline:
         self.template.save_npz(out / TEMPLATE_FILE)
         outputs.save_checkpoint(out / STATE_FILE, {
             "format": CHECKPOINT_FORMAT, "mode": cfg.mode,
-            "params": {k: t.detach().cpu().clone() for k, t in self.state.parameters().items()},
+            "params": {k: t.detach().cpu().clone() for k, t in self.parameters().items()},
             "texture": None if self.texture_logits is None
             else self.texture_logits.detach().cpu().clone(),
             "config": cfg.to_dict()})

@@ -625,3 +625,15 @@ def make_solver(model, solver: str = "auto", preconditioner: str = "auto",
     if method == "cholesky":
         return SolverCholesky(model)
     return SolverCG(model, preconditioner=preconditioner, **cg_options)
+
+
+def use_one_refinement_step(solver) -> bool:
+    """Where ``solver`` refines with an exact preconditioner (the dense inverse or the sparse
+    factor), make every solve one step with no stopping test: that step reaches float32
+    rounding (tests/geometry/test_deform.py), and the test reads the residual back from the
+    device, stalling the step twice per solve (and keeping it out of a CUDA graph). Returns
+    whether it changed the solver (Jacobi CG and Cholesky are left as they are)."""
+    if getattr(solver, "preconditioner", None) not in ("inverse", "factor"):
+        return False
+    solver.set_iterations(max_iters=1, check_every=0)
+    return True

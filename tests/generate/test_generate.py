@@ -17,7 +17,6 @@ from tiny_models import build_tiny_models, write_tiny_controlnet
 from hew import generate as P
 from hew.generate import api as gen_api
 from hew.generate import config as gen_config
-from hew.generate import loop as gen_loop
 from hew.guidance import CONTOUR_GROUPS, GuidanceUnavailable, palette
 from hew.guidance import condition as cond_mod
 from hew.run import outputs
@@ -457,13 +456,13 @@ def test_gradients_reach_j_w_and_texture(tiny_models, template):
     cfg = small_config(tiny_models, steps=2, normal_probability=0.0)
     pipe = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
     assert pipe.stage_of(0) == "geometry" and pipe.stage_of(1) == "texture"
-    j0 = pipe.state.j.detach().clone()
+    j0 = pipe.parameters()["j"].detach().clone()
     record = pipe.step()
     assert record["stage"] == "geometry" and math.isfinite(record["sds"])
     for name in ("j", "w"):
-        g = getattr(pipe.state, name).grad
+        g = pipe.parameters()[name].grad
         assert g is not None and torch.isfinite(g).all() and float(g.abs().max()) > 0, name
-    assert not torch.equal(pipe.state.j.detach(), j0)
+    assert not torch.equal(pipe.parameters()["j"].detach(), j0)
     t0 = pipe.texture_logits.detach().clone()
     record = pipe.step()
     assert record["stage"] == "texture"
@@ -527,7 +526,7 @@ def test_nan_stops_with_the_last_good_state(tiny_models, template, tmp_path, bad
     assert [p.name for p in saved] == [f"step_{bad:06d}.pt"]
     data = torch.load(saved[0], weights_only=True)
     assert data["step"] == bad and len(data["history"]) == bad
-    for k, v in pipe.state.parameters().items():  # the failed step changed nothing
+    for k, v in pipe.parameters().items():  # the failed step changed nothing
         assert torch.isfinite(v).all() and torch.equal(data["params"][k], v.detach()), k
     # The run issues each step before reading the previous one back (step_async), so the bad
     # step was found after the next had run from it: both are undone, exactly. Clean
@@ -535,12 +534,12 @@ def test_nan_stops_with_the_last_good_state(tiny_models, template, tmp_path, bad
     clean = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
     for _ in range(bad):
         clean.step()
-    for k, v in clean.state.parameters().items():
+    for k, v in clean.parameters().items():
         assert torch.equal(data["params"][k], v.detach().cpu()), k
     assert torch.equal(data["params"]["texture"], clean.texture_logits.detach().cpu())
     assert torch.equal(pipe.texture_logits, clean.texture_logits)
     for opt_a, opt_b, params in ((pipe.geometry_optimizer, clean.geometry_optimizer,
-                                  lambda q: q.state.parameters()),
+                                  lambda q: q.parameters()),
                                  (pipe.texture_optimizer, clean.texture_optimizer,
                                   lambda q: {"texture": q.texture_logits})):
         pa, pb = params(pipe), params(clean)
@@ -565,8 +564,8 @@ def test_pipelined_steps_equal_synchronous_steps(tiny_models, template):
     records = [b.step() for _ in range(4)]
     assert finished == records == a.history == b.history
     assert [r["stage"] for r in records] == ["geometry", "geometry", "geometry", "texture"]
-    for k, v in b.state.parameters().items():
-        assert torch.equal(a.state.parameters()[k], v), k
+    for k, v in b.parameters().items():
+        assert torch.equal(a.parameters()[k], v), k
     assert torch.equal(a.texture_logits, b.texture_logits)
     assert a.flush() == []
 
@@ -696,39 +695,53 @@ def test_offline_message_and_nothing_written(monkeypatch, tmp_path, capsys):
 
 
 def test_one_refinement_step_matches_tolerance_mode(device, rng):
-    """The generate loop's solver setting (one refinement step from the warm start, no
-    read-back) gives the tolerance-mode vertices to float32 rounding along a run of small
-    updates of W; a Jacobi or Cholesky model is left as it is."""
+    """The generate loop's (and the fit's) solver setting (one refinement step from the warm
+    start, no read-back) gives the tolerance-mode vertices to float32 rounding along a run of
+    small updates of W; a Jacobi or Cholesky solver is left as it is."""
     import trimesh
 
-    from hew.geometry.deform import DeformationState
+    from hew.geometry.deform import deform
     from hew.geometry.model import DeformModel
+    from hew.geometry.solvers import SolverCG, SolverCholesky, use_one_refinement_step
 
     m = trimesh.creation.icosphere(3)
     V = m.vertices * rng.uniform(0.8, 1.3, 3) + 0.01 * rng.standard_normal(m.vertices.shape)
     wp_device = "cpu" if device == "cpu" else device
-    fixed = DeformModel(V, m.faces, device=wp_device, dtype="float32", solver="cg",
-                        preconditioner="inverse")
-    reference = DeformModel(V, m.faces, device=wp_device, dtype="float32", solver="cg",
-                            preconditioner="inverse", tol=1e-7)
-    assert gen_loop.use_one_refinement_step(fixed)
-    assert fixed.solver.max_iters == 1 and fixed.solver.check_every == 0
-    states = [DeformationState(mod, "jw") for mod in (fixed, reference)]
+    model = DeformModel(V, m.faces, device=wp_device, dtype="float32")
+    fixed = SolverCG(model, preconditioner="inverse")
+    reference = SolverCG(model, preconditioner="inverse", tol=1e-7)
+    assert use_one_refinement_step(fixed)
+    assert fixed.max_iters == 1 and fixed.check_every == 0
+    states = [model.state("jw") for _ in range(2)]
     scale = np.abs(V).max()
     for _ in range(4):
-        dw = torch.tensor(0.05 * rng.standard_normal(tuple(states[0].w.shape)),
-                          dtype=torch.float32, device=states[0].w.device)
-        with torch.no_grad():
-            for s in states:
-                s.w += dw
-        a, b = (s.vertices().detach().cpu().numpy() for s in states)
+        dw = 0.05 * rng.standard_normal((model.num_faces, 3))
+        for s in states:
+            s.w.assign(s.w.numpy() + dw.astype(np.float32))
+        a, b = (deform(model, solver, s).numpy() for solver, s in zip((fixed, reference),
+                                                                        states, strict=True))
         assert np.abs(a - b).max() < 1e-5 * scale
-    jacobi = DeformModel(V, m.faces, device=wp_device, solver="cg", preconditioner="jacobi")
-    before = (jacobi.solver.max_iters, jacobi.solver.check_every)
-    assert not gen_loop.use_one_refinement_step(jacobi)
-    assert (jacobi.solver.max_iters, jacobi.solver.check_every) == before
-    assert not gen_loop.use_one_refinement_step(DeformModel(V, m.faces, device="cpu",
-                                                     solver="cholesky"))
+    jacobi = SolverCG(model, preconditioner="jacobi")
+    before = (jacobi.max_iters, jacobi.check_every)
+    assert not use_one_refinement_step(jacobi)
+    assert (jacobi.max_iters, jacobi.check_every) == before
+    assert not use_one_refinement_step(SolverCholesky(DeformModel(V, m.faces, device="cpu")))
+
+
+def test_geometry_steps_are_geometry_iteration_steps(tiny_models, template, monkeypatch):
+    """A geometry step of the pipeline is a hew.iteration.GeometryIteration.step (the object
+    fit and bench run too), on the pipeline's state; a texture step is not."""
+    from hew.iteration import GeometryIteration
+
+    calls = []
+    step = GeometryIteration.step
+    monkeypatch.setattr(GeometryIteration, "step",
+                        lambda self: calls.append((self.step_index, self.state)) or step(self))
+    cfg = small_config(tiny_models, steps=2)
+    pipe = P.AvatarPipeline(template, P.load_guidance(cfg), cfg)
+    records = [pipe.step() for _ in range(2)]
+    assert [r["stage"] for r in records] == ["geometry", "texture"]
+    assert len(calls) == 1 and calls[0][1] is pipe.state
 
 
 def test_config_values_take_their_field_types(tmp_path):
