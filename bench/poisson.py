@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hew.geometry.deform import divergence  # noqa: E402
 from hew.geometry.model import DeformModel  # noqa: E402
+from hew.geometry.solvers import SolverCG  # noqa: E402
 
 
 def sphere(num_vertices: int, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -53,24 +54,21 @@ def bench_size(nv: int, device: str, dtype: str, tol: float, repeats: int, rng,
                preconditioners: list[str], dense_chunks: list[int] | None = None) -> list[dict]:
     V, F = sphere(nv, rng)
     rows = []
-    model = None
+    model = DeformModel(V, F, device=device, dtype=dtype)
     for pre in preconditioners:
         try:
-            model = DeformModel(V, F, device=device, dtype=dtype, tol=tol, max_iters=20000,
-                                solver="cg", preconditioner=pre)
+            solver = SolverCG(model, preconditioner=pre, tol=tol, max_iters=20000)
         except ValueError as exc:  # a dense inverse that does not fit: say so, go on
             print(f"{len(V)} vertices, {pre}: skipped ({exc})", file=sys.stderr)
             continue
         if pre == "inverse" and dense_chunks:
             for chunk in dense_chunks:
-                model.solver.dense_chunk = chunk
-                model.solver.reset_warm_start()
-                rows.extend(bench_cg(model, V, F, repeats, rng, f"{pre}, chunk {chunk}"))
+                solver.dense_chunk = chunk
+                solver.reset_warm_start()
+                rows.extend(bench_cg(model, solver, V, F, repeats, rng,
+                                     f"{pre}, chunk {chunk}"))
             continue
-        rows.extend(bench_cg(model, V, F, repeats, rng, pre))
-    if model is None:
-        model = DeformModel(V, F, device=device, dtype=dtype, solver="cg",
-                            preconditioner="jacobi")
+        rows.extend(bench_cg(model, solver, V, F, repeats, rng, pre))
     b0, b1 = _rhs(model, V, F, np.random.default_rng(1))
     rows.extend(cholesky_rows(model, b0, b1, repeats, model.device))
     return rows
@@ -83,13 +81,12 @@ def _rhs(model, V, F, rng):
     return divergence(model, model.to_mat33(H0)), divergence(model, model.to_mat33(H1))
 
 
-def bench_cg(model, V, F, repeats: int, rng, pre: str) -> list[dict]:
+def bench_cg(model, s, V, F, repeats: int, rng, pre: str) -> list[dict]:
     dev = model.device
     sync = wp.synchronize_device if dev.is_cuda else (lambda *a: None)
     b0, b1 = _rhs(model, V, F, np.random.default_rng(1))
     out = wp.zeros_like(b0)
     out_adj = wp.zeros_like(b0)  # separate, so each solve's residual can be checked after
-    s = model.solver
     rows = []
 
     def row(name, ms, iters, res=None, extra=None):
@@ -165,10 +162,10 @@ def cholesky_rows(model: DeformModel, b0, b1, repeats: int, dev) -> list[dict]:
         print(f"  (no prefactored Cholesky: {exc}; pip install cholespy)")
         return []
     n = model.num_vertices
-    L = model.solver
-    rows_ = np.repeat(np.arange(n), np.diff(L.offsets.numpy()))
-    cols = L.columns.numpy()
-    vals = L.values.numpy().astype(np.float64)
+    offsets, columns, values = model.pinned_laplacian()
+    rows_ = np.repeat(np.arange(n), np.diff(offsets.numpy()))
+    cols = columns.numpy()
+    vals = values.numpy().astype(np.float64)
     tdev = "cuda" if dev.is_cuda else "cpu"
     dt = torch.float64 if model.dtype == "float64" else torch.float32
     cls = CholeskySolverD if model.dtype == "float64" else CholeskySolverF
@@ -190,7 +187,7 @@ def cholesky_rows(model: DeformModel, b0, b1, repeats: int, dev) -> list[dict]:
 
     ms = timed(fwd, repeats, sync)
     ms2 = timed(fwd_adj, repeats, sync)
-    A = sp.csr_matrix((vals, cols, L.offsets.numpy()), shape=(n, n))
+    A = sp.csr_matrix((vals, cols, offsets.numpy()), shape=(n, n))
     solver.solve(bt0, x)
     bn, xn = bt0.double().cpu().numpy(), x.double().cpu().numpy()
     res = float(np.max(np.linalg.norm(A @ xn - bn, axis=0) / np.linalg.norm(bn, axis=0)))
@@ -211,7 +208,7 @@ def main(argv=None) -> int:
                    help="default: jacobi, plus inverse on CUDA for meshes up to 20k vertices, "
                         "factor on the CPU")
     p.add_argument("--dense-chunks", type=int, nargs="+",
-                   help="rows of the dense inverse per thread to try (PoissonSolver.dense_chunk)")
+                   help="rows of the dense inverse per thread to try (SolverCG.dense_chunk)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     rng = np.random.default_rng(0)

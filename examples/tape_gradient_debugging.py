@@ -22,8 +22,9 @@ import trimesh
 import warp as wp
 import warp.autograd
 
-from hew.geometry.deform import deform_vertices
+from hew.geometry.deform import deform
 from hew.geometry.model import DeformModel
+from hew.geometry.solvers import SolverCG
 
 
 @wp.kernel
@@ -47,20 +48,21 @@ def main(argv=None) -> int:
 
     mesh = trimesh.creation.icosphere(1)
     V = mesh.vertices * [1.0, 1.2, 0.9]
-    model = DeformModel(V, mesh.faces, device=args.device, dtype="float64", solver="cg",
-                        preconditioner="jacobi", tol=1e-13)
+    model = DeformModel(V, mesh.faces, device=args.device, dtype="float64")
+    solver = SolverCG(model, preconditioner="jacobi", tol=1e-13)
     dev = model.device
     nf = model.num_faces
 
-    j = model.to_mat33(model.jacobians(V), requires_grad=True)
-    w = wp.array(rng.uniform(0.8, 1.2, (nf, 3)), dtype=wp.vec3d, device=dev, requires_grad=True)
-    c = model.to_vec3(model.centroids, requires_grad=True)
+    # The state: J starts at the template's, W random, centroids the template's; every
+    # buffer of the chain (H, the divergence, the solve, X) is preallocated in it.
+    state = model.state("jw", w=rng.uniform(0.8, 1.2, (nf, 3)))
+    w = state.w
     target = model.to_vec3(V * 1.1 + 0.05 * rng.standard_normal(V.shape))
     loss = wp.zeros(1, dtype=wp.float64, device=dev, requires_grad=True)
 
     tape = wp.Tape()
     with tape:
-        x = deform_vertices(model, j, w, c, mode="jw")
+        x = deform(model, solver, state)
         wp.launch(weighted_square_loss, dim=model.num_vertices, inputs=[x, target],
                   outputs=[loss], device=dev)
     tape.backward(loss=loss)
@@ -75,8 +77,8 @@ def main(argv=None) -> int:
 
     # 2. The whole chain, solve included: dL/dW against central differences.
     def loss_at(w_np: np.ndarray) -> float:
-        ww = wp.array(w_np, dtype=wp.vec3d, device=dev)
-        xx = deform_vertices(model, j, ww, c, mode="jw")
+        # a second state (the tape's buffers stay as recorded), not taped
+        xx = deform(model, solver, model.state("jw", w=w_np))
         out = wp.zeros(1, dtype=wp.float64, device=dev)
         wp.launch(weighted_square_loss, dim=model.num_vertices, inputs=[xx, target],
                   outputs=[out], device=dev)

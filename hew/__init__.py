@@ -11,8 +11,8 @@ imported on first use, so ``import hew`` stays cheap and does not import torch o
 - fitting: :func:`fit_mesh`, :func:`fit_images`, :func:`load_image_target`,
   :class:`FitConfig`, :class:`FitResult` (``hew.fit``)
 - evaluation: :func:`evaluate_mesh`, :func:`format_eval_table` (``hew.evaluate``)
-- geometry: :class:`DeformModel`, :class:`DeformationState`, :func:`deform_vertices`,
-  :func:`deform_vertices_torch`, :func:`jacobians` (``hew.geometry``)
+- geometry: :class:`DeformModel`, :class:`DeformState`, :func:`deform`, :func:`jacobians`,
+  :func:`make_solver` (``hew.geometry``), :class:`GeometryIteration` (``hew.iteration``)
 - rendering: :func:`rasterize`, :func:`interpolate`, :func:`texture`, :func:`antialias`,
   :func:`shade`, :class:`Renderer`, :class:`TorchRenderer`, :class:`Cameras`,
   :func:`look_at`, :func:`perspective`, :func:`orbit_cameras` (``hew.render``)
@@ -42,9 +42,9 @@ _LAZY: dict[str, str] = {
     **dict.fromkeys(["fit_images", "load_image_target"], "hew.fit.images"),
     **dict.fromkeys(["evaluate_mesh", "format_eval_table"], "hew.evaluate.report"),
     "DeformModel": "hew.geometry.model",
-    **dict.fromkeys(
-        ["DeformationState", "deform_vertices", "deform_vertices_torch", "jacobians"],
-        "hew.geometry.deform"),
+    **dict.fromkeys(["DeformState", "deform", "jacobians"], "hew.geometry.deform"),
+    "make_solver": "hew.geometry.solvers",
+    "GeometryIteration": "hew.iteration",
     **dict.fromkeys(["rasterize", "interpolate", "texture", "antialias"], "hew.render.ops"),
     "shade": "hew.render.shading",
     **dict.fromkeys(["Renderer", "TorchRenderer"], "hew.render.renderer"),

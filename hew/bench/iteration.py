@@ -150,7 +150,9 @@ def build_problem(template, cfg: BenchConfig, torch_device: torch.device) -> Ben
 
 
 class HewIteration:
-    """The engine's iteration on preallocated Warp arrays (float32).
+    """The engine's iteration on preallocated Warp arrays (float32): the deformation is the
+    product's (a ``DeformState`` through ``hew.geometry.deform``'s stages and the solver's
+    recorded adjoint, as ``GeometryIteration`` runs it), the render and the terms Warp kernels.
 
     ``run_staged(timer)`` records each forward stage on its own ``wp.Tape`` and runs the
     backward stage by stage; ``iteration()`` records everything on one tape and runs its
@@ -161,22 +163,22 @@ class HewIteration:
     def __init__(self, problem: BenchProblem, device, solver: str = "auto",
                  cg_iterations: int = 1, preconditioner: str = "auto", antialias_walk: int = 8):
         from hew.geometry.model import DeformModel
+        from hew.geometry.solvers import make_solver
         from hew.render.renderer import Renderer
 
         self.device = dev = device
         self.problem = p = problem
-        self.model = m = DeformModel(
-            p.vertices, p.faces, device=dev, dtype="float32", solver=solver,
-            preconditioner=preconditioner, max_iters=cg_iterations, check_every=0,
-        )
+        self.model = m = DeformModel(p.vertices, p.faces, device=dev, dtype="float32")
+        self.solver = make_solver(m, solver, preconditioner, max_iters=cg_iterations,
+                                  check_every=0)
         self.solver_name = "prefactored Cholesky (cholespy; the CPU default)"
-        if m.solver_method == "cg":
+        if self.solver.method == "cg":
             self.solver_name = (f"cg, {cg_iterations} fixed iterations "
-                                f"[{m.solver.preconditioner}]")
+                                f"[{self.solver.preconditioner}]")
         if m.num_components != len(p.centroids):
             raise BenchError(f"hew finds {m.num_components} connected components, the problem "
                              f"{len(p.centroids)}")
-        nv, nf, nc = m.num_vertices, m.num_faces, m.num_components
+        nv = m.num_vertices
         b, res = p.num_views, p.resolution
 
         def zeros(shape, dtype, grad=True):
@@ -186,16 +188,8 @@ class HewIteration:
             return wp.array(np.ascontiguousarray(values), dtype=dtype, device=dev,
                             requires_grad=grad)
 
-        self.j = array(p.jacobians, wp.mat33, grad=True)
-        self.w = array(p.w, wp.vec3, grad=True)
-        self.centroids = array(p.centroids, wp.vec3, grad=True)
-        self.h = zeros(nf, wp.mat33)
-        self.rhs = zeros(nv, wp.vec3)
-        self.rhs_pinned = zeros(nv, wp.vec3)
-        self.x0 = zeros(nv, wp.vec3)
-        self.lam = zeros(nv, wp.vec3, grad=False)
-        self.sums = zeros(nc, wp.vec3)
-        self.x = zeros(nv, wp.vec3)
+        self.state = st = m.state("jw", j=p.jacobians, w=p.w, centroids=p.centroids)
+        self.j, self.w, self.centroids, self.x = st.j, st.w, st.centroids, st.vertices
         self.normal_sums = zeros(nv, wp.vec3)
         self.attr = zeros((nv, 4), wp.float32)
         self.mvp = array(p.view_projection, wp.mat44)
@@ -235,45 +229,22 @@ class HewIteration:
         self._graph = None
         wp.synchronize_device(dev)
 
-    # forward stages -------------------------------------------------------------------------
+    # forward stages (the deformation's are hew.geometry.deform's, in order) -------------------
     def _jacobians(self, tape: wp.Tape) -> None:
-        from hew_kernels import jacobian as jk
+        from hew.geometry.deform import deform_field
 
-        wp.launch(jk.scale_rows_anisotropic, dim=self.model.num_faces, device=self.device,
-                  inputs=[self.j, self.w], outputs=[self.h])
+        deform_field(self.model, self.state)
 
     def _divergence(self, tape: wp.Tape) -> None:
-        from hew_kernels import jacobian as jk
+        from hew.geometry.deform import deform_divergence
 
-        m = self.model
-        self.rhs.zero_()
-        wp.launch(jk.face_divergence, dim=m.num_faces, device=self.device,
-                  inputs=[self.h, m.faces, m.face_grads, m.double_area], outputs=[self.rhs])
+        deform_divergence(self.model, self.state)
 
     def _poisson(self, tape: wp.Tape) -> None:
-        from hew_kernels import arrays as ka
-        from hew_kernels import poisson as pk
+        from hew.geometry.deform import deform_solve
 
-        m, dev, n = self.model, self.device, self.model.num_vertices
-        wp.launch(pk.mask_pinned, dim=n, device=dev, inputs=[self.rhs, m.pinned],
-                  outputs=[self.rhs_pinned])
-        solver = m.solver
-        solver.solve(self.rhs_pinned, self.x0, "forward")
-        # hew.geometry.solvers's solve_recorded, with the adjoint's solution buffer preallocated so
-        # a captured graph allocates nothing: rhs.grad += L⁻¹ x.grad (L is symmetric).
-        b, x, lam = self.rhs_pinned, self.x0, self.lam
-
-        def adjoint():
-            solver.solve(x.grad, lam, "adjoint")
-            wp.launch(ka.accumulate, dim=n, inputs=[lam, b.grad], device=dev, record_tape=False)
-
-        tape.record_func(adjoint, arrays=[b, x])
-        self.sums.zero_()
-        wp.launch(pk.component_sums, dim=n, device=dev, inputs=[self.x0, m.component],
-                  outputs=[self.sums])
-        wp.launch(pk.shift_components, dim=n, device=dev,
-                  inputs=[self.x0, m.component, self.sums, m.inv_component_count,
-                          self.centroids], outputs=[self.x])
+        # the solve with the solver's recorded adjoint (its buffer kept: no allocation)
+        deform_solve(self.model, self.solver, self.state)
 
     def _raster(self, tape: wp.Tape) -> None:
         from hew_kernels import objective as ko
@@ -321,10 +292,9 @@ class HewIteration:
 
     # running ---------------------------------------------------------------------------------
     def _gradients(self) -> list[wp.array]:
-        arrays = [self.j, self.w, self.centroids, self.h, self.rhs, self.rhs_pinned, self.x0,
-                  self.sums, self.x, self.normal_sums, self.attr, self.lm_points, self.terms,
-                  self.loss, *self._render_buffers]
-        return [a.grad for a in arrays if a.grad is not None]
+        arrays = [self.normal_sums, self.attr, self.lm_points, self.terms, self.loss,
+                  *self._render_buffers]
+        return self.state.gradient_buffers() + [a.grad for a in arrays if a.grad is not None]
 
     def _zero_gradients(self) -> None:
         for g in self._gradients():
@@ -377,7 +347,7 @@ class HewIteration:
     @property
     def capturable(self) -> bool:
         """A CUDA device and the CG solver (cholespy's solve synchronises the host)."""
-        return self.device.is_cuda and self.model.solver_method == "cg"
+        return self.device.is_cuda and self.solver.capturable
 
     def capture(self) -> None:
         """Capture ``iteration()`` as one CUDA graph (run it once first: buffers, modules)."""
@@ -404,7 +374,7 @@ class HewIteration:
                 "total": float(self.loss.numpy()[0])}
 
     def poisson_residual(self) -> float:
-        return float(self.model.solver.true_residual("forward"))
+        return float(self.solver.true_residual("forward"))
 
 
 # --------------------------------------------------------------------------------------------

@@ -30,11 +30,10 @@ class DeformModel:
             components allowed, each solved with its own constraint).
         device: Warp device (default: CUDA when present, else CPU).
         dtype: "float64" or "float32" for every operator and the solve.
-        solver, preconditioner, tol, max_iters, check_every: the default solver kept as
-            ``model.solver`` for the callers that still read it (stage 2 of issue 17 removes
-            it: build ``hew.geometry.solvers.make_solver(model, ...)``, ``SolverCG(model, ...)`` or
-            ``SolverCholesky(model)`` instead). ``solver=None`` builds none. "auto" is
-            ``solvers.choose_solver``'s rule; the solvers' own docstrings give the modes.
+
+    The model holds no solver: build one from it (``hew.geometry.solvers.make_solver(model)``,
+    "auto" being ``solvers.choose_solver``'s rule, or ``SolverCG(model, ...)`` /
+    ``SolverCholesky(model)``).
 
     Attributes:
         face_grads: ``[F]`` mat33, rows = hat-function gradients of the face's corners.
@@ -55,11 +54,6 @@ class DeformModel:
         *,
         device=None,
         dtype: str = "float64",
-        tol: float | None = None,
-        max_iters: int = 5000,
-        check_every: int | None = None,
-        solver: str = "auto",
-        preconditioner: str = "auto",
     ):
         from hew.mesh.validate import validate_mesh
 
@@ -104,13 +98,6 @@ class DeformModel:
 
         self.laplacian = self._assemble_laplacian()
         self._pinned_system = self._pinned_csr()
-        # Stage-2 removal: the default solver (callers build their own with make_solver).
-        self.solver = None
-        self.solver_method = None
-        if solver is not None:
-            self.solver = make_solver(self, solver, preconditioner, tol=tol,
-                                      max_iters=max_iters, check_every=check_every)
-            self.solver_method = self.solver.method
 
     def state(self, mode: str = "jw", **initial) -> DeformState:
         """A ``DeformState`` with every buffer of ``mode`` preallocated (``initial``: ``j``,
@@ -196,10 +183,11 @@ class DeformModel:
         np.add.at(sums, self.component_of_vertex, v)
         return sums / self.component_sizes[:, None]
 
-    def solve(self, H: np.ndarray, centroids: np.ndarray | None = None) -> np.ndarray:
+    def solve(self, H: np.ndarray, centroids: np.ndarray | None = None, solver=None
+              ) -> np.ndarray:
         """Vertices ``[V, 3]`` minimising ``sum_f |f| ||∇_f X - H_f||²`` for ``H [F, 3, 3]``,
         each component's vertex mean placed at ``centroids [C, 3]`` (default: the template's),
-        by ``model.solver``."""
+        by ``solver`` (default: a fresh ``make_solver(model)``; pass one to solve repeatedly)."""
         H = np.asarray(H, dtype=np.float64)
         if H.shape != (self.num_faces, 3, 3) or not np.all(np.isfinite(H)):
             raise ValueError(f"H must be a finite [{self.num_faces}, 3, 3] array, got {H.shape}")
@@ -207,11 +195,8 @@ class DeformModel:
         if c.shape != (self.num_components, 3):
             raise ValueError(f"centroids must be [{self.num_components}, 3] (one per connected "
                              f"component), got {c.shape}")
-        if self.solver is None:
-            raise ValueError("this DeformModel was built with solver=None: solve with "
-                             "hew.geometry.deform.deform(model, solver, model.state('j', j=H))")
         state = self.state("j", j=H, centroids=c)
-        deform(self, self.solver, state)
+        deform(self, make_solver(self) if solver is None else solver, state)
         return state.vertices.numpy().astype(np.float64)
 
     def _check_vertices(self, vertices: np.ndarray) -> np.ndarray:

@@ -181,8 +181,10 @@ def mirror_faces(faces: np.ndarray, mirror: np.ndarray) -> np.ndarray:
 def symmetrize_deformation(state, face_mirror: np.ndarray | torch.Tensor, axis: int = 0,
                            center: float = 0.0, component_mirror: Sequence[int] | None = None
                            ) -> None:
-    """Project a ``hew.geometry.deform.DeformationState`` onto its mirror-symmetric part, in place
-    (the paper enforces symmetry every iteration).
+    """Project a deformation onto its mirror-symmetric part, in place (the paper enforces
+    symmetry every iteration). ``state`` has ``mode`` and torch tensors ``j``, ``w``,
+    ``centroids``, ``offsets`` (None where the mode has none): ``hew.iteration.TorchStateView``
+    of a ``DeformState``.
 
     With ``M`` the reflection (``diag`` with -1 on ``axis``), a mirrored mesh has Jacobians
     ``M J_{m(f)} M`` and the mirrored face's scales (``M`` commutes with a diagonal ``W``), so

@@ -11,8 +11,10 @@ import trimesh
 import warp as wp
 import warp.autograd
 
-from hew.geometry.deform import DeformationState, deform_vertices, deform_vertices_torch, jacobians
+from hew.geometry.deform import deform, jacobians
 from hew.geometry.model import DeformModel
+from hew.geometry.solvers import SolverCG, SolverCholesky, make_solver
+from hew.iteration import GeometryIteration
 from hew.mesh.validate import MeshError
 from hew_kernels import jacobian as jk
 
@@ -85,10 +87,12 @@ def test_operators_equal_libigl(device, rng, kind):
 SOLVERS = ["cg", "cg-inverse", "cg-factor", "cholesky"]
 
 
-def _solver_kw(solver: str) -> dict:
-    if solver.startswith("cg-"):
-        return {"solver": "cg", "preconditioner": solver[3:]}
-    return {"solver": solver, "preconditioner": "jacobi"}
+def _solver(model, solver: str, **cg):
+    """The solver named in SOLVERS ("cg" is Jacobi CG; ``cg`` options go to SolverCG)."""
+    if solver == "cholesky":
+        return SolverCholesky(model)
+    return SolverCG(model, preconditioner=solver[3:] if solver.startswith("cg-") else "jacobi",
+                    **cg)
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -96,15 +100,16 @@ def _solver_kw(solver: str) -> dict:
 @pytest.mark.parametrize("dtype,tol", [("float64", 1e-8), ("float32", 1e-4)])
 def test_target_jacobians_reproduce_target(device, rng, kind, dtype, tol, solver):
     V, F = MESHES[kind](rng)
-    model = DeformModel(V, F, device=device, dtype=dtype, **_solver_kw(solver))
+    model = DeformModel(V, F, device=device, dtype=dtype)
+    s = _solver(model, solver)
     # A target of the same topology: scaled, rotated, moved per component, plus noise.
     R = np.linalg.qr(rng.standard_normal((3, 3)))[0]
     T = (V * rng.uniform(0.7, 1.6, 3)) @ R.T + rng.standard_normal(3)
     T = T + 0.03 * rng.standard_normal(V.shape)
     T = T + 0.5 * rng.standard_normal((model.num_components, 3))[model.component_of_vertex]
-    X = model.solve(model.jacobians(T), model.component_centroids(T))
+    X = model.solve(model.jacobians(T), model.component_centroids(T), s)
     assert np.linalg.norm(X - T) / np.linalg.norm(T) <= tol
-    assert model.solver.stats().rel_residual <= (1e-10 if dtype == "float64" else 1e-4)
+    assert s.stats().rel_residual <= (1e-10 if dtype == "float64" else 1e-4)
 
 
 @pytest.mark.parametrize("preconditioner", ["inverse", "factor"])
@@ -116,9 +121,8 @@ def test_float32_refinement_reaches_rounding_level_in_one_step(device, rng, prec
 
     m = trimesh.creation.icosphere(3)
     V = m.vertices * rng.uniform(0.8, 1.3, 3) + 0.01 * rng.standard_normal(m.vertices.shape)
-    model = DeformModel(V, m.faces, device=device, dtype="float32", solver="cg",
-                        preconditioner=preconditioner)
-    s = model.solver
+    model = DeformModel(V, m.faces, device=device, dtype="float32")
+    s = SolverCG(model, preconditioner=preconditioner)
     s.set_iterations(max_iters=1, check_every=0)
     H = model.jacobians(V) + 0.1 * rng.standard_normal((len(m.faces), 3, 3))
     b = divergence(model, model.to_mat33(H))
@@ -162,10 +166,10 @@ def _scipy_constrained_solve(V, F, H, comp, centroids):
 @pytest.mark.parametrize("kind", ["closed", "multi"])
 def test_solve_equals_scipy_direct(device, rng, kind, solver):
     V, F = MESHES[kind](rng)
-    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-12, **_solver_kw(solver))
+    model = DeformModel(V, F, device=device, dtype="float64")
     H = model.jacobians(V) + 0.3 * rng.standard_normal((len(F), 3, 3))  # not a gradient field
     c = rng.standard_normal((model.num_components, 3))
-    X = model.solve(H, c)
+    X = model.solve(H, c, _solver(model, solver, tol=1e-12))
     ref = _scipy_constrained_solve(V, F, H, model.component_of_vertex, c)
     assert np.linalg.norm(X - ref) / np.linalg.norm(ref) <= 1e-8
 
@@ -175,9 +179,8 @@ def test_factor_refinement_modes_agree_and_keep_zero_columns_zero(device, rng):
     and tol mode (residual-checked refinement from a warm start) give the scipy solution; a
     zero right-hand-side column gives exactly zero, whatever the warm start held."""
     V, F = _multi(rng)
-    model = DeformModel(V, F, device=device, dtype="float64", solver="cg",
-                        preconditioner="factor", tol=1e-12)
-    s = model.solver
+    model = DeformModel(V, F, device=device, dtype="float64")
+    s = SolverCG(model, preconditioner="factor", tol=1e-12)
     A = sp.csr_matrix((s.values.numpy(), s.columns.numpy(), s.offsets.numpy()), shape=(s.n, s.n))
     bn = rng.standard_normal((s.n, 3))
     ref = spla.spsolve(A.tocsc(), bn)
@@ -204,28 +207,27 @@ def test_factor_refinement_modes_agree_and_keep_zero_columns_zero(device, rng):
 def test_warm_start_cuts_iterations(device, rng):
     V, F = _closed(rng)
     # An optimisation step changes H a little: the previous solution is a good start.
-    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-6, solver="cg",
-                        preconditioner="jacobi")
+    model = DeformModel(V, F, device=device, dtype="float64")
+    s = SolverCG(model, preconditioner="jacobi", tol=1e-6)
     H = model.jacobians(V) * rng.uniform(0.8, 1.2, (len(F), 3, 1))
-    model.solve(H)
-    cold = model.solver.last_stats["forward"].iterations
-    model.solve(H * (1 + 1e-5 * rng.standard_normal((len(F), 3, 1))))
-    warm = model.solver.last_stats["forward"].iterations
+    model.solve(H, solver=s)
+    cold = s.last_stats["forward"].iterations
+    model.solve(H * (1 + 1e-5 * rng.standard_normal((len(F), 3, 1))), solver=s)
+    warm = s.last_stats["forward"].iterations
     assert warm <= 0.7 * cold
 
 
 def test_fixed_iteration_mode_matches_tolerance_mode(device, rng):
     V, F = _closed(rng)
-    ref_model = DeformModel(V, F, device=device, dtype="float64", solver="cg",
-                            preconditioner="jacobi")
-    H = ref_model.jacobians(V) + 0.2 * rng.standard_normal((len(F), 3, 3))
-    ref = ref_model.solve(H)
-    iters = ref_model.solver.last_stats["forward"].iterations
-    model = DeformModel(V, F, device=device, dtype="float64", check_every=0,
-                        max_iters=iters + 50, solver="cg", preconditioner="jacobi")
-    X = model.solve(H)
-    assert model.solver.last_stats["forward"] is None  # nothing was read back
-    assert model.solver.stats().rel_residual <= 1e-10  # extra iterations froze harmlessly
+    model = DeformModel(V, F, device=device, dtype="float64")
+    tol_mode = SolverCG(model, preconditioner="jacobi")
+    H = model.jacobians(V) + 0.2 * rng.standard_normal((len(F), 3, 3))
+    ref = model.solve(H, solver=tol_mode)
+    iters = tol_mode.last_stats["forward"].iterations
+    fixed = SolverCG(model, preconditioner="jacobi", check_every=0, max_iters=iters + 50)
+    X = model.solve(H, solver=fixed)
+    assert fixed.last_stats["forward"] is None  # nothing was read back
+    assert fixed.stats().rel_residual <= 1e-10  # extra iterations froze harmlessly
     np.testing.assert_allclose(X, ref, atol=1e-8 * abs(ref).max())
 
 
@@ -256,7 +258,8 @@ def test_kernel_gradients_warp_gradcheck(device, rng):
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_tape_gradient_of_loss_wrt_w_matches_finite_differences(device, rng, solver):
     V, F = _multi(rng)
-    model = DeformModel(V, F, device=device, dtype="float64", tol=1e-13, **_solver_kw(solver))
+    model = DeformModel(V, F, device=device, dtype="float64")
+    sol = _solver(model, solver, tol=1e-13)
     dev = model.device
     J = model.jacobians(V)
     W = rng.uniform(0.7, 1.3, (len(F), 3))
@@ -264,15 +267,14 @@ def test_tape_gradient_of_loss_wrt_w_matches_finite_differences(device, rng, sol
     c = model.centroids
 
     def loss_np(Wn):
-        X = model.solve(Wn[:, :, None] * J, c)
+        X = model.solve(Wn[:, :, None] * J, c, sol)
         return 0.5 * np.sum((X - target) ** 2 * np.arange(len(V))[:, None] / len(V))
 
-    j = model.to_mat33(J, requires_grad=True)
-    w = wp.array(W, dtype=wp.vec3d, device=dev, requires_grad=True)
-    t = model.to_vec3(c, requires_grad=True)
+    state = model.state("jw", j=J, w=W, centroids=c)
+    w, t = state.w, state.centroids
     tape = wp.Tape()
     with tape:
-        x = deform_vertices(model, j, w, t, "jw")
+        x = deform(model, sol, state)
     seed = (x.numpy() - target) * np.arange(len(V))[:, None] / len(V)
     tape.backward(grads={x: wp.array(seed, dtype=wp.vec3d, device=dev)})
     gw = w.grad.numpy()
@@ -288,50 +290,24 @@ def test_tape_gradient_of_loss_wrt_w_matches_finite_differences(device, rng, sol
     np.testing.assert_allclose(t.grad.numpy(), expect, atol=1e-9)
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
-def test_torch_gradcheck_through_bridge(device, rng, solver):
-    m = trimesh.creation.icosphere(0)
-    V = m.vertices * rng.uniform(0.8, 1.2, 3)
-    model = DeformModel(V, m.faces, device=device, dtype="float64", tol=1e-14,
-                        **_solver_kw(solver))
-    tdev = wp.device_to_torch(model.device)
-    kw = {"dtype": torch.float64, "device": tdev}
-    j = torch.tensor(model.jacobians(V) + 0.1 * rng.standard_normal((len(m.faces), 3, 3)), **kw)
-    w = torch.tensor(rng.uniform(0.5, 1.5, (len(m.faces), 3)), **kw)
-    c = torch.tensor(rng.standard_normal((1, 3)), **kw)
-    # nondet_tol: the adjoint CG warm-starts from its last solution, so repeated backward
-    # passes agree to the solver tolerance, not bitwise.
-    for t in (j, w, c):
-        t.requires_grad_(True)
-    assert torch.autograd.gradcheck(
-        lambda j, w, c: deform_vertices_torch(model, j, w, c, "jw"), (j, w, c),
-        eps=1e-6, atol=1e-6, rtol=1e-5, nondet_tol=1e-9)
-    s = torch.tensor(rng.uniform(0.5, 1.5, len(m.faces)), **kw).requires_grad_(True)
-    assert torch.autograd.gradcheck(
-        lambda j, s: deform_vertices_torch(model, j, s, c.detach(), "s"), (j, s),
-        eps=1e-6, atol=1e-6, rtol=1e-5, nondet_tol=1e-9)
-
-
 def test_state_modes_and_optimiser_step(device, rng):
+    """Every mode through hew.iteration.GeometryIteration (the torch front of the engine):
+    identity at the start, finite gradients on every parameter, a falling loss."""
     V, F = _closed(rng)
     model = DeformModel(V, F, device=device, dtype="float32")
-    target = torch.tensor(V * [1.2, 0.9, 1.0], dtype=torch.float32,
-                          device=wp.device_to_torch(model.device))
+    tdev = wp.device_to_torch(model.device)
+    target = torch.tensor(V * rng.uniform(0.8, 1.2, 3), dtype=torch.float32, device=tdev)
     for mode in ("jw", "s", "j", "displacement"):
-        state = DeformationState(model, mode)
-        x0 = state.vertices()
-        np.testing.assert_allclose(x0.detach().cpu().numpy(), V, atol=1e-4)  # identity at init
-        params = [p.requires_grad_(True) for p in state.parameters().values()]
-        opt = torch.optim.Adam(params, lr=0.01)
-        losses = []
-        for _ in range(5):
-            opt.zero_grad()
-            loss = ((state.vertices() - target) ** 2).mean()
-            loss.backward()
-            opt.step()
-            losses.append(loss.item())
+        solver = None if mode == "displacement" else make_solver(model)
+        it = GeometryIteration(
+            model, solver, model.state(mode), render=lambda x, cams: {}, views=(None, None),
+            terms={"fit": lambda s: ((s.vertices - target) ** 2).mean()},
+            optimizer=lambda p: torch.optim.Adam(list(p.values()), lr=0.01))
+        np.testing.assert_allclose(it.current_vertices().cpu().numpy(), V, atol=1e-4)
+        losses = [float(it.step()["total"]) for _ in range(5)]
         assert losses[-1] < losses[0], mode
-        assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in params)
+        for name, p in it.parameters.items():
+            assert torch.isfinite(p.grad).all() and float(p.grad.abs().max()) > 0, (mode, name)
 
 
 def test_jacobians_warp_api_matches_numpy(device, rng):
@@ -368,11 +344,11 @@ def test_bad_solver_arguments(rng):
     with pytest.raises(ValueError, match="one per connected"):
         model.solve(model.jacobians(V), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="mode"):
-        DeformationState(model, "bogus")
+        model.state("bogus")
     with pytest.raises(ValueError, match="dtype"):
         DeformModel(V, F, device="cpu", dtype="float16")
     with pytest.raises(ValueError, match="solver"):
-        DeformModel(V, F, device="cpu", solver="lu")
+        make_solver(model, "lu")
 
 
 def test_inverse_too_big_for_memory_is_refused_before_allocating(rng, monkeypatch):
@@ -382,9 +358,10 @@ def test_inverse_too_big_for_memory_is_refused_before_allocating(rng, monkeypatc
 
     V, F = _closed(rng)
     n = len(V)
+    model = DeformModel(V, F, device="cpu")
     monkeypatch.setattr(hew.geometry.solvers, "_free_memory_bytes",
                         lambda device: 3 * n * n * 8 - 1)
     with pytest.raises(ValueError, match=r"dense .* inverse.*preconditioner='jacobi'"):
-        DeformModel(V, F, device="cpu", solver="cg", preconditioner="inverse")
+        SolverCG(model, preconditioner="inverse")
     monkeypatch.setattr(hew.geometry.solvers, "_free_memory_bytes", lambda device: 3 * n * n * 8)
-    DeformModel(V, F, device="cpu", solver="cg", preconditioner="inverse")
+    SolverCG(model, preconditioner="inverse")

@@ -94,8 +94,10 @@ def test_symmetry_loss_hand_value_zero_on_mirror_and_gradcheck(rng):
 
 
 def test_mirror_faces_and_symmetrize_deformation_make_a_symmetric_mesh(rng):
-    from hew.geometry.deform import DeformationState
+    from hew.geometry.deform import deform
     from hew.geometry.model import DeformModel
+    from hew.geometry.solvers import make_solver
+    from hew.iteration import TorchStateView
 
     v, f = _sphere(2)
     mirror = _mirror_map(v)
@@ -103,21 +105,28 @@ def test_mirror_faces_and_symmetrize_deformation_make_a_symmetric_mesh(rng):
     assert np.all(fm >= 0)
     assert np.array_equal(fm[fm], np.arange(len(f)))
     model = DeformModel(v, f, device="cpu")
+    solver = make_solver(model)
+
+    def vertices(state):
+        return torch.as_tensor(deform(model, solver, state).numpy())
+
     for mode in ("jw", "j", "s", "displacement"):
-        state = DeformationState(model, mode)
-        p = state.parameters()
-        for t in p.values():
-            t.add_(torch.as_tensor(0.1 * rng.normal(size=tuple(t.shape)), dtype=t.dtype))
-        before = float(L.symmetry_loss(state.vertices(), mirror))
+        state = model.state(mode)
+        view = TorchStateView(state)
+        for name in ("j", "w", "centroids", "offsets"):
+            t = getattr(view, name)
+            if t is not None:
+                t.add_(torch.as_tensor(0.1 * rng.normal(size=tuple(t.shape)), dtype=t.dtype))
+        before = float(L.symmetry_loss(vertices(state), mirror))
         assert before > 1e-5
-        L.symmetrize_deformation(state, mirror if mode == "displacement" else fm)
-        after = float(L.symmetry_loss(state.vertices(), mirror))
+        L.symmetrize_deformation(view, mirror if mode == "displacement" else fm)
+        after = float(L.symmetry_loss(vertices(state), mirror))
         assert after < 1e-12 * max(before, 1.0) + 1e-18, mode
         # a symmetric state is left as it is
-        snapshot = {k: t.clone() for k, t in state.parameters().items()}
-        L.symmetrize_deformation(state, mirror if mode == "displacement" else fm)
-        for k, t in state.parameters().items():
-            torch.testing.assert_close(t, snapshot[k], rtol=0, atol=1e-12)
+        snapshot = {k: a.numpy().copy() for k, a in state.parameters().items()}
+        L.symmetrize_deformation(view, mirror if mode == "displacement" else fm)
+        for k, a in state.parameters().items():
+            np.testing.assert_allclose(a.numpy(), snapshot[k], rtol=0, atol=1e-12)
 
 
 def test_nearest_squared_distances_match_brute_force_with_gradients(rng):
