@@ -1,46 +1,42 @@
-"""The fit step two ways, side by side in one run: ``hew.fit.fit_views``'s loop (the per-op torch
-path through ``DeformationState.vertices()``) and ``hew.iteration.fit_iteration``'s
-``GeometryIteration.step()`` (the preallocated engine), same template (the built-in MakeHuman
-head), same target (the demo character), same terms (the fit's defaults without target
-landmarks: silhouette and normal), 4 views of 128² per step.
+"""The fit step of this tree side by side with another commit's, in one run: ``hew.fit.fit_views``
+(``GeometryIteration.step`` through ``hew.iteration.fit_iteration``) on the built-in MakeHuman
+head against the demo character (the fit's defaults without target landmarks: silhouette,
+normal, penetration), 4 views of 128² per step, and ``hew bench`` (the engine's iteration) of
+each tree.
 
-    python bench/iteration.py [--device cpu] [--steps 20] [--repeats 3]
+    python bench/iteration.py --checkout main [--device cpu] [--steps 20] [--repeats 3]
+        [--no-hew-bench]
 
-Prints the median milliseconds per step of each over ``--repeats`` interleaved runs of
-``--steps`` steps (after a warm-up of each), and the largest vertex difference between the two
-after the same steps.
+``--checkout REF`` is extracted with ``git archive`` into a temporary folder (the Warp kernels
+are its own ``kernels/``); every measurement runs in a fresh process of its tree, the two trees
+alternating ``--repeats`` times. Prints the median milliseconds per fit step (the optimisation
+loop only: ``FitResult.seconds``; the step count includes none of the set-up) and fit steps per
+second of each, the largest difference between the two trees' fitted vertices, and with
+``hew bench`` the median ``iteration_ms`` of each (one tape, eager; ``graph_ms`` on CUDA).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
 import sys
-import time
+import tempfile
 from pathlib import Path
 
-import numpy as np
-import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--resolution", type=int, default=128)
-    p.add_argument("--views-per-step", type=int, default=4)
-    args = p.parse_args(argv)
-
+def _fit_worker(args: argparse.Namespace) -> int:
+    """In the tree on ``sys.path[0]``: ``--steps`` fit steps (after a warm-up fit of 2), their
+    ms per step as JSON on stdout, the vertices to ``--vertices-out``."""
+    import numpy as np
     import warp as wp
 
     from hew import fit
     from hew.device import torch_device
-    from hew.geometry.model import DeformModel
-    from hew.geometry.solvers import make_solver
-    from hew.iteration import fit_iteration
     from hew.run.demo import demo_character
     from hew.templates import get_template
 
@@ -56,51 +52,121 @@ def main(argv: list[str] | None = None) -> int:
     cams = fit.head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, 0,
                             cfg.elevation_range, cfg.azimuth_range, cfg.fov, device=dev)
     reference = fit.render_reference_views(aligned, tf, cams, cfg.resolution)
-    wp_dev = "cpu" if dev.type == "cpu" else f"cuda:{dev.index or 0}"
+    warm = fit.FitConfig(**{**cfg.to_json(), "steps": 2})
+    fit.fit_views(template, reference, warm, progress=False)  # kernel modules, caches
+    result = fit.fit_views(template, reference, cfg, progress=False)
+    np.save(args.vertices_out, result.vertices)
+    import hew
+    import hew_kernels
 
-    def sync():
-        if dev.type == "cuda":
-            torch.cuda.synchronize(dev)
+    print(json.dumps({"ms_per_step": result.seconds * 1e3 / args.steps,
+                      "vertices": len(template.vertices), "faces": len(template.faces),
+                      "imported": [str(Path(next(iter(m.__path__))).resolve())
+                                   for m in (hew, hew_kernels)]}))
+    return 0
 
-    def old(steps: int) -> tuple[float, np.ndarray]:
-        model = DeformModel(template.vertices, template.faces, device=wp_dev, dtype="float32")
-        c = fit.FitConfig(**{**cfg.to_json(), "steps": steps})
-        r = fit.fit_views(template, reference, c, model=model, progress=False)
-        return r.seconds * 1e3 / steps, r.vertices
 
-    def new(steps: int) -> tuple[float, np.ndarray]:
-        model = DeformModel(template.vertices, template.faces, device=wp_dev, dtype="float32",
-                            solver=None)
-        c = fit.FitConfig(**{**cfg.to_json(), "steps": steps})
-        it = fit_iteration(template, reference, c, model=model, solver=make_solver(model))
-        sync()
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            it.step()
-        sync()
-        ms = (time.perf_counter() - t0) * 1e3 / steps
-        return ms, it.current_vertices().double().cpu().numpy()
+def _tree(ref: str, into: Path) -> Path:
+    """``git archive ref`` of this repository extracted into ``into`` (kernels linked as
+    ``hew_kernels``, as the working tree has them)."""
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref], check=True,
+                             capture_output=True).stdout
+    into.mkdir(parents=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    link = into / "hew_kernels"
+    if not link.exists():
+        link.symlink_to("kernels")
+    return into
 
-    old(2)
-    new(2)  # warm-up: kernel modules, caches
-    times: dict[str, list[float]] = {"fit_views step": [], "GeometryIteration.step": []}
-    diff = 0.0
-    for _ in range(args.repeats):
-        ms_old, v_old = old(args.steps)
-        ms_new, v_new = new(args.steps)
-        times["fit_views step"].append(ms_old)
-        times["GeometryIteration.step"].append(ms_new)
-        diff = max(diff, float(np.abs(v_old - v_new).max()))
-    size = float(np.ptp(template.vertices, axis=0).max())
-    print(f"template makehuman: {len(template.vertices)} vertices, {len(template.faces)} faces; "
+
+def _run(tree: Path, argv: list[str]) -> str:
+    """``argv`` in a fresh Python process whose imports (hew, hew_kernels) come from
+    ``tree``."""
+    path = os.pathsep.join(p for p in (str(tree), os.environ.get("PYTHONPATH")) if p)
+    out = subprocess.run([sys.executable, *argv], cwd=tree, env={**os.environ,
+                         "PYTHONPATH": path}, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"{' '.join(argv)} failed in {tree}:\n{out.stderr[-3000:]}")
+    return out.stdout
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkout", default="main", help="the commit to compare with (main)")
+    p.add_argument("--tree", default=None,
+                   help="time this commit instead of the working tree (e.g. HEAD: edits made "
+                        "while it runs then change nothing)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--resolution", type=int, default=128)
+    p.add_argument("--views-per-step", type=int, default=4)
+    p.add_argument("--no-hew-bench", action="store_true", help="time the fit steps only")
+    p.add_argument("--fit-worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--vertices-out", type=Path, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.fit_worker:
+        sys.path.insert(0, os.getcwd())
+        return _fit_worker(args)
+
+    import numpy as np
+
+    def short(ref: str) -> str:
+        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", ref],
+                              check=True, capture_output=True, text=True).stdout.strip()
+
+    commit, head = short(args.checkout), short("HEAD")
+    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked=no"],
+                           check=True, capture_output=True, text=True).stdout.strip()
+    here = f"this tree ({head}{', modified' if dirty else ''})"
+    if args.tree is not None:
+        here = f"{args.tree} ({short(args.tree)})"
+    there = f"{args.checkout} ({commit})"
+    worker = ["bench/iteration.py", "--fit-worker", "--device", args.device, "--steps",
+              str(args.steps), "--resolution", str(args.resolution), "--views-per-step",
+              str(args.views_per_step)]
+    with tempfile.TemporaryDirectory(prefix="hew_bench_iteration_") as tmp:
+        trees = {here: ROOT if args.tree is None else _tree(args.tree, Path(tmp) / "here"),
+                 there: _tree(args.checkout, Path(tmp) / "tree")}
+        # the worker is this file's, whatever the extracted trees' bench/iteration.py is
+        for tree in trees.values():
+            if tree != ROOT:
+                (tree / "bench" / "iteration.py").write_text(Path(__file__).read_text())
+        fit_ms: dict[str, list[float]] = {name: [] for name in trees}
+        bench_ms: dict[str, list[float]] = {name: [] for name in trees}
+        last: dict[str, np.ndarray] = {}
+        info: dict = {}
+        for _ in range(args.repeats):
+            for name, tree in trees.items():
+                out = Path(tmp) / "vertices.npy"
+                row = json.loads(_run(tree, [*worker, "--vertices-out", str(out)])
+                                 .strip().splitlines()[-1])
+                for folder in row["imported"]:  # the tree's own code ran
+                    if not Path(folder).is_relative_to(tree.resolve()):
+                        raise SystemExit(f"{name} imported {folder}, not its own tree")
+                fit_ms[name].append(row["ms_per_step"])
+                info = row
+                last[name] = np.load(out)
+                if not args.no_hew_bench:
+                    report = json.loads(_run(tree, ["-m", "hew.cli", "bench", "--device",
+                                                    args.device, "--json"]))
+                    h = report["hew"]
+                    bench_ms[name].append(h["graph_ms"] if h.get("graph_ms") else
+                                          h["iteration_ms"])
+    print(f"fit: makehuman {info['vertices']} vertices, {info['faces']} faces; "
           f"{args.views_per_step} views x {args.resolution}^2 per step, {args.steps} steps, "
-          f"{args.repeats} repeats, device {args.device}, torch threads "
-          f"{torch.get_num_threads()}")
-    for name, ts in times.items():
-        print(f"{name:24s} {statistics.median(ts):8.1f} ms/step  (runs: "
+          f"{args.repeats} runs of each tree alternating, device {args.device}")
+    for name, ts in fit_ms.items():
+        med = statistics.median(ts)
+        print(f"  {name:34s} {med:8.1f} ms/step = {1e3 / med:6.2f} steps/s  (runs: "
               f"{', '.join(f'{t:.1f}' for t in ts)})")
-    print(f"largest vertex difference after {args.steps} steps: {diff:.2e} "
-          f"({diff / size:.1e} of the head's size)")
+    diff = float(np.abs(last[here] - last[there]).max())
+    print(f"  largest fitted-vertex difference between the trees: {diff:.2e}")
+    if not args.no_hew_bench:
+        print(f"hew bench --device {args.device} (hew iteration_ms, or graph_ms on CUDA):")
+        for name, ts in bench_ms.items():
+            print(f"  {name:34s} {statistics.median(ts):8.2f} ms  (runs: "
+                  f"{', '.join(f'{t:.2f}' for t in ts)})")
     return 0
 
 
