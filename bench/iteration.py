@@ -11,7 +11,8 @@ each tree.
 are its own ``kernels/``); every measurement runs in a fresh process of its tree, the two trees
 alternating ``--repeats`` times. Prints the median milliseconds per fit step (the optimisation
 loop only: ``FitResult.seconds``; the step count includes none of the set-up) and fit steps per
-second of each, the largest difference between the two trees' fitted vertices, and with
+second of each, the median and fastest single step (timed between ``gradient_hook`` calls),
+the largest difference between the two trees' fitted vertices, and with
 ``hew bench`` the median ``iteration_ms`` of each (one tape, eager; ``graph_ms`` on CUDA).
 """
 
@@ -24,6 +25,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,12 +56,17 @@ def _fit_worker(args: argparse.Namespace) -> int:
     reference = fit.render_reference_views(aligned, tf, cams, cfg.resolution)
     warm = fit.FitConfig(**{**cfg.to_json(), "steps": 2})
     fit.fit_views(template, reference, warm, progress=False)  # kernel modules, caches
-    result = fit.fit_views(template, reference, cfg, progress=False)
+    # gradient_hook runs once per step at the same point: the times between its calls are
+    # the steps' own (a contended machine's bursts show in a few, not in all)
+    stamps: list[float] = []
+    result = fit.fit_views(template, reference, cfg, progress=False,
+                           gradient_hook=lambda step, params: stamps.append(time.perf_counter()))
     np.save(args.vertices_out, result.vertices)
     import hew
     import hew_kernels
 
     print(json.dumps({"ms_per_step": result.seconds * 1e3 / args.steps,
+                      "step_ms": np.diff(1e3 * np.asarray(stamps)).tolist(),
                       "vertices": len(template.vertices), "faces": len(template.faces),
                       "imported": [str(Path(next(iter(m.__path__))).resolve())
                                    for m in (hew, hew_kernels)]}))
@@ -133,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
             if tree != ROOT:
                 (tree / "bench" / "iteration.py").write_text(Path(__file__).read_text())
         fit_ms: dict[str, list[float]] = {name: [] for name in trees}
+        step_ms: dict[str, list[float]] = {name: [] for name in trees}
         bench_ms: dict[str, list[float]] = {name: [] for name in trees}
         last: dict[str, np.ndarray] = {}
         info: dict = {}
@@ -145,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                     if not Path(folder).is_relative_to(tree.resolve()):
                         raise SystemExit(f"{name} imported {folder}, not its own tree")
                 fit_ms[name].append(row["ms_per_step"])
+                step_ms[name] += row["step_ms"]
                 info = row
                 last[name] = np.load(out)
                 if not args.no_hew_bench:
@@ -158,8 +167,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.repeats} runs of each tree alternating, device {args.device}")
     for name, ts in fit_ms.items():
         med = statistics.median(ts)
+        each = step_ms[name]
         print(f"  {name:34s} {med:8.1f} ms/step = {1e3 / med:6.2f} steps/s  (runs: "
-              f"{', '.join(f'{t:.1f}' for t in ts)})")
+              f"{', '.join(f'{t:.1f}' for t in ts)}); single steps: median "
+              f"{statistics.median(each):.1f}, fastest {min(each):.1f} ms of {len(each)}")
     diff = float(np.abs(last[here] - last[there]).max())
     print(f"  largest fitted-vertex difference between the trees: {diff:.2e}")
     if not args.no_hew_bench:
