@@ -575,6 +575,9 @@ JSON keys (schema "hew.bench/1"):
                 without CUDA), poisson_rel_residual, loss {guidance, opacity,
                 landmark, symmetry, total}}; on CUDA also graph_matches_eager
                 {vertices_rel_diff, grad_w_rel_diff}
+  fit_step      {ms, captured, views, resolution, solver}: one step of what hew fit runs
+                (hew.fit.fit_step_iteration's GeometryIteration, the fit's default terms;
+                its engine replayed as CUDA graphs where captured is true)
   reference     null (--no-reference) or {rasterizer, rasterizer_note (null, or why
                 nvdiffrast was not used), solver, setup_ms, factor_ms, stages_ms,
                 stages_total_ms, iteration_ms, loss}

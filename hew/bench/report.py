@@ -136,6 +136,8 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
         sync()
         graph_throughput_ms = (time.perf_counter() - t0) * 1e3 / n
         graph_x, graph_grad = hew.vertices(), hew.grad_w()
+    say(f"fit step: {cfg.repeats} steps of hew.fit's GeometryIteration")
+    fit_step = time_fit_step(template, cfg, tdev)
     hew_best = graph_ms if graph_ms is not None else hew_iteration
     report: dict = {
         "schema": SCHEMA,
@@ -161,6 +163,7 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
             "poisson_rel_residual": residual,
             "loss": hew_loss,
         },
+        "fit_step": fit_step,
         "reference": None,
         "comparison": None,
         "goals": {"graph_ms_max": GOAL_GRAPH_MS, "speedup_min": GOAL_SPEEDUP,
@@ -213,6 +216,33 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
     }
     report["goals"]["speedup_met"] = None if speedup is None else bool(speedup >= GOAL_SPEEDUP)
     return _finite(report)
+
+
+def time_fit_step(template, cfg: BenchConfig, tdev: torch.device) -> dict:
+    """The product's fit step timed: ``hew.fit.fit_step_iteration``'s GeometryIteration (what
+    ``hew fit`` runs; its engine captured as CUDA graphs on CUDA) on ``template`` against
+    ``cfg.views`` renders of it stretched by 10 % in height, the fit's default terms, at
+    ``cfg.resolution``; median ms of ``cfg.repeats`` steps after ``cfg.warmup`` (at least 1)."""
+    from hew import fit
+
+    v = np.asarray(template.vertices, np.float64)
+    steps = max(cfg.warmup, 1) + cfg.repeats
+    fcfg = fit.FitConfig(steps=steps, views=cfg.views, views_per_step=cfg.views,
+                         resolution=cfg.resolution, seed=cfg.seed, detect_landmarks=False)
+    cams = fit.head_cameras(v, cfg.views, cfg.seed, device=tdev)
+    reference = fit.render_reference_views(v * [1.0, 1.1, 1.0], template.faces, cams,
+                                           cfg.resolution)
+    it = fit.fit_step_iteration(template, reference, fcfg)
+
+    def sync() -> None:
+        if tdev.type == "cuda":
+            torch.cuda.synchronize(tdev)
+
+    for _ in range(max(cfg.warmup, 1)):
+        it.step()
+    ms = _median_ms(it.step, sync, cfg.repeats)
+    return {"ms": ms, "captured": it.captured, "views": cfg.views,
+            "resolution": cfg.resolution, "solver": it.solver.method}
 
 
 def _finite(x):
@@ -272,6 +302,11 @@ def format_table(report: dict) -> str:
             lines.append("  nvdiffrast's antialias is hew's with --antialias-walk 0 (no walk "
                          "across triangles that cover no pixel centre): the opacity term "
                          "differs by design")
+    f = report.get("fit_step")
+    if f is not None:
+        lines.append(f"{'fit step (hew fit: GeometryIteration)':<36}{ms(f['ms'])}  "
+                     f"({f['views']} views x {f['resolution']}², {f['solver']}, "
+                     f"{'CUDA graphs' if f['captured'] else 'eager'})")
     lines.append(f"Poisson relative residual (hew): {h['poisson_rel_residual']:.1e}")
     g = report["goals"]
 

@@ -70,6 +70,7 @@ __all__ = [
     "head_cameras",
     "render_reference_views",
     "fit_views",
+    "fit_step_iteration",
     "fit_mesh",
 ]
 
@@ -280,27 +281,13 @@ def fit_views(
     (the ablation adds noise there). extra_loss(step, rendered, cameras) adds a term computed
     from this step's render (``hew.objectives.render_geometry``'s dict; ``bench/ablation.py`` adds
     SDS-like image-space noise through it). Returns a FitResult."""
-    from hew.geometry.model import DeformModel
-    from hew.geometry.solvers import make_solver, use_one_refinement_step
-    from hew.iteration import IterationError, fit_iteration
+    from hew.iteration import IterationError
 
     cfg = config or FitConfig()
-    dev = reference.mask.device
-    if model is None:
-        model = DeformModel(template.vertices, template.faces, device=_wp_alias(dev),
-                            dtype="float32")
-    # The one fit step (hew.iteration.fit_iteration). On CUDA the dense-inverse refinement
-    # runs one step per solve with no read-back (float32 rounding: as generate does), so the
-    # engine part is captured and replayed as CUDA graphs; the CPU (Cholesky) runs the same
-    # code eagerly.
-    solver = make_solver(model)
-    use_one_refinement_step(solver)
-    it = fit_iteration(template, reference, cfg, model=model, solver=solver,
-                       target_landmarks=target_landmarks, landmark_rows=landmark_rows,
-                       target_points=target_points, gradient_hook=gradient_hook,
-                       extra_loss=extra_loss)
-    if it.capturable:
-        it.capture()
+    it = fit_step_iteration(template, reference, cfg, model=model,
+                            target_landmarks=target_landmarks, landmark_rows=landmark_rows,
+                            target_points=target_points, gradient_hook=gradient_hook,
+                            extra_loss=extra_loss)
     history: list[dict] = []
     bar = _progress(cfg.steps, progress, "fit")
     start = time.perf_counter()
@@ -319,6 +306,30 @@ def fit_views(
     seconds = time.perf_counter() - start
     final = it.current_vertices().double().cpu().numpy()
     return FitResult(final, it.state, history, seconds=seconds, reference=reference)
+
+
+def fit_step_iteration(template, reference: ReferenceViews, config: FitConfig, *,
+                       model=None, **terms):
+    """The ``hew.iteration.GeometryIteration`` whose steps ``fit_views`` runs (and ``hew bench``
+    times): ``hew.iteration.fit_iteration`` on ``model`` (default: the template's, float32, on
+    the reference's device) with ``make_solver``'s solver. On CUDA the dense-inverse refinement
+    runs one step per solve with no read-back (float32 rounding, as generate does), so the
+    engine part is captured as CUDA graphs here; the CPU (Cholesky) runs the same code
+    eagerly. ``terms``: ``fit_iteration``'s target_landmarks, landmark_rows, target_points,
+    gradient_hook, extra_loss."""
+    from hew.geometry.model import DeformModel
+    from hew.geometry.solvers import make_solver, use_one_refinement_step
+    from hew.iteration import fit_iteration
+
+    if model is None:
+        model = DeformModel(template.vertices, template.faces,
+                            device=_wp_alias(reference.mask.device), dtype="float32")
+    solver = make_solver(model)
+    use_one_refinement_step(solver)
+    it = fit_iteration(template, reference, config, model=model, solver=solver, **terms)
+    if it.capturable:
+        it.capture()
+    return it
 
 
 def _wp_alias(dev: torch.device) -> str:

@@ -25,8 +25,9 @@ def test_quick_cpu_json_has_the_documented_keys(capsys):
     assert code == 0, err
     report = json.loads(out)
     # The documented keys (hew.cli.BENCH_JSON_DOC) are a contract: nothing more, nothing less.
-    assert set(report) == {"schema", "device", "mesh", "config", "stages", "hew", "reference",
-                           "comparison", "goals"}
+    assert set(report) == {"schema", "device", "mesh", "config", "stages", "hew", "fit_step",
+                           "reference", "comparison", "goals"}
+    assert set(report["fit_step"]) == {"ms", "captured", "views", "resolution", "solver"}
     assert report["schema"] == "hew.bench/1"
     assert set(report["device"]) == {"name", "alias", "warp", "torch"}
     assert report["mesh"] == {"template": "makehuman", "vertices": 4200, "faces": 8356,
@@ -106,6 +107,24 @@ def test_cg_iteration_matches_reference(device, rng):
         assert h["graph_ms"] > 0
         assert h["graph_matches_eager"]["vertices_rel_diff"] < 1e-5
         assert h["graph_matches_eager"]["grad_w_rel_diff"] < 1e-3
+
+
+def test_bench_times_the_fit_step_users_run(device, rng, monkeypatch):
+    """hew bench's fit_step is GeometryIteration.step on hew.fit's iteration (the code hew fit
+    runs), captured as CUDA graphs on CUDA."""
+    from hew.iteration import GeometryIteration
+
+    calls = []
+    step = GeometryIteration.step
+    monkeypatch.setattr(GeometryIteration, "step", lambda self: calls.append(self) or step(self))
+    cfg = bench.BenchConfig.quick(resolution=32, repeats=2, warmup=0, reference=False,
+                                  seed=int(rng.integers(1 << 30)))
+    report = bench.run_bench(cfg, device, template=_mirrored_spheres(rng))
+    f = report["fit_step"]
+    assert len(calls) == 3 and len({id(it) for it in calls}) == 1  # 1 warm-up + 2 timed
+    assert f["ms"] > 0 and f["views"] == cfg.views and f["resolution"] == 32
+    assert f["captured"] == device.startswith("cuda")
+    assert "fit step (hew fit: GeometryIteration)" in bench.format_table(report)
 
 
 def test_staged_tapes_and_one_tape_agree(rng):
