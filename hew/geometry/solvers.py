@@ -3,7 +3,7 @@ Jacobi-preconditioned conjugate gradients, or iterative refinement with an exact
 preconditioner: the dense inverse where it fits (small meshes on a GPU), or a prefactored
 sparse LU applied by substitution (the CPU).
 
-``PoissonSolver`` owns the pinned CSR Laplacian and the solver workspace. Its solution buffer
+``_CSRSolverCG`` owns the pinned CSR Laplacian and the solver workspace. Its solution buffer
 persists between calls, so each solve warm-starts from the previous one (the Jacobians change
 little per optimisation step); the adjoint solve keeps its own warm start.
 
@@ -127,9 +127,9 @@ class _TapedSolve(ABC):
         return False
 
 
-class PoissonSolver(_TapedSolve):
+class _CSRSolverCG(_TapedSolve):
     """CG for ``L X = B`` with L a symmetric positive-definite CSR matrix (a Laplacian with one
-    pinned vertex per connected component).
+    pinned vertex per connected component); ``SolverCG`` builds it from a ``DeformModel``.
 
     Args:
         offsets, columns, values: the CSR matrix ``[n+1]``, ``[nnz]``, ``[nnz]`` (Warp arrays on
@@ -486,9 +486,9 @@ class PoissonSolver(_TapedSolve):
         return SolveStats(k, self._rel_residual(0))
 
 
-class CholeskySolver(_TapedSolve):
+class _CSRSolverCholesky(_TapedSolve):
     """Prefactored sparse Cholesky (CHOLMOD through ``cholespy``) of the same pinned matrix,
-    with the same interface as ``PoissonSolver``. The factorisation happens once; each solve is
+    with the same interface as ``_CSRSolverCG``. The factorisation happens once; each solve is
     two triangular solves. On the CPU it is much faster than CG (see bench/poisson.py); on CUDA
     it synchronises, so it cannot be captured in a CUDA graph.
     """
@@ -580,16 +580,16 @@ def choose_solver(device: wp.Device, num_vertices: int, solver: str = "auto",
     return solver, preconditioner
 
 
-class SolverCG(PoissonSolver):
+class SolverCG(_CSRSolverCG):
     """The pinned Poisson system of a ``DeformModel`` solved by CG or refinement (see
-    ``PoissonSolver`` for the modes and the stopping rule). Owns its workspace, the adjoint's
+    ``_CSRSolverCG`` for the modes and the stopping rule). Owns its workspace, the adjoint's
     output and the forward and adjoint warm starts.
 
     Args:
         model: the ``DeformModel`` (its pinned Laplacian, device and dtype).
         preconditioner: "jacobi", "inverse", "factor" or "auto" (``choose_solver``).
         tol: per-column relative residual (default 1e-10 in float64, 1e-6 in float32).
-        max_iters, check_every: as ``PoissonSolver``; ``check_every=0`` is the fixed mode a
+        max_iters, check_every: as ``_CSRSolverCG``; ``check_every=0`` is the fixed mode a
             CUDA graph can capture.
     """
 
@@ -605,7 +605,7 @@ class SolverCG(PoissonSolver):
         self.method = "cg"
 
 
-class SolverCholesky(CholeskySolver):
+class SolverCholesky(_CSRSolverCholesky):
     """The pinned Poisson system of a ``DeformModel`` prefactored by CHOLMOD (cholespy): exact,
     the CPU's fastest; on CUDA it synchronises, so it is not capturable."""
 
