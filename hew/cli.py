@@ -163,8 +163,11 @@ def _add_fit_options(p: argparse.ArgumentParser, steps: int) -> None:
                    "DEFAULT_LANDMARK_WEIGHT towards the target's landmarks, detected or "
                    "--target-landmarks; 0 without any)")
     p.add_argument("--no-detect-landmarks", action="store_true",
-                   help="do not detect the target mesh's landmarks (MediaPipe): align by "
-                   "moments + ICP")
+                   help="do not detect the target's landmarks (MediaPipe): align a mesh by "
+                   "moments + ICP, images by their masks and up/front")
+    p.add_argument("--landmark-2d", type=float, default=None,
+                   help="weight of the image target's 2D landmark term (default: "
+                   "hew.fit.image_landmarks.DEFAULT_IMAGE_LANDMARK_WEIGHT; 0: off)")
     p.add_argument("--symmetrize", action="store_true",
                    help="project J, W and centroids onto their mirror-symmetric part each step")
     p.add_argument("--no-turntable", action="store_true", help="skip turntable.gif")
@@ -182,7 +185,8 @@ def _fit_config(args: argparse.Namespace):
                      landmark=args.landmark, contour=args.contour, symmetry=args.symmetry,
                      chamfer=args.chamfer, penetration=args.penetration,
                      symmetrize=args.symmetrize, seed=args.seed, device=args.device,
-                     detect_landmarks=not args.no_detect_landmarks)
+                     detect_landmarks=not args.no_detect_landmarks,
+                     **({} if args.landmark_2d is None else {"landmark_2d": args.landmark_2d}))
 
 
 def _face_check_rows(metrics: dict) -> list[str]:
@@ -478,6 +482,8 @@ def _add_batch(p: argparse.ArgumentParser) -> None:
                    "reported at once")
     p.add_argument("--force", action="store_true", help="rerun finished jobs too")
     p.add_argument("--ray-temp-dir", help="Ray's session folder (default: Ray's, /tmp/ray)")
+    p.add_argument("--quiet", action="store_true", help="no bar for the whole batch (the "
+                   "per-job state lines stay)")
     p.set_defaults(run=_run_batch)
 
 
@@ -494,11 +500,13 @@ ANIMATE_FILES_DOC = """\
 Curves files:
 - Live Link Face CSV: a ``Timecode`` column ``HH:MM:SS:FF.mmm`` (FF the frame of the second,
   .mmm its fraction), ``BlendShapeCount``, the 52 names capitalised (``EyeBlinkLeft``), then
-  ``HeadYaw, HeadPitch, HeadRoll`` and the eyes' yaw / pitch / roll (read, not used yet: the
-  avatar has no eyeballs). The timecode's frame rate is the largest FF + 1 rounded up to a
-  standard rate (24, 25, 30, 48, 50, 60, 120); a take that never crosses a second needs ``--fps``.
+  ``HeadYaw, HeadPitch, HeadRoll`` and the eyes' yaw / pitch / roll (yaw and pitch, radians,
+  turn the avatar's eyeballs; then the eyeLook weights only move the lids; roll is ignored).
+  The timecode's frame rate is the largest FF + 1 rounded up to a standard rate (24, 25, 30,
+  48, 50, 60, 120); a take that never crosses a second needs ``--fps``.
 - Plain CSV: a header of ARKit names as ``ARKIT_BLENDSHAPES`` spells them, optionally ``time``
-  (seconds) and ``headYaw, headPitch, headRoll``; without ``time``, ``--fps`` is required.
+  (seconds), ``headYaw, headPitch, headRoll`` and ``leftEyeYaw, leftEyePitch, rightEyeYaw,
+  rightEyePitch``; without ``time``, ``--fps`` is required.
 - JSON: ``{"fps": 30, "times": [...], "frames": [{"jawOpen": 0.4, "headYaw": 0.1, ...}, ...]}``
   (``fps`` or ``times``; names a frame leaves out are 0).
 - Names not known are refused, as are cells that are not finite numbers, with the file, line
@@ -511,15 +519,39 @@ Curves files:
 """
 
 
-@_command("animate", "Animate an avatar from ARKit curves: a GLB animation, MP4, GIF and CSV.")
+ANIMATE_VIDEO_DOC = """\
+Video (--video FILE.mp4 or a folder of images, sorted by name; a folder needs --fps):
+MediaPipe's face mesh per frame (video mode), the head pose from the forehead, nose and
+eye-corner landmarks against the avatar's own, the 52 weights per frame by bounded least
+squares against the avatar's blendshapes at its landmarks (its landmarks.json, or the
+<stem>.landmarks.json beside a GLB), smoothed (Savitzky-Golay, --smooth seconds). The neutral
+face is the avatar's own render; for a person's face give a frame where it rests
+(--neutral-frame). weights.csv reads back with --curves. Notes: hew.capture.
+"""
+
+
+@_command("animate", "Animate an avatar from ARKit curves or a video of a face: a GLB "
+          "animation, MP4, GIF and CSV.")
 def _add_animate(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
-    p.epilog = ANIMATE_FILES_DOC
+    p.epilog = ANIMATE_FILES_DOC + "\n" + ANIMATE_VIDEO_DOC
     p.add_argument("avatar", metavar="AVATAR",
                    help="a run folder with avatar.glb (hew fit, demo, generate) or a GLB hew "
                    "wrote (hew template makehuman --out head.glb)")
-    p.add_argument("--curves", required=True, metavar="FILE",
-                   help="Live Link Face CSV, or a plain CSV / JSON of ARKit weights per frame")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--curves", metavar="FILE",
+                        help="Live Link Face CSV, or a plain CSV / JSON of ARKit weights per "
+                        "frame")
+    source.add_argument("--video", metavar="FILE_OR_DIR",
+                        help="a video of a face (.mp4, ...) or a folder of its frames")
+    p.add_argument("--side-by-side", action="store_true",
+                   help="--video: the source frames left of the renders in the MP4 and GIF")
+    p.add_argument("--fov", type=float, default=40.0,
+                   help="--video: the camera's vertical field of view, degrees (40; 0: none)")
+    p.add_argument("--neutral-frame", type=int, metavar="K",
+                   help="--video: frame K (from 0) shows the face at rest")
+    p.add_argument("--smooth", type=float, default=0.15, metavar="SECONDS",
+                   help="--video: the smoothing window (0.15 s; 0: none)")
     p.add_argument("--fps", type=float, help="frame rate (replaces the file's times)")
     p.add_argument("--out", help="output folder (default: AVATAR's folder + _animate_<curves>)")
     p.add_argument("--force", action="store_true",
@@ -538,20 +570,46 @@ def _run_animate(args: argparse.Namespace) -> int:
     from hew.run.outputs import check_output_dir
 
     avatar = Path(args.avatar)
+    given = args.curves or args.video
     base = str(avatar if avatar.is_dir() else avatar.with_suffix(""))
-    out = args.out or _default_out(base, "animate " + Path(args.curves).stem)
+    out = args.out or _default_out(base, "animate " + Path(given).stem)
+    if args.curves and (args.side_by_side or args.neutral_frame is not None):
+        raise AnimateError("--side-by-side and --neutral-frame go with --video, not --curves")
     check_output_dir(out, args.force, "animation", AnimateError,
-                     inputs=[args.avatar, args.curves])  # before any work
-    curves = read_curves(args.curves, fps=args.fps)
+                     inputs=[args.avatar, given])  # before any work
+    beside, extra = None, None
+    if args.video:
+        curves, beside, extra = _capture_video(args, avatar)
+    else:
+        curves = read_curves(args.curves, fps=args.fps)
     for warning in curves.warnings:
         print(f"hew: warning: {warning}", file=sys.stderr)
     m = animate(avatar, curves, out, resolution=args.resolution, video=not args.no_video,
-                force=args.force, device=args.device, progress=not args.quiet)
+                force=args.force, device=args.device, progress=not args.quiet, beside=beside,
+                extra=extra)
     for warning in m["warnings"][len(curves.warnings):]:
         print(f"hew: warning: {warning}", file=sys.stderr)
     print(f"{m['frames']} frames at {m['fps']:g} fps ({m['duration_seconds']:.2f} s); wrote "
           f"{out}/{', '.join(m['files'])}, metrics.json")
     return 0
+
+
+def _capture_video(args: argparse.Namespace, avatar):
+    """(curves, the source frames to show beside the renders or None, metrics entries) of
+    ``hew animate --video``."""
+    from hew.capture import capture, read_video
+
+    timings: dict = {}
+    curves = capture(avatar, args.video, args.fps, fov=args.fov or None,
+                     neutral_frame=args.neutral_frame, smooth_seconds=args.smooth,
+                     progress=not args.quiet, timings=timings)
+    beside = read_video(args.video, curves.fps)[0] if args.side_by_side else None
+    frames = max(timings["frames"], 1)
+    analysis = timings["detect_seconds"] + timings["solve_seconds"]
+    extra = {"capture": {**timings, "fov": args.fov, "neutral_frame": args.neutral_frame,
+                         "smooth_seconds": args.smooth,
+                         "analysis_fps": frames / analysis if analysis > 0 else None}}
+    return curves, beside, extra
 
 
 # ---- hew bench -------------------------------------------------------------------------------
@@ -652,8 +710,9 @@ def _run_bench(args: argparse.Namespace) -> int:
 @_command("view", "Look at runs or meshes side by side in the browser (viser), blendshapes live.")
 def _add_view(p: argparse.ArgumentParser) -> None:
     p.add_argument("sources", nargs="+", metavar="DIR_OR_MESH",
-                   help="run folders (hew demo / fit / generate --out; a running one refreshes) "
-                   "or mesh files (.glb with morph targets, .obj, .ply, ...)")
+                   help="run folders (hew demo / fit / generate --out; a running one refreshes), "
+                   "hew batch --out folders (every finished job) or mesh files (.glb with "
+                   "morph targets, .obj, .ply, ...)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (127.0.0.1: this machine only; 0.0.0.0 shares it)")
     p.add_argument("--port", type=int, default=8080, help="port (8080)")
@@ -663,13 +722,13 @@ def _add_view(p: argparse.ArgumentParser) -> None:
 def _run_view(args: argparse.Namespace) -> int:
     import time
 
-    from hew.view import Viewer, load_source
+    from hew.view import Viewer, load_sources
 
-    sources = [load_source(s) for s in args.sources]
+    sources, jobs = load_sources(args.sources)  # a hew batch folder: its finished jobs
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         print(f"hew view: warning: serving on {args.host}: anyone who can reach this machine "
               "can see these avatars", file=sys.stderr)
-    viewer = Viewer(sources, host=args.host, port=args.port)
+    viewer = Viewer(sources, host=args.host, port=args.port, jobs=jobs)
     taken = "" if viewer.server.get_port() == args.port else f"; port {args.port} was taken"
     print(f"hew view: {viewer.url} (Ctrl-C to stop{taken})", flush=True)
     try:

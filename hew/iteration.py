@@ -284,14 +284,18 @@ def adam_groups(parameters: Mapping[str, torch.Tensor], *, lr_j: float, lr_w: fl
 def fit_iteration(template, reference, config, *, model, solver, target_landmarks=None,
                   landmark_rows=None, target_points=None,
                   gradient_hook: Callable[[int, dict], None] | None = None,
-                  extra_loss: Callable[[int, dict, object], torch.Tensor] | None = None
+                  extra_loss: Callable[[int, dict, object], torch.Tensor] | None = None,
+                  vertex_loss: Callable[[int, torch.Tensor], torch.Tensor] | None = None
                   ) -> GeometryIteration:
     """The step of ``hew.fit.fit_views`` (``config`` a ``FitConfig``) as a GeometryIteration:
     its reference terms (silhouette, normal, depth), landmark, contour, symmetry, chamfer
     (``target_points [N, 3]``) and penetration terms, Adam with its parameter groups, its view
     draw and learning-rate decay, and ``symmetrize``; ``gradient_hook(step, parameters)`` runs
-    after the backward, before the update, and ``extra_loss(step, rendered, cameras)`` is the
-    "extra" term. Raises ``hew.fit.FitError`` for what the fit cannot do."""
+    after the backward, before the update, ``extra_loss(step, rendered, cameras)`` is the
+    "extra" term and ``vertex_loss(step, vertices)`` the "landmark_2d" term (an image target's
+    2D landmarks). The depth weight multiplies the mean squared depth error over the template's
+    bounding-box diagonal squared (independent of the units). Raises ``hew.fit.FitError`` for
+    what the fit cannot do."""
     import math
 
     import numpy as np
@@ -316,8 +320,9 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
                                             lr_centroid=cfg.lr_centroid,
                                             lr_offsets=cfg.lr_offsets, diag=diag))
 
+    # depth errors in the template's units: over its size squared, as symmetry and chamfer
     terms: dict[str, Term] = {"reference": reference_terms(
-        {"silhouette": cfg.silhouette, "normal": cfg.normal, "depth": cfg.depth})}
+        {"silhouette": cfg.silhouette, "normal": cfg.normal, "depth": cfg.depth / (diag * diag)})}
     landmark_weight = cfg.landmark_weight(target_landmarks is not None)
     if landmark_weight > 0:
         terms["landmark"] = landmark_term(L.LandmarkRegularizer(
@@ -355,6 +360,8 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
                                                                         x.step)
     if extra_loss is not None:
         terms["extra"] = lambda x: extra_loss(x.step, x.rendered, x.cameras)
+    if vertex_loss is not None:
+        terms["landmark_2d"] = lambda x: vertex_loss(x.step, x.vertices.float())
 
     it: GeometryIteration
 

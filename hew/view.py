@@ -31,6 +31,8 @@ __all__ = [
     "ViewMesh",
     "RunProgress",
     "load_source",
+    "load_sources",
+    "batch_rows",
     "run_progress",
     "posed_vertices",
     "vertex_normals",
@@ -67,7 +69,8 @@ class ViewMesh:
     albedo's PNG bytes or None, blendshapes [K,N,3] float32 offsets named by
     ``blendshape_names``, part_of_face [F] int or None, landmarks: (vertex ids [L,k] into the
     welded mesh, weights [L,k]) or None, animation: (times [T], weights [T,K]) from a glTF
-    animation of the morph weights, or None."""
+    animation of the morph weights, or None; accessories: the eyes, teeth and tongue of a GLB
+    hew wrote (``hew.templates.accessories.Accessory``), posed by the sliders."""
 
     name: str
     path: Path
@@ -84,6 +87,8 @@ class ViewMesh:
     metrics: dict | None = None
     animation: tuple[np.ndarray, np.ndarray] | None = None
     run_folder: Path | None = None
+    batch_row: dict | None = None  # its job's row of a hew batch summary.json
+    accessories: list = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
@@ -136,6 +141,13 @@ def _glb_mesh(path: Path) -> dict:
         out["blendshapes"] = np.stack(
             [glb_accessor(gltf, blob, t["POSITION"]) for t in targets]).astype(np.float32)
         out["animation"] = _glb_morph_animation(gltf, blob, len(targets))
+    from hew.templates.accessories import accessories_from_glb
+
+    try:
+        out["accessories"] = accessories_from_glb(gltf, blob)
+    except (KeyError, IndexError, ValueError) as exc:
+        raise ViewError(f"{path}: its eye / teeth nodes are damaged (missing {exc}); export "
+                        "the avatar again") from exc
     return out
 
 
@@ -262,6 +274,82 @@ def load_source(path: str | Path) -> ViewMesh:
     return mesh
 
 
+BATCH_SUMMARY = "summary.json"
+"""What marks a ``hew batch --out`` folder (hew.batch writes it last, after every job)."""
+
+BATCH_SHOWN = ("finished", "skipped")
+"""The summary statuses whose run folders hold a finished avatar ("skipped": finished by an
+earlier batch)."""
+
+
+def batch_rows(folder: str | Path) -> list[dict] | None:
+    """The job rows of a ``hew batch`` output folder's summary.json, or None where ``folder``
+    is not one (a run folder holds an avatar mesh, a batch folder a summary.json)."""
+    folder = Path(folder).expanduser()
+    summary = folder / BATCH_SUMMARY
+    if not folder.is_dir() or not summary.is_file() or _run_mesh_file(folder) is not None:
+        return None
+    rows = _side_json(summary)
+    if not isinstance(rows, list) or not all(isinstance(r, dict) and "job" in r for r in rows):
+        raise ViewError(f"{summary}: not a hew batch summary (a list of rows with 'job', "
+                        "'status', ...); rerun hew batch, or give the run folders themselves")
+    return rows
+
+
+def load_sources(paths: list[str | Path]) -> tuple[list[ViewMesh], list[dict]]:
+    """The sources to show for the command line's paths: a ``hew batch`` folder becomes every
+    finished job's avatar (named by its job, with its summary row), the rest as
+    :func:`load_source`. Returns (sources, every batch job's row, shown or not)."""
+    sources: list[ViewMesh] = []
+    jobs: list[dict] = []
+    for path in paths:
+        rows = batch_rows(path)
+        if rows is None:
+            sources.append(load_source(path))
+            continue
+        jobs += rows
+        for row in rows:
+            if row.get("status") not in BATCH_SHOWN:
+                continue
+            run = Path(path).expanduser() / str(row["job"])
+            if not run.is_dir() and row.get("out"):
+                run = Path(row["out"])  # the batch wrote elsewhere and the folder was moved
+            mesh = load_source(run)
+            mesh.name, mesh.batch_row = str(row["job"]), row
+            sources.append(mesh)
+        if not any(r.get("status") in BATCH_SHOWN for r in rows):
+            raise ViewError(f"{path}: the batch has no finished job to show ("
+                            + ", ".join(f"{r['job']}: {r.get('status')}" for r in rows)
+                            + "); see its logs/ and rerun hew batch")
+    return sources, jobs
+
+
+BATCH_COLUMNS = (("job", "job"), ("status", "status"), ("wall_seconds", "wall s"),
+                 ("chamfer_relative", "chamfer"), ("self_intersection_ratio", "self-int."))
+"""The table's columns (narrow: the GUI panel is ~300 px); each head's folder has the rest."""
+
+
+def batch_markdown(rows: list[dict]) -> str:
+    """A batch's jobs as Markdown: counts, a table (status, wall time, main metrics) and each
+    failed job's error on its own line."""
+    def cell(value) -> str:
+        if value is None or value == "":
+            return ""
+        return (f"{value:.3g}" if isinstance(value, float) else str(value)).replace("|", "/")
+
+    counts = {s: sum(r.get("status") == s for r in rows) for s in ("finished", "skipped",
+                                                                    "failed")}
+    lines = [f"**{counts['finished']} finished, {counts['skipped']} finished earlier, "
+             f"{counts['failed']} failed** of {len(rows)} jobs", "",
+             "| " + " | ".join(t for _, t in BATCH_COLUMNS) + " |",
+             "| " + " | ".join("---" for _ in BATCH_COLUMNS) + " |"]
+    lines += ["| " + " | ".join(cell(r.get(k)) for k, _ in BATCH_COLUMNS) + " |" for r in rows]
+    failed = [r for r in rows if r.get("status") == "failed"]
+    if failed:
+        lines += [""] + [f"- {r['job']}: {r.get('error') or 'failed'}" for r in failed]
+    return "\n".join(lines)
+
+
 def run_finished(folder: Path) -> bool:
     """Whether a run folder is finished: its ``hew_run.json`` says so, or (a run written before
     hew_run.json existed) it has none and has ``metrics.json``, written last then."""
@@ -323,9 +411,11 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray, vertex_ids: np.ndarr
 
 def mesh_glb(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
              uv: np.ndarray | None = None, texture_png: bytes | None = None,
-             colours: np.ndarray | None = None) -> bytes:
+             colours: np.ndarray | None = None, parts: tuple | None = None) -> bytes:
     """A minimal GLB of one triangle mesh: positions [N,3], normals [N,3], optionally UVs [N,2]
-    (glTF convention) with a base-colour PNG, or vertex colours [N,3] uint8."""
+    (glTF convention) with a base-colour PNG, or vertex colours [N,3] uint8; ``parts``
+    ``(vertices, faces, normals, colours uint8)`` adds a second, vertex-coloured primitive
+    (the eyes and teeth), in the same GLB so that the browser reloads both at once."""
     from hew.mesh.io import _GlbBuilder
 
     g = _GlbBuilder()
@@ -349,6 +439,19 @@ def mesh_glb(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
     gltf["meshes"] = [{"primitives": [{"attributes": attributes, "indices": indices,
                                        "material": 0, "mode": 4}]}]
     gltf["materials"] = [{"pbrMetallicRoughness": pbr, "doubleSided": True}]
+    if parts is not None:
+        pv, pf, pn, pc = parts
+        extra = {"POSITION": g.accessor(np.asarray(pv, np.float32), "VEC3", bounds=True),
+                 "NORMAL": g.accessor(np.asarray(pn, np.float32), "VEC3"),
+                 "COLOR_0": g.accessor(np.asarray(pc, np.uint8), "VEC3")}
+        g.accessors[-1]["normalized"] = True
+        gltf["meshes"][0]["primitives"].append(
+            {"attributes": extra, "mode": 4, "material": 1,
+             "indices": g.accessor(np.asarray(pf, np.uint32).reshape(-1), "SCALAR",
+                                   target=34963)})
+        gltf["materials"].append({"pbrMetallicRoughness": {
+            "baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0,
+            "roughnessFactor": 0.4}, "doubleSided": True})
     while len(g.blob) % 4:
         g.blob.append(0)
     gltf.update(bufferViews=g.views, accessors=g.accessors, buffers=[{"byteLength": len(g.blob)}])
@@ -403,6 +506,15 @@ def metrics_markdown(metrics: dict | None) -> str:
     return "| metric | value |\n| --- | --- |\n" + "\n".join(rows)
 
 
+def _job_markdown(row: dict) -> str:
+    """A batch job's state line: status, attempts, wall time, device."""
+    wall = row.get("wall_seconds")
+    return (f"**{row.get('status')}** ({row.get('kind', 'job')}, attempt "
+            f"{row.get('attempts', 1)}"
+            + (f", {wall:.1f} s" if isinstance(wall, (int, float)) else "")
+            + (f" on {row['device']}" if row.get("device") else "") + ")")
+
+
 def _losses_markdown(progress: RunProgress) -> str:
     state = "finished" if progress.finished else "running"
     if not progress.losses:
@@ -418,7 +530,7 @@ class Viewer:
     blendshape name shared by the sources that have it."""
 
     def __init__(self, sources: list[ViewMesh], host: str = "127.0.0.1", port: int = 8080,
-                 refresh_seconds: float = 2.0) -> None:
+                 refresh_seconds: float = 2.0, jobs: list[dict] | None = None) -> None:
         try:
             import viser
         except ImportError as exc:
@@ -446,6 +558,9 @@ class Viewer:
         self.server.scene.add_light_ambient("/light/fill", intensity=1.2)
         self.server.scene.add_light_point("/light/head", intensity=2.0, decay=0.0,
                                           position=tuple(self.camera_position))
+        if jobs:  # a hew batch folder: every job's state, shown or not, above the controls
+            with self.server.gui.add_folder("batch"):
+                self.batch_handle = self.server.gui.add_markdown(batch_markdown(jobs))
         self._build_gui()
         for i in range(len(sources)):
             self._add_source(i)
@@ -458,21 +573,28 @@ class Viewer:
         return f"http://{self.server.get_host()}:{self.server.get_port()}"
 
     def _place_sources(self) -> None:
-        # side by side along x with a gap of a tenth of the widest; the camera frames them all
+        # side by side along x with a gap of a tenth of the widest, in rows where there are
+        # more than 4 (a batch's heads): a near-square grid; the camera frames them all
         lo = [s.vertices.min(0) for s in self.sources]
         hi = [s.vertices.max(0) for s in self.sources]
         width = max(float((h - low)[0]) for low, h in zip(lo, hi, strict=True))
-        self.offsets, x = [], 0.0
-        for low, h in zip(lo, hi, strict=True):
+        height = max(float((h - low)[1]) for low, h in zip(lo, hi, strict=True))
+        n = len(self.sources)
+        columns = n if n <= 4 else int(np.ceil(np.sqrt(n)))
+        rows = -(-n // columns)
+        self.offsets = []
+        for k, (low, h) in enumerate(zip(lo, hi, strict=True)):
             centre = (low + h) / 2
-            self.offsets.append(np.array([x - centre[0], -centre[1], -centre[2]], np.float32))
-            x += 1.1 * width
+            x, y = 1.1 * width * (k % columns), -1.1 * height * (k // columns)
+            self.offsets.append(np.array([x - centre[0], y - centre[1], -centre[2]], np.float32))
         self.extent = max(float(np.max(h - low)) for low, h in zip(lo, hi, strict=True))
-        mid, span = (x - 1.1 * width) / 2, max(self.extent, x)
+        x, y = 1.1 * width * columns, 1.1 * height * rows
+        mid, span = (x - 1.1 * width) / 2, max(self.extent, x, y)
+        mid_y = -(y - 1.1 * height) / 2
         # from the front (+z), far enough that the row fills about 3/4 of the view's height
         self.camera_fov = float(np.deg2rad(40.0))
-        self.camera_look_at = np.array([mid, 0.0, 0.0])
-        self.camera_position = np.array([mid, 0.0, 0.7 * span / np.tan(self.camera_fov / 2)])
+        self.camera_look_at = np.array([mid, mid_y, 0.0])
+        self.camera_position = np.array([mid, mid_y, 0.7 * span / np.tan(self.camera_fov / 2)])
         cam = self.server.initial_camera
         cam.look_at, cam.position = tuple(self.camera_look_at), tuple(self.camera_position)
         cam.fov = self.camera_fov
@@ -529,6 +651,8 @@ class Viewer:
         handles: dict = {"glb_key": None}
         handles["folder"] = gui.add_folder(f"{i}: {s.name}", expand_by_default=i == 0)
         with handles["folder"]:
+            if s.batch_row is not None:
+                handles["job"] = gui.add_markdown(_job_markdown(s.batch_row))
             handles["metrics"] = gui.add_markdown(metrics_markdown(s.metrics))
             if s.run_folder is not None:
                 progress = run_progress(s.run_folder)
@@ -538,6 +662,12 @@ class Viewer:
                 handles["finished"] = progress.finished
         if s.run_folder is not None:
             self._show_preview(handles, progress)  # enters the folder itself
+        if s.batch_row is not None:  # a batch's head: its job's name under it
+            low, high = s.vertices.min(0), s.vertices.max(0)
+            under = self.offsets[i] + np.array([(low[0] + high[0]) / 2, low[1], high[2]])
+            handles["label"] = self.server.scene.add_label(
+                f"/label{i}", f"{s.name}: {s.batch_row.get('status')}", position=tuple(under),
+                anchor="top-center")
         self._handles.append(handles)
 
     def _show_preview(self, handles: dict, progress: RunProgress) -> None:
@@ -592,7 +722,12 @@ class Viewer:
             colours = vertex_part_colours(s)
         elif mode == "grey" or s.texture_png is None:
             colours = np.full((len(v), 3), 200, np.uint8)
-        data = mesh_glb(v, s.faces, n, uv=s.uv, texture_png=s.texture_png, colours=colours)
+        parts = None
+        if s.accessories:
+            parts = self._posed_accessories(i, dict(zip(s.blendshape_names, weights.tolist(),
+                                                        strict=True)), mode == "normals")
+        data = mesh_glb(v, s.faces, n, uv=s.uv, texture_png=s.texture_png, colours=colours,
+                        parts=parts)
         name, position = f"/source{i}/mesh", tuple(self.offsets[i])
         if h.get("mesh") is None:
             # no shadow maps: with them each frame took 0.7-1.1 s in software WebGL (2-core
@@ -601,6 +736,7 @@ class Viewer:
                                       receive_shadow=False)
         else:
             h["mesh"].glb_data = data
+        self._keep_shader(i, data, "colours" if colours is not None else "texture")
         if self.wire_handle.value:
             if h.get("wire") is None:
                 h["wire"] = scene.add_mesh_simple(f"/source{i}/wire", v, s.faces,
@@ -623,6 +759,43 @@ class Viewer:
         elif h.get("landmarks") is not None:
             h["landmarks"].remove()
             h["landmarks"] = None
+
+    def _keep_shader(self, i: int, data: bytes, variant: str) -> None:
+        """Keep the mesh's shader program alive across slider changes: viser's client disposes
+        the old GLB's material before the new one is drawn, and three.js then deletes the
+        program and compiles and links it again for the new one (0.3-0.7 s a change in
+        software WebGL, most of a change's time). A copy of the mesh with the same material,
+        shrunk to a point inside the head and drawn with every frame (sub-pixel, hidden by the
+        head), holds the program; it is sent again only when the material changes (texture
+        or vertex colours)."""
+        h = self._handles[i]
+        if h.get("keeper_variant") == variant:
+            return
+        s = self.sources[i]
+        centre = (s.vertices.min(0) + s.vertices.max(0)) / 2
+        position = tuple(self.offsets[i] + centre * (1 - 1e-3))
+        if h.get("keeper") is None:
+            h["keeper"] = self.server.scene.add_glb(
+                f"/source{i}/keeper", data, position=position, scale=1e-3, cast_shadow=False,
+                receive_shadow=False)
+        else:
+            h["keeper"].glb_data = data
+        h["keeper_variant"] = variant
+    def _posed_accessories(self, i: int, weights: dict[str, float], normals: bool) -> tuple:
+        """The source's eyes, teeth and tongue as one vertex-coloured part (``mesh_glb``'s
+        ``parts``), posed by the eyeLook and jawOpen sliders
+        (``hew.templates.accessories.pose_accessories``)."""
+        from hew.templates.accessories import pose_accessories
+
+        s = self.sources[i]
+        posed = pose_accessories(s.accessories, weights)
+        offsets = np.cumsum([0] + [len(p) for p in posed])
+        v = np.concatenate(posed).astype(np.float32)
+        f = np.concatenate([a.faces + o for a, o in zip(s.accessories, offsets, strict=False)])
+        n = vertex_normals(v, f, np.arange(len(v)))
+        colours = (np.round((n + 1) * 127.5) if normals else
+                   np.round(255 * np.concatenate([a.colors for a in s.accessories])))
+        return v, f, n, colours.astype(np.uint8)
 
     def _watch(self) -> None:
         """Refresh the running runs: newest preview, losses, and the mesh once finished."""

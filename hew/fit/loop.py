@@ -58,6 +58,7 @@ from hew.fit.align import (
     check_target_mesh,
     detect_target_landmarks,
 )
+from hew.fit.image_landmarks import DEFAULT_IMAGE_LANDMARK_WEIGHT
 from hew.run.outputs import (
     format_terms,
     progress_bar,
@@ -181,7 +182,11 @@ class FitConfig:
     rest, the closed lips and the mouth cavity behind them, stay on their side; 0 turns it off).
     symmetrize: project J, W and centroids onto their mirror-symmetric part every step.
     detect_landmarks: a mesh target without given landmarks gets MediaPipe's
-    (``hew.landmarks.detect_mesh``) for the alignment and L_lmk.
+    (``hew.landmarks.detect_mesh``) for the alignment and L_lmk; an image target's images are
+    detected (``hew.fit.image_landmarks``) for the placement and the 2D landmark term, weighted by
+    landmark_2d (mean squared pixel distance over the target's interocular distance squared).
+    The depth weight multiplies the mean squared depth error over the template's
+    bounding-box diagonal squared, so it does not depend on the units.
     """
 
     mode: str = "jw"
@@ -211,6 +216,7 @@ class FitConfig:
     seed: int = 0
     device: str | None = None
     detect_landmarks: bool = True
+    landmark_2d: float = DEFAULT_IMAGE_LANDMARK_WEIGHT
 
     def __post_init__(self):
         from hew.geometry.deform import MODES
@@ -225,7 +231,8 @@ class FitConfig:
             if int(getattr(self, name)) <= 0:
                 raise FitError(f"{name} must be positive, got {getattr(self, name)}")
         for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "silhouette", "normal",
-                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration"):
+                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration",
+                     "landmark_2d"):
             if name == "landmark" and self.landmark is None:
                 continue
             value = float(getattr(self, name))
@@ -257,6 +264,7 @@ class FitResult:
     alignment_info: dict = field(default_factory=dict)
     seconds: float = 0.0
     reference: ReferenceViews | None = None
+    metrics: dict = field(default_factory=dict)  # merged into metrics.json (image targets)
 
 
 def fit_views(
@@ -270,6 +278,7 @@ def fit_views(
     model=None,
     gradient_hook: Callable[[int, dict], None] | None = None,
     extra_loss: Callable[[int, dict, object], torch.Tensor] | None = None,
+    vertex_loss: Callable[[int, torch.Tensor], torch.Tensor] | None = None,
     progress: bool = True,
 ) -> FitResult:
     """Deform ``template`` (a ``HeadTemplate``) to match ``reference`` views (template frame).
@@ -280,14 +289,15 @@ def fit_views(
     term. gradient_hook(step, parameters) runs after backward and before the optimiser step
     (the ablation adds noise there). extra_loss(step, rendered, cameras) adds a term computed
     from this step's render (``hew.objectives.render_geometry``'s dict; ``bench/ablation.py`` adds
-    SDS-like image-space noise through it). Returns a FitResult."""
+    SDS-like image-space noise through it). vertex_loss(step, vertices) adds a term of this
+    step's vertices (an image target's 2D landmarks). Returns a FitResult."""
     from hew.iteration import IterationError
 
     cfg = config or FitConfig()
     it = fit_step_iteration(template, reference, cfg, model=model,
                             target_landmarks=target_landmarks, landmark_rows=landmark_rows,
                             target_points=target_points, gradient_hook=gradient_hook,
-                            extra_loss=extra_loss)
+                            extra_loss=extra_loss, vertex_loss=vertex_loss)
     history: list[dict] = []
     bar = _progress(cfg.steps, progress, "fit")
     start = time.perf_counter()
@@ -316,7 +326,7 @@ def fit_step_iteration(template, reference: ReferenceViews, config: FitConfig, *
     runs one step per solve with no read-back (float32 rounding, as generate does), so the
     engine part is captured as CUDA graphs here; the CPU (Cholesky) runs the same code
     eagerly. ``terms``: ``fit_iteration``'s target_landmarks, landmark_rows, target_points,
-    gradient_hook, extra_loss."""
+    gradient_hook, extra_loss, vertex_loss."""
     from hew.geometry.model import DeformModel
     from hew.geometry.solvers import make_solver, use_one_refinement_step
     from hew.iteration import fit_iteration
@@ -344,6 +354,50 @@ def _progress(total: int, enabled: bool, desc: str):
     return progress_bar(total, enabled, desc)
 
 
+def align_target_mesh(template, target_vertices: np.ndarray, target_faces: np.ndarray,
+                      config: FitConfig | None = None, *, target_landmarks: dict | None = None,
+                      align: bool = True):
+    """The first stage of :func:`fit_mesh`: the target's landmarks (given, or detected with
+    ``config.detect_landmarks``) and the similarity mapping the target [V, 3] / [F, 3] into the
+    template's frame. Returns ``(alignment, info, rows, target_positions, detection)``: rows
+    into ``template.landmarks`` and the paired target landmarks [L, 3] (target frame; both
+    None without landmarks), and the detection's info (None when nothing was detected)."""
+    cfg = config or FitConfig()
+    tv, tf = check_target_mesh(target_vertices, target_faces)
+    detection = None
+    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
+        target_landmarks, detection = detect_target_landmarks(tv, tf)
+    rows, lm_target = _landmark_pairs(template, target_landmarks)
+    alignment, info = Similarity(), {"method": "none"}
+    if align:
+        lm_template = None if rows is None else template.landmark_positions()[rows]
+        alignment, info = align_similarity(template.vertices, template.faces, tv, tf,
+                                           template_landmarks=lm_template,
+                                           target_landmarks=lm_target, rng=cfg.seed)
+    if detection is not None:
+        info["landmark_detection"] = detection
+    return alignment, info, rows, lm_target, detection
+
+
+
+def detected_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """Which detected target landmarks L_lmk pulls towards: ``rows`` [L] into
+    ``template.landmarks`` and the target's landmarks [L, 3] in the template's frame ->
+    the subset kept. Left out: the eye and inner-lip contours (``OPENING_CONTOURS``: a
+    detection lifts them into the socket or mouth behind the rim, the table has them on the
+    rim), and the pairs the alignment disagrees with (beyond 3x the median distance: a
+    detection can misplace a few, and the template's and the target's faces differ)."""
+    from hew.landmarks.detect import OPENING_CONTOURS
+
+    ids = template.landmarks.ids[rows]
+    keep = ~np.isin(ids, list(OPENING_CONTOURS))
+    r = np.linalg.norm(aligned - template.landmark_positions()[rows], axis=1)
+    keep &= r <= 3.0 * np.median(r[keep])
+    return rows[keep], aligned[keep]
+
+
+
 def fit_mesh(
     template,
     target_vertices: np.ndarray,
@@ -365,26 +419,12 @@ def fit_mesh(
     ``alignment`` maps the target into the template frame, where the avatar lives."""
     cfg = config or FitConfig()
     tv, tf = check_target_mesh(target_vertices, target_faces)
-    detection = None
-    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
-        target_landmarks, detection = detect_target_landmarks(tv, tf)
-    rows, lm_target = _landmark_pairs(template, target_landmarks)
-    alignment, info = Similarity(), {"method": "none"}
-    if align:
-        lm_template = None if rows is None else template.landmark_positions()[rows]
-        alignment, info = align_similarity(template.vertices, template.faces, tv, tf,
-                                           template_landmarks=lm_template,
-                                           target_landmarks=lm_target, rng=cfg.seed)
-    if detection is not None:
-        info["landmark_detection"] = detection
+    alignment, info, rows, lm_target, detection = align_target_mesh(
+        template, tv, tf, cfg, target_landmarks=target_landmarks, align=align)
     aligned = alignment.apply(tv)
     lm_aligned = None if lm_target is None else alignment.apply(lm_target)
     if detection is not None and lm_aligned is not None:
-        # L_lmk pulls towards the landmarks the aligned pairs agree on (a detection can
-        # misplace a few, and the template's and the target's faces differ)
-        r = np.linalg.norm(lm_aligned - template.landmark_positions()[rows], axis=1)
-        keep = r <= 3.0 * np.median(r)
-        rows, lm_aligned = rows[keep], lm_aligned[keep]
+        rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned)
     dev = torch_device(cfg.device)
     cams = head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, cfg.seed,
                         cfg.elevation_range, cfg.azimuth_range, cfg.fov, device=dev)

@@ -11,6 +11,7 @@ message names the models and how to point hew at a local copy.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections.abc import Callable
@@ -209,6 +210,51 @@ def _default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+class KeptComponents:
+    """Loaded components kept for every later guidance of this process (a ``hew batch``
+    worker runs many jobs): keyed by the resolved model sources, the dtype, the device and the
+    settings with which SDSGuidance changes the modules in place (channels-last, compiled,
+    the VAE's attention and group norm), so a guidance built from kept components is the one a
+    fresh load builds. Thread-safe (several jobs share a
+    GPU's worker); the guidance itself is not shared: each job builds its own (its seed, its
+    prompt), over the same frozen modules."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self._parts: dict[tuple, dict[str, Any]] = {}
+        self._lock = threading.Lock()
+
+    def components(self, models: GuidanceModels | None, dtype: torch.dtype,
+                   device: torch.device, config: SDSConfig) -> dict[str, Any]:
+        models = models or GuidanceModels()
+        channels_last = _on_by_default(config.channels_last, device)
+        compile_vae = _on_by_default(config.compile_vae, device)
+        key = (repr(dataclasses.asdict(models.resolved())), str(dtype), str(device),
+               channels_last, _on_by_default(config.compile, device), compile_vae,
+               config.vae_math_attention,
+               config.vae_group_norm_nhwc if config.vae_group_norm_nhwc is not None
+               else channels_last and compile_vae)
+        with self._lock:
+            if key not in self._parts:
+                self._parts[key] = load_components(models, dtype)
+            return dict(self._parts[key])
+
+
+_KEPT: list[KeptComponents] = []
+
+
+@contextlib.contextmanager
+def keep_components(kept: KeptComponents):
+    """Within this block, ``SDSGuidance.from_pretrained`` (so ``hew.generate.load_guidance``)
+    takes its components from ``kept``, loading each set from disk once."""
+    _KEPT.append(kept)
+    try:
+        yield kept
+    finally:
+        _KEPT.remove(kept)
+
+
 class SDSGuidance:
     """Score distillation from a ControlNet-conditioned Stable Diffusion model.
 
@@ -317,7 +363,11 @@ class SDSGuidance:
             dtype = getattr(torch, config.dtype)
         else:
             dtype = torch.float16 if device.type == "cuda" else torch.float32
-        parts = load_components(models, dtype)
+        kept = _KEPT[-1] if _KEPT else None
+        if kept is None:
+            parts = load_components(models, dtype)
+        else:
+            parts = kept.components(models, dtype, device, config)
         return cls(config=config, device=device, **parts)
 
     # ---- prompts

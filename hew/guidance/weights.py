@@ -302,12 +302,19 @@ def _check_tokenizer(tokenizer) -> str | None:
     return None
 
 
+LOADS = 0
+"""How many times this process called :func:`load_components` (read weights from disk): the
+batch test counts them per worker."""
+
+
 def load_components(
     models: GuidanceModels | None = None, dtype: torch.dtype = torch.float32
 ) -> dict[str, Any]:
     """Load unet, vae, text_encoder, tokenizer, scheduler and controlnet (None when
     ``models.controlnet`` is None) on the CPU in ``dtype``. Raises GuidanceUnavailable, having
     loaded nothing usable, when any of them cannot be had."""
+    global LOADS
+    LOADS += 1
     models = models or GuidanceModels()
     diffusers, transformers = _import_diffusion_libraries()
     base = models.base
