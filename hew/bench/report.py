@@ -39,10 +39,10 @@ engine, not only a timing.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -55,10 +55,16 @@ from hew.bench.config import (
     STAGE_LABELS,
     STAGES,
     BenchConfig,
-    BenchError,
 )
 from hew.bench.iteration import HewIteration, ReferenceIteration, build_problem
-from hew.bench.timing import _median_ms, _staged_medians, kernel_times_us
+from hew.bench.timing import (
+    _median_ms,
+    _staged_medians,
+    device_sync,
+    kernel_times_us,
+    median_ms,
+)
+from hew.run.outputs import json_safe
 
 
 def _relative(a: np.ndarray, b: np.ndarray) -> float:
@@ -68,18 +74,6 @@ def _relative(a: np.ndarray, b: np.ndarray) -> float:
     return diff / nb if nb > 0 else diff
 
 
-def _torch_device(device) -> torch.device:
-    if device.is_cuda:
-        if not torch.cuda.is_available():
-            raise BenchError(
-                f"{device.alias} needs a CUDA build of torch (the Poisson solver's inverse "
-                "preconditioner and the reference run in torch); install one, or pass "
-                "--device cpu"
-            )
-        return torch.device(f"cuda:{device.ordinal}")
-    return torch.device("cpu")
-
-
 def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
               log: Callable[[str], None] | None = None) -> dict:
     """Run the benchmark and return the report (keys: ``hew.cli.BENCH_JSON_DOC``, ``hew bench -h``).
@@ -87,13 +81,13 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
     ``template``: a ``HeadTemplate`` (default: ``get_template(cfg.template)``); ``log``: called
     with a line per phase (progress on stderr in the CLI).
     """
-    from hew.device import resolve_device
+    from hew.device import resolve_device, torch_device
 
     cfg = cfg or BenchConfig()
     cfg.check()
     say = log or (lambda _msg: None)
     dev = resolve_device(device)
-    tdev = _torch_device(dev)
+    tdev = torch_device(dev)
     if template is None:
         from hew.templates import get_template
 
@@ -176,7 +170,7 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
             "grad_w_rel_diff": _relative(graph_grad, hew_grad),
         }
     if not cfg.reference:
-        return _finite(report)
+        return json_safe(report)
 
     say("reference: set-up (igl.grad, Cholesky factorisation)")
     t0 = time.perf_counter()
@@ -215,7 +209,7 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
         "same_rasterizer": ref._dr is None,
     }
     report["goals"]["speedup_met"] = None if speedup is None else bool(speedup >= GOAL_SPEEDUP)
-    return _finite(report)
+    return json_safe(report)
 
 
 def time_fit_step(template, cfg: BenchConfig, tdev: torch.device) -> dict:
@@ -233,29 +227,28 @@ def time_fit_step(template, cfg: BenchConfig, tdev: torch.device) -> dict:
     reference = fit.render_reference_views(v * [1.0, 1.1, 1.0], template.faces, cams,
                                            cfg.resolution)
     it = fit.fit_step_iteration(template, reference, fcfg)
-
-    def sync() -> None:
-        if tdev.type == "cuda":
-            torch.cuda.synchronize(tdev)
-
-    for _ in range(max(cfg.warmup, 1)):
-        it.step()
-    ms = _median_ms(it.step, sync, cfg.repeats)
+    ms = median_ms(it.step, device_sync(tdev), cfg.repeats, warmup=max(cfg.warmup, 1))
     return {"ms": ms, "captured": it.captured, "views": cfg.views,
             "resolution": cfg.resolution, "solver": it.solver.method}
 
 
-def _finite(x):
-    """JSON-safe copy: numpy scalars to Python, non-finite floats to None."""
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    return x
+def bench_command(device=None, settings: dict | None = None, *, quick: bool = False,
+                  out: str | Path | None = None,
+                  log: Callable[[str], None] | None = None) -> dict:
+    """``hew bench`` as one function: ``settings`` (BenchConfig fields; None values are left
+    at their defaults) on ``device``, the quick sizes with ``quick`` or on the CPU; the report
+    is written as JSON to ``out`` when given. Returns the report (:func:`run_bench`)."""
+    import json
+
+    from hew.device import resolve_device
+
+    dev = resolve_device(device)
+    flags = {k: v for k, v in (settings or {}).items() if v is not None}
+    cfg = BenchConfig.quick(**flags) if quick or dev.is_cpu else BenchConfig(**flags)
+    report = run_bench(cfg, dev, log=log)
+    if out:
+        Path(out).write_text(json.dumps(report, indent=2) + "\n")
+    return report
 
 
 def format_table(report: dict) -> str:
