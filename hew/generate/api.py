@@ -8,12 +8,8 @@ import dataclasses
 import os
 import re
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from hew.run import outputs
-
-if TYPE_CHECKING:
-    pass
 from hew.generate.condition import part_faces_of
 from hew.generate.config import (
     CHECKPOINT_FORMAT,
@@ -26,6 +22,7 @@ from hew.generate.config import (
     saved_config,
 )
 from hew.generate.loop import AvatarPipeline, _with_texture_size, load_guidance
+from hew.run import outputs
 
 __all__ = [
     "load_avatar",

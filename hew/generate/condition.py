@@ -5,16 +5,12 @@ drawn, and UV region masks.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from hew import objectives as L
 from hew.device import device_constant
-
-if TYPE_CHECKING:
-    pass
 from hew.generate.config import NUM_CONDITION_LANDMARKS, GenerateError
 
 __all__ = [

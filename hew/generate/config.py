@@ -9,14 +9,11 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from hew.errors import HewError
 from hew.run import outputs
 from hew.run.settings import convert_fields
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = [
     "GenerateError",
