@@ -207,6 +207,21 @@ def _project(points: np.ndarray, viewer: V.Viewer, width: int, height: int) -> n
     return np.stack([(x + 1) / 2 * width, (1 - y) / 2 * height], 1)
 
 
+def _headless_chromium():
+    """The system's chromium, headless with software WebGL, logging the page's console."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
+                "--window-size=1200,700", "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader"):
+        options.add_argument(arg)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+
+
 def _screenshot(driver) -> np.ndarray:
     from PIL import Image
 
@@ -234,21 +249,12 @@ CHROMEDRIVER = shutil.which("chromedriver")
                     reason="no chromium / chromedriver installed (Debian: apt-get install -y "
                     "chromium chromium-driver); CI installs them")
 def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path):
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
 
     mesh = V.load_source(head_glb)
     viewer = V.Viewer([mesh], port=_free_port())
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
-                "--window-size=1200,700", "--use-angle=swiftshader",
-                "--enable-unsafe-swiftshader"):
-        options.add_argument(arg)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    driver = _headless_chromium()
     try:
         driver.set_page_load_timeout(30)
         driver.get(viewer.url)
@@ -533,21 +539,12 @@ def test_batch_folder_opens_as_its_finished_jobs(tmp_path, head_glb, rng):
                     "chromium chromium-driver); CI installs them")
 def test_batch_page_shows_every_finished_head_and_the_jobs(head_glb, tmp_path, rng):
     from PIL import Image
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.by import By
 
     out, rows = _batch_folder(tmp_path, head_glb, rng, 5)
     sources, jobs = V.load_sources([out])
     viewer = V.Viewer(sources, port=_free_port(), jobs=jobs)
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage",
-                "--window-size=1200,700", "--use-angle=swiftshader",
-                "--enable-unsafe-swiftshader"):
-        options.add_argument(arg)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    driver = _headless_chromium()
     try:
         driver.set_page_load_timeout(30)
         driver.get(viewer.url)

@@ -19,21 +19,6 @@ from hew.templates.accessories import (
 NAMES = ["eye_L", "eye_R", "teeth_upper", "teeth_lower", "tongue"]
 
 
-@pytest.fixture(scope="module")
-def makehuman(tmp_path_factory):
-    import os
-
-    old = os.environ.get("HEW_CACHE_DIR")
-    os.environ["HEW_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
-    try:
-        yield get_template("makehuman")
-    finally:
-        if old is None:
-            os.environ.pop("HEW_CACHE_DIR")
-        else:
-            os.environ["HEW_CACHE_DIR"] = old
-
-
 def _by_name(accessories) -> dict:
     return {a.name: a for a in accessories}
 

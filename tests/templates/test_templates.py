@@ -14,21 +14,6 @@ from hew.mesh.validate import MeshError
 from hew.templates import HeadTemplate, TemplateError, get_template, list_templates
 
 
-@pytest.fixture(scope="module")
-def makehuman(tmp_path_factory):
-    import os
-
-    old = os.environ.get("HEW_CACHE_DIR")
-    os.environ["HEW_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
-    try:
-        yield get_template("makehuman")
-    finally:
-        if old is None:
-            os.environ.pop("HEW_CACHE_DIR")
-        else:
-            os.environ["HEW_CACHE_DIR"] = old
-
-
 def test_makehuman_topology_and_attributes(makehuman):
     t = makehuman
     report = t.validate()
