@@ -174,6 +174,12 @@ def _timecode_seconds(rows: list[tuple[int, str]], path: Path, column: str,
     return np.array([s + f / rate for s, f in parsed])
 
 
+# Live Link Face writes its head and eye angles normalised, -1..1 for -180..180 degrees: Epic's
+# ARKit face support (Unreal Engine, AppleARKitFaceSupport, ToBlendShapeMap) sets each as the
+# tracked rotator's degrees / 180 ("Map the -180..180 range to -1..1"); curves hold radians.
+LIVE_LINK_ANGLE_SCALE = math.pi
+
+
 def _read_csv(path: Path, fps: float | None) -> Curves:
     with open(path, newline="", encoding="utf-8-sig") as fh:
         rows = list(csv.reader(fh))
@@ -222,6 +228,9 @@ def _read_csv(path: Path, fps: float | None) -> Curves:
                 eyes[r, eye_keys[key]] = value
             else:
                 head[r, heads[key]] = value
+    for angles in (head, eyes) if live_link else ():
+        if angles is not None:  # Live Link's -1..1 to radians
+            angles *= LIVE_LINK_ANGLE_SCALE
     times = None
     if time_col is not None:
         where = [(line, row[time_col]) for line, row in body]

@@ -461,8 +461,9 @@ ANIMATE_FILES_DOC = """\
 Curves files:
 - Live Link Face CSV: a ``Timecode`` column ``HH:MM:SS:FF.mmm`` (FF the frame of the second,
   .mmm its fraction), ``BlendShapeCount``, the 52 names capitalised (``EyeBlinkLeft``), then
-  ``HeadYaw, HeadPitch, HeadRoll`` and the eyes' yaw / pitch / roll (yaw and pitch, radians,
-  turn the avatar's eyeballs; then the eyeLook weights only move the lids; roll is ignored).
+  ``HeadYaw, HeadPitch, HeadRoll`` and the eyes' yaw / pitch / roll, normalised as the app
+  writes them (-1..1 for -180..180 degrees; read as radians times pi); the eyes' yaw and pitch
+  turn the avatar's eyeballs (then the eyeLook weights only move the lids; roll is ignored).
   The timecode's frame rate is the largest FF + 1 rounded up to a standard rate (24, 25, 30,
   48, 50, 60, 120); a take that never crosses a second needs ``--fps``.
 - Plain CSV: a header of ARKit names as ``ARKIT_BLENDSHAPES`` spells them, optionally ``time``
@@ -473,9 +474,9 @@ Curves files:
 - Names not known are refused, as are cells that are not finite numbers, with the file, line
   (or frame) and column. ARKit weights run 0..1: values outside are clamped, with one warning
   saying how many, where the first was and the extremes (trackers overshoot by small amounts).
-- Head angles are radians, rotations about the avatar's own axes (+y up, +x its left, +z the
-  way the face looks; right-handed): yaw about y, pitch about x, roll about z, applied as
-  R = R_y(yaw) R_x(pitch) R_z(roll) at the head joint, the jaw following.
+- Head angles are radians (Live Link's once read), rotations about the avatar's own axes (+y
+  up, +x its left, +z the way the face looks; right-handed): yaw about y, pitch about x, roll
+  about z, applied as R = R_y(yaw) R_x(pitch) R_z(roll) at the head joint, the jaw following.
 - ``--fps`` replaces the file's times with a uniform grid at that rate.
 """
 

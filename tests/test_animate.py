@@ -42,7 +42,8 @@ def _random_curves(rng, frames: int = 12, fps: float = 30.0, head: bool = True) 
 
 def _live_link_csv(path, rng, frames: int, start=(14, 3, 27, 17), rate: int = 30):
     """A Live Link Face export: timecodes from ``start`` (h, m, s, frame) at ``rate``, random
-    weights and angles. Returns (weights [T, 52] in ARKIT_BLENDSHAPES order, head [T, 3])."""
+    weights and angles (normalised, -1..1 for -180..180 degrees, as the app writes them).
+    Returns (weights [T, 52] in ARKIT_BLENDSHAPES order, head [T, 3] radians)."""
     cells = rng.uniform(0.0, 1.0, size=(frames, 52))
     angles = rng.uniform(-0.5, 0.5, size=(frames, 9))
     h, m, s, f = start
@@ -55,7 +56,7 @@ def _live_link_csv(path, rng, frames: int, start=(14, 3, 27, 17), rate: int = 30
         lines.append(",".join([tc, "61", *values]))
     path.write_text("\n".join(lines) + "\n")
     order = [LIVE_LINK_SHAPES.index(n[0].upper() + n[1:]) for n in ARKIT_BLENDSHAPES]
-    return cells[:, order], angles[:, :3]
+    return cells[:, order], angles[:, :3] * np.pi
 
 
 @pytest.mark.parametrize("suffix", [".csv", ".json"])
@@ -87,6 +88,31 @@ def test_live_link_csv_reads_names_timecodes_and_head(tmp_path, rng):
     # a 60 fps take: the rate comes from the frame numbers
     _live_link_csv(path, rng, frames=70, start=(0, 0, 5, 50), rate=60)
     assert anim.read_curves(path).fps == 60.0
+
+
+def test_live_link_angles_are_normalised_half_turns(tmp_path):
+    """Live Link Face writes head and eye angles as degrees / 180 (Epic's ARKit face support:
+    -1..1 for -180..180 degrees): a row of known values reads as those angles in radians; a
+    plain CSV's angles stay radians."""
+    names = [*LIVE_LINK_SHAPES, *LIVE_LINK_ANGLES]
+    known = {"JawOpen": 0.25, "HeadYaw": 0.1, "HeadPitch": -0.05, "HeadRoll": 1 / 36,
+             "LeftEyeYaw": 0.125, "LeftEyePitch": -1 / 12, "LeftEyeRoll": 0.3,
+             "RightEyeYaw": -0.125, "RightEyePitch": 1 / 18}
+    rows = ["Timecode,BlendShapeCount," + ",".join(names)]
+    for tc in ("00:00:00:28.000", "00:00:00:29.000", "00:00:01:00.000"):
+        rows.append(f"{tc},61," + ",".join(repr(known.get(n, 0.0)) for n in names))
+    path = tmp_path / "take.csv"
+    path.write_text("\n".join(rows) + "\n")
+    curves = anim.read_curves(path)
+    degrees = np.degrees(curves.head[0])
+    assert np.allclose(degrees, [18.0, -9.0, 5.0], atol=1e-9)  # yaw, pitch, roll
+    # leftEyeYaw, leftEyePitch, rightEyeYaw, rightEyePitch (the rolls are not read)
+    assert np.allclose(np.degrees(curves.eyes[0]), [22.5, -15.0, -22.5, 10.0], atol=1e-9)
+    assert curves.weights[0, ARKIT_BLENDSHAPES.index("jawOpen")] == 0.25
+    plain = tmp_path / "plain.csv"
+    plain.write_text("time,jawOpen,headYaw,leftEyeYaw\n0,0.5,0.1,0.2\n0.1,0.5,0.1,0.2\n")
+    back = anim.read_curves(plain)
+    assert back.head[0, 0] == 0.1 and back.eyes[0, 0] == 0.2
 
 
 @pytest.mark.parametrize("case", ["unknown name", "plain name capitalised", "not a number",
@@ -298,7 +324,7 @@ def test_eye_angles_are_read_round_trip_and_turn_the_eyes(tmp_path, rng, templat
     rows = list(csv.reader(open(tmp_path / "take.csv")))
     cols = [rows[0].index(n) for n in ("LeftEyeYaw", "LeftEyePitch", "RightEyeYaw",
                                        "RightEyePitch")]
-    expect = np.array([[float(r[c]) for c in cols] for r in rows[1:]])
+    expect = np.array([[float(r[c]) for c in cols] for r in rows[1:]]) * np.pi
     curves = anim.read_curves(tmp_path / "take.csv")
     assert np.array_equal(curves.eyes, expect)
     anim.write_weights_csv(curves, tmp_path / "plain.csv")
