@@ -8,7 +8,9 @@ Per frame (:func:`solve_frame`):
 
 1. Landmarks: MediaPipe's face mesh in its video (tracking) mode, one graph a video: the face
    detector runs on the first frame and where tracking is lost, the landmark model follows the
-   face from the previous frame (faster and steadier than detecting every frame). A landmark's
+   face from the previous frame (faster and steadier than detecting every frame); the attention
+   model's refined eyelids and lips (``VideoTracker``: without them a blink barely showed, and
+   on both eyes alike). A landmark's
    pixel x, y and MediaPipe's relative depth z (x's scale) make a point in the camera's frame
    (x right, y up, z towards the camera; right-handed as the avatar's frame is).
 2. Pose: the similarity (scale s, rotation R, translation t; Umeyama's Procrustes) that maps
@@ -21,10 +23,13 @@ Per frame (:func:`solve_frame`):
    camera's field of view). R is the head's rotation, read as yaw, pitch, roll with
    R = R_y(yaw) R_x(pitch) R_z(roll), the convention of the curves files.
 3. Weights: the frame's landmarks minus the posed neutral face, in the image plane, against the
-   avatar's blendshape deltas at its landmarks (the landmark table's vertex combinations),
+   avatar's blendshape deltas at its landmarks (at the surface points nearest the detector's
+   landmarks, ``_surface_basis``; uncalibrated, the landmark table's vertex combinations),
    posed and projected the same way: ``min |P R B w - d|^2 + lambda |w|^2`` over 0 <= w <= 1
    (``scipy.optimize.lsq_linear``), in interocular units. Steps 2 and 3 run twice, the second
-   pose fitted to the face the first weights shape (the rigid landmarks move a little).
+   pose fitted to the face the first weights shape (the rigid landmarks move a little) and
+   against the neutral as the detector sees it at the first round's yaw
+   (``FaceRig.turn_drift``).
 
 The neutral face is the detector's view of the avatar itself (``_calibrate``): the avatar
 rendered facing the camera (``front_renders``: textured with its albedo, its eyes and teeth in
@@ -34,9 +39,12 @@ those known turns. This removes what the detector adds of its own (MediaPipe's z
 not the mesh's; on the built-in head's frontal render its landmarks are pitched 3-5 degrees
 from the table's). MediaPipe's landmarks follow a pitch by about 2/3 of it, which no 3D face
 explains: the gain of yaw and pitch, measured on the same renders
-(``FaceRig.angle_gain``), scales the angles. For another person's face, ``neutral_frame`` takes
-the neutral from a frame where the person's face is at rest instead (their face is not the
-avatar's; no turns, no gain).
+(``FaceRig.angle_gain``), scales the angles. What the turned views' landmarks move beyond the
+rigid turn, linear and quadratic in yaw, is the neutral's drift with the turn
+(``_turn_drift``): uncorrected, a turn to the face's left read as its left smile. For another
+person's face, ``neutral_frame`` takes the neutral from a frame where the person's face is at
+rest instead (their face is not the avatar's; no turns, no gain, no drift, the table's
+basis).
 
 In time: frames without a face take the weights and pose of their neighbours (linearly), then
 a Savitzky-Golay filter (``smooth_seconds`` wide, quadratic) smooths weights and angles. It is
@@ -71,7 +79,7 @@ __all__ = [
     "synthetic_clip",
 ]
 
-NUM_MESH = 468  # the face mesh without irises (refine_landmarks off: the iris model is unused)
+NUM_MESH = 468  # the face mesh without the irises (the attention model's 10 iris points, unused)
 # forehead (10, 151, 9, 8, 109, 338, 67, 297), nose bridge (168, 6, 197, 195), eye corners
 # (33, 133, 362, 263). Not the face's outline (127, 234, ...): MediaPipe keeps those on the
 # silhouette, so they slide over the surface as the head turns. Nor the nose tip (5, 4, 1):
@@ -83,10 +91,12 @@ RIGID_MOTION = 0.08  # most a rigid landmark may move under any one blendshape, 
 RIGHT_EYE_OUTER, LEFT_EYE_OUTER = 33, 263
 DEPTH_WEIGHT = 0.0  # the closed loop: 0 gave the smallest angle errors of 0, 0.3, 0.5, 1
 # lambda, per landmark, in interocular units squared per unit weight. Strong: on exact
-# landmarks it shrinks the weights (by 0.3-0.7 at 1e-3, under 0.04 at 1e-9), but on MediaPipe's
-# landmarks of the closed loop smaller ones (1e-4 to 1e-6) let nearly alike shapes take up the
-# detector's own motion and lowered every shape's correlation.
-REGULARIZER = 1e-3
+# landmarks it shrinks the weights (by 0.3-0.7 at 1e-3, under 0.04 at 1e-9). On the table's
+# basis and MediaPipe's plain landmarks smaller ones (1e-4 to 1e-6) let nearly alike shapes take
+# up the detector's own motion; with the surface basis, the refined landmarks and the turn's
+# drift removed, the closed loop's smiles read 0.83 / 0.79 at 1e-3, 0.86 / 0.91 at 3e-4 (jawOpen
+# 0.88 and 0.85, the rest alike), 0.87 / 0.94 at 1e-4 (jawOpen 0.82).
+REGULARIZER = 3e-4
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
 # Head turns (yaw, pitch, roll radians) of the avatar's calibration renders: the detector's
 # landmarks at rest and turned 15 degrees either way in yaw and 10 in pitch, from which the
@@ -128,6 +138,15 @@ class FaceRig:
     warnings: list[str] = dataclasses.field(default_factory=list)
     # yaw, pitch, roll: the detector's gain under known turns (``_calibrate``), 1 uncalibrated
     angle_gain: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(3))
+    # [L, 3, 2] how the detector's landmarks of the face at rest move, in the head's frame, per
+    # radian of yaw and per radian squared beyond the turn of the head (``_turn_drift``), or None
+    turn_drift: np.ndarray | None = None
+
+    def drift(self, angles: np.ndarray) -> np.ndarray:
+        """[L, 3] ``turn_drift`` at head ``angles [3]`` (zeros where there is none)."""
+        if self.turn_drift is None:
+            return np.zeros_like(self.neutral)
+        return self.turn_drift @ np.array([angles[0], angles[0] ** 2])
 
     def row(self, mediapipe_id: int) -> int:
         return int(np.flatnonzero(self.ids == mediapipe_id)[0])
@@ -194,39 +213,68 @@ def face_rig(avatar, ids: np.ndarray, vertex_ids: np.ndarray, weights: np.ndarra
         raise AnimateError(f"only {len(rigid)} of the avatar's forehead, nose and eye-corner "
                            "landmarks stay still under its blendshapes; the head pose needs 6")
     rig = FaceRig(ids, table.copy(), basis, names, rigid, interocular, table)
-    if calibrate:
-        _calibrate(rig, avatar, resolution, turns=turns)
+    if calibrate and _calibrate(rig, avatar, resolution, turns=turns):
+        rig.basis = _surface_basis(rig, avatar)
     return rig
 
 
+def _surface_basis(rig: FaceRig, avatar) -> np.ndarray:
+    """[L, 3, S] the blendshape deltas at the avatar's surface point nearest each landmark of
+    the calibrated neutral (brought onto the table by the similarity of the rigid landmarks),
+    in the neutral's frame. The table's vertex combinations are not where the detector sees
+    the landmarks: the built-in head's upper-lid landmarks (386, 159) sit 0.18 interocular
+    outwards of the detector's, on vertices its blinks barely move (0.006 interocular; the
+    lid moves 0.15 there), so a blink showed in no weight. On the closed loop this basis
+    raised eyeBlinkLeft's correlation from 0.04 to 0.40, eyeBlinkRight's from 0.59 to 0.83,
+    the smiles' from 0.33 / 0.76 to 0.45 / 0.84."""
+    import igl
+
+    from hew.fit.align import _closest_points
+
+    s, rot, t = similarity(rig.neutral[rig.rigid], rig.table[rig.rigid])
+    _, face, closest = _closest_points(s * rig.neutral @ rot.T + t, avatar.vertices,
+                                       avatar.faces)
+    corners = np.asarray(avatar.vertices, np.float64)[np.asarray(avatar.faces)[face]]
+    bary = igl.barycentric_coordinates(np.ascontiguousarray(closest),
+                                       *(np.ascontiguousarray(corners[:, k]) for k in range(3)))
+    deltas = np.stack([avatar.blendshapes[n] for n in rig.names], -1)  # [V, 3, S]
+    basis = np.einsum("lk,lkjs->ljs", bary, deltas[np.asarray(avatar.faces)[face]])
+    return np.einsum("ji,ljs->lis", rot, basis) / s  # back into the neutral's frame
+
+
 def _calibrate(rig: FaceRig, avatar, resolution: int, turns: tuple = CALIBRATION_TURNS
-               ) -> None:
+               ) -> bool:
     """Replace ``rig.neutral`` by the face as the detector places it: the avatar rendered at
     rest and at the known head ``turns`` (``front_renders``), detected, and each landmark
     triangulated in the head's frame from its image points over the views (``_triangulate``).
     MediaPipe's landmarks do not sit on the mesh's surface points: on the frontal render alone
     (the neutral's x, y and MediaPipe's own z) the closed loop's pitch came out 0.8 times the
     truth's (the rigid points' depths too shallow), and a head turn left a residual that the
-    weights took up. A warning and the table's points where no face is found."""
-    from hew.animate import _rotation_matrices
-
+    weights took up. A warning and the table's points where no face is found (False)."""
     frames = list(front_renders(avatar, np.zeros((len(turns), len(ARKIT_BLENDSHAPES))),
                                 np.asarray(turns, np.float64), resolution))
     views = []
     for frame in frames:
         # in video mode, as the frames will be read: its landmarks differ from the static
         # mode's by a few degrees of pitch; a few passes let the tracking settle on the face
-        tracker = VideoTracker()
+        tracker = VideoTracker(settle=4)
         try:
-            for _ in range(4):
-                points = tracker(frame)
+            views.append(tracker(frame))
         finally:
             tracker.close()
-        views.append(points)
+    return _calibrate_views(rig, views, turns, resolution)
+
+
+def _calibrate_views(rig: FaceRig, views: list[np.ndarray | None], turns: tuple,
+                     resolution: int) -> bool:
+    """``_calibrate`` past the detection: ``views`` (``VideoTracker``'s [468, 3] or None) of
+    the avatar's ``resolution``-high renders at head ``turns``, the first at rest."""
+    from hew.animate import _rotation_matrices
+
     if views[0] is None:
         rig.warnings.append("no face found on the avatar's own frontal render: the neutral "
                             "face is its landmark table's (weights may carry an offset)")
-        return
+        return False
     focal = focal_pixels(DETECTION_FOV, resolution)
     # The render faces the camera: the neutral is its detection unturned (not turned onto the
     # table's points as _neutral_from does for a person's frame, whose head may be turned: the
@@ -240,6 +288,12 @@ def _calibrate(rig: FaceRig, avatar, resolution: int, turns: tuple = CALIBRATION
     if len(seen) >= 3:
         rots = _rotation_matrices(np.asarray(turns, np.float64)[seen])
         rig.neutral = _triangulate(rig, [views[k] for k in seen], rots, focal)
+        # turned so that the rest view reads no turn: the triangulation, a compromise over the
+        # views, left the built-in head's rest render reading up to 1 degree of yaw (512^2) or
+        # 2 of pitch (256^2)
+        rest = obs[rig.rigid]
+        rig.neutral = rig.neutral @ (off_axis(rest, focal) @ head_pose(
+            rig.neutral[rig.rigid], rest)[1]).T
         # MediaPipe's landmarks follow a pitch by about 2/3 of it, and no 3D face explains
         # that (the triangulated face's pose of the 10-degree views reads 5-6): the gain of
         # each of yaw and pitch, measured on these views, scales the frames' angles (one gain
@@ -252,6 +306,43 @@ def _calibrate(rig: FaceRig, avatar, resolution: int, turns: tuple = CALIBRATION
             dot = float(got[:, axis] @ got[:, axis])
             if dot > 1e-6:
                 rig.angle_gain[axis] = float(np.clip(got[:, axis] @ true[:, axis] / dot, 0.5, 2))
+        rig.turn_drift = _turn_drift(rig, [views[k] for k in seen], true, rots, focal)
+    return True
+
+
+def _turn_drift(rig: FaceRig, views: list[np.ndarray], turns: np.ndarray, rotations: np.ndarray,
+                focal: float | None, ridge: float = 1e-3) -> np.ndarray | None:
+    """[L, 3, 2] ``FaceRig.turn_drift``: the image residual of the face at rest in ``views``
+    (of the known ``turns [K, 3]``, ``rotations [K, 3, 3]``) that no rigid turn of the neutral
+    explains, as offsets in the head's image plane (x, y; depth 0) linear in yaw and yaw^2,
+    by least squares over the views (a small ``ridge`` keeps a lone yaw view's fit tame). On
+    the built-in head MediaPipe's landmarks of a face turned 20 degrees to its left read as
+    mouthSmileLeft 0.14 and cheekSquintLeft 0.11 (to its right: the right shapes), so the
+    turn coupled into one side's shapes: the closed loop's mouthSmileLeft correlation was
+    0.45 with mouthSmileRight 0.84 (with it 0.83 and 0.79). None without a yaw view."""
+    if not np.any(turns[:, 0]):
+        return None
+    rows, rhs = [], []
+    for view, turn, rot in zip(views, turns, rotations, strict=True):
+        obs = view[rig.ids]
+        seen = off_axis(obs[rig.rigid], focal).T @ rot  # as _triangulate models a view
+        p = (rig.neutral @ seen.T)[:, :2]
+        s, t = _scale_shift(p[rig.rigid], obs[rig.rigid, :2])
+        rhs.append(((obs[:, :2] - s * p - t) / s).T)  # [2, L] head units
+        # x, y of the image = seen[:2, :2] (x, y of the head-frame offset), per feature
+        rows.append(np.einsum("f,ij->ifj", [turn[0], turn[0] ** 2], seen[:2, :2]).reshape(2, 4))
+    a, b = np.concatenate(rows), np.concatenate(rhs)
+    x = np.linalg.solve(a.T @ a + ridge * np.eye(4), a.T @ b)  # [4, L]: (feature, x/y) rows
+    drift = np.zeros((len(rig.ids), 3, 2))
+    drift[:, :2, :] = x.T.reshape(-1, 2, 2).transpose(0, 2, 1)
+    return drift
+
+
+def _scale_shift(model: np.ndarray, image: np.ndarray) -> tuple[float, np.ndarray]:
+    """(s, t [2]) minimising |s model_i + t - image_i|^2 over points [K, 2]."""
+    q, o = model - model.mean(0), image - image.mean(0)
+    s = float((q * o).sum() / (q * q).sum())
+    return s, image.mean(0) - s * model.mean(0)
 
 
 def _triangulate(rig: FaceRig, views: list[np.ndarray], rotations: np.ndarray,
@@ -269,10 +360,7 @@ def _triangulate(rig: FaceRig, views: list[np.ndarray], rotations: np.ndarray,
         rows = []
         for k in range(len(views)):
             p = (x @ seen[k].T)[:, :2]  # [L, 2] the model turned, before scale and shift
-            q = p[rig.rigid] - p[rig.rigid].mean(0)
-            o = obs[k][rig.rigid] - obs[k][rig.rigid].mean(0)
-            s = float((q * o).sum() / (q * q).sum())
-            rows.append((s, obs[k][rig.rigid].mean(0) - s * p[rig.rigid].mean(0)))
+            rows.append(_scale_shift(p[rig.rigid], obs[k][rig.rigid]))
         a = np.concatenate([s * seen[k][:2] for k, (s, _) in enumerate(rows)])  # [2K, 3]
         b = np.concatenate([(obs[k] - t).T for k, (_, t) in enumerate(rows)])  # [2K, L]
         x = np.linalg.lstsq(a, b, rcond=None)[0].T
@@ -296,23 +384,38 @@ class VideoTracker:
     """MediaPipe's face mesh on a sequence of RGB frames: ``tracker(frame)`` gives the 468
     landmarks [468, 3] in the camera's frame (pixels from the image's centre; x right, y up, z
     towards the camera) or None. ``static=False`` is MediaPipe's video mode (tracking from
-    frame to frame); use one tracker per video."""
+    frame to frame); use one tracker per video. ``refine`` runs MediaPipe's attention model,
+    which refines the eyelid and lip contours (and adds the irises, unused): without it the
+    eyelid landmarks of the closed loop barely followed a blink, and followed one eye's blink on
+    both eyes alike (the eye openings' correlation with eyeBlinkLeft 0.77 on the left eye,
+    0.73 on the right; with it 0.74 and 0.01, the lids closing fully), for a sixth of the
+    detection's speed. ``settle``: passes over a frame where the face is found afresh (the
+    first, or the first after the face was lost): the detector's box is not where the landmark
+    model would track the face to, and on the closed loop's first frame one pass read 4.3
+    degrees of pitch off, three 1.3."""
 
-    def __init__(self, static: bool = False, min_confidence: float = 0.5) -> None:
+    def __init__(self, static: bool = False, min_confidence: float = 0.5,
+                 refine: bool = True, settle: int = 3) -> None:
         from hew.device import native_stderr_without
         from hew.landmarks.detect import _MEDIAPIPE_NOISE, _mediapipe
 
         mp = _mediapipe()
         with native_stderr_without(_MEDIAPIPE_NOISE):
             self.mesh = mp.solutions.face_mesh.FaceMesh(
-                static_image_mode=static, refine_landmarks=False, max_num_faces=1,
+                static_image_mode=static, refine_landmarks=refine, max_num_faces=1,
                 min_detection_confidence=min_confidence, min_tracking_confidence=min_confidence)
+        self.settle = 1 if static else max(int(settle), 1)
+        self.tracking = False  # the last frame's face was found: the model tracks from it
 
     def __call__(self, frame: np.ndarray) -> np.ndarray | None:
         from hew.landmarks.detect import _as_uint8_rgb, _process
 
         img = _as_uint8_rgb(frame)
-        res = _process(self.mesh, img)
+        for _ in range(1 if self.tracking else self.settle):
+            res = _process(self.mesh, img)
+            if not res.multi_face_landmarks:
+                break
+        self.tracking = bool(res.multi_face_landmarks)
         if not res.multi_face_landmarks:
             return None
         h, w = img.shape[:2]
@@ -474,10 +577,11 @@ def solve_frame(rig: FaceRig, points: np.ndarray, neutral: np.ndarray | None = N
     module notes', ``rounds`` times (the pose of the face shaped by the last round's weights)."""
     from scipy.optimize import lsq_linear
 
-    neutral = rig.neutral if neutral is None else neutral
+    own = neutral is None  # the avatar's own neutral, which drifts with the turn (turn_drift)
+    rest = rig.neutral if own else neutral
     obs = points[rig.ids]
     gram = rig.gram[0] + regularizer * len(rig.ids) * np.eye(len(rig.names))
-    w = np.zeros(len(rig.names))
+    w, neutral = np.zeros(len(rig.names)), rest
     for _ in range(rounds):
         # the rigid landmarks move a little with the shapes (up to RIGID_MOTION): the pose of
         # the face as the last weights shape it
@@ -497,7 +601,10 @@ def solve_frame(rig: FaceRig, points: np.ndarray, neutral: np.ndarray | None = N
         chol = np.linalg.cholesky(normal)
         w = lsq_linear(chol.T, np.linalg.solve(chol, rhs), bounds=(0.0, 1.0), method="bvls").x
         w = np.clip(w, 0.0, 1.0)
-    return w, rig.angle_gain * _angles(off_axis(obs[rig.rigid], focal) @ rot)
+        angles = rig.angle_gain * _angles(off_axis(obs[rig.rigid], focal) @ rot)
+        if own:
+            neutral = rest + rig.drift(angles)
+    return w, angles
 
 
 def smooth_curves(values: np.ndarray, fps: float, seconds: float) -> np.ndarray:

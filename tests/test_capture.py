@@ -93,9 +93,8 @@ def test_calibrated_rig_reads_the_avatar_at_rest_and_turned(avatar_glb):
     focal = cap.focal_pixels(cap.DETECTION_FOV, 256)
     for frame, truth in zip(cap.front_renders(model, np.zeros((4, 52)), turns, 256), turns,
                             strict=True):
-        tracker = cap.VideoTracker()
-        for _ in range(3):
-            points = tracker(frame)
+        tracker = cap.VideoTracker(settle=3)
+        points = tracker(frame)
         tracker.close()
         _, angles = cap.solve_frame(rig, points, focal=focal)
         assert np.degrees(np.abs(angles - truth)).max() < 2.0, (truth, angles)
