@@ -93,10 +93,10 @@ DEPTH_WEIGHT = 0.0  # the closed loop: 0 gave the smallest angle errors of 0, 0.
 # lambda, per landmark, in interocular units squared per unit weight. Strong: on exact
 # landmarks it shrinks the weights (by 0.3-0.7 at 1e-3, under 0.04 at 1e-9). On the table's
 # basis and MediaPipe's plain landmarks smaller ones (1e-4 to 1e-6) let nearly alike shapes take
-# up the detector's own motion; with the surface basis, the refined landmarks and the turn's
-# drift removed, the closed loop's smiles read 0.83 / 0.79 at 1e-3, 0.86 / 0.91 at 3e-4 (jawOpen
-# 0.88 and 0.85, the rest alike), 0.87 / 0.94 at 1e-4 (jawOpen 0.82).
-REGULARIZER = 3e-4
+# up the detector's own motion. With the surface basis, the refined landmarks and the turn's
+# drift, the 512^2 closed loop's smiles read 0.85 / 0.81 at 1e-3, 0.87 / 0.91 at 3e-4, but
+# jawOpen fell (0.88 to 0.84; on 256^2 clips 0.67 to 0.55).
+REGULARIZER = 1e-3
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm")
 # Head turns (yaw, pitch, roll radians) of the avatar's calibration renders: the detector's
 # landmarks at rest and turned 15 degrees either way in yaw and 10 in pitch, from which the
@@ -390,12 +390,13 @@ class VideoTracker:
     both eyes alike (the eye openings' correlation with eyeBlinkLeft 0.77 on the left eye,
     0.73 on the right; with it 0.74 and 0.01, the lids closing fully), for a sixth of the
     detection's speed. ``settle``: passes over a frame where the face is found afresh (the
-    first, or the first after the face was lost): the detector's box is not where the landmark
-    model would track the face to, and on the closed loop's first frame one pass read 4.3
-    degrees of pitch off, three 1.3."""
+    first, or the first after the face was lost), so the landmark model tracks the face from
+    its own landmarks rather than the detector's box (the calibration's still renders take 4;
+    on the closed loop's first frame 3 passes read pitch 1.3 degrees off against one pass's
+    4.3, but on still 256^2 renders pitched 4-9 degrees they were no closer)."""
 
     def __init__(self, static: bool = False, min_confidence: float = 0.5,
-                 refine: bool = True, settle: int = 3) -> None:
+                 refine: bool = True, settle: int = 1) -> None:
         from hew.device import native_stderr_without
         from hew.landmarks.detect import _MEDIAPIPE_NOISE, _mediapipe
 
