@@ -11,7 +11,10 @@ absolute error of the recovered weight against the truth, the other 45 shapes' m
 (truth 0), the head angles' errors in degrees, and the time split: the rig (the avatar read,
 its landmark rig and its calibration renders detected), detection (reading the video and
 MediaPipe's face mesh), solve (pose and weights per frame, smoothing); and the render
-(``hew.animate.render_frames`` of the result at the same size, the MP4/GIF side).
+(``hew.animate.render_frames`` of the result at the same size, the MP4/GIF side). Then, on
+the same textured clip, the solve's variants side by side (``ABLATIONS``: MediaPipe's plain or
+refined landmarks, the table's or the surface basis, with or without the neutral's drift with
+the yaw, lambda).
 
     python bench/animate_video.py                     # 512^2, 30 fps, 180 frames
     python bench/animate_video.py --resolution 256 --hold 0.4 --mixes 1 --out /tmp/av.json
@@ -50,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="frames of the result rendered for the render timing")
     p.add_argument("--grey", action="store_true",
                    help="also the grey, eyeless clip of hew.landmarks' renders")
+    p.add_argument("--no-ablations", dest="ablations", action="store_false",
+                   help="skip the side-by-side variants of the solve on the textured clip")
     p.add_argument("--out", default="bench/results/animate_video_cpu.json")
     args = p.parse_args(argv)
 
@@ -82,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
             result["runs"][f"{look}_clip/{calibration}_calibration"] = run
             if look == "textured" and calibration == "turns":
                 kept = got
+        if look == "textured" and args.ablations:
+            result["ablations"] = _ablations(model, avatar, clip, truth, args.resolution)
     result["load_average"] = [round(x, 2) for x in os.getloadavg()]
 
     part = anim.Curves(kept.weights[:args.render_frames], kept.times[:args.render_frames],
@@ -97,6 +104,63 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text + "\n")
     return 0
+
+
+# The side-by-side variants (``_ablations``): (MediaPipe's refined landmarks, the surface basis,
+# the neutral's drift with the yaw, lambda); the first is the solve before 2026-12-18's changes
+# but for the rest view's anchoring, the last the default.
+ABLATIONS = {
+    "plain landmarks, table basis, no drift": (False, False, False, cap.REGULARIZER),
+    "refined landmarks": (True, False, False, cap.REGULARIZER),
+    "refined + surface basis": (True, True, False, cap.REGULARIZER),
+    "refined + drift": (True, False, True, cap.REGULARIZER),
+    "refined + surface basis + drift, lambda 3e-4": (True, True, True, 3e-4),
+    "refined + surface basis + drift (default)": (True, True, True, cap.REGULARIZER),
+}
+
+
+def _ablations(model, avatar: Path, clip: Path, truth: anim.Curves, resolution: int) -> dict:
+    """Per variant of ``ABLATIONS``, on the same clip: the correlations and angle errors of the
+    solve (``hew.capture.solve_frame``, smoothed as ``capture`` does) from the clip's landmarks
+    and the avatar's calibration renders, each tracked with and without MediaPipe's refinement
+    once."""
+    renders = list(cap.front_renders(model, np.zeros((len(cap.CALIBRATION_TURNS), 52)),
+                                     np.asarray(cap.CALIBRATION_TURNS), resolution))
+    frames = list(cap.read_video(clip)[0])
+    focal = cap.focal_pixels(30.0, frames[0].shape[0])
+    tracked = {}
+    for refine in (False, True):
+        views = []
+        for image in renders:
+            tracker = cap.VideoTracker(refine=refine, settle=4)
+            views.append(tracker(image))
+            tracker.close()
+        tracker = cap.VideoTracker(refine=refine)
+        tracked[refine] = (views, [tracker(f) for f in frames])
+        tracker.close()
+    table = cap.avatar_landmark_weights(avatar, len(model.vertices))
+    out = {}
+    for name, (refine, surface, drift, regularizer) in ABLATIONS.items():
+        views, points = tracked[refine]
+        rig = cap.face_rig(model, *table, calibrate=False)
+        cap._calibrate_views(rig, views, cap.CALIBRATION_TURNS, resolution)
+        if surface:
+            rig.basis = cap._surface_basis(rig, model)
+        if not drift:
+            rig.turn_drift = None
+        solved = np.array([np.concatenate(cap.solve_frame(rig, p, regularizer=regularizer,
+                                                          focal=focal)) for p in points])
+        solved = cap.smooth_curves(solved, truth.fps, 0.15)
+        weights = np.zeros((len(points), len(ARKIT_BLENDSHAPES)))
+        weights[:, [ARKIT_BLENDSHAPES.index(n) for n in rig.names]] = np.clip(solved[:, :-3],
+                                                                              0, 1)
+        corr = {n: round(float(np.corrcoef(weights[:, ARKIT_BLENDSHAPES.index(n)],
+                                           truth.weights[:, ARKIT_BLENDSHAPES.index(n)])[0, 1]),
+                         3) for n in cap.CLOSED_LOOP_SHAPES}
+        error = np.degrees(np.abs(solved[:, -3:] - truth.head)).max(0)
+        out[name] = {"correlation": corr, "angle_error_max_degrees": dict(zip(
+            ("yaw", "pitch", "roll"), np.round(error, 2).tolist(), strict=True))}
+    return out
 
 
 def _scores(got: anim.Curves, truth: anim.Curves, timings: dict) -> dict:
