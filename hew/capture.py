@@ -224,9 +224,9 @@ def _surface_basis(rig: FaceRig, avatar) -> np.ndarray:
     in the neutral's frame. The table's vertex combinations are not where the detector sees
     the landmarks: the built-in head's upper-lid landmarks (386, 159) sit 0.18 interocular
     outwards of the detector's, on vertices its blinks barely move (0.006 interocular; the
-    lid moves 0.15 there), so a blink showed in no weight. On the closed loop this basis
-    raised eyeBlinkLeft's correlation from 0.04 to 0.40, eyeBlinkRight's from 0.59 to 0.83,
-    the smiles' from 0.33 / 0.76 to 0.45 / 0.84."""
+    lid moves 0.15 there), so a blink showed in no weight. On the 512^2 closed loop this basis
+    raised eyeBlinkLeft's correlation from 0.03 to 0.41, eyeBlinkRight's from 0.59 to 0.83,
+    the smiles' from 0.33 / 0.76 to 0.45 / 0.84 (bench/animate_video.py's ablations)."""
     import igl
 
     from hew.fit.align import _closest_points
@@ -318,8 +318,9 @@ def _turn_drift(rig: FaceRig, views: list[np.ndarray], turns: np.ndarray, rotati
     by least squares over the views (a small ``ridge`` keeps a lone yaw view's fit tame). On
     the built-in head MediaPipe's landmarks of a face turned 20 degrees to its left read as
     mouthSmileLeft 0.14 and cheekSquintLeft 0.11 (to its right: the right shapes), so the
-    turn coupled into one side's shapes: the closed loop's mouthSmileLeft correlation was
-    0.45 with mouthSmileRight 0.84 (with it 0.83 and 0.79). None without a yaw view."""
+    turn coupled into one side's shapes: the 512^2 closed loop's mouthSmileLeft correlation
+    was 0.45 with mouthSmileRight 0.84 (with it 0.85 and 0.81), browInnerUp 0.69 (0.87). None
+    without a yaw view."""
     if not np.any(turns[:, 0]):
         return None
     rows, rhs = [], []
