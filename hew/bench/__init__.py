@@ -1,18 +1,17 @@
-"""``hew bench``: the benchmarked problem and iterations (``iteration``), timers (``timing``) and
-the report (``report``, ``config``).
+"""``hew bench``: the benchmarked problem, the product's geometry step and the reference
+(``iteration``), timers (``timing``) and the report (``report``, ``config``).
 """
 
 from hew.bench.config import (
-    STAGE_LABELS,
-    STAGES,
     BenchConfig,
     BenchError,
 )
 from hew.bench.iteration import (
     BenchProblem,
-    HewIteration,
+    FixedGuidance,
     ReferenceIteration,
     build_problem,
+    generate_step,
     template_jacobians,
 )
 from hew.bench.report import (
@@ -29,14 +28,13 @@ __all__ = [
     "BenchConfig",
     "BenchError",
     "BenchProblem",
-    "HewIteration",
+    "FixedGuidance",
     "ReferenceIteration",
-    "STAGES",
-    "STAGE_LABELS",
     "bench_command",
     "build_problem",
     "device_busy_ms",
     "format_table",
+    "generate_step",
     "kernel_times_us",
     "run_bench",
     "template_jacobians",

@@ -1,4 +1,4 @@
-"""``hew bench``'s configuration, stages, goals and error."""
+"""``hew bench``'s configuration, goals and error."""
 
 from __future__ import annotations
 
@@ -6,32 +6,11 @@ from dataclasses import dataclass
 
 from hew.errors import HewError
 
-SCHEMA = "hew.bench/1"
+SCHEMA = "hew.bench/2"
 
-FORWARD_STAGES = ("jacobians", "divergence", "poisson_forward", "raster", "regularizers")
-BACKWARD_STAGES = (
-    "regularizers_backward",
-    "raster_backward",
-    "poisson_adjoint",
-    "divergence_backward",
-    "jacobians_backward",
-)
-STAGES = FORWARD_STAGES + BACKWARD_STAGES
-STAGE_LABELS = {
-    "jacobians": "H = W J",
-    "divergence": "divergence ∇ᵀ A H",
-    "poisson_forward": "Poisson solve",
-    "raster": "normals + raster + interp + AA",
-    "regularizers": "loss: guidance, opacity, lmk, sym",
-    "regularizers_backward": "loss backward",
-    "raster_backward": "backward through raster",
-    "poisson_adjoint": "Poisson adjoint",
-    "divergence_backward": "divergence backward",
-    "jacobians_backward": "H = W J backward",
-}
-
-GOAL_GRAPH_MS = 1.5
-GOAL_SPEEDUP = 3.0
+# Issue 17's goal for the product's geometry step on CUDA: the engine's host time per step
+# (issuing one step, no device synchronisation).
+GOAL_HOST_MS = 1.5
 
 
 class BenchError(HewError, ValueError):
@@ -40,20 +19,16 @@ class BenchError(HewError, ValueError):
 
 @dataclass
 class BenchConfig:
-    """What ``hew bench`` runs. ``quick()`` gives the small CPU variant."""
+    """What ``hew bench`` runs. ``quick()`` gives the small CPU variant. The step's weights,
+    learning rates, solver and render are ``hew generate``'s defaults (``GenerateConfig``,
+    ``make_solver``); ``views`` x ``resolution``² per step; ``w_noise`` and ``seed`` make W
+    and the fixed guidance gradient."""
 
     template: str = "makehuman"
     views: int = 4
     resolution: int = 512
     repeats: int = 50
     warmup: int = 3
-    solver: str = "auto"
-    cg_iterations: int = 1  # one refinement step with the dense inverse; raise it for Jacobi
-    preconditioner: str = "auto"
-    antialias_walk: int = 8
-    landmark_weight: float = 200.0
-    opacity_weight: float = 250.0
-    symmetry_weight: float = 100.0
     w_noise: float = 0.05
     seed: int = 0
     reference: bool = True
@@ -65,13 +40,8 @@ class BenchConfig:
         return cls(**{"resolution": 96, "repeats": 3, "warmup": 1, **overrides})
 
     def check(self) -> None:
-        for name in ("views", "resolution", "repeats", "cg_iterations"):
+        for name in ("views", "resolution", "repeats"):
             if int(getattr(self, name)) <= 0:
                 raise BenchError(f"{name} must be positive, got {getattr(self, name)}")
         if self.warmup < 0:
             raise BenchError(f"warmup must be >= 0, got {self.warmup}")
-        if self.solver not in ("auto", "cg", "cholesky"):
-            raise BenchError(f"solver must be 'auto', 'cg' or 'cholesky', got {self.solver!r}")
-        if self.preconditioner not in ("auto", "inverse", "factor", "jacobi"):
-            raise BenchError(f"preconditioner must be 'auto', 'inverse', 'factor' or 'jacobi', "
-                             f"got {self.preconditioner!r}")

@@ -1,18 +1,21 @@
-"""The benchmarked problem and iterations: the geometry iteration (:class:`HewIteration`) and the
-TextDeformer-style reference beside it.
+"""The benchmarked problem and iterations: the product's geometry step (the ``GeometryIteration``
+that ``hew generate`` builds, :func:`generate_step`) and the TextDeformer-style reference
+(:class:`ReferenceIteration`) beside it, on the same mesh, views, inputs and loss.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
-import warp as wp
 
-from hew.bench.config import FORWARD_STAGES, BenchConfig, BenchError
+from hew.bench.config import BenchConfig, BenchError
+
+# SD 1.5's input size (UNet sample 64 x VAE scale 8): SDSGuidance.resolution, the size the
+# generate step draws its ControlNet condition at.
+GUIDANCE_RESOLUTION = 512
 
 # --------------------------------------------------------------------------------------------
 # The shared problem
@@ -25,10 +28,12 @@ class BenchProblem:
     vertices [V, 3] float64, faces [F, 3] int32; jacobians [F, 3, 3] (the template's, from
     ``igl.grad``: ``J[f, c, d] = dx_c / dp_d``); w [F, 3]; component [V] int64 (connected
     components, numbered by lowest vertex) and centroids [C, 3] (their template means);
-    view_projection [B, 4, 4]; guidance [B, H, W, 3]; reference_opacity [B, H, W];
-    landmark_ids [L, K] int32 / landmark_weights [L, K] / landmark_reference [L, 3];
-    mirror_vertex / mirror_of [M] int32 (pairs v -> mirror(v)), reflected across
-    ``x[mirror_axis] = mirror_center``; the three regularizer weights.
+    cameras (``hew.render.Cameras``, B views, on the benchmark's device) with their
+    view_projection and view [B, 4, 4]; guidance [B, H, W, 3], the fixed d(SDS)/d(image) that
+    stands in for the diffusion model's; reference_opacity [B, H, W] (the template's: the
+    contour reference); landmark_ids [L, K] int32 / landmark_weights [L, K] /
+    landmark_reference [L, 3] (the template's landmarks); the generate step's background and
+    its landmark and contour weights.
     """
 
     name: str
@@ -38,24 +43,32 @@ class BenchProblem:
     w: np.ndarray
     component: np.ndarray
     centroids: np.ndarray
+    cameras: object
     view_projection: np.ndarray
+    view: np.ndarray
     resolution: int
     guidance: np.ndarray
     reference_opacity: np.ndarray
     landmark_ids: np.ndarray
     landmark_weights: np.ndarray
     landmark_reference: np.ndarray
-    mirror_vertex: np.ndarray
-    mirror_of: np.ndarray
-    mirror_axis: int
-    mirror_center: float
+    background: float
     landmark_weight: float
-    opacity_weight: float
-    symmetry_weight: float
+    contour_weight: float
 
     @property
     def num_views(self) -> int:
         return int(self.view_projection.shape[0])
+
+
+def generate_config(cfg: BenchConfig, torch_device: torch.device):
+    """The ``GenerateConfig`` of the benchmarked step: ``hew generate``'s defaults (weights,
+    learning rates, symmetry, background) with ``cfg.views`` views of ``cfg.resolution``² per
+    step; geometry only (the texture stage is not the engine's)."""
+    from hew.generate.config import GenerateConfig
+
+    return GenerateConfig(resolution=cfg.resolution, views_per_step=cfg.views, seed=cfg.seed,
+                          texture_from=1.0, turntable=False, device=str(torch_device))
 
 
 def template_jacobians(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -70,13 +83,15 @@ def template_jacobians(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def build_problem(template, cfg: BenchConfig, torch_device: torch.device) -> BenchProblem:
-    """The mesh, cameras and inputs of the benchmark for a ``HeadTemplate``."""
+    """The mesh, cameras and inputs of the benchmark for a ``HeadTemplate`` (it needs
+    MediaPipe landmarks, for the condition and L_lmk, and a mirror map, for the symmetry)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     from hew import render
     from hew.run.outputs import framing_cameras
 
+    gen = generate_config(cfg, torch_device)
     rng = np.random.default_rng(cfg.seed)
     v = np.asarray(template.vertices, np.float64)
     f = np.asarray(template.faces, np.int32)
@@ -118,8 +133,6 @@ def build_problem(template, cfg: BenchConfig, torch_device: torch.device) -> Ben
     guidance = rng.standard_normal((cfg.views, res, res, 3)) / pixels
 
     ids, lw = template.landmarks.vertex_weights(template.faces)
-    mirror = np.asarray(template.mirror, np.int64)
-    known = np.flatnonzero(mirror >= 0)
     return BenchProblem(
         name=str(template.name),
         vertices=v,
@@ -128,253 +141,76 @@ def build_problem(template, cfg: BenchConfig, torch_device: torch.device) -> Ben
         w=w.astype(np.float32),
         component=component.astype(np.int64),
         centroids=centroids.astype(np.float32),
+        cameras=cams,
         view_projection=cams.view_projection.cpu().numpy().astype(np.float32),
+        view=cams.view.cpu().numpy().astype(np.float32),
         resolution=res,
         guidance=guidance.astype(np.float32),
         reference_opacity=opacity.cpu().numpy().astype(np.float32),
         landmark_ids=ids.astype(np.int32),
         landmark_weights=lw.astype(np.float32),
         landmark_reference=template.landmarks.positions(v, f).astype(np.float32),
-        mirror_vertex=known.astype(np.int32),
-        mirror_of=mirror[known].astype(np.int32),
-        mirror_axis=0,
-        mirror_center=0.0,
-        landmark_weight=float(cfg.landmark_weight),
-        opacity_weight=float(cfg.opacity_weight),
-        symmetry_weight=float(cfg.symmetry_weight),
+        background=float(gen.background),
+        landmark_weight=float(gen.landmark),
+        contour_weight=float(gen.contour),
     )
 
 
 # --------------------------------------------------------------------------------------------
-# hew: Warp arrays, tapes, one CUDA graph
+# hew: the product's geometry step
 
 
-class HewIteration:
-    """The engine's iteration on preallocated Warp arrays (float32): the deformation is the
-    product's (a ``DeformState`` through ``hew.geometry.deform``'s stages and the solver's
-    recorded adjoint, as ``GeometryIteration`` runs it), the render and the terms Warp kernels.
+class FixedGuidance:
+    """Stands in for ``hew.guidance.SDSGuidance`` in the benchmarked step (same call and
+    ``resolution``): the "SDS" value is ``<g, images>``, so the gradient that reaches the
+    renders is the problem's fixed ``g`` [B, H, W, 3] and no diffusion model is needed. The
+    generate step around it (the condition drawn for it, the pull-back through the engine) is
+    the product's."""
 
-    ``run_staged(timer)`` records each forward stage on its own ``wp.Tape`` and runs the
-    backward stage by stage; ``iteration()`` records everything on one tape and runs its
-    backward (what ``capture()`` puts into one CUDA graph; ``replay()`` launches it). Nothing
-    in either allocates or reads back to the host after the first call.
-    """
+    def __init__(self, gradient: torch.Tensor, resolution: int = GUIDANCE_RESOLUTION):
+        self.gradient = gradient
+        self.resolution = int(resolution)
 
-    def __init__(self, problem: BenchProblem, device, solver: str = "auto",
-                 cg_iterations: int = 1, preconditioner: str = "auto", antialias_walk: int = 8):
-        from hew.geometry.model import DeformModel
-        from hew.geometry.solvers import make_solver
-        from hew.render.renderer import Renderer
+    def __call__(self, images: torch.Tensor, condition: torch.Tensor, azimuth, elevation,
+                 step: int, steps: int) -> tuple[torch.Tensor, dict]:
+        if images.shape != self.gradient.shape:
+            raise BenchError(f"the benchmark's guidance gradient is {tuple(self.gradient.shape)}"
+                             f", the step rendered {tuple(images.shape)}")
+        return (images * self.gradient).sum(), {}
 
-        self.device = dev = device
-        self.problem = p = problem
-        self.model = m = DeformModel(p.vertices, p.faces, device=dev, dtype="float32")
-        self.solver = make_solver(m, solver, preconditioner, max_iters=cg_iterations,
-                                  check_every=0)
-        self.solver_name = "prefactored Cholesky (cholespy; the CPU default)"
-        if self.solver.method == "cg":
-            self.solver_name = (f"cg, {cg_iterations} fixed iterations "
-                                f"[{self.solver.preconditioner}]")
-        if m.num_components != len(p.centroids):
-            raise BenchError(f"hew finds {m.num_components} connected components, the problem "
-                             f"{len(p.centroids)}")
-        nv = m.num_vertices
-        b, res = p.num_views, p.resolution
 
-        def zeros(shape, dtype, grad=True):
-            return wp.zeros(shape, dtype=dtype, device=dev, requires_grad=grad)
+def generate_step(template, problem: BenchProblem, cfg: BenchConfig,
+                  torch_device: torch.device):
+    """The geometry step ``hew generate`` runs, for the benchmark problem: an
+    ``hew.generate.AvatarPipeline`` (geometry only) built by the product's own code with
+    :class:`FixedGuidance`, started from the problem's J, W and centroids, its landmark and
+    contour references the template's, its views the problem's cameras with the normal render.
+    Returns the pipeline; ``pipeline.iteration`` is the step's ``GeometryIteration`` (built by
+    ``AvatarPipeline._geometry_iteration``; captured on CUDA)."""
+    from hew.generate.loop import AvatarPipeline
 
-        def array(values, dtype, grad=False):
-            return wp.array(np.ascontiguousarray(values), dtype=dtype, device=dev,
-                            requires_grad=grad)
+    kw = {"device": torch_device, "dtype": torch.float32}
+    start = {"j": torch.as_tensor(problem.jacobians, **kw),
+             "w": torch.as_tensor(problem.w, **kw),
+             "centroids": torch.as_tensor(problem.centroids, **kw)}
+    guidance = FixedGuidance(torch.as_tensor(problem.guidance, **kw))
+    pipe = AvatarPipeline(template, guidance, generate_config(cfg, torch_device), start=start)
+    if pipe.model.num_components != len(problem.centroids):
+        raise BenchError(f"hew finds {pipe.model.num_components} connected components, the "
+                         f"problem {len(problem.centroids)}")
+    # The references of a run that has moved from its start: the template's landmarks and
+    # opacity (the pipeline takes both from the start shape).
+    pipe.landmarks.reference = torch.as_tensor(problem.landmark_reference, **kw)
+    pipe.contour.reference = torch.as_tensor(problem.vertices, **kw)
+    # The step's views as AvatarPipeline._draw_views leaves them: cameras, light, the render.
+    from hew.device import to_device
+    from hew.render import random_light_directions
 
-        self.state = st = m.state("jw", j=p.jacobians, w=p.w, centroids=p.centroids)
-        self.j, self.w, self.centroids, self.x = st.j, st.w, st.centroids, st.vertices
-        self.normal_sums = zeros(nv, wp.vec3)
-        self.attr = zeros((nv, 4), wp.float32)
-        self.mvp = array(p.view_projection, wp.mat44)
-        self.guidance = array(p.guidance, wp.float32)
-        self.reference_opacity = array(p.reference_opacity, wp.float32)
-        self.lm_ids = array(p.landmark_ids, wp.int32)
-        self.lm_weights = array(p.landmark_weights, wp.float32)
-        self.lm_reference = array(p.landmark_reference, wp.vec3)
-        self.lm_points = zeros(len(p.landmark_ids), wp.vec3)
-        self.sym_vertex = array(p.mirror_vertex, wp.int32)
-        self.sym_mirror = array(p.mirror_of, wp.int32)
-        self.terms = zeros(4, wp.float32)
-        self.loss = zeros(1, wp.float32)
-        self.renderer = Renderer(p.faces, nv, res, res, batch=b, device=dev,
-                                 antialias_walk=antialias_walk)
-        sign = np.ones(3, np.float32)
-        sign[p.mirror_axis] = -1.0
-        shift = np.zeros(3, np.float32)
-        shift[p.mirror_axis] = 2.0 * p.mirror_center
-        self._sym = (wp.vec3(*sign), wp.vec3(*shift))
-        self._lanes = 256 if dev.is_cuda else 1  # CPU tiles are one thread wide
-        self._pixels_per_thread = 8
-        pixels = b * res * res
-        self._blocks = -(-pixels // (self._lanes * self._pixels_per_thread))
-        self._opacity_scale = p.opacity_weight / pixels
-        self.image = None  # the renderer's antialias buffer, known after the first call
-        self._render_buffers: list[wp.array] = []
-        self._stage_fns: dict[str, Callable[[wp.Tape], None]] = {
-            "jacobians": self._jacobians,
-            "divergence": self._divergence,
-            "poisson_forward": self._poisson,
-            "raster": self._raster,
-            "regularizers": self._regularizers,
-        }
-        self._tapes = {name: wp.Tape() for name in FORWARD_STAGES}
-        self._tape = wp.Tape()
-        self._graph = None
-        wp.synchronize_device(dev)
-
-    # forward stages (the deformation's are hew.geometry.deform's, in order) -------------------
-    def _jacobians(self, tape: wp.Tape) -> None:
-        from hew.geometry.deform import deform_field
-
-        deform_field(self.model, self.state)
-
-    def _divergence(self, tape: wp.Tape) -> None:
-        from hew.geometry.deform import deform_divergence
-
-        deform_divergence(self.model, self.state)
-
-    def _poisson(self, tape: wp.Tape) -> None:
-        from hew.geometry.deform import deform_solve
-
-        # the solve with the solver's recorded adjoint (its buffer kept: no allocation)
-        deform_solve(self.model, self.solver, self.state)
-
-    def _raster(self, tape: wp.Tape) -> None:
-        from hew_kernels import objective as ko
-
-        m, r, dev = self.model, self.renderer, self.device
-        self.normal_sums.zero_()
-        wp.launch(ko.accumulate_face_normals, dim=m.num_faces, device=dev,
-                  inputs=[self.x, m.faces], outputs=[self.normal_sums])
-        wp.launch(ko.normal_attributes, dim=m.num_vertices, device=dev,
-                  inputs=[self.normal_sums], outputs=[self.attr])
-        pos = r.project(self.x, self.mvp)
-        rast = r.rasterize(pos, validate=False)
-        color = r.interpolate(self.attr, rast)
-        self.image = r.antialias(color, rast, pos)
-        if not self._render_buffers:
-            self._render_buffers = [pos, rast, color, self.image]
-
-    def _regularizers(self, tape: wp.Tape) -> None:
-        from hew_kernels import objective as ko
-
-        p, dev = self.problem, self.device
-        image, guidance, ref = self.image, self.guidance, self.reference_opacity
-        terms, scale = self.terms, self._opacity_scale
-        terms.zero_()
-        wp.launch_tiled(ko.image_terms, dim=[self._blocks], block_dim=self._lanes, device=dev,
-                        inputs=[image, guidance, ref, scale, self._pixels_per_thread,
-                                self._lanes], outputs=[terms], record_tape=False)
-
-        def image_adjoint():
-            wp.launch(ko.image_terms_adjoint, dim=image.shape[:3], device=dev,
-                      inputs=[image, guidance, ref, scale, terms.grad], outputs=[image.grad])
-
-        tape.record_func(image_adjoint, arrays=[image, terms])
-        self.lm_points.zero_()
-        wp.launch(ko.landmark_points, dim=self.lm_ids.shape, device=dev,
-                  inputs=[self.x, self.lm_ids, self.lm_weights], outputs=[self.lm_points])
-        wp.launch(ko.landmark_term, dim=self.lm_points.shape[0], device=dev,
-                  inputs=[self.lm_points, self.lm_reference,
-                          p.landmark_weight / self.lm_points.shape[0]], outputs=[terms])
-        sign, shift = self._sym
-        wp.launch(ko.symmetry_term, dim=self.sym_vertex.shape[0], device=dev,
-                  inputs=[self.x, self.sym_vertex, self.sym_mirror, sign, shift,
-                          p.symmetry_weight / self.sym_vertex.shape[0]], outputs=[terms])
-        wp.launch(ko.sum_terms, dim=1, device=dev, inputs=[terms], outputs=[self.loss])
-
-    # running ---------------------------------------------------------------------------------
-    def _gradients(self) -> list[wp.array]:
-        arrays = [self.normal_sums, self.attr, self.lm_points, self.terms, self.loss,
-                  *self._render_buffers]
-        return self.state.gradient_buffers() + [a.grad for a in arrays if a.grad is not None]
-
-    def _zero_gradients(self) -> None:
-        for g in self._gradients():
-            g.zero_()
-
-    def _sync(self) -> None:
-        wp.synchronize_device(self.device)
-
-    def run_staged(self, timer: dict[str, list[float]] | None = None) -> None:
-        """One iteration, each stage on its own tape; with ``timer``, the milliseconds of each
-        stage (synchronised before and after) are appended to ``timer[stage]``."""
-
-        def timed(name: str, fn: Callable[[], None]) -> None:
-            if timer is None:
-                fn()
-                return
-            self._sync()
-            t0 = time.perf_counter()
-            fn()
-            self._sync()
-            timer.setdefault(name, []).append((time.perf_counter() - t0) * 1e3)
-
-        for name in FORWARD_STAGES:
-            tape = self._tapes[name]
-            tape.reset()
-
-            def forward(tape=tape, name=name):
-                with tape:
-                    self._stage_fns[name](tape)
-
-            timed(name, forward)
-        self._zero_gradients()
-        t = self._tapes
-        timed("regularizers_backward", lambda: t["regularizers"].backward(loss=self.loss))
-        timed("raster_backward", lambda: t["raster"].backward())
-        timed("poisson_adjoint", lambda: t["poisson_forward"].backward())
-        timed("divergence_backward", lambda: t["divergence"].backward())
-        timed("jacobians_backward", lambda: t["jacobians"].backward())
-
-    def iteration(self) -> None:
-        """Forward and backward of the whole iteration on one tape (no host synchronisation)."""
-        tape = self._tape
-        tape.reset()
-        with tape:
-            for name in FORWARD_STAGES:
-                self._stage_fns[name](tape)
-        self._zero_gradients()
-        tape.backward(loss=self.loss)
-
-    @property
-    def capturable(self) -> bool:
-        """A CUDA device and the CG solver (cholespy's solve synchronises the host)."""
-        return self.device.is_cuda and self.solver.capturable
-
-    def capture(self) -> None:
-        """Capture ``iteration()`` as one CUDA graph (run it once first: buffers, modules)."""
-        if not self.capturable:
-            raise BenchError("a CUDA graph needs a CUDA device and the CG solver")
-        self._sync()
-        with wp.ScopedCapture(device=self.device) as capture:
-            self.iteration()
-        self._graph = capture.graph
-
-    def replay(self) -> None:
-        wp.capture_launch(self._graph)
-
-    # results ---------------------------------------------------------------------------------
-    def vertices(self) -> np.ndarray:
-        return self.x.numpy().astype(np.float64)
-
-    def grad_w(self) -> np.ndarray:
-        return self.w.grad.numpy().astype(np.float64)
-
-    def loss_terms(self) -> dict[str, float]:
-        t = self.terms.numpy().astype(np.float64)
-        return {"guidance": t[0], "opacity": t[1], "landmark": t[2], "symmetry": t[3],
-                "total": float(self.loss.numpy()[0])}
-
-    def poisson_residual(self) -> float:
-        return float(self.solver.true_residual("forward"))
+    cams = problem.cameras
+    light = random_light_directions(cams, np.random.default_rng(cfg.seed),
+                                    pipe.config.light_angle)
+    pipe._views = (cams, {"light": to_device(light, torch_device), "normal": True})
+    return pipe
 
 
 # --------------------------------------------------------------------------------------------
@@ -399,10 +235,14 @@ class _CholeskySolve(torch.autograd.Function):
 
 
 class ReferenceIteration:
-    """The same iteration as TextDeformer-style code writes it (eager torch, float32)."""
+    """The forward and backward of the generate step's objective as TextDeformer-style code
+    writes it (eager torch, float32): H = W J, the divergence as a sparse product with
+    ``igl.grad``, a prefactored Cholesky solve (cholespy) with its adjoint, the camera-space
+    normal render over the background, and the terms ``sds`` = <g, image>,
+    ``landmark`` = λ_lmk L_lmk, ``contour`` = λ_op mean (opacity - O_ref)²."""
 
     def __init__(self, problem: BenchProblem, torch_device: torch.device,
-                 antialias_walk: int = 8, use_nvdiffrast: bool = True):
+                 use_nvdiffrast: bool = True):
         import igl
         import scipy.sparse as sp
         from cholespy import CholeskySolverF, MatrixType
@@ -448,15 +288,13 @@ class ReferenceIteration:
         # nvdiffrast requires contiguous int32 triangles (f may be a strided view)
         self.tri = torch.as_tensor(f, dtype=torch.int32, device=dev).contiguous()
         self.mvp = torch.as_tensor(p.view_projection, **kw)
+        self.view_rotation = torch.as_tensor(p.view[:, :3, :3], **kw)
         self.guidance = torch.as_tensor(p.guidance, **kw)
         self.reference_opacity = torch.as_tensor(p.reference_opacity, **kw)[..., None]
         self.lm_ids = torch.as_tensor(p.landmark_ids.astype(np.int64), device=dev)
         self.lm_weights = torch.as_tensor(p.landmark_weights, **kw)
         self.lm_reference = torch.as_tensor(p.landmark_reference, **kw)
-        self.sym_vertex = torch.as_tensor(p.mirror_vertex.astype(np.int64), device=dev)
-        self.sym_mirror = torch.as_tensor(p.mirror_of.astype(np.int64), device=dev)
         self.res = p.resolution
-        self.walk = antialias_walk
         self.wings = render.edge_wings(self.tri)
         self.rasterizer, self.rasterizer_note = "hew.render torch ops", None
         self._dr = None
@@ -497,11 +335,12 @@ class ReferenceIteration:
         sums = torch.zeros_like(self.centroids).index_add(0, self.comp, x0)
         return x0 + (self.centroids - sums * self.inv_counts)[self.comp]
 
-    def _raster(self, x: torch.Tensor) -> torch.Tensor:
+    def _raster(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The normal render of ``render.shade(..., "normal_camera")``: ``(image [B, H, W, 3]
+        over the background, opacity [B, H, W, 1])``."""
         from hew import render
 
         normals = render.vertex_normals(x, self.tri)
-        attr = torch.cat([normals, torch.ones_like(normals[:, :1])], -1).contiguous()
         homog = torch.cat([x, torch.ones_like(x[:, :1])], -1)
         pos = torch.einsum("vj,bij->bvi", homog, self.mvp).contiguous()
         res = (self.res, self.res)
@@ -509,29 +348,33 @@ class ReferenceIteration:
             dr = self._dr
             pos = (pos * self._flip).contiguous()
             rast, _ = dr.rasterize(self._glctx, pos, self.tri, res)
-            img, _ = dr.interpolate(attr, rast, self.tri)
-            return dr.antialias(img, rast, pos, self.tri, topology_hash=self._topology)
-        rast = render.rasterize(pos, self.tri, res, validate=False)
-        img = render.interpolate(attr, rast, self.tri, validate=False)
-        return render.antialias(img, rast, pos, self.tri, self.wings, validate=False,
-                                max_walk=self.walk)
+            n_img, _ = dr.interpolate(normals.contiguous(), rast, self.tri)
+        else:
+            rast = render.rasterize(pos, self.tri, res, validate=False)
+            n_img = render.interpolate(normals.contiguous(), rast, self.tri, validate=False)
+        cov = (rast[..., 3:4] > 0).to(torch.float32)
+        n = n_img / n_img.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        color = torch.einsum("bij,bhwj->bhwi", self.view_rotation, n) * 0.5 + 0.5
+        both = torch.cat([color * cov, cov], -1).contiguous()
+        if self._dr is not None:
+            both = self._dr.antialias(both, rast, pos, self.tri, topology_hash=self._topology)
+        else:
+            both = render.antialias(both, rast, pos, self.tri, self.wings, validate=False)
+        color, mask = both[..., :3], both[..., 3:]
+        return color + (1.0 - mask) * self.problem.background, mask
 
-    def _regularizers(self, image: torch.Tensor, x: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _regularizers(self, image: torch.Tensor, mask: torch.Tensor,
+                      x: torch.Tensor) -> dict[str, torch.Tensor]:
         from hew import objectives as L
 
         p = self.problem
         terms = {
-            "guidance": (self.guidance * image[..., :3]).sum(),
-            "opacity": p.opacity_weight * L.opacity_loss(image[..., 3:], self.reference_opacity),
+            "sds": (self.guidance * image).sum(),
             "landmark": p.landmark_weight * L.landmark_loss(x, self.lm_ids, self.lm_weights,
                                                             self.lm_reference),
-            "symmetry": p.symmetry_weight * (
-                x[self.sym_vertex]
-                - L.reflect(x[self.sym_mirror], p.mirror_axis, p.mirror_center)
-            ).square().sum(-1).mean(),
+            "contour": p.contour_weight * L.opacity_loss(mask, self.reference_opacity),
         }
-        terms["total"] = terms["guidance"] + terms["opacity"] + terms["landmark"] + terms[
-            "symmetry"]
+        terms["total"] = terms["sds"] + terms["landmark"] + terms["contour"]
         return terms
 
     # running -----------------------------------------------------------------------------------
@@ -539,42 +382,9 @@ class ReferenceIteration:
         """Forward and ``loss.backward()`` as one eager autograd graph."""
         self.w.grad = None
         x = self._poisson(self._divergence(self._jacobians()))
-        terms = self._regularizers(self._raster(x), x)
+        image, mask = self._raster(x)
+        terms = self._regularizers(image, mask, x)
         terms["total"].backward()
-        self.x, self.terms = x, terms
-
-    def run_staged(self, timer: dict[str, list[float]] | None = None) -> None:
-        """One iteration with the autograd graph cut at every stage boundary, so each stage's
-        forward and backward can be timed on its own (synchronised before and after)."""
-
-        def timed(name, fn):
-            if timer is None:
-                return fn()
-            self._sync()
-            t0 = time.perf_counter()
-            out = fn()
-            self._sync()
-            timer.setdefault(name, []).append((time.perf_counter() - t0) * 1e3)
-            return out
-
-        def cut(t):
-            return t.detach().requires_grad_(True)
-
-        self.w.grad = None
-        h = timed("jacobians", self._jacobians)
-        h_in = cut(h)
-        rhs = timed("divergence", lambda: self._divergence(h_in))
-        rhs_in = cut(rhs)
-        x = timed("poisson_forward", lambda: self._poisson(rhs_in))
-        x_in = cut(x)
-        image = timed("raster", lambda: self._raster(x_in))
-        image_in = cut(image)
-        terms = timed("regularizers", lambda: self._regularizers(image_in, x_in))
-        timed("regularizers_backward", lambda: terms["total"].backward())
-        timed("raster_backward", lambda: image.backward(image_in.grad))
-        timed("poisson_adjoint", lambda: x.backward(x_in.grad))
-        timed("divergence_backward", lambda: rhs.backward(rhs_in.grad))
-        timed("jacobians_backward", lambda: h.backward(h_in.grad))
         self.x, self.terms = x, terms
 
     def vertices(self) -> np.ndarray:

@@ -1,40 +1,35 @@
-"""``hew bench``: one iteration of the geometry engine timed per stage, the whole iteration as
-one CUDA graph, and the same iteration built the way TextDeformer-style code builds it, side by
-side on the same mesh, views, inputs and loss.
+"""``hew bench``: the product's geometry step timed, the step ``hew generate`` runs (the
+``hew.iteration.GeometryIteration`` that ``hew.generate.AvatarPipeline`` builds), with the fit's
+step (``hew.fit.fit_step_iteration``) as a second row, and beside them the same objective built
+the way TextDeformer-style code builds it, on the same mesh, views and inputs.
 
-The iteration (both implementations compute exactly this):
+The step (``hew.bench.iteration.generate_step``; both sides compute its objective):
 
-    H = W J                         per face, W = diag(w_f)               "jacobians"
-    B = ∇ᵀ A H                      area-weighted divergence              "divergence"
-    X = L⁻¹ B, component means      pinned Poisson solve                  "poisson_forward"
-        placed at the centroids
-    n = vertex normals of X; clip positions for B views; rasterize;       "raster"
-        interpolate (n, 1); antialias -> image [B, H, W, 4] (normals, opacity)
-    loss = <g, normals image>       g a fixed random "guidance" gradient  "regularizers"
-         + λ_op mean (opacity - O_ref)²      (O_ref: the template's opacity)
+    H = W J, B = ∇ᵀ A H, X = L⁻¹ B, component means at the centroids   the deformation
+    the camera-space normal render of X over the background (B views)    render.shade
+    the ControlNet condition drawn from X's landmarks at 512²             (hew only)
+    loss = <g, image>            g a fixed random d(SDS)/d(image): no diffusion model runs
          + λ_lmk mean |landmarks(X) - landmarks(template)|²
-         + λ_sym mean |x_v - reflect(x_mirror(v))|²
-    d loss / d w, backwards through the same stages ("*_backward", "poisson_adjoint").
+         + λ_op mean (opacity - O_ref)²   (O_ref: the template's opacity, the contour reference)
+    the backward to W (and J), Adam, the symmetry projection            (update: hew only)
 
-``g`` stands in for the score-distillation gradient that reaches the render in a real step
-(the diffusion model is not part of the engine and not timed here).
-
-hew: Warp kernels on preallocated arrays (``HewIteration``), the fixed-iteration CG solve of
-``hew.geometry.model.DeformModel`` (no host synchronisation) with its tape adjoint,
-``hew.render.Renderer`` (``validate=False``), the objective of ``hew_kernels.objective``; per
-stage one ``wp.Tape`` (timed with a synchronisation between stages), and the whole iteration
-(forward and backward of one tape) captured as one CUDA graph on GPU.
+hew: ``AvatarPipeline`` (geometry only) with :class:`hew.bench.iteration.FixedGuidance` in place
+of ``SDSGuidance``, so the code timed is the product's own (``_geometry_iteration``); on CUDA
+its engine part is captured as CUDA graphs and ``step()`` replays them, on the CPU the same
+step runs eagerly. Reported: ``step_ms`` (synchronised before and after each step),
+``host_ms`` (the time to issue one step, the device idle at its start and not waited for:
+the CUDA goal is at most 1.5 ms), ``throughput_ms`` (steps issued back to back, synchronised
+once) and on CUDA ``busy_ms`` (the GPU's busy time per step).
 
 reference (``ReferenceIteration``): eager torch, sparse matrix products with ``igl.grad`` for
 the divergence, a prefactored Cholesky solve (cholespy; on the GPU on CUDA) in a
 ``torch.autograd.Function`` for the solve and its adjoint, and nvdiffrast when it is importable
-(CUDA only), else hew's torch raster ops (``hew.render.rasterize``/``interpolate``/``antialias``;
-the report says which). Its stages are timed by cutting the autograd graph at the stage
-boundaries; its iteration is one plain ``loss.backward()``.
+(CUDA only), else hew's torch raster ops (the report says which); one ``loss.backward()``, no
+update.
 
-Both start from the same J (the template's), w (ones plus noise) and centroids, so the
-vertices and ``d loss / d w`` must agree (``report["comparison"]``): a cross-check of the
-engine, not only a timing.
+Both start from the same J (the template's), w (ones plus noise) and centroids, so the first
+step's vertices, ``d loss / d w`` and loss terms must agree (``report["comparison"]``): a
+cross-check of the product's step, not only a timing.
 """
 
 from __future__ import annotations
@@ -48,22 +43,9 @@ import numpy as np
 import torch
 import warp as wp
 
-from hew.bench.config import (
-    GOAL_GRAPH_MS,
-    GOAL_SPEEDUP,
-    SCHEMA,
-    STAGE_LABELS,
-    STAGES,
-    BenchConfig,
-)
-from hew.bench.iteration import HewIteration, ReferenceIteration, build_problem
-from hew.bench.timing import (
-    _median_ms,
-    _staged_medians,
-    device_sync,
-    kernel_times_us,
-    median_ms,
-)
+from hew.bench.config import GOAL_HOST_MS, SCHEMA, BenchConfig
+from hew.bench.iteration import ReferenceIteration, build_problem, generate_step
+from hew.bench.timing import device_busy_ms, device_sync, median_ms, throughput_ms
 from hew.run.outputs import json_safe
 
 
@@ -72,6 +54,12 @@ def _relative(a: np.ndarray, b: np.ndarray) -> float:
     nb = float(np.linalg.norm(b))
     diff = float(np.linalg.norm(a - b))
     return diff / nb if nb > 0 else diff
+
+
+def _solver_name(solver) -> str:
+    if solver.method == "cg":
+        return f"cg [{solver.preconditioner}], {solver.max_iters} fixed iteration(s)"
+    return "prefactored Cholesky (cholespy)"
 
 
 def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
@@ -94,45 +82,29 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
         template = get_template(cfg.template)
     say(f"problem: {template.name}, {cfg.views} views at {cfg.resolution}²")
     problem = build_problem(template, cfg, tdev)
+    sync = device_sync(tdev)
 
-    say("hew: set-up (operators, solver, renderer)")
+    say("hew: set-up (hew generate's AvatarPipeline, geometry only; its step captured on CUDA)")
     t0 = time.perf_counter()
-    hew = HewIteration(problem, dev, cfg.solver, cfg.cg_iterations, cfg.preconditioner,
-                       cfg.antialias_walk)
+    pipe = generate_step(template, problem, cfg, tdev)
+    it = pipe.iteration
+    sync()
     setup_ms = (time.perf_counter() - t0) * 1e3
-    hew.run_staged()  # compiles modules, allocates the renderer's buffers
-    hew.iteration()
-    hew._sync()
-    # The cross-check reads the state of one iteration from the common inputs (the CG warm
-    # start has converged further after more, which only brings it closer).
-    hew_x, hew_grad, hew_loss = hew.vertices(), hew.grad_w(), hew.loss_terms()
-    residual = hew.poisson_residual()
-    for _ in range(cfg.warmup):
-        hew.iteration()
-    sync = hew._sync
-    say(f"hew: {cfg.repeats} staged iterations")
-    hew_stages = _staged_medians(hew.run_staged, cfg.repeats)
-    say(f"hew: {cfg.repeats} whole iterations (one tape)")
-    hew_iteration = _median_ms(hew.iteration, sync, cfg.repeats)
-    kernels_us = kernel_times_us(hew.iteration, cfg.repeats) if dev.is_cuda else None
-    graph_ms = graph_throughput_ms = None
-    if hew.capturable:
-        say("hew: capturing the iteration as one CUDA graph")
-        hew.capture()
-        for _ in range(max(cfg.warmup, 1)):
-            hew.replay()
-        graph_ms = _median_ms(hew.replay, sync, cfg.repeats)
-        n = max(cfg.repeats, 20)
-        sync()
-        t0 = time.perf_counter()
-        for _ in range(n):
-            hew.replay()
-        sync()
-        graph_throughput_ms = (time.perf_counter() - t0) * 1e3 / n
-        graph_x, graph_grad = hew.vertices(), hew.grad_w()
+    # The cross-check reads the first step, from the common inputs.
+    terms = it.step()
+    sync()
+    hew_x = it.vertices.detach().cpu().numpy().astype(np.float64)
+    hew_grad = it.parameters["w"].grad.detach().cpu().numpy().astype(np.float64)
+    hew_loss = {k: float(v) for k, v in terms.items()}
+    residual = float(it.solver.true_residual("forward"))
+    say(f"hew: {cfg.repeats} steps synchronised, {cfg.repeats} issued only, "
+        f"{max(cfg.repeats, 20)} back to back")
+    step_ms = median_ms(it.step, sync, cfg.repeats, warmup=cfg.warmup)
+    host_ms = median_ms(it.step, sync, cfg.repeats, host=True)
+    back_to_back_ms = throughput_ms(it.step, sync, max(cfg.repeats, 20))
+    busy_ms = device_busy_ms(it.step, cfg.repeats) if dev.is_cuda else None
     say(f"fit step: {cfg.repeats} steps of hew.fit's GeometryIteration")
     fit_step = time_fit_step(template, cfg, tdev)
-    hew_best = graph_ms if graph_ms is not None else hew_iteration
     report: dict = {
         "schema": SCHEMA,
         "device": {
@@ -144,71 +116,56 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
         "mesh": {"template": problem.name, "vertices": len(problem.vertices),
                  "faces": len(problem.faces), "components": len(problem.centroids)},
         "config": asdict(cfg),
-        "stages": list(STAGES),
         "hew": {
-            "solver": hew.solver_name,
+            "iteration": "hew.generate.AvatarPipeline geometry step (GeometryIteration)",
+            "solver": _solver_name(it.solver),
+            "captured": it.captured,
             "setup_ms": setup_ms,
-            "stages_ms": hew_stages,
-            "stages_total_ms": float(sum(hew_stages.values())),
-            "iteration_ms": hew_iteration,
-            "graph_ms": graph_ms,
-            "graph_throughput_ms": graph_throughput_ms,
-            "kernels_us": kernels_us,
+            "step_ms": step_ms,
+            "host_ms": host_ms,
+            "throughput_ms": back_to_back_ms,
+            "busy_ms": busy_ms,
             "poisson_rel_residual": residual,
             "loss": hew_loss,
         },
         "fit_step": fit_step,
         "reference": None,
         "comparison": None,
-        "goals": {"graph_ms_max": GOAL_GRAPH_MS, "speedup_min": GOAL_SPEEDUP,
-                  "graph_ms_met": None if graph_ms is None else bool(graph_ms <= GOAL_GRAPH_MS),
-                  "speedup_met": None},
+        "goals": {"host_ms_max": GOAL_HOST_MS,
+                  "host_ms_met": bool(host_ms <= GOAL_HOST_MS) if dev.is_cuda else None},
     }
-    if graph_ms is not None:
-        report["hew"]["graph_matches_eager"] = {
-            "vertices_rel_diff": _relative(graph_x, hew_x),
-            "grad_w_rel_diff": _relative(graph_grad, hew_grad),
-        }
     if not cfg.reference:
         return json_safe(report)
 
     say("reference: set-up (igl.grad, Cholesky factorisation)")
     t0 = time.perf_counter()
-    ref = ReferenceIteration(problem, tdev, cfg.antialias_walk, cfg.nvdiffrast)
+    ref = ReferenceIteration(problem, tdev, cfg.nvdiffrast)
     ref_setup = (time.perf_counter() - t0) * 1e3
     ref.iteration()
     ref._sync()
     ref_x, ref_grad, ref_loss = ref.vertices(), ref.grad_w(), ref.loss_terms()
-    for _ in range(cfg.warmup):
-        ref.iteration()
-    say(f"reference: {cfg.repeats} staged iterations")
-    ref_stages = _staged_medians(ref.run_staged, cfg.repeats)
-    say(f"reference: {cfg.repeats} whole iterations")
-    ref_iteration = _median_ms(ref.iteration, ref._sync, cfg.repeats)
+    say(f"reference: {cfg.repeats} iterations")
+    ref_iteration = median_ms(ref.iteration, ref._sync, cfg.repeats, warmup=cfg.warmup)
     report["reference"] = {
         "rasterizer": ref.rasterizer,
         "rasterizer_note": ref.rasterizer_note,
         "solver": ref.solver,
         "setup_ms": ref_setup,
         "factor_ms": ref.factor_ms,
-        "stages_ms": ref_stages,
-        "stages_total_ms": float(sum(ref_stages.values())),
         "iteration_ms": ref_iteration,
         "loss": ref_loss,
     }
-    speedup = ref_iteration / hew_best if hew_best > 0 else None
     scale = float(np.ptp(problem.vertices, axis=0).max())
     report["comparison"] = {
-        "hew_timing": "graph_ms" if graph_ms is not None else "iteration_ms",
-        "speedup": speedup,
+        "speedup": ref_iteration / step_ms if step_ms > 0 else None,
         "vertices_max_abs_diff": float(np.abs(hew_x - ref_x).max()),
         "vertices_max_rel_diff": float(np.abs(hew_x - ref_x).max() / scale),
         "grad_w_rel_diff": _relative(hew_grad, ref_grad),
+        # over the terms' magnitudes: <g, image> is signed and may cancel the others
         "loss_rel_diff": abs(hew_loss["total"] - ref_loss["total"])
-        / max(abs(ref_loss["total"]), 1e-30),
+        / max(sum(abs(v) for k, v in ref_loss.items() if k != "total"), 1e-30),
         "same_rasterizer": ref._dr is None,
     }
-    report["goals"]["speedup_met"] = None if speedup is None else bool(speedup >= GOAL_SPEEDUP)
     return json_safe(report)
 
 
@@ -263,49 +220,43 @@ def format_table(report: dict) -> str:
         f"hew bench: {m['template']} ({m['vertices']} vertices, {m['faces']} triangles), "
         f"{c['views']} views x {c['resolution']}², {d['alias']} ({d['name']}), "
         f"medians of {c['repeats']} (ms)",
-        f"hew: Warp, {h['solver']}"
-        + ("" if r is None else f"; reference: torch + {r['solver']} + {r['rasterizer']}"),
+        f"hew: {h['iteration']}, {h['solver']}, "
+        f"{'CUDA graphs' if h['captured'] else 'eager'}",
     ]
-    if r is not None and r["rasterizer_note"]:
-        lines.append(f"note: {r['rasterizer_note']}")
-    lines.append(f"{'stage':<36}{'hew':>10}{'reference':>10}")
-    for name in report["stages"]:
-        ref_v = None if r is None else r["stages_ms"][name]
-        lines.append(f"{STAGE_LABELS[name]:<36}{ms(h['stages_ms'][name])}{ms(ref_v)}")
-    lines.append(f"{'sum of stages (synchronised)':<36}{ms(h['stages_total_ms'])}"
-                 f"{ms(None if r is None else r['stages_total_ms'])}")
-    lines.append(f"{'iteration (hew: one tape)':<36}{ms(h['iteration_ms'])}"
+    if r is not None:
+        lines.append(f"reference: torch + {r['solver']} + {r['rasterizer']}")
+        if r["rasterizer_note"]:
+            lines.append(f"note: {r['rasterizer_note']}")
+    lines.append(f"{'':<44}{'hew':>10}{'reference':>10}")
+    lines.append(f"{'step, synchronised':<44}{ms(h['step_ms'])}"
                  f"{ms(None if r is None else r['iteration_ms'])}")
-    if h["graph_ms"] is not None:
-        lines.append(f"{'iteration as one CUDA graph':<36}{ms(h['graph_ms'])}")
-        lines.append(f"{'  back-to-back graph replays':<36}{ms(h['graph_throughput_ms'])}")
+    lines.append(f"{'  host time to issue one step':<44}{ms(h['host_ms'])}")
+    lines.append(f"{'  steps back to back':<44}{ms(h['throughput_ms'])}")
+    if h["busy_ms"] is not None:
+        lines.append(f"{'  GPU busy time per step':<44}{ms(h['busy_ms'])}")
+    f = report.get("fit_step")
+    if f is not None:
+        lines.append(f"{'fit step (hew fit: GeometryIteration)':<44}{ms(f['ms'])}  "
+                     f"({f['views']} views x {f['resolution']}², {f['solver']}, "
+                     f"{'CUDA graphs' if f['captured'] else 'eager'})")
     cmp = report["comparison"]
     if cmp is not None:
         sp = cmp["speedup"]
-        lines.append(f"speedup (reference iteration / hew {cmp['hew_timing']}): "
+        lines.append("speedup (reference iteration / hew step): "
                      + ("n/a" if sp is None else f"{sp:.2f}x"))
         lines.append(
-            f"cross-check: vertices max |Δ| {cmp['vertices_max_abs_diff']:.2e} "
+            f"cross-check (first step): vertices max |Δ| {cmp['vertices_max_abs_diff']:.2e} "
             f"({cmp['vertices_max_rel_diff']:.1e} of the size), d loss/d W rel. diff "
             f"{cmp['grad_w_rel_diff']:.1e}, loss rel. diff {cmp['loss_rel_diff']:.1e}"
             + ("" if cmp["same_rasterizer"] else " (different rasterizers)")
         )
-        if not cmp["same_rasterizer"] and c.get("antialias_walk", 0) != 0:
-            # Measured: hew with --antialias-walk 0 gives nvdiffrast's loss to 0.3 %.
-            lines.append("  nvdiffrast's antialias is hew's with --antialias-walk 0 (no walk "
-                         "across triangles that cover no pixel centre): the opacity term "
-                         "differs by design")
-    f = report.get("fit_step")
-    if f is not None:
-        lines.append(f"{'fit step (hew fit: GeometryIteration)':<36}{ms(f['ms'])}  "
-                     f"({f['views']} views x {f['resolution']}², {f['solver']}, "
-                     f"{'CUDA graphs' if f['captured'] else 'eager'})")
+        if not cmp["same_rasterizer"]:
+            lines.append("  nvdiffrast's antialias is hew's with max_walk 0 (no walk across "
+                         "triangles that cover no pixel centre): the contour term differs by "
+                         "design")
     lines.append(f"Poisson relative residual (hew): {h['poisson_rel_residual']:.1e}")
     g = report["goals"]
-
-    def verdict(v):
-        return "n/a" if v is None else ("met" if v else "NOT met")
-
-    lines.append(f"goals: graph iteration <= {g['graph_ms_max']} ms {verdict(g['graph_ms_met'])}"
-                 f"; >= {g['speedup_min']}x the reference {verdict(g['speedup_met'])}")
+    verdict = "n/a (CUDA only)" if g["host_ms_met"] is None else (
+        "met" if g["host_ms_met"] else "NOT met")
+    lines.append(f"goal: host time per step <= {g['host_ms_max']} ms {verdict}")
     return "\n".join(lines)

@@ -9,19 +9,19 @@ from collections.abc import Callable
 import torch
 import warp as wp
 
-from hew.bench.config import STAGES
-
 # --------------------------------------------------------------------------------------------
 # Timing and the report
 
 
 def median_ms(fn: Callable[[], object], sync: Callable[[], None] | None = None,
-              repeats: int = 10, warmup: int = 0) -> float:
+              repeats: int = 10, warmup: int = 0, *, host: bool = False) -> float:
     """The median wall time of ``fn()`` in milliseconds over ``repeats`` calls, after
     ``warmup`` calls that are not counted (compiles, captures, caches). Each timed call sits
     between two ``sync()`` calls (e.g. :func:`device_sync`), so it holds the call's whole
-    device work and none of the previous call's. The one timer of ``hew bench`` and
-    ``bench/*.py``."""
+    device work and none of the previous call's. With ``host`` the clock stops when ``fn``
+    returns, before the second ``sync()``: the host's time to issue the call's work (on a
+    device with an empty queue at the start), not the device's to run it. The one timer of
+    ``hew bench`` and ``bench/*.py``."""
     sync = sync or (lambda: None)
     for _ in range(warmup):
         fn()
@@ -30,12 +30,21 @@ def median_ms(fn: Callable[[], object], sync: Callable[[], None] | None = None,
         sync()
         t0 = time.perf_counter()
         fn()
+        t1 = time.perf_counter()
         sync()
-        times.append((time.perf_counter() - t0) * 1e3)
+        times.append(((t1 if host else time.perf_counter()) - t0) * 1e3)
     return statistics.median(times)
 
 
-_median_ms = median_ms  # the name hew.bench.report and hew.bench.iteration import
+def throughput_ms(fn: Callable[[], object], sync: Callable[[], None], count: int) -> float:
+    """Milliseconds per call of ``count`` calls issued back to back and synchronised once
+    (the host issues the next call while the device runs this one)."""
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(count):
+        fn()
+    sync()
+    return (time.perf_counter() - t0) * 1e3 / count
 
 
 def device_sync(device) -> Callable[[], None]:
@@ -103,10 +112,3 @@ def device_busy_ms(fn: Callable[[], None], repeats: int) -> float | None:
             end = max(end, b)
     busy += end - start
     return busy / repeats / 1e3  # time_range is in microseconds
-
-
-def _staged_medians(run_staged, repeats: int) -> dict[str, float]:
-    timer: dict[str, list[float]] = {}
-    for _ in range(repeats):
-        run_staged(timer)
-    return {name: statistics.median(timer[name]) for name in STAGES}

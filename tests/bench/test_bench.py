@@ -1,6 +1,7 @@
-"""``hew bench``: the quick CPU run and its JSON contract, and the cross-check that hew's
-iteration (Warp tapes; on CUDA one graph) and the TextDeformer-style reference (eager torch,
-igl.grad, cholespy) compute the same vertices, loss and d loss / d W. Not a timing test."""
+"""``hew bench``: the quick CPU run and its JSON contract, that it times the product's steps,
+and the cross-check that hew generate's geometry step (on CUDA captured) and the
+TextDeformer-style reference (eager torch, igl.grad, cholespy) compute the same vertices, loss
+and d loss / d W. Not a timing test."""
 
 import json
 import time
@@ -8,7 +9,6 @@ import time
 import numpy as np
 import pytest
 import trimesh
-import warp as wp
 
 from hew import bench
 from hew.cli import main
@@ -26,45 +26,41 @@ def test_quick_cpu_json_has_the_documented_keys(capsys):
     assert code == 0, err
     report = json.loads(out)
     # The documented keys (hew.cli.BENCH_JSON_DOC) are a contract: nothing more, nothing less.
-    assert set(report) == {"schema", "device", "mesh", "config", "stages", "hew", "fit_step",
+    assert set(report) == {"schema", "device", "mesh", "config", "hew", "fit_step",
                            "reference", "comparison", "goals"}
     assert set(report["fit_step"]) == {"ms", "captured", "views", "resolution", "solver"}
-    assert report["schema"] == "hew.bench/1"
+    assert report["schema"] == "hew.bench/2"
     assert set(report["device"]) == {"name", "alias", "warp", "torch"}
     assert report["mesh"] == {"template": "makehuman", "vertices": 4200, "faces": 8356,
                               "components": 1}
-    assert report["stages"] == list(bench.STAGES)
     assert report["config"]["resolution"] == 48 and report["config"]["views"] == 4
     h, r, c = report["hew"], report["reference"], report["comparison"]
-    assert set(h) == {"solver", "setup_ms", "stages_ms", "stages_total_ms", "iteration_ms",
-                      "graph_ms", "graph_throughput_ms", "kernels_us", "poisson_rel_residual",
-                      "loss"}
+    assert set(h) == {"iteration", "solver", "captured", "setup_ms", "step_ms", "host_ms",
+                      "throughput_ms", "busy_ms", "poisson_rel_residual", "loss"}
     assert set(r) == {"rasterizer", "rasterizer_note", "solver", "setup_ms", "factor_ms",
-                      "stages_ms", "stages_total_ms", "iteration_ms", "loss"}
-    assert set(c) == {"hew_timing", "speedup", "vertices_max_abs_diff",
-                      "vertices_max_rel_diff", "grad_w_rel_diff", "loss_rel_diff",
-                      "same_rasterizer"}
-    assert set(report["goals"]) == {"graph_ms_max", "speedup_min", "graph_ms_met",
-                                    "speedup_met"}
+                      "iteration_ms", "loss"}
+    assert set(c) == {"speedup", "vertices_max_abs_diff", "vertices_max_rel_diff",
+                      "grad_w_rel_diff", "loss_rel_diff", "same_rasterizer"}
+    assert set(report["goals"]) == {"host_ms_max", "host_ms_met"}
+    assert h["step_ms"] > 0 and h["host_ms"] > 0 and h["throughput_ms"] > 0
+    assert r["iteration_ms"] > 0
     for side in (h, r):
-        assert list(side["stages_ms"]) == list(bench.STAGES)
-        assert all(v > 0 for v in side["stages_ms"].values())
-        assert side["iteration_ms"] > 0
-        assert set(side["loss"]) == {"guidance", "opacity", "landmark", "symmetry", "total"}
-    # No CUDA here: no graph, and the reference says plainly that it did not use nvdiffrast.
-    assert h["graph_ms"] is None and report["goals"]["graph_ms_met"] is None
+        assert set(side["loss"]) == {"sds", "landmark", "contour", "total"}
+    # No CUDA here: eager, no busy time, no host-time verdict, and the reference says plainly
+    # that it did not use nvdiffrast.
+    assert h["captured"] is False and h["busy_ms"] is None
+    assert report["goals"]["host_ms_met"] is None
     assert r["rasterizer"] == "hew.render torch ops" and "nvdiffrast" in r["rasterizer_note"]
-    assert c["hew_timing"] == "iteration_ms" and c["same_rasterizer"] is True
-    # The cross-check on the built-in head (cholespy on both sides on the CPU).
+    assert c["same_rasterizer"] is True
+    # The cross-check on the built-in head (Cholesky on both sides on the CPU).
     assert c["vertices_max_rel_diff"] < 1e-5
     assert c["grad_w_rel_diff"] < 1e-2
     assert c["loss_rel_diff"] < 1e-3
     assert h["poisson_rel_residual"] < 1e-4
-    # The table names every stage and the rasterizer note.
     table = bench.format_table(report)
-    for name in bench.STAGES:
-        assert bench.STAGE_LABELS[name] in table
-    assert "nvdiffrast needs CUDA" in table and "speedup" in table
+    for line in ("step, synchronised", "host time to issue one step", "nvdiffrast needs CUDA",
+                 "speedup", "fit step (hew fit: GeometryIteration)"):
+        assert line in table
 
 
 def _mirrored_spheres(rng):
@@ -87,27 +83,49 @@ def _mirrored_spheres(rng):
                         landmarks=Landmarks(np.arange(24), lf, bary))
 
 
-def test_cg_iteration_matches_reference(device, rng):
-    """The engine's CG path (dense-inverse preconditioner, fixed iterations, tape adjoint;
-    on CUDA the captured graph) against the reference, term by term."""
+def test_generate_step_matches_reference(device, rng):
+    """The product's geometry step (hew generate's GeometryIteration; on CUDA the captured
+    CG path, on the CPU the Cholesky solver) against the reference, term by term, on a mesh of
+    two components."""
     template = _mirrored_spheres(rng)
-    cfg = bench.BenchConfig.quick(resolution=40, repeats=1, warmup=0, solver="cg",
-                                  preconditioner="inverse", cg_iterations=2, w_noise=0.1,
+    cfg = bench.BenchConfig.quick(resolution=40, repeats=1, warmup=0, w_noise=0.1,
                                   seed=int(rng.integers(1 << 30)), nvdiffrast=False)
     report = bench.run_bench(cfg, device, template=template)
     h, c = report["hew"], report["comparison"]
     assert report["mesh"]["components"] == 2
-    assert h["solver"].startswith("cg, 2 fixed iterations [inverse]")
+    assert h["captured"] == device.startswith("cuda")
     assert h["poisson_rel_residual"] < 1e-4
     for term, value in report["reference"]["loss"].items():
         assert h["loss"][term] == pytest.approx(value, rel=2e-3, abs=1e-9), term
-    assert report["reference"]["loss"]["symmetry"] > 0  # W's noise breaks the mirror symmetry
+    # W's noise moves the landmarks and the silhouette: neither term is zero
+    assert report["reference"]["loss"]["landmark"] > 1e-7
+    assert report["reference"]["loss"]["contour"] > 1e-5
     assert c["vertices_max_rel_diff"] < 1e-5
     assert c["grad_w_rel_diff"] < 1e-2
-    if device.startswith("cuda"):
-        assert h["graph_ms"] > 0
-        assert h["graph_matches_eager"]["vertices_rel_diff"] < 1e-5
-        assert h["graph_matches_eager"]["grad_w_rel_diff"] < 1e-3
+    assert c["loss_rel_diff"] < 1e-3
+
+
+def test_bench_times_the_step_hew_generate_runs(device, rng, monkeypatch):
+    """hew bench's headline is the GeometryIteration that hew.generate's AvatarPipeline builds
+    (``_geometry_iteration``, the code hew generate runs), stepped through its own ``step``:
+    the first step for the cross-check, then warm-up, synchronised, issued-only and
+    back-to-back steps."""
+    from hew.generate.loop import AvatarPipeline
+    from hew.iteration import GeometryIteration
+
+    built, calls = [], []
+    build = AvatarPipeline._geometry_iteration
+    monkeypatch.setattr(AvatarPipeline, "_geometry_iteration",
+                        lambda self: built.append(build(self)) or built[-1])
+    step = GeometryIteration.step
+    monkeypatch.setattr(GeometryIteration, "step", lambda self: calls.append(self) or step(self))
+    cfg = bench.BenchConfig.quick(resolution=32, repeats=2, warmup=1, reference=False,
+                                  seed=int(rng.integers(1 << 30)))
+    report = bench.run_bench(cfg, device, template=_mirrored_spheres(rng))
+    assert len(built) == 1
+    headline = [it for it in calls if it is built[0]]
+    assert len(headline) == 1 + 1 + 2 + 2 + 20 + (2 if device.startswith("cuda") else 0)
+    assert report["hew"]["captured"] == built[0].captured == device.startswith("cuda")
 
 
 def test_bench_times_the_fit_step_users_run(device, rng, monkeypatch):
@@ -122,28 +140,11 @@ def test_bench_times_the_fit_step_users_run(device, rng, monkeypatch):
                                   seed=int(rng.integers(1 << 30)))
     report = bench.run_bench(cfg, device, template=_mirrored_spheres(rng))
     f = report["fit_step"]
-    assert len(calls) == 3 and len({id(it) for it in calls}) == 1  # 1 warm-up + 2 timed
+    fit_steps = [it for it in calls if it is calls[-1]]  # the fit step is timed last
+    assert len(fit_steps) == 3 and len({id(it) for it in calls}) == 2  # 1 warm-up + 2 timed
     assert f["ms"] > 0 and f["views"] == cfg.views and f["resolution"] == 32
     assert f["captured"] == device.startswith("cuda")
     assert "fit step (hew fit: GeometryIteration)" in bench.format_table(report)
-
-
-def test_staged_tapes_and_one_tape_agree(rng):
-    """Per-stage tapes (how stages are timed) give the gradient of the single tape."""
-    import torch
-
-    template = _mirrored_spheres(rng)
-    cfg = bench.BenchConfig.quick(resolution=32, w_noise=0.1)
-    problem = bench.build_problem(template, cfg, torch.device("cpu"))
-    it = bench.HewIteration(problem, wp.get_device("cpu"), solver="cholesky")
-    it.iteration()
-    one_tape = it.grad_w()
-    timer: dict = {}
-    it.run_staged(timer)
-    assert list(timer) == list(bench.STAGES)
-    staged = it.grad_w()
-    assert np.abs(one_tape).max() > 0
-    np.testing.assert_allclose(staged, one_tape, rtol=1e-5, atol=1e-7 * np.abs(one_tape).max())
 
 
 def test_bad_settings_are_reported(capsys):
