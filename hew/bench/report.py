@@ -99,10 +99,8 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
     residual = float(it.solver.true_residual("forward"))
     say(f"hew: {cfg.repeats} steps synchronised, {cfg.repeats} issued only, "
         f"{max(cfg.repeats, 20)} back to back")
-    step_ms = median_ms(it.step, sync, cfg.repeats, warmup=cfg.warmup)
-    host_ms = median_ms(it.step, sync, cfg.repeats, host=True)
-    back_to_back_ms = throughput_ms(it.step, sync, max(cfg.repeats, 20))
-    busy_ms = device_busy_ms(it.step, cfg.repeats) if dev.is_cuda else None
+    timed = time_step(it, cfg, sync)
+    host_ms = timed["host_ms"]
     say(f"fit step: {cfg.repeats} steps of hew.fit's GeometryIteration")
     fit_step = time_fit_step(template, cfg, tdev)
     report: dict = {
@@ -121,10 +119,7 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
             "solver": _solver_name(it.solver),
             "captured": it.captured,
             "setup_ms": setup_ms,
-            "step_ms": step_ms,
-            "host_ms": host_ms,
-            "throughput_ms": back_to_back_ms,
-            "busy_ms": busy_ms,
+            **timed,
             "poisson_rel_residual": residual,
             "loss": hew_loss,
         },
@@ -157,7 +152,7 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
     }
     scale = float(np.ptp(problem.vertices, axis=0).max())
     report["comparison"] = {
-        "speedup": ref_iteration / step_ms if step_ms > 0 else None,
+        "speedup": ref_iteration / timed["step_ms"] if timed["step_ms"] > 0 else None,
         "vertices_max_abs_diff": float(np.abs(hew_x - ref_x).max()),
         "vertices_max_rel_diff": float(np.abs(hew_x - ref_x).max() / scale),
         "grad_w_rel_diff": _relative(hew_grad, ref_grad),
@@ -167,6 +162,20 @@ def run_bench(cfg: BenchConfig | None = None, device=None, template=None,
         "same_rasterizer": ref._dr is None,
     }
     return json_safe(report)
+
+
+def time_step(it, cfg: BenchConfig, sync: Callable[[], None]) -> dict:
+    """The timings of a ``GeometryIteration``'s ``step()`` (its state moves on): "step_ms"
+    (median of ``cfg.repeats``, each synchronised before and after, after ``cfg.warmup``),
+    "host_ms" (median time to issue one step, the device idle at its start and not waited
+    for), "throughput_ms" (at least 20 steps back to back, synchronised once) and on CUDA
+    "busy_ms" (the GPU's busy time per step; else None)."""
+    return {
+        "step_ms": median_ms(it.step, sync, cfg.repeats, warmup=cfg.warmup),
+        "host_ms": median_ms(it.step, sync, cfg.repeats, host=True),
+        "throughput_ms": throughput_ms(it.step, sync, max(cfg.repeats, 20)),
+        "busy_ms": device_busy_ms(it.step, cfg.repeats) if it.device.is_cuda else None,
+    }
 
 
 def time_fit_step(template, cfg: BenchConfig, tdev: torch.device) -> dict:
