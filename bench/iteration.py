@@ -1,8 +1,9 @@
 """The fit step of this tree side by side with another commit's, in one run: ``hew.fit.fit_views``
 (``GeometryIteration.step`` through ``hew.iteration.fit_iteration``) on the built-in MakeHuman
 head against the demo character (the fit's defaults without target landmarks: silhouette,
-normal, penetration), 4 views of 128² per step, and ``hew bench`` (the engine's iteration) of
-each tree.
+normal, penetration), 4 views of 128² per step, and ``hew bench`` of each tree (its headline:
+from schema hew.bench/2 on, hew generate's geometry step, ``step_ms``; before it, the
+Warp-only ``HewIteration``; and its fit-step row, the same in both).
 
     python bench/iteration.py --checkout main [--device cpu] [--steps 20] [--repeats 3]
         [--no-hew-bench]
@@ -13,7 +14,7 @@ alternating ``--repeats`` times. Prints the median milliseconds per fit step (th
 loop only: ``FitResult.seconds``; the step count includes none of the set-up) and fit steps per
 second of each, the median and fastest single step (timed between ``gradient_hook`` calls),
 the largest difference between the two trees' fitted vertices, and with
-``hew bench`` the median ``iteration_ms`` of each (one tape, eager; ``graph_ms`` on CUDA).
+``hew bench`` the median of each tree's headline and fit step (ms).
 """
 
 from __future__ import annotations
@@ -71,6 +72,15 @@ def _fit_worker(args: argparse.Namespace) -> int:
                       "imported": [str(Path(next(iter(m.__path__))).resolve())
                                    for m in (hew, hew_kernels)]}))
     return 0
+
+
+def _headline(report: dict) -> tuple[str, float]:
+    """What a tree's ``hew bench`` report times as its headline, and its ms."""
+    h = report["hew"]
+    if report["schema"] == "hew.bench/1":  # before hew generate's step was the headline
+        key = "graph_ms" if h.get("graph_ms") else "iteration_ms"
+        return f"HewIteration {key}", h[key]
+    return f"hew generate's geometry step step_ms, {h['solver']}", h["step_ms"]
 
 
 def _tree(ref: str, into: Path) -> Path:
@@ -142,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         fit_ms: dict[str, list[float]] = {name: [] for name in trees}
         step_ms: dict[str, list[float]] = {name: [] for name in trees}
         bench_ms: dict[str, list[float]] = {name: [] for name in trees}
+        bench_fit_ms: dict[str, list[float]] = {name: [] for name in trees}
+        bench_what: dict[str, str] = {}
         last: dict[str, np.ndarray] = {}
         info: dict = {}
         for _ in range(args.repeats):
@@ -159,9 +171,10 @@ def main(argv: list[str] | None = None) -> int:
                 if not args.no_hew_bench:
                     report = json.loads(_run(tree, ["-m", "hew.cli", "bench", "--device",
                                                     args.device, "--json"]))
-                    h = report["hew"]
-                    bench_ms[name].append(h["graph_ms"] if h.get("graph_ms") else
-                                          h["iteration_ms"])
+                    what, ms = _headline(report)
+                    bench_what[name] = what
+                    bench_ms[name].append(ms)
+                    bench_fit_ms[name].append(report["fit_step"]["ms"])
     print(f"fit: makehuman {info['vertices']} vertices, {info['faces']} faces; "
           f"{args.views_per_step} views x {args.resolution}^2 per step, {args.steps} steps, "
           f"{args.repeats} runs of each tree alternating, device {args.device}")
@@ -174,10 +187,13 @@ def main(argv: list[str] | None = None) -> int:
     diff = float(np.abs(last[here] - last[there]).max())
     print(f"  largest fitted-vertex difference between the trees: {diff:.2e}")
     if not args.no_hew_bench:
-        print(f"hew bench --device {args.device} (hew iteration_ms, or graph_ms on CUDA):")
+        print(f"hew bench --device {args.device} (medians of {args.repeats} runs, ms):")
         for name, ts in bench_ms.items():
-            print(f"  {name:34s} {statistics.median(ts):8.2f} ms  (runs: "
-                  f"{', '.join(f'{t:.2f}' for t in ts)})")
+            print(f"  {name:34s} headline {statistics.median(ts):8.2f}  (runs: "
+                  f"{', '.join(f'{t:.2f}' for t in ts)}; {bench_what[name]})")
+            fs = bench_fit_ms[name]
+            print(f"  {'':34s} fit step {statistics.median(fs):8.2f}  (runs: "
+                  f"{', '.join(f'{t:.2f}' for t in fs)})")
     return 0
 
 
