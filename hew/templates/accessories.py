@@ -42,6 +42,7 @@ __all__ = [
     "EYE_LOOK_DEGREES",
     "Accessory",
     "eye_angles_from_weights",
+    "eyeball_accessories",
     "jaw_hinge",
     "place_accessories",
     "pose_accessories",
@@ -281,6 +282,51 @@ def makehuman_accessories(base: dict, vertices: np.ndarray,
         pivot = hinge if driver == "jaw" else vs.mean(0)
         out.append(Accessory(name, vs, tris, cs, pivot, jaw_frame, jaw_angle if driver else 0.0,
                              driver, mouth, roughness=0.4))
+    return out
+
+
+EYE_SOCKET_RADII = 2.0  # an eye's anchors: the head vertices within this many eye radii
+EYE_SOCKET_MIN_ANCHORS = 12  # ... and at least this many of the nearest
+
+
+def eyeball_colours(vertices: np.ndarray, centre: np.ndarray, forward: np.ndarray) -> np.ndarray:
+    """Per-vertex colours [N,3] of an eyeball mesh given by its source (FLAME's): pupil, iris or
+    sclera by each vertex's angle from the ``forward`` axis through ``centre``, at the same
+    fractions of the radius as ``uv_sphere_eye``'s rings."""
+    d = np.asarray(vertices, np.float64) - centre
+    cos = d @ (forward / np.linalg.norm(forward)) / np.maximum(np.linalg.norm(d, axis=1), 1e-30)
+    out = np.tile(ACCESSORY_COLOURS["sclera"], (len(d), 1))
+    out[cos >= math.cos(math.asin(IRIS_RADIUS_FRACTION))] = ACCESSORY_COLOURS["iris"]
+    out[cos >= math.cos(math.asin(PUPIL_RADIUS_FRACTION))] = ACCESSORY_COLOURS["pupil"]
+    return out
+
+
+def eyeball_accessories(head_vertices: np.ndarray,
+                        eyeballs: list[tuple[np.ndarray, np.ndarray]]) -> list[Accessory]:
+    """Eyeballs that the template's source has as meshes of their own (FLAME's two closed
+    components) as accessories: each ``(vertices [N,3], faces [M,3])`` becomes ``eye_L`` (the
+    one on +x, the subject's left; driver ``eye_left``) or ``eye_R``, kept as the source has it,
+    its pivot the centre of the sphere fitted to it (it turns about that), looking along +z
+    (the template's front), coloured by ``eyeball_colours`` and anchored to the head vertices
+    (``head_vertices [V,3]``) within ``EYE_SOCKET_RADII`` radii of its centre (the socket and
+    lids; at least the ``EYE_SOCKET_MIN_ANCHORS`` nearest), as the MakeHuman eyes are."""
+    if len(eyeballs) != 2:
+        raise TemplateError(f"expected two eyeball meshes (left and right), got {len(eyeballs)}")
+    head = np.asarray(head_vertices, np.float64)
+    fitted = [fit_sphere(np.asarray(v, np.float64)) for v, _ in eyeballs]
+    order = np.argsort([-c[0] for c, _ in fitted])  # +x first: the left eye
+    out = []
+    for k, (name, driver) in zip(order, (("eye_L", "eye_left"), ("eye_R", "eye_right")),
+                                 strict=True):
+        vertices, faces = eyeballs[k]
+        centre, radius = fitted[k]
+        gap = np.linalg.norm(head - centre, axis=1)
+        near = np.flatnonzero(gap < EYE_SOCKET_RADII * radius)
+        nearest = np.argsort(gap)[:EYE_SOCKET_MIN_ANCHORS]
+        anchors = np.union1d(near, nearest)
+        forward = np.array([0.0, 0.0, 1.0])
+        out.append(Accessory(name, vertices, faces, eyeball_colours(vertices, centre, forward),
+                             centre, np.eye(3), 0.0, driver, anchors, roughness=0.2))
     return out
 
 

@@ -14,10 +14,19 @@ with ``check_format(full_check=True)``. Every array the file asks for is bounded
 ``MAX_ARRAY_BYTES`` before it is allocated (FLAME's largest, ``shapedirs`` [5023, 3, 400]
 float64, is 48 MB), the whole file by ``MAX_TOTAL_BYTES``.
 
-Eyeballs: FLAME's two eyeballs are separate closed components. By default they are kept (vertex
-ids stay FLAME's, so 3DMM correspondence and landmark embeddings stay valid; the Poisson solver
-fixes each component's mean) and labelled part ``eyeballs``; ``remove_eyeballs=True`` drops them
-and records the index map in ``source_vertex`` / ``source_face``.
+Eyeballs: FLAME's two eyeballs are separate closed components (its last 2 x 546 vertices).
+``eyeballs=`` says what becomes of them:
+- ``"accessories"`` (the default): taken out of the deformed head mesh and kept as the
+  template's eye accessories (``hew.templates.accessories.eyeball_accessories``), as the
+  MakeHuman eyes are: separate meshes that follow the avatar by a similarity fitted to their
+  socket's vertices and turn about their centres by the eyeLook weights or an animation's eye
+  angles, in the GLB, the viewer and the renders, and no part of the optimisation (the paper
+  removes the eyeballs before optimising). The head keeps FLAME's vertex ids (the eyeballs come
+  last), ``source_vertex`` / ``source_face`` record the map either way.
+- ``"mesh"``: kept in the head mesh (vertex ids stay FLAME's, 3DMM correspondence and landmark
+  embeddings stay valid; the Poisson solver fixes each component's mean), labelled part
+  ``eyeballs``, deformed with the head.
+- ``"remove"`` (or ``remove_eyeballs=True``): dropped.
 """
 
 from __future__ import annotations
@@ -314,15 +323,22 @@ def load_flame(
     num_expression: int | None = None,
     remove_eyeballs: bool = False,
     uv_obj: str | Path | None = None,
+    eyeballs: str = "accessories",
 ) -> HeadTemplate:
     """A FLAME model file as a HeadTemplate (metres, +y up, face along +z).
 
     Blendshapes ``shape000..`` and ``expression000..`` (offsets per unit coefficient) from
     ``shapedirs`` (FLAME 2020: 300 shape then 100 expression; ``num_*`` limits them); skin from
     ``weights``, ``J_regressor`` and ``kintree_table``; landmarks from the embedding file if
-    given; UVs from FLAME's ``head_template.obj`` if given as ``uv_obj``.
+    given; UVs from FLAME's ``head_template.obj`` if given as ``uv_obj``; the eyeballs as
+    ``eyeballs`` says (``"accessories"``, ``"mesh"`` or ``"remove"``; see the module docstring).
     """
     import scipy.sparse as sp
+
+    if eyeballs not in EYEBALL_MODES:
+        raise TemplateError(f"eyeballs={eyeballs!r}: give one of {', '.join(EYEBALL_MODES)}")
+    if remove_eyeballs:
+        eyeballs = "remove"
 
     data = read_flame_pickle(path)
     for key in ("v_template", "f", "shapedirs"):
@@ -387,7 +403,10 @@ def load_flame(
 
     source_vertex = np.arange(len(v))
     source_face = np.arange(len(f))
-    if remove_eyeballs and eyeball_faces.any():
+    eye_meshes = []
+    if eyeballs == "accessories" and eyeball_faces.any():
+        eye_meshes = _components(v, f, comp, sorted(set(comp[f[eyeball_faces, 0]].tolist())))
+    if eyeballs != "mesh" and eyeball_faces.any():
         f_kept, kept = remove_faces(f, np.flatnonzero(eyeball_faces))
         v_new, f_new, old_to_new, new_to_old = remove_unreferenced_vertices(v, f_kept)
         if landmarks is not None:
@@ -405,6 +424,16 @@ def load_flame(
         v, f, source_vertex, source_face = v_new, f_new, new_to_old, kept
         part_of_face = np.zeros(len(f), dtype=np.int32)
         part_names = ["head"]
+
+    accessories = []
+    if eye_meshes:
+        from hew.templates.accessories import eyeball_accessories
+
+        try:
+            accessories = eyeball_accessories(v, eye_meshes)
+        except TemplateError as exc:
+            raise TemplateError(f"{path}: {exc}; load it with eyeballs='mesh' (kept in the "
+                                "head mesh) or 'remove'") from exc
 
     scale = float(np.linalg.norm(v.max(0) - v.min(0)))
     return HeadTemplate(
@@ -426,6 +455,24 @@ def load_flame(
         source_face=source_face,
         metadata={
             "source": f"FLAME model {path}",
-            "eyeballs": "removed" if remove_eyeballs else "kept",
+            "eyeballs": {"accessories": "accessories", "mesh": "kept",
+                         "remove": "removed"}[eyeballs],
         },
+        accessories=accessories,
     )
+
+
+EYEBALL_MODES = ("accessories", "mesh", "remove")
+
+
+def _components(v: np.ndarray, f: np.ndarray, comp: np.ndarray, which: list[int]
+                ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``(vertices [N,3], faces [M,3])`` of each of the connected components ``which``
+    (``comp`` [V]: each vertex's component), renumbered from 0."""
+    out = []
+    for c in which:
+        ids = np.flatnonzero(comp == c)
+        remap = np.full(len(v), -1, np.int64)
+        remap[ids] = np.arange(len(ids))
+        out.append((v[ids], remap[f[comp[f[:, 0]] == c]]))
+    return out

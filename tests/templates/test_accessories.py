@@ -1,12 +1,17 @@
 """Eyes, teeth and tongue of the built-in head: sizes, sockets, following the avatar, eyeLook
 and jawOpen, the GLB node tree, and a render that shows the eye whites."""
 
+import json
 import math
+import os
+import shutil
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from hew.templates import get_template
+from hew.templates import TemplateError, get_template
 from hew.templates.accessories import (
     ACCESSORY_COLOURS,
     EYE_LOOK_DEGREES,
@@ -288,3 +293,133 @@ def test_mesh_readers_take_the_head_without_its_accessories(makehuman, tmp_path)
     path = write_glb(makehuman, tmp_path / "head.glb")
     assert get_template(str(path)).num_faces == makehuman.num_faces
     assert len(_load_eval_mesh(str(path))["faces"]) == makehuman.num_faces
+
+
+# ---------------------------------------------------------------------------------------------
+# FLAME: its eyeballs (two closed components of its mesh) as accessories, on the synthetic
+# FLAME-format file of test_templates.py
+
+
+@pytest.fixture
+def flame_file(tmp_path, rng):
+    """A synthetic FLAME 2020-like pickle (``test_templates._synthetic_flame``) and its model."""
+    from test_templates import _synthetic_flame
+
+    blob, model, *_ = _synthetic_flame(rng, 2)
+    path = tmp_path / "generic_model.pkl"
+    path.write_bytes(blob)
+    return path, model
+
+
+def test_flame_eyeballs_become_accessories_out_of_the_deformed_mesh(flame_file):
+    path, model = flame_file
+    t = get_template(path)
+    v, f = model["v_template"], model["f"].astype(np.int64)
+    head = 162  # the icosphere head comes first, then the two 42-vertex eyeballs
+    assert t.num_vertices == head and t.validate().num_components == 1  # no eyeball to deform
+    assert np.array_equal(t.source_vertex, np.arange(head))
+    assert all(b.shape == (head, 3) for b in t.blendshapes.values())
+    assert [a.name for a in t.accessories] == ["eye_L", "eye_R"]
+    left, right = t.accessories
+    assert left.driver == "eye_left" and right.driver == "eye_right"
+    # each is FLAME's own eyeball, faces and all, its pivot the eyeball's centre; the file's
+    # first one is on -x (the subject's right), the second on +x (the left)
+    for acc, ids in ((right, np.arange(head, head + 42)), (left, np.arange(head + 42, head + 84))):
+        assert np.array_equal(acc.vertices, v[ids]), acc.name
+        faces = f[np.isin(f[:, 0], ids)] - ids[0]
+        assert np.array_equal(np.sort(acc.faces, 1), np.sort(faces, 1)), acc.name
+        centre, _ = fit_sphere(v[ids])
+        assert np.allclose(acc.pivot, centre), acc.name
+        # anchored to the socket: head vertices nearer the eye than the rest
+        gap = np.linalg.norm(t.vertices - acc.pivot, axis=1)
+        assert len(acc.anchors) >= 12 and gap[acc.anchors].max() < np.median(gap), acc.name
+    assert left.pivot[0] > 0 > right.pivot[0]
+    # the other modes: kept in the mesh (deformed with it, no accessories), or dropped
+    kept = get_template(path, eyeballs="mesh")
+    assert kept.num_vertices == len(v) and not kept.accessories
+    dropped = get_template(path, eyeballs="remove")
+    assert dropped.num_vertices == head and not dropped.accessories
+    with pytest.raises(TemplateError, match=r"eyeballs='both': give one of accessories, mesh"):
+        get_template(path, eyeballs="both")
+
+
+def test_flame_eyes_follow_the_avatar_and_turn_by_eye_look(flame_file, rng):
+    path, _ = flame_file
+    t = get_template(path)
+    s, r, shift = _similarity(rng)
+    avatar = t.with_vertices(s * t.vertices @ r.T + shift)
+    for a, b in zip(t.accessories, avatar.accessories, strict=True):
+        assert np.allclose(b.vertices, s * a.vertices @ r.T + shift, atol=1e-9), a.name
+        assert np.allclose(b.pivot, s * a.pivot @ r.T + shift, atol=1e-9), a.name
+    # eyeLookOutLeft turns the left eye about its own centre towards +x (the subject's left)
+    # by EYE_LOOK_DEGREES["out"] per unit weight; the right eye stays
+    w = float(rng.uniform(0.2, 1.0))
+    left, right = t.accessories
+    posed = pose_accessories(t.accessories, {"eyeLookOutLeft": w})
+    rest, moved = left.vertices - left.pivot, posed[0] - left.pivot
+    assert np.allclose(np.linalg.norm(moved, axis=1), np.linalg.norm(rest, axis=1))
+    turn, *_ = np.linalg.lstsq(rest, moved, rcond=None)  # moved = rest @ turn
+    forward = turn.T @ [0.0, 0.0, 1.0]
+    angle = math.degrees(math.acos(np.clip(forward[2], -1, 1)))
+    assert angle == pytest.approx(w * EYE_LOOK_DEGREES["out"], abs=1e-6)
+    assert forward[0] > 0 and abs(forward[1]) < 1e-9
+    assert np.array_equal(posed[1], right.vertices)
+    # the eye angles of an animation (radians) turn it instead: pitch down
+    pitch = float(rng.uniform(0.1, 0.4))
+    posed = pose_accessories(t.accessories, {}, np.array([0.0, 0.0, 0.0, pitch]))
+    turn, *_ = np.linalg.lstsq(right.vertices - right.pivot, posed[1] - right.pivot, rcond=None)
+    assert np.allclose(turn.T @ [0.0, 0.0, 1.0], [0.0, -math.sin(pitch), math.cos(pitch)])
+
+
+def test_flame_eyes_in_the_glb_viewer_and_renders(flame_file, tmp_path, rng):
+    from hew import view
+    from hew.mesh.io import GlbAnimation, read_glb, read_glb_template, write_glb
+    from hew.templates.accessories import display_mesh, display_parts
+
+    path, _ = flame_file
+    t = get_template(path)
+    frames = 3
+    anim = GlbAnimation(np.arange(frames) / 24.0, ["expression000"],
+                        rng.uniform(size=(frames, 1)), eyes=rng.uniform(-0.3, 0.3, (frames, 4)))
+    glb = write_glb(t, tmp_path / "flame.glb", animation=anim)
+    gltf, _ = read_glb(glb)
+    names = [n.get("name") for n in gltf["nodes"] if "mesh" in n]
+    assert names[-2:] == ["eye_L", "eye_R"]
+    turned = {gltf["nodes"][c["target"]["node"]].get("name")
+              for c in gltf["animations"][0]["channels"] if c["target"]["path"] == "rotation"}
+    assert {"eye_L", "eye_R"} <= turned
+    back = read_glb_template(glb)
+    assert back.num_vertices == t.num_vertices
+    for a, b in zip(t.accessories, back.accessories, strict=True):
+        assert np.allclose(a.vertices, b.vertices, atol=1e-6) and a.driver == b.driver
+    shown = view.load_source(glb)  # the viewer poses them with its sliders
+    assert [a.name for a in shown.accessories] == ["eye_L", "eye_R"]
+    # renders draw the head and the eyes as one display mesh
+    mesh = display_mesh(t.vertices, t.faces, display_parts(t.accessories))
+    assert len(mesh["vertices"]) == t.num_vertices + 84
+
+
+VALIDATOR = os.environ.get("HEW_GLTF_VALIDATOR_PATH", "")
+
+
+@pytest.mark.skipif(shutil.which("node") is None
+                    or not (Path(VALIDATOR) / "gltf-validator").is_dir(),
+                    reason="node and the npm package gltf-validator (HEW_GLTF_VALIDATOR_PATH) "
+                    "are absent; CI installs them")
+def test_flame_glb_with_eyes_passes_khronos_validator(flame_file, tmp_path, rng):
+    from hew.mesh.io import GlbAnimation, write_glb
+
+    t = get_template(flame_file[0])
+    frames = 3
+    anim = GlbAnimation(np.arange(frames) / 24.0, ["expression000"],
+                        rng.uniform(size=(frames, 1)), eyes=rng.uniform(-0.3, 0.3, (frames, 4)))
+    files = [write_glb(t, tmp_path / "flame.glb", animation=anim),
+             write_glb(t, tmp_path / "bare.glb", include_skin=False)]
+    root = Path(__file__).resolve().parents[2]
+    run = subprocess.run(["node", str(root / "tools" / "validate_gltf.js"), *map(str, files)],
+                         capture_output=True, text=True,
+                         env={**os.environ, "NODE_PATH": VALIDATOR}, timeout=120)
+    reports = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
+    assert len(reports) == 2, run.stdout + run.stderr
+    for report in reports:
+        assert report["errors"] == 0 and report["warnings"] == 0, report

@@ -226,9 +226,11 @@ def test_flame_synthetic_loads_without_chumpy(tmp_path, rng, protocol):
         landmark_indices=np.array([1, 4, 33, 61, 263, 291]),
     )
     assert "chumpy" not in sys.modules
-    t = get_template(path, landmark_embedding=emb, num_shape=5, num_expression=3)
+    t = get_template(path, landmark_embedding=emb, num_shape=5, num_expression=3,
+                     eyeballs="mesh")
     assert np.array_equal(t.vertices, model["v_template"])
     assert t.validate().num_components == 3  # head and two eyeballs kept
+    assert not t.accessories
     assert sorted(t.blendshapes) == [f"expression{i:03d}" for i in range(3)] + [
         f"shape{i:03d}" for i in range(5)
     ]
