@@ -729,15 +729,8 @@ class Viewer:
                                                         strict=True)), mode == "normals")
         data = mesh_glb(v, s.faces, n, uv=s.uv, texture_png=s.texture_png, colours=colours,
                         parts=parts)
-        name, position = f"/source{i}/mesh", tuple(self.offsets[i])
-        if h.get("mesh") is None:
-            # no shadow maps: with them each frame took 0.7-1.1 s in software WebGL (2-core
-            # CPU, headless Chromium), without them 17 ms
-            h["mesh"] = scene.add_glb(name, data, position=position, cast_shadow=False,
-                                      receive_shadow=False)
-        else:
-            h["mesh"].glb_data = data
-        self._keep_shader(i, data, "colours" if colours is not None else "texture")
+        position = tuple(self.offsets[i])
+        self._send_head(i, data)
         if self.wire_handle.value:
             if h.get("wire") is None:
                 h["wire"] = scene.add_mesh_simple(f"/source{i}/wire", v, s.faces,
@@ -761,27 +754,55 @@ class Viewer:
             h["landmarks"].remove()
             h["landmarks"] = None
 
-    def _keep_shader(self, i: int, data: bytes, variant: str) -> None:
-        """Keep the mesh's shader program alive across slider changes: viser's client disposes
-        the old GLB's material before the new one is drawn, and three.js then deletes the
-        program and compiles and links it again for the new one (0.3-0.7 s a change in
-        software WebGL, most of a change's time). A copy of the mesh with the same material,
-        shrunk to a point inside the head and drawn with every frame (sub-pixel, hidden by the
-        head), holds the program; it is sent again only when the material changes (texture
-        or vertex colours)."""
+    HANDOFF_SECONDS = 1.0
+    """How long the previous head GLB stays after the next one is sent (see ``_send_head``)."""
+
+    def _send_head(self, i: int, data: bytes) -> None:
+        """Show the head GLB ``data`` of source ``i`` without a blank frame. Viser's client
+        stops drawing a GLB node as soon as its data changes and draws it again only when the
+        new data is parsed (its texture decoded: tens to hundreds of ms in headless Chromium on
+        the 2-core CPU), so assigning ``glb_data`` in place blanked the head on every slider
+        change. Instead each pose goes to a new node (``mesh0`` / ``mesh1`` in turn), drawn
+        from the moment it is parsed, and the previous node is removed ``HANDOFF_SECONDS``
+        later, when the new one has been drawn (which also keeps the material's shader program
+        in use, so three.js does not compile it again). A pose sent during a handoff waits for
+        it to end; only the newest waits. Call with ``self._lock`` held."""
         h = self._handles[i]
-        if h.get("keeper_variant") == variant:
+        if h.get("retiring") is not None:
+            h["queued"] = data
             return
-        s = self.sources[i]
-        centre = (s.vertices.min(0) + s.vertices.max(0)) / 2
-        position = tuple(self.offsets[i] + centre * (1 - 1e-3))
-        if h.get("keeper") is None:
-            h["keeper"] = self.server.scene.add_glb(
-                f"/source{i}/keeper", data, position=position, scale=1e-3, cast_shadow=False,
-                receive_shadow=False)
-        else:
-            h["keeper"].glb_data = data
-        h["keeper_variant"] = variant
+        serial = h.get("serial", -1) + 1
+        # no shadow maps: with them each frame took 0.7-1.1 s in software WebGL (2-core CPU,
+        # headless Chromium), without them 17 ms
+        node = self.server.scene.add_glb(f"/source{i}/mesh{serial % 2}", data,
+                                         position=tuple(self.offsets[i]), cast_shadow=False,
+                                         receive_shadow=False)
+        old, h["mesh"], h["serial"], h["queued"] = h.get("mesh"), node, serial, None
+        if old is None:
+            return
+        h["retiring"] = old
+        timer = threading.Timer(self.HANDOFF_SECONDS, self._end_handoff, (i,))
+        timer.daemon = True
+        h["timer"] = timer
+        timer.start()
+
+    def _end_handoff(self, i: int) -> None:
+        """Remove the head GLB that the newest one replaced; send the pose that waited."""
+        with self._lock:
+            if self._stop.is_set():
+                return
+            h = self._handles[i]
+            with self.server.atomic():
+                h["retiring"].remove()
+                h["retiring"] = None
+                if h.get("queued") is not None:
+                    self._send_head(i, h["queued"])
+
+    def sent_glb(self, i: int) -> bytes:
+        """The newest head GLB of source ``i``: shown, or waiting for a handoff to end."""
+        h = self._handles[i]
+        return h["queued"] if h.get("queued") is not None else h["mesh"].glb_data
+
     def _posed_accessories(self, i: int, weights: dict[str, float], normals: bool) -> tuple:
         """The source's eyes, teeth and tongue as one vertex-coloured part (``mesh_glb``'s
         ``parts``), posed by the eyeLook and jawOpen sliders
@@ -825,6 +846,9 @@ class Viewer:
 
     def stop(self) -> None:
         self._stop.set()
+        for h in self._handles:
+            if h.get("timer") is not None:
+                h["timer"].cancel()
         for thread in (self._player, self._watcher):  # no update after the server is gone
             if thread is not None:
                 thread.join(timeout=5)

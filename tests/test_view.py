@@ -241,6 +241,38 @@ def _wait_for(driver, condition, seconds: float):
         time.sleep(0.05)
 
 
+# Every frame the page draws, sampled as it is drawn: three.js announces its renderer to
+# window.__THREE_DEVTOOLS__ (its devtools hook) when one exists, and the wrapper records, for
+# each render to the canvas, how many meshes of at least window.__hewVertices vertices (the
+# head) it drew at their size: in the scene, visible, parsed. A frame without the head records
+# 0. (No pixel
+# read-back here: a synchronous readPixels on every frame stalls software WebGL for the whole
+# frame, and the page's GLB parse with it; the screenshots below sample the pixels.)
+FRAME_SAMPLER = """
+window.__hewFrames = [];
+window.__THREE_DEVTOOLS__ = new EventTarget();
+window.__THREE_DEVTOOLS__.addEventListener("observe", (event) => {
+  const r = event.detail;
+  if (!r || !r.isWebGLRenderer || r.__hewSampled) return;
+  r.__hewSampled = true;
+  const render = r.render;
+  r.render = function (scene, camera) {
+    render.call(this, scene, camera);
+    if (!window.__hewVertices || this.getRenderTarget() !== null) return;
+    let heads = 0;
+    scene.traverse((o) => {
+      if (!o.isMesh || o.geometry.attributes.position.count < window.__hewVertices) return;
+      const m = o.matrixWorld.elements;  // drawn at its size, not shrunk out of sight
+      if (Math.hypot(m[0], m[1], m[2]) < 0.5) return;
+      let shown = true;
+      for (let p = o; p; p = p.parent) shown = shown && p.visible;
+      if (shown) heads++;
+    });
+    window.__hewFrames.push(heads);
+  };
+});
+"""
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 
@@ -248,7 +280,7 @@ CHROMEDRIVER = shutil.which("chromedriver")
 @pytest.mark.skipif(CHROMIUM is None or CHROMEDRIVER is None,
                     reason="no chromium / chromedriver installed (Debian: apt-get install -y "
                     "chromium chromium-driver); CI installs them")
-def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path):
+def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path, rng):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
 
@@ -256,6 +288,8 @@ def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path):
     viewer = V.Viewer([mesh], port=_free_port())
     driver = _headless_chromium()
     try:
+        driver.execute_cdp_cmd("Page.addScriptToEvaluateOnNewDocument",
+                               {"source": FRAME_SAMPLER})
         driver.set_page_load_timeout(30)
         driver.get(viewer.url)
         height, width = _screenshot(driver).shape[:2]
@@ -327,6 +361,31 @@ def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path):
         assert ys.max() > _project(mesh.vertices[jaw] + viewer.offsets[0], viewer, width,
                                    height)[:, 1].max()
 
+
+        # no blank frame between changes: while jawOpen goes 0 -> 1 -> 0 -> 1, every frame the
+        # page draws has the head in it, and every screenshot taken meanwhile shows the head
+        # where the neutral head projects (the inside of its silhouette)
+        driver.execute_script("window.__hewVertices = arguments[0]; window.__hewFrames = [];",
+                              len(mesh.vertices))
+        h = viewer._handles[0]
+        shots = []
+        for key, value in ((Keys.HOME, 0.0), (Keys.END, 1.0), (Keys.HOME, 0.0), (Keys.END, 1.0)):
+            serial = h["serial"]
+            thumb.send_keys(key)
+            deadline = time.monotonic() + 30
+            while (h["serial"] == serial or h["retiring"] is not None) and \
+                    time.monotonic() < deadline:
+                shots.append(_screenshot(driver))
+            assert viewer.weights[viewer.names.index("jawOpen")] == value
+        frames = driver.execute_script("return window.__hewFrames")
+        print(f"{len(frames)} frames drawn over 4 changes, heads in each: {frames}; "
+              f"{len(shots)} screenshots")
+        assert len(frames) >= 8, "the sampler saw too few frames: three.js' devtools hook?"
+        assert min(frames) >= 1, f"a frame without the head: {frames}"
+        for image in shots:
+            background = image[height // 2, 4]
+            assert (np.abs(image - background).max(2) > 20)[inside].mean() > 0.9
+
         errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
         assert not errors, errors
     finally:
@@ -336,7 +395,7 @@ def test_page_shows_the_head_and_jaw_open_moves_the_chin(head_glb, tmp_path):
 
 def _sent(viewer, i: int) -> list:
     """The meshes of the GLB last sent for source ``i``: the head, then its eyes and teeth."""
-    scene = trimesh.load(io.BytesIO(viewer._handles[i]["mesh"].glb_data), file_type="glb",
+    scene = trimesh.load(io.BytesIO(viewer.sent_glb(i)), file_type="glb",
                          process=False)
     return list(scene.geometry.values())
 
@@ -599,7 +658,7 @@ def test_sliders_turn_the_eyes_and_open_the_teeth(head_glb, rng, tmp_path):
         from hew.mesh.io import glb_accessor, read_glb
 
         path = tmp_path / "sent.glb"
-        path.write_bytes(viewer._handles[0]["mesh"].glb_data)
+        path.write_bytes(viewer.sent_glb(0))
         gltf, blob = read_glb(path)
         part = gltf["meshes"][0]["primitives"][1]["attributes"]
         colours = glb_accessor(gltf, blob, part["COLOR_0"])
