@@ -16,7 +16,11 @@ Times, each from one ``hew view`` process started here:
   ``screenshot_ms`` is what one costs with nothing changing, ``frame_ms`` the page's own
   interval between animation frames); ``long_frames_ms``: per change, the page's animation
   frames that took over 50 ms (the page busy: the GLB's parse, the texture's upload, software
-  WebGL's drawing), whose sum is the browser's part of ``shown_ms``.
+  WebGL's drawing), whose sum is the browser's part of ``shown_ms``; ``drawn_ms``, measured in
+  the page without screenshots: the key press (a keydown listener) until the end of the first
+  render (three.js' devtools hook wraps the renderer) that draws a head mesh not drawn before
+  the key press, i.e. the new pose, parsed and drawn; ``render_ms``, each render call's own
+  time over the run (software WebGL's drawing of one frame).
 
 ``--checkout DIR`` (repeatable) times ``hew view`` from other checkouts of hew (another
 commit, e.g. ``git worktree add /tmp/before COMMIT``) in the same run and browser, one after
@@ -85,6 +89,14 @@ def _measure(driver, args, port: int, checkout: str | None) -> dict:
             if time.perf_counter() - t0 > 120:
                 raise SystemExit("the head was not drawn within 120 s")
         report["page_s"] = time.perf_counter() - t0
+        if args.shots:  # the picture each checkout draws, to compare by eye
+            from PIL import Image
+
+            time.sleep(2.0)
+            name = os.path.basename(os.path.abspath(checkout or os.getcwd()))
+            os.makedirs(args.shots, exist_ok=True)
+            Image.fromarray(_shot(driver).astype(np.uint8)).save(
+                os.path.join(args.shots, f"{name}.png"))
         label = driver.find_element(By.XPATH, "//label[text()='jawOpen']")
         thumb = driver.find_element(By.CSS_SELECTOR,
                                     f"[id='{label.get_attribute('for')}'] [role=slider]")
@@ -103,7 +115,7 @@ def _measure(driver, args, port: int, checkout: str | None) -> dict:
             function tick(now) { t.push(now); if (t.length < 11) requestAnimationFrame(tick);
                                  else done(t.slice(1).map((x, i) => x - t[i])); }
             requestAnimationFrame(tick);""")
-        shown, long_frames = [], []
+        shown, long_frames, drawn = [], [], []
         for i in range(args.changes):
             before = _shot(driver)[region]
             driver.execute_script(FRAMES_START)
@@ -113,22 +125,62 @@ def _measure(driver, args, port: int, checkout: str | None) -> dict:
                 if time.perf_counter() - start > 30:
                     raise SystemExit("a slider change did not show within 30 s")
             shown.append((time.perf_counter() - start) * 1e3)
-            time.sleep(1.0)  # the change's frames all drawn
+            time.sleep(2.0)  # the change's frames all drawn
             long_frames.append(driver.execute_script(FRAMES_READ))
+            drawn.append(driver.execute_script(DRAWN_READ))
         report["shown_ms"] = shown
+        report["drawn_ms"] = drawn
+        report["render_ms"] = driver.execute_script("return window.__hewRenderMs")
         report["long_frames_ms"] = long_frames
         report["long_frames_sum_ms"] = [round(sum(f), 1) for f in long_frames]
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(30)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:  # a loaded machine: the numbers are taken already
+            proc.kill()
+            proc.wait()
     server = [float(line.split()[-2]) for line in proc.stderr.read().splitlines()
               if line.startswith("hew view: update")]
     report["server_ms"] = server
-    for key in ("shown_ms", "server_ms", "screenshot_ms", "frame_ms", "long_frames_sum_ms"):
-        if report[key]:
+    for key in ("shown_ms", "drawn_ms", "render_ms", "server_ms", "screenshot_ms", "frame_ms",
+                "long_frames_sum_ms"):
+        if report.get(key) and None not in report[key]:
             report[key + "_median"] = float(np.median(report[key]))
     return report
 
+
+# the page's renders (three.js announces its renderer to window.__THREE_DEVTOOLS__ when one
+# exists): for each, when it ended and the ids of the head-sized meshes it drew; the key presses
+RENDER_HOOK = """
+window.__hewRenders = []; window.__hewRenderMs = []; window.__hewKey = null;
+document.addEventListener("keydown", () => { window.__hewKey = performance.now(); }, true);
+window.__THREE_DEVTOOLS__ = new EventTarget();
+window.__THREE_DEVTOOLS__.addEventListener("observe", (event) => {
+  const r = event.detail;
+  if (!r || !r.isWebGLRenderer || r.__hewTimed) return;
+  r.__hewTimed = true;
+  const render = r.render;
+  r.render = function (scene, camera) {
+    const t = performance.now();
+    render.call(this, scene, camera);
+    if (this.getRenderTarget() !== null) return;
+    const end = performance.now(), ids = [];
+    scene.traverse((o) => { if (o.isMesh && o.geometry.attributes.position.count > 1000)
+                              ids.push(o.geometry.uuid); });
+    window.__hewRenders.push([end, ids]);
+    window.__hewRenderMs.push(Math.round(end - t));
+    if (window.__hewRenders.length > 2000) window.__hewRenders.shift();
+  };
+});
+"""
+# ms from the last key press to the end of the first render drawing a head mesh new since it
+DRAWN_READ = """
+const key = window.__hewKey, renders = window.__hewRenders;
+const before = renders.filter((r) => r[0] <= key);
+const old = new Set(before.length ? before[before.length - 1][1] : []);
+const first = renders.find((r) => r[0] > key && r[1].some((id) => !old.has(id)));
+return first ? Math.round(first[0] - key) : null;"""
 
 # animation frames of the page after a change: those over 50 ms are the page at work
 FRAMES_START = """window.__hewFrames = []; const tick = (now) => { window.__hewFrames.push(now);
@@ -144,6 +196,8 @@ def main() -> int:
     ap.add_argument("--changes", type=int, default=10, help="slider changes to time (10)")
     ap.add_argument("--size", default="1200,700", help="browser window (1200,700)")
     ap.add_argument("--json", help="write the numbers here")
+    ap.add_argument("--shots", metavar="DIR",
+                    help="save each checkout's neutral head as DIR/<checkout folder>.png")
     ap.add_argument("--checkout", action="append", default=[], metavar="DIR",
                     help="also time hew view from this checkout of hew, in the same browser")
     args = ap.parse_args()
@@ -166,6 +220,7 @@ def main() -> int:
         options.add_argument(arg)
     t0 = time.perf_counter()
     driver = webdriver.Chrome(service=Service(driver_path), options=options)
+    driver.execute_cdp_cmd("Page.addScriptToEvaluateOnNewDocument", {"source": RENDER_HOOK})
     driver.get("about:blank")
     browser_s = time.perf_counter() - t0
     reports = []
