@@ -18,9 +18,10 @@ Times, each from one ``hew view`` process started here:
   frames that took over 50 ms (the page busy: the GLB's parse, the texture's upload, software
   WebGL's drawing), whose sum is the browser's part of ``shown_ms``; ``drawn_ms``, measured in
   the page without screenshots: the key press (a keydown listener) until the end of the first
-  render (three.js' devtools hook wraps the renderer) that draws a head mesh not drawn before
-  the key press, i.e. the new pose, parsed and drawn; ``render_ms``, each render call's own
-  time over the run (software WebGL's drawing of one frame).
+  render call (three.js' devtools hook wraps the renderer) that draws a head mesh not drawn
+  before the key press (the new pose, parsed), and ``drawn_gpu_ms`` until the GPU finished that
+  frame (a WebGL2 fence after it; in software WebGL the drawing happens there, not in the call,
+  whose own time is ``render_ms``).
 
 ``--checkout DIR`` (repeatable) times ``hew view`` from other checkouts of hew (another
 commit, e.g. ``git worktree add /tmp/before COMMIT``) in the same run and browser, one after
@@ -127,9 +128,10 @@ def _measure(driver, args, port: int, checkout: str | None) -> dict:
             shown.append((time.perf_counter() - start) * 1e3)
             time.sleep(2.0)  # the change's frames all drawn
             long_frames.append(driver.execute_script(FRAMES_READ))
-            drawn.append(driver.execute_script(DRAWN_READ))
+            drawn.append(driver.execute_script(DRAWN_READ) or [None, None])
         report["shown_ms"] = shown
-        report["drawn_ms"] = drawn
+        report["drawn_ms"] = [d[0] for d in drawn]
+        report["drawn_gpu_ms"] = [d[1] for d in drawn]
         report["render_ms"] = driver.execute_script("return window.__hewRenderMs")
         report["long_frames_ms"] = long_frames
         report["long_frames_sum_ms"] = [round(sum(f), 1) for f in long_frames]
@@ -143,8 +145,8 @@ def _measure(driver, args, port: int, checkout: str | None) -> dict:
     server = [float(line.split()[-2]) for line in proc.stderr.read().splitlines()
               if line.startswith("hew view: update")]
     report["server_ms"] = server
-    for key in ("shown_ms", "drawn_ms", "render_ms", "server_ms", "screenshot_ms", "frame_ms",
-                "long_frames_sum_ms"):
+    for key in ("shown_ms", "drawn_ms", "drawn_gpu_ms", "render_ms", "server_ms",
+                "screenshot_ms", "frame_ms", "long_frames_sum_ms"):
         if report.get(key) and None not in report[key]:
             report[key + "_median"] = float(np.median(report[key]))
     return report
@@ -168,19 +170,37 @@ window.__THREE_DEVTOOLS__.addEventListener("observe", (event) => {
     const end = performance.now(), ids = [];
     scene.traverse((o) => { if (o.isMesh && o.geometry.attributes.position.count > 1000)
                               ids.push(o.geometry.uuid); });
-    window.__hewRenders.push([end, ids]);
+    const entry = [end, ids, null];
+    window.__hewRenders.push(entry);
     window.__hewRenderMs.push(Math.round(end - t));
     if (window.__hewRenders.length > 2000) window.__hewRenders.shift();
+    // when the GPU (software WebGL's own threads) has finished the frame: a fence, polled
+    const gl = this.getContext();
+    if (gl.fenceSync) {
+      pending.push([entry, gl.fenceSync(gl.SYNC_GPU_COMMANDS_COMPLETE, 0)]);
+      gl.flush();
+      if (!poller) poller = setInterval(() => {
+        for (let i = pending.length - 1; i >= 0; i--) {
+          if (gl.getSyncParameter(pending[i][1], gl.SYNC_STATUS) === gl.SIGNALED) {
+            pending[i][0][2] = performance.now();
+            gl.deleteSync(pending[i][1]);
+            pending.splice(i, 1);
+          }
+        }
+      }, 2);
+    }
   };
+  const pending = []; let poller = null;
 });
 """
-# ms from the last key press to the end of the first render drawing a head mesh new since it
+# ms from the last key press to the first render drawing a head mesh new since it: [its
+# render call ended, the GPU finished drawing it]
 DRAWN_READ = """
 const key = window.__hewKey, renders = window.__hewRenders;
 const before = renders.filter((r) => r[0] <= key);
 const old = new Set(before.length ? before[before.length - 1][1] : []);
 const first = renders.find((r) => r[0] > key && r[1].some((id) => !old.has(id)));
-return first ? Math.round(first[0] - key) : null;"""
+return first ? [Math.round(first[0] - key), first[2] && Math.round(first[2] - key)] : null;"""
 
 # animation frames of the page after a change: those over 50 ms are the page at work
 FRAMES_START = """window.__hewFrames = []; const tick = (now) => { window.__hewFrames.push(now);

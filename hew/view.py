@@ -439,7 +439,9 @@ def mesh_glb(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, *,
     indices = g.accessor(np.asarray(faces, np.uint32).reshape(-1), "SCALAR", target=34963)
     gltf["meshes"] = [{"primitives": [{"attributes": attributes, "indices": indices,
                                        "material": 0, "mode": 4}]}]
-    gltf["materials"] = [{"pbrMetallicRoughness": pbr, "doubleSided": True}]
+    # one-sided: software WebGL then skips the back faces (the picture is the same: the head's
+    # surface, its mouth and sockets included, is oriented outwards, towards where it is seen)
+    gltf["materials"] = [{"pbrMetallicRoughness": pbr, "doubleSided": False}]
     if parts is not None:
         pv, pf, pn, pc = parts
         extra = {"POSITION": g.accessor(np.asarray(pv, np.float32), "VEC3", bounds=True),
