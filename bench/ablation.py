@@ -67,12 +67,15 @@ def main(argv=None) -> dict:
     alignment, _ = fit.align_similarity(template.vertices, template.faces, tv, tf, rng=args.seed)
     aligned = alignment.apply(tv)
     dev = torch_device(args.device)
-    base = fit.FitConfig(steps=args.steps, resolution=args.resolution,
-                         views_per_step=args.views_per_step, lr_j=args.lr_j, lr_w=args.lr_w,
-                         lr_offsets=args.lr_offsets, penetration=args.penetration,
-                         seed=args.seed, device=args.device)
+    base = fit.FitConfig.from_dict({
+        "steps": args.steps, "resolution": args.resolution,
+        "views_per_step": args.views_per_step, "deformation.lr_j": args.lr_j,
+        "deformation.lr_w": args.lr_w, "deformation.lr_offsets": args.lr_offsets,
+        "regularizers.penetration": args.penetration, "seed": args.seed,
+        "device": args.device})
     cams = fit.head_cameras(np.concatenate([template.vertices, aligned]), base.views, args.seed,
-                            base.elevation_range, base.azimuth_range, base.fov, device=dev)
+                            base.cameras.elevation_range, base.cameras.azimuth_range,
+                            base.cameras.fov, device=dev)
     reference = fit.render_reference_views(aligned, tf, cams, base.resolution)
     truth = {"ids": character["landmarks"]["ids"],
              "positions": np.asarray(character["landmarks"]["positions"])}
@@ -86,9 +89,7 @@ def main(argv=None) -> dict:
 
     rows = []
     for mode in args.modes.split(","):
-        cfg = fit.FitConfig(**{**base.to_json(), "mode": mode,
-                               "elevation_range": base.elevation_range,
-                               "azimuth_range": base.azimuth_range})
+        cfg = fit.FitConfig.from_dict({**base.to_dict(), "deformation.mode": mode})
         start = time.perf_counter()
         result = fit.fit_views(template, reference, cfg, extra_loss=noise_term, progress=True)
         seconds = time.perf_counter() - start

@@ -103,9 +103,10 @@ def main(argv=None) -> int:
             truth = to_world.inverse()  # world -> the reference (mesh-fit) frame
             world = (to_world.apply(aligned), f)
             for weight in args.landmark_2d:
-                extra = {} if weight is None else {"landmark_2d": weight}
-                icfg = fit.FitConfig(steps=args.steps, resolution=args.resolution,
-                                     seed=args.seed, **extra)
+                extra = {} if weight is None else {"regularizers.landmark_2d": weight}
+                icfg = fit.FitConfig.from_dict({"steps": args.steps,
+                                                "resolution": args.resolution,
+                                                "seed": args.seed, **extra})
                 t0 = time.perf_counter()
                 res = fit.fit_images(template, folder, icfg, progress=False,
                                      align_steps=args.align_steps)
@@ -114,7 +115,8 @@ def main(argv=None) -> int:
                 face = face_check_or_reason(template, res.vertices)
                 rep = res.metrics.get("landmark_reprojection", {})
                 row = {
-                    "scan": Path(scan).name, "pose": pose, "landmark_2d": icfg.landmark_2d,
+                    "scan": Path(scan).name, "pose": pose,
+                    "landmark_2d": icfg.regularizers.landmark_2d,
                     "method": res.alignment_info.get("method"),
                     "views_with_face": res.alignment_info.get("landmarks", {}).get(
                         "views_with_face"),

@@ -52,9 +52,10 @@ def _fit_worker(args: argparse.Namespace) -> int:
     cfg = fit.FitConfig(steps=args.steps, resolution=args.resolution,
                         views_per_step=args.views_per_step, device=args.device)
     cams = fit.head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, 0,
-                            cfg.elevation_range, cfg.azimuth_range, cfg.fov, device=dev)
+                            cfg.cameras.elevation_range, cfg.cameras.azimuth_range,
+                            cfg.cameras.fov, device=dev)
     reference = fit.render_reference_views(aligned, tf, cams, cfg.resolution)
-    warm = fit.FitConfig(**{**cfg.to_json(), "steps": 2})
+    warm = fit.FitConfig.from_dict({**cfg.to_dict(), "steps": 2})
     fit.fit_views(template, reference, warm, progress=False)  # kernel modules, caches
     # gradient_hook runs once per step at the same point: the times between its calls are
     # the steps' own (a contended machine's bursts show in a few, not in all)

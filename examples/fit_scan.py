@@ -18,6 +18,7 @@ import numpy as np
 import trimesh
 
 from hew import fit
+from hew.components import ReferenceTermsConfig
 from hew.templates import get_template
 
 
@@ -47,9 +48,11 @@ def main() -> None:
     print(f"alignment: scale {alignment.scale:.4g}, residual {info['rms']:.4g} "
           f"({info['method']})")
 
-    # 2. The fit: FitConfig holds every option (mode, steps, weights, learning rates, ...).
-    config = fit.FitConfig(steps=args.steps, mode="jw", silhouette=1.0, normal=0.5,
-                           device=args.device)
+    # 2. The fit: FitConfig holds every option: steps, resolution, ... and its components
+    # (deformation: mode and learning rates; cameras; regularizers; reference: the weights).
+    # A config file's form does the same: FitConfig.from_dict({"reference.normal": 0.5, ...}).
+    config = fit.FitConfig(steps=args.steps, device=args.device,
+                           reference=ReferenceTermsConfig(silhouette=1.0, normal=0.5))
     result = fit.fit_mesh(template, vertices, faces, config)
     print(f"fit: {len(result.history)} steps in {result.seconds:.1f} s, final losses "
           f"{result.history[-1]}")

@@ -133,10 +133,34 @@ def read_jobs(path: str | Path) -> list[Job]:
                 options[key] = str(Path(value).expanduser().resolve())
         job = Job(name, kind, options, where)
         job_argv(job, Path("/nonexistent/out"))  # parses: a bad option is refused now
+        check_set_keys(job)
         jobs.append(job)
     if not jobs:
         raise BatchError(f"{path}: holds no jobs")
     return jobs
+
+
+def check_set_keys(job: Job) -> None:
+    """The keys of a generate / edit / texture job's ``set`` (``--set KEY=VALUE``), checked
+    against GenerateConfig's settings now (dotted, or the flat names of earlier configs), so a
+    misspelt key fails before Ray starts, with the list of valid keys; the values are checked
+    by the job itself."""
+    if job.kind not in ("generate", "edit", "texture") or job.options.get("set") is None:
+        return
+    from hew.generate.config import GenerateConfig, GenerateError
+
+    items = job.options["set"]
+    keys = {}
+    for item in items if isinstance(items, list) else [items]:
+        key, eq, _ = str(item).partition("=")
+        if not eq:
+            raise BatchError(f"{job.where}: set {item!r} must look like KEY=VALUE")
+        keys[key.strip()] = None
+    keys.pop("sds_config.seed", None)  # refused, with its reason, by the job's own config
+    try:
+        GenerateConfig.nested(keys)
+    except GenerateError as exc:
+        raise BatchError(f"{job.where}: set: {exc}") from None
 
 
 def job_argv(job: Job, out: Path, *, resume: bool = False) -> list[str]:

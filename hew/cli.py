@@ -162,14 +162,20 @@ def _add_fit_options(p: argparse.ArgumentParser, steps: int) -> None:
 def _fit_config(args: argparse.Namespace):
     from hew.fit.loop import FitConfig
 
-    return FitConfig(mode=args.mode, steps=args.steps, views_per_step=args.views_per_step,
-                     resolution=args.resolution, lr_j=args.lr_j, lr_w=args.lr_w,
-                     silhouette=args.silhouette, normal=args.normal, depth=args.depth,
-                     landmark=args.landmark, contour=args.contour, symmetry=args.symmetry,
-                     chamfer=args.chamfer, penetration=args.penetration,
-                     symmetrize=args.symmetrize, seed=args.seed, device=args.device,
-                     detect_landmarks=not args.no_detect_landmarks,
-                     **({} if args.landmark_2d is None else {"landmark_2d": args.landmark_2d}))
+    settings = {
+        "steps": args.steps, "views_per_step": args.views_per_step,
+        "resolution": args.resolution, "seed": args.seed, "device": args.device,
+        "detect_landmarks": not args.no_detect_landmarks,
+        "deformation.mode": args.mode, "deformation.lr_j": args.lr_j,
+        "deformation.lr_w": args.lr_w, "deformation.symmetrize": args.symmetrize,
+        "reference.silhouette": args.silhouette, "reference.normal": args.normal,
+        "reference.depth": args.depth, "reference.chamfer": args.chamfer,
+        "regularizers.landmark": args.landmark, "regularizers.contour": args.contour,
+        "regularizers.symmetry": args.symmetry, "regularizers.penetration": args.penetration,
+    }
+    if args.landmark_2d is not None:
+        settings["regularizers.landmark_2d"] = args.landmark_2d
+    return FitConfig.from_dict(settings)
 
 
 def _face_check_rows(metrics: dict) -> list[str]:
@@ -268,9 +274,10 @@ def _add_generate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="YAML", help="a config file (GenerateConfig fields)")
     p.add_argument("--preset", help="defaults: paper (20,000 steps), quick (3,000), edit, texture")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any config field (YAML value; sds_config.X / models.X reach "
-                   "the guidance settings), e.g. --set lr_j=0.02 "
-                   "--set sds_config.guidance_scale=50")
+                   help="override any config setting (YAML value; dotted keys reach the "
+                   "components: deformation.X, cameras.X, regularizers.X, sds_config.X, "
+                   "models.X), e.g. --set deformation.lr_j=0.02 "
+                   "--set sds_config.guidance_scale=50 (earlier flat names, lr_j=0.02, too)")
     p.add_argument("--steps", type=int, help="iterations")
     p.add_argument("--mode", choices=["jw", "s", "j", "displacement"],
                    help="deformation: H = W J (jw), isotropic S, J only, vertex displacement")
@@ -288,8 +295,8 @@ def _add_generate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", help="cpu or cuda (default: cuda when present)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its "
                    "newest checkpoint, with its own settings: --steps, learning rates and loss "
-                   "weights (--set lr_j=...), preview / checkpoint cadence, --no-turntable and "
-                   "--device may change; the rest is refused")
+                   "weights (--set deformation.lr_j=...), preview / checkpoint cadence, "
+                   "--no-turntable and --device may change; the rest is refused")
     p.add_argument("--force", action="store_true", help="overwrite a finished run in --out")
     p.add_argument("--no-turntable", action="store_true", help="skip turntable.gif")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -297,8 +304,9 @@ def _add_generate_options(p: argparse.ArgumentParser) -> None:
 
 def _generate_config(args: argparse.Namespace, preset: str, out: str, **fixed):
     from hew.generate.config import GenerateConfig, saved_config
+    from hew.run.settings import merge_settings
 
-    flags = {"steps": args.steps, "mode": args.mode, "resolution": args.resolution,
+    flags = {"steps": args.steps, "deformation.mode": args.mode, "resolution": args.resolution,
              "views_per_step": args.views_per_step, "texture_size": args.texture_size,
              "negative_prompt": args.negative_prompt, "seed": args.seed,
              "preview_every": args.preview_every, "checkpoint_every": args.checkpoint_every,
@@ -307,12 +315,18 @@ def _generate_config(args: argparse.Namespace, preset: str, out: str, **fixed):
     if args.no_turntable:
         flags["turntable"] = False
     flags.update(fixed)
+    for key, value in (("base", args.sd_model), ("vae", args.vae),
+                       ("controlnet", args.controlnet)):
+        if value is not None:
+            flags[f"models.{key}"] = None if value.lower() == "none" and key != "base" else value
+    flags = GenerateConfig.nested(flags)
     if args.resume:
         # A resumed run starts from its own settings; what is given here changes them (and
         # the pipeline refuses what may not change in a run under way).
         if args.preset:
             flags["preset"] = args.preset
-        changes = {**GenerateConfig.read_yaml(args.config), **flags} if args.config else flags
+        changes = merge_settings(GenerateConfig.read_yaml(args.config), flags) \
+            if args.config else flags
         cfg = saved_config(out, **changes)
     elif args.config:
         if args.preset:
@@ -320,12 +334,6 @@ def _generate_config(args: argparse.Namespace, preset: str, out: str, **fixed):
         cfg = GenerateConfig.from_yaml(args.config, **flags)
     else:
         cfg = GenerateConfig.from_preset(args.preset or preset, **flags)
-    models = dict(cfg.models)
-    for key, value in (("base", args.sd_model), ("vae", args.vae),
-                       ("controlnet", args.controlnet)):
-        if value is not None:
-            models[key] = None if value.lower() == "none" and key != "base" else value
-    cfg.models = models
     return cfg.with_overrides(args.overrides) if args.overrides else cfg
 
 

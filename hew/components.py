@@ -101,7 +101,7 @@ class RegularizerConfig(_Checked):
     """Weights of the regularizers (``hew.objectives``): landmark (L_lmk, the paper's λ2),
     contour (L_op, λ3; its reference refreshed every contour_refresh steps)."""
 
-    landmark: float | None = setting(200.0, check=("nonnegative",))
+    landmark: float = setting(200.0, check=("nonnegative",))
     contour: float = setting(250.0, check=("nonnegative",))
     contour_refresh: int = setting(300, check=("positive",))
 
@@ -114,6 +114,7 @@ class FitRegularizerConfig(RegularizerConfig):
     each other at rest keep their side; 0 turns it off) and landmark_2d (an image target's 2D
     landmark term)."""
 
+    landmark: float | None = setting(None, check=("nonnegative",))
     symmetry: float = setting(0.0, check=("nonnegative",))
     penetration: float = setting(1.0, check=("nonnegative",))
     landmark_2d: float = setting(1.0, check=("nonnegative",))

@@ -305,8 +305,9 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
     from hew.templates.base import mirror_plane
 
     cfg = config
+    d, r, ref = cfg.deformation, cfg.regularizers, cfg.reference
     dev = reference.mask.device
-    state = model.state(cfg.mode)
+    state = model.state(d.mode)
     v = np.asarray(template.vertices)
     diag = float(np.linalg.norm(v.max(0) - v.min(0)))
     faces = torch.as_tensor(template.faces, dtype=torch.int32, device=dev)
@@ -317,47 +318,47 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
         return reference.select(torch.randperm(len(reference), generator=gen)[:k])
 
     def optimizer(p: dict) -> torch.optim.Optimizer:
-        return torch.optim.Adam(adam_groups(p, lr_j=cfg.lr_j, lr_w=cfg.lr_w,
-                                            lr_centroid=cfg.lr_centroid,
-                                            lr_offsets=cfg.lr_offsets, diag=diag))
+        return torch.optim.Adam(adam_groups(p, lr_j=d.lr_j, lr_w=d.lr_w,
+                                            lr_centroid=d.lr_centroid,
+                                            lr_offsets=d.lr_offsets, diag=diag))
 
     # depth errors in the template's units: over its size squared, as symmetry and chamfer
     terms: dict[str, Term] = {"reference": reference_terms(
-        {"silhouette": cfg.silhouette, "normal": cfg.normal, "depth": cfg.depth / (diag * diag)})}
+        {"silhouette": ref.silhouette, "normal": ref.normal, "depth": ref.depth / (diag * diag)})}
     landmark_weight = cfg.landmark_weight(target_landmarks is not None)
     if landmark_weight > 0:
         terms["landmark"] = landmark_term(L.LandmarkRegularizer(
             template, reference=target_landmarks, rows=landmark_rows, device=dev),
             landmark_weight)
-    if cfg.contour > 0:
-        contour = L.EvolvingContour(torch.as_tensor(v, device=dev), faces, cfg.contour_refresh)
-        terms["contour"] = contour_term(contour, cfg.contour, reference.resolution)
+    if r.contour > 0:
+        contour = L.EvolvingContour(torch.as_tensor(v, device=dev), faces, r.contour_refresh)
+        terms["contour"] = contour_term(contour, r.contour, reference.resolution)
     center, face_mirror = 0.0, None
-    if cfg.symmetry > 0 or cfg.symmetrize:
+    if r.symmetry > 0 or d.symmetrize:
         if template.mirror is None:
             raise FitError(f"template {template.name!r} has no mirror map: symmetry is not "
                            "available; drop --symmetry/--symmetrize")
         center = mirror_plane(v, template.mirror)
-        if cfg.symmetry > 0:
+        if r.symmetry > 0:
             terms["symmetry"] = symmetry_term(torch.as_tensor(template.mirror, device=dev).long(),
-                                              cfg.symmetry, center, diag * diag)
+                                              r.symmetry, center, diag * diag)
         face_mirror = torch.as_tensor(
-            template.mirror if cfg.mode == "displacement"
+            template.mirror if d.mode == "displacement"
             else L.mirror_faces(template.faces, template.mirror), device=dev).long()
 
-    if cfg.chamfer > 0:
+    if ref.chamfer > 0:
         if target_points is None:
             raise FitError("the chamfer term needs a target mesh (it is not available for "
-                           "image targets): set chamfer=0")
+                           "image targets): set reference.chamfer=0")
         target = torch.as_tensor(target_points, dtype=torch.float32, device=dev)
-        sample_faces, sample_bary = L.sample_surface(v, template.faces, cfg.chamfer_samples,
+        sample_faces, sample_bary = L.sample_surface(v, template.faces, ref.chamfer_samples,
                                                      cfg.seed)
-        terms["chamfer"] = lambda x: cfg.chamfer * L.chamfer_loss(
+        terms["chamfer"] = lambda x: ref.chamfer * L.chamfer_loss(
             L.surface_points(x.vertices.float(), template.faces, sample_faces, sample_bary),
             target) / (diag * diag)
-    if cfg.penetration > 0:
+    if r.penetration > 0:
         penetration = L.PenetrationTerm(v, template.faces, device=dev)
-        terms["penetration"] = lambda x: cfg.penetration * penetration(x.vertices.float(),
+        terms["penetration"] = lambda x: r.penetration * penetration(x.vertices.float(),
                                                                         x.step)
     if extra_loss is not None:
         terms["extra"] = lambda x: extra_loss(x.step, x.rendered, x.cameras)
@@ -378,7 +379,7 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
             gradient_hook(step, params)
 
     symmetrize = None
-    if face_mirror is not None and cfg.symmetrize:
+    if face_mirror is not None and d.symmetrize:
         view = TorchStateView(state)
 
         def symmetrize(step: int) -> None:
@@ -386,7 +387,7 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
 
     it = GeometryIteration(model, solver, state,
                            render=geometry_renderer(faces, reference.resolution,
-                                                    depth=cfg.depth > 0
+                                                    depth=ref.depth > 0
                                                     and reference.depth is not None),
                            views=views, terms=terms, optimizer=optimizer, before_update=decay,
                            after_update=symmetrize, check_finite=True)

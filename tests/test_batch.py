@@ -239,6 +239,10 @@ def test_jobs_files_in_yaml_csv_and_jsonl_read_alike(tmp_path, rng):
     ("reserved", {"kind": "fit", "target": "x.ply", "out": "elsewhere"}, "set by hew batch"),
     ("name", {"kind": "fit", "target": "x.ply", "name": "../up"}, "not a plain folder name"),
     ("row", ["fit"], "a job must be a mapping"),
+    ("set_flat", {"kind": "generate", "prompt": "x", "set": ["lr_jj=0.1"]},
+     "unknown setting lr_jj; valid settings: prompt, "),
+    ("set_dotted", {"kind": "generate", "prompt": "x", "set": ["deformation.lr_jj=0.1"]},
+     "unknown setting deformation.lr_jj; valid settings: prompt, "),
 ])
 def test_bad_jobs_are_refused_before_ray_starts(tmp_path, case, line, words):
     jobs = tmp_path / "jobs.jsonl"

@@ -251,9 +251,10 @@ def _reference_fit(template, reference, cfg):
     j = torch.as_tensor(model.jacobians(v), dtype=torch.float32).requires_grad_(True)
     w = torch.ones(model.num_faces, 3).requires_grad_(True)
     c = torch.as_tensor(model.centroids, dtype=torch.float32).requires_grad_(True)
-    opt = torch.optim.Adam([{"params": [j], "lr": cfg.lr_j},
-                            {"params": [c], "lr": cfg.lr_centroid * diag},
-                            {"params": [w], "lr": cfg.lr_w}])
+    d = cfg.deformation
+    opt = torch.optim.Adam([{"params": [j], "lr": d.lr_j},
+                            {"params": [c], "lr": d.lr_centroid * diag},
+                            {"params": [w], "lr": d.lr_w}])
     initial = [g["lr"] for g in opt.param_groups]
     faces = torch.as_tensor(template.faces, dtype=torch.int32)
     mirror = torch.as_tensor(template.mirror).long()
@@ -273,11 +274,12 @@ def _reference_fit(template, reference, cfg):
         cams, ref = reference.select(torch.randperm(len(reference), generator=gen)[:k])
         x = _Deform.apply(model, solver, state, j, w, c)
         out = L.render_geometry(x, faces, cams, reference.resolution)
-        terms = L.multiview_loss(out, ref, {"silhouette": cfg.silhouette,
-                                            "normal": cfg.normal, "depth": 0.0})
+        terms = L.multiview_loss(out, ref, {"silhouette": cfg.reference.silhouette,
+                                            "normal": cfg.reference.normal, "depth": 0.0})
         terms.pop("total")
-        terms["symmetry"] = cfg.symmetry * L.symmetry_loss(x, mirror, 0, center) / diag ** 2
-        terms["penetration"] = cfg.penetration * penetration(x, step)
+        terms["symmetry"] = cfg.regularizers.symmetry * L.symmetry_loss(x, mirror, 0,
+                                                                        center) / diag ** 2
+        terms["penetration"] = cfg.regularizers.penetration * penetration(x, step)
         loss = sum(terms.values())
         loss.backward()
         opt.step()
@@ -301,8 +303,10 @@ def test_fit_views_runs_the_reference_fit_step(rng):
     target = v * rng.uniform(0.9, 1.1, 3) + 0.02 * rng.standard_normal(v.shape)
     cams = fit.head_cameras(v, 6, rng, device="cpu")
     reference = fit.render_reference_views(target, template.faces, cams, 32)
-    cfg = fit.FitConfig(steps=4, views_per_step=3, resolution=32, symmetry=0.5,
-                        symmetrize=True, seed=3, lr_j=0.01, lr_w=0.02, decay_start=0.5)
+    cfg = fit.FitConfig.from_dict({
+        "steps": 4, "views_per_step": 3, "resolution": 32, "regularizers.symmetry": 0.5,
+        "deformation": {"symmetrize": True, "lr_j": 0.01, "lr_w": 0.02}, "seed": 3,
+        "decay_start": 0.5})
     got = fit.fit_views(template, reference, cfg, progress=False)
     want, history = _reference_fit(template, reference, cfg)
     moved = np.abs(want - v).max()
@@ -327,7 +331,8 @@ def test_fit_views_steps_are_geometry_iteration_steps(rng, monkeypatch):
     cams = fit.head_cameras(v, 4, rng, device="cpu")
     reference = fit.render_reference_views(v * rng.uniform(0.9, 1.1, 3), template.faces,
                                            cams, 24)
-    cfg = fit.FitConfig(steps=2, views_per_step=2, resolution=24, penetration=0.0, seed=1)
+    cfg = fit.FitConfig.from_dict({"steps": 2, "views_per_step": 2, "resolution": 24,
+                                   "regularizers.penetration": 0.0, "seed": 1})
     seen = []
 
     def hook(step, params):
@@ -417,7 +422,8 @@ def test_symmetry_plane_leaves_out_unknown_mirror_entries(rng):
     template = HeadTemplate("half-known", v, np.asarray(s.faces, np.int64), mirror=mirror)
     cams = fit.head_cameras(v, 4, rng, device="cpu")
     reference = fit.render_reference_views(v, template.faces, cams, 24)
-    cfg = fit.FitConfig(steps=2, views_per_step=2, resolution=24, symmetry=1.0, seed=1)
+    cfg = fit.FitConfig.from_dict({"steps": 2, "views_per_step": 2, "resolution": 24,
+                                   "regularizers.symmetry": 1.0, "seed": 1})
     model = DeformModel(v, template.faces, device="cpu", dtype="float32")
     it = fit_iteration(template, reference, cfg, model=model, solver=make_solver(model))
     _, terms, _ = it.forward(0)

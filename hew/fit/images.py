@@ -558,13 +558,14 @@ def fit_images(template, directory: str | Path, config: FitConfig | None = None,
     """Fit ``template`` to posed images with masks (README.md, "Fitting from images"). The
     result's ``alignment`` maps the cameras' world into the template frame. With images in the
     views and ``config.detect_landmarks``, MediaPipe's landmarks place the head and pull the
-    template's landmarks in 2D (``config.landmark_2d``); the result's ``metrics`` hold their
-    reprojection error (``metrics.json``: ``landmark_reprojection``)."""
+    template's landmarks in 2D (``config.regularizers.landmark_2d``); the result's ``metrics``
+    hold their reprojection error (``metrics.json``: ``landmark_reprojection``)."""
     from hew.fit.image_landmarks import ImageLandmarkTerm, reprojection_error
 
     cfg = config or FitConfig()
-    if cfg.chamfer > 0:
-        raise FitError("the chamfer term needs a target mesh; set it to 0 for image targets")
+    if cfg.reference.chamfer > 0:
+        raise FitError("the chamfer term needs a target mesh; set reference.chamfer to 0 for "
+                       "image targets")
     target = load_image_target(directory, cfg.resolution, cfg.device)
     lm, detection = None, None
     if cfg.detect_landmarks and template.landmarks is not None:
@@ -581,11 +582,11 @@ def fit_images(template, directory: str | Path, config: FitConfig | None = None,
                                       float(np.linalg.norm(tv.max(0) - tv.min(0))))
     placed = lm is not None and lm.inlier is not None and bool(lm.inlier.any())
     vertex_loss = None
-    if placed and cfg.landmark_2d > 0:
+    if placed and cfg.regularizers.landmark_2d > 0:
         term = ImageLandmarkTerm(template, views.cameras, lm, device=views.mask.device)
 
         def vertex_loss(step: int, verts: torch.Tensor) -> torch.Tensor:
-            return cfg.landmark_2d * term(verts)
+            return cfg.regularizers.landmark_2d * term(verts)
 
     result = fit_views(template, views, cfg, progress=progress, vertex_loss=vertex_loss)
     result.alignment, result.alignment_info = world_to_template, info

@@ -38,7 +38,6 @@ Pipeline:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -48,6 +47,13 @@ import numpy as np
 import torch
 
 from hew import objectives as L
+from hew.components import (
+    FLAT_KEYS,
+    DeformationConfig,
+    FitCameraConfig,
+    FitRegularizerConfig,
+    ReferenceTermsConfig,
+)
 from hew.device import torch_device, warp_alias
 from hew.fit.align import (
     DEFAULT_LANDMARK_WEIGHT,
@@ -63,6 +69,7 @@ from hew.run.outputs import (
     format_terms,
     progress_bar,
 )
+from hew.run.settings import build_settings, check_on_init, nest_keys, setting, settings_dict
 
 __all__ = [
     "FitConfig",
@@ -163,91 +170,83 @@ def render_reference_views(vertices: np.ndarray, faces: np.ndarray, cameras, res
 # The fit
 
 
+def _fit_deformation() -> DeformationConfig:
+    # A fit's gradients are consistent: a few hundred steps at 0.003 / 0.005 converge without
+    # crumpling the closed lips and cavities (the paper's 0.01 self-intersects there).
+    return DeformationConfig(mode="jw", lr_j=0.003, lr_w=0.005, lr_centroid=0.005,
+                             lr_offsets=0.001, symmetrize=False)
+
+
+def _fit_cameras() -> FitCameraConfig:
+    return FitCameraConfig(azimuth_range=(-180.0, 180.0), elevation_range=(-15.0, 40.0),
+                           fov=30.0)
+
+
+def _fit_regularizers() -> FitRegularizerConfig:
+    return FitRegularizerConfig(landmark=None, contour=0.0, contour_refresh=300, symmetry=0.0,
+                                penetration=1.0, landmark_2d=DEFAULT_IMAGE_LANDMARK_WEIGHT)
+
+
 @dataclass
 class FitConfig:
     """Options of a fit (all have working defaults; ``hew fit --help`` lists them too).
 
-    mode: deformation parameterisation, "jw" (H = W J, the paper's), "s", "j" or
-    "displacement". steps: optimisation steps; views_per_step: cameras per step; views: size of
-    the pool of reference views rendered from a mesh target; resolution: render size.
-    lr_j / lr_w: Adam learning rates of J and W. The paper's 0.01 / 0.015 suit 20,000 noisy SDS
-    steps; a fit's gradients are consistent and a few hundred steps at 0.003 / 0.005 converge
-    without crumpling the closed lips and cavities (0.01 self-intersects there). lr_centroid and
-    lr_offsets are relative to the template's bounding-box diagonal. Weights: silhouette,
-    normal, depth (reference terms), landmark (L_lmk against the target's landmarks when it has
-    them, else the template's; None: ``DEFAULT_LANDMARK_WEIGHT`` with target landmarks,
-    detected or given, and 0 without), contour (L_op, reference refreshed every
-    contour_refresh steps), symmetry (soft loss through the mirror map), chamfer (3D, mesh
-    targets) and penetration (``hew.objectives.PenetrationTerm``: surfaces near each other at
-    rest, the closed lips and the mouth cavity behind them, stay on their side; 0 turns it off).
-    symmetrize: project J, W and centroids onto their mirror-symmetric part every step.
-    detect_landmarks: a mesh target without given landmarks gets MediaPipe's
-    (``hew.landmarks.detect_mesh``) for the alignment and L_lmk; an image target's images are
-    detected (``hew.fit.image_landmarks``) for the placement and the 2D landmark term, weighted by
-    landmark_2d (mean squared pixel distance over the target's interocular distance squared).
-    The depth weight multiplies the mean squared depth error over the template's
-    bounding-box diagonal squared, so it does not depend on the units.
+    Components (``hew.components``): ``deformation`` (mode, lr_j, lr_w, lr_centroid,
+    lr_offsets, symmetrize; a fit's learning rates 0.003 / 0.005: the paper's 0.01 / 0.015 suit
+    20,000 noisy SDS steps, a fit's gradients are consistent and a few hundred steps at the
+    lower rates converge without crumpling the closed lips and cavities), ``cameras`` (the
+    pool's azimuth / elevation ranges and fov), ``regularizers`` (landmark: L_lmk against the
+    target's landmarks when it has them, else the template's; None: ``DEFAULT_LANDMARK_WEIGHT``
+    with target landmarks, detected or given, and 0 without; contour, contour_refresh,
+    symmetry, penetration, landmark_2d), ``reference`` (silhouette, normal, depth, chamfer,
+    chamfer_samples).
+
+    steps: optimisation steps; views_per_step: cameras per step; views: size of the pool of
+    reference views rendered from a mesh target; resolution: render size; decay_start: the
+    fraction of the steps after which the learning rates decay. detect_landmarks: a mesh target
+    without given landmarks gets MediaPipe's (``hew.landmarks.detect_mesh``) for the alignment
+    and L_lmk; an image target's images are detected (``hew.fit.image_landmarks``) for the
+    placement and the 2D landmark term, weighted by regularizers.landmark_2d (mean squared pixel
+    distance over the target's interocular distance squared).
+
+    ``from_dict`` reads the nested form (``{"deformation": {"lr_j": 0.02}}``), dotted keys
+    (``deformation.lr_j``) and the flat names of earlier configs (``lr_j``).
     """
 
-    mode: str = "jw"
-    steps: int = 300
-    views_per_step: int = 4
-    views: int = 48
-    resolution: int = 128
-    lr_j: float = 0.003
-    lr_w: float = 0.005
-    lr_centroid: float = 0.005
-    lr_offsets: float = 0.001
-    silhouette: float = 1.0
-    normal: float = 0.5
-    depth: float = 0.0
-    landmark: float | None = None
-    contour: float = 0.0
-    contour_refresh: int = 300
-    symmetry: float = 0.0
-    symmetrize: bool = False
-    chamfer: float = 0.0
-    chamfer_samples: int = 3000
-    penetration: float = 1.0
-    elevation_range: tuple[float, float] = (-15.0, 40.0)
-    azimuth_range: tuple[float, float] = (-180.0, 180.0)
-    fov: float = 30.0
-    decay_start: float = 0.7
+    steps: int = setting(300, check=("positive",))
+    views_per_step: int = setting(4, check=("positive",))
+    views: int = setting(48, check=("positive",))
+    resolution: int = setting(128, check=("positive",))
+    deformation: DeformationConfig = field(default_factory=_fit_deformation)
+    cameras: FitCameraConfig = field(default_factory=_fit_cameras)
+    regularizers: FitRegularizerConfig = field(default_factory=_fit_regularizers)
+    reference: ReferenceTermsConfig = field(default_factory=ReferenceTermsConfig)
+    decay_start: float = setting(0.7, check=("unit_interval",))
     seed: int = 0
     device: str | None = None
     detect_landmarks: bool = True
-    landmark_2d: float = DEFAULT_IMAGE_LANDMARK_WEIGHT
 
     def __post_init__(self):
-        from hew.geometry.deform import MODES
-        from hew.run.settings import convert_fields
-
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for name, value in convert_fields(FitConfig, values, FitError).items():
-            setattr(self, name, value)  # typed as declared ("1e-3" from a file is a number)
-        if self.mode not in MODES:
-            raise FitError(f"mode must be one of {MODES}, got {self.mode!r}")
-        for name in ("steps", "views_per_step", "views", "resolution", "contour_refresh"):
-            if int(getattr(self, name)) <= 0:
-                raise FitError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "silhouette", "normal",
-                     "depth", "landmark", "contour", "symmetry", "chamfer", "penetration",
-                     "landmark_2d"):
-            if name == "landmark" and self.landmark is None:
-                continue
-            value = float(getattr(self, name))
-            if not math.isfinite(value) or value < 0:
-                raise FitError(f"{name} must be a finite number >= 0, got {value}")
+        check_on_init(self, FitError)
 
     def to_json(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v)
-                for k, v in dataclasses.asdict(self).items()}
+        """The settings as plain nested data (config.yaml)."""
+        return settings_dict(self)
+
+    to_dict = to_json
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "") -> FitConfig:
+        """A FitConfig from a mapping: nested, dotted or the flat names of earlier configs
+        (``hew.components.FLAT_KEYS``); a key that names no setting is refused with the list
+        of valid keys (``where``, e.g. the file, leads the message)."""
+        return build_settings(cls, nest_keys(cls, data, FitError, FLAT_KEYS, where), FitError)
 
     def landmark_weight(self, target_landmarks: bool) -> float:
-        """L_lmk's weight: ``landmark`` when set, else the default for a target with (or
-        without) landmarks."""
-        if self.landmark is not None:
-            return float(self.landmark)
+        """L_lmk's weight: ``regularizers.landmark`` when set, else the default for a target
+        with (or without) landmarks."""
+        if self.regularizers.landmark is not None:
+            return float(self.regularizers.landmark)
         return DEFAULT_LANDMARK_WEIGHT if target_landmarks else 0.0
 
 
@@ -427,12 +426,14 @@ def fit_mesh(
         rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned)
     dev = torch_device(cfg.device)
     cams = head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, cfg.seed,
-                        cfg.elevation_range, cfg.azimuth_range, cfg.fov, device=dev)
-    reference = render_reference_views(aligned, tf, cams, cfg.resolution, depth=cfg.depth > 0)
+                        cfg.cameras.elevation_range, cfg.cameras.azimuth_range,
+                        cfg.cameras.fov, device=dev)
+    reference = render_reference_views(aligned, tf, cams, cfg.resolution,
+                                       depth=cfg.reference.depth > 0)
     points = None
-    if cfg.chamfer > 0:
-        points = L.surface_points(aligned, tf, *L.sample_surface(aligned, tf,
-                                                                 cfg.chamfer_samples, cfg.seed))
+    if cfg.reference.chamfer > 0:
+        points = L.surface_points(aligned, tf, *L.sample_surface(
+            aligned, tf, cfg.reference.chamfer_samples, cfg.seed))
     result = fit_views(template, reference, cfg, target_landmarks=lm_aligned,
                        landmark_rows=rows, target_points=points, progress=progress,
                        gradient_hook=gradient_hook)

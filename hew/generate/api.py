@@ -14,7 +14,6 @@ from hew.generate.condition import part_faces_of
 from hew.generate.config import (
     CHECKPOINT_FORMAT,
     RESUMABLE_FIELDS,
-    RESUMABLE_SUBFIELDS,
     STATE_FILE,
     TEMPLATE_FILE,
     GenerateConfig,
@@ -39,7 +38,9 @@ __all__ = [
 def load_avatar(avatar_dir: str | Path) -> tuple[Any, dict, dict]:
     """An avatar written by generate / edit / texture: ``(template, start, config)`` with the
     source template (``template.npz``), the start state for ``AvatarPipeline`` ({"mode", "j",
-    "w", "centroids" | "offsets", "texture"}) and the run's config as a dict."""
+    "w", "centroids" | "offsets", "texture"}) and the run's config as a dict, in the nested form
+    (``config["deformation"]["mode"]``; an avatar saved with the flat settings of earlier
+    configs reads the same)."""
     from hew.templates import HeadTemplate
 
     d = Path(avatar_dir)
@@ -50,7 +51,8 @@ def load_avatar(avatar_dir: str | Path) -> tuple[Any, dict, dict]:
     if data.get("format") != CHECKPOINT_FORMAT:
         raise GenerateError(f"{d / STATE_FILE}: not a hew avatar state")
     start = {"mode": data["mode"], **data["params"], "texture": data.get("texture")}
-    return HeadTemplate.load_npz(d / TEMPLATE_FILE), start, data["config"]
+    config = GenerateConfig.nested(data["config"], where=str(d / STATE_FILE))
+    return HeadTemplate.load_npz(d / TEMPLATE_FILE), start, config
 
 
 def _slug(text: str) -> str:
@@ -84,49 +86,68 @@ def generate(prompt: str, out: str | Path, config: GenerateConfig | None = None,
 
 def _resumed_config(out, config: GenerateConfig | None, **given) -> GenerateConfig:
     """The config of a resumed run: the run's own (``saved_config``) when ``config`` is None,
-    else ``config``, which may differ from it only in ``RESUMABLE_FIELDS`` (and
-    ``RESUMABLE_SUBFIELDS``); ``given`` (the command's prompt, parts) must match too.
-    Anything else raises GenerateError naming the setting and both values."""
-    from hew.guidance.sds import SDSConfig
+    else ``config``, which may differ from it only in ``RESUMABLE_FIELDS``; ``given`` (the
+    command's prompt, parts) must match too. Anything else raises GenerateError naming the
+    setting (its dotted key) and both values."""
     from hew.guidance.weights import ENV_BASE_MODEL, ENV_CONTROLNET, ENV_VAE, GuidanceModels
 
     saved = saved_config(out)
     cfg = dataclasses.replace(config or saved,
                               **{k: v for k, v in given.items() if v not in (None, "")})
-    old, new = saved.to_dict(), cfg.to_dict()
     # the weights compared as they resolve (absolute paths, hub revisions; HEW_* variables
     # fill what a config leaves out, as in a run that recorded nothing)
-    old["models"], new["models"] = (dataclasses.asdict(GuidanceModels(**m).resolved())
-                                    for m in (old["models"], new["models"]))
+    was_models = saved.models.resolved()
+    old = _leaves(dataclasses.replace(saved, models=was_models).to_dict())
+    new = _leaves(dataclasses.replace(cfg, models=cfg.models.resolved()).to_dict())
     here = GuidanceModels().resolved()
     for key, var in (("base", ENV_BASE_MODEL), ("vae", ENV_VAE), ("controlnet", ENV_CONTROLNET)):
-        if var in os.environ and getattr(here, key) != old["models"][key]:
+        if var in os.environ and getattr(here, key) != getattr(was_models, key):
+            was = getattr(was_models, key)
             raise GenerateError(
                 f"{var} is {os.environ[var]!r} (that is {getattr(here, key)!r}), but the run in "
-                f"{out} was made with {key} {old['models'][key]!r}: a run continues with its "
-                f"own weights. Unset {var} or set it to {old['models'][key]!r}")
-    sds_defaults = {f.name: f.default for f in dataclasses.fields(SDSConfig)}
-    differ = []
-    for key in old:
-        if key in RESUMABLE_SUBFIELDS:
-            fill = sds_defaults if key == "sds_config" else {}
-            differ += [(f"{key}.{k}", old[key].get(k, fill.get(k)), new[key].get(k, fill.get(k)))
-                       for k in sorted(set(old[key]) | set(new[key]))
-                       if k not in RESUMABLE_SUBFIELDS[key]]
-        elif key not in RESUMABLE_FIELDS:
-            differ.append((key, old[key], new[key]))
-    if (saved.lr_centroid > 0) != (cfg.lr_centroid > 0):
+                f"{out} was made with {key} {was!r}: a run continues with its own weights. "
+                f"Unset {var} or set it to {was!r}")
+    differ = [(key, old.get(key), new.get(key)) for key in sorted(set(old) | set(new))
+              if key not in RESUMABLE_FIELDS]
+    if (saved.deformation.lr_centroid > 0) != (cfg.deformation.lr_centroid > 0):
         # 0 leaves the centroids out of the optimiser: its saved state would not fit
-        differ.append(("lr_centroid", saved.lr_centroid, cfg.lr_centroid))
+        differ.append(("deformation.lr_centroid", saved.deformation.lr_centroid,
+                       cfg.deformation.lr_centroid))
     for key, was, now in differ:
         if was != now:
             raise GenerateError(
                 f"--resume continues the run in {out} as it started: {key} is {was!r} there, "
                 f"{now!r} here, and it cannot change in a run under way. Drop that setting, or "
                 f"start a new run in another --out. A resumed run may change "
-                f"{', '.join(sorted(RESUMABLE_FIELDS))}, and sds_config."
-                f"{', sds_config.'.join(sorted(RESUMABLE_SUBFIELDS['sds_config']))}")
+                f"{', '.join(sorted(RESUMABLE_FIELDS))}")
     return cfg
+
+
+def _leaves(data: dict, prefix: str = "") -> dict:
+    """A nested config dict as {dotted key: value}."""
+    out = {}
+    for k, v in data.items():
+        if isinstance(v, dict):
+            out.update(_leaves(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def _stage_config(stage: str, out, config: GenerateConfig | None, saved: dict, prompt: str,
+                  parts, resume: bool) -> GenerateConfig:
+    """The config of an edit (geometry only) or texture (albedo only) run of an avatar whose
+    config is ``saved`` (``load_avatar``'s): ``config`` (default: the stage's preset) with the
+    stage, prompt and parts, the avatar's own template and deformation mode, and the stage's
+    schedule; a resumed run's own (``_resumed_config``)."""
+    if resume:
+        return _resumed_config(out, config, prompt=prompt, parts=parts)
+    cfg = config or GenerateConfig.from_preset(stage)
+    geometry = stage == "edit"
+    return dataclasses.replace(
+        cfg, stage=stage, prompt=prompt, parts=parts, template=saved["template"],
+        deformation=dataclasses.replace(cfg.deformation, mode=saved["deformation"]["mode"]),
+        texture_from=1.0 if geometry else 0.0, geometry_until=1.0 if geometry else 0.0)
 
 
 def edit(avatar_dir: str | Path, prompt: str, parts: list[str] | str, out: str | Path,
@@ -137,13 +158,7 @@ def edit(avatar_dir: str | Path, prompt: str, parts: list[str] | str, out: str |
     outputs.check_output_dir(out, force, "edit run", GenerateError, resume=resume,
                              inputs=[avatar_dir])
     template, start, saved = load_avatar(avatar_dir)
-    cfg = config or GenerateConfig.from_preset("edit")
-    if resume:
-        cfg = _resumed_config(out, config, prompt=prompt, parts=parts)
-    else:
-        cfg = dataclasses.replace(cfg, stage="edit", prompt=prompt, parts=parts,
-                                  mode=saved["mode"], template=saved["template"],
-                                  texture_from=1.0, geometry_until=1.0)
+    cfg = _stage_config("edit", out, config, saved, prompt, parts, resume)
     part_faces_of(template, cfg.parts)
     guidance = guidance or load_guidance(cfg, progress=progress)
     pipe = AvatarPipeline(template, guidance, cfg, start=start)
@@ -160,13 +175,7 @@ def retexture(avatar_dir: str | Path, prompt: str, out: str | Path,
     outputs.check_output_dir(out, force, "texture run", GenerateError, resume=resume,
                              inputs=[avatar_dir])
     template, start, saved = load_avatar(avatar_dir)
-    cfg = config or GenerateConfig.from_preset("texture")
-    if resume:
-        cfg = _resumed_config(out, config, prompt=prompt, parts=parts)
-    else:
-        cfg = dataclasses.replace(cfg, stage="texture", prompt=prompt, parts=parts,
-                                  mode=saved["mode"], template=saved["template"],
-                                  texture_from=0.0, geometry_until=0.0)
+    cfg = _stage_config("texture", out, config, saved, prompt, parts, resume)
     if from_scratch:
         cfg = _with_texture_size(cfg, start.get("texture"))  # the source's size all the same
         start = {**start, "texture": None}

@@ -4,16 +4,30 @@ fields a resumed or edited run may change.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hew.components import (
+    FLAT_KEYS,
+    DeformationConfig,
+    GenerateCameraConfig,
+    RegularizerConfig,
+)
 from hew.errors import HewError
+from hew.guidance.sds import SDSConfig
+from hew.guidance.weights import GuidanceModels
 from hew.run import outputs
-from hew.run.settings import convert_fields
+from hew.run.settings import (
+    build_settings,
+    check_on_init,
+    check_settings,
+    merge_settings,
+    nest_keys,
+    setting,
+    settings_dict,
+)
 
 __all__ = [
     "GenerateError",
@@ -42,6 +56,25 @@ class NonFiniteLossError(HewError, RuntimeError):
 # Configuration
 
 
+def _generate_deformation() -> DeformationConfig:
+    return DeformationConfig(mode="jw", lr_j=0.01, lr_w=0.015, lr_centroid=0.0,
+                             lr_offsets=0.0005, symmetrize=True)  # the paper's
+
+
+def _generate_cameras() -> GenerateCameraConfig:
+    return GenerateCameraConfig(azimuth_range=(-180.0, 180.0), elevation_range=(-10.0, 35.0),
+                                fov_range=(30.0, 45.0), distance_range=(1.0, 1.2),
+                                target_jitter=0.02)
+
+
+def _generate_regularizers() -> RegularizerConfig:
+    return RegularizerConfig(landmark=200.0, contour=250.0, contour_refresh=300)  # λ2, λ3
+
+
+def _presets():
+    return PRESETS
+
+
 @dataclass
 class GenerateConfig:
     """Every setting of a generate / edit / texture run (``config.yaml`` holds one).
@@ -55,136 +88,87 @@ class GenerateConfig:
     geometry, odd texture). The paper's 20,000 iterations are the default; ``preset="quick"``
     gives a shorter run (``PRESETS``).
 
-    Deformation: ``mode`` "jw" (H = W J, the paper's), "s" (isotropic), "j" (J only) or
-    "displacement" (per-vertex offsets, the baseline); Adam learning rates ``lr_j`` (0.01),
-    ``lr_w`` (0.015, W or S), ``lr_centroid`` (relative to the head's bounding-box diagonal; 0
-    keeps the head in place), ``lr_offsets`` (displacement, relative to the diagonal).
-    Loss weights: ``sds`` (λ1 = 1), ``landmark`` (λ2 = 200), ``contour`` (λ3 = 250, its reference
-    refreshed every ``contour_refresh`` = 300 steps); ``symmetrize`` projects J, W and the
-    centroids onto their mirror-symmetric part every iteration.
+    Components (``hew.components``): ``deformation`` (mode "jw", "s", "j" or "displacement";
+    Adam learning rates lr_j 0.01, lr_w 0.015, lr_centroid 0 (keeps the head in place),
+    lr_offsets; symmetrize, on), ``cameras`` (azimuth_range, elevation_range, fov_range,
+    distance_range, target_jitter), ``regularizers`` (landmark λ2 = 200, contour λ3 = 250 with
+    its reference refreshed every contour_refresh = 300 steps), ``sds_config``
+    (``hew.guidance.SDSConfig``: guidance_scale, ...; its seed is the run's ``seed``) and
+    ``models`` (``hew.guidance.GuidanceModels``: base, vae, controlnet, ...). ``sds``: the SDS
+    loss weight λ1 = 1.
 
     Renders: ``resolution`` (512; the paper used 1024), ``views_per_step``, ``normal_probability``
     (geometry steps: normal render, else uniform-albedo shading with ``albedo``), ``ambient``
     and ``texture_ambient`` (Lambertian ambient term of geometry and texture steps),
-    ``background``. Cameras: ``azimuth_range``, ``elevation_range`` (degrees), ``fov_range``,
-    ``distance_range`` (times the distance at which the head's bounding sphere fills the field
-    of view), ``target_jitter`` (relative to the diagonal), ``light_angle`` (degrees from the
-    camera direction).
+    ``background``, ``light_angle`` (degrees from the camera direction).
 
     Texture: ``texture_size`` (None: 1024 for a new avatar, the source avatar's albedo size for
     edit and texture), ``lr_texture`` (Adam on the logits), ``texture_init`` ("gray", or
     "template" for the template's own albedo).
 
-    Guidance: ``sds_config`` (``hew.guidance.SDSConfig`` fields, e.g. guidance_scale) and
-    ``models`` (``hew.guidance.GuidanceModels`` fields: base, vae, controlnet, ...).
-
     Running: ``preview_every``, ``preview_resolution``, ``checkpoint_every``,
     ``keep_checkpoints``, ``turntable`` (+ ``turntable_frames``, ``turntable_resolution``),
     ``seed``, ``device``, ``profile`` (synchronise the GPU around each phase so that the
     guidance / engine split in metrics.json is exact; slower).
+
+    ``from_dict`` / ``from_yaml`` / ``with_overrides`` read the nested form
+    (``deformation: {lr_j: 0.02}``), dotted keys (``deformation.lr_j``) and the flat names of
+    earlier configs (``lr_j``, ``hew.components.FLAT_KEYS``); ``to_dict`` writes the nested form.
     """
 
     prompt: str = ""
     negative_prompt: str | None = None
     template: str = "makehuman"
-    stage: str = "generate"
+    stage: str = setting("generate", choices=("generate", "edit", "texture"))
     parts: list[str] | None = None
-    preset: str = "paper"
-    steps: int = 20000
-    geometry_until: float = 1.0
-    texture_from: float = 0.5
-    mode: str = "jw"
-    lr_j: float = 0.01
-    lr_w: float = 0.015
-    lr_centroid: float = 0.0
-    lr_offsets: float = 0.0005
-    sds: float = 1.0
-    landmark: float = 200.0
-    contour: float = 250.0
-    contour_refresh: int = 300
-    symmetrize: bool = True
-    resolution: int = 512
-    views_per_step: int = 1
-    normal_probability: float = 0.5
-    albedo: float = 0.8
-    ambient: float = 0.3
-    texture_ambient: float = 0.5
-    background: float = 1.0
-    azimuth_range: tuple[float, float] = (-180.0, 180.0)
-    elevation_range: tuple[float, float] = (-10.0, 35.0)
-    fov_range: tuple[float, float] = (30.0, 45.0)
-    distance_range: tuple[float, float] = (1.0, 1.2)
-    target_jitter: float = 0.02
-    light_angle: float = 45.0
-    texture_size: int | None = None
-    lr_texture: float = 0.01
-    texture_init: str = "gray"
-    sds_config: dict = field(default_factory=dict)
-    models: dict = field(default_factory=dict)
-    preview_every: int = 500
-    preview_resolution: int = 256
-    checkpoint_every: int = 1000
-    keep_checkpoints: int = 2
+    preset: str = setting("paper", choices=_presets)
+    steps: int = setting(20000, check=("positive",))
+    geometry_until: float = setting(1.0, check=("unit_interval",))
+    texture_from: float = setting(0.5, check=("unit_interval",))
+    deformation: DeformationConfig = field(default_factory=_generate_deformation)
+    sds: float = setting(1.0, check=("nonnegative",))
+    regularizers: RegularizerConfig = field(default_factory=_generate_regularizers)
+    resolution: int = setting(512, check=("positive",))
+    views_per_step: int = setting(1, check=("positive",))
+    normal_probability: float = setting(0.5, check=("unit_interval",))
+    albedo: float = setting(0.8, check=("unit_interval",))
+    ambient: float = setting(0.3, check=("unit_interval",))
+    texture_ambient: float = setting(0.5, check=("unit_interval",))
+    background: float = setting(1.0, check=("unit_interval",))
+    cameras: GenerateCameraConfig = field(default_factory=_generate_cameras)
+    light_angle: float = setting(45.0, check=("nonnegative",))
+    texture_size: int | None = setting(None, check=("positive",))  # None: resolved later
+    lr_texture: float = setting(0.01, check=("nonnegative",))
+    texture_init: str = setting("gray", choices=("gray", "template"))
+    sds_config: SDSConfig = field(default_factory=SDSConfig)
+    models: GuidanceModels = field(default_factory=GuidanceModels)
+    preview_every: int = setting(500, check=("positive",))
+    preview_resolution: int = setting(256, check=("positive",))
+    checkpoint_every: int = setting(1000, check=("positive",))
+    keep_checkpoints: int = setting(2, check=("positive",))
     turntable: bool = True
-    turntable_frames: int = 36
-    turntable_resolution: int = 256
+    turntable_frames: int = setting(36, check=("positive",))
+    turntable_resolution: int = setting(256, check=("positive",))
     seed: int = 0
     device: str | None = None
     profile: bool = False
 
     def __post_init__(self):
-        self.validate()
+        check_on_init(self, GenerateError)
 
     def validate(self) -> None:
-        """Convert every field to its declared type (values from YAML or ``--set`` may be
-        strings: ``1e-3``), then raise GenerateError naming the first bad setting."""
-        from hew.geometry.deform import MODES
-        from hew.guidance.sds import SDSConfig
-        from hew.guidance.weights import GuidanceModels
+        """Convert every field (the components' too) to its declared type (values from YAML
+        or ``--set`` may be strings: ``1e-3``) and check it, then raise GenerateError naming
+        the first bad setting."""
+        check_settings(self, GenerateError)
 
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for name, value in convert_fields(GenerateConfig, values, GenerateError).items():
-            setattr(self, name, value)
-        # the guidance's settings are typed by their own dataclasses (and misspelt keys
-        # refused here, before any model loads)
-        self.sds_config = convert_fields(SDSConfig, self.sds_config, GenerateError,
-                                         "sds_config.")
-        self.models = convert_fields(GuidanceModels, self.models, GenerateError, "models.")
-
-        if self.mode not in MODES:
-            raise GenerateError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.stage not in ("generate", "edit", "texture"):
-            raise GenerateError(f"stage must be generate, edit or texture, got {self.stage!r}")
-        if self.preset not in PRESETS:
-            raise GenerateError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
-        if self.texture_init not in ("gray", "template"):
-            raise GenerateError(f"texture_init must be 'gray' or 'template', got "
-                                f"{self.texture_init!r}")
-        sizes = () if self.texture_size is None else ("texture_size",)  # None: resolved later
-        for name in ("steps", "views_per_step", "resolution", "contour_refresh", *sizes,
-                     "preview_every", "preview_resolution", "checkpoint_every",
-                     "keep_checkpoints", "turntable_frames", "turntable_resolution"):
-            value = getattr(self, name)
-            if value <= 0:
-                raise GenerateError(f"{name} must be a positive integer, got {value!r}")
-        for name in ("lr_j", "lr_w", "lr_centroid", "lr_offsets", "lr_texture", "sds",
-                     "landmark", "contour", "target_jitter", "light_angle"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0:
-                raise GenerateError(f"{name} must be a finite number >= 0, got {value}")
-        for name in ("geometry_until", "texture_from", "normal_probability", "albedo",
-                     "ambient", "texture_ambient", "background"):
-            value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
-                raise GenerateError(f"{name} must lie in [0, 1], got {value}")
-        for name in ("azimuth_range", "elevation_range", "fov_range", "distance_range"):
-            pair = getattr(self, name)
-            if not all(math.isfinite(x) for x in pair) or pair[0] > pair[1]:
-                raise GenerateError(f"{name} must be a (low, high) pair, got {list(pair)!r}")
-        if not (0.0 < self.fov_range[0] and self.fov_range[1] < 180.0):
-            raise GenerateError(f"fov_range must lie in (0, 180), got {self.fov_range}")
-        if self.distance_range[0] <= 0:
-            raise GenerateError(f"distance_range must be positive, got {self.distance_range}")
+    def check_rules(self) -> None:
+        """The rules between fields (``check_settings`` runs it after each field's own
+        checks)."""
+        if self.sds_config.seed != self.seed:
+            # one seed: the run's seeds its guidance too (a new instance: a component may be
+            # shared with the config this one was replaced from)
+            self.sds_config = dataclasses.replace(self.sds_config, seed=self.seed)
         geo, tex = self.geometry_until > 0, self.texture_from < 1
         if not geo and not tex:
             raise GenerateError("geometry_until = 0 and texture_from = 1: nothing to optimise")
@@ -198,30 +182,57 @@ class GenerateConfig:
     # ---- (de)serialisation and overrides
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else copy.deepcopy(v))
-                for k, v in dataclasses.asdict(self).items()}
+        """The settings as plain nested data (config.yaml, checkpoints). The guidance's seed
+        is the run's ``seed`` and written only there."""
+        data = settings_dict(self)
+        data["sds_config"].pop("seed")
+        return data
 
     @classmethod
-    def from_dict(cls, data: dict) -> GenerateConfig:
-        return cls(**convert_fields(cls, data, GenerateError))
+    def from_dict(cls, data: dict, where: str = "") -> GenerateConfig:
+        """A GenerateConfig from a mapping: nested, dotted or the flat names of earlier
+        configs; a key that names no setting is refused with the list of valid keys
+        (``where``, e.g. the file, leads the message)."""
+        return build_settings(cls, cls.nested(data, where), GenerateError)
+
+    @classmethod
+    def nested(cls, data: dict, where: str = "") -> dict:
+        """``data`` (nested, dotted or flat keys) in the nested form, unknown keys refused;
+        an ``sds_config.seed`` too, unless ``seed`` is given the same (the run's seed seeds
+        its guidance)."""
+        out = nest_keys(cls, data, GenerateError, FLAT_KEYS, where)
+        sds = out.get("sds_config")
+        if isinstance(sds, dict) and "seed" in sds:
+            seed = sds.pop("seed")
+            if seed != out.get("seed", seed) or "seed" not in out:
+                raise GenerateError(f"{where + ': ' if where else ''}sds_config.seed is "
+                                    f"{seed!r}: the run's seed seeds its guidance too; set "
+                                    "seed instead")
+        return out
 
     @classmethod
     def from_preset(cls, preset: str = "paper", **overrides) -> GenerateConfig:
-        """Defaults of ``preset`` (``PRESETS``), then ``overrides``."""
+        """Defaults of ``preset`` (``PRESETS``), then ``overrides`` (fields; components as
+        mappings of their settings, e.g. ``deformation={"lr_j": 0.02}``)."""
         if preset not in PRESETS:
             raise GenerateError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-        return cls.from_dict({**PRESETS[preset], "preset": preset, **overrides})
+        return cls.from_dict(merge_settings(cls.nested({**PRESETS[preset], "preset": preset}),
+                                            cls.nested(overrides)))
 
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> GenerateConfig:
-        """A config file (a mapping of the fields; its ``preset`` supplies the defaults of the
-        fields it does not set), then ``overrides``."""
-        merged = {**cls.read_yaml(path), **overrides}
-        return cls.from_preset(merged.pop("preset", "paper"), **merged)
+        """A config file (a mapping of the settings; its ``preset`` supplies the defaults of
+        the settings it does not set), then ``overrides``."""
+        merged = merge_settings(cls.read_yaml(path), cls.nested(overrides))
+        try:
+            return cls.from_preset(merged.pop("preset", "paper"), **merged)
+        except GenerateError as exc:
+            raise GenerateError(f"{Path(path).name}: {exc}") from None
 
     @classmethod
     def read_yaml(cls, path: str | Path) -> dict:
-        """The settings a config file sets, each converted to its field's type."""
+        """The settings a config file sets, in the nested form (flat names of earlier
+        configs and dotted keys read too); a key that names no setting is refused."""
         import yaml
 
         path = Path(path)
@@ -230,38 +241,28 @@ class GenerateConfig:
         data = yaml.safe_load(path.read_text()) or {}
         if not isinstance(data, dict):
             raise GenerateError(f"{path}: a config file must hold a mapping of settings")
-        try:
-            return convert_fields(cls, data, GenerateError)
-        except GenerateError as exc:
-            raise GenerateError(f"{path}: {exc}") from None
+        return cls.nested(data, where=str(path))
 
     def with_overrides(self, assignments: list[str]) -> GenerateConfig:
         """A copy with ``KEY=VALUE`` assignments applied (values parsed as YAML; dotted keys
-        reach into ``sds_config`` and ``models``, e.g. ``sds_config.guidance_scale=50``)."""
+        reach into the components, e.g. ``deformation.lr_j=0.02``,
+        ``sds_config.guidance_scale=50``; the flat names of earlier configs, ``lr_j=0.02``,
+        too)."""
         import yaml
 
-        data = self.to_dict()
+        changes = {}
         for item in assignments:
             if "=" not in item:
                 raise GenerateError(f"override {item!r} must look like KEY=VALUE")
             key, text = item.split("=", 1)
-            value = yaml.safe_load(text) if text.strip() else None
-            head, _, rest = key.strip().partition(".")
-            if head not in data:
-                raise GenerateError(f"unknown config key {head!r} in {item!r}")
-            if rest:
-                if not isinstance(data[head], dict):
-                    raise GenerateError(f"{head} is not a mapping: cannot set {key}")
-                data[head][rest] = value
-            else:
-                data[head] = value
-        return GenerateConfig.from_dict(data)
+            changes[key.strip()] = yaml.safe_load(text) if text.strip() else None
+        return GenerateConfig.from_dict(merge_settings(self.to_dict(), self.nested(changes)))
 
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": {"steps": 3000, "preview_every": 250, "checkpoint_every": 500,
-              "contour_refresh": 300},
+              "regularizers.contour_refresh": 300},
     "edit": {"steps": 4000, "stage": "edit", "geometry_until": 1.0, "texture_from": 1.0,
              "preview_every": 500, "checkpoint_every": 1000},
     "texture": {"steps": 4000, "stage": "texture", "geometry_until": 0.0, "texture_from": 0.0,
@@ -272,21 +273,20 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 RESUMABLE_FIELDS = frozenset({
-    "steps", "lr_j", "lr_w", "lr_centroid", "lr_offsets", "lr_texture", "sds", "landmark",
-    "contour", "preview_every", "preview_resolution", "checkpoint_every", "keep_checkpoints",
-    "turntable", "turntable_frames", "turntable_resolution", "device", "profile"})
-"""GenerateConfig fields a resumed run may change: how long, how fast, how hard each loss
-pulls, what it writes on the way and where it runs. The rest (prompt, template, mode,
+    "steps", "deformation.lr_j", "deformation.lr_w", "deformation.lr_centroid",
+    "deformation.lr_offsets", "lr_texture", "sds", "regularizers.landmark",
+    "regularizers.contour", "preview_every", "preview_resolution", "checkpoint_every",
+    "keep_checkpoints", "turntable", "turntable_frames", "turntable_resolution", "device",
+    "profile",
+    # the gradient clip and how the same networks run, never which networks or what they
+    # compute
+    *(f"sds_config.{k}" for k in ("grad_clip", "compile", "compile_vae", "channels_last",
+                                  "cuda_graphs", "cudnn_benchmark", "vae_math_attention",
+                                  "vae_group_norm_nhwc")),
+    "models.cache_dir", "models.local_files_only"})
+"""GenerateConfig settings (dotted keys) a resumed run may change: how long, how fast, how hard
+each loss pulls, what it writes on the way and where it runs. The rest (prompt, template, mode,
 resolution, cameras, texture size, seed, the models, ...) define the run under way."""
-
-RESUMABLE_SUBFIELDS = {
-    "sds_config": frozenset({"grad_clip", "compile", "compile_vae", "channels_last",
-                             "cuda_graphs", "cudnn_benchmark", "vae_math_attention",
-                             "vae_group_norm_nhwc"}),
-    "models": frozenset({"cache_dir", "local_files_only"}),
-}
-"""Entries of ``sds_config`` / ``models`` a resumed run may change: the gradient clip and
-how the same networks run, never which networks or what they compute."""
 
 
 def saved_config(out: str | Path, **changes) -> GenerateConfig:

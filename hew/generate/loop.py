@@ -80,22 +80,18 @@ def load_guidance(config: GenerateConfig, device=None, progress: bool = True):
     nothing written) when the weights cannot be had. ``config.models`` then records the
     sources exactly (``GuidanceModels.resolved``: absolute paths, hub revisions), so that
     config.yaml says which weights made the run, also when they came from ``HEW_*``."""
-    from hew.guidance import DEFAULT_NEGATIVE_PROMPT, GuidanceModels, SDSConfig, SDSGuidance
+    from hew.guidance import DEFAULT_NEGATIVE_PROMPT, SDSGuidance
 
     if not config.prompt or not config.prompt.strip():
         raise GenerateError("a prompt is needed, e.g. hew generate \"a goblin\"")
-    try:
-        models = GuidanceModels(**config.models)
-        sds_cfg = SDSConfig(**{"seed": config.seed, **config.sds_config})
-    except TypeError as exc:
-        raise GenerateError(f"bad models / sds_config setting: {exc}") from exc
+    models, sds_cfg = config.models, config.sds_config  # typed and checked by the config
     if not progress:
         from hew.guidance.weights import hide_loading_bars
 
         hide_loading_bars()
     guidance = SDSGuidance.from_pretrained(models, sds_cfg, device=torch_device(
         config.device if device is None else device))
-    config.models = dataclasses.asdict(models.resolved())
+    config.models = models.resolved()
     negative = DEFAULT_NEGATIVE_PROMPT if config.negative_prompt is None \
         else config.negative_prompt
     guidance.set_prompt(config.prompt, negative)
@@ -149,16 +145,16 @@ class AvatarPipeline:
                                 dtype="float32")
         self.model = model
         self.solver = None
-        if cfg.mode != "displacement":
+        if cfg.deformation.mode != "displacement":
             self.solver = make_solver(model)
             use_one_refinement_step(self.solver)
         kw = {"device": dev, "dtype": torch.float32}
         take = {k: start[k].to(**kw).clone() for k in ("j", "w", "centroids", "offsets")
                 if start.get(k) is not None}
-        if "mode" in start and start["mode"] != cfg.mode:
+        if "mode" in start and start["mode"] != cfg.deformation.mode:
             raise GenerateError(f"the avatar was made with mode {start['mode']!r}; an edit must "
-                                f"keep it (got {cfg.mode!r})")
-        self.state = model.state(cfg.mode, **take)
+                                f"keep it (got {cfg.deformation.mode!r})")
+        self.state = model.state(cfg.deformation.mode, **take)
         self.iteration = None  # the geometry step, built below once its terms are
         self.faces = torch.as_tensor(template.faces, dtype=torch.int32, device=dev)
         self.wings = edge_wings(self.faces)
@@ -174,14 +170,15 @@ class AvatarPipeline:
         self.landmarks = L.LandmarkRegularizer(
             template, reference=L.landmark_points(start_vertices, self.lm_ids, self.lm_weights
                                                   ).cpu().numpy(), device=dev)
-        self.contour = L.EvolvingContour(start_vertices, self.faces, cfg.contour_refresh)
+        self.contour = L.EvolvingContour(start_vertices, self.faces,
+                                         cfg.regularizers.contour_refresh)
 
         # Symmetry through the template's mirror map (faces for J/W, vertices for offsets).
         self.face_mirror = None
-        if cfg.symmetrize and template.mirror is not None:
+        if cfg.deformation.symmetrize and template.mirror is not None:
             self.mirror_center = mirror_plane(v0, template.mirror)
             self.face_mirror = torch.as_tensor(  # on the device once: no per-step copy
-                template.mirror if cfg.mode == "displacement"
+                template.mirror if cfg.deformation.mode == "displacement"
                 else L.mirror_faces(template.faces, template.mirror), device=dev).long()
 
         # Edits: the faces (or vertices) whose parameters may change.
@@ -190,7 +187,7 @@ class AvatarPipeline:
         if cfg.parts is not None:
             part_faces = part_faces_of(template, cfg.parts)
             if cfg.stage == "edit" or (cfg.stage == "generate" and self.geometry_enabled):
-                if cfg.mode == "displacement":
+                if cfg.deformation.mode == "displacement":
                     free = np.zeros(template.num_vertices, bool)
                     free[np.unique(template.faces[part_faces])] = True
                 else:
@@ -233,7 +230,7 @@ class AvatarPipeline:
 
     def _geometry_params(self) -> dict[str, torch.Tensor]:
         p = dict(self.parameters())
-        if self.config.lr_centroid <= 0 or self.frozen is not None:
+        if self.config.deformation.lr_centroid <= 0 or self.frozen is not None:
             p.pop("centroids", None)  # the head stays where it is (and an edit moves nothing)
         return p
 
@@ -242,9 +239,9 @@ class AvatarPipeline:
         from hew.iteration import adam_groups
 
         cfg = self.config
-        return adam_groups(self._geometry_params(), lr_j=cfg.lr_j, lr_w=cfg.lr_w,
-                           lr_centroid=cfg.lr_centroid, lr_offsets=cfg.lr_offsets,
-                           diag=self.diag)
+        d = cfg.deformation
+        return adam_groups(self._geometry_params(), lr_j=d.lr_j, lr_w=d.lr_w,
+                           lr_centroid=d.lr_centroid, lr_offsets=d.lr_offsets, diag=self.diag)
 
     def _set_learning_rates(self) -> None:
         """The config's learning rates on the optimisers (a checkpoint's optimiser state
@@ -266,10 +263,10 @@ class AvatarPipeline:
 
         cfg = self.config
         terms = {"sds": self._sds_term}
-        if cfg.landmark > 0:
-            terms["landmark"] = lambda x: cfg.landmark * self.landmarks(x.vertices)
-        if cfg.contour > 0:
-            terms["contour"] = lambda x: cfg.contour * self.contour.loss(
+        if cfg.regularizers.landmark > 0:
+            terms["landmark"] = lambda x: cfg.regularizers.landmark * self.landmarks(x.vertices)
+        if cfg.regularizers.contour > 0:
+            terms["contour"] = lambda x: cfg.regularizers.contour * self.contour.loss(
                 x.rendered["mask"], x.cameras, cfg.resolution, x.step, x.vertices)
         it = GeometryIteration(
             self.model, self.solver, self.state, render=self._geometry_render,
@@ -343,13 +340,14 @@ class AvatarPipeline:
         from hew.render.cameras import sample_orbit_cameras
 
         cfg = self.config
-        fov = self.rng.uniform(*cfg.fov_range)
+        fov = self.rng.uniform(*cfg.cameras.fov_range)
         fit = self.radius / math.sin(math.radians(fov) * 0.5)
-        r0, r1 = (fit * cfg.distance_range[0], fit * cfg.distance_range[1])
+        r0, r1 = (fit * cfg.cameras.distance_range[0], fit * cfg.cameras.distance_range[1])
         # built on the host (so the lights below need no read-back from the GPU), then moved
         return sample_orbit_cameras(
-            batch, self.rng, cfg.azimuth_range, cfg.elevation_range, (r0, r1), (fov, fov),
-            target=tuple(self.center), target_jitter=cfg.target_jitter * self.diag,
+            batch, self.rng, cfg.cameras.azimuth_range, cfg.cameras.elevation_range, (r0, r1),
+            (fov, fov),
+            target=tuple(self.center), target_jitter=cfg.cameras.target_jitter * self.diag,
             near=max(r0 - 2 * self.radius, 1e-3 * r0) * 0.5, far=(r1 + 2 * self.radius) * 2,
             device="cpu")
 
@@ -359,9 +357,9 @@ class AvatarPipeline:
         size = int(getattr(self.guidance, "resolution", rast.shape[1]))
         # Visibility tolerance: 1 % of the head plus two pixel footprints at the farthest
         # camera the settings allow (from the settings, so nothing is read back from the GPU).
-        fov_lo, fov_hi = cfg.fov_range
+        fov_lo, fov_hi = cfg.cameras.fov_range
         dist = self.radius / math.sin(math.radians(min(fov_lo, 30.0)) * 0.5) * max(
-            cfg.distance_range[1], 1.05)
+            cfg.cameras.distance_range[1], 1.05)
         pixel = 2.0 * dist * math.tan(math.radians(max(fov_hi, 30.0)) * 0.5) / rast.shape[1]
         tolerance = 0.01 * self.diag + 2.0 * pixel
         return landmark_condition(self.template, vertices, cameras, rast, size, tolerance,
@@ -652,7 +650,7 @@ class AvatarPipeline:
             "format": CHECKPOINT_FORMAT,
             "step": self.step_index,
             "config": self.config.to_dict(),
-            "mode": self.config.mode,
+            "mode": self.config.deformation.mode,
             "params": params,
             "optimizers": {
                 "geometry": None if self.geometry_optimizer is None
@@ -677,9 +675,9 @@ class AvatarPipeline:
         if data.get("format") != CHECKPOINT_FORMAT:
             raise GenerateError(f"not a hew generation checkpoint (format "
                                 f"{data.get('format')!r})")
-        if data["mode"] != self.config.mode:
+        if data["mode"] != self.config.deformation.mode:
             raise GenerateError(f"the checkpoint has mode {data['mode']!r}, this run "
-                                f"{self.config.mode!r}")
+                                f"{self.config.deformation.mode!r}")
         for k, v in self.parameters().items():
             v.copy_(data["params"][k].to(v.device))
         if self.texture_logits is not None and "texture" in data["params"]:
@@ -839,8 +837,9 @@ class AvatarPipeline:
                     callback(n, records[-1], self)
         except NonFiniteLossError as exc:
             path = self.save_checkpoint(out)
-            lower = " ".join(f"--set {k}={getattr(cfg, k) / 2:g}"
-                             for k in ("lr_j", "lr_w", "lr_texture"))
+            lower = " ".join(f"--set {k}={v / 2:g}" for k, v in (
+                ("deformation.lr_j", cfg.deformation.lr_j),
+                ("deformation.lr_w", cfg.deformation.lr_w), ("lr_texture", cfg.lr_texture)))
             raise NonFiniteLossError(
                 f"{exc}. The last good state (step {self.step_index}) is saved in {path}; "
                 f"continue it with lower learning rates, e.g. --resume {lower} (half of now), "
@@ -872,7 +871,7 @@ class AvatarPipeline:
         outputs.write_avatar(avatar, out)
         self.template.save_npz(out / TEMPLATE_FILE)
         outputs.save_checkpoint(out / STATE_FILE, {
-            "format": CHECKPOINT_FORMAT, "mode": cfg.mode,
+            "format": CHECKPOINT_FORMAT, "mode": cfg.deformation.mode,
             "params": {k: t.detach().cpu().clone() for k, t in self.parameters().items()},
             "texture": None if self.texture_logits is None
             else self.texture_logits.detach().cpu().clone(),
@@ -894,7 +893,7 @@ class AvatarPipeline:
         tv = self.template.vertices
         m: dict[str, Any] = {
             "prompt": cfg.prompt, "stage": cfg.stage, "template": self.template.name,
-            "mode": cfg.mode, "steps": self.step_index, "parts": cfg.parts,
+            "mode": cfg.deformation.mode, "steps": self.step_index, "parts": cfg.parts,
             "vertices": int(len(v)), "faces": int(len(f)),
             "self_intersection": {"ratio": si.ratio, "faces": int(si.face_mask.sum()),
                                   "pairs": si.num_pairs,

@@ -25,7 +25,8 @@ from collections.abc import Callable, Collection, Mapping
 from typing import Any
 
 __all__ = ["field_types", "convert_fields", "convert_value", "setting", "check_settings",
-           "build_settings", "check_on_init", "nest_keys", "leaf_keys", "settings_dict"]
+           "build_settings", "check_on_init", "merge_settings", "nest_keys", "leaf_keys",
+           "settings_dict"]
 
 _TRUE = ("true", "yes", "on", "1")
 _FALSE = ("false", "no", "off", "0")
@@ -169,7 +170,7 @@ def convert_fields(cls: type, data: Mapping[str, Any], error: type[Exception],
             f = fields[name]
             base = f.default_factory() if f.default_factory is not dataclasses.MISSING \
                 else f.default if f.default is not dataclasses.MISSING else None
-            merged = _merged(settings_dict(base) if dataclasses.is_dataclass(base) else {},
+            merged = merge_settings(settings_dict(base) if dataclasses.is_dataclass(base) else {},
                              value)
             out[name] = build_settings(kind, merged, error, f"{prefix}{name}.")
             continue
@@ -177,12 +178,12 @@ def convert_fields(cls: type, data: Mapping[str, Any], error: type[Exception],
     return out
 
 
-def _merged(base: Mapping, over: Mapping) -> dict:
-    """``base`` with ``over``'s entries, nested mappings merged."""
+def merge_settings(base: Mapping, over: Mapping) -> dict:
+    """``base`` with ``over``'s entries, nested mappings merged (later settings win)."""
     out = dict(base)
     for k, v in over.items():
-        out[k] = _merged(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) \
-            else v
+        both = isinstance(v, Mapping) and isinstance(out.get(k), Mapping)
+        out[k] = merge_settings(out[k], v) if both else v
     return out
 
 
@@ -268,9 +269,10 @@ def _check_value(f: dataclasses.Field, kind, value: Any, key: str,
 def check_settings(config: Any, error: type[Exception], prefix: str = "") -> None:
     """Convert every field of dataclass ``config`` to its declared type (in place), then run
     the checks its metadata declares (:func:`setting`), recursing into component configs (a
-    field typed as a dataclass; a mapping there is built into one). A component with a
-    ``validate()`` method (rules between its fields, e.g. ``SDSConfig``'s) runs it too. The
-    first bad value raises ``error`` naming its dotted key (``prefix`` + name)."""
+    field typed as a dataclass; a mapping there is built into one), then the config's
+    ``check_rules()`` (rules between its fields) where it has one. A component with a
+    ``validate()`` method (the guidance's ``SDSConfig``) runs it too. The first bad value
+    raises ``error`` naming its dotted key (``prefix`` + name)."""
     kinds = field_types(type(config))
     for f in dataclasses.fields(config):
         kind, value, key = kinds[f.name], getattr(config, f.name), prefix + f.name
@@ -292,6 +294,9 @@ def check_settings(config: Any, error: type[Exception], prefix: str = "") -> Non
         value = _converted(f, kind, value, error, prefix)
         setattr(config, f.name, value)
         _check_value(f, kind, value, key, error)
+    rules = getattr(config, "check_rules", None)
+    if callable(rules):  # rules between fields, after each field's own checks
+        rules()
 
 
 def build_settings(cls: type, data: Mapping[str, Any], error: type[Exception],
@@ -358,8 +363,7 @@ def nest_keys(cls: type, data: Mapping[str, Any], error: type[Exception],
     valid = leaf_keys(cls, prefix)
     out: dict[str, Any] = {}
     for key, value in data.items():
-        if renamed and key in renamed and renamed[key].partition(".")[0] in kinds \
-                and key not in kinds:
+        if renamed and key in renamed and renamed[key] in valid and key not in kinds:
             key = renamed[key]
         parts = str(key).split(".")
         target, kind = out, cls

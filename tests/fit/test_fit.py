@@ -103,23 +103,29 @@ def test_bad_targets_get_a_clear_error(case):
 
 
 def test_fit_config_rejects_bad_options():
-    with pytest.raises(fit.FitError):
-        fit.FitConfig(mode="bogus")
-    with pytest.raises(fit.FitError):
+    with pytest.raises(fit.FitError, match="deformation.mode must be one of jw, s, j"):
+        fit.FitConfig.from_dict({"deformation.mode": "bogus"})
+    with pytest.raises(fit.FitError, match="steps must be a positive integer, got 0"):
         fit.FitConfig(steps=0)
-    with pytest.raises(fit.FitError):
-        fit.FitConfig(normal=-1.0)
+    with pytest.raises(fit.FitError, match=r"reference.normal must be a finite number >= 0, "
+                       r"got -1\.0"):
+        fit.FitConfig.from_dict({"reference": {"normal": -1.0}})
+    with pytest.raises(fit.FitError, match="cameras.fov must be an angle in"):
+        fit.FitConfig.from_dict({"fov": 180})  # a flat name of earlier configs
 
 
 def test_fit_config_fields_take_their_declared_types():
     """Values as a YAML file gives them (1e-3 is a string there) become the declared types;
     what cannot be converted is refused naming the field, the value and the type."""
-    cfg = fit.FitConfig(lr_j="1e-3", steps="3e2", symmetrize="on", azimuth_range=[-90, "9e1"])
-    assert (cfg.lr_j, cfg.steps, cfg.symmetrize, cfg.azimuth_range) == \
-        (0.001, 300, True, (-90.0, 90.0))
-    assert type(cfg.lr_j) is float and type(cfg.steps) is int
-    with pytest.raises(fit.FitError, match=r"lr_w is 'fast' \(str\): expected a number"):
-        fit.FitConfig(lr_w="fast")
+    cfg = fit.FitConfig.from_dict({"deformation.lr_j": "1e-3", "steps": "3e2",
+                                   "deformation": {"symmetrize": "on"},
+                                   "cameras.azimuth_range": [-90, "9e1"]})
+    assert (cfg.deformation.lr_j, cfg.steps, cfg.deformation.symmetrize,
+            cfg.cameras.azimuth_range) == (0.001, 300, True, (-90.0, 90.0))
+    assert type(cfg.deformation.lr_j) is float and type(cfg.steps) is int
+    with pytest.raises(fit.FitError,
+                       match=r"deformation.lr_w is 'fast' \(str\): expected a number"):
+        fit.FitConfig.from_dict({"deformation.lr_w": "fast"})
     with pytest.raises(fit.FitError, match=r"views is 2\.5 \(float\): expected an integer"):
         fit.FitConfig(views=2.5)
 
@@ -133,7 +139,9 @@ def test_fit_to_a_known_deformation_converges(rng):
     x = v / np.linalg.norm(v, axis=1, keepdims=True)
     target = v * [1.15, 0.9, 1.1] + 0.12 * np.exp(-6 * np.sum((x - [0, 0, 1]) ** 2, 1))[:, None] * x
     start = _relative_chamfer(template, v, target, f)
-    cfg = fit.FitConfig(steps=80, resolution=64, views=24, lr_j=0.01, lr_w=0.015, seed=1)
+    cfg = fit.FitConfig.from_dict({"steps": 80, "resolution": 64, "views": 24,
+                                   "deformation.lr_j": 0.01, "deformation.lr_w": 0.015,
+                                   "seed": 1})
     result = fit.fit_mesh(template, target, f, cfg, align=False, progress=False)
     end = _relative_chamfer(template, result.vertices, target, f)
     assert start > 0.03
@@ -300,7 +308,8 @@ def test_fit_images_places_and_fits_the_template(tmp_path):
     target = placed.apply(v * [1.1, 0.95, 1.05] + 0.1 * np.exp(-5 * np.sum(
         (x - [1, 0, 0]) ** 2, 1))[:, None] * x)
     _write_image_target(tmp_path, target, f, convention="opengl")
-    cfg = fit.FitConfig(steps=40, resolution=48, lr_j=0.01, lr_w=0.015)
+    cfg = fit.FitConfig.from_dict({"steps": 40, "resolution": 48, "deformation.lr_j": 0.01,
+                                   "deformation.lr_w": 0.015})
     result = fit.fit_images(template, tmp_path, cfg, progress=False)
     to_world = result.alignment.inverse()
     assert to_world.scale == pytest.approx(1.8 * 1.03, rel=0.08)
@@ -407,9 +416,9 @@ def test_short_demo_fit_keeps_the_closed_lips_apart(rng):
     target = character["template_frame"].apply(character["vertices"])
     seed = int(rng.integers(1 << 16))
     ratios = {}
-    for name, extra in (("off", {"penetration": 0.0}), ("default", {})):
-        cfg = fit.FitConfig(steps=20, resolution=64, views=16, symmetrize=True, seed=seed,
-                            **extra)
+    for name, extra in (("off", {"regularizers.penetration": 0.0}), ("default", {})):
+        cfg = fit.FitConfig.from_dict({"steps": 20, "resolution": 64, "views": 16,
+                                       "deformation.symmetrize": True, "seed": seed, **extra})
         result = fit.fit_mesh(template, target, character["faces"], cfg, align=False,
                               progress=False)
         mask = quality.self_intersecting_faces(result.vertices, template.faces)

@@ -163,8 +163,8 @@ def test_the_depth_weight_does_not_depend_on_the_units(rng):
         template = HeadTemplate("lumpy", v * unit, f)
         cams = fit.head_cameras(v * unit, 4, 0)
         ref = fit.render_reference_views(target * unit, f, cams, 24, depth=True)
-        cfg = fit.FitConfig(steps=1, resolution=24, depth=1.0, penetration=0.0,
-                            views_per_step=4)
+        cfg = fit.FitConfig.from_dict({"steps": 1, "resolution": 24, "reference.depth": 1.0,
+                                       "regularizers.penetration": 0.0, "views_per_step": 4})
         terms.append(fit.fit_views(template, ref, cfg, progress=False).history[0]["depth"])
     assert terms[0] > 0
     assert terms[1] == pytest.approx(terms[0], rel=1e-3)

@@ -151,7 +151,7 @@ def test_edit_changes_only_the_chosen_parts(generated, tiny_models, template, tm
     out = tmp_path / "long_nose"
     args = ["edit", str(src), "--prompt", "a goblin with a long nose", "--parts", "nose,ears",
             "--out", str(out), *model_flags(tiny_models), *small_flags(2),
-            "--set", "lr_j=0.05", "--set", "lr_w=0.05"]
+            "--set", "deformation.lr_j=0.05", "--set", "deformation.lr_w=0.05"]
     assert main(args) == 0
     for name in ("avatar.obj", "albedo.png", "avatar.glb", "metrics.json", "previews/final.png"):
         assert (out / name).exists(), name
@@ -213,7 +213,7 @@ def test_unknown_part_is_reported_before_the_models_load(template, monkeypatch, 
     from hew.cli import main
 
     monkeypatch.setattr(gen_api, "load_avatar", lambda avatar_dir: (
-        template, {}, {"mode": "jw", "template": "makehuman"}))
+        template, {}, {"deformation": {"mode": "jw"}, "template": "makehuman"}))
     missing = str(tmp_path / "no_such_models")
     head = (["generate", "a goblin"] if command == "generate"
             else [command, str(tmp_path / "avatar"), "--prompt", "a goblin"])
@@ -232,7 +232,8 @@ def test_unknown_part_is_reported_before_the_models_load(template, monkeypatch, 
 RED, GREEN, BLUE = (0.9, 0.1, 0.1), (0.1, 0.9, 0.1), (0.1, 0.1, 0.9)
 # A front half-orbit; texture_ambient 1 makes the rendered colour the albedo itself.
 PAINT = {"steps": 12, "resolution": 96, "device": "cpu", "turntable": False,
-         "texture_ambient": 1.0, "azimuth_range": [-40, 40], "elevation_range": [-15, 15],
+         "texture_ambient": 1.0, "cameras.azimuth_range": [-40, 40],
+         "cameras.elevation_range": [-15, 15],
          "lr_texture": 0.3, "preview_resolution": 32}
 PAINT_FLAGS = ["--quiet"] + [a for k, v in PAINT.items() for a in ("--set", f"{k}={json.dumps(v)}")]
 
@@ -659,18 +660,25 @@ def test_condition_colours_and_hidden_landmarks(template, azimuth):
 
 def test_config_yaml_overrides_and_errors(tmp_path):
     path = tmp_path / "run.yaml"
-    path.write_text(yaml.safe_dump({"preset": "quick", "prompt": "an elf", "lr_j": 0.02,
+    path.write_text(yaml.safe_dump({"preset": "quick", "prompt": "an elf",
+                                    "deformation": {"lr_j": 0.02},
                                     "sds_config": {"guidance_scale": 50}}))
     cfg = P.GenerateConfig.from_yaml(path, seed=3)
-    assert (cfg.steps, cfg.lr_j, cfg.seed, cfg.prompt) == (3000, 0.02, 3, "an elf")
-    cfg = cfg.with_overrides(["sds_config.anneal=linear", "azimuth_range=[-90, 90]",
+    assert (cfg.steps, cfg.deformation.lr_j, cfg.seed, cfg.prompt) == (3000, 0.02, 3, "an elf")
+    assert cfg.deformation.lr_w == 0.015  # what the file leaves out keeps its default
+    cfg = cfg.with_overrides(["sds_config.anneal=linear", "cameras.azimuth_range=[-90, 90]",
                               "parts=nose,ears"])
-    assert cfg.sds_config == {"guidance_scale": 50, "anneal": "linear"}
-    assert cfg.azimuth_range == (-90.0, 90.0) and cfg.parts == ["nose", "ears"]
+    assert (cfg.sds_config.guidance_scale, cfg.sds_config.anneal) == (50.0, "linear")
+    assert cfg.cameras.azimuth_range == (-90.0, 90.0) and cfg.parts == ["nose", "ears"]
     assert P.GenerateConfig.from_preset("paper").steps == 20000
-    for bad, words in ((["lr_j=-1"], "lr_j"), (["bogus=1"], "unknown"), (["steps"], "KEY=VALUE"),
-                       (["mode=xyz"], "mode"), (["geometry_until=0.2"], "optimise nothing"),
-                       (["fov_range=[50, 10]"], "fov_range")):
+    for bad, words in ((["deformation.lr_j=-1"],
+                        r"deformation\.lr_j must be a finite number >= 0, got -1"),
+                       (["bogus=1"], "unknown"), (["steps"], "KEY=VALUE"),
+                       (["deformation.mode=xyz"], "deformation.mode must be one of"),
+                       (["geometry_until=0.2"], "optimise nothing"),
+                       (["cameras.fov_range=[50, 10]"], r"cameras\.fov_range must be a \(low, "),
+                       (["cameras.fov_range=[0, 10]"], r"cameras\.fov_range must be an angle"),
+                       (["sds_config.anneal=cubic"], "sds_config: anneal must be one of")):
         with pytest.raises(P.GenerateError, match=words):
             cfg.with_overrides(bad)
 
@@ -749,35 +757,39 @@ def test_config_values_take_their_field_types(tmp_path):
     converted to its declared type, from a file and from --set alike, or refused naming the
     field, the value and the type wanted."""
     path = tmp_path / "run.yaml"
-    path.write_text("preset: quick\nlr_j: 1e-3\nsteps: 3e3\nturntable: off\n"
+    path.write_text("preset: quick\ndeformation:\n  lr_j: 1e-3\nsteps: 3e3\nturntable: off\n"
                     "sds_config:\n  grad_clip: 1e-2\n")
     cfg = P.GenerateConfig.from_yaml(path)
     assert yaml.safe_load("lr_j: 1e-3")["lr_j"] == "1e-3"  # what the conversion is for
-    assert (cfg.lr_j, cfg.steps, cfg.turntable, cfg.sds_config) == \
-        (0.001, 3000, False, {"grad_clip": 0.01})
-    assert type(cfg.lr_j) is float and type(cfg.steps) is int
-    assert type(cfg.sds_config["grad_clip"]) is float
-    cfg = cfg.with_overrides(["lr_w=2e-3", "lr_texture=5E-4", "elevation_range=[-5, 1e1]",
+    assert (cfg.deformation.lr_j, cfg.steps, cfg.turntable, cfg.sds_config.grad_clip) == \
+        (0.001, 3000, False, 0.01)
+    assert type(cfg.deformation.lr_j) is float and type(cfg.steps) is int
+    assert type(cfg.sds_config.grad_clip) is float
+    cfg = cfg.with_overrides(["deformation.lr_w=2e-3", "lr_texture=5E-4",
+                              "cameras.elevation_range=[-5, 1e1]",
                               "models.local_files_only=true", "seed=7.0"])
-    assert (cfg.lr_w, cfg.lr_texture, cfg.elevation_range, cfg.seed) == \
+    assert (cfg.deformation.lr_w, cfg.lr_texture, cfg.cameras.elevation_range, cfg.seed) == \
         (0.002, 0.0005, (-5.0, 10.0), 7)
-    assert type(cfg.lr_w) is float and type(cfg.seed) is int
-    assert cfg.models == {"local_files_only": True}
+    assert type(cfg.deformation.lr_w) is float and type(cfg.seed) is int
+    assert cfg.models.local_files_only is True and cfg.sds_config.seed == 7
     # the values as the optimiser takes them: Adam accepts the lr it is given
-    torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=cfg.lr_w)
-    for bad, words in ((["lr_j=1e-3x"], r"lr_j is '1e-3x' \(str\): expected a number"),
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=cfg.deformation.lr_w)
+    for bad, words in ((["deformation.lr_j=1e-3x"],
+                        r"deformation\.lr_j is '1e-3x' \(str\): expected a number"),
                        (["steps=12.5"], r"steps is 12.5 \(float\): expected an integer"),
-                       (["symmetrize=maybe"], r"symmetrize .* expected true or false"),
-                       (["fov_range=[30]"], r"fov_range .* expected a list of 2 values"),
+                       (["deformation.symmetrize=maybe"],
+                        r"deformation\.symmetrize .* expected true or false"),
+                       (["cameras.fov_range=[30]"],
+                        r"cameras\.fov_range .* expected a list of 2 values"),
                        (["sds_config.guidance_scale=high"],
                         r"sds_config.guidance_scale is 'high' \(str\): expected a number"),
                        (["sds_config.guidance=50"], "unknown setting sds_config.guidance"),
                        (["models.bse=/x"], "unknown setting models.bse")):
         with pytest.raises(P.GenerateError, match=words):
             cfg.with_overrides(bad)
-    path.write_text("lr_j: fast\n")
-    with pytest.raises(P.GenerateError, match=rf"{path.name}: setting lr_j is 'fast'.*"
-                       r"e\.g\. lr_j: 0\.01"):
+    path.write_text("deformation:\n  lr_j: fast\n")
+    with pytest.raises(P.GenerateError, match=rf"{path.name}: setting deformation\.lr_j is "
+                       r"'fast'.*e\.g\. deformation\.lr_j: 0\.01"):
         P.GenerateConfig.from_yaml(path)
 
 
@@ -796,10 +808,11 @@ def test_nan_stop_then_resume_with_lower_learning_rates(tiny_models, tmp_path, c
         return (loss * math.nan if step == 2 else loss), info
 
     poisoned.resolution = guidance.resolution
-    with pytest.raises(P.NonFiniteLossError, match=r"--resume --set lr_j=0\.005") as err:
+    with pytest.raises(P.NonFiniteLossError,
+                       match=r"--resume --set deformation\.lr_j=0\.005") as err:
         P.generate("a goblin", out, cfg, guidance=poisoned, progress=False)
-    assert "--set lr_w=0.0075" in str(err.value)
-    for flags, words in ((["--mode", "s"], "mode is 'jw' there, 's' here"),
+    assert "--set deformation.lr_w=0.0075" in str(err.value)
+    for flags, words in ((["--mode", "s"], "deformation.mode is 'jw' there, 's' here"),
                          (["--resolution", "64"], "resolution is 48 there, 64 here"),
                          (["--seed", "5"], "seed is 0 there, 5 here"),
                          (["--set", "sds_config.guidance_scale=7"],
@@ -813,11 +826,13 @@ def test_nan_stop_then_resume_with_lower_learning_rates(tiny_models, tmp_path, c
     assert main(["generate", "a troll", "--resume", "--out", str(out), "--quiet"]) == 1
     assert "prompt is 'a goblin' there, 'a troll' here" in capsys.readouterr().err
     code = main(["generate", "--resume", "--out", str(out), "--quiet", "--steps", "5",
-                 "--set", "lr_j=1e-3", "--set", "lr_w=2e-3", "--set", "lr_texture=5e-3",
+                 "--set", "deformation.lr_j=1e-3", "--set", "lr_w=2e-3",  # dotted and flat
+                 "--set", "lr_texture=5e-3",
                  "--checkpoint-every", "1"])
     assert code == 0, capsys.readouterr().err
     saved = yaml.safe_load((out / "config.yaml").read_text())
-    assert (saved["steps"], saved["lr_j"], saved["lr_w"], saved["checkpoint_every"]) == \
+    assert (saved["steps"], saved["deformation"]["lr_j"], saved["deformation"]["lr_w"],
+            saved["checkpoint_every"]) == \
         (5, 0.001, 0.002, 1)
     assert json.loads((out / "metrics.json").read_text())["steps"] == 5
     state = torch.load(out / gen_config.CHECKPOINT_DIR / "step_000004.pt", weights_only=True)
@@ -899,7 +914,8 @@ def test_config_records_the_weights_and_resume_keeps_them(tiny_models, tmp_path,
     monkeypatch.setenv("HEW_SD_VAE", "weights/vae")
     monkeypatch.setenv("HEW_CONTROLNET", tiny_models["controlnet"])
     cfg = small_config({"cache_dir": str(hub)}, steps=3, checkpoint_every=1, turntable=False)
-    assert cfg.models == {"cache_dir": str(hub)}
+    assert cfg.models.cache_dir == str(hub)
+    assert cfg.models.base == "tiny-org/tiny-base"  # HEW_SD_MODEL's
 
     class Stop(Exception):
         """Ends the run after step 1's checkpoint: a run in progress."""
