@@ -44,8 +44,9 @@ def main() -> None:
     ap.add_argument("--device")
     args = ap.parse_args()
 
-    # 1. Settings: a preset, then what to change (any GenerateConfig field; YAML files work too:
-    #    pipeline.GenerateConfig.from_yaml("run.yaml")).
+    # 1. Settings: a preset, then what to change (any GenerateConfig setting; its components as
+    #    mappings, e.g. deformation={"lr_j": 0.02}, cameras={"fov_range": [35, 45]}; YAML files
+    #    work too: pipeline.GenerateConfig.from_yaml("run.yaml")).
     models = {k: v for k, v in (("base", args.sd_model), ("vae", args.vae),
                                 ("controlnet", args.controlnet)) if v}
     overrides = {"prompt": args.prompt, "template": args.template, "models": models,

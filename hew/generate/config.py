@@ -188,6 +188,8 @@ class GenerateConfig:
         data["sds_config"].pop("seed")
         return data
 
+    to_json = to_dict
+
     @classmethod
     def from_dict(cls, data: dict, where: str = "") -> GenerateConfig:
         """A GenerateConfig from a mapping: nested, dotted or the flat names of earlier

@@ -2,6 +2,7 @@
 the CLI outputs. Small meshes keep this on the CPU in well under a minute per test."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -129,6 +130,61 @@ def test_fit_config_fields_take_their_declared_types():
     with pytest.raises(fit.FitError, match=r"views is 2\.5 \(float\): expected an integer"):
         fit.FitConfig(views=2.5)
 
+
+
+FLAT_FIT_CONFIG = Path(__file__).with_name("flat_fit_config.yaml")
+
+
+def test_a_flat_fit_config_of_earlier_runs_reads_into_the_components():
+    """config.yaml as hew fit wrote it before the components (every setting flat) reads into
+    the same settings, nested; what the config writes now is the nested form."""
+    import yaml
+
+    flat = yaml.safe_load(FLAT_FIT_CONFIG.read_text())
+    assert "lr_j" in flat and "deformation" not in flat  # the file is the old layout
+    cfg = fit.FitConfig.from_dict(flat, where=FLAT_FIT_CONFIG.name)
+    assert (cfg.deformation.lr_j, cfg.deformation.lr_w, cfg.deformation.symmetrize) == \
+        (0.004, 0.005, True)
+    assert (cfg.cameras.fov, cfg.cameras.elevation_range) == (35.0, (-10.0, 30.0))
+    assert (cfg.regularizers.landmark, cfg.reference.chamfer) == (20.0, 0.5)
+    written = cfg.to_dict()
+    assert written["deformation"]["lr_j"] == 0.004 and "lr_j" not in written
+    assert fit.FitConfig.from_dict(written) == cfg
+
+
+def test_fit_config_round_trips_through_json(rng):
+    lr = rng.uniform(1e-4, 1e-1, 4)
+    low = float(rng.uniform(-30, 0))
+    cfg = fit.FitConfig.from_dict({
+        "steps": int(rng.integers(1, 1000)), "deformation": {
+            "mode": str(rng.choice(["jw", "s", "j", "displacement"])), "lr_j": lr[0],
+            "lr_w": lr[1], "lr_centroid": lr[2], "lr_offsets": lr[3]},
+        "cameras.elevation_range": [low, low + float(rng.uniform(1, 60))],
+        "cameras.fov": float(rng.uniform(10, 90)),
+        "regularizers.symmetry": float(rng.uniform(0, 5)),
+        "reference.normal": float(rng.uniform(0, 2)), "seed": int(rng.integers(1 << 16))})
+    text = json.dumps(cfg.to_json())
+    assert fit.FitConfig.from_dict(json.loads(text)) == cfg
+    assert fit.FitConfig.from_dict(cfg.to_dict()).to_json() == cfg.to_json()
+
+
+@pytest.mark.parametrize("key", ["lr_jj", "deformation.lr_jj", "regularizers.landmrk",
+                                 "camera.fov"])
+def test_a_misspelt_fit_setting_is_refused_with_the_valid_keys(key):
+    with pytest.raises(fit.FitError, match=rf"settings\.yaml: unknown setting {key}; valid "
+                       r"settings: .*deformation\.lr_j, .*regularizers\.landmark, "):
+        fit.FitConfig.from_dict({key: 1.0}, where="settings.yaml")
+
+
+def test_a_component_built_on_its_own_checks_its_fields():
+    from hew.components import DeformationConfig, GenerateCameraConfig, SettingsError
+
+    with pytest.raises(SettingsError, match=r"^lr_j must be a finite number >= 0, got -1"):
+        DeformationConfig(lr_j=-1)
+    with pytest.raises(SettingsError, match=r"distance_range must be a finite number > 0 "
+                       r"\(each end\)"):
+        GenerateCameraConfig(distance_range=(0.0, 1.0))
+    assert DeformationConfig(lr_j="2e-2").lr_j == 0.02
 
 
 def test_fit_to_a_known_deformation_converges(rng):

@@ -976,3 +976,125 @@ def test_quiet_generate_prints_nothing_on_stderr(tiny_models, tmp_path):
     assert result.returncode == 0, result.stderr
     assert result.stderr == ""
     assert "self-intersection" in result.stdout and (tmp_path / "out" / "metrics.json").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# The component configs: files of earlier runs, round trips, misspelt keys
+
+FLAT_CONFIG = Path(__file__).with_name("flat_config.yaml")
+
+
+def _flat(nested: dict) -> dict:
+    """A config dict in the layout of configs written before the components: each component's
+    settings at the top level (sds_config and models were mappings already)."""
+    out = {}
+    for key, value in nested.items():
+        out.update(value) if key in ("deformation", "cameras", "regularizers") else \
+            out.__setitem__(key, value)
+    return out
+
+
+def test_a_flat_config_of_earlier_runs_reads_into_the_components():
+    flat = yaml.safe_load(FLAT_CONFIG.read_text())
+    assert "lr_j" in flat and "deformation" not in flat  # the file is the old layout
+    cfg = P.GenerateConfig.from_yaml(FLAT_CONFIG)
+    assert (cfg.deformation.mode, cfg.deformation.lr_j, cfg.deformation.symmetrize) == \
+        ("s", 0.02, False)
+    assert (cfg.regularizers.landmark, cfg.cameras.fov_range, cfg.steps) == \
+        (150.0, (35.0, 40.0), 3000)
+    assert (cfg.sds_config.guidance_scale, cfg.models.base, cfg.models.vae) == \
+        (50.0, "/m/base", None)
+    written = cfg.to_dict()
+    assert "lr_j" not in written and written["deformation"]["lr_j"] == 0.02
+    assert P.GenerateConfig.from_dict(written) == cfg
+    # one seed: the guidance's is the run's, and a separate one is refused, saying so
+    assert cfg.with_overrides(["seed=4"]).sds_config.seed == 4
+    with pytest.raises(P.GenerateError, match="sds_config.seed is 4: the run's seed"):
+        cfg.with_overrides(["sds_config.seed=4"])
+
+
+def test_generate_config_round_trips_through_json(rng):
+    low = float(rng.uniform(-30, 0))
+    cfg = P.GenerateConfig.from_preset(
+        "quick", prompt="a troll", seed=int(rng.integers(1 << 16)),
+        deformation={"lr_j": float(rng.uniform(1e-4, 0.1)), "mode": "j"},
+        cameras={"elevation_range": [low, low + float(rng.uniform(1, 40))]},
+        regularizers={"contour": float(rng.uniform(0, 300))},
+        sds_config={"guidance_scale": float(rng.uniform(1, 100)), "anneal": "sqrt"},
+        models={"base": "/models/base", "controlnet": None})
+    text = json.dumps(cfg.to_json())
+    assert P.GenerateConfig.from_dict(json.loads(text)) == cfg
+    assert P.GenerateConfig.from_dict(cfg.to_dict()).to_dict() == cfg.to_dict()
+
+
+@pytest.mark.parametrize("how", ["flat", "dotted", "file"])
+def test_a_misspelt_setting_is_refused_before_the_models_load(tmp_path, capsys, how):
+    from hew.cli import main
+
+    missing = str(tmp_path / "no_such_models")
+    key = {"flat": "lr_jj", "dotted": "deformation.lr_jj", "file": "regularizers.landmrk"}[how]
+    given = ["--set", f"{key}=0.1"]
+    if how == "file":
+        (tmp_path / "run.yaml").write_text("regularizers:\n  landmrk: 5\n")
+        given = ["--config", str(tmp_path / "run.yaml")]
+    out = tmp_path / "out"
+    assert main(["generate", "a goblin", "--out", str(out), "--sd-model", missing, "--vae",
+                 missing, "--controlnet", missing, *small_flags(1), *given]) == 1
+    err = capsys.readouterr().err
+    if how == "file":  # in a file's section: that section's settings
+        assert f"run.yaml: unknown setting {key}; valid settings: regularizers.landmark, " \
+            "regularizers.contour, regularizers.contour_refresh" in err, err
+    else:
+        assert f"unknown setting {key}; valid settings: prompt, " in err, err
+        assert "deformation.lr_j, " in err and "sds_config.guidance_scale, " in err, err
+    assert "no_such_models" not in err and not out.exists()
+
+
+def test_resume_and_edit_read_the_flat_files_of_earlier_runs(tiny_models, template, tmp_path):
+    """A run in progress whose config.yaml, and an avatar whose avatar_state.pt, hold the flat
+    settings of earlier configs: --resume continues the run, edit starts from the avatar."""
+    from hew.cli import main
+
+    cfg = small_config(tiny_models, steps=2, checkpoint_every=1, turntable=False)
+
+    class Stop(Exception):
+        """Ends the run after step 1's checkpoint: a run in progress."""
+
+    def stop(step, record, pipe):
+        if step == 1:
+            raise Stop
+
+    out = tmp_path / "run"
+    with pytest.raises(Stop):
+        P.generate("a goblin", out, cfg, progress=False, callback=stop)
+    path = outputs.partial_dir(out) / "config.yaml"
+    path.write_text(yaml.safe_dump(_flat(yaml.safe_load(path.read_text()))))
+    assert "lr_j" in yaml.safe_load(path.read_text())
+    assert main(["generate", "--resume", "--out", str(out), "--quiet"]) == 0
+    written = yaml.safe_load((out / "config.yaml").read_text())
+    assert written["deformation"]["lr_j"] == cfg.deformation.lr_j and "lr_j" not in written
+
+    state = torch.load(out / gen_config.STATE_FILE, weights_only=True)
+    state["config"] = _flat(state["config"])
+    torch.save(state, out / gen_config.STATE_FILE)
+    _, _, saved = gen_api.load_avatar(out)
+    assert saved["deformation"]["mode"] == "jw" and saved["template"] == "makehuman"
+    edited = tmp_path / "edit"
+    assert main(["edit", str(out), "--prompt", "a goblin", "--parts", "nose", "--out",
+                 str(edited), *model_flags(tiny_models), *small_flags(1)]) == 0
+    assert yaml.safe_load((edited / "config.yaml").read_text())["stage"] == "edit"
+
+
+def test_fit_and_generate_help_list_their_options(capsys):
+    from hew.cli import main
+
+    for command, options in (("fit", ("--lr-j", "--lr-w", "--symmetrize", "--landmark",
+                                       "--penetration", "--views-per-step")),
+                             ("generate", ("--set", "deformation.lr_j", "--mode", "--steps",
+                                           "--sd-model", "--resume"))):
+        with pytest.raises(SystemExit) as info:
+            main([command, "--help"])
+        assert info.value.code == 0
+        text = capsys.readouterr().out
+        for option in options:
+            assert option in text, (command, option)
