@@ -30,6 +30,7 @@ USER_ERRORS = [
     ("hew.guidance.clip", "ClipWeightsUnavailable", ValueError),
     ("hew.guidance.condition", "ConditionInputError", ValueError),
     ("hew.bench.config", "BenchError", ValueError),
+    ("hew.components", "SettingsError", ValueError),
 ]
 
 
