@@ -170,8 +170,8 @@ def convert_fields(cls: type, data: Mapping[str, Any], error: type[Exception],
             f = fields[name]
             base = f.default_factory() if f.default_factory is not dataclasses.MISSING \
                 else f.default if f.default is not dataclasses.MISSING else None
-            merged = merge_settings(settings_dict(base) if dataclasses.is_dataclass(base) else {},
-                             value)
+            defaults = settings_dict(base) if dataclasses.is_dataclass(base) else {}
+            merged = merge_settings(defaults, value)
             out[name] = build_settings(kind, merged, error, f"{prefix}{name}.")
             continue
         out[name] = _converted(fields[name], kind, value, error, prefix)
@@ -355,7 +355,7 @@ def nest_keys(cls: type, data: Mapping[str, Any], error: type[Exception],
               prefix: str = "") -> dict[str, Any]:
     """``data`` (a config file's mapping, ``--set`` assignments) in the nested form of
     dataclass ``cls``: keys of ``renamed`` (an older flat name -> its dotted key) renamed where
-    ``cls`` has that component, dotted keys (``deformation.lr_j``) split into nested mappings,
+    ``cls`` has that setting, dotted keys (``deformation.lr_j``) split into nested mappings,
     nested mappings merged. A key that names no setting raises ``error`` with the list of valid
     keys (``where``, e.g. a file name, leads the message; ``prefix``: the dotted place of ``cls``
     inside the config it belongs to)."""
@@ -379,7 +379,9 @@ def nest_keys(cls: type, data: Mapping[str, Any], error: type[Exception],
                     # a nested section: its own keys checked the same way
                     nested = nest_keys(kind, value, error, None, where,
                                        f"{prefix}{'.'.join(parts)}.")
-                    target.setdefault(part, {}).update(nested)
+                    earlier = target.get(part)
+                    target[part] = merge_settings(earlier, nested) \
+                        if isinstance(earlier, Mapping) else nested
                 else:
                     target[part] = value
             else:
