@@ -32,6 +32,7 @@ from hew.guidance.acceleration import (
     use_group_norm_nhwc,
 )
 from hew.guidance.weights import GuidanceModels, load_components
+from hew.run.settings import check_settings, setting
 
 DEFAULT_NEGATIVE_PROMPT = "unrealistic, blurry, low quality, saturated, low contrast"
 
@@ -100,18 +101,18 @@ class SDSConfig:
     seed: seed of the guidance's own random generator (timesteps, noise, posterior samples).
     """
 
-    guidance_scale: float = 100.0
-    conditioning_scale: float = 1.0
-    min_step_percent: float = 0.02
-    max_step_percent: float = 0.98
-    anneal: str = "none"
-    anneal_end_max_percent: float = 0.5
-    weighting: str = "sds"
-    grad_clip: float | None = None
+    guidance_scale: float = setting(100.0, check=("nonnegative",))
+    conditioning_scale: float = setting(1.0, check=("nonnegative",))
+    min_step_percent: float = setting(0.02, check=("unit_interval",))
+    max_step_percent: float = setting(0.98, check=("unit_interval",))
+    anneal: str = setting("none", choices=ANNEAL_SCHEDULES)
+    anneal_end_max_percent: float = setting(0.5, check=("unit_interval",))
+    weighting: str = setting("sds", choices=WEIGHTINGS)
+    grad_clip: float | None = setting(None, check=("positive",))
     view_prompts: bool = True
     resolution: int | None = None
     sample_posterior: bool = True
-    dtype: str | None = None
+    dtype: str | None = setting(None, choices=("float16", "float32", "bfloat16"))
     channels_last: bool | None = None
     compile: bool | None = None
     compile_vae: bool | None = None
@@ -122,21 +123,17 @@ class SDSConfig:
     seed: int = 0
 
     def validate(self) -> None:
-        """Convert every field to its declared type (``hew.run.settings``), then raise
+        """Convert every field to its declared type and check it (``hew.run.settings
+        .check_settings``: the checks in the fields' metadata, then ``check_rules``), raising
         GuidanceInputError naming the first bad setting."""
-        from hew.run.settings import convert_fields
+        check_settings(self, GuidanceInputError)
 
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for name, value in convert_fields(SDSConfig, values, GuidanceInputError).items():
-            setattr(self, name, value)
+    def check_rules(self) -> None:
+        """The rules between fields (each field's own checks are in its metadata)."""
         if not 0.0 <= self.min_step_percent <= self.max_step_percent <= 1.0:
             raise GuidanceInputError(
                 "need 0 <= min_step_percent <= max_step_percent <= 1, got "
                 f"{self.min_step_percent} and {self.max_step_percent}"
-            )
-        if self.anneal not in ANNEAL_SCHEDULES:
-            raise GuidanceInputError(
-                f"anneal must be one of {ANNEAL_SCHEDULES}, got {self.anneal!r}"
             )
         if self.anneal != "none" and not (
             self.min_step_percent <= self.anneal_end_max_percent <= self.max_step_percent
@@ -144,18 +141,6 @@ class SDSConfig:
             raise GuidanceInputError(
                 "anneal_end_max_percent must lie in [min_step_percent, max_step_percent], got "
                 f"{self.anneal_end_max_percent}"
-            )
-        if self.weighting not in WEIGHTINGS:
-            raise GuidanceInputError(
-                f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}"
-            )
-        if self.grad_clip is not None and not self.grad_clip > 0:
-            raise GuidanceInputError(f"grad_clip must be positive or None, got {self.grad_clip}")
-        if self.guidance_scale < 0 or self.conditioning_scale < 0:
-            raise GuidanceInputError("guidance_scale and conditioning_scale must be >= 0")
-        if self.dtype not in (None, "float16", "float32", "bfloat16"):
-            raise GuidanceInputError(
-                f"dtype must be float16, float32, bfloat16 or None: {self.dtype}"
             )
         if self.resolution is not None and self.resolution < 8:
             raise GuidanceInputError(f"resolution must be at least 8, got {self.resolution}")

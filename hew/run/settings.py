@@ -270,9 +270,10 @@ def check_settings(config: Any, error: type[Exception], prefix: str = "") -> Non
     """Convert every field of dataclass ``config`` to its declared type (in place), then run
     the checks its metadata declares (:func:`setting`), recursing into component configs (a
     field typed as a dataclass; a mapping there is built into one), then the config's
-    ``check_rules()`` (rules between its fields) where it has one. A component with a
-    ``validate()`` method (the guidance's ``SDSConfig``) runs it too. The first bad value
-    raises ``error`` naming its dotted key (``prefix`` + name)."""
+    ``check_rules()`` (rules between its fields) where it has one; a component's rules raising
+    their own error type (the guidance's ``SDSConfig``) are re-raised as ``error`` with the
+    component's key. The first bad value raises ``error`` naming its dotted key (``prefix`` +
+    name)."""
     kinds = field_types(type(config))
     for f in dataclasses.fields(config):
         kind, value, key = kinds[f.name], getattr(config, f.name), prefix + f.name
@@ -283,12 +284,6 @@ def check_settings(config: Any, error: type[Exception], prefix: str = "") -> Non
                 raise error(f"{key} must be a {kind.__name__} or a mapping of its settings, "
                             f"got {type(value).__name__}")
             check_settings(value, error, key + ".")
-            validate = getattr(value, "validate", None)
-            if callable(validate):
-                try:
-                    validate()
-                except ValueError as exc:  # the component's own error type, re-labelled
-                    raise error(f"{key}: {exc}") from None
             setattr(config, f.name, value)
             continue
         value = _converted(f, kind, value, error, prefix)
@@ -296,7 +291,13 @@ def check_settings(config: Any, error: type[Exception], prefix: str = "") -> Non
         _check_value(f, kind, value, key, error)
     rules = getattr(config, "check_rules", None)
     if callable(rules):  # rules between fields, after each field's own checks
-        rules()
+        try:
+            rules()
+        except ValueError as exc:
+            if isinstance(exc, error) or not prefix:
+                raise
+            # a component's own error type (the guidance's), re-labelled with its place
+            raise error(f"{prefix.rstrip('.')}: {exc}") from None
 
 
 def build_settings(cls: type, data: Mapping[str, Any], error: type[Exception],

@@ -678,7 +678,10 @@ def test_config_yaml_overrides_and_errors(tmp_path):
                        (["geometry_until=0.2"], "optimise nothing"),
                        (["cameras.fov_range=[50, 10]"], r"cameras\.fov_range must be a \(low, "),
                        (["cameras.fov_range=[0, 10]"], r"cameras\.fov_range must be an angle"),
-                       (["sds_config.anneal=cubic"], "sds_config: anneal must be one of")):
+                       (["sds_config.anneal=cubic"],
+                        "sds_config.anneal must be one of none, linear"),
+                       (["sds_config.min_step_percent=0.99"],
+                        "sds_config: need 0 <= min_step_percent <= max_step_percent")):
         with pytest.raises(P.GenerateError, match=words):
             cfg.with_overrides(bad)
 

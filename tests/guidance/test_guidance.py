@@ -799,3 +799,19 @@ def test_sds_config_fields_take_their_declared_types():
         (75.0, 0.01, 64, False)
     with pytest.raises(GuidanceInputError, match=r"grad_clip is 'none\?' .*a number or null"):
         SDSConfig(grad_clip="none?").validate()
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("guidance_scale", -1.0, r"^guidance_scale must be a finite number >= 0, got -1\.0"),
+    ("grad_clip", 0.0, r"^grad_clip must be a finite number > 0, got 0\.0"),
+    ("weighting", "tada", r"^weighting must be one of sds, sqrt_alpha, uniform, got 'tada'"),
+    ("dtype", "float8", r"^dtype must be one of float16, float32, bfloat16, got 'float8'"),
+    ("resolution", 4, r"^resolution must be at least 8, got 4"),
+])
+def test_sds_config_checks_name_the_setting(field, value, words):
+    """SDSConfig's fields are checked by hew.run.settings' one mechanism (metadata, then the
+    rules between fields), as the components of hew fit and generate are."""
+    from hew.guidance import GuidanceInputError, SDSConfig
+
+    with pytest.raises(GuidanceInputError, match=words):
+        SDSConfig(**{field: value}).validate()
