@@ -2,6 +2,7 @@
 the CLI outputs. Small meshes keep this on the CPU in well under a minute per test."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -103,26 +104,87 @@ def test_bad_targets_get_a_clear_error(case):
 
 
 def test_fit_config_rejects_bad_options():
-    with pytest.raises(fit.FitError):
-        fit.FitConfig(mode="bogus")
-    with pytest.raises(fit.FitError):
+    with pytest.raises(fit.FitError, match="deformation.mode must be one of jw, s, j"):
+        fit.FitConfig.from_dict({"deformation.mode": "bogus"})
+    with pytest.raises(fit.FitError, match="steps must be a positive integer, got 0"):
         fit.FitConfig(steps=0)
-    with pytest.raises(fit.FitError):
-        fit.FitConfig(normal=-1.0)
+    with pytest.raises(fit.FitError, match=r"reference.normal must be a finite number >= 0, "
+                       r"got -1\.0"):
+        fit.FitConfig.from_dict({"reference": {"normal": -1.0}})
+    with pytest.raises(fit.FitError, match="cameras.fov must be an angle in"):
+        fit.FitConfig.from_dict({"fov": 180})  # a flat name of earlier configs
 
 
 def test_fit_config_fields_take_their_declared_types():
     """Values as a YAML file gives them (1e-3 is a string there) become the declared types;
     what cannot be converted is refused naming the field, the value and the type."""
-    cfg = fit.FitConfig(lr_j="1e-3", steps="3e2", symmetrize="on", azimuth_range=[-90, "9e1"])
-    assert (cfg.lr_j, cfg.steps, cfg.symmetrize, cfg.azimuth_range) == \
-        (0.001, 300, True, (-90.0, 90.0))
-    assert type(cfg.lr_j) is float and type(cfg.steps) is int
-    with pytest.raises(fit.FitError, match=r"lr_w is 'fast' \(str\): expected a number"):
-        fit.FitConfig(lr_w="fast")
+    cfg = fit.FitConfig.from_dict({"deformation.lr_j": "1e-3", "steps": "3e2",
+                                   "deformation": {"symmetrize": "on"},
+                                   "cameras.azimuth_range": [-90, "9e1"]})
+    assert (cfg.deformation.lr_j, cfg.steps, cfg.deformation.symmetrize,
+            cfg.cameras.azimuth_range) == (0.001, 300, True, (-90.0, 90.0))
+    assert type(cfg.deformation.lr_j) is float and type(cfg.steps) is int
+    with pytest.raises(fit.FitError,
+                       match=r"deformation.lr_w is 'fast' \(str\): expected a number"):
+        fit.FitConfig.from_dict({"deformation.lr_w": "fast"})
     with pytest.raises(fit.FitError, match=r"views is 2\.5 \(float\): expected an integer"):
         fit.FitConfig(views=2.5)
 
+
+
+FLAT_FIT_CONFIG = Path(__file__).with_name("flat_fit_config.yaml")
+
+
+def test_a_flat_fit_config_of_earlier_runs_reads_into_the_components():
+    """config.yaml as hew fit wrote it before the components (every setting flat) reads into
+    the same settings, nested; what the config writes now is the nested form."""
+    import yaml
+
+    flat = yaml.safe_load(FLAT_FIT_CONFIG.read_text())
+    assert "lr_j" in flat and "deformation" not in flat  # the file is the old layout
+    cfg = fit.FitConfig.from_dict(flat, where=FLAT_FIT_CONFIG.name)
+    assert (cfg.deformation.lr_j, cfg.deformation.lr_w, cfg.deformation.symmetrize) == \
+        (0.004, 0.005, True)
+    assert (cfg.cameras.fov, cfg.cameras.elevation_range) == (35.0, (-10.0, 30.0))
+    assert (cfg.regularizers.landmark, cfg.reference.chamfer) == (20.0, 0.5)
+    written = cfg.to_dict()
+    assert written["deformation"]["lr_j"] == 0.004 and "lr_j" not in written
+    assert fit.FitConfig.from_dict(written) == cfg
+
+
+def test_fit_config_round_trips_through_json(rng):
+    lr = rng.uniform(1e-4, 1e-1, 4)
+    low = float(rng.uniform(-30, 0))
+    cfg = fit.FitConfig.from_dict({
+        "steps": int(rng.integers(1, 1000)), "deformation": {
+            "mode": str(rng.choice(["jw", "s", "j", "displacement"])), "lr_j": lr[0],
+            "lr_w": lr[1], "lr_centroid": lr[2], "lr_offsets": lr[3]},
+        "cameras.elevation_range": [low, low + float(rng.uniform(1, 60))],
+        "cameras.fov": float(rng.uniform(10, 90)),
+        "regularizers.symmetry": float(rng.uniform(0, 5)),
+        "reference.normal": float(rng.uniform(0, 2)), "seed": int(rng.integers(1 << 16))})
+    text = json.dumps(cfg.to_json())
+    assert fit.FitConfig.from_dict(json.loads(text)) == cfg
+    assert fit.FitConfig.from_dict(cfg.to_dict()).to_json() == cfg.to_json()
+
+
+@pytest.mark.parametrize("key", ["lr_jj", "deformation.lr_jj", "regularizers.landmrk",
+                                 "camera.fov"])
+def test_a_misspelt_fit_setting_is_refused_with_the_valid_keys(key):
+    with pytest.raises(fit.FitError, match=rf"settings\.yaml: unknown setting {key}; valid "
+                       r"settings: .*deformation\.lr_j, .*regularizers\.landmark, "):
+        fit.FitConfig.from_dict({key: 1.0}, where="settings.yaml")
+
+
+def test_a_component_built_on_its_own_checks_its_fields():
+    from hew.components import DeformationConfig, GenerateCameraConfig, SettingsError
+
+    with pytest.raises(SettingsError, match=r"^lr_j must be a finite number >= 0, got -1"):
+        DeformationConfig(lr_j=-1)
+    with pytest.raises(SettingsError, match=r"distance_range must be a finite number > 0 "
+                       r"\(each end\)"):
+        GenerateCameraConfig(distance_range=(0.0, 1.0))
+    assert DeformationConfig(lr_j="2e-2").lr_j == 0.02
 
 
 def test_fit_to_a_known_deformation_converges(rng):
@@ -133,7 +195,9 @@ def test_fit_to_a_known_deformation_converges(rng):
     x = v / np.linalg.norm(v, axis=1, keepdims=True)
     target = v * [1.15, 0.9, 1.1] + 0.12 * np.exp(-6 * np.sum((x - [0, 0, 1]) ** 2, 1))[:, None] * x
     start = _relative_chamfer(template, v, target, f)
-    cfg = fit.FitConfig(steps=80, resolution=64, views=24, lr_j=0.01, lr_w=0.015, seed=1)
+    cfg = fit.FitConfig.from_dict({"steps": 80, "resolution": 64, "views": 24,
+                                   "deformation.lr_j": 0.01, "deformation.lr_w": 0.015,
+                                   "seed": 1})
     result = fit.fit_mesh(template, target, f, cfg, align=False, progress=False)
     end = _relative_chamfer(template, result.vertices, target, f)
     assert start > 0.03
@@ -300,7 +364,8 @@ def test_fit_images_places_and_fits_the_template(tmp_path):
     target = placed.apply(v * [1.1, 0.95, 1.05] + 0.1 * np.exp(-5 * np.sum(
         (x - [1, 0, 0]) ** 2, 1))[:, None] * x)
     _write_image_target(tmp_path, target, f, convention="opengl")
-    cfg = fit.FitConfig(steps=40, resolution=48, lr_j=0.01, lr_w=0.015)
+    cfg = fit.FitConfig.from_dict({"steps": 40, "resolution": 48, "deformation.lr_j": 0.01,
+                                   "deformation.lr_w": 0.015})
     result = fit.fit_images(template, tmp_path, cfg, progress=False)
     to_world = result.alignment.inverse()
     assert to_world.scale == pytest.approx(1.8 * 1.03, rel=0.08)
@@ -407,9 +472,9 @@ def test_short_demo_fit_keeps_the_closed_lips_apart(rng):
     target = character["template_frame"].apply(character["vertices"])
     seed = int(rng.integers(1 << 16))
     ratios = {}
-    for name, extra in (("off", {"penetration": 0.0}), ("default", {})):
-        cfg = fit.FitConfig(steps=20, resolution=64, views=16, symmetrize=True, seed=seed,
-                            **extra)
+    for name, extra in (("off", {"regularizers.penetration": 0.0}), ("default", {})):
+        cfg = fit.FitConfig.from_dict({"steps": 20, "resolution": 64, "views": 16,
+                                       "deformation.symmetrize": True, "seed": seed, **extra})
         result = fit.fit_mesh(template, target, character["faces"], cfg, align=False,
                               progress=False)
         mask = quality.self_intersecting_faces(result.vertices, template.faces)
