@@ -151,8 +151,8 @@ def build_problem(template, cfg: BenchConfig, torch_device: torch.device) -> Ben
         landmark_weights=lw.astype(np.float32),
         landmark_reference=template.landmarks.positions(v, f).astype(np.float32),
         background=float(gen.background),
-        landmark_weight=float(gen.landmark),
-        contour_weight=float(gen.contour),
+        landmark_weight=float(gen.regularizers.landmark),
+        contour_weight=float(gen.regularizers.contour),
     )
 
 
