@@ -867,8 +867,8 @@ def serve(paths: list[str | Path], host: str = "127.0.0.1", port: int = 8080) ->
               "can see these avatars", file=sys.stderr)
     viewer = Viewer(sources, host=host, port=port, jobs=jobs)
     taken = "" if viewer.server.get_port() == port else f"; port {port} was taken"
-    print(f"hew view: {viewer.url} (Ctrl-C to stop{taken})", flush=True)
-    try:
+    try:  # the URL is printed inside: a Ctrl-C right after it must still stop the server
+        print(f"hew view: {viewer.url} (Ctrl-C to stop{taken})", flush=True)
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
