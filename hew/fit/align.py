@@ -22,6 +22,8 @@ __all__ = [
     "robust_umeyama",
     "icp_similarity",
     "align_similarity",
+    "refine_by_surface",
+    "mirror_asymmetry",
     "check_target_mesh",
     "load_target_landmarks",
     "detect_target_landmarks",
@@ -319,14 +321,18 @@ def align_similarity(template_vertices: np.ndarray, template_faces: np.ndarray,
                      target_landmarks: np.ndarray | None = None,
                      samples: int = 4000, rng: np.random.Generator | int | None = 0,
                      candidates_iterations: int = 8, iterations: int = 40, refine: int = 3,
-                     final_iterations: int = 150,
+                     final_iterations: int = 150, surface_refine: bool = False,
+                     mirror_center: float | None = None,
                      ) -> tuple[Similarity, dict]:
     """The similarity that maps the target into the template's frame (see the module notes).
 
     template_* / target_*: triangle meshes ([V, 3], [F, 3]); optional paired landmarks
-    ``template_landmarks`` / ``target_landmarks`` [L, 3] (same order, L >= 3). Returns
+    ``template_landmarks`` / ``target_landmarks`` [L, 3] (same order, L >= 3).
+    surface_refine: the landmark similarity is refined by the surfaces alone and the result
+    kept where :func:`refine_by_surface` accepts it (for landmarks read with doubt);
+    mirror_center: the template's mirror plane x = c, for its symmetry check. Returns
     ``(transform, info)`` with ``info`` = {"method", "rms" (residual in template units),
-    "candidates"}."""
+    "candidates"} (and "surface_refine" where it ran)."""
     tv, tf = check_target_mesh(template_vertices, template_faces, "template")
     gv, gf = check_target_mesh(target_vertices, target_faces)
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
@@ -342,8 +348,16 @@ def align_similarity(template_vertices: np.ndarray, template_faces: np.ndarray,
         t, rms = icp_similarity(moving, fixed, init, final_iterations,
                                 moving_landmarks=lg[inliers], fixed_landmarks=lt[inliers],
                                 moving_mesh=(gv, gf), fixed_mesh=(tv, tf), tol=1e-9)
-        return t, {"method": "landmarks+icp", "rms": rms, "candidates": 1,
-                   "landmarks": int(len(lg)), "landmark_inliers": int(inliers.sum())}
+        info = {"method": "landmarks+icp", "rms": rms, "candidates": 1,
+                "landmarks": int(len(lg)), "landmark_inliers": int(inliers.sum())}
+        if surface_refine:
+            refined, info["surface_refine"] = refine_by_surface(
+                moving, fixed, t, (gv, gf), (tv, tf), final_iterations, mirror_center, gen,
+                landmarks=(lg[inliers], lt[inliers]))
+            if info["surface_refine"]["accepted"]:
+                t, info["method"] = refined, "landmarks+icp+surface"
+                info["rms"] = info["surface_refine"]["rms"]
+        return t, info
 
     def frame(points):
         mu = points.mean(0)
@@ -389,6 +403,83 @@ def align_similarity(template_vertices: np.ndarray, template_faces: np.ndarray,
     # where the surfaces can slide along each other (degrees off after 150 iterations).
     t, rms = _icp_point_to_plane(moving, fixed, t, (gv, gf), (tv, tf), final_iterations)
     return t, {"method": "moments+icp", "rms": rms, "candidates": len(rotations)}
+
+
+# A surface refinement may turn the landmark similarity this far at most: beyond it the
+# surfaces have slid into another basin (a bust's shoulders), not corrected a misread face (the
+# ogre sculpt's landmark similarities lie 6-21 degrees from each other across poses).
+MAX_SURFACE_TURN = 30.0
+# ... and may move the landmark pairs' median residual to this multiple of the landmark
+# similarity's at most (the ogre: 1.2-1.6x; the Nefertiti bust slid onto its shoulders: 14x).
+MAX_SURFACE_LANDMARK_GROWTH = 2.0
+
+
+def mirror_asymmetry(vertices: np.ndarray, faces: np.ndarray, center: float, axis: int = 0,
+                     samples: int = 2000, rng: np.random.Generator | int | None = 0) -> float:
+    """How far a mesh [V, 3] / [F, 3] is from symmetric about the plane x_axis = ``center``:
+    the median distance between its surface samples reflected in the plane and the surface,
+    over the bounding-box diagonal (0 for a mirror-symmetric mesh)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    pts = L.surface_points(v, f, *L.sample_surface(v, f, samples, gen))
+    pts[:, axis] = 2.0 * center - pts[:, axis]
+    d, _, _ = _closest_points(pts, v, f)
+    return float(np.median(d) / np.linalg.norm(np.ptp(v[np.unique(f)], axis=0)))
+
+
+def refine_by_surface(moving: np.ndarray, fixed: np.ndarray, init: Similarity,
+                      moving_mesh: tuple, fixed_mesh: tuple, iterations: int = 150,
+                      mirror_center: float | None = None,
+                      rng: np.random.Generator | int | None = 0,
+                      landmarks: tuple[np.ndarray, np.ndarray] | None = None
+                      ) -> tuple[Similarity, dict]:
+    """Refine a landmark similarity ``init`` (target -> template) by the surfaces alone
+    (point-to-plane ICP on ``moving`` / ``fixed`` samples of ``moving_mesh`` / ``fixed_mesh``,
+    (V, F) each), for landmarks read with doubt: a surface is the same in every pose, so the
+    refinement lands where the surfaces agree, whatever the reading's noise. Accepted only
+    where it turns ``init`` by at most ``MAX_SURFACE_TURN`` degrees, keeps the ``landmarks``
+    pairs ((target, template) [L, 3] each) within ``MAX_SURFACE_LANDMARK_GROWTH`` times their
+    median residual under ``init``, MediaPipe finds an upright
+    face on the refined target from the template's front
+    (``hew.landmarks.front_view_face``), and, with ``mirror_center`` (the template's mirror
+    plane x = c), the refined target is no less symmetric about that plane than ``init``'s.
+    Returns (the refined similarity, {"accepted", "turn_deg", "rms", "face", "asymmetry"
+    (init's, the refined's) or None, "landmark_residual" (init's, the refined's), "why" where
+    refused}."""
+    from hew.landmarks import front_view_face
+
+    t, rms = _icp_point_to_plane(moving, fixed, init, moving_mesh, fixed_mesh, iterations)
+    c = (np.trace(t.rotation @ init.rotation.T) - 1.0) / 2.0
+    turn = math.degrees(math.acos(min(1.0, max(-1.0, c))))
+    gv, gf = moving_mesh
+    info = {"accepted": False, "turn_deg": round(turn, 3), "rms": rms, "face": None,
+            "asymmetry": None}
+    if landmarks is not None:  # the landmark pairs' median residual, before and after
+        lm_moving, lm_fixed = landmarks
+        info["landmark_residual"] = [
+            float(np.median(np.linalg.norm(x.apply(lm_moving) - lm_fixed, axis=1)))
+            for x in (init, t)]
+    if turn > MAX_SURFACE_TURN:
+        info["why"] = f"turned {turn:.1f} degrees (> {MAX_SURFACE_TURN:g})"
+        return t, info
+    if landmarks is not None and (info["landmark_residual"][1]
+                                  > MAX_SURFACE_LANDMARK_GROWTH * info["landmark_residual"][0]):
+        info["why"] = "moved the landmarks away from their pairs"
+        return t, info
+    info["face"] = front_view_face(t.apply(gv), gf, frame=fixed_mesh[0])
+    if not (info["face"]["found"] and info["face"]["upright"]):
+        info["why"] = "no upright face from the template's front"
+        return t, info
+    if mirror_center is not None:
+        before = mirror_asymmetry(init.apply(gv), gf, mirror_center, rng=rng)
+        after = mirror_asymmetry(t.apply(gv), gf, mirror_center, rng=rng)
+        info["asymmetry"] = [round(before, 5), round(after, 5)]
+        if after > before:
+            info["why"] = "less symmetric about the template's mirror plane"
+            return t, info
+    info["accepted"] = True
+    return t, info
 
 
 def _read_json(path: str | Path, what: str):
@@ -465,7 +556,9 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
     whose views agree, spread at most 10 % of the interocular distance; the iris points are
     left out, they lie in the eyes, which many heads leave open), and what happened
     ({"found", "landmarks", "views", "confidence", "low_confidence" (no view reached
-    min_confidence: views at the sweep's threshold were fused), "seconds"}). Where no face is
+    min_confidence: views at the sweep's threshold were fused), "depth_agreement" (the face
+    frame's reading agrees with the surface: ``hew.landmarks.mesh.MIN_DEPTH_AGREEMENT``),
+    "seconds"}). Where no face is
     found (or MediaPipe is not installed) it warns and returns (None, info): the fit aligns by
     moments + ICP instead."""
     import warnings
@@ -492,6 +585,7 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
             {"found": True, "landmarks": int(keep.sum()), "views": found.views,
              "views_tried": found.views_tried, "confidence": round(found.confidence, 4),
              "low_confidence": bool(found.info.get("low_confidence")),
+             "depth_agreement": bool(found.info.get("depth_agreement")),
              "front": found.front.tolist(), "up": found.up.tolist(),
              "seconds": round(time.perf_counter() - start, 3)})
 

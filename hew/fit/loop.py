@@ -373,11 +373,52 @@ def align_target_mesh(template, target_vertices: np.ndarray, target_faces: np.nd
         lm_template = None if rows is None else template.landmark_positions()[rows]
         alignment, info = align_similarity(template.vertices, template.faces, tv, tf,
                                            template_landmarks=lm_template,
-                                           target_landmarks=lm_target, rng=cfg.seed)
+                                           target_landmarks=lm_target, rng=cfg.seed,
+                                           surface_refine=doubtful_detection(detection),
+                                           mirror_center=_mirror_center(template))
     if detection is not None:
         info["landmark_detection"] = detection
     return alignment, info, rows, lm_target, detection
 
+
+
+def doubtful_detection(detection: dict | None) -> bool:
+    """Whether a target's detected landmarks (``detect_target_landmarks``' info) were read
+    with doubt, so that ``align_similarity`` refines their similarity by the surfaces: no view
+    reached the detector's confidence, or the face frame's reading disagrees with the surface
+    (MediaPipe's depth against the mesh's; the ogre sculpt in every pose, read at 0.6-0.8, its
+    landmark similarities 6-21 degrees apart across poses; never the scans, read at 0.8-0.9)."""
+    if not detection or not detection.get("found"):
+        return False
+    return bool(detection.get("low_confidence") or not detection.get("depth_agreement", True))
+
+
+def _mirror_center(template) -> float | None:
+    """The template's mirror plane x = c (None without a mirror map)."""
+    from hew.templates.base import mirror_plane
+
+    return None if template.mirror is None else mirror_plane(template.vertices, template.mirror)
+
+
+def symmetric_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray,
+                               target_vertices: np.ndarray, target_faces: np.ndarray
+                               ) -> tuple[np.ndarray, dict]:
+    """The detected target landmarks (``rows`` [L] into ``template.landmarks``, positions
+    [L, 3] on the aligned target ``target_vertices`` / ``target_faces``) averaged with their
+    mirror partners' reflections where the target's face is symmetric
+    (``hew.landmarks.symmetrize_landmarks``; the partners from the template's own table about
+    its mirror plane). Unchanged, with the reason, for a template without a mirror map.
+    Returns (positions [L, 3], info)."""
+    from hew.landmarks.mesh import mirror_partners, symmetrize_landmarks
+
+    center = _mirror_center(template)
+    if center is None:
+        return aligned, {"symmetrized": False, "why": "the template has no mirror map"}
+    surface = template.landmarks.ids < 468  # the pupils are no surface points
+    partners = mirror_partners(template.landmarks.ids[surface],
+                               template.landmark_positions()[surface], center)
+    return symmetrize_landmarks(template.landmarks.ids[rows], aligned, partners,
+                                target_vertices, target_faces)
 
 
 def detected_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray
@@ -408,6 +449,7 @@ def fit_mesh(
     align: bool = True,
     progress: bool = True,
     gradient_hook: Callable[[int, dict], None] | None = None,
+    symmetrize_detected: bool = True,
 ) -> FitResult:
     """Fit ``template`` to a target mesh of any topology, scale and placement.
 
@@ -415,7 +457,9 @@ def fit_mesh(
     frame} (used for the alignment and as L_lmk's reference); without them, and with
     ``config.detect_landmarks``, MediaPipe's are detected on the target
     (:func:`detect_target_landmarks`; moments + ICP with a warning where no face is found).
-    align=False takes the target as already in the template's frame. The result's
+    align=False takes the target as already in the template's frame. symmetrize_detected:
+    detected landmarks are averaged with their mirror partners where the target's face is
+    symmetric (:func:`symmetric_landmark_targets`) before L_lmk pulls towards them. The result's
     ``alignment`` maps the target into the template frame, where the avatar lives."""
     cfg = config or FitConfig()
     tv, tf = check_target_mesh(target_vertices, target_faces)
@@ -424,6 +468,9 @@ def fit_mesh(
     aligned = alignment.apply(tv)
     lm_aligned = None if lm_target is None else alignment.apply(lm_target)
     if detection is not None and lm_aligned is not None:
+        if symmetrize_detected:
+            lm_aligned, info["landmark_symmetry"] = symmetric_landmark_targets(
+                template, rows, lm_aligned, aligned, tf)
         rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned)
     dev = torch_device(cfg.device)
     cams = head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, cfg.seed,

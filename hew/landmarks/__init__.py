@@ -19,9 +19,12 @@ from hew.landmarks.mesh import (
     detect_mesh,
     face_check,
     face_check_or_reason,
+    front_view_face,
     fuse_observations,
     lift_points,
+    mirror_partners,
     render_shaded,
+    symmetrize_landmarks,
     template_landmarks,
 )
 
@@ -41,8 +44,11 @@ __all__ = [
     "face_confidence",
     "face_check",
     "face_check_or_reason",
+    "front_view_face",
     "fuse_observations",
     "lift_points",
+    "mirror_partners",
     "render_shaded",
+    "symmetrize_landmarks",
     "template_landmarks",
 ]

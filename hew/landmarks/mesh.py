@@ -68,6 +68,9 @@ __all__ = [
     "fuse_observations",
     "face_check",
     "face_check_or_reason",
+    "front_view_face",
+    "mirror_partners",
+    "symmetrize_landmarks",
     "condition_check",
 ]
 
@@ -640,6 +643,82 @@ def template_landmarks(template, **kwargs):
 
 
 # --------------------------------------------------------------------------------------------
+# Mirror symmetry
+
+
+def mirror_partners(ids: np.ndarray, positions: np.ndarray, center: float, axis: int = 0
+                    ) -> dict[int, int]:
+    """The mirror partner of each landmark of a symmetric face (a template's table: ``ids``
+    [L], ``positions`` [L, 3], mirror plane x_axis = ``center``): the landmark nearest to its
+    reflection, kept where the pairing is mutual (a landmark on the midline is its own)."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(positions, np.float64)
+    ids = np.asarray(ids, np.int64)
+    q = p.copy()
+    q[:, axis] = 2.0 * center - q[:, axis]
+    _, nearest = cKDTree(p).query(q)
+    return {int(ids[a]): int(ids[b]) for a, b in enumerate(nearest) if nearest[b] == a}
+
+
+# A face is symmetrised only where its surface is nearly mirror-symmetric about the plane its
+# landmark pairs give: the landmarks reflected in that plane lie within this fraction of the
+# interocular distance of the surface (median).
+MAX_LANDMARK_ASYMMETRY = 0.02
+
+
+def symmetrize_landmarks(ids: np.ndarray, positions: np.ndarray, partners: dict[int, int],
+                         vertices: np.ndarray, faces: np.ndarray,
+                         max_asymmetry: float = MAX_LANDMARK_ASYMMETRY
+                         ) -> tuple[np.ndarray, dict]:
+    """Average detected landmarks with their mirror partners' reflections, on a face that is
+    symmetric: MediaPipe's scatter on one side is independent of the other's, so the average
+    of the two halves it (what ``tools/make_makehuman_landmarks.py`` does for the built-in
+    table).
+
+    ids [L] / positions [L, 3]: landmarks on the mesh ``vertices`` [V, 3] / ``faces`` [F, 3];
+    partners: MediaPipe id -> its mirror's (``mirror_partners``). The mirror plane is the
+    face's own, fitted to the pairs (normal: the main direction of the differences between
+    partners; offset: their midpoints'). The face counts as symmetric where the landmarks
+    reflected in that plane lie within ``max_asymmetry`` x the interocular distance (the outer
+    eye corners') of the surface (median); then each landmark whose partner was detected is
+    replaced by the mean of itself and its partner's reflection, snapped onto the surface.
+    Returns (positions [L, 3], {"symmetrized", "asymmetry" (the median over the interocular
+    distance), "pairs"}).
+    """
+    from hew.fit.align import _closest_points
+
+    ids = np.asarray(ids, np.int64)
+    p = np.asarray(positions, np.float64)
+    row = {int(i): r for r, i in enumerate(ids.tolist())}
+    pairs = np.array([(r, row[partners[int(i)]]) for r, i in enumerate(ids.tolist())
+                      if partners.get(int(i)) in row], dtype=np.int64).reshape(-1, 2)
+    info = {"symmetrized": False, "asymmetry": None, "pairs": int(len(pairs))}
+    sides = pairs[pairs[:, 0] != pairs[:, 1]]
+    if len(sides) < 6 or RIGHT_EYE_OUTER not in row or LEFT_EYE_OUTER not in row:
+        return p, info
+    d = p[sides[:, 0]] - p[sides[:, 1]]
+    normal = np.linalg.eigh(d.T @ d)[1][:, -1]
+    offset = float(np.mean((p[pairs[:, 0]] + p[pairs[:, 1]]) @ normal) * 0.5)
+
+    def reflect(x: np.ndarray) -> np.ndarray:
+        return x - 2.0 * (x @ normal - offset)[:, None] * normal
+
+    interocular = float(np.linalg.norm(p[row[RIGHT_EYE_OUTER]] - p[row[LEFT_EYE_OUTER]]))
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    gap, _, _ = _closest_points(reflect(p), v, f)
+    info["asymmetry"] = round(float(np.median(gap)) / max(interocular, 1e-300), 5)
+    if info["asymmetry"] > max_asymmetry:
+        return p, info
+    out = p.copy()
+    out[pairs[:, 0]] = 0.5 * (p[pairs[:, 0]] + reflect(p[pairs[:, 1]]))
+    _, _, out[pairs[:, 0]] = _closest_points(out[pairs[:, 0]], v, f)
+    info["symmetrized"] = True
+    return out, info
+
+
+# --------------------------------------------------------------------------------------------
 # The face check
 
 
@@ -715,6 +794,34 @@ def face_check(template, vertices: np.ndarray | None = None,
     ok = all(e["face_found"] for e in views)
     return {"face_found": ok, "resolution": resolution, "views": views,
             "error": round(float(np.mean([e["error_median"] for e in views])), 4) if ok else None}
+
+
+def front_view_face(vertices: np.ndarray, faces: np.ndarray, resolution: int = 512,
+                    min_confidence: float = SWEEP_CONFIDENCE,
+                    frame: np.ndarray | None = None,
+                    azimuths: tuple[float, ...] = (0.0, 20.0, -20.0)) -> dict:
+    """Whether a mesh [V, 3] / [F, 3] placed in the template frame (+y up, the face towards
+    +z) shows an upright face from the front: MediaPipe on shaded renders from the front and
+    ``azimuths`` degrees about +y that frame the points ``frame`` [N, 3] (default: the whole
+    mesh; the template's head, so that a bust's shoulders do not shrink the face). Returns
+    {"found": a face at ``min_confidence`` or more in some view (MediaPipe's face mesh misses
+    now and then a face its detector scores at 0.8), "confidence" (the best view's),
+    "upright": every reading with the subject's left eye on the image's right and the forehead
+    above the chin (False where no face is found)}. A weight-free check of an alignment for
+    meshes of any topology (``face_check`` needs the template's landmarks)."""
+    from hew.landmarks.detect import CHIN, FOREHEAD, LEFT_EYE_OUTER, RIGHT_EYE_OUTER
+
+    v = np.asarray(vertices, np.float64)
+    box = v[np.unique(np.asarray(faces))] if frame is None else np.asarray(frame, np.float64)
+    cams, _ = _head_orbit(box, azimuths, 0.0)
+    images, _ = render_shaded(v, faces, cams, resolution)
+    readings = [detect_image(im, min_confidence) for im in images]
+    found = [r for r in readings if r is not None]
+    upright = [bool(r.points[LEFT_EYE_OUTER, 0] > r.points[RIGHT_EYE_OUTER, 0]
+                    and r.points[FOREHEAD, 1] < r.points[CHIN, 1]) for r in found]
+    return {"found": bool(found), "views": len(images), "views_found": len(found),
+            "confidence": round(max(face_confidence(im) for im in images), 4),
+            "upright": bool(found) and all(upright)}
 
 
 def face_check_or_reason(template, vertices: np.ndarray | None = None, **kwargs) -> dict:

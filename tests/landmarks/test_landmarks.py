@@ -348,3 +348,114 @@ def test_detection_prints_nothing_on_stderr(tmp_path):
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip().splitlines()[-1] == "True"
     assert run.stderr == "", run.stderr
+
+
+def _turn_about(points: np.ndarray, degrees: float, rng) -> np.ndarray:
+    """``points`` [N, 3] turned by ``degrees`` about a random axis through their centroid."""
+    from scipy.spatial.transform import Rotation
+
+    axis = rng.normal(size=3)
+    rot = Rotation.from_rotvec(np.radians(degrees) * axis / np.linalg.norm(axis)).as_matrix()
+    mu = points.mean(0)
+    return (points - mu) @ rot.T + mu
+
+
+@needs_mediapipe
+def test_surface_refinement_corrects_a_misread_landmark_similarity(head, rng):
+    """Landmarks read with doubt (the ogre sculpt: its similarities 6-21 degrees apart across
+    poses) mislead the landmark alignment by as much; refined by the surfaces, and accepted by
+    the face and symmetry checks, the pose is recovered."""
+    pose = _pose(rng, "random")
+    tv = pose.apply(head.vertices)
+    lt = head.landmark_positions()[head.landmarks.ids < 468]
+    # a reading turned as a whole, with scatter of 3 % of the head height per landmark
+    height = float(np.ptp(head.vertices[:, 1]))
+    scatter = rng.normal(scale=0.03 * height, size=lt.shape)
+    misread = pose.apply(_turn_about(lt, rng.uniform(10.0, 15.0), rng) + scatter)
+    center = fit.loop._mirror_center(head)
+    truth = pose.inverse()
+    kwargs = dict(template_landmarks=lt, target_landmarks=misread, rng=rng,
+                  mirror_center=center)
+    plain, _ = fit.align_similarity(head.vertices, head.faces, tv, head.faces, **kwargs)
+    assert _angle(plain.rotation, truth.rotation) > 5.0  # the landmarks lead it astray
+    got, info = fit.align_similarity(head.vertices, head.faces, tv, head.faces,
+                                     surface_refine=True, **kwargs)
+    assert info["method"] == "landmarks+icp+surface", info["surface_refine"]
+    refine = info["surface_refine"]
+    assert refine["face"]["found"] and refine["face"]["upright"]
+    assert refine["asymmetry"][1] < refine["asymmetry"][0]
+    assert _angle(got.rotation, truth.rotation) < 1.0
+    assert got.scale == pytest.approx(truth.scale, rel=0.01)
+
+
+@needs_mediapipe
+def test_surface_refinement_is_refused_where_it_turns_too_far(head, rng):
+    """A surface refinement that turns the landmark similarity by more than MAX_SURFACE_TURN
+    has found another basin (a bust's shoulders), not corrected the reading: it is refused."""
+    pose = _pose(rng, "random")
+    tv = pose.apply(head.vertices)
+    lt = head.landmark_positions()[head.landmarks.ids < 468]
+    turn = fit_align.MAX_SURFACE_TURN + rng.uniform(8.0, 15.0)
+    misread = pose.apply(_turn_about(lt, turn, rng))
+    got, info = fit.align_similarity(head.vertices, head.faces, tv, head.faces,
+                                     template_landmarks=lt, target_landmarks=misread, rng=rng,
+                                     surface_refine=True)
+    refine = info["surface_refine"]
+    assert info["method"] == "landmarks+icp"
+    assert not refine["accepted"] and refine["turn_deg"] > fit_align.MAX_SURFACE_TURN
+    assert "turned" in refine["why"]
+
+
+def test_doubtful_detections_are_the_ones_refined_by_the_surface():
+    assert fit.loop.doubtful_detection({"found": True, "low_confidence": True,
+                                        "depth_agreement": True})
+    assert fit.loop.doubtful_detection({"found": True, "low_confidence": False,
+                                        "depth_agreement": False})
+    assert not fit.loop.doubtful_detection({"found": True, "low_confidence": False,
+                                            "depth_agreement": True})
+    assert not fit.loop.doubtful_detection({"found": False})
+    assert not fit.loop.doubtful_detection(None)
+
+
+def test_mirror_partners_pair_the_table_across_the_midline(head):
+    surface = head.landmarks.ids < 468
+    ids, pos = head.landmarks.ids[surface], head.landmark_positions()[surface]
+    center = fit.loop._mirror_center(head)
+    partners = LM.mirror_partners(ids, pos, center)
+    assert len(partners) >= 450
+    assert all(partners[partners[i]] == i for i in partners)  # an involution
+    assert partners[lm_detect.RIGHT_EYE_OUTER] == lm_detect.LEFT_EYE_OUTER
+    assert partners[lm_detect.CHIN] == lm_detect.CHIN
+    row = {int(i): r for r, i in enumerate(ids)}
+    a = np.array([row[i] for i in partners])
+    b = np.array([row[partners[i]] for i in partners])
+    mirrored = pos[b] * [-1.0, 1.0, 1.0] + [2.0 * center, 0.0, 0.0]
+    height = float(np.ptp(head.vertices[:, 1]))
+    assert np.median(np.linalg.norm(pos[a] - mirrored, axis=1)) < 0.005 * height
+
+
+def test_symmetrizing_detected_landmarks_halves_their_scatter_on_a_symmetric_face(head, rng):
+    """Independent scatter on the two sides of a symmetric face: the mean of each landmark and
+    its partner's reflection lies about 1/sqrt(2) as far from the truth; on a face made
+    asymmetric the landmarks are left as detected."""
+    pose = _pose(rng, "random")
+    surface = head.landmarks.ids < 468
+    ids, truth = head.landmarks.ids[surface], head.landmark_positions()[surface]
+    partners = LM.mirror_partners(ids, truth, fit.loop._mirror_center(head))
+    height = float(np.ptp(head.vertices[:, 1]))
+    _, _, noisy = fit_align._closest_points(
+        truth + rng.normal(scale=0.01 * height, size=truth.shape), head.vertices, head.faces)
+    tv = pose.apply(head.vertices)
+    got, info = LM.symmetrize_landmarks(ids, pose.apply(noisy), partners, tv, head.faces)
+    assert info["symmetrized"] and info["asymmetry"] < 0.01
+    before = np.linalg.norm(noisy - truth, axis=1).mean()
+    after = np.linalg.norm(pose.inverse().apply(got) - truth, axis=1).mean()
+    assert after < 0.85 * before
+    # one side of the face pushed forward: the surface is no longer symmetric
+    bent = head.vertices.copy()
+    side = bent[:, 0] > fit.loop._mirror_center(head)
+    bent[side, 2] += rng.uniform(0.03, 0.05) * height
+    bent_truth = head.landmark_positions(bent)[surface]
+    kept, info = LM.symmetrize_landmarks(ids, bent_truth, partners, bent, head.faces)
+    assert not info["symmetrized"] and info["asymmetry"] > lm_mesh.MAX_LANDMARK_ASYMMETRY
+    assert np.array_equal(kept, bent_truth)
