@@ -410,8 +410,9 @@ def align_similarity(template_vertices: np.ndarray, template_faces: np.ndarray,
 # ogre sculpt's landmark similarities lie 6-21 degrees from each other across poses).
 MAX_SURFACE_TURN = 30.0
 # ... and may move the landmark pairs' median residual to this multiple of the landmark
-# similarity's at most (the ogre: 1.2-1.6x; the Nefertiti bust slid onto its shoulders: 14x).
-MAX_SURFACE_LANDMARK_GROWTH = 2.0
+# similarity's at most (the ogre: 1.2-2.9x, its pose 0's reading tight but turned 10 degrees;
+# the Nefertiti bust slid onto its shoulders: 14x).
+MAX_SURFACE_LANDMARK_GROWTH = 5.0
 
 
 def mirror_asymmetry(vertices: np.ndarray, faces: np.ndarray, center: float, axis: int = 0,

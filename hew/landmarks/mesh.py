@@ -663,7 +663,7 @@ def mirror_partners(ids: np.ndarray, positions: np.ndarray, center: float, axis:
 
 # A face is symmetrised only where its surface is nearly mirror-symmetric about the plane its
 # landmark pairs give: the landmarks reflected in that plane lie within this fraction of the
-# interocular distance of the surface (median).
+# face's RMS radius (the landmarks' about their centroid) of the surface (median).
 MAX_LANDMARK_ASYMMETRY = 0.02
 
 
@@ -680,11 +680,11 @@ def symmetrize_landmarks(ids: np.ndarray, positions: np.ndarray, partners: dict[
     partners: MediaPipe id -> its mirror's (``mirror_partners``). The mirror plane is the
     face's own, fitted to the pairs (normal: the main direction of the differences between
     partners; offset: their midpoints'). The face counts as symmetric where the landmarks
-    reflected in that plane lie within ``max_asymmetry`` x the interocular distance (the outer
-    eye corners') of the surface (median); then each landmark whose partner was detected is
-    replaced by the mean of itself and its partner's reflection, snapped onto the surface.
-    Returns (positions [L, 3], {"symmetrized", "asymmetry" (the median over the interocular
-    distance), "pairs"}).
+    reflected in that plane lie within ``max_asymmetry`` x the face's RMS radius (the
+    landmarks' about their centroid) of the surface (median); then each landmark whose
+    partner was detected is replaced by the mean of itself and its partner's reflection,
+    snapped onto the surface. Returns (positions [L, 3], {"symmetrized", "asymmetry" (the
+    median over the radius), "pairs"}).
     """
     from hew.fit.align import _closest_points
 
@@ -695,7 +695,7 @@ def symmetrize_landmarks(ids: np.ndarray, positions: np.ndarray, partners: dict[
                       if partners.get(int(i)) in row], dtype=np.int64).reshape(-1, 2)
     info = {"symmetrized": False, "asymmetry": None, "pairs": int(len(pairs))}
     sides = pairs[pairs[:, 0] != pairs[:, 1]]
-    if len(sides) < 6 or RIGHT_EYE_OUTER not in row or LEFT_EYE_OUTER not in row:
+    if len(sides) < 6:
         return p, info
     d = p[sides[:, 0]] - p[sides[:, 1]]
     normal = np.linalg.eigh(d.T @ d)[1][:, -1]
@@ -704,11 +704,11 @@ def symmetrize_landmarks(ids: np.ndarray, positions: np.ndarray, partners: dict[
     def reflect(x: np.ndarray) -> np.ndarray:
         return x - 2.0 * (x @ normal - offset)[:, None] * normal
 
-    interocular = float(np.linalg.norm(p[row[RIGHT_EYE_OUTER]] - p[row[LEFT_EYE_OUTER]]))
+    radius = float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     gap, _, _ = _closest_points(reflect(p), v, f)
-    info["asymmetry"] = round(float(np.median(gap)) / max(interocular, 1e-300), 5)
+    info["asymmetry"] = round(float(np.median(gap)) / max(radius, 1e-300), 5)
     if info["asymmetry"] > max_asymmetry:
         return p, info
     out = p.copy()
