@@ -194,7 +194,7 @@ def main() -> int:
                 extra = (f" | fit chamfer {100 * row['chamfer_rel']:.3f} % lmk "
                          f"{100 * row['landmark_error_rel']:.2f} % SI "
                          f"{100 * row['self_intersection']:.2f} % face check "
-                         f"{fc.get('found')} {row['fit_wall_seconds']:.0f} s")
+                         f"{fc.get('face_found')} {row['fit_wall_seconds']:.0f} s")
             print(f"{name} pose {i:2d} x{pose.scale:9.3g} {row['method']:14s} face "
                   f"{row['face_deg']:6.1f} deg rot {row['rot_deg']:6.2f} deg scale "
                   f"{row['scale_err']:.4f} shift {row['shift']:.4f} {sec:5.1f} s{extra}",
