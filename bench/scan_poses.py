@@ -163,7 +163,7 @@ def main() -> int:
                    "scale_err": abs(a.scale / expected.scale - 1.0),
                    "shift": shift / head_height, "seconds": sec,
                    "detect_seconds": det.get("seconds"), "detector_runs": det.get("views_tried"),
-                   "landmarks": det.get("landmarks"),
+                   "landmarks": det.get("landmarks"), "no_face_reason": det.get("reason"),
                    "surface_refine": {k: info["surface_refine"].get(k) for k in (
                        "accepted", "why", "turn_deg", "landmark_residual", "asymmetry")}
                    if "surface_refine" in info else None}
