@@ -229,10 +229,10 @@ def _surface_basis(rig: FaceRig, avatar) -> np.ndarray:
     the smiles' from 0.33 / 0.76 to 0.45 / 0.84 (bench/animate_video.py's ablations)."""
     import igl
 
-    from hew.fit.align import _closest_points
+    from hew.mesh.query import closest_points
 
     s, rot, t = similarity(rig.neutral[rig.rigid], rig.table[rig.rigid])
-    _, face, closest = _closest_points(s * rig.neutral @ rot.T + t, avatar.vertices,
+    _, face, closest = closest_points(s * rig.neutral @ rot.T + t, avatar.vertices,
                                        avatar.faces)
     corners = np.asarray(avatar.vertices, np.float64)[np.asarray(avatar.faces)[face]]
     bary = igl.barycentric_coordinates(np.ascontiguousarray(closest),

@@ -14,6 +14,7 @@ import numpy as np
 
 from hew import objectives as L
 from hew.errors import HewError
+from hew.mesh.query import closest_points
 
 __all__ = [
     "FitError",
@@ -190,13 +191,13 @@ def icp_similarity(moving: np.ndarray, fixed: np.ndarray, init: Similarity,
             d1, i1 = fixed_tree.query(moved)
             c1 = fixed[i1]
         else:
-            d1, _, c1 = _closest_points(moved, *fixed_mesh)
+            d1, _, c1 = closest_points(moved, *fixed_mesh)
         if moving_mesh is None:
             d2, i2 = cKDTree(moved).query(fixed)
             c2 = moving[i2]
         else:
             mv = t.apply(moving_mesh[0])
-            d2, _, c2 = _closest_points(fixed, mv, moving_mesh[1])
+            d2, _, c2 = closest_points(fixed, mv, moving_mesh[1])
             c2 = t.inverse().apply(c2)
         src = np.concatenate([moving, c2])
         dst = np.concatenate([c1, fixed])
@@ -241,8 +242,8 @@ def _icp_point_to_plane(moving: np.ndarray, fixed: np.ndarray, init: Similarity,
 
     def pairs(t: Similarity):
         y1 = t.apply(moving)  # moved points, matched to the fixed surface
-        d1, face1, c1 = _closest_points(y1, tv, tf)
-        d2, face2, y2 = _closest_points(fixed, t.apply(gv), gf)  # fixed matched to moved
+        d1, face1, c1 = closest_points(y1, tv, tf)
+        d2, face2, y2 = closest_points(fixed, t.apply(gv), gf)  # fixed matched to moved
         y = np.concatenate([y1, y2])
         c = np.concatenate([c1, fixed])
         n = np.concatenate([fixed_normals[face1], t.apply_directions(moving_normals[face2])])
@@ -271,15 +272,6 @@ def _icp_point_to_plane(moving: np.ndarray, fixed: np.ndarray, init: Similarity,
             break
     _, _, _, d = pairs(t)
     return t, float(np.sqrt(np.mean(d * d)))
-
-
-def _closest_points(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
-    import igl
-
-    d2, face, closest = igl.point_mesh_squared_distance(
-        np.ascontiguousarray(points, np.float64), np.ascontiguousarray(vertices, np.float64),
-        np.ascontiguousarray(faces, np.int64))
-    return np.sqrt(np.maximum(d2, 0.0)), face, np.asarray(closest)
 
 
 def check_target_mesh(vertices, faces, what: str = "target") -> tuple[np.ndarray, np.ndarray]:
@@ -425,7 +417,7 @@ def mirror_asymmetry(vertices: np.ndarray, faces: np.ndarray, center: float, axi
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     pts = L.surface_points(v, f, *L.sample_surface(v, f, samples, gen))
     pts[:, axis] = 2.0 * center - pts[:, axis]
-    d, _, _ = _closest_points(pts, v, f)
+    d, _, _ = closest_points(pts, v, f)
     return float(np.median(d) / np.linalg.norm(np.ptp(v[np.unique(f)], axis=0)))
 
 

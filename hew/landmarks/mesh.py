@@ -686,7 +686,7 @@ def symmetrize_landmarks(ids: np.ndarray, positions: np.ndarray, partners: dict[
     snapped onto the surface. Returns (positions [L, 3], {"symmetrized", "asymmetry" (the
     median over the radius), "pairs"}).
     """
-    from hew.fit.align import _closest_points
+    from hew.mesh.query import closest_points
 
     ids = np.asarray(ids, np.int64)
     p = np.asarray(positions, np.float64)
@@ -707,13 +707,13 @@ def symmetrize_landmarks(ids: np.ndarray, positions: np.ndarray, partners: dict[
     radius = float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
-    gap, _, _ = _closest_points(reflect(p), v, f)
+    gap, _, _ = closest_points(reflect(p), v, f)
     info["asymmetry"] = round(float(np.median(gap)) / max(radius, 1e-300), 5)
     if info["asymmetry"] > max_asymmetry:
         return p, info
     out = p.copy()
     out[pairs[:, 0]] = 0.5 * (p[pairs[:, 0]] + reflect(p[pairs[:, 1]]))
-    _, _, out[pairs[:, 0]] = _closest_points(out[pairs[:, 0]], v, f)
+    _, _, out[pairs[:, 0]] = closest_points(out[pairs[:, 0]], v, f)
     info["symmetrized"] = True
     return out, info
 

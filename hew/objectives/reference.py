@@ -236,14 +236,11 @@ def chamfer_loss(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def point_to_surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
                                ) -> tuple[np.ndarray, np.ndarray]:
     """Exact distance [N] from each point [N, 3] to the triangle mesh and the closest face [N]
-    (libigl's ``point_mesh_squared_distance``)."""
-    import igl
+    (``hew.mesh.query.closest_points``)."""
+    from hew.mesh.query import closest_points
 
-    d2, face, _ = igl.point_mesh_squared_distance(
-        np.ascontiguousarray(points, dtype=np.float64),
-        np.ascontiguousarray(vertices, dtype=np.float64),
-        np.ascontiguousarray(faces, dtype=np.int64))
-    return np.sqrt(np.maximum(d2, 0.0)), np.asarray(face, dtype=np.int64)
+    distance, face, _ = closest_points(points, vertices, faces)
+    return distance, face
 
 
 def chamfer_distance(vertices_a: np.ndarray, faces_a: np.ndarray, vertices_b: np.ndarray,

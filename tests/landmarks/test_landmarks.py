@@ -13,6 +13,7 @@ from hew import objectives as L
 from hew.fit import align as fit_align
 from hew.landmarks import detect as lm_detect
 from hew.landmarks import mesh as lm_mesh
+from hew.mesh.query import closest_points
 from hew.templates import get_template
 
 needs_mediapipe = pytest.mark.skipif(
@@ -443,7 +444,7 @@ def test_symmetrizing_detected_landmarks_halves_their_scatter_on_a_symmetric_fac
     ids, truth = head.landmarks.ids[surface], head.landmark_positions()[surface]
     partners = LM.mirror_partners(ids, truth, fit.loop._mirror_center(head))
     height = float(np.ptp(head.vertices[:, 1]))
-    _, _, noisy = fit_align._closest_points(
+    _, _, noisy = closest_points(
         truth + rng.normal(scale=0.01 * height, size=truth.shape), head.vertices, head.faces)
     tv = pose.apply(head.vertices)
     got, info = LM.symmetrize_landmarks(ids, pose.apply(noisy), partners, tv, head.faces)
