@@ -163,9 +163,12 @@ def test_running_run_shows_newest_preview_and_losses(tmp_path, head_glb, rng):
 def test_cli_prints_url_and_stops_quietly_on_ctrl_c(head_glb):
     port = _free_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # a shell's background job (and so a pytest started with `&`) has SIGINT ignored, which a
+    # child inherits: give the viewer the terminal's default, as a Ctrl-C at a prompt meets
     proc = subprocess.Popen([sys.executable, "-m", "hew", "view", str(head_glb), "--port",
                              str(port)], cwd=REPO, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 60
         line = ""
