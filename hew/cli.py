@@ -245,10 +245,12 @@ def _run_fit(args: argparse.Namespace) -> int:
 @_command("demo", "Offline demo: fit the built-in head to a built-in character (no downloads).")
 def _add_demo(p: argparse.ArgumentParser) -> None:
     _add_fit_options(p, 150)
-    # The character is symmetric: projecting onto the symmetric part halves the noise.
+    # Not symmetrized by default, though the character is symmetric: the projection of J and
+    # W onto their symmetric part left the landmark error at 1.179 % and the chamfer at 0.328 %,
+    # against 1.072 % and 0.219 % without (docs/benchmarks.md, the demo's landmark error).
     p.add_argument("--no-symmetrize", dest="symmetrize", action="store_false",
-                   help="do not symmetrize (the demo symmetrizes by default)")
-    p.set_defaults(run=_run_demo, symmetrize=True)
+                   help="do not symmetrize (the default; --symmetrize turns it on)")
+    p.set_defaults(run=_run_demo, symmetrize=False)
 
 
 def _run_demo(args: argparse.Namespace) -> int:

@@ -417,3 +417,16 @@ def test_cli_calls_one_function_per_command(tmp_path, rng, monkeypatch, capsys):
     with pytest.raises(fit.FitError, match="give one target"):
         run_fit(tmp_path / "run", fit.FitConfig(steps=1))
     assert not (tmp_path / "run").exists()
+
+
+def test_demo_leaves_the_deformation_unsymmetrized_unless_asked():
+    """The demo's default (measured in docs/benchmarks.md: symmetrizing J and W raised its
+    landmark error from 1.07 % to 1.18 % and its chamfer from 0.219 % to 0.328 %)."""
+    from hew.cli import build_parser
+
+    def parsed(*flags):
+        return build_parser().parse_args(["demo", "--out", "demo", *flags]).symmetrize
+
+    assert parsed() is False
+    assert parsed("--symmetrize") is True
+    assert parsed("--symmetrize", "--no-symmetrize") is False
