@@ -31,35 +31,22 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _setup(threads: int | None):
-    """The fit's template, reference views and config (as bench/iteration.py's worker)."""
-    import numpy as np
+    """The fit's template, reference views and config (bench/iteration.py's problem)."""
+    import dataclasses
+
     import torch
-    import warp as wp
+    from iteration import demo_fit_problem
 
     from hew import fit
-    from hew.device import torch_device
-    from hew.run.demo import demo_character
-    from hew.templates import get_template
 
     if threads:
         torch.set_num_threads(threads)
-    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
-    template = get_template("makehuman")
-    character = demo_character(template)
-    tv, tf = fit.check_target_mesh(character["vertices"], character["faces"])
-    alignment, _ = fit.align_similarity(template.vertices, template.faces, tv, tf, rng=0)
-    aligned = alignment.apply(tv)
-    cfg = fit.FitConfig(device="cpu")
-    cams = fit.head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, 0,
-                            cfg.elevation_range, cfg.azimuth_range, cfg.fov,
-                            device=torch_device("cpu"))
-    reference = fit.render_reference_views(aligned, tf, cams, cfg.resolution)
+    template, reference, cfg = demo_fit_problem(steps=2)
 
     def run(steps: int, **kwargs):
-        c = fit.FitConfig(**{**cfg.to_json(), "steps": steps})
-        return fit.fit_views(template, reference, c, progress=False, **kwargs)
+        return fit.fit_views(template, reference, dataclasses.replace(cfg, steps=steps),
+                             progress=False, **kwargs)
 
-    run(2)  # kernel modules, caches
     return run
 
 

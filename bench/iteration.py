@@ -32,9 +32,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _fit_worker(args: argparse.Namespace) -> int:
-    """In the tree on ``sys.path[0]``: ``--steps`` fit steps (after a warm-up fit of 2), their
-    ms per step as JSON on stdout, the vertices to ``--vertices-out``."""
+def demo_fit_problem(steps: int, resolution: int = 128, views_per_step: int = 4,
+                     device: str = "cpu"):
+    """In the tree on ``sys.path[0]``: the built-in head, the demo character's reference views
+    and the fit's config, after a warm-up fit of 2 steps (kernel modules, caches). Reads the
+    config through names every compared tree has (flat before the component configs, nested
+    after). Returns (template, reference, config)."""
+    import dataclasses
+
     import numpy as np
     import warp as wp
 
@@ -49,15 +54,26 @@ def _fit_worker(args: argparse.Namespace) -> int:
     tv, tf = fit.check_target_mesh(character["vertices"], character["faces"])
     alignment, _ = fit.align_similarity(template.vertices, template.faces, tv, tf, rng=0)
     aligned = alignment.apply(tv)
-    dev = torch_device(args.device)
-    cfg = fit.FitConfig(steps=args.steps, resolution=args.resolution,
-                        views_per_step=args.views_per_step, device=args.device)
+    cfg = fit.FitConfig(steps=steps, resolution=resolution, views_per_step=views_per_step,
+                        device=device)
+    cameras = getattr(cfg, "cameras", cfg)  # the camera settings, nested or flat
     cams = fit.head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, 0,
-                            cfg.cameras.elevation_range, cfg.cameras.azimuth_range,
-                            cfg.cameras.fov, device=dev)
+                            cameras.elevation_range, cameras.azimuth_range, cameras.fov,
+                            device=torch_device(device))
     reference = fit.render_reference_views(aligned, tf, cams, cfg.resolution)
-    warm = fit.FitConfig.from_dict({**cfg.to_dict(), "steps": 2})
-    fit.fit_views(template, reference, warm, progress=False)  # kernel modules, caches
+    fit.fit_views(template, reference, dataclasses.replace(cfg, steps=2), progress=False)
+    return template, reference, cfg
+
+
+def _fit_worker(args: argparse.Namespace) -> int:
+    """In the tree on ``sys.path[0]``: ``--steps`` fit steps (after a warm-up fit of 2), their
+    ms per step as JSON on stdout, the vertices to ``--vertices-out``."""
+    import numpy as np
+
+    from hew import fit
+
+    template, reference, cfg = demo_fit_problem(args.steps, args.resolution,
+                                                args.views_per_step, args.device)
     # gradient_hook runs once per step at the same point: the times between its calls are
     # the steps' own (a contended machine's bursts show in a few, not in all)
     stamps: list[float] = []
