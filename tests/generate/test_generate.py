@@ -42,6 +42,21 @@ def model_flags(models) -> list[str]:
             models["controlnet"]]
 
 
+class _StopRun(Exception):
+    """Ends a run after step 1's checkpoint: a run in progress."""
+
+
+def _run_in_progress(out, cfg) -> None:
+    """Start ``hew generate`` into ``out`` and stop it after step 1's checkpoint."""
+
+    def stop(step, record, pipe):
+        if step == 1:
+            raise _StopRun
+
+    with pytest.raises(_StopRun):
+        P.generate("a goblin", out, cfg, progress=False, callback=stop)
+
+
 def small_config(models, **overrides) -> P.GenerateConfig:
     return P.GenerateConfig.from_preset("quick", prompt="a goblin", models=dict(models),
                                         **{**SMALL, **overrides})
@@ -920,16 +935,8 @@ def test_config_records_the_weights_and_resume_keeps_them(tiny_models, tmp_path,
     assert cfg.models.cache_dir == str(hub)
     assert cfg.models.base == "tiny-org/tiny-base"  # HEW_SD_MODEL's
 
-    class Stop(Exception):
-        """Ends the run after step 1's checkpoint: a run in progress."""
-
-    def stop(step, record, pipe):
-        if step == 1:
-            raise Stop
-
     out = tmp_path / "run"
-    with pytest.raises(Stop):
-        P.generate("a goblin", out, cfg, progress=False, callback=stop)
+    _run_in_progress(out, cfg)
     # the run in progress waits in <out>.partial
     models = yaml.safe_load((outputs.partial_dir(out) / "config.yaml").read_text())["models"]
     assert models["base"] == "tiny-org/tiny-base" and models["base_revision"] == commit
@@ -1060,16 +1067,8 @@ def test_resume_and_edit_read_the_flat_files_of_earlier_runs(tiny_models, templa
 
     cfg = small_config(tiny_models, steps=2, checkpoint_every=1, turntable=False)
 
-    class Stop(Exception):
-        """Ends the run after step 1's checkpoint: a run in progress."""
-
-    def stop(step, record, pipe):
-        if step == 1:
-            raise Stop
-
     out = tmp_path / "run"
-    with pytest.raises(Stop):
-        P.generate("a goblin", out, cfg, progress=False, callback=stop)
+    _run_in_progress(out, cfg)
     path = outputs.partial_dir(out) / "config.yaml"
     path.write_text(yaml.safe_dump(_flat(yaml.safe_load(path.read_text()))))
     assert "lr_j" in yaml.safe_load(path.read_text())
