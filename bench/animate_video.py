@@ -14,7 +14,8 @@ MediaPipe's face mesh), solve (pose and weights per frame, smoothing); and the r
 (``hew.animate.render_frames`` of the result at the same size, the MP4/GIF side). Then, on
 the same textured clip, the solve's variants side by side (``ABLATIONS``: MediaPipe's plain or
 refined landmarks, the table's or the surface basis, with or without the neutral's drift with
-the yaw, lambda).
+the yaw, lambda, the pose on the rigid landmarks alone or on every landmark, the angles'
+smoothing).
 
     python bench/animate_video.py                     # 512^2, 30 fps, 180 frames
     python bench/animate_video.py --resolution 256 --hold 0.4 --mixes 1 --out /tmp/av.json
@@ -106,16 +107,26 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-# The side-by-side variants (``_ablations``): (MediaPipe's refined landmarks, the surface basis,
-# the neutral's drift with the yaw, lambda); the first is the solve before 2026-12-18's changes
-# but for the rest view's anchoring, the last the default.
+# The side-by-side variants (``_ablations``), each what it changes from the default: MediaPipe's
+# refined landmarks, the surface basis, the neutral's drift with the yaw, lambda, the pose's
+# weight of the non-rigid landmarks (``FaceRig.pose_others``), the angles' smoothing window
+# (``smooth_solved``'s; 0.15: as the weights').
+DEFAULT = {"refine": True, "surface": True, "drift": True, "regularizer": cap.REGULARIZER,
+           "pose_others": cap.POSE_OTHERS, "head_smooth": cap.HEAD_SMOOTH_SECONDS}
 ABLATIONS = {
-    "plain landmarks, table basis, no drift": (False, False, False, cap.REGULARIZER),
-    "refined landmarks": (True, False, False, cap.REGULARIZER),
-    "refined + surface basis": (True, True, False, cap.REGULARIZER),
-    "refined + drift": (True, False, True, cap.REGULARIZER),
-    "refined + surface basis + drift, lambda 3e-4": (True, True, True, 3e-4),
-    "refined + surface basis + drift (default)": (True, True, True, cap.REGULARIZER),
+    "plain landmarks, table basis, no drift": {"refine": False, "surface": False,
+                                               "drift": False},
+    "plain landmarks": {"refine": False},
+    "table basis, no drift": {"surface": False, "drift": False},
+    "no drift": {"drift": False},
+    "lambda 3e-4": {"regularizer": 3e-4},
+    "rigid landmarks only in the pose": {"pose_others": 0.0},
+    "rigid landmarks only, angles smoothed as the weights": {"pose_others": 0.0,
+                                                             "head_smooth": 0.15},
+    "pose on every landmark, weight 0.2": {"pose_others": 0.2},
+    "pose on every landmark, weight 1": {"pose_others": 1.0},
+    "angles smoothed as the weights": {"head_smooth": 0.15},
+    "default": {},
 }
 
 
@@ -140,26 +151,32 @@ def _ablations(model, avatar: Path, clip: Path, truth: anim.Curves, resolution: 
         tracker.close()
     table = cap.avatar_landmark_weights(avatar, len(model.vertices))
     out = {}
-    for name, (refine, surface, drift, regularizer) in ABLATIONS.items():
-        views, points = tracked[refine]
+    for name, change in ABLATIONS.items():
+        v = {**DEFAULT, **change}
+        views, points = tracked[v["refine"]]
         rig = cap.face_rig(model, *table, calibrate=False)
-        cap._calibrate_views(rig, views, cap.CALIBRATION_TURNS, resolution)
-        if surface:
-            rig.basis = cap._surface_basis(rig, model)
-        if not drift:
+        rig.pose_others = v["pose_others"]
+        cap._calibrate_views(rig, views, cap.CALIBRATION_TURNS, resolution,
+                             model if v["surface"] else None)
+        if not v["drift"]:  # and the angles' gain measured without it, as the frames read
             rig.turn_drift = None
-        solved = np.array([np.concatenate(cap.solve_frame(rig, p, regularizer=regularizer,
+            cap._angle_gain(rig, views, np.asarray(cap.CALIBRATION_TURNS),
+                            cap.focal_pixels(cap.DETECTION_FOV, resolution))
+        solved = np.array([np.concatenate(cap.solve_frame(rig, p, regularizer=v["regularizer"],
                                                           focal=focal)) for p in points])
+        head = cap.smooth_curves(solved[:, -3:], truth.fps, v["head_smooth"])
         solved = cap.smooth_curves(solved, truth.fps, 0.15)
+        solved[:, -3:] = head
         weights = np.zeros((len(points), len(ARKIT_BLENDSHAPES)))
         weights[:, [ARKIT_BLENDSHAPES.index(n) for n in rig.names]] = np.clip(solved[:, :-3],
                                                                               0, 1)
         corr = {n: round(float(np.corrcoef(weights[:, ARKIT_BLENDSHAPES.index(n)],
                                            truth.weights[:, ARKIT_BLENDSHAPES.index(n)])[0, 1]),
                          3) for n in cap.CLOSED_LOOP_SHAPES}
-        error = np.degrees(np.abs(solved[:, -3:] - truth.head)).max(0)
-        out[name] = {"correlation": corr, "angle_error_max_degrees": dict(zip(
-            ("yaw", "pitch", "roll"), np.round(error, 2).tolist(), strict=True))}
+        error = np.degrees(np.abs(solved[:, -3:] - truth.head))
+        out[name] = {"correlation": corr, **{f"angle_error_{k}_degrees": dict(zip(
+            ("yaw", "pitch", "roll"), np.round(e, 2).tolist(), strict=True))
+            for k, e in (("max", error.max(0)), ("mean", error.mean(0)))}}
     return out
 
 

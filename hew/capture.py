@@ -14,22 +14,23 @@ Per frame (:func:`solve_frame`):
    pixel x, y and MediaPipe's relative depth z (x's scale) make a point in the camera's frame
    (x right, y up, z towards the camera; right-handed as the avatar's frame is).
 2. Pose: the similarity (scale s, rotation R, translation t; Umeyama's Procrustes) that maps
-   the avatar's rigid landmarks onto the frame's: forehead, nose bridge and eye corners, the
-   landmarks of ``RIGID_CANDIDATES`` that none of the avatar's blendshapes moves by more than
-   ``RIGID_MOTION`` of the interocular distance; then refined by Gauss-Newton on the residual
-   with the depth weighted by ``DEPTH_WEIGHT`` (0: the image plane only; MediaPipe's z is an
-   estimate from one image, x and y are seen). A face beside the camera's axis is seen from
-   the side: ``off_axis`` turns the fitted rotation by the ray's angle (``focal_pixels`` of the
-   camera's field of view). R is the head's rotation, read as yaw, pitch, roll with
-   R = R_y(yaw) R_x(pitch) R_z(roll), the convention of the curves files.
+   the avatar's face onto the frame's landmarks, weighted: 1 on the rigid landmarks (forehead,
+   nose bridge and eye corners, those of ``RIGID_CANDIDATES`` that none of the avatar's
+   blendshapes moves by more than ``RIGID_MOTION`` of the interocular distance), ``POSE_OTHERS``
+   on the others, the face shaped by the last round's weights; then refined by Gauss-Newton on
+   the residual with the depth weighted by ``DEPTH_WEIGHT`` (0: the image plane only;
+   MediaPipe's z is an estimate from one image, x and y are seen). A face beside the camera's
+   axis is seen from the side: ``off_axis`` turns the fitted rotation by the ray's angle
+   (``focal_pixels`` of the camera's field of view). R is the head's rotation, read as yaw,
+   pitch, roll with R = R_y(yaw) R_x(pitch) R_z(roll), the convention of the curves files.
 3. Weights: the frame's landmarks minus the posed neutral face, in the image plane, against the
    avatar's blendshape deltas at its landmarks (at the surface points nearest the detector's
    landmarks, ``_surface_basis``; uncalibrated, the landmark table's vertex combinations),
    posed and projected the same way: ``min |P R B w - d|^2 + lambda |w|^2`` over 0 <= w <= 1
    (``scipy.optimize.lsq_linear``), in interocular units. Steps 2 and 3 run twice, the second
-   pose fitted to the face the first weights shape (the rigid landmarks move a little) and
-   against the neutral as the detector sees it at the first round's yaw
-   (``FaceRig.turn_drift``).
+   pose fitted to the face the first weights shape (the expression removed from every
+   landmark, so a jaw or a smile does not turn the head) and against the neutral as the
+   detector sees it at the first round's yaw (``FaceRig.turn_drift``).
 
 The neutral face is the detector's view of the avatar itself (``_calibrate``): the avatar
 rendered facing the camera (``front_renders``: textured with its albedo, its eyes and teeth in
@@ -38,17 +39,18 @@ pitch (``CALIBRATION_TURNS``), detected, each landmark triangulated in the head'
 those known turns. This removes what the detector adds of its own (MediaPipe's z of a chin is
 not the mesh's; on the built-in head's frontal render its landmarks are pitched 3-5 degrees
 from the table's). MediaPipe's landmarks follow a pitch by about 2/3 of it, which no 3D face
-explains: the gain of yaw and pitch, measured on the same renders
-(``FaceRig.angle_gain``), scales the angles. What the turned views' landmarks move beyond the
-rigid turn, linear and quadratic in yaw, is the neutral's drift with the turn
-(``_turn_drift``): uncorrected, a turn to the face's left read as its left smile. For another
-person's face, ``neutral_frame`` takes the neutral from a frame where the person's face is at
-rest instead (their face is not the avatar's; no turns, no gain, no drift, the table's
-basis).
+explains: the gain of yaw and pitch, measured on the same renders through ``solve_frame`` as
+the frames are read (``FaceRig.angle_gain``), scales the angles. What the turned views'
+landmarks move beyond the rigid turn, linear and quadratic in yaw, is the neutral's drift
+with the turn (``_turn_drift``): uncorrected, a turn to the face's left read as its left
+smile. For another person's face, ``neutral_frame`` takes the neutral from a frame where the
+person's face is at rest instead (their face is not the avatar's; no turns, no gain, no
+drift, the table's basis).
 
 In time: frames without a face take the weights and pose of their neighbours (linearly), then
-a Savitzky-Golay filter (``smooth_seconds`` wide, quadratic) smooths weights and angles. It is
-chosen over a One-Euro filter because the whole take is known: the centred window adds no lag,
+a Savitzky-Golay filter (quadratic; ``smooth_seconds`` wide, at least ``HEAD_SMOOTH_SECONDS``
+for the angles: ``smooth_solved``) smooths weights and angles. It is chosen over a One-Euro
+filter because the whole take is known: the centred window adds no lag,
 and a local quadratic keeps the height of a short peak (a blink of 4-5 frames), which a causal
 low-pass flattens and delays.
 """
@@ -75,6 +77,7 @@ __all__ = [
     "similarity",
     "solve_frame",
     "smooth_curves",
+    "smooth_solved",
     "capture",
     "synthetic_clip",
 ]
@@ -90,6 +93,20 @@ RIGID_CANDIDATES = (10, 151, 9, 8, 109, 338, 67, 297, 168, 6, 197, 195, 33, 133,
 RIGID_MOTION = 0.08  # most a rigid landmark may move under any one blendshape, x interocular
 RIGHT_EYE_OUTER, LEFT_EYE_OUTER = 33, 263
 DEPTH_WEIGHT = 0.0  # the closed loop: 0 gave the smallest angle errors of 0, 0.3, 0.5, 1
+# The pose's weight of each non-rigid landmark (a rigid one's 1), with the frame's expression
+# (the weights' motion of every landmark) removed: on the rigid landmarks alone a jaw, a
+# blink or a smile leaked into the pose (the eye corners and nose bridge move with them in the
+# detector's landmarks) and the shapes took up the pose's error. On the 512^2 closed loop
+# (bench/animate_video.py's ablations) 0.03 read jawOpen 0.96 (0.88 on the rigid landmarks
+# alone) and the largest pitch error 2.7 degrees (4.1); on the test's 256^2 clips jawOpen
+# 0.90-0.94 (0.62-0.73). Larger weights raised eyeBlinkLeft (0.51 to 0.77 at 1) but lowered
+# browInnerUp (0.83 to 0.59), the brows' small motion then read as pitch.
+POSE_OTHERS = 0.03
+# seconds: the head angles' smoothing window, wider than the weights' (capture's
+# smooth_seconds): a head turns slower than a blink, and the angles' frame-to-frame noise (the
+# pitch gain of about 1.5 scales it) was the largest error left (the closed loop's pitch within
+# 3.0 degrees unsmoothed past the weights' 0.15 s, 2.7 at 0.5 s)
+HEAD_SMOOTH_SECONDS = 0.5
 # lambda, per landmark, in interocular units squared per unit weight. Strong: on exact
 # landmarks it shrinks the weights (by 0.3-0.7 at 1e-3, under 0.04 at 1e-9). On the table's
 # basis and MediaPipe's plain landmarks smaller ones (1e-4 to 1e-6) let nearly alike shapes take
@@ -141,6 +158,15 @@ class FaceRig:
     # [L, 3, 2] how the detector's landmarks of the face at rest move, in the head's frame, per
     # radian of yaw and per radian squared beyond the turn of the head (``_turn_drift``), or None
     turn_drift: np.ndarray | None = None
+    # the pose's weight of each landmark outside ``rigid`` (a rigid one's is 1; 0: the rigid
+    # landmarks alone), fitted to the face as the frame's weights shape it (``solve_frame``)
+    pose_others: float = 0.0
+
+    def pose_weights(self) -> np.ndarray:
+        """[L] each landmark's weight in the pose fit."""
+        w = np.full(len(self.ids), self.pose_others)
+        w[self.rigid] = 1.0
+        return w
 
     def drift(self, angles: np.ndarray) -> np.ndarray:
         """[L, 3] ``turn_drift`` at head ``angles [3]`` (zeros where there is none)."""
@@ -212,9 +238,10 @@ def face_rig(avatar, ids: np.ndarray, vertex_ids: np.ndarray, weights: np.ndarra
     if len(rigid) < 6:
         raise AnimateError(f"only {len(rigid)} of the avatar's forehead, nose and eye-corner "
                            "landmarks stay still under its blendshapes; the head pose needs 6")
-    rig = FaceRig(ids, table.copy(), basis, names, rigid, interocular, table)
-    if calibrate and _calibrate(rig, avatar, resolution, turns=turns):
-        rig.basis = _surface_basis(rig, avatar)
+    rig = FaceRig(ids, table.copy(), basis, names, rigid, interocular, table,
+                  pose_others=POSE_OTHERS)
+    if calibrate:
+        _calibrate(rig, avatar, resolution, turns=turns)
     return rig
 
 
@@ -262,13 +289,14 @@ def _calibrate(rig: FaceRig, avatar, resolution: int, turns: tuple = CALIBRATION
             views.append(tracker(frame))
         finally:
             tracker.close()
-    return _calibrate_views(rig, views, turns, resolution)
+    return _calibrate_views(rig, views, turns, resolution, avatar)
 
 
 def _calibrate_views(rig: FaceRig, views: list[np.ndarray | None], turns: tuple,
-                     resolution: int) -> bool:
+                     resolution: int, avatar=None) -> bool:
     """``_calibrate`` past the detection: ``views`` (``VideoTracker``'s [468, 3] or None) of
-    the avatar's ``resolution``-high renders at head ``turns``, the first at rest."""
+    the avatar's ``resolution``-high renders at head ``turns``, the first at rest; the basis
+    taken at the calibrated landmarks (``_surface_basis``) where ``avatar`` is given."""
     from hew.animate import _rotation_matrices
 
     if views[0] is None:
@@ -294,20 +322,33 @@ def _calibrate_views(rig: FaceRig, views: list[np.ndarray | None], turns: tuple,
         rest = obs[rig.rigid]
         rig.neutral = rig.neutral @ (off_axis(rest, focal) @ head_pose(
             rig.neutral[rig.rigid], rest)[1]).T
-        # MediaPipe's landmarks follow a pitch by about 2/3 of it, and no 3D face explains
-        # that (the triangulated face's pose of the 10-degree views reads 5-6): the gain of
-        # each of yaw and pitch, measured on these views, scales the frames' angles (one gain
-        # both ways: a gain for each way, though MediaPipe follows a pitch down less than one
-        # up, raised the 512^2 closed loop's largest pitch error from 5.2 to 8.2 degrees)
-        got = np.array([_angles(off_axis(views[k][rig.ids][rig.rigid], focal) @ head_pose(
-            rig.neutral[rig.rigid], views[k][rig.ids][rig.rigid])[1]) for k in seen])
         true = np.asarray(turns, np.float64)[seen]
-        for axis in (0, 1):
-            dot = float(got[:, axis] @ got[:, axis])
-            if dot > 1e-6:
-                rig.angle_gain[axis] = float(np.clip(got[:, axis] @ true[:, axis] / dot, 0.5, 2))
         rig.turn_drift = _turn_drift(rig, [views[k] for k in seen], true, rots, focal)
+    if avatar is not None:
+        rig.basis = _surface_basis(rig, avatar)
+    if len(seen) >= 3:
+        _angle_gain(rig, [views[k] for k in seen], true, focal)
     return True
+
+
+def _angle_gain(rig: FaceRig, views: list[np.ndarray], turns: np.ndarray,
+                focal: float | None) -> None:
+    """Set ``rig.angle_gain`` from ``views`` of the head at known ``turns [K, 3]``.
+
+    MediaPipe's landmarks follow a pitch by about 2/3 of it, and no 3D face explains that (the
+    triangulated face's pose of the 10-degree views reads 5-6): the gain of each of yaw and
+    pitch, measured on these views, scales the frames' angles (one gain both ways: a gain for
+    each way, though MediaPipe follows a pitch down less than one up, raised the 512^2 closed
+    loop's largest pitch error from 5.2 to 8.2 degrees). Measured through ``solve_frame``
+    with the rig as it will read the frames (its basis, drift and pose weights): the gain of
+    the rigid landmarks' bare pose (0.90 in yaw, 1.87 in pitch on the built-in head at 512^2;
+    through the solve 0.99 and 1.60) read the 512^2 closed loop's yaw 13% short."""
+    rig.angle_gain = np.ones(3)
+    got = np.array([solve_frame(rig, v, focal=focal)[1] for v in views])
+    for axis in (0, 1):
+        dot = float(got[:, axis] @ got[:, axis])
+        if dot > 1e-6:
+            rig.angle_gain[axis] = float(np.clip(got[:, axis] @ turns[:, axis] / dot, 0.5, 2))
 
 
 def _turn_drift(rig: FaceRig, views: list[np.ndarray], turns: np.ndarray, rotations: np.ndarray,
@@ -484,16 +525,19 @@ def read_video(path: str | Path, fps: float | None = None
 # Solving
 
 
-def similarity(a: np.ndarray, b: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(s, R [3, 3], t [3]) minimising |s R a_i + t - b_i|^2 over points ``a, b [N, 3]``
-    (Umeyama 1991; R a proper rotation)."""
-    ma, mb = a.mean(0), b.mean(0)
+def similarity(a: np.ndarray, b: np.ndarray, weights: np.ndarray | None = None
+               ) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R [3, 3], t [3]) minimising sum_i c_i |s R a_i + t - b_i|^2 over points ``a, b [N,
+    3]`` with ``weights`` c [N] >= 0 (default 1; Umeyama 1991; R a proper rotation)."""
+    c = np.ones(len(a)) if weights is None else np.asarray(weights, np.float64)
+    c = c / c.sum()
+    ma, mb = c @ a, c @ b
     x, y = a - ma, b - mb
-    u, sig, vt = np.linalg.svd(y.T @ x)
+    u, sig, vt = np.linalg.svd((y * c[:, None]).T @ x)
     d = np.ones(3)
     d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
     rot = (u * d) @ vt
-    s = float((sig * d).sum() / (x * x).sum())
+    s = float((sig * d).sum() / (c @ (x * x).sum(1)))
     return s, rot, mb - s * rot @ ma
 
 
@@ -519,13 +563,17 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 
 
 def head_pose(model: np.ndarray, points: np.ndarray, depth_weight: float = DEPTH_WEIGHT,
-              iterations: int = 5) -> tuple[float, np.ndarray, np.ndarray]:
+              iterations: int = 5, weights: np.ndarray | None = None
+              ) -> tuple[float, np.ndarray, np.ndarray]:
     """(s, R [3, 3], t [3]) of the head: model points [K, 3] (head frame) onto a frame's points
-    [K, 3] (``VideoTracker``'s), minimising ``|D (s R a + t - b)|^2`` with D = diag(1, 1,
-    ``depth_weight``): Umeyama's similarity first, then Gauss-Newton. MediaPipe's depth is an
-    estimate from one image, x and y are seen: the depth counts less (scaled orthographic)."""
-    s, rot, t = similarity(model, points)
+    [K, 3] (``VideoTracker``'s), minimising ``sum_i c_i |D (s R a_i + t - b_i)|^2`` with D =
+    diag(1, 1, ``depth_weight``) and ``weights`` c [K] (default 1): Umeyama's similarity
+    first, then Gauss-Newton. MediaPipe's depth is an estimate from one image, x and y are
+    seen: the depth counts less (scaled orthographic)."""
+    s, rot, t = similarity(model, points, weights)
     dw = np.array([1.0, 1.0, depth_weight])
+    # each point's rows scaled by sqrt(c_i): the least squares of the weighted residual
+    dw = dw * np.sqrt(np.ones(len(model)) if weights is None else weights)[:, None]  # [K, 3]
     sk = _skew(model)
     eye = np.broadcast_to(np.eye(3), (len(model), 3, 3))
     for _ in range(iterations):
@@ -533,7 +581,7 @@ def head_pose(model: np.ndarray, points: np.ndarray, depth_weight: float = DEPTH
         r = ((s * ra + t - points) * dw).reshape(-1)
         # d(R exp([w]x) a)/dw at w = 0 is -R [a]x
         jw = -s * np.einsum("ij,njk->nik", rot, sk)
-        jac = (np.concatenate([jw, ra[:, :, None], eye], 2) * dw[None, :, None]).reshape(-1, 7)
+        jac = (np.concatenate([jw, ra[:, :, None], eye], 2) * dw[:, :, None]).reshape(-1, 7)
         step = np.linalg.solve(jac.T @ jac + 1e-12 * np.eye(7), -jac.T @ r)
         rot = rot @ _rodrigues(step[:3])
         s += step[3]
@@ -584,11 +632,15 @@ def solve_frame(rig: FaceRig, points: np.ndarray, neutral: np.ndarray | None = N
     obs = points[rig.ids]
     gram = rig.gram[0] + regularizer * len(rig.ids) * np.eye(len(rig.names))
     w, neutral = np.zeros(len(rig.names)), rest
-    for _ in range(rounds):
+    for k in range(rounds):
         # the rigid landmarks move a little with the shapes (up to RIGID_MOTION): the pose of
-        # the face as the last weights shape it
+        # the face as the last weights shape it; on every landmark once the weights are known
+        # (before, the expression would pull the pose)
         face = neutral + rig.basis @ w
-        s, rot, t = head_pose(face[rig.rigid], obs[rig.rigid])
+        if rig.pose_others > 0 and k > 0:
+            s, rot, t = head_pose(face, obs, weights=rig.pose_weights())
+        else:
+            s, rot, t = head_pose(face[rig.rigid], obs[rig.rigid])
         # the pose removed in the image plane: what the shapes must explain, interocular units
         d = (obs[:, :2] - (s * neutral @ rot.T + t)[:, :2]) / (s * rig.interocular)  # [L, 2]
         # the normal equations of |A w - d|^2 + lambda |w|^2 with A = P R B (P drops the
@@ -621,6 +673,16 @@ def smooth_curves(values: np.ndarray, fps: float, seconds: float) -> np.ndarray:
     return savgol_filter(values, window, 2, axis=0, mode="interp")
 
 
+def smooth_solved(solved: np.ndarray, fps: float, seconds: float) -> np.ndarray:
+    """``solved [T, S + 3]`` (the weights, then yaw, pitch, roll per frame) smoothed in time
+    (``smooth_curves``): the weights over ``seconds``, the angles over at least
+    ``HEAD_SMOOTH_SECONDS`` (neither where ``seconds`` is 0)."""
+    out = np.array(smooth_curves(solved, fps, seconds))
+    if seconds > 0:
+        out[:, -3:] = smooth_curves(solved[:, -3:], fps, max(seconds, HEAD_SMOOTH_SECONDS))
+    return out
+
+
 def _fill_gaps(values: np.ndarray, found: np.ndarray) -> np.ndarray:
     """Rows of ``values [T, C]`` where ``found`` is False, linear between the found ones."""
     if found.all():
@@ -636,8 +698,10 @@ def capture(avatar: str | Path, video: str | Path, fps: float | None = None, *,
     """Curves (the 52 ARKit weights and the head's yaw, pitch, roll per frame) captured from
     ``video`` (a video file or a folder of images) for ``avatar`` (a run folder or a GLB hew
     wrote, with its landmark table beside it). ``neutral_frame``: the frame whose face is at
-    rest (default: the avatar's own render, module notes). ``fov``: the camera's vertical
-    field of view in degrees, for the off-axis correction (``off_axis``; None: none).
+    rest (default: the avatar's own render, module notes). ``smooth_seconds``: the weights'
+    smoothing window, the angles' at least ``HEAD_SMOOTH_SECONDS`` (``smooth_solved``; 0:
+    none). ``fov``: the camera's vertical field of view in degrees, for the off-axis
+    correction (``off_axis``; None: none).
     ``timings`` (a dict) gets the seconds spent reading and detecting, solving, and the frame
     count. ``calibration_turns``: the head turns of the avatar's calibration renders
     (``face_rig``; ``((0, 0, 0),)``: the frontal render only)."""
@@ -691,7 +755,7 @@ def capture(avatar: str | Path, video: str | Path, fps: float | None = None, *,
         w, angles = solve_frame(rig, points[k], neutral, regularizer, focal)
         solved[k] = np.concatenate([w, angles])
     solved[:, -3:] = np.unwrap(solved[:, -3:], axis=0)
-    solved = smooth_curves(_fill_gaps(solved, found), rate, smooth_seconds)
+    solved = smooth_solved(_fill_gaps(solved, found), rate, smooth_seconds)
     clock["solve_seconds"] = time.perf_counter() - start
     weights = np.zeros((len(points), len(ARKIT_BLENDSHAPES)))
     weights[:, [ARKIT_BLENDSHAPES.index(n) for n in rig.names]] = np.clip(solved[:, :-3], 0, 1)

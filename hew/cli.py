@@ -494,9 +494,11 @@ Curves files:
 ANIMATE_VIDEO_DOC = """\
 Video (--video FILE.mp4 or a folder of images, sorted by name; a folder needs --fps):
 MediaPipe's face mesh per frame (video mode), the head pose from the forehead, nose and
-eye-corner landmarks against the avatar's own, the 52 weights per frame by bounded least
-squares against the avatar's blendshapes at its landmarks (its landmarks.json, or the
-<stem>.landmarks.json beside a GLB), smoothed (Savitzky-Golay, --smooth seconds). The neutral
+eye-corner landmarks against the avatar's own (and, less, every other landmark with the
+frame's expression removed), the 52 weights per frame by bounded least squares against the
+avatar's blendshapes at its landmarks (its landmarks.json, or the <stem>.landmarks.json
+beside a GLB), smoothed (Savitzky-Golay, --smooth seconds; the head angles over at least
+0.5 s). The neutral
 face is the avatar's own render; for a person's face give a frame where it rests
 (--neutral-frame). weights.csv reads back with --curves. Notes: hew.capture.
 """
@@ -523,7 +525,8 @@ def _add_animate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--neutral-frame", type=int, metavar="K",
                    help="--video: frame K (from 0) shows the face at rest")
     p.add_argument("--smooth", type=float, default=0.15, metavar="SECONDS",
-                   help="--video: the smoothing window (0.15 s; 0: none)")
+                   help="--video: the weights' smoothing window (0.15 s; the head angles' "
+                   "at least 0.5 s; 0: none)")
     p.add_argument("--fps", type=float, help="frame rate (replaces the file's times)")
     p.add_argument("--out", help="output folder (default: AVATAR's folder + _animate_<curves>)")
     p.add_argument("--force", action="store_true",

@@ -74,6 +74,50 @@ def test_solve_frame_recovers_weights_and_pose_from_exact_landmarks(avatar_glb, 
     assert w[jaw] == pytest.approx(1.0, abs=1e-6)
 
 
+def test_head_pose_weights_the_points(rng):
+    """A weighted fit follows the points that count: with the outliers' weight 0 the pose of
+    the others is recovered exactly (the unweighted fit is pulled off by them), and the
+    weighted Umeyama similarity is the one of the weighted points alone."""
+    model = rng.normal(0.0, 1.0, (40, 3))
+    angles = rng.uniform(-0.4, 0.4, 3)
+    rot = anim._rotation_matrices(angles[None])[0]
+    s, t = rng.uniform(100, 300), rng.uniform(-50, 50, 3)
+    points = s * model @ rot.T + t
+    points[:8, :2] += rng.normal(0.0, 0.5 * s, (8, 2))  # outliers in the image plane
+    weights = np.ones(40)
+    weights[:8] = 0.0
+    got = cap.head_pose(model, points, weights=weights)
+    assert np.allclose(cap._angles(got[1]), angles, atol=1e-6) and got[0] == pytest.approx(s)
+    plain = cap.head_pose(model, points)
+    assert np.abs(cap._angles(plain[1]) - angles).max() > 0.01
+    a, b = cap.similarity(model, points, weights), cap.similarity(model[8:], points[8:])
+    assert all(np.allclose(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_pose_on_every_landmark_with_the_expression_removed_is_steadier(avatar_glb, rng):
+    """The detector's noise on every landmark (2% of the interocular distance), the face
+    carrying an expression: the pose fitted to every landmark, the face shaped by the
+    frame's weights (``POSE_OTHERS``), reads the head closer than the rigid landmarks alone
+    (measured: 1.1 against 2.6 degrees on average over 10 such frames)."""
+    rig = _rig(avatar_glb)
+    assert rig.pose_others == cap.POSE_OTHERS > 0
+    errors = {0.0: [], cap.POSE_OTHERS: []}
+    for _ in range(20):
+        truth = np.zeros(len(rig.names))
+        for name in cap.CLOSED_LOOP_SHAPES:
+            truth[rig.names.index(name)] = rng.uniform(0.1, 0.9)
+        angles = rng.uniform(-0.3, 0.3, size=3)
+        rot = anim._rotation_matrices(angles[None])[0]
+        s, t = rng.uniform(500, 900), rng.uniform(-40, 40, size=3)
+        points = np.zeros((cap.NUM_MESH, 3))
+        points[rig.ids] = s * (rig.neutral + rig.basis @ truth) @ rot.T + t
+        points[rig.ids, :2] += rng.normal(0.0, 0.02 * s * rig.interocular, (len(rig.ids), 2))
+        for others in errors:
+            rig.pose_others = others
+            errors[others].append(np.abs(cap.solve_frame(rig, points)[1] - angles).max())
+    assert np.mean(errors[cap.POSE_OTHERS]) < 0.6 * np.mean(errors[0.0]), errors
+
+
 def test_triangulate_recovers_the_face_from_known_turns(avatar_glb, rng):
     """Image points of a face (the table's with its depths changed) turned by the calibration's
     known turns, scaled and shifted per view: the triangulation starts from the table's depths
@@ -146,16 +190,38 @@ def test_rig_basis_moves_where_the_detector_sees_the_lids(calibrated, avatar_glb
     assert abs(table.basis[row, 1, blink]) / rig.interocular < 0.02
 
 
-def test_a_turned_face_at_rest_reads_no_shape(calibrated):
+def test_a_turned_face_at_rest_reads_no_shape_and_its_turn(calibrated):
     """The built-in head at rest turned 20 degrees either way reads every weight under 0.1:
     without the neutral's drift with the yaw (turn_drift) a turn to the face's left read as
-    cheekSquintLeft 0.27, to its right cheekSquintRight 0.26 (256^2)."""
+    cheekSquintLeft 0.27, to its right cheekSquintRight 0.26 (256^2). And its yaw within a
+    degree: the angles' gain measured on the rigid landmarks' bare pose, not through the solve
+    that reads the frames, read these 1.9 and 2.1 degrees short."""
     model, rig = calibrated
     turns = np.array([[0.35, 0.0, 0.0], [-0.35, 0.0, 0.0]])
     focal = cap.focal_pixels(cap.DETECTION_FOV, 256)
-    for frame in cap.front_renders(model, np.zeros((2, 52)), turns, 256):
-        w, _ = cap.solve_frame(rig, _detect(frame), focal=focal)
+    for frame, truth in zip(cap.front_renders(model, np.zeros((2, 52)), turns, 256), turns,
+                            strict=True):
+        w, angles = cap.solve_frame(rig, _detect(frame), focal=focal)
         assert w.max() < 0.1, (rig.names[int(np.argmax(w))], w.max())
+        assert np.degrees(abs(angles[0] - truth[0])) < 1.0, angles
+
+
+def test_smooth_solved_smooths_the_angles_over_a_wider_window(rng):
+    """The head angles are smoothed over HEAD_SMOOTH_SECONDS, the weights over the given
+    window: a slow head turn keeps its size, the angles' frame-to-frame noise falls further
+    than the weights'; nothing is smoothed at 0 seconds."""
+    fps, frames = 30.0, 180
+    t = np.arange(frames) / fps
+    clean = np.stack([np.sin(2 * np.pi * t / 3.0 + rng.uniform(0, 6))] * 4, 1) * 0.3
+    noisy = clean + rng.normal(0.0, 0.05, clean.shape)
+    got = cap.smooth_solved(noisy, fps, 0.15)
+    assert np.allclose(got[:, 0], cap.smooth_curves(noisy, fps, 0.15)[:, 0])
+    # a quadratic Savitzky-Golay window of 15 frames keeps 0.39 of the noise, one of 5 0.70
+    rms = np.sqrt(((got - clean) ** 2).mean(0))
+    assert rms[1:].max() < 0.75 * rms[0], rms  # the angles (the last 3) against a weight
+    # the 3-second turn keeps its size
+    assert np.abs(cap.smooth_solved(clean, fps, 0.15) - clean).max() < 0.003
+    assert np.array_equal(cap.smooth_solved(noisy, fps, 0.0), noisy)
 
 
 def test_off_axis_face_is_seen_turned_by_the_ray_angle():
@@ -170,12 +236,11 @@ def test_off_axis_face_is_seen_turned_by_the_ray_angle():
 def test_closed_loop_recovers_jaw_blink_brow_and_head_angles(tmp_path, rng, avatar_glb):
     """The built-in head rendered with known weights and head turns (textured, its eyes and
     teeth posed), written to an MP4 and captured back. On these 256^2 frames at 12 fps (seeds
-    1, 2 and this test's) the smiles read 0.86-0.94 (0.24-0.42 before the turn's drift was
-    removed and the basis taken where the detector sees the landmarks), eyeBlinkRight
-    0.61-0.76, browInnerUp 0.57-0.65, jawOpen 0.62-0.69 (0.88-0.90 with MediaPipe's plain
-    landmarks, which the bench's 512^2 clip reads at 0.88 either way), eyeBlinkLeft 0.11-0.60;
-    the angles within 1.6 degrees on average, yaw 4.9, pitch 4.6, roll 2.3 at most. The bench
-    (bench/animate_video.py, 512^2) reports every shape."""
+    0, 1 and 2 of HEW_TEST_SEED) jawOpen reads 0.90-0.94 (0.62-0.73 with the pose on the rigid
+    landmarks alone, the jaw's motion leaking into it), the smiles 0.89-0.95, eyeBlinkRight
+    0.73-0.81, browInnerUp 0.61-0.62, eyeBlinkLeft 0.45-0.64; the angles within 1.1 degrees on
+    average, 2.0 at most (5.0 before). The bench (bench/animate_video.py, 512^2) reports every
+    shape."""
     truth = cap.closed_loop_curves(fps=12.0, hold=0.5, mixes=1, seed=int(rng.integers(2**31)))
     clip = cap.write_clip(cap.synthetic_clip(get_template("makehuman"), truth, 256),
                           tmp_path / "clip.mp4", truth.fps)
@@ -189,12 +254,11 @@ def test_closed_loop_recovers_jaw_blink_brow_and_head_angles(tmp_path, rng, avat
         return np.corrcoef(got.weights[:, k], truth.weights[:, k])[0, 1]
 
     assert correlation("mouthSmileLeft") >= 0.8 and correlation("mouthSmileRight") >= 0.8
-    assert correlation("jawOpen") >= 0.5 and correlation("eyeBlinkRight") >= 0.5
+    assert correlation("jawOpen") >= 0.8 and correlation("eyeBlinkRight") >= 0.6
     assert correlation("browInnerUp") >= 0.5
     error = np.degrees(np.abs(got.head - truth.head))  # [T, 3] yaw, pitch, roll
-    assert error.mean(0).max() <= 3.0
-    assert error[:, [0, 2]].max() <= 5.5
-    assert error.max() <= 8.0
+    assert error.mean(0).max() <= 1.5
+    assert error.max() <= 3.0
 
 
 def test_cli_video_writes_outputs_that_round_trip_through_curves(tmp_path, rng, avatar_glb,
