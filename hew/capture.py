@@ -97,15 +97,15 @@ DEPTH_WEIGHT = 0.0  # the closed loop: 0 gave the smallest angle errors of 0, 0.
 # (the weights' motion of every landmark) removed: on the rigid landmarks alone a jaw, a
 # blink or a smile leaked into the pose (the eye corners and nose bridge move with them in the
 # detector's landmarks) and the shapes took up the pose's error. On the 512^2 closed loop
-# (bench/animate_video.py's ablations) 0.03 read jawOpen 0.96 (0.88 on the rigid landmarks
-# alone) and the largest pitch error 2.7 degrees (4.1); on the test's 256^2 clips jawOpen
-# 0.90-0.94 (0.62-0.73). Larger weights raised eyeBlinkLeft (0.51 to 0.77 at 1) but lowered
-# browInnerUp (0.83 to 0.59), the brows' small motion then read as pitch.
+# (bench/animate_video.py's ablations) 0.03 read jawOpen 0.93 (0.87 on the rigid landmarks
+# alone), mouthSmileRight 0.84 (0.78), the largest yaw and pitch errors 2.7 and 2.8 degrees
+# (3.6, 3.7); on the test's 256^2 clips jawOpen 0.84-0.90 (0.62-0.73). Larger weights raised
+# eyeBlinkLeft (0.52 to 0.70 at 0.2 and 1) but lowered browInnerUp (0.81 to 0.66 and 0.60).
 POSE_OTHERS = 0.03
 # seconds: the head angles' smoothing window, wider than the weights' (capture's
 # smooth_seconds): a head turns slower than a blink, and the angles' frame-to-frame noise (the
-# pitch gain of about 1.5 scales it) was the largest error left (the closed loop's pitch within
-# 3.0 degrees unsmoothed past the weights' 0.15 s, 2.7 at 0.5 s)
+# pitch gain of about 1.6 scales it) was the largest error left (the 512^2 closed loop's
+# largest yaw and pitch errors 3.1 and 3.0 degrees smoothed as the weights, 2.7 and 2.8)
 HEAD_SMOOTH_SECONDS = 0.5
 # lambda, per landmark, in interocular units squared per unit weight. Strong: on exact
 # landmarks it shrinks the weights (by 0.3-0.7 at 1e-3, under 0.04 at 1e-9). On the table's

@@ -236,10 +236,10 @@ def test_off_axis_face_is_seen_turned_by_the_ray_angle():
 def test_closed_loop_recovers_jaw_blink_brow_and_head_angles(tmp_path, rng, avatar_glb):
     """The built-in head rendered with known weights and head turns (textured, its eyes and
     teeth posed), written to an MP4 and captured back. On these 256^2 frames at 12 fps (seeds
-    0, 1 and 2 of HEW_TEST_SEED) jawOpen reads 0.90-0.94 (0.62-0.73 with the pose on the rigid
-    landmarks alone, the jaw's motion leaking into it), the smiles 0.89-0.95, eyeBlinkRight
-    0.73-0.81, browInnerUp 0.61-0.62, eyeBlinkLeft 0.45-0.64; the angles within 1.1 degrees on
-    average, 2.0 at most (5.0 before). The bench (bench/animate_video.py, 512^2) reports every
+    0, 1 and 2 of HEW_TEST_SEED) jawOpen reads 0.84-0.90 (0.62-0.73 with the pose on the rigid
+    landmarks alone, the jaw's motion leaking into it), the smiles 0.90-0.94, eyeBlinkRight
+    0.71-0.78, browInnerUp 0.60-0.61, eyeBlinkLeft 0.43-0.62; the angles within 1.1 degrees on
+    average, 2.5 at most (5.0 before). The bench (bench/animate_video.py, 512^2) reports every
     shape."""
     truth = cap.closed_loop_curves(fps=12.0, hold=0.5, mixes=1, seed=int(rng.integers(2**31)))
     clip = cap.write_clip(cap.synthetic_clip(get_template("makehuman"), truth, 256),
