@@ -289,6 +289,12 @@ MIN_DEPTH_AGREEMENT = 0.8
 # 0.8-0.9): on the ogre, two views at 0.6-0.74 stopped it before its best view (0.81) came,
 # and the frame from them was 70-170 degrees off (ogre_head poses 2 and 6).
 SWEEP_SETTLE_CONFIDENCE = 0.8
+# The views around a face's frame that must show a face for the frame to be taken at once:
+# a frame lifted off the face shows it in one or two of its 13 views (Max Planck's pose 6 and
+# the ogre's pose 14: one view at 0.52-0.57, the frame 107 and 170 degrees off the face, the
+# reading fused from it upside down with its labels turned); ogre_head pose 8's second frame
+# had 2 (at 0.82-0.85) and was 180 degrees off.
+MIN_FRAME_VIEWS = 3
 
 
 def _depth_agreement(vertices, faces, cameras, rast: torch.Tensor, read) -> float:
@@ -546,17 +552,24 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
 
     # A frame whose views around it show no face (a misread frame lifted askew) gives way to
     # the next candidate's, up to three frames.
+    # A frame must show the face in MIN_FRAME_VIEWS of its views: one seen in fewer is set
+    # aside for the next candidate's and is used only where no later frame does better.
     attempts = 0
+    set_aside = None
     for tried_frame in frames():
         frame, agreed = tried_frame
         attempts += 1
         cams, rast, found, confident, low_confidence, face_size, views = fused_views(frame)
-        # a later candidate's frame must show the face in 3 views or more: ogre_head pose 8's
-        # second frame had 2 (at 0.82-0.85) and was 180 degrees off
-        if attempts > 1 and len(confident) < 3:
+        if len(confident) < MIN_FRAME_VIEWS:
+            if attempts == 1 and confident:
+                set_aside = (tried_frame, cams, rast, found, confident, low_confidence,
+                             face_size, views)
             confident = []
         if confident or attempts == 3:
             break
+    if not confident and set_aside is not None:
+        (frame, agreed), cams, rast, found, confident, low_confidence, face_size, views = (
+            set_aside)
     if attempts == 0:
         raise NoFaceFound(
             f"{what}: no face found: the sweep's {len(candidates)} best views (confidence up to "

@@ -209,6 +209,31 @@ def test_detect_mesh_fuses_a_face_that_no_view_is_sure_of(head, rng):
 
 
 @needs_mediapipe
+def test_detect_mesh_sets_aside_a_frame_whose_views_show_the_face_once(head, rng, monkeypatch):
+    """A face frame whose views around it show a face in one view only (a frame lifted off
+    the face: Max Planck's pose 6, the reading fused from that one view upside down with its
+    labels turned) gives way to the next candidate's frame, whose views show the face."""
+    pose = _pose(rng, "random")
+    real = lm_mesh._detect_views
+    calls = []
+
+    def first_frame_sees_one_face(*args, **kwargs):
+        images, rast, found = real(*args, **kwargs)
+        if not calls:  # the first frame's views: all but one of its faces missed
+            keep = int(rng.integers(len(found)))
+            found = [d if i == keep else None for i, d in enumerate(found)]
+        calls.append(len(found))
+        return images, rast, found
+
+    monkeypatch.setattr(lm_mesh, "_detect_views", first_frame_sees_one_face)
+    found = LM.detect_mesh(pose.apply(head.vertices), head.faces)
+    assert len(calls) >= 2 and found.info["frames_tried"] >= 2
+    assert found.views >= lm_mesh.MIN_FRAME_VIEWS and not found.info["low_confidence"]
+    front = pose.inverse().apply_directions(found.front[None])[0]
+    assert np.degrees(np.arccos(front @ [0, 0, 1])) < 20
+
+
+@needs_mediapipe
 def test_detect_mesh_on_the_face_only(head, rng):
     """A scan without the back of its head: the faces in front of the ears only."""
     v, f = head.vertices, head.faces
