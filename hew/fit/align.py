@@ -540,14 +540,28 @@ def _landmark_pairs(template, target_landmarks: dict | None):
 # Fewer detected landmarks than this that agree across the views place no face (the landmark
 # similarity wants many pairs to be robust to a few bad ones)
 MIN_DETECTED_LANDMARKS = 20
+# A detected landmark agrees across the views where its spread is at most this fraction of the
+# face's size, the RMS radius of the fused surface landmarks about their centroid. The
+# interocular distance is no yardstick where the pupils lie deep under a brow: the ogre
+# sculpt's lifted pupils lie 0.58-1.11 of that radius apart from pose to pose, the scans'
+# 1.17-1.25, the built-in head's 1.31 (so on the scans 0.12 of the radius is the 10 % of the
+# interocular distance it replaces).
+MAX_LANDMARK_SPREAD = 0.12
+
+
+def face_radius(positions: np.ndarray) -> float:
+    """A face's size: the RMS distance of its landmark positions [L, 3] to their centroid."""
+    p = np.asarray(positions, np.float64)
+    return float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
 
 
 def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
                             ) -> tuple[dict | None, dict]:
     """MediaPipe's landmarks on a target mesh [V, 3] / [F, 3] (``hew.landmarks.detect_mesh``)
     as ``fit_mesh``'s ``target_landmarks`` ({"ids", "positions"}: the surface landmarks 0..467
-    whose views agree, spread at most 10 % of the interocular distance; the iris points are
-    left out, they lie in the eyes, which many heads leave open), and what happened
+    whose views agree, spread at most ``MAX_LANDMARK_SPREAD`` of the face's RMS radius; the
+    iris points are left out, they lie in the eyes, which many heads leave open), and what
+    happened
     ({"found", "landmarks", "views", "confidence", "low_confidence" (no view reached
     min_confidence: views at the sweep's threshold were fused), "depth_agreement" (the face
     frame's reading agrees with the surface: ``hew.landmarks.mesh.MIN_DEPTH_AGREEMENT``),
@@ -561,14 +575,17 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
     start = time.perf_counter()
     try:
         found = LM.detect_mesh(vertices, faces, what="target")
-        keep = (found.ids < 468) & ~(found.spread > 0.1 * found.interocular)
+        surface = found.ids < 468
+        radius = face_radius(found.positions[surface]) if surface.any() else 0.0
+        keep = surface & ~(found.spread > MAX_LANDMARK_SPREAD * radius)
         if keep.sum() < MIN_DETECTED_LANDMARKS:
             # views that disagree everywhere (a stylised face read at low confidence): too few
             # landmarks for a robust similarity
             raise LM.NoFaceFound(
                 f"target: only {int(keep.sum())} of the {len(found.ids)} detected landmarks "
-                f"agree across the {found.views} views (spread within 10 % of the interocular "
-                f"distance; at least {MIN_DETECTED_LANDMARKS} needed)")
+                f"agree across the {found.views} views (spread within "
+                f"{100 * MAX_LANDMARK_SPREAD:g} % of the face's RMS radius; at least "
+                f"{MIN_DETECTED_LANDMARKS} needed)")
     except (LM.NoFaceFound, LM.LandmarksUnavailable) as exc:
         warnings.warn(f"{exc}. Aligning the target by moments + ICP instead, which can put the "
                       "face on the back of the head: check preview.png", stacklevel=2)

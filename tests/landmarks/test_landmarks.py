@@ -283,6 +283,37 @@ def test_alignment_from_detected_landmarks_recovers_the_pose(head, rng, kind):
     assert got.scale == pytest.approx(truth.scale, rel=0.02)
 
 
+def test_detected_landmarks_agree_by_the_face_size_not_the_pupils(head, rng, monkeypatch):
+    """The views' agreement is judged against the face's size (its landmarks' RMS radius), not
+    the interocular distance, which is no yardstick where the pupils lie deep under a brow (the
+    ogre sculpt's pose 7: 9 landmarks within 10 % of it, no face)."""
+    pose = _pose(rng, "random")
+    surface = head.landmarks.ids < 468
+    ids = head.landmarks.ids[surface]
+    positions = pose.apply(head.landmark_positions()[surface])
+    radius = fit_align.face_radius(positions)
+    # pupils lifted deep under the brow, half as far apart as the face's own
+    interocular = 0.5 * float(np.linalg.norm(positions[ids == 263] - positions[ids == 33]))
+    spread = rng.uniform(0.4, 0.95, len(ids)) * fit_align.MAX_LANDMARK_SPREAD * radius
+    spread[rng.permutation(len(ids))[: len(ids) // 4]] *= rng.uniform(1.2, 3.0)  # disagree
+    found = lm_mesh.MeshLandmarks(
+        ids=ids, faces=np.zeros(len(ids), np.int32), barycentric=np.full((len(ids), 3), 1 / 3),
+        positions=positions, spread=spread, observations=np.full(len(ids), 9), views=11,
+        views_tried=150, confidence=0.78, front=np.zeros(3), up=np.zeros(3),
+        interocular=interocular, info={})
+    monkeypatch.setattr(LM, "detect_mesh", lambda *a, **k: found)
+    target, info = fit.detect_target_landmarks(positions, np.zeros((1, 3), np.int64))
+    assert info["found"], info.get("reason")
+    agree = spread <= fit_align.MAX_LANDMARK_SPREAD * radius
+    np.testing.assert_array_equal(target["ids"], ids[agree])
+    # the scans' yardstick before: 10 % of their interocular distance, 1.17-1.25 radii
+    table = head.landmark_positions()
+    pupils = [np.flatnonzero(head.landmarks.ids == i)[0] for i in (468, 473)]
+    ratio = np.linalg.norm(table[pupils[0]] - table[pupils[1]]) / fit_align.face_radius(
+        table[surface])
+    assert 0.1 * ratio == pytest.approx(fit_align.MAX_LANDMARK_SPREAD, rel=0.2)
+
+
 @needs_mediapipe
 def test_fit_never_puts_the_face_on_the_back_of_the_head(head, rng):
     """A MakeHuman character of other topology (the demo's), turned and scaled at random: the
