@@ -556,6 +556,7 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
     # aside for the next candidate's and is used only where no later frame does better.
     attempts = 0
     set_aside = None
+    confident = []
     for tried_frame in frames():
         frame, agreed = tried_frame
         attempts += 1
