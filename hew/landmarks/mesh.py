@@ -821,8 +821,10 @@ def front_view_face(vertices: np.ndarray, faces: np.ndarray, resolution: int = 5
     {"found": a face at ``min_confidence`` or more in some view (MediaPipe's face mesh misses
     now and then a face its detector scores at 0.8), "confidence" (the best view's),
     "upright": every reading with the subject's left eye on the image's right and the forehead
-    above the chin (False where no face is found)}. A weight-free check of an alignment for
-    meshes of any topology (``face_check`` needs the template's landmarks)."""
+    above the chin, and the detector's scores summed over the views highest for the images as
+    rendered of their four quarter turns ("turn_scores"; False where no face is found)}. A
+    weight-free check of an alignment for meshes of any topology (``face_check`` needs the
+    template's landmarks)."""
     from hew.landmarks.detect import CHIN, FOREHEAD, LEFT_EYE_OUTER, RIGHT_EYE_OUTER
 
     v = np.asarray(vertices, np.float64)
@@ -831,11 +833,18 @@ def front_view_face(vertices: np.ndarray, faces: np.ndarray, resolution: int = 5
     images, _ = render_shaded(v, faces, cams, resolution)
     readings = [detect_image(im, min_confidence) for im in images]
     found = [r for r in readings if r is not None]
+    # MediaPipe reads a face upside down (or rolled) as an upright one with its labels turned,
+    # so the labels' order alone passes it; the face detector's score is what tells the turns
+    # apart (the built-in head rolled by 90-180 degrees: 0.51-0.77 as rendered, 0.79-0.94 at
+    # the quarter turn that rights it)
+    turn_scores = np.array([[face_confidence(np.rot90(im, k)) for k in range(4)]
+                            for im in images]).sum(0)
     upright = [bool(r.points[LEFT_EYE_OUTER, 0] > r.points[RIGHT_EYE_OUTER, 0]
                     and r.points[FOREHEAD, 1] < r.points[CHIN, 1]) for r in found]
     return {"found": bool(found), "views": len(images), "views_found": len(found),
             "confidence": round(max(face_confidence(im) for im in images), 4),
-            "upright": bool(found) and all(upright)}
+            "turn_scores": [round(float(x), 3) for x in turn_scores],
+            "upright": bool(found) and all(upright) and int(np.argmax(turn_scores)) == 0}
 
 
 def face_check_or_reason(template, vertices: np.ndarray | None = None, **kwargs) -> dict:

@@ -463,6 +463,19 @@ def test_surface_refinement_is_refused_where_it_turns_too_far(head, rng):
     assert "turned" in refine["why"]
 
 
+@needs_mediapipe
+def test_front_view_face_tells_a_face_turned_upside_down_from_an_upright_one(head, rng):
+    """MediaPipe reads a face upside down as upright with its labels turned, so the labels'
+    order alone passes it; the detector's scores over the image's quarter turns do not."""
+    c = head.landmark_positions().mean(0)
+    a = np.radians(rng.uniform(150.0, 210.0))
+    turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    upright = LM.front_view_face(head.vertices, head.faces)
+    assert upright["upright"] and int(np.argmax(upright["turn_scores"])) == 0
+    turned = LM.front_view_face((head.vertices - c) @ turn.T + c, head.faces, frame=head.vertices)
+    assert not turned["upright"] and int(np.argmax(turned["turn_scores"])) != 0
+
+
 def test_doubtful_detections_are_the_ones_refined_by_the_surface():
     assert fit.loop.doubtful_detection({"found": True, "low_confidence": True,
                                         "depth_agreement": True})
