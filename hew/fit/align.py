@@ -28,6 +28,8 @@ __all__ = [
     "check_target_mesh",
     "load_target_landmarks",
     "detect_target_landmarks",
+    "reads_upright",
+    "second_reading",
 ]
 
 
@@ -555,7 +557,8 @@ def face_radius(positions: np.ndarray) -> float:
     return float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
 
 
-def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
+def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray,
+                            front: np.ndarray | None = None, up: np.ndarray | None = None
                             ) -> tuple[dict | None, dict]:
     """MediaPipe's landmarks on a target mesh [V, 3] / [F, 3] (``hew.landmarks.detect_mesh``)
     as ``fit_mesh``'s ``target_landmarks`` ({"ids", "positions"}: the surface landmarks 0..467
@@ -566,15 +569,16 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
     min_confidence: views at the sweep's threshold were fused), "depth_agreement" (the face
     frame's reading agrees with the surface: ``hew.landmarks.mesh.MIN_DEPTH_AGREEMENT``),
     "seconds"}). Where no face is
-    found (or MediaPipe is not installed) it warns and returns (None, info): the fit aligns by
-    moments + ICP instead."""
+    found (or MediaPipe is not installed: "unavailable") it warns and returns (None, info): the
+    fit aligns by moments + ICP instead. front / up [3]: the face's direction and up in the
+    mesh's frame where known (``detect_mesh`` then skips its sweep)."""
     import warnings
 
     from hew import landmarks as LM
 
     start = time.perf_counter()
     try:
-        found = LM.detect_mesh(vertices, faces, what="target")
+        found = LM.detect_mesh(vertices, faces, what="target", front=front, up=up)
         surface = found.ids < 468
         radius = face_radius(found.positions[surface]) if surface.any() else 0.0
         keep = surface & ~(found.spread > MAX_LANDMARK_SPREAD * radius)
@@ -590,6 +594,7 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
         warnings.warn(f"{exc}. Aligning the target by moments + ICP instead, which can put the "
                       "face on the back of the head: check preview.png", stacklevel=2)
         return None, {"found": False, "reason": str(exc),
+                      "unavailable": isinstance(exc, LM.LandmarksUnavailable),
                       "seconds": round(time.perf_counter() - start, 3)}
     return ({"ids": found.ids[keep], "positions": found.positions[keep]},
             {"found": True, "landmarks": int(keep.sum()), "views": found.views,
@@ -604,3 +609,109 @@ def _json_kind(value) -> str:
     """The JSON name of a parsed value's type, for messages about a user's file."""
     return {dict: "an object", list: "an array", str: "a string", bool: "a boolean",
             type(None): "null"}.get(type(value), "a number")
+
+
+def reads_upright(template, target_vertices: np.ndarray, target_faces: np.ndarray,
+                  alignment: Similarity) -> dict:
+    """``hew.landmarks.front_view_face`` of the target [V, 3] / [F, 3] placed by ``alignment``
+    (target -> template), framed on the template's head, with "ok": an upright face found in
+    two of its three views or more."""
+    from hew.landmarks import front_view_face
+
+    check = front_view_face(alignment.apply(target_vertices), target_faces,
+                            frame=template.vertices)
+    # one view of three is no sure face (the ogre's back of the head once read so, at 0.69)
+    return {**check, "ok": bool(check["upright"] and check["views_found"] >= 2)}
+
+
+def _half_turned(template, target_vertices: np.ndarray, target_faces: np.ndarray,
+                 alignment: Similarity, rng) -> Similarity:
+    """``alignment`` turned by 180 degrees about the template's front axis (+z) through its
+    landmarks' centroid, refined by the surfaces alone: where a reading's labels are turned
+    about the face's axis (MediaPipe reads a face upside down as upright), its similarity
+    is off by that half turn."""
+    centre = template.landmark_positions().mean(0)
+    turn = np.diag([-1.0, -1.0, 1.0])
+    turned = Similarity(1.0, turn, centre - turn @ centre).compose(alignment)
+    tv, tf = template.vertices, template.faces
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    fixed = L.surface_points(tv, tf, *L.sample_surface(tv, tf, 4000, gen))
+    moving = L.surface_points(target_vertices, target_faces,
+                              *L.sample_surface(target_vertices, target_faces, 4000, gen))
+    return _icp_point_to_plane(moving, fixed, turned, (target_vertices, target_faces), (tv, tf))[0]
+
+
+def second_reading(template, target_vertices: np.ndarray, target_faces: np.ndarray,
+                   alignment: Similarity, info: dict, rows: np.ndarray | None,
+                   target_landmarks: np.ndarray | None, detection: dict, *, rng=0,
+                   mirror_center: float | None = None, doubtful=None):
+    """Check that ``alignment`` (target [V, 3] / [F, 3] -> template; ``info`` as
+    ``align_similarity`` returns it; ``rows`` / ``target_landmarks`` [L, 3] the landmark pairs
+    it used, as ``align_target_mesh`` returns them, None where no face was found;
+    ``detection`` the detection's info) shows an upright face from the template's front
+    (:func:`reads_upright`), and where it does not, or where no face was found, read the
+    landmarks again from where one shows.
+
+    A reading with a wrong roll (its labels turned about the face's axis: MediaPipe reads a
+    face upside down as upright) leaves the face upside down or askew. Candidates, in turn:
+    the landmark similarity turned by 180 degrees about the face's axis and refined by the
+    surfaces (:func:`_half_turned`), and the surfaces' own alignment (moments + ICP; where no
+    face was found, the alignment given). From the first that shows an upright face the
+    landmarks are detected again, its front and up given (``detect_target_landmarks``), and
+    aligned (``align_similarity``, refined by the surfaces where ``doubtful(detection)``);
+    that alignment is kept where it too shows an upright face. Where no candidate gives one,
+    the alignment and landmarks given are kept. Returns ``(alignment, info, rows,
+    target_landmarks, detection)`` as ``align_target_mesh`` does, with
+    ``info["upright_check"]`` and, where a second reading was tried,
+    ``info["second_reading"]``."""
+    import warnings
+
+    refined = info.get("surface_refine") or {}
+    if refined.get("accepted"):  # refine_by_surface found an upright face on it already
+        check = {**refined["face"], "ok": True}
+    else:
+        check = reads_upright(template, target_vertices, target_faces, alignment)
+    info["upright_check"] = {k: check[k] for k in ("ok", "found", "upright", "confidence")}
+    have_landmarks = target_landmarks is not None
+    if check["ok"] and have_landmarks:
+        return alignment, info, rows, target_landmarks, detection
+    candidates = []
+    if have_landmarks:
+        candidates.append(("half turn", lambda: _half_turned(
+            template, target_vertices, target_faces, alignment, rng)))
+        candidates.append(("moments+icp", lambda: align_similarity(
+            template.vertices, template.faces, target_vertices, target_faces, rng=rng)[0]))
+    elif check["ok"]:  # no face found, but the surfaces' alignment shows one
+        candidates.append((info["method"], lambda: alignment))
+    tried = []
+    for name, make in candidates:
+        candidate = make()
+        c = check if candidate is alignment else reads_upright(
+            template, target_vertices, target_faces, candidate)
+        entry = {"candidate": name, "upright": c["ok"], "confidence": c["confidence"]}
+        tried.append(entry)
+        if not c["ok"]:
+            continue
+        front, up = candidate.inverse().apply_directions(np.array([[0.0, 0, 1], [0, 1, 0]]))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the first reading has warned already, if at all
+            landmarks, det2 = detect_target_landmarks(target_vertices, target_faces, front, up)
+        entry["found"] = det2["found"]
+        if landmarks is None:
+            entry["reason"] = det2.get("reason")
+            continue
+        rows2, lm2 = _landmark_pairs(template, landmarks)
+        a2, info2 = align_similarity(
+            template.vertices, template.faces, target_vertices, target_faces,
+            template_landmarks=template.landmark_positions()[rows2], target_landmarks=lm2,
+            rng=rng, mirror_center=mirror_center,
+            surface_refine=bool(doubtful and doubtful(det2)))
+        entry["upright_reread"] = reads_upright(template, target_vertices, target_faces,
+                                                a2)["ok"]
+        if entry["upright_reread"]:
+            info2["upright_check"] = info["upright_check"]
+            info2["second_reading"] = {"tried": tried, "from": name}
+            info2["method"] += "+reread"
+            return a2, info2, rows2, lm2, det2
+    info["second_reading"] = {"tried": tried, "from": None}
+    return alignment, info, rows, target_landmarks, detection

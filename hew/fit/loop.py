@@ -63,6 +63,7 @@ from hew.fit.align import (
     align_similarity,
     check_target_mesh,
     detect_target_landmarks,
+    second_reading,
 )
 from hew.fit.image_landmarks import DEFAULT_IMAGE_LANDMARK_WEIGHT
 from hew.run.outputs import (
@@ -375,6 +376,13 @@ def align_target_mesh(template, target_vertices: np.ndarray, target_faces: np.nd
                                            target_landmarks=lm_target, rng=cfg.seed,
                                            surface_refine=doubtful_detection(detection),
                                            mirror_center=_mirror_center(template))
+        if detection is not None and not detection.get("unavailable") and (
+                not detection["found"] or doubtful_detection(detection)):
+            # a doubtful reading (or none) may leave the face elsewhere than in front: checked,
+            # and read again from where the face shows (confident readings skip the check)
+            alignment, info, rows, lm_target, detection = second_reading(
+                template, tv, tf, alignment, info, rows, lm_target, detection, rng=cfg.seed,
+                mirror_center=_mirror_center(template), doubtful=doubtful_detection)
     if detection is not None:
         info["landmark_detection"] = detection
     return alignment, info, rows, lm_target, detection

@@ -476,6 +476,34 @@ def test_front_view_face_tells_a_face_turned_upside_down_from_an_upright_one(hea
     assert not turned["upright"] and int(np.argmax(turned["turn_scores"])) != 0
 
 
+@needs_mediapipe
+def test_a_reading_with_a_wrong_roll_is_read_again_where_the_face_shows(head, rng, monkeypatch):
+    """A doubtful reading whose labels are turned about the face's axis (MediaPipe reads a
+    face upside down as upright: Max Planck's pose 6, the ogre's 14) puts the face upside down
+    or askew; its alignment shows no upright face from the template's front, so the
+    alignment is found where one shows and the landmarks are read again from there."""
+    pose = _pose(rng, "random")
+    tv = pose.apply(head.vertices)
+    surface = head.landmarks.ids < 468
+    table = head.landmark_positions()[surface]
+    angle = rng.uniform(90.0, 270.0)  # rolls the detector tells from upright (not 60)
+    c, a = table.mean(0), np.radians(angle)
+    turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    misread = {"ids": head.landmarks.ids[surface],
+               "positions": pose.apply((table - c) @ turn.T + c)}
+    doubtful = {"found": True, "landmarks": int(surface.sum()), "low_confidence": True,
+                "depth_agreement": False}
+    monkeypatch.setattr(fit.loop, "detect_target_landmarks", lambda v, f: (misread, doubtful))
+    truth = pose.inverse()
+    got, info, rows, lm_target, det = fit.align_target_mesh(head, tv, head.faces)
+    assert not info["upright_check"]["ok"]  # the misread similarity: no upright face in front
+    assert info["second_reading"]["from"] and info["method"].endswith("+reread"), info
+    assert _angle(got.rotation, truth.rotation) < 2.0
+    # the landmarks read again lie where the table puts them
+    d = np.linalg.norm(got.apply(lm_target) - head.landmark_positions()[rows], axis=1)
+    assert np.median(d) < 0.02 * np.ptp(head.vertices[:, 1])
+
+
 def test_doubtful_detections_are_the_ones_refined_by_the_surface():
     assert fit.loop.doubtful_detection({"found": True, "low_confidence": True,
                                         "depth_agreement": True})
