@@ -504,6 +504,21 @@ def test_a_reading_with_a_wrong_roll_is_read_again_where_the_face_shows(head, rn
     assert np.median(d) < 0.02 * np.ptp(head.vertices[:, 1])
 
 
+@needs_mediapipe
+def test_no_face_found_is_read_again_from_the_surfaces_alignment(head, rng, monkeypatch):
+    """Where the first reading finds no face (Igea's pose 13: its frame 55 degrees off the
+    face, its views' readings apart), the surfaces' alignment that shows an upright face gives
+    the face's front and up, and the landmarks read from there place the face."""
+    pose = _pose(rng, "turn")
+    tv = pose.apply(head.vertices)
+    none = {"found": False, "reason": "target: only 15 of the 478 detected landmarks agree"}
+    monkeypatch.setattr(fit.loop, "detect_target_landmarks", lambda v, f: (None, none))
+    got, info, rows, lm_target, det = fit.align_target_mesh(head, tv, head.faces)
+    assert info["upright_check"]["ok"] and info["method"] == "landmarks+icp+reread", info
+    assert det["found"] and len(rows) > 400
+    assert _angle(got.rotation, pose.inverse().rotation) < 2.0
+
+
 def test_doubtful_detections_are_the_ones_refined_by_the_surface():
     assert fit.loop.doubtful_detection({"found": True, "low_confidence": True,
                                         "depth_agreement": True})
