@@ -289,6 +289,12 @@ MIN_DEPTH_AGREEMENT = 0.8
 # 0.8-0.9): on the ogre, two views at 0.6-0.74 stopped it before its best view (0.81) came,
 # and the frame from them was 70-170 degrees off (ogre_head poses 2 and 6).
 SWEEP_SETTLE_CONFIDENCE = 0.8
+# The views around a face's frame that must show a face for the frame to be taken at once:
+# a frame lifted off the face shows it in one or two of its 13 views (Max Planck's pose 6 and
+# the ogre's pose 14: one view at 0.52-0.57, the frame 107 and 170 degrees off the face, the
+# reading fused from it upside down with its labels turned); ogre_head pose 8's second frame
+# had 2 (at 0.82-0.85) and was 180 degrees off.
+MIN_FRAME_VIEWS = 3
 
 
 def _depth_agreement(vertices, faces, cameras, rast: torch.Tensor, read) -> float:
@@ -546,17 +552,25 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
 
     # A frame whose views around it show no face (a misread frame lifted askew) gives way to
     # the next candidate's, up to three frames.
+    # A frame must show the face in MIN_FRAME_VIEWS of its views: one seen in fewer is set
+    # aside for the next candidate's and is used only where no later frame does better.
     attempts = 0
+    set_aside = None
+    confident = []
     for tried_frame in frames():
         frame, agreed = tried_frame
         attempts += 1
         cams, rast, found, confident, low_confidence, face_size, views = fused_views(frame)
-        # a later candidate's frame must show the face in 3 views or more: ogre_head pose 8's
-        # second frame had 2 (at 0.82-0.85) and was 180 degrees off
-        if attempts > 1 and len(confident) < 3:
+        if len(confident) < MIN_FRAME_VIEWS:
+            if attempts == 1 and confident:
+                set_aside = (tried_frame, cams, rast, found, confident, low_confidence,
+                             face_size, views)
             confident = []
         if confident or attempts == 3:
             break
+    if not confident and set_aside is not None:
+        (frame, agreed), cams, rast, found, confident, low_confidence, face_size, views = (
+            set_aside)
     if attempts == 0:
         raise NoFaceFound(
             f"{what}: no face found: the sweep's {len(candidates)} best views (confidence up to "
@@ -807,8 +821,10 @@ def front_view_face(vertices: np.ndarray, faces: np.ndarray, resolution: int = 5
     {"found": a face at ``min_confidence`` or more in some view (MediaPipe's face mesh misses
     now and then a face its detector scores at 0.8), "confidence" (the best view's),
     "upright": every reading with the subject's left eye on the image's right and the forehead
-    above the chin (False where no face is found)}. A weight-free check of an alignment for
-    meshes of any topology (``face_check`` needs the template's landmarks)."""
+    above the chin, and the detector's scores summed over the views highest for the images as
+    rendered of their four quarter turns ("turn_scores"; False where no face is found)}. A
+    weight-free check of an alignment for meshes of any topology (``face_check`` needs the
+    template's landmarks)."""
     from hew.landmarks.detect import CHIN, FOREHEAD, LEFT_EYE_OUTER, RIGHT_EYE_OUTER
 
     v = np.asarray(vertices, np.float64)
@@ -817,11 +833,18 @@ def front_view_face(vertices: np.ndarray, faces: np.ndarray, resolution: int = 5
     images, _ = render_shaded(v, faces, cams, resolution)
     readings = [detect_image(im, min_confidence) for im in images]
     found = [r for r in readings if r is not None]
+    # MediaPipe reads a face upside down (or rolled) as an upright one with its labels turned,
+    # so the labels' order alone passes it; the face detector's score is what tells the turns
+    # apart (the built-in head rolled by 90-180 degrees: 0.51-0.77 as rendered, 0.79-0.94 at
+    # the quarter turn that rights it)
+    turn_scores = np.array([[face_confidence(np.rot90(im, k)) for k in range(4)]
+                            for im in images]).sum(0)
     upright = [bool(r.points[LEFT_EYE_OUTER, 0] > r.points[RIGHT_EYE_OUTER, 0]
                     and r.points[FOREHEAD, 1] < r.points[CHIN, 1]) for r in found]
     return {"found": bool(found), "views": len(images), "views_found": len(found),
             "confidence": round(max(face_confidence(im) for im in images), 4),
-            "upright": bool(found) and all(upright)}
+            "turn_scores": [round(float(x), 3) for x in turn_scores],
+            "upright": bool(found) and all(upright) and int(np.argmax(turn_scores)) == 0}
 
 
 def face_check_or_reason(template, vertices: np.ndarray | None = None, **kwargs) -> dict:

@@ -209,6 +209,31 @@ def test_detect_mesh_fuses_a_face_that_no_view_is_sure_of(head, rng):
 
 
 @needs_mediapipe
+def test_detect_mesh_sets_aside_a_frame_whose_views_show_the_face_once(head, rng, monkeypatch):
+    """A face frame whose views around it show a face in one view only (a frame lifted off
+    the face: Max Planck's pose 6, the reading fused from that one view upside down with its
+    labels turned) gives way to the next candidate's frame, whose views show the face."""
+    pose = _pose(rng, "random")
+    real = lm_mesh._detect_views
+    calls = []
+
+    def first_frame_sees_one_face(*args, **kwargs):
+        images, rast, found = real(*args, **kwargs)
+        if not calls:  # the first frame's views: all but one of its faces missed
+            keep = int(rng.integers(len(found)))
+            found = [d if i == keep else None for i, d in enumerate(found)]
+        calls.append(len(found))
+        return images, rast, found
+
+    monkeypatch.setattr(lm_mesh, "_detect_views", first_frame_sees_one_face)
+    found = LM.detect_mesh(pose.apply(head.vertices), head.faces)
+    assert len(calls) >= 2 and found.info["frames_tried"] >= 2
+    assert found.views >= lm_mesh.MIN_FRAME_VIEWS and not found.info["low_confidence"]
+    front = pose.inverse().apply_directions(found.front[None])[0]
+    assert np.degrees(np.arccos(front @ [0, 0, 1])) < 20
+
+
+@needs_mediapipe
 def test_detect_mesh_on_the_face_only(head, rng):
     """A scan without the back of its head: the faces in front of the ears only."""
     v, f = head.vertices, head.faces
@@ -256,6 +281,37 @@ def test_alignment_from_detected_landmarks_recovers_the_pose(head, rng, kind):
     truth = pose.inverse()
     assert _angle(got.rotation, truth.rotation) < 2.0
     assert got.scale == pytest.approx(truth.scale, rel=0.02)
+
+
+def test_detected_landmarks_agree_by_the_face_size_not_the_pupils(head, rng, monkeypatch):
+    """The views' agreement is judged against the face's size (its landmarks' RMS radius), not
+    the interocular distance, which is no yardstick where the pupils lie deep under a brow (the
+    ogre sculpt's pose 7: 9 landmarks within 10 % of it, no face)."""
+    pose = _pose(rng, "random")
+    surface = head.landmarks.ids < 468
+    ids = head.landmarks.ids[surface]
+    positions = pose.apply(head.landmark_positions()[surface])
+    radius = fit_align.face_radius(positions)
+    # pupils lifted deep under the brow, half as far apart as the face's own
+    interocular = 0.5 * float(np.linalg.norm(positions[ids == 263] - positions[ids == 33]))
+    spread = rng.uniform(0.4, 0.95, len(ids)) * fit_align.MAX_LANDMARK_SPREAD * radius
+    spread[rng.permutation(len(ids))[: len(ids) // 4]] *= rng.uniform(1.2, 3.0)  # disagree
+    found = lm_mesh.MeshLandmarks(
+        ids=ids, faces=np.zeros(len(ids), np.int32), barycentric=np.full((len(ids), 3), 1 / 3),
+        positions=positions, spread=spread, observations=np.full(len(ids), 9), views=11,
+        views_tried=150, confidence=0.78, front=np.zeros(3), up=np.zeros(3),
+        interocular=interocular, info={})
+    monkeypatch.setattr(LM, "detect_mesh", lambda *a, **k: found)
+    target, info = fit.detect_target_landmarks(positions, np.zeros((1, 3), np.int64))
+    assert info["found"], info.get("reason")
+    agree = spread <= fit_align.MAX_LANDMARK_SPREAD * radius
+    np.testing.assert_array_equal(target["ids"], ids[agree])
+    # the scans' yardstick before: 10 % of their interocular distance, 1.17-1.25 radii
+    table = head.landmark_positions()
+    pupils = [np.flatnonzero(head.landmarks.ids == i)[0] for i in (468, 473)]
+    ratio = np.linalg.norm(table[pupils[0]] - table[pupils[1]]) / fit_align.face_radius(
+        table[surface])
+    assert 0.1 * ratio == pytest.approx(fit_align.MAX_LANDMARK_SPREAD, rel=0.2)
 
 
 @needs_mediapipe
@@ -405,6 +461,62 @@ def test_surface_refinement_is_refused_where_it_turns_too_far(head, rng):
     assert info["method"] == "landmarks+icp"
     assert not refine["accepted"] and refine["turn_deg"] > fit_align.MAX_SURFACE_TURN
     assert "turned" in refine["why"]
+
+
+@needs_mediapipe
+def test_front_view_face_tells_a_face_turned_upside_down_from_an_upright_one(head, rng):
+    """MediaPipe reads a face upside down as upright with its labels turned, so the labels'
+    order alone passes it; the detector's scores over the image's quarter turns do not."""
+    c = head.landmark_positions().mean(0)
+    a = np.radians(rng.uniform(150.0, 210.0))
+    turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    upright = LM.front_view_face(head.vertices, head.faces)
+    assert upright["upright"] and int(np.argmax(upright["turn_scores"])) == 0
+    turned = LM.front_view_face((head.vertices - c) @ turn.T + c, head.faces, frame=head.vertices)
+    assert not turned["upright"] and int(np.argmax(turned["turn_scores"])) != 0
+
+
+@needs_mediapipe
+def test_a_reading_with_a_wrong_roll_is_read_again_where_the_face_shows(head, rng, monkeypatch):
+    """A doubtful reading whose labels are turned about the face's axis (MediaPipe reads a
+    face upside down as upright: Max Planck's pose 6, the ogre's 14) puts the face upside down
+    or askew; its alignment shows no upright face from the template's front, so the
+    alignment is found where one shows and the landmarks are read again from there."""
+    pose = _pose(rng, "random")
+    tv = pose.apply(head.vertices)
+    surface = head.landmarks.ids < 468
+    table = head.landmark_positions()[surface]
+    angle = rng.uniform(90.0, 270.0)  # rolls the detector tells from upright (not 60)
+    c, a = table.mean(0), np.radians(angle)
+    turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    misread = {"ids": head.landmarks.ids[surface],
+               "positions": pose.apply((table - c) @ turn.T + c)}
+    doubtful = {"found": True, "landmarks": int(surface.sum()), "low_confidence": True,
+                "depth_agreement": False}
+    monkeypatch.setattr(fit.loop, "detect_target_landmarks", lambda v, f: (misread, doubtful))
+    truth = pose.inverse()
+    got, info, rows, lm_target, det = fit.align_target_mesh(head, tv, head.faces)
+    assert not info["upright_check"]["ok"]  # the misread similarity: no upright face in front
+    assert info["second_reading"]["from"] and info["method"].endswith("+reread"), info
+    assert _angle(got.rotation, truth.rotation) < 2.0
+    # the landmarks read again lie where the table puts them
+    d = np.linalg.norm(got.apply(lm_target) - head.landmark_positions()[rows], axis=1)
+    assert np.median(d) < 0.02 * np.ptp(head.vertices[:, 1])
+
+
+@needs_mediapipe
+def test_no_face_found_is_read_again_from_the_surfaces_alignment(head, rng, monkeypatch):
+    """Where the first reading finds no face (Igea's pose 13: its frame 55 degrees off the
+    face, its views' readings apart), the surfaces' alignment that shows an upright face gives
+    the face's front and up, and the landmarks read from there place the face."""
+    pose = _pose(rng, "turn")
+    tv = pose.apply(head.vertices)
+    none = {"found": False, "reason": "target: only 15 of the 478 detected landmarks agree"}
+    monkeypatch.setattr(fit.loop, "detect_target_landmarks", lambda v, f: (None, none))
+    got, info, rows, lm_target, det = fit.align_target_mesh(head, tv, head.faces)
+    assert info["upright_check"]["ok"] and info["method"] == "landmarks+icp+reread", info
+    assert det["found"] and len(rows) > 400
+    assert _angle(got.rotation, pose.inverse().rotation) < 2.0
 
 
 def test_doubtful_detections_are_the_ones_refined_by_the_surface():
