@@ -282,14 +282,15 @@ def adam_groups(parameters: Mapping[str, torch.Tensor], *, lr_j: float, lr_w: fl
 
 
 def fit_iteration(template, reference, config, *, model, solver, target_landmarks=None,
-                  landmark_rows=None, target_points=None,
+                  landmark_rows=None, landmark_weights=None, target_points=None,
                   gradient_hook: Callable[[int, dict], None] | None = None,
                   extra_loss: Callable[[int, dict, object], torch.Tensor] | None = None,
                   vertex_loss: Callable[[int, torch.Tensor], torch.Tensor] | None = None
                   ) -> GeometryIteration:
     """The step of ``hew.fit.fit_views`` (``config`` a ``FitConfig``) as a GeometryIteration:
     its reference terms (silhouette, normal, depth), landmark, contour, symmetry, chamfer
-    (``target_points [N, 3]``) and penetration terms, Adam with its parameter groups, its view
+    (``target_points [N, 3]``) and penetration terms (``landmark_weights`` [L]: L_lmk's weight
+    per landmark, default equal), Adam with its parameter groups, its view
     draw and learning-rate decay, and ``symmetrize``; ``gradient_hook(step, parameters)`` runs
     after the backward, before the update, ``extra_loss(step, rendered, cameras)`` is the
     "extra" term and ``vertex_loss(step, vertices)`` the "landmark_2d" term (an image target's
@@ -328,7 +329,8 @@ def fit_iteration(template, reference, config, *, model, solver, target_landmark
     landmark_weight = cfg.landmark_weight(target_landmarks is not None)
     if landmark_weight > 0:
         terms["landmark"] = landmark_term(L.LandmarkRegularizer(
-            template, reference=target_landmarks, rows=landmark_rows, device=dev),
+            template, reference=target_landmarks, rows=landmark_rows, device=dev,
+            landmark_weights=landmark_weights),
             landmark_weight)
     if r.contour > 0:
         contour = L.EvolvingContour(torch.as_tensor(v, device=dev), faces, r.contour_refresh)

@@ -48,26 +48,37 @@ def landmark_loss(
     vertex_ids: torch.Tensor,
     weights: torch.Tensor,
     reference: torch.Tensor,
+    landmark_weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``L_lmk = 1/N sum_i ||k_i - k'_i||²`` between the landmarks of ``vertices`` [V, 3] and
-    ``reference`` [N, 3] (the template's landmarks, or a target's)."""
+    ``reference`` [N, 3] (the template's landmarks, or a target's); with ``landmark_weights``
+    [N] (positive) the weighted mean ``sum_i c_i ||k_i - k'_i||² / sum_i c_i``."""
     points = landmark_points(vertices, vertex_ids, weights)
     if reference.shape != points.shape:
         raise LossInputError(f"reference landmarks must be {tuple(points.shape)}, got "
                              f"{tuple(reference.shape)}")
     if points.shape[-2] == 0:
         raise LossInputError("no landmarks to compare")
-    return (points - reference.to(points.dtype)).square().sum(-1).mean()
+    d2 = (points - reference.to(points.dtype)).square().sum(-1)
+    if landmark_weights is None:
+        return d2.mean()
+    if landmark_weights.shape != points.shape[-2:-1]:
+        raise LossInputError(f"landmark_weights must be [{points.shape[-2]}], got "
+                             f"{tuple(landmark_weights.shape)}")
+    c = landmark_weights.to(points.dtype)
+    return (d2 * c).sum(-1) / c.sum()
 
 
 class LandmarkRegularizer:
     """The paper's landmark regularization for a template: ``__call__(vertices)`` is
     ``L_lmk`` against the template's own landmark positions (or ``reference`` [L, 3], e.g. a
     target's landmarks in the template's frame; ``rows`` [L] selects which landmarks take part,
-    default all)."""
+    default all; ``landmark_weights`` [L] positive weights of the landmarks in the mean, e.g.
+    a detection's confidence in each, default equal)."""
 
     def __init__(self, template, reference: np.ndarray | None = None,
-                 rows: np.ndarray | None = None, device=None, dtype=torch.float32):
+                 rows: np.ndarray | None = None, device=None, dtype=torch.float32,
+                 landmark_weights: np.ndarray | None = None):
         if template.landmarks is None or len(template.landmarks) == 0:
             raise LossInputError(f"template {template.name!r} has no landmarks to regularize")
         ids, w = template.landmarks.vertex_weights(template.faces)
@@ -83,9 +94,17 @@ class LandmarkRegularizer:
         self.vertex_ids = torch.as_tensor(ids, device=device)
         self.weights = torch.as_tensor(w, dtype=dtype, device=device)
         self.reference = torch.as_tensor(ref, dtype=dtype, device=device)
+        self.landmark_weights = None
+        if landmark_weights is not None:
+            c = np.asarray(landmark_weights, np.float64)
+            if c.shape != (len(ids),) or not np.all(np.isfinite(c)) or not np.all(c > 0):
+                raise LossInputError(f"landmark_weights must be {len(ids)} finite positive "
+                                     f"numbers (one per landmark), got shape {c.shape}")
+            self.landmark_weights = torch.as_tensor(c, dtype=dtype, device=device)
 
     def __call__(self, vertices: torch.Tensor) -> torch.Tensor:
-        return landmark_loss(vertices, self.vertex_ids, self.weights, self.reference)
+        return landmark_loss(vertices, self.vertex_ids, self.weights, self.reference,
+                             self.landmark_weights)
 
 
 class EvolvingContour:

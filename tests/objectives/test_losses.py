@@ -38,6 +38,34 @@ def test_landmark_loss_matches_hand_computation_and_gradcheck(rng):
         (vt,))
 
 
+def test_weighted_landmark_loss_pulls_each_landmark_by_its_weight(rng):
+    """With landmark_weights c [N]: sum c_i d_i² / sum c_i, so the gradient on a landmark's
+    vertices scales with its weight (a detection the views disagree on pulls less); equal
+    weights give the plain mean."""
+    v = rng.normal(size=(12, 3))
+    ids = np.arange(10).reshape(5, 2)  # landmarks on disjoint vertices
+    w = rng.random((5, 2))
+    w /= w.sum(1, keepdims=True)
+    ref = rng.normal(size=(5, 3))
+    c = rng.uniform(0.1, 5.0, size=5)
+    points = (v[ids] * w[..., None]).sum(1)
+    d2 = np.sum((points - ref) ** 2, axis=1)
+    vt = torch.tensor(v, requires_grad=True)
+    args = (torch.tensor(ids), torch.tensor(w), torch.tensor(ref))
+    got = L.landmark_loss(vt, *args, torch.tensor(c))
+    assert float(got.detach()) == pytest.approx(float((c * d2).sum() / c.sum()), rel=1e-12)
+    got.backward()
+    g_weighted = vt.grad[ids].norm(dim=-1).sum(-1).numpy()
+    vt.grad = None
+    L.landmark_loss(vt, *args).backward()
+    g_equal = vt.grad[ids].norm(dim=-1).sum(-1).numpy()
+    np.testing.assert_allclose(g_weighted / g_equal, c / c.mean(), rtol=1e-10)
+    same = L.landmark_loss(vt, *args, torch.full((5,), float(rng.uniform(0.5, 2.0))))
+    assert float(same.detach()) == pytest.approx(float(d2.mean()), rel=1e-12)
+    with pytest.raises(L.LossInputError, match="landmark_weights"):
+        L.landmark_loss(vt, *args, torch.ones(4, dtype=torch.float64))
+
+
 def test_landmark_loss_rejects_mismatched_reference(rng):
     v = torch.tensor(rng.normal(size=(6, 3)))
     with pytest.raises(L.LossInputError):
