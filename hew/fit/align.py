@@ -541,14 +541,20 @@ def _landmark_pairs(template, target_landmarks: dict | None):
 # similarity wants many pairs to be robust to a few bad ones)
 MIN_DETECTED_LANDMARKS = 20
 
+# A detected landmark whose views scatter more than this fraction of the interocular distance
+# (RMS about the fused point) is left out: the views disagree on where it is.
+MAX_DETECTED_SPREAD = 0.1
+
 
 def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
                             ) -> tuple[dict | None, dict]:
     """MediaPipe's landmarks on a target mesh [V, 3] / [F, 3] (``hew.landmarks.detect_mesh``)
-    as ``fit_mesh``'s ``target_landmarks`` ({"ids", "positions"}: the surface landmarks 0..467
+    as ``fit_mesh``'s ``target_landmarks`` ({"ids", "positions", "spread" (the fused views'
+    scatter per landmark, NaN where one view placed it)}: the surface landmarks 0..467
     whose views agree, spread at most 10 % of the interocular distance; the iris points are
     left out, they lie in the eyes, which many heads leave open), and what happened
-    ({"found", "landmarks", "views", "confidence", "low_confidence" (no view reached
+    ({"found", "landmarks", "views", "interocular" (mesh units), "confidence",
+    "low_confidence" (no view reached
     min_confidence: views at the sweep's threshold were fused), "depth_agreement" (the face
     frame's reading agrees with the surface: ``hew.landmarks.mesh.MIN_DEPTH_AGREEMENT``),
     "seconds"}). Where no face is
@@ -560,22 +566,37 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray
 
     start = time.perf_counter()
     try:
-        found = LM.detect_mesh(vertices, faces, what="target")
-        keep = (found.ids < 468) & ~(found.spread > 0.1 * found.interocular)
-        if keep.sum() < MIN_DETECTED_LANDMARKS:
-            # views that disagree everywhere (a stylised face read at low confidence): too few
-            # landmarks for a robust similarity
-            raise LM.NoFaceFound(
-                f"target: only {int(keep.sum())} of the {len(found.ids)} detected landmarks "
-                f"agree across the {found.views} views (spread within 10 % of the interocular "
-                f"distance; at least {MIN_DETECTED_LANDMARKS} needed)")
+        return read_mesh_landmarks(vertices, faces)
     except (LM.NoFaceFound, LM.LandmarksUnavailable) as exc:
         warnings.warn(f"{exc}. Aligning the target by moments + ICP instead, which can put the "
                       "face on the back of the head: check preview.png", stacklevel=2)
         return None, {"found": False, "reason": str(exc),
                       "seconds": round(time.perf_counter() - start, 3)}
-    return ({"ids": found.ids[keep], "positions": found.positions[keep]},
+
+
+def read_mesh_landmarks(vertices: np.ndarray, faces: np.ndarray, what: str = "target",
+                        front: np.ndarray | None = None, up: np.ndarray | None = None
+                        ) -> tuple[dict, dict]:
+    """:func:`detect_target_landmarks`' detection and its filter, raising
+    ``hew.landmarks.NoFaceFound`` (or ``LandmarksUnavailable``) instead of warning; ``front``
+    / ``up``: the face's direction and up where known (``detect_mesh`` then skips its
+    sweep); ``what`` names the mesh in messages."""
+    from hew import landmarks as LM
+
+    start = time.perf_counter()
+    found = LM.detect_mesh(vertices, faces, what=what, front=front, up=up)
+    keep = (found.ids < 468) & ~(found.spread > MAX_DETECTED_SPREAD * found.interocular)
+    if keep.sum() < MIN_DETECTED_LANDMARKS:
+        # views that disagree everywhere (a stylised face read at low confidence): too few
+        # landmarks for a robust similarity
+        raise LM.NoFaceFound(
+            f"{what}: only {int(keep.sum())} of the {len(found.ids)} detected landmarks "
+            f"agree across the {found.views} views (spread within 10 % of the interocular "
+            f"distance; at least {MIN_DETECTED_LANDMARKS} needed)")
+    return ({"ids": found.ids[keep], "positions": found.positions[keep],
+             "spread": found.spread[keep]},
             {"found": True, "landmarks": int(keep.sum()), "views": found.views,
+             "interocular": found.interocular,
              "views_tried": found.views_tried, "confidence": round(found.confidence, 4),
              "low_confidence": bool(found.info.get("low_confidence")),
              "depth_agreement": bool(found.info.get("depth_agreement")),

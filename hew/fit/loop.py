@@ -273,6 +273,7 @@ def fit_views(
     *,
     target_landmarks: np.ndarray | None = None,
     landmark_rows: np.ndarray | None = None,
+    landmark_weights: np.ndarray | None = None,
     target_points: np.ndarray | None = None,
     model=None,
     gradient_hook: Callable[[int, dict], None] | None = None,
@@ -284,19 +285,22 @@ def fit_views(
 
     target_landmarks [L, 3] with landmark_rows [L] (rows of ``template.landmarks``): L_lmk pulls
     those landmarks onto the target's; without them the landmark term (if weighted) holds the
-    template's landmarks. target_points [N, 3]: surface samples of the target for the chamfer
-    term. gradient_hook(step, parameters) runs after backward and before the optimiser step
-    (the ablation adds noise there). extra_loss(step, rendered, cameras) adds a term computed
-    from this step's render (``hew.objectives.render_geometry``'s dict; ``bench/ablation.py`` adds
-    SDS-like image-space noise through it). vertex_loss(step, vertices) adds a term of this
-    step's vertices (an image target's 2D landmarks). Returns a FitResult."""
+    template's landmarks. landmark_weights [L]: each landmark's weight in L_lmk's mean (default
+    equal; a detection's, :func:`landmark_spread_weights`). target_points [N, 3]: surface
+    samples of the target for the chamfer term. gradient_hook(step, parameters) runs after
+    backward and before the optimiser step (the ablation adds noise there).
+    extra_loss(step, rendered, cameras) adds a term computed from this step's render
+    (``hew.objectives.render_geometry``'s dict; ``bench/ablation.py`` adds SDS-like image-space
+    noise through it). vertex_loss(step, vertices) adds a term of this step's vertices (an image
+    target's 2D landmarks). Returns a FitResult."""
     from hew.iteration import IterationError
 
     cfg = config or FitConfig()
     it = fit_step_iteration(template, reference, cfg, model=model,
                             target_landmarks=target_landmarks, landmark_rows=landmark_rows,
-                            target_points=target_points, gradient_hook=gradient_hook,
-                            extra_loss=extra_loss, vertex_loss=vertex_loss)
+                            landmark_weights=landmark_weights, target_points=target_points,
+                            gradient_hook=gradient_hook, extra_loss=extra_loss,
+                            vertex_loss=vertex_loss)
     history: list[dict] = []
     bar = _progress(cfg.steps, progress, "fit")
     start = time.perf_counter()
@@ -324,8 +328,8 @@ def fit_step_iteration(template, reference: ReferenceViews, config: FitConfig, *
     the reference's device) with ``make_solver``'s solver. On CUDA the dense-inverse refinement
     runs one step per solve with no read-back (float32 rounding, as generate does), so the
     engine part is captured as CUDA graphs here; the CPU (Cholesky) runs the same code
-    eagerly. ``terms``: ``fit_iteration``'s target_landmarks, landmark_rows, target_points,
-    gradient_hook, extra_loss, vertex_loss."""
+    eagerly. ``terms``: ``fit_iteration``'s target_landmarks, landmark_rows, landmark_weights,
+    target_points, gradient_hook, extra_loss, vertex_loss."""
     from hew.geometry.model import DeformModel
     from hew.geometry.solvers import make_solver, use_one_refinement_step
     from hew.iteration import fit_iteration
@@ -353,19 +357,28 @@ def _progress(total: int, enabled: bool, desc: str):
     return progress_bar(total, enabled, desc)
 
 
+def _target_landmarks(template, tv: np.ndarray, tf: np.ndarray, cfg: FitConfig,
+                      target_landmarks: dict | None) -> tuple[dict | None, dict | None]:
+    """(target landmarks, the detection's info): those given, else detected with
+    ``cfg.detect_landmarks`` (info None when nothing was detected)."""
+    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
+        return detect_target_landmarks(tv, tf)
+    return target_landmarks, None
+
+
 def align_target_mesh(template, target_vertices: np.ndarray, target_faces: np.ndarray,
                       config: FitConfig | None = None, *, target_landmarks: dict | None = None,
-                      align: bool = True):
+                      align: bool = True, detection: dict | None = None):
     """The first stage of :func:`fit_mesh`: the target's landmarks (given, or detected with
     ``config.detect_landmarks``) and the similarity mapping the target [V, 3] / [F, 3] into the
-    template's frame. Returns ``(alignment, info, rows, target_positions, detection)``: rows
+    template's frame. ``detection``: the info of the detection that gave ``target_landmarks``.
+    Returns ``(alignment, info, rows, target_positions, detection)``: rows
     into ``template.landmarks`` and the paired target landmarks [L, 3] (target frame; both
     None without landmarks), and the detection's info (None when nothing was detected)."""
     cfg = config or FitConfig()
     tv, tf = check_target_mesh(target_vertices, target_faces)
-    detection = None
-    if target_landmarks is None and cfg.detect_landmarks and template.landmarks is not None:
-        target_landmarks, detection = detect_target_landmarks(tv, tf)
+    if detection is None:
+        target_landmarks, detection = _target_landmarks(template, tv, tf, cfg, target_landmarks)
     rows, lm_target = _landmark_pairs(template, target_landmarks)
     alignment, info = Similarity(), {"method": "none"}
     if align:
@@ -420,6 +433,68 @@ def symmetric_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray,
                                 target_vertices, target_faces)
 
 
+def template_reading(template, front: np.ndarray, up: np.ndarray, symmetrize: bool = True
+                     ) -> tuple[dict | None, dict]:
+    """The detector's reading of the template itself, made as a target's is
+    (``hew.fit.align.read_mesh_landmarks``, then :func:`symmetric_landmark_targets` with
+    ``symmetrize``), with the face's ``front`` / ``up`` [3] in the template's frame given (the
+    target's, carried by the alignment: no sweep). Returns ({"ids", "positions"} template
+    frame, info), or (None, info with the reason) where MediaPipe reads no face there or is
+    not installed."""
+    from hew import landmarks as LM
+    from hew.fit.align import read_mesh_landmarks
+
+    try:
+        reading, info = read_mesh_landmarks(template.vertices, template.faces,
+                                            what=f"template {template.name!r}",
+                                            front=front, up=up)
+    except (LM.NoFaceFound, LM.LandmarksUnavailable) as exc:
+        return None, {"found": False, "reason": str(exc)}
+    rows, positions = _landmark_pairs(template, reading)
+    if symmetrize:
+        positions, info["landmark_symmetry"] = symmetric_landmark_targets(
+            template, rows, positions, template.vertices, template.faces)
+    return {"ids": template.landmarks.ids[rows], "positions": positions}, info
+
+
+def calibrated_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray,
+                                reading: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The detected target landmarks (``rows`` [L] into ``template.landmarks``, positions
+    [L, 3] in the template's frame) moved by what the same detector gets wrong on the
+    template itself: ``aligned + (table - reading)`` per landmark, ``reading`` the template's
+    (:func:`template_reading`). The detector places a landmark by its own convention, which
+    differs from the table's (hand-placed, snapped onto rims, or read by an earlier
+    detection), and the pipeline adds its own offsets (lifting, fusion); L_lmk then compares
+    like with like. Landmarks the template's reading lacks are left out. Returns (rows,
+    positions)."""
+    at = {int(i): p for i, p in zip(reading["ids"], reading["positions"], strict=True)}
+    ids = template.landmarks.ids[rows]
+    keep = np.array([int(i) in at for i in ids], dtype=bool)
+    table = template.landmark_positions()[rows[keep]]
+    read = np.array([at[int(i)] for i in ids[keep]]).reshape(-1, 3)
+    return rows[keep], aligned[keep] + table - read
+
+
+def landmark_spread_weights(spread: np.ndarray, interocular: float) -> np.ndarray:
+    """L_lmk's weight of each detected landmark [L] from its fused views' spread [L] (RMS
+    scatter about the fused point, mesh units; NaN where one view placed it): the inverse of
+    its variance, ``1 / (spread² + floor²)``. The floor is the fusion's rejection radius
+    (``hew.landmarks.mesh.FUSION_FLOOR`` x ``interocular``): the fusion keeps observations
+    that close to the median whatever their scatter, so smaller spreads are not told apart;
+    an unknown spread counts as the largest kept (``MAX_DETECTED_SPREAD``). Scaled to mean 1,
+    so L_lmk's weight keeps its meaning; a landmark the views disagree on pulls less."""
+    from hew.fit.align import MAX_DETECTED_SPREAD
+    from hew.landmarks.mesh import FUSION_FLOOR
+
+    s = np.asarray(spread, np.float64)
+    if s.ndim != 1 or len(s) == 0 or not interocular > 0:
+        raise FitError(f"landmark_spread_weights needs a spread per landmark [L] and a positive "
+                       f"interocular distance, got shape {s.shape} and {interocular}")
+    s = np.where(np.isfinite(s), s, MAX_DETECTED_SPREAD * interocular)
+    w = 1.0 / (s * s + (FUSION_FLOOR * interocular) ** 2)
+    return w / w.mean()
+
+
 def detected_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray
                               ) -> tuple[np.ndarray, np.ndarray]:
     """Which detected target landmarks L_lmk pulls towards: ``rows`` [L] into
@@ -449,6 +524,8 @@ def fit_mesh(
     progress: bool = True,
     gradient_hook: Callable[[int, dict], None] | None = None,
     symmetrize_detected: bool = True,
+    calibrate_detected: bool = True,
+    weigh_detected: bool = True,
 ) -> FitResult:
     """Fit ``template`` to a target mesh of any topology, scale and placement.
 
@@ -458,19 +535,42 @@ def fit_mesh(
     (:func:`detect_target_landmarks`; moments + ICP with a warning where no face is found).
     align=False takes the target as already in the template's frame. symmetrize_detected:
     detected landmarks are averaged with their mirror partners where the target's face is
-    symmetric (:func:`symmetric_landmark_targets`) before L_lmk pulls towards them. The result's
+    symmetric (:func:`symmetric_landmark_targets`) before L_lmk pulls towards them.
+    calibrate_detected: detected landmarks are moved by the detector's own error on the
+    template (:func:`calibrated_landmark_targets`; the template's reading, made with the
+    target's face frame, costs a detection without the sweep). weigh_detected: each detected
+    landmark pulls in L_lmk by the inverse of its fused views' variance
+    (:func:`landmark_spread_weights`). The result's
     ``alignment`` maps the target into the template frame, where the avatar lives."""
     cfg = config or FitConfig()
     tv, tf = check_target_mesh(target_vertices, target_faces)
+    target_landmarks, detection = _target_landmarks(template, tv, tf, cfg, target_landmarks)
     alignment, info, rows, lm_target, detection = align_target_mesh(
-        template, tv, tf, cfg, target_landmarks=target_landmarks, align=align)
+        template, tv, tf, cfg, target_landmarks=target_landmarks, align=align,
+        detection=detection)
     aligned = alignment.apply(tv)
     lm_aligned = None if lm_target is None else alignment.apply(lm_target)
+    weights = None
     if detection is not None and lm_aligned is not None:
         if symmetrize_detected:
             lm_aligned, info["landmark_symmetry"] = symmetric_landmark_targets(
                 template, rows, lm_aligned, aligned, tf)
-        rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned)
+        if calibrate_detected:
+            reading, info["template_reading"] = template_reading(
+                template, alignment.apply_directions(np.asarray([detection["front"]]))[0],
+                alignment.apply_directions(np.asarray([detection["up"]]))[0],
+                symmetrize_detected)
+            if reading is not None:
+                rows, lm_aligned = calibrated_landmark_targets(template, rows, lm_aligned,
+                                                               reading)
+        kept_rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned)
+        if weigh_detected and "spread" in target_landmarks:
+            # in the target's units: the weights are ratios
+            spread_of = dict(zip(np.asarray(target_landmarks["ids"]).tolist(),
+                                 np.asarray(target_landmarks["spread"]).tolist(), strict=True))
+            spread = np.array([spread_of[int(i)] for i in template.landmarks.ids[kept_rows]])
+            weights = landmark_spread_weights(spread, detection["interocular"])
+        rows = kept_rows
     dev = torch_device(cfg.device)
     cams = head_cameras(np.concatenate([template.vertices, aligned]), cfg.views, cfg.seed,
                         cfg.cameras.elevation_range, cfg.cameras.azimuth_range,
@@ -482,7 +582,8 @@ def fit_mesh(
         points = L.surface_points(aligned, tf, *L.sample_surface(
             aligned, tf, cfg.reference.chamfer_samples, cfg.seed))
     result = fit_views(template, reference, cfg, target_landmarks=lm_aligned,
-                       landmark_rows=rows, target_points=points, progress=progress,
+                       landmark_rows=rows, landmark_weights=weights, target_points=points,
+                       progress=progress,
                        gradient_hook=gradient_hook)
     result.alignment, result.alignment_info = alignment, info
     return result

@@ -183,6 +183,11 @@ def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> 
     return w / np.maximum(w.sum(1, keepdims=True), 1e-300)
 
 
+# detect_mesh's smallest rejection radius of a landmark's fused observations, a fraction of the
+# interocular distance: observations this close to the median are all kept.
+FUSION_FLOOR = 0.02
+
+
 def fuse_observations(points: np.ndarray, valid: np.ndarray, floor: float
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robust fusion of per-view observations.
@@ -581,7 +586,7 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
         valid[r] = (fid >= 0) & (cosine > 0.25)
     eyes_np = obs[:, [RIGHT_PUPIL, LEFT_PUPIL]]
     interocular = float(np.median(np.linalg.norm(eyes_np[:, 0] - eyes_np[:, 1], axis=1)))
-    fused, spread, kept = fuse_observations(obs, valid, 0.02 * interocular)
+    fused, spread, kept = fuse_observations(obs, valid, FUSION_FLOOR * interocular)
     missing = np.flatnonzero(np.isnan(fused[:, 0]))
     if len(missing):  # seen only at grazing angles: the front view's lift
         fid, _, pts, _ = lift_points(v, f, cams, confident[0], rast,

@@ -516,3 +516,111 @@ def test_detected_eye_and_lip_contours_do_not_pull_the_rims(rng, monkeypatch):
                - template.landmark_positions()[on])[rim, 2].mean()
     # measured (seed 1): pulled in by 49 % of the push when L_lmk used them, 28 % without
     assert pulled < 0.4 * push.mean(), (pulled, push.mean())
+
+
+def test_landmark_spread_weights_give_a_scattered_detection_less_pull(rng):
+    """L_lmk's weight of a detected landmark is the inverse of its fused views' variance
+    (floored at the fusion's rejection radius), mean 1; a landmark of unknown spread (NaN: one
+    view placed it) counts as the most scattered one kept."""
+    from hew.fit.align import MAX_DETECTED_SPREAD
+    from hew.landmarks.mesh import FUSION_FLOOR
+
+    interocular = float(rng.uniform(0.03, 70.0))  # any units
+    spread = rng.uniform(0.0, MAX_DETECTED_SPREAD, size=40) * interocular
+    spread[rng.choice(40, size=3, replace=False)] = np.nan
+    w = fit.landmark_spread_weights(spread, interocular)
+    assert w.shape == (40,) and np.all(np.isfinite(w)) and w.mean() == pytest.approx(1.0)
+    known = np.isfinite(spread)
+    order = np.argsort(spread[known])
+    assert np.all(np.diff(w[known][order]) <= 0)  # more scatter, less pull
+    expected = 1.0 / (spread[known] ** 2 + (FUSION_FLOOR * interocular) ** 2)
+    np.testing.assert_allclose(w[known] / w[known].max(), expected / expected.max())
+    at_max = 1.0 / ((MAX_DETECTED_SPREAD ** 2 + FUSION_FLOOR ** 2) * interocular ** 2)
+    np.testing.assert_allclose(w[~known] / w[known].max(), at_max / expected.max())
+    # the same detection in other units weighs alike
+    np.testing.assert_allclose(fit.landmark_spread_weights(spread * 1000.0, interocular * 1000.0),
+                               w)
+    with pytest.raises(fit.FitError, match="interocular"):
+        fit.landmark_spread_weights(spread, 0.0)
+
+
+def test_calibrated_targets_cancel_the_detectors_own_offsets(rng):
+    """A detector that places each landmark off the table by its own convention (the same
+    offset on any head) reads the template off by that offset too: the calibrated targets are
+    the target's true landmarks; landmarks the template's reading lacks are left out."""
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    on = np.flatnonzero(template.landmarks.faces >= 0)
+    rows = rng.choice(on, size=60, replace=False)
+    truth = template.landmark_positions()[rows] + rng.normal(scale=5e-3, size=(60, 3))
+    offset = rng.normal(scale=4e-3, size=(60, 3))
+    missing = rng.choice(60, size=5, replace=False)
+    seen = np.setdiff1d(np.arange(60), missing)
+    reading = {"ids": template.landmarks.ids[rows[seen]],
+               "positions": template.landmark_positions()[rows[seen]] + offset[seen]}
+    got_rows, got = fit.calibrated_landmark_targets(template, rows, truth + offset, reading)
+    np.testing.assert_array_equal(got_rows, rows[seen])
+    np.testing.assert_allclose(got, truth[seen], atol=1e-12)
+
+
+def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch):
+    """fit_mesh reads the template with the target's detector and moves the target's detected
+    landmarks by the template's offsets: a target that is the template itself, read by a
+    detector that puts every landmark 3-5 mm off the table, keeps its landmarks in place
+    (uncalibrated, L_lmk pulls them after the detector's offsets)."""
+    from hew import landmarks as LM
+    from hew.landmarks.mesh import MeshLandmarks
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    on = (template.landmarks.faces >= 0) & (template.landmarks.ids < 468)
+    ids = template.landmarks.ids[on]
+    direction = rng.normal(size=(len(ids), 3))
+    offset = direction / np.linalg.norm(direction, axis=1, keepdims=True) * rng.uniform(
+        0.003, 0.005, size=(len(ids), 1))
+    spread = rng.uniform(0.001, 0.004, size=len(ids))
+    noise = rng.normal(scale=1e-3, size=(len(ids), 3))  # the target's reading's own
+    calls = []
+
+    def detect_mesh(vertices, faces, what="mesh", front=None, up=None, **kwargs):
+        calls.append((what, front is not None))
+        positions = template.landmark_positions(vertices)[on] + offset
+        if what == "target":
+            positions = positions + noise
+        return MeshLandmarks(
+            ids=ids, faces=np.zeros(len(ids), np.int32), barycentric=np.zeros((len(ids), 3)),
+            positions=positions, spread=spread,
+            observations=np.full(len(ids), 13), views=13, views_tried=13, confidence=0.9,
+            front=np.array([0.0, 0.0, 1.0]), up=np.array([0.0, 1.0, 0.0]), interocular=0.06)
+
+    monkeypatch.setattr(LM, "detect_mesh", detect_mesh)
+    from hew.fit import loop
+
+    pulled = []
+    fit_views = loop.fit_views
+
+    def recording_fit_views(*args, **kwargs):
+        pulled.append((kwargs["landmark_rows"], kwargs["landmark_weights"]))
+        return fit_views(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "fit_views", recording_fit_views)
+    cfg = fit.FitConfig(steps=12, resolution=64, views=16, seed=int(rng.integers(1 << 16)))
+    moved = {}
+    for calibrate in (True, False):
+        result = fit.fit_mesh(template, template.vertices, template.faces, cfg, align=False,
+                              progress=False, symmetrize_detected=False,
+                              calibrate_detected=calibrate)
+        shift = template.landmark_positions(result.vertices)[on] - template.landmark_positions()[on]
+        # how far along the detector's offsets the landmarks went
+        moved[calibrate] = float(np.mean(np.sum(shift * offset, axis=1)
+                                         / np.linalg.norm(offset, axis=1)))
+    # each landmark L_lmk pulls weighs by the inverse of its detection's variance
+    rows, weights = pulled[0]
+    spread_of = dict(zip(ids.tolist(), spread.tolist(), strict=True))
+    np.testing.assert_allclose(weights, fit.landmark_spread_weights(
+        np.array([spread_of[int(i)] for i in template.landmarks.ids[rows]]), 0.06))
+    # the template read once, in the target's face frame (no sweep)
+    assert calls.count((f"template {template.name!r}", True)) == 1, calls
+    # measured (seed of this test): calibrated -0.009 mm, uncalibrated 0.33 mm in 12 steps
+    assert moved[False] > 1e-4 and abs(moved[True]) < 0.2 * moved[False], moved
