@@ -433,21 +433,18 @@ def symmetric_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray,
                                 target_vertices, target_faces)
 
 
-def template_reading(template, front: np.ndarray, up: np.ndarray, symmetrize: bool = True
-                     ) -> tuple[dict | None, dict]:
+def template_reading(template, symmetrize: bool = True) -> tuple[dict | None, dict]:
     """The detector's reading of the template itself, made as a target's is
-    (``hew.fit.align.read_mesh_landmarks``, then :func:`symmetric_landmark_targets` with
-    ``symmetrize``), with the face's ``front`` / ``up`` [3] in the template's frame given (the
-    target's, carried by the alignment: no sweep). Returns ({"ids", "positions"} template
-    frame, info), or (None, info with the reason) where MediaPipe reads no face there or is
-    not installed."""
+    (``hew.fit.align.read_mesh_landmarks``: the sweep finds the template's face as it found
+    the target's, then :func:`symmetric_landmark_targets` with ``symmetrize``). Returns
+    ({"ids", "positions"} template frame, info), or (None, info with the reason) where
+    MediaPipe reads no face there or is not installed."""
     from hew import landmarks as LM
     from hew.fit.align import read_mesh_landmarks
 
     try:
         reading, info = read_mesh_landmarks(template.vertices, template.faces,
-                                            what=f"template {template.name!r}",
-                                            front=front, up=up)
+                                            what=f"template {template.name!r}")
     except (LM.NoFaceFound, LM.LandmarksUnavailable) as exc:
         return None, {"found": False, "reason": str(exc)}
     rows, positions = _landmark_pairs(template, reading)
@@ -537,8 +534,8 @@ def fit_mesh(
     detected landmarks are averaged with their mirror partners where the target's face is
     symmetric (:func:`symmetric_landmark_targets`) before L_lmk pulls towards them.
     calibrate_detected: detected landmarks are moved by the detector's own error on the
-    template (:func:`calibrated_landmark_targets`; the template's reading, made with the
-    target's face frame, costs a detection without the sweep). weigh_detected: each detected
+    template (:func:`calibrated_landmark_targets`; the template's reading costs one more
+    detection). weigh_detected: each detected
     landmark pulls in L_lmk by the inverse of its fused views' variance
     (:func:`landmark_spread_weights`). The result's
     ``alignment`` maps the target into the template frame, where the avatar lives."""
@@ -556,10 +553,7 @@ def fit_mesh(
             lm_aligned, info["landmark_symmetry"] = symmetric_landmark_targets(
                 template, rows, lm_aligned, aligned, tf)
         if calibrate_detected:
-            reading, info["template_reading"] = template_reading(
-                template, alignment.apply_directions(np.asarray([detection["front"]]))[0],
-                alignment.apply_directions(np.asarray([detection["up"]]))[0],
-                symmetrize_detected)
+            reading, info["template_reading"] = template_reading(template, symmetrize_detected)
             if reading is not None:
                 rows, lm_aligned = calibrated_landmark_targets(template, rows, lm_aligned,
                                                                reading)

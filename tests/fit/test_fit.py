@@ -583,8 +583,8 @@ def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch)
     noise = rng.normal(scale=1e-3, size=(len(ids), 3))  # the target's reading's own
     calls = []
 
-    def detect_mesh(vertices, faces, what="mesh", front=None, up=None, **kwargs):
-        calls.append((what, front is not None))
+    def detect_mesh(vertices, faces, what="mesh", **kwargs):
+        calls.append(what)
         positions = template.landmark_positions(vertices)[on] + offset
         if what == "target":
             positions = positions + noise
@@ -620,7 +620,7 @@ def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch)
     spread_of = dict(zip(ids.tolist(), spread.tolist(), strict=True))
     np.testing.assert_allclose(weights, fit.landmark_spread_weights(
         np.array([spread_of[int(i)] for i in template.landmarks.ids[rows]]), 0.06))
-    # the template read once, in the target's face frame (no sweep)
-    assert calls.count((f"template {template.name!r}", True)) == 1, calls
+    # the template is read once by the same detection, for the calibrated fit only
+    assert calls == ["target", f"template {template.name!r}", "target"], calls
     # measured (seed of this test): calibrated -0.009 mm, uncalibrated 0.33 mm in 12 steps
     assert moved[False] > 1e-4 and abs(moved[True]) < 0.2 * moved[False], moved
