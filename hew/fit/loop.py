@@ -42,6 +42,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -433,15 +434,63 @@ def symmetric_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray,
                                 target_vertices, target_faces)
 
 
+def _reading_cache_dir() -> Path:
+    """Where template readings are cached: ``readings`` beside the built templates
+    (``hew.templates.makehuman.cache_dir``)."""
+    from hew.templates.makehuman import cache_dir
+
+    return cache_dir() / "readings"
+
+
+def _reading_key(template, symmetrize: bool) -> str:
+    """What a template's reading depends on: its surface and table, the symmetrisation, the
+    detection's code (this module, ``hew.fit.align``, ``hew.landmarks``) and MediaPipe's
+    version, so that a change to any of them reads the template again."""
+    import hashlib
+    import importlib.metadata
+    import sys
+
+    import hew.fit.align
+    import hew.landmarks.detect
+    import hew.landmarks.mesh
+
+    h = hashlib.sha256(f"symmetrize={bool(symmetrize)}".encode())
+    lm = template.landmarks
+    for a in (template.vertices, template.faces, lm.ids, lm.faces, lm.barycentric):
+        h.update(np.ascontiguousarray(a).tobytes())
+    for module in (sys.modules[__name__], hew.fit.align, hew.landmarks.detect,
+                   hew.landmarks.mesh):
+        h.update(Path(module.__file__).read_bytes())
+    try:
+        h.update(importlib.metadata.version("mediapipe").encode())
+    except importlib.metadata.PackageNotFoundError:
+        h.update(b"no mediapipe")
+    return h.hexdigest()[:32]
+
+
 def template_reading(template, symmetrize: bool = True) -> tuple[dict | None, dict]:
     """The detector's reading of the template itself, made as a target's is
     (``hew.fit.align.read_mesh_landmarks``: the sweep finds the template's face as it found
-    the target's, then :func:`symmetric_landmark_targets` with ``symmetrize``). Returns
-    ({"ids", "positions"} template frame, info), or (None, info with the reason) where
-    MediaPipe reads no face there or is not installed."""
+    the target's, then :func:`symmetric_landmark_targets` with ``symmetrize``), cached in
+    ``_reading_cache_dir()`` by what it depends on (``_reading_key``). Returns
+    ({"ids", "positions"} template frame, info, "cached" saying whether it was read from the
+    cache), or (None, info with the reason) where MediaPipe reads no face there or is not
+    installed."""
+    import json
+    import os
+    import tempfile
+    import zipfile
+
     from hew import landmarks as LM
     from hew.fit.align import read_mesh_landmarks
 
+    path = _reading_cache_dir() / f"{_reading_key(template, symmetrize)}.npz"
+    try:
+        with np.load(path) as data:
+            info = {**json.loads(str(data["info"])), "cached": True}
+            return {"ids": data["ids"], "positions": data["positions"]}, info
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        pass  # not read yet, or a damaged file: read again
     try:
         reading, info = read_mesh_landmarks(template.vertices, template.faces,
                                             what=f"template {template.name!r}")
@@ -451,7 +500,16 @@ def template_reading(template, symmetrize: bool = True) -> tuple[dict | None, di
     if symmetrize:
         positions, info["landmark_symmetry"] = symmetric_landmark_targets(
             template, rows, positions, template.vertices, template.faces)
-    return {"ids": template.landmarks.ids[rows], "positions": positions}, info
+    ids = template.landmarks.ids[rows]
+    try:  # written whole, then renamed: a parallel fit never reads half a file
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, ids=ids, positions=positions, info=json.dumps(info))
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only cache: read the template again next time
+    return {"ids": ids, "positions": positions}, {**info, "cached": False}
 
 
 def calibrated_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray,

@@ -564,7 +564,47 @@ def test_calibrated_targets_cancel_the_detectors_own_offsets(rng):
     np.testing.assert_allclose(got, truth[seen], atol=1e-12)
 
 
-def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch):
+def test_template_reading_is_cached_by_what_it_depends_on(rng, monkeypatch, tmp_path):
+    """The template's reading is made once and read back (positions bit for bit); another
+    setting (no symmetrisation) or a damaged file reads the template again."""
+    from hew import landmarks as LM
+    from hew.fit import loop
+    from hew.landmarks.mesh import MeshLandmarks
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    on = (template.landmarks.faces >= 0) & (template.landmarks.ids < 468)
+    ids = template.landmarks.ids[on]
+    calls = []
+
+    def detect_mesh(vertices, faces, what="mesh", **kwargs):
+        calls.append(what)
+        return MeshLandmarks(
+            ids=ids, faces=np.zeros(len(ids), np.int32), barycentric=np.zeros((len(ids), 3)),
+            positions=template.landmark_positions()[on] + rng.normal(scale=2e-3,
+                                                                     size=(len(ids), 3)),
+            spread=np.full(len(ids), 1e-3), observations=np.full(len(ids), 13), views=13,
+            views_tried=13, confidence=0.9, front=np.array([0.0, 0.0, 1.0]),
+            up=np.array([0.0, 1.0, 0.0]), interocular=0.06)
+
+    monkeypatch.setattr(LM, "detect_mesh", detect_mesh)
+    monkeypatch.setattr(loop, "_reading_cache_dir", lambda: tmp_path)
+    first, info = fit.template_reading(template)
+    again, info_again = fit.template_reading(template)
+    assert len(calls) == 1 and not info["cached"] and info_again["cached"]
+    np.testing.assert_array_equal(again["ids"], first["ids"])
+    np.testing.assert_array_equal(again["positions"], first["positions"])
+    assert info_again["landmark_symmetry"] == info["landmark_symmetry"]
+    other, _ = fit.template_reading(template, symmetrize=False)
+    assert len(calls) == 2
+    assert not np.allclose(other["positions"], first["positions"])
+    for f in tmp_path.glob("*.npz"):
+        f.write_bytes(b"damaged")
+    fit.template_reading(template)
+    assert len(calls) == 3
+
+
+def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch, tmp_path):
     """fit_mesh reads the template with the target's detector and moves the target's detected
     landmarks by the template's offsets: a target that is the template itself, read by a
     detector that puts every landmark 3-5 mm off the table, keeps its landmarks in place
@@ -597,6 +637,7 @@ def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch)
     monkeypatch.setattr(LM, "detect_mesh", detect_mesh)
     from hew.fit import loop
 
+    monkeypatch.setattr(loop, "_reading_cache_dir", lambda: tmp_path)  # not the user's cache
     pulled = []
     fit_views = loop.fit_views
 
