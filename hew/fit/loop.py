@@ -484,10 +484,12 @@ def template_reading(template, symmetrize: bool = True) -> tuple[dict | None, di
     from hew import landmarks as LM
     from hew.fit.align import read_mesh_landmarks
 
+    start = time.perf_counter()
     path = _reading_cache_dir() / f"{_reading_key(template, symmetrize)}.npz"
     try:
         with np.load(path) as data:
-            info = {**json.loads(str(data["info"])), "cached": True}
+            info = {**json.loads(str(data["info"])), "cached": True,
+                    "seconds": round(time.perf_counter() - start, 3)}
             return {"ids": data["ids"], "positions": data["positions"]}, info
     except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
         pass  # not read yet, or a damaged file: read again
@@ -501,6 +503,7 @@ def template_reading(template, symmetrize: bool = True) -> tuple[dict | None, di
         positions, info["landmark_symmetry"] = symmetric_landmark_targets(
             template, rows, positions, template.vertices, template.faces)
     ids = template.landmarks.ids[rows]
+    info["seconds"] = round(time.perf_counter() - start, 3)
     try:  # written whole, then renamed: a parallel fit never reads half a file
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
