@@ -516,21 +516,28 @@ def template_reading(template, symmetrize: bool = True) -> tuple[dict | None, di
 
 
 def calibrated_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray,
-                                reading: dict) -> tuple[np.ndarray, np.ndarray]:
+                                reading: dict, target_vertices: np.ndarray,
+                                target_faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The detected target landmarks (``rows`` [L] into ``template.landmarks``, positions
-    [L, 3] in the template's frame) moved by what the same detector gets wrong on the
-    template itself: ``aligned + (table - reading)`` per landmark, ``reading`` the template's
-    (:func:`template_reading`). The detector places a landmark by its own convention, which
-    differs from the table's (hand-placed, snapped onto rims, or read by an earlier
-    detection), and the pipeline adds its own offsets (lifting, fusion); L_lmk then compares
-    like with like. Landmarks the template's reading lacks are left out. Returns (rows,
-    positions)."""
+    [L, 3] on the target ``target_vertices`` [V, 3] / ``target_faces`` [F, 3], all in the
+    template's frame) moved by what the same detector gets wrong on the template itself:
+    ``aligned + (table - reading)`` per landmark, ``reading`` the template's
+    (:func:`template_reading`), snapped back onto the target's surface (the offset is a
+    surface displacement on the template; on another head's curvature it would leave the
+    surface, and L_lmk would pull against the silhouettes). The detector places a landmark by
+    its own convention, which differs from the table's (hand-placed, snapped onto rims, or
+    read by an earlier detection), and the pipeline adds its own offsets (lifting, fusion);
+    L_lmk then compares like with like. Landmarks the template's reading lacks are left out.
+    Returns (rows, positions)."""
+    from hew.mesh.query import closest_points
+
     at = {int(i): p for i, p in zip(reading["ids"], reading["positions"], strict=True)}
     ids = template.landmarks.ids[rows]
     keep = np.array([int(i) in at for i in ids], dtype=bool)
     table = template.landmark_positions()[rows[keep]]
     read = np.array([at[int(i)] for i in ids[keep]]).reshape(-1, 3)
-    return rows[keep], aligned[keep] + table - read
+    _, _, moved = closest_points(aligned[keep] + table - read, target_vertices, target_faces)
+    return rows[keep], moved
 
 
 def landmark_spread_weights(spread: np.ndarray, interocular: float) -> np.ndarray:
@@ -617,7 +624,7 @@ def fit_mesh(
             reading, info["template_reading"] = template_reading(template, symmetrize_detected)
             if reading is not None:
                 rows, lm_aligned = calibrated_landmark_targets(template, rows, lm_aligned,
-                                                               reading)
+                                                               reading, aligned, tf)
         kept_rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned)
         if weigh_detected and "spread" in target_landmarks:
             # in the target's units: the weights are ratios

@@ -545,23 +545,35 @@ def test_landmark_spread_weights_give_a_scattered_detection_less_pull(rng):
 
 
 def test_calibrated_targets_cancel_the_detectors_own_offsets(rng):
-    """A detector that places each landmark off the table by its own convention (the same
-    offset on any head) reads the template off by that offset too: the calibrated targets are
-    the target's true landmarks; landmarks the template's reading lacks are left out."""
+    """A detector that places each landmark off the table by its own convention (about the
+    same surface offset on any head) reads the template off by that offset too: the
+    calibrated targets are the target's true landmarks, on the target's surface; landmarks the
+    template's reading lacks are left out."""
+    from hew.mesh.query import closest_points
     from hew.templates import get_template
 
     template = get_template("makehuman")
+    # the target: the template scaled up by 5 % (its surface curves less)
+    target = template.vertices * 1.05
     on = np.flatnonzero(template.landmarks.faces >= 0)
     rows = rng.choice(on, size=60, replace=False)
-    truth = template.landmark_positions()[rows] + rng.normal(scale=5e-3, size=(60, 3))
-    offset = rng.normal(scale=4e-3, size=(60, 3))
+    table = template.landmark_positions()[rows]
+    truth = template.landmark_positions(target)[rows]
+    direction = rng.normal(size=(60, 3))
+    offset = 3e-3 * direction / np.linalg.norm(direction, axis=1, keepdims=True)
     missing = rng.choice(60, size=5, replace=False)
     seen = np.setdiff1d(np.arange(60), missing)
-    reading = {"ids": template.landmarks.ids[rows[seen]],
-               "positions": template.landmark_positions()[rows[seen]] + offset[seen]}
-    got_rows, got = fit.calibrated_landmark_targets(template, rows, truth + offset, reading)
+    read = closest_points(table + offset, template.vertices, template.faces)[2]
+    detected = closest_points(truth + offset, target, template.faces)[2]
+    reading = {"ids": template.landmarks.ids[rows[seen]], "positions": read[seen]}
+    got_rows, got = fit.calibrated_landmark_targets(template, rows, detected, reading, target,
+                                                    template.faces)
     np.testing.assert_array_equal(got_rows, rows[seen])
-    np.testing.assert_allclose(got, truth[seen], atol=1e-12)
+    assert closest_points(got, target, template.faces)[0].max() < 1e-9  # on the surface
+    before = np.linalg.norm(detected[seen] - truth[seen], axis=1).mean()
+    after = np.linalg.norm(got - truth[seen], axis=1).mean()
+    # measured (seed of this test): 2.43 mm -> 0.018 mm
+    assert after < 0.2 * before, (before, after)
 
 
 def test_template_reading_is_cached_by_what_it_depends_on(rng, monkeypatch, tmp_path):
