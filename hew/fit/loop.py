@@ -590,7 +590,7 @@ def fit_mesh(
     gradient_hook: Callable[[int, dict], None] | None = None,
     symmetrize_detected: bool = True,
     calibrate_detected: bool = True,
-    weigh_detected: bool = True,
+    weigh_detected: bool = False,
 ) -> FitResult:
     """Fit ``template`` to a target mesh of any topology, scale and placement.
 
@@ -603,9 +603,10 @@ def fit_mesh(
     symmetric (:func:`symmetric_landmark_targets`) before L_lmk pulls towards them.
     calibrate_detected: detected landmarks are moved by the detector's own error on the
     template (:func:`calibrated_landmark_targets`; the template's reading costs one more
-    detection). weigh_detected: each detected
-    landmark pulls in L_lmk by the inverse of its fused views' variance
-    (:func:`landmark_spread_weights`). The result's
+    detection). weigh_detected: each detected landmark pulls in L_lmk by the inverse of its
+    fused views' variance (:func:`landmark_spread_weights`); off by default: once the targets
+    are calibrated it gains nothing over equal weights on the demo (docs/benchmarks.md, "the
+    demo's landmark error"). The result's
     ``alignment`` maps the target into the template frame, where the avatar lives."""
     cfg = config or FitConfig()
     tv, tf = check_target_mesh(target_vertices, target_faces)

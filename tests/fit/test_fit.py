@@ -663,7 +663,7 @@ def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch,
     for calibrate in (True, False):
         result = fit.fit_mesh(template, template.vertices, template.faces, cfg, align=False,
                               progress=False, symmetrize_detected=False,
-                              calibrate_detected=calibrate)
+                              calibrate_detected=calibrate, weigh_detected=True)
         shift = template.landmark_positions(result.vertices)[on] - template.landmark_positions()[on]
         # how far along the detector's offsets the landmarks went
         moved[calibrate] = float(np.mean(np.sum(shift * offset, axis=1)
