@@ -23,8 +23,8 @@ inverse of each landmark's fused variance (``hew.fit.landmark_spread_weights``);
 front (on the silhouette of the fused views); ``geman-mcclure``: equal, a robust L_lmk of scale
 0.1 x the interocular distance; ``front7``: the views at 0 and 20 degrees fused (13 up to 40
 otherwise); ``calibrated*``: the targets moved by the detector's error on the template itself
-(``hew.fit.calibrated_landmark_targets``); ``calibrated`` is ``fit_mesh``'s default (with
-``spread``).
+(``hew.fit.calibrated_landmark_targets``); ``calibrated-equal`` is ``fit_mesh``'s default,
+``calibrated`` adds ``spread``.
 """
 
 from __future__ import annotations
