@@ -561,11 +561,12 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray,
                             front: np.ndarray | None = None, up: np.ndarray | None = None
                             ) -> tuple[dict | None, dict]:
     """MediaPipe's landmarks on a target mesh [V, 3] / [F, 3] (``hew.landmarks.detect_mesh``)
-    as ``fit_mesh``'s ``target_landmarks`` ({"ids", "positions"}: the surface landmarks 0..467
+    as ``fit_mesh``'s ``target_landmarks`` ({"ids", "positions", "spread" (the fused views'
+    scatter per landmark, NaN where one view placed it)}: the surface landmarks 0..467
     whose views agree, spread at most ``MAX_LANDMARK_SPREAD`` of the face's RMS radius; the
     iris points are left out, they lie in the eyes, which many heads leave open), and what
-    happened
-    ({"found", "landmarks", "views", "confidence", "low_confidence" (no view reached
+    happened ({"found", "landmarks", "views", "interocular" (mesh units), "confidence",
+    "low_confidence" (no view reached
     min_confidence: views at the sweep's threshold were fused), "depth_agreement" (the face
     frame's reading agrees with the surface: ``hew.landmarks.mesh.MIN_DEPTH_AGREEMENT``),
     "seconds"}). Where no face is
@@ -578,26 +579,41 @@ def detect_target_landmarks(vertices: np.ndarray, faces: np.ndarray,
 
     start = time.perf_counter()
     try:
-        found = LM.detect_mesh(vertices, faces, what="target", front=front, up=up)
-        surface = found.ids < 468
-        radius = face_radius(found.positions[surface]) if surface.any() else 0.0
-        keep = surface & ~(found.spread > MAX_LANDMARK_SPREAD * radius)
-        if keep.sum() < MIN_DETECTED_LANDMARKS:
-            # views that disagree everywhere (a stylised face read at low confidence): too few
-            # landmarks for a robust similarity
-            raise LM.NoFaceFound(
-                f"target: only {int(keep.sum())} of the {len(found.ids)} detected landmarks "
-                f"agree across the {found.views} views (spread within "
-                f"{100 * MAX_LANDMARK_SPREAD:g} % of the face's RMS radius; at least "
-                f"{MIN_DETECTED_LANDMARKS} needed)")
+        return read_mesh_landmarks(vertices, faces, front=front, up=up)
     except (LM.NoFaceFound, LM.LandmarksUnavailable) as exc:
         warnings.warn(f"{exc}. Aligning the target by moments + ICP instead, which can put the "
                       "face on the back of the head: check preview.png", stacklevel=2)
         return None, {"found": False, "reason": str(exc),
                       "unavailable": isinstance(exc, LM.LandmarksUnavailable),
                       "seconds": round(time.perf_counter() - start, 3)}
-    return ({"ids": found.ids[keep], "positions": found.positions[keep]},
+
+
+def read_mesh_landmarks(vertices: np.ndarray, faces: np.ndarray, what: str = "target",
+                        front: np.ndarray | None = None, up: np.ndarray | None = None
+                        ) -> tuple[dict, dict]:
+    """:func:`detect_target_landmarks`' detection and its filter, raising
+    ``hew.landmarks.NoFaceFound`` (or ``LandmarksUnavailable``) instead of warning; ``front``
+    / ``up``: the face's direction and up where known (``detect_mesh`` then skips its
+    sweep); ``what`` names the mesh in messages."""
+    from hew import landmarks as LM
+
+    start = time.perf_counter()
+    found = LM.detect_mesh(vertices, faces, what=what, front=front, up=up)
+    surface = found.ids < 468
+    radius = face_radius(found.positions[surface]) if surface.any() else 0.0
+    keep = surface & ~(found.spread > MAX_LANDMARK_SPREAD * radius)
+    if keep.sum() < MIN_DETECTED_LANDMARKS:
+        # views that disagree everywhere (a stylised face read at low confidence): too few
+        # landmarks for a robust similarity
+        raise LM.NoFaceFound(
+            f"{what}: only {int(keep.sum())} of the {len(found.ids)} detected landmarks "
+            f"agree across the {found.views} views (spread within "
+            f"{100 * MAX_LANDMARK_SPREAD:g} % of the face's RMS radius; at least "
+            f"{MIN_DETECTED_LANDMARKS} needed)")
+    return ({"ids": found.ids[keep], "positions": found.positions[keep],
+             "spread": found.spread[keep]},
             {"found": True, "landmarks": int(keep.sum()), "views": found.views,
+             "interocular": found.interocular,
              "views_tried": found.views_tried, "confidence": round(found.confidence, 4),
              "low_confidence": bool(found.info.get("low_confidence")),
              "depth_agreement": bool(found.info.get("depth_agreement")),

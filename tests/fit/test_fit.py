@@ -516,3 +516,163 @@ def test_detected_eye_and_lip_contours_do_not_pull_the_rims(rng, monkeypatch):
                - template.landmark_positions()[on])[rim, 2].mean()
     # measured (seed 1): pulled in by 49 % of the push when L_lmk used them, 28 % without
     assert pulled < 0.4 * push.mean(), (pulled, push.mean())
+
+
+def test_landmark_spread_weights_give_a_scattered_detection_less_pull(rng):
+    """L_lmk's weight of a detected landmark is the inverse of its fused views' variance
+    (floored at the fusion's rejection radius), mean 1; a landmark of unknown spread (NaN: one
+    view placed it) counts as the most scattered one kept."""
+    from hew.landmarks.mesh import FUSION_FLOOR
+
+    interocular = float(rng.uniform(0.03, 70.0))  # any units
+    spread = rng.uniform(0.0, 0.1, size=40) * interocular
+    spread[rng.choice(40, size=3, replace=False)] = np.nan
+    w = fit.landmark_spread_weights(spread, interocular)
+    assert w.shape == (40,) and np.all(np.isfinite(w)) and w.mean() == pytest.approx(1.0)
+    known = np.isfinite(spread)
+    order = np.argsort(spread[known])
+    assert np.all(np.diff(w[known][order]) <= 0)  # more scatter, less pull
+    expected = 1.0 / (spread[known] ** 2 + (FUSION_FLOOR * interocular) ** 2)
+    np.testing.assert_allclose(w[known] / w[known].max(), expected / expected.max())
+    at_max = 1.0 / (spread[known].max() ** 2 + (FUSION_FLOOR * interocular) ** 2)
+    np.testing.assert_allclose(w[~known] / w[known].max(), at_max / expected.max())
+    # the same detection in other units weighs alike
+    np.testing.assert_allclose(fit.landmark_spread_weights(spread * 1000.0, interocular * 1000.0),
+                               w)
+    with pytest.raises(fit.FitError, match="interocular"):
+        fit.landmark_spread_weights(spread, 0.0)
+
+
+def test_calibrated_targets_cancel_the_detectors_own_offsets(rng):
+    """A detector that places each landmark off the table by its own convention (about the
+    same surface offset on any head) reads the template off by that offset too: the
+    calibrated targets are the target's true landmarks, on the target's surface; landmarks the
+    template's reading lacks are left out."""
+    from hew.mesh.query import closest_points
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    # the target: the template scaled up by 5 % (its surface curves less)
+    target = template.vertices * 1.05
+    on = np.flatnonzero(template.landmarks.faces >= 0)
+    rows = rng.choice(on, size=60, replace=False)
+    table = template.landmark_positions()[rows]
+    truth = template.landmark_positions(target)[rows]
+    direction = rng.normal(size=(60, 3))
+    offset = 3e-3 * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+    missing = rng.choice(60, size=5, replace=False)
+    seen = np.setdiff1d(np.arange(60), missing)
+    read = closest_points(table + offset, template.vertices, template.faces)[2]
+    detected = closest_points(truth + offset, target, template.faces)[2]
+    reading = {"ids": template.landmarks.ids[rows[seen]], "positions": read[seen]}
+    got_rows, got = fit.calibrated_landmark_targets(template, rows, detected, reading, target,
+                                                    template.faces)
+    np.testing.assert_array_equal(got_rows, rows[seen])
+    assert closest_points(got, target, template.faces)[0].max() < 1e-9  # on the surface
+    before = np.linalg.norm(detected[seen] - truth[seen], axis=1).mean()
+    after = np.linalg.norm(got - truth[seen], axis=1).mean()
+    # measured (seed of this test): 2.43 mm -> 0.018 mm
+    assert after < 0.2 * before, (before, after)
+
+
+def test_template_reading_is_cached_by_what_it_depends_on(rng, monkeypatch, tmp_path):
+    """The template's reading is made once and read back (positions bit for bit); another
+    setting (no symmetrisation) or a damaged file reads the template again."""
+    from hew import landmarks as LM
+    from hew.fit import loop
+    from hew.landmarks.mesh import MeshLandmarks
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    on = (template.landmarks.faces >= 0) & (template.landmarks.ids < 468)
+    ids = template.landmarks.ids[on]
+    calls = []
+
+    def detect_mesh(vertices, faces, what="mesh", **kwargs):
+        calls.append(what)
+        return MeshLandmarks(
+            ids=ids, faces=np.zeros(len(ids), np.int32), barycentric=np.zeros((len(ids), 3)),
+            positions=template.landmark_positions()[on] + rng.normal(scale=2e-3,
+                                                                     size=(len(ids), 3)),
+            spread=np.full(len(ids), 1e-3), observations=np.full(len(ids), 13), views=13,
+            views_tried=13, confidence=0.9, front=np.array([0.0, 0.0, 1.0]),
+            up=np.array([0.0, 1.0, 0.0]), interocular=0.06)
+
+    monkeypatch.setattr(LM, "detect_mesh", detect_mesh)
+    monkeypatch.setattr(loop, "_reading_cache_dir", lambda: tmp_path)
+    first, info = fit.template_reading(template)
+    again, info_again = fit.template_reading(template)
+    assert len(calls) == 1 and not info["cached"] and info_again["cached"]
+    np.testing.assert_array_equal(again["ids"], first["ids"])
+    np.testing.assert_array_equal(again["positions"], first["positions"])
+    assert info_again["landmark_symmetry"] == info["landmark_symmetry"]
+    other, _ = fit.template_reading(template, symmetrize=False)
+    assert len(calls) == 2
+    assert not np.allclose(other["positions"], first["positions"])
+    for f in tmp_path.glob("*.npz"):
+        f.write_bytes(b"damaged")
+    fit.template_reading(template)
+    assert len(calls) == 3
+
+
+def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch, tmp_path):
+    """fit_mesh reads the template with the target's detector and moves the target's detected
+    landmarks by the template's offsets: a target that is the template itself, read by a
+    detector that puts every landmark 3-5 mm off the table, keeps its landmarks in place
+    (uncalibrated, L_lmk pulls them after the detector's offsets)."""
+    from hew import landmarks as LM
+    from hew.landmarks.mesh import MeshLandmarks
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    on = (template.landmarks.faces >= 0) & (template.landmarks.ids < 468)
+    ids = template.landmarks.ids[on]
+    direction = rng.normal(size=(len(ids), 3))
+    offset = direction / np.linalg.norm(direction, axis=1, keepdims=True) * rng.uniform(
+        0.003, 0.005, size=(len(ids), 1))
+    spread = rng.uniform(0.001, 0.004, size=len(ids))
+    noise = rng.normal(scale=1e-3, size=(len(ids), 3))  # the target's reading's own
+    calls = []
+
+    def detect_mesh(vertices, faces, what="mesh", **kwargs):
+        calls.append(what)
+        positions = template.landmark_positions(vertices)[on] + offset
+        if what == "target":
+            positions = positions + noise
+        return MeshLandmarks(
+            ids=ids, faces=np.zeros(len(ids), np.int32), barycentric=np.zeros((len(ids), 3)),
+            positions=positions, spread=spread,
+            observations=np.full(len(ids), 13), views=13, views_tried=13, confidence=0.9,
+            front=np.array([0.0, 0.0, 1.0]), up=np.array([0.0, 1.0, 0.0]), interocular=0.06)
+
+    monkeypatch.setattr(LM, "detect_mesh", detect_mesh)
+    from hew.fit import loop
+
+    monkeypatch.setattr(loop, "_reading_cache_dir", lambda: tmp_path)  # not the user's cache
+    pulled = []
+    fit_views = loop.fit_views
+
+    def recording_fit_views(*args, **kwargs):
+        pulled.append((kwargs["landmark_rows"], kwargs["landmark_weights"]))
+        return fit_views(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "fit_views", recording_fit_views)
+    cfg = fit.FitConfig(steps=12, resolution=64, views=16, seed=int(rng.integers(1 << 16)))
+    moved = {}
+    for calibrate in (True, False):
+        result = fit.fit_mesh(template, template.vertices, template.faces, cfg, align=False,
+                              progress=False, symmetrize_detected=False,
+                              calibrate_detected=calibrate, weigh_detected=True)
+        shift = template.landmark_positions(result.vertices)[on] - template.landmark_positions()[on]
+        # how far along the detector's offsets the landmarks went
+        moved[calibrate] = float(np.mean(np.sum(shift * offset, axis=1)
+                                         / np.linalg.norm(offset, axis=1)))
+    # each landmark L_lmk pulls weighs by the inverse of its detection's variance
+    rows, weights = pulled[0]
+    spread_of = dict(zip(ids.tolist(), spread.tolist(), strict=True))
+    np.testing.assert_allclose(weights, fit.landmark_spread_weights(
+        np.array([spread_of[int(i)] for i in template.landmarks.ids[rows]]), 0.06))
+    # the template is read once by the same detection, for the calibrated fit only
+    assert calls == ["target", f"template {template.name!r}", "target"], calls
+    # measured (seed of this test): calibrated -0.009 mm, uncalibrated 0.33 mm in 12 steps
+    assert moved[False] > 1e-4 and abs(moved[True]) < 0.2 * moved[False], moved
