@@ -684,6 +684,7 @@ def second_reading(template, target_vertices: np.ndarray, target_faces: np.ndarr
     elif check["ok"]:  # no face found, but the surfaces' alignment shows one
         candidates.append((info["method"], lambda: alignment))
     tried = []
+    upright = None  # the first candidate that shows an upright face, (name, alignment)
     for name, make in candidates:
         candidate = make()
         c = check if candidate is alignment else reads_upright(
@@ -692,6 +693,7 @@ def second_reading(template, target_vertices: np.ndarray, target_faces: np.ndarr
         tried.append(entry)
         if not c["ok"]:
             continue
+        upright = upright or (name, candidate)
         front, up = candidate.inverse().apply_directions(np.array([[0.0, 0, 1], [0, 1, 0]]))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the first reading has warned already, if at all
@@ -713,5 +715,17 @@ def second_reading(template, target_vertices: np.ndarray, target_faces: np.ndarr
             info2["second_reading"] = {"tried": tried, "from": name}
             info2["method"] += "+reread"
             return a2, info2, rows2, lm2, det2
+    if upright is not None and check["found"] and not check["upright"] and have_landmarks:
+        # The first reading's alignment shows the face turned, and no reading from an upright
+        # candidate aligns upright (the ogre sculpt's pose 17: its re-read frame lifted 60-72
+        # degrees off): the upright candidate is kept without landmarks, rather than a face
+        # known to be turned.
+        name, candidate = upright
+        info = {**info, "method": f"{name}+upright",
+                "second_reading": {"tried": tried, "from": name, "landmarks": "dropped"}}
+        return candidate, info, None, None, {**detection, "found": False,
+                                              "reason": "the reading's alignment showed the "
+                                                        "face turned; none read again aligned "
+                                                        "upright"}
     info["second_reading"] = {"tried": tried, "from": None}
     return alignment, info, rows, target_landmarks, detection

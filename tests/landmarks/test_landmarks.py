@@ -505,6 +505,42 @@ def test_a_reading_with_a_wrong_roll_is_read_again_where_the_face_shows(head, rn
 
 
 @needs_mediapipe
+def test_a_turned_face_no_reading_rights_keeps_the_upright_surface_alignment(head, rng,
+                                                                          monkeypatch):
+    """Where the reading's alignment shows the face turned and the landmarks read again from
+    an upright candidate do not align upright either (the ogre sculpt's pose 17), the upright
+    candidate (the half turn or moments + ICP, both refined by the surfaces) is kept without
+    landmarks rather than the turned face."""
+    pose = _pose(rng, "random")
+    tv = pose.apply(head.vertices)
+    surface = head.landmarks.ids < 468
+    table = head.landmark_positions()[surface]
+    # a roll the half turn does not right (it leaves it 30-80 degrees off)
+    c, a = table.mean(0), np.radians(rng.uniform(100.0, 150.0))
+    turn = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    misread = {"ids": head.landmarks.ids[surface],
+               "positions": pose.apply((table - c) @ turn.T + c)}
+    doubtful = {"found": True, "landmarks": int(surface.sum()), "low_confidence": True,
+                "depth_agreement": False}
+    truth = pose.inverse()
+    # every reading is the misread one; "upright" where the alignment is within 10 degrees
+    monkeypatch.setattr(fit.loop, "detect_target_landmarks", lambda v, f: (misread, doubtful))
+    monkeypatch.setattr(fit_align, "detect_target_landmarks",
+                        lambda v, f, front=None, up=None: (misread, doubtful))
+
+    def reads_upright(template, v, f, alignment):
+        ok = _angle(alignment.rotation, truth.rotation) < 10.0
+        return {"ok": ok, "found": True, "upright": ok, "confidence": 0.9, "views_found": 3}
+
+    monkeypatch.setattr(fit_align, "reads_upright", reads_upright)
+    got, info, rows, lm_target, det = fit.align_target_mesh(head, tv, head.faces)
+    assert info["method"].endswith("+upright"), info.get("second_reading")
+    assert info["second_reading"]["landmarks"] == "dropped"
+    assert rows is None and lm_target is None and not det["found"]
+    assert _angle(got.rotation, truth.rotation) < 10.0
+
+
+@needs_mediapipe
 def test_no_face_found_is_read_again_from_the_surfaces_alignment(head, rng, monkeypatch):
     """Where the first reading finds no face (Igea's pose 13: its frame 55 degrees off the
     face, its views' readings apart), the surfaces' alignment that shows an upright face gives
