@@ -46,19 +46,25 @@ def _rig(avatar_glb):
                         calibrate=False)
 
 
-def test_solve_frame_recovers_weights_and_pose_from_exact_landmarks(avatar_glb, rng):
-    """Landmarks made by the model itself (s R (neutral + B w) + t) give back w and the angles:
-    the pose, the image-plane residual and the bounded solve agree on their conventions."""
-    rig = _rig(avatar_glb)
+def _posed_frame(rig, rng):
+    """A frame's detector points [NUM_MESH, 3] made by the rig itself, s R (neutral + B w) + t,
+    with random closed-loop weights and head angles: (points, weights, angles, s, R, t)."""
     truth = np.zeros(len(rig.names))
     for name in cap.CLOSED_LOOP_SHAPES:
         truth[rig.names.index(name)] = rng.uniform(0.1, 0.9)
     angles = rng.uniform(-0.3, 0.3, size=3)
     rot = anim._rotation_matrices(angles[None])[0]
     s, t = rng.uniform(500, 900), rng.uniform(-40, 40, size=3)
-    face = rig.neutral + rig.basis @ truth
     points = np.zeros((cap.NUM_MESH, 3))
-    points[rig.ids] = s * face @ rot.T + t
+    points[rig.ids] = s * (rig.neutral + rig.basis @ truth) @ rot.T + t
+    return points, truth, angles, s, rot, t
+
+
+def test_solve_frame_recovers_weights_and_pose_from_exact_landmarks(avatar_glb, rng):
+    """Landmarks made by the model itself (s R (neutral + B w) + t) give back w and the angles:
+    the pose, the image-plane residual and the bounded solve agree on their conventions."""
+    rig = _rig(avatar_glb)
+    points, truth, angles, s, rot, t = _posed_frame(rig, rng)
     w, got = cap.solve_frame(rig, points, regularizer=1e-9)
     # under 0.3 degrees: the second round poses the face its weights shape (one round: 1.1)
     assert np.abs(got - angles).max() < 0.005
@@ -103,14 +109,7 @@ def test_pose_on_every_landmark_with_the_expression_removed_is_steadier(avatar_g
     assert rig.pose_others == cap.POSE_OTHERS > 0
     errors = {0.0: [], cap.POSE_OTHERS: []}
     for _ in range(20):
-        truth = np.zeros(len(rig.names))
-        for name in cap.CLOSED_LOOP_SHAPES:
-            truth[rig.names.index(name)] = rng.uniform(0.1, 0.9)
-        angles = rng.uniform(-0.3, 0.3, size=3)
-        rot = anim._rotation_matrices(angles[None])[0]
-        s, t = rng.uniform(500, 900), rng.uniform(-40, 40, size=3)
-        points = np.zeros((cap.NUM_MESH, 3))
-        points[rig.ids] = s * (rig.neutral + rig.basis @ truth) @ rot.T + t
+        points, _, angles, s, _, _ = _posed_frame(rig, rng)
         points[rig.ids, :2] += rng.normal(0.0, 0.02 * s * rig.interocular, (len(rig.ids), 2))
         for others in errors:
             rig.pose_others = others
