@@ -609,10 +609,11 @@ def fit_mesh(
     align=False takes the target as already in the template's frame. symmetrize_detected:
     detected landmarks are averaged with their mirror partners where the target's face is
     symmetric (:func:`symmetric_landmark_targets`) before L_lmk pulls towards them.
-    calibrate_detected: detected landmarks are moved by the detector's own error on the
-    template (:func:`calibrated_landmark_targets`; the template's reading costs one more
-    detection). weigh_detected: each detected landmark pulls in L_lmk by the inverse of its
-    fused views' variance (:func:`landmark_spread_weights`); off by default: once the targets
+    calibrate_detected: detected landmarks read with confidence (not
+    :func:`doubtful_detection`) are moved by the detector's own error on the template
+    (:func:`calibrated_landmark_targets`; the template's reading costs one more detection).
+    weigh_detected: each detected landmark pulls in L_lmk by the inverse of its fused views'
+    variance (:func:`landmark_spread_weights`); off by default: once the targets
     are calibrated it gains nothing over equal weights on the demo (docs/benchmarks.md, "the
     demo's landmark error"). The result's
     ``alignment`` maps the target into the template frame, where the avatar lives."""
@@ -629,7 +630,13 @@ def fit_mesh(
         if symmetrize_detected:
             lm_aligned, info["landmark_symmetry"] = symmetric_landmark_targets(
                 template, rows, lm_aligned, aligned, tf)
-        if calibrate_detected:
+        if calibrate_detected and doubtful_detection(detection):
+            # The calibration takes the detector's error on the target for its error on the
+            # template, true of a face read with confidence; a doubtful reading's error is its
+            # own (the ogre sculpt's, in every pose: calibrated, its fit's chamfer 2.19 ->
+            # 5.79 % of the head height, self-intersection 0.12 -> 3.63 %)
+            info["template_reading"] = {"skipped": "the target's reading is doubtful"}
+        elif calibrate_detected:
             reading, info["template_reading"] = template_reading(template, symmetrize_detected)
             if reading is not None:
                 rows, lm_aligned = calibrated_landmark_targets(template, rows, lm_aligned,

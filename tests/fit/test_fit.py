@@ -633,6 +633,7 @@ def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch,
     spread = rng.uniform(0.001, 0.004, size=len(ids))
     noise = rng.normal(scale=1e-3, size=(len(ids), 3))  # the target's reading's own
     calls = []
+    doubtful = []  # set: the target's reading disagrees with its surface
 
     def detect_mesh(vertices, faces, what="mesh", **kwargs):
         calls.append(what)
@@ -643,7 +644,8 @@ def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch,
             ids=ids, faces=np.zeros(len(ids), np.int32), barycentric=np.zeros((len(ids), 3)),
             positions=positions, spread=spread,
             observations=np.full(len(ids), 13), views=13, views_tried=13, confidence=0.9,
-            front=np.array([0.0, 0.0, 1.0]), up=np.array([0.0, 1.0, 0.0]), interocular=0.06)
+            front=np.array([0.0, 0.0, 1.0]), up=np.array([0.0, 1.0, 0.0]), interocular=0.06,
+            info={"depth_agreement": not (doubtful and what == "target")})
 
     monkeypatch.setattr(LM, "detect_mesh", detect_mesh)
     from hew.fit import loop
@@ -676,3 +678,10 @@ def test_fit_mesh_calibrates_and_weighs_the_detected_landmarks(rng, monkeypatch,
     assert calls == ["target", f"template {template.name!r}", "target"], calls
     # measured (seed of this test): calibrated -0.009 mm, uncalibrated 0.33 mm in 12 steps
     assert moved[False] > 1e-4 and abs(moved[True]) < 0.2 * moved[False], moved
+    # a doubtful reading is not calibrated: its error is its own, not the template's
+    doubtful.append(True)
+    calls.clear()
+    result = fit.fit_mesh(template, template.vertices, template.faces, cfg, align=False,
+                          progress=False, symmetrize_detected=False, calibrate_detected=True)
+    assert calls == ["target"], calls
+    assert "skipped" in result.alignment_info["template_reading"]
