@@ -2,14 +2,12 @@
 
 import dataclasses
 import json
-import os
-import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
+from gltf_validator import needs_validator, validate
 
 from hew.mesh import io as hio
 from hew.templates import HeadTemplate, Landmarks, Material, Skin, get_template
@@ -189,27 +187,8 @@ def test_glb_contents(tmp_path, rng):
     assert len(geom.faces) == len(t.faces)
 
 
-def _validator() -> list[str] | None:
-    """(command, NODE_PATH) running tools/validate_gltf.js, None without node or validator."""
-    node = shutil.which("node")
-    if node is None:
-        return None
-    paths = [
-        os.environ.get("HEW_GLTF_VALIDATOR_PATH", ""),
-        str(ROOT / "node_modules"),
-        "/tmp/gv/node_modules",
-    ]
-    for p in paths:
-        if p and (Path(p) / "gltf-validator").exists():
-            return [node, str(ROOT / "tools" / "validate_gltf.js")], p
-    return None
-
-
-@pytest.mark.skipif(
-    _validator() is None, reason="node with the npm package gltf-validator is absent"
-)
+@needs_validator
 def test_glb_passes_khronos_validator(tmp_path, rng):
-    cmd, node_path = _validator()
     t = _template(rng)
     files = [
         hio.write_glb(t, tmp_path / "full.glb"),
@@ -217,9 +196,7 @@ def test_glb_passes_khronos_validator(tmp_path, rng):
     ]
     t.material.texture = None
     files.append(hio.write_glb(t, tmp_path / "untextured.glb"))
-    run = subprocess.run(cmd + [str(p) for p in files], capture_output=True, text=True,
-                         env={**os.environ, "NODE_PATH": node_path}, timeout=120)  # fmt: skip
-    reports = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
+    reports, run = validate(files)
     assert len(reports) == 3, run.stdout + run.stderr
     for r in reports:
         assert r["errors"] == 0, r
@@ -244,13 +221,10 @@ def _with_accessories(t: HeadTemplate, rng) -> HeadTemplate:
     return t
 
 
-@pytest.mark.skipif(
-    _validator() is None, reason="node with the npm package gltf-validator is absent"
-)
+@needs_validator
 def test_glb_with_accessories_passes_khronos_validator(tmp_path, rng):
     """Eyes and teeth as their own meshes, materials and nodes (under the head joint, or scene
     roots without a skin), turned by the animation: 0 errors, 0 warnings."""
-    cmd, node_path = _validator()
     t = _with_accessories(_template(rng), rng)
     frames = 5
     anim = hio.GlbAnimation(np.arange(frames) / 24.0, ["up"], rng.uniform(size=(frames, 1)),
@@ -259,9 +233,7 @@ def test_glb_with_accessories_passes_khronos_validator(tmp_path, rng):
     files = [hio.write_glb(t, tmp_path / "skinned.glb", animation=anim),
              hio.write_glb(t, tmp_path / "bare.glb", include_skin=False,
                            animation=dataclasses.replace(anim, rotations=None))]
-    run = subprocess.run(cmd + [str(p) for p in files], capture_output=True, text=True,
-                         env={**os.environ, "NODE_PATH": node_path}, timeout=120)
-    reports = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
+    reports, run = validate(files)
     assert len(reports) == 2, run.stdout + run.stderr
     for r in reports:
         assert r["errors"] == 0 and r["warnings"] == 0, r

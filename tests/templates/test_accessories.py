@@ -1,15 +1,11 @@
 """Eyes, teeth and tongue of the built-in head: sizes, sockets, following the avatar, eyeLook
 and jawOpen, the GLB node tree, and a render that shows the eye whites."""
 
-import json
 import math
-import os
-import shutil
-import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
+from gltf_validator import needs_validator, validate
 
 from hew.templates import TemplateError, get_template
 from hew.templates.accessories import (
@@ -399,13 +395,7 @@ def test_flame_eyes_in_the_glb_viewer_and_renders(flame_file, tmp_path, rng):
     assert len(mesh["vertices"]) == t.num_vertices + 84
 
 
-VALIDATOR = os.environ.get("HEW_GLTF_VALIDATOR_PATH", "")
-
-
-@pytest.mark.skipif(shutil.which("node") is None
-                    or not (Path(VALIDATOR) / "gltf-validator").is_dir(),
-                    reason="node and the npm package gltf-validator (HEW_GLTF_VALIDATOR_PATH) "
-                    "are absent; CI installs them")
+@needs_validator
 def test_flame_glb_with_eyes_passes_khronos_validator(flame_file, tmp_path, rng):
     from hew.mesh.io import GlbAnimation, write_glb
 
@@ -415,11 +405,7 @@ def test_flame_glb_with_eyes_passes_khronos_validator(flame_file, tmp_path, rng)
                         rng.uniform(size=(frames, 1)), eyes=rng.uniform(-0.3, 0.3, (frames, 4)))
     files = [write_glb(t, tmp_path / "flame.glb", animation=anim),
              write_glb(t, tmp_path / "bare.glb", include_skin=False)]
-    root = Path(__file__).resolve().parents[2]
-    run = subprocess.run(["node", str(root / "tools" / "validate_gltf.js"), *map(str, files)],
-                         capture_output=True, text=True,
-                         env={**os.environ, "NODE_PATH": VALIDATOR}, timeout=120)
-    reports = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
+    reports, run = validate(files)
     assert len(reports) == 2, run.stdout + run.stderr
     for report in reports:
         assert report["errors"] == 0 and report["warnings"] == 0, report
