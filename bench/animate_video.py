@@ -164,9 +164,7 @@ def _ablations(model, avatar: Path, clip: Path, truth: anim.Curves, resolution: 
                             cap.focal_pixels(cap.DETECTION_FOV, resolution))
         solved = np.array([np.concatenate(cap.solve_frame(rig, p, regularizer=v["regularizer"],
                                                           focal=focal)) for p in points])
-        head = cap.smooth_curves(solved[:, -3:], truth.fps, v["head_smooth"])
-        solved = cap.smooth_curves(solved, truth.fps, 0.15)
-        solved[:, -3:] = head
+        solved = cap.smooth_solved(solved, truth.fps, 0.15, head_seconds=v["head_smooth"])
         weights = np.zeros((len(points), len(ARKIT_BLENDSHAPES)))
         weights[:, [ARKIT_BLENDSHAPES.index(n) for n in rig.names]] = np.clip(solved[:, :-3],
                                                                               0, 1)

@@ -673,13 +673,14 @@ def smooth_curves(values: np.ndarray, fps: float, seconds: float) -> np.ndarray:
     return savgol_filter(values, window, 2, axis=0, mode="interp")
 
 
-def smooth_solved(solved: np.ndarray, fps: float, seconds: float) -> np.ndarray:
+def smooth_solved(solved: np.ndarray, fps: float, seconds: float,
+                  head_seconds: float = HEAD_SMOOTH_SECONDS) -> np.ndarray:
     """``solved [T, S + 3]`` (the weights, then yaw, pitch, roll per frame) smoothed in time
     (``smooth_curves``): the weights over ``seconds``, the angles over at least
-    ``HEAD_SMOOTH_SECONDS`` (neither where ``seconds`` is 0)."""
+    ``head_seconds`` (neither where ``seconds`` is 0)."""
     out = np.array(smooth_curves(solved, fps, seconds))
     if seconds > 0:
-        out[:, -3:] = smooth_curves(solved[:, -3:], fps, max(seconds, HEAD_SMOOTH_SECONDS))
+        out[:, -3:] = smooth_curves(solved[:, -3:], fps, max(seconds, head_seconds))
     return out
 
 
