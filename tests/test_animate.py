@@ -4,7 +4,6 @@ moves, and the command's outputs."""
 
 import json
 import os
-import subprocess
 
 import numpy as np
 import pytest
@@ -194,19 +193,15 @@ def test_glb_template_reads_back_what_write_glb_wrote(template_glb):
 
 
 def _check_validator(paths):
-    """Run the Khronos validator on ``paths`` when installed (tests/mesh/test_io.py finds it); with
-    HEW_GLTF_VALIDATOR_PATH set, it must be found."""
-    from test_io import _validator
+    """Run the Khronos validator on ``paths`` when installed (tests/gltf_validator.py finds it);
+    with HEW_GLTF_VALIDATOR_PATH set, it must be found."""
+    from gltf_validator import validate, validator
 
-    found = _validator()
-    if found is None:
+    if validator() is None:
         assert not os.environ.get("HEW_GLTF_VALIDATOR_PATH"), "HEW_GLTF_VALIDATOR_PATH is set " \
             "but node or gltf-validator was not found there"
         return None
-    cmd, node_path = found
-    run = subprocess.run(cmd + [str(p) for p in paths], capture_output=True, text=True,
-                         env={**os.environ, "NODE_PATH": node_path}, timeout=120)
-    reports = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
+    reports, run = validate(paths)
     assert len(reports) == len(paths), run.stdout + run.stderr
     for r in reports:
         assert r["errors"] == 0, r
