@@ -775,12 +775,30 @@ def projected_landmarks(template, vertices: np.ndarray, cameras, rast: torch.Ten
     return np.asarray(template.landmarks.ids), pixels.numpy().astype(np.float64), visible.numpy()
 
 
+# The face check frames the avatar's landmarks' box grown by this factor about its centre, not
+# the whole avatar: a bust's crown or shoulders otherwise shrink the face below what the
+# detector finds (Nefertiti's fitted head: no face in any view framed whole, confidence
+# 0.76-0.82 framed so). 1.4-1.6 found every view of the built-in head, the demo's result and
+# that bust; 1.75 lost the bust's +45 degree view (confidence 0.59).
+FACE_FRAME_MARGIN = 1.5
+
+
+def face_frame(landmarks: np.ndarray, margin: float = FACE_FRAME_MARGIN) -> np.ndarray:
+    """The box [2, 3] (min, max corners) that the face check frames: the bounding box of
+    ``landmarks`` [L, 3] grown ``margin`` times about its centre."""
+    p = np.asarray(landmarks, np.float64)
+    lo, hi = p.min(0), p.max(0)
+    center, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * margin
+    return np.stack([center - half, center + half])
+
+
 def face_check(template, vertices: np.ndarray | None = None,
                azimuths: tuple[float, ...] = (0.0, 45.0, -45.0), elevation: float = 0.0,
                resolution: int = 512, min_confidence: float = MIN_CONFIDENCE) -> dict:
     """A weight-free check that a mesh with the template's topology is still a face with its
-    landmarks in place: MediaPipe on shaded renders (front and +-45 degrees by default) against
-    the template's own landmarks projected into the same views.
+    landmarks in place: MediaPipe on shaded renders (front and +-45 degrees by default, framing
+    the face: :func:`face_frame` of the mesh's landmarks) against the template's own landmarks
+    projected into the same views.
 
     Per view: face found, the detector's confidence, and the pixel distances between detected
     and projected landmarks (the landmarks the head does not hide) over the detected
@@ -790,7 +808,8 @@ def face_check(template, vertices: np.ndarray | None = None,
     if template.landmarks is None:
         raise LandmarkError(f"template {template.name!r} has no landmarks to check against")
     v = np.asarray(template.vertices if vertices is None else vertices, np.float64)
-    cams, _ = _head_orbit(v, azimuths, elevation)
+    frame = face_frame(template.landmarks.positions(v, template.faces))
+    cams, _ = _head_orbit(frame, azimuths, elevation)
     images, rast = render_shaded(v, template.faces, cams, resolution)
     ids, pixels, visible = projected_landmarks(template, v, cams, rast)
     views = []

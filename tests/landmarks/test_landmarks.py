@@ -385,6 +385,21 @@ def test_face_check_finds_the_face_in_front_and_fails_where_it_is_behind(head, t
 
 
 @needs_mediapipe
+def test_face_check_frames_the_face_of_a_head_with_a_tall_crown(head, rng):
+    """A bust's crown (Nefertiti's) made the whole avatar too tall for the face to show at a
+    size the detector finds; the check frames the face's landmarks instead."""
+    brow = head.landmark_positions()[:, 1].max()
+    v = head.vertices.copy()
+    above = v[:, 1] > brow
+    v[above, 1] = brow + rng.uniform(3.5, 4.5) * (v[above, 1] - brow)
+    check = LM.face_check(head, v)
+    assert check["face_found"], [e["confidence"] for e in check["views"]]
+    assert check["error"] < 0.15
+    box = LM.face_frame(head.landmarks.positions(v, head.faces))
+    assert box[1, 1] - box[0, 1] < 0.6 * np.ptp(v[:, 1])  # the face, not the crown
+
+
+@needs_mediapipe
 def test_detection_prints_nothing_on_stderr(tmp_path):
     """MediaPipe's native graphs log their start-up (TensorFlow Lite, absl) to stderr: a quiet
     command prints what its user needs, so detection on a front render writes nothing there."""
