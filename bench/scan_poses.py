@@ -1,7 +1,7 @@
 """Real head meshes of other topology in random poses, through the product's own path.
 
     python bench/scan_poses.py /tmp/scans/*.obj --poses 20 --json align.json
-    python bench/scan_poses.py /tmp/scans/*.obj --poses 20 --fit 0,1 --json fit.json
+    python bench/scan_poses.py /tmp/scans/*.obj --poses 20 --fit 0,1 --json fit.json [--avatars DIR]
 
 For each mesh (``bench/scan_meshes.py`` prepares them) the mesh is first aligned as given (the
 reference pose), then in each of ``--poses`` random poses: a rotation (even poses one of the 24
@@ -98,6 +98,8 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=None, help="fit steps (hew fit's 300)")
     p.add_argument("--json", help="write the per-pose rows here (updated after each pose)")
     p.add_argument("--table", action="store_true", help="print --json's table and stop")
+    p.add_argument("--avatars", help="write each fitted avatar's vertices here "
+                   "(MESH_poseI.npy, template order), to check them again later")
     args = p.parse_args()
     if args.table:
         print_table(json.loads(Path(args.json).read_text()))
@@ -171,6 +173,9 @@ def main() -> int:
                 start = time.perf_counter()
                 result = fit.fit_mesh(template, v, f, cfg, progress=False)
                 wall = time.perf_counter() - start
+                if args.avatars:
+                    Path(args.avatars).mkdir(parents=True, exist_ok=True)
+                    np.save(Path(args.avatars) / f"{name}_pose{i}.npy", result.vertices)
                 true = {"ids": lm0["ids"], "positions": pose.apply(lm0["positions"])}
                 m = fit.fit_metrics(template, result.vertices, target=(v, f),
                                     reference=result.reference, true_landmarks=true,
