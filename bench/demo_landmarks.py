@@ -134,8 +134,8 @@ def variant_patches(name: str, ch: dict, found):
         cosine = facing_front(ch, found)
         keep_targets = loop.detected_landmark_targets
 
-        def targets(template, rows, aligned):
-            rows, aligned = keep_targets(template, rows, aligned)
+        def targets(template, rows, aligned, *gate):
+            rows, aligned = keep_targets(template, rows, aligned, *gate)
             keep = np.array([cosine[int(i)] >= 0.5 for i in template.landmarks.ids[rows]])
             return rows[keep], aligned[keep]
 

@@ -568,20 +568,33 @@ def landmark_spread_weights(spread: np.ndarray, interocular: float) -> np.ndarra
     return w / w.mean()
 
 
-def detected_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray
+# L_lmk leaves out the detected landmarks farther from the aligned template's than this many
+# times the median distance: 3 for a confident reading (2 raised the demo's landmark error from
+# 0.98 to 1.01 % of the head height), 2 for a doubtful one, whose misread landmarks lie far
+# enough off to fold the surface after them (the ogre sculpt, pose 1: two brow landmarks 26 %
+# of the head height off, under 3x its 9.5 % median; at 3x the fit crossed itself over 2.19 %
+# of its faces at the right eye, at 2x over 0.05 %; docs/benchmarks.md)
+LANDMARK_RESIDUAL_GATE = 3.0
+DOUBTFUL_LANDMARK_RESIDUAL_GATE = 2.0
+
+
+def detected_landmark_targets(template, rows: np.ndarray, aligned: np.ndarray,
+                              gate: float = LANDMARK_RESIDUAL_GATE
                               ) -> tuple[np.ndarray, np.ndarray]:
     """Which detected target landmarks L_lmk pulls towards: ``rows`` [L] into
     ``template.landmarks`` and the target's landmarks [L, 3] in the template's frame ->
     the subset kept. Left out: the eye and inner-lip contours (``OPENING_CONTOURS``: a
     detection lifts them into the socket or mouth behind the rim, the table has them on the
-    rim), and the pairs the alignment disagrees with (beyond 3x the median distance: a
-    detection can misplace a few, and the template's and the target's faces differ)."""
+    rim), and the pairs the alignment disagrees with (beyond ``gate`` times the median
+    distance: a detection can misplace a few, and the template's and the target's faces
+    differ; :func:`fit_mesh` gives ``DOUBTFUL_LANDMARK_RESIDUAL_GATE`` for a doubtful
+    reading)."""
     from hew.landmarks.detect import OPENING_CONTOURS
 
     ids = template.landmarks.ids[rows]
     keep = ~np.isin(ids, list(OPENING_CONTOURS))
     r = np.linalg.norm(aligned - template.landmark_positions()[rows], axis=1)
-    keep &= r <= 3.0 * np.median(r[keep])
+    keep &= r <= gate * np.median(r[keep])
     return rows[keep], aligned[keep]
 
 
@@ -641,7 +654,11 @@ def fit_mesh(
             if reading is not None:
                 rows, lm_aligned = calibrated_landmark_targets(template, rows, lm_aligned,
                                                                reading, aligned, tf)
-        kept_rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned)
+        gate = (DOUBTFUL_LANDMARK_RESIDUAL_GATE if doubtful_detection(detection)
+                else LANDMARK_RESIDUAL_GATE)
+        kept_rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned, gate)
+        info["landmark_targets"] = {"kept": int(len(kept_rows)), "of": int(len(rows)),
+                                    "residual_gate": gate}
         if weigh_detected and "spread" in target_landmarks:
             # in the target's units: the weights are ratios
             spread_of = dict(zip(np.asarray(target_landmarks["ids"]).tolist(),

@@ -12,6 +12,7 @@ import trimesh
 from hew import fit
 from hew import objectives as L
 from hew.fit import images as image_target
+from hew.fit import loop as fit_loop
 from hew.fit import outputs as fit_outputs
 from hew.templates import HeadTemplate
 
@@ -508,7 +509,7 @@ def test_detected_eye_and_lip_contours_do_not_pull_the_rims(rng, monkeypatch):
     def detected(vertices, faces):
         return {"ids": ids[on], "positions": pos}, {"found": True, "seconds": 0.0}
 
-    monkeypatch.setattr(fit, "detect_target_landmarks", detected)
+    monkeypatch.setattr(fit_loop, "detect_target_landmarks", detected)
     cfg = fit.FitConfig(steps=12, resolution=64, views=16, seed=int(rng.integers(1 << 16)))
     result = fit.fit_mesh(template, template.vertices, template.faces, cfg, align=False,
                           progress=False)
@@ -516,6 +517,52 @@ def test_detected_eye_and_lip_contours_do_not_pull_the_rims(rng, monkeypatch):
                - template.landmark_positions()[on])[rim, 2].mean()
     # measured (seed 1): pulled in by 49 % of the push when L_lmk used them, 28 % without
     assert pulled < 0.4 * push.mean(), (pulled, push.mean())
+
+
+def _landmarks_off_by(template, rng, far: int, factor: float):
+    """The table's surface landmarks (rows) each moved by 4 mm in a random direction, ``far``
+    of them (not on the opening contours) by ``factor`` times that: (rows, positions, the far
+    rows, the opening contours' rows)."""
+    from hew.landmarks import OPENING_CONTOURS
+
+    rows = np.nonzero(template.landmarks.faces >= 0)[0]
+    opening = rows[np.isin(template.landmarks.ids[rows], list(OPENING_CONTOURS))]
+    pick = rng.choice(np.nonzero(~np.isin(rows, opening))[0], size=far, replace=False)
+    d = rng.normal(size=(len(rows), 3))
+    d *= 0.004 / np.linalg.norm(d, axis=1, keepdims=True)
+    d[pick] *= factor
+    return rows, template.landmark_positions()[rows] + d, rows[pick], opening
+
+
+def test_a_doubtful_reading_pulls_with_fewer_of_its_far_landmarks(rng, monkeypatch):
+    """L_lmk leaves out landmarks farther than 3x the median from the aligned template's, and
+    for a doubtful reading (``doubtful_detection``) farther than 2x: the ogre's misread brow
+    landmarks folded its eyelid at 3x."""
+    from hew.templates import get_template
+
+    template = get_template("makehuman")
+    rows, pos, far, opening = _landmarks_off_by(template, rng, 6, rng.uniform(2.2, 2.8))
+    kept, _ = fit.detected_landmark_targets(template, rows, pos)
+    assert len(kept) == len(rows) - len(opening)  # 3x keeps them
+    kept, _ = fit.detected_landmark_targets(template, rows, pos,
+                                            fit_loop.DOUBTFUL_LANDMARK_RESIDUAL_GATE)
+    assert len(kept) == len(rows) - len(opening) - len(far)
+    assert not np.isin(far, kept).any()
+
+    ids = template.landmarks.ids[rows]
+    cfg = fit.FitConfig(steps=1, resolution=32, views=4)
+    for doubtful, gate, count in ((False, 3.0, len(rows) - len(opening)),
+                                  (True, 2.0, len(rows) - len(opening) - len(far))):
+        def detected(vertices, faces, low=doubtful):
+            return {"ids": ids, "positions": pos}, {"found": True, "low_confidence": low,
+                                                    "seconds": 0.0}
+
+        monkeypatch.setattr(fit_loop, "detect_target_landmarks", detected)
+        result = fit.fit_mesh(template, template.vertices, template.faces, cfg, align=False,
+                              progress=False, symmetrize_detected=False,
+                              calibrate_detected=False)
+        assert result.alignment_info["landmark_targets"] == {
+            "kept": count, "of": len(rows), "residual_gate": gate}
 
 
 def test_landmark_spread_weights_give_a_scattered_detection_less_pull(rng):
