@@ -12,6 +12,7 @@ from hew.landmarks.detect import (
     NoFaceFound,
     detect_image,
     face_confidence,
+    turn_confidences,
 )
 from hew.landmarks.mesh import (
     MeshLandmarks,
@@ -43,6 +44,7 @@ __all__ = [
     "detect_image",
     "detect_mesh",
     "face_confidence",
+    "turn_confidences",
     "face_check",
     "face_frame",
     "face_check_or_reason",

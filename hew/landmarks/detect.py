@@ -166,6 +166,14 @@ def face_confidence(image: np.ndarray) -> float:
     return float(max(d.score[0] for d in res.detections))
 
 
+def turn_confidences(image: np.ndarray) -> np.ndarray:
+    """The face detector's best score [4] in ``np.rot90(image, k)`` for k = 0..3 (the image
+    converted to 8-bit RGB once, not per turn)."""
+    img = _as_uint8_rgb(image)
+    return np.array([face_confidence(np.ascontiguousarray(np.rot90(img, k)))
+                     for k in range(4)])
+
+
 def detect_image(image: np.ndarray, min_confidence: float = MIN_CONFIDENCE
                  ) -> ImageLandmarks | None:
     """The 478 face-mesh landmarks of the face in ``image`` [H, W, 3] (uint8, or float in

@@ -57,6 +57,7 @@ from hew.landmarks.detect import (
     NoFaceFound,
     detect_image,
     face_confidence,
+    turn_confidences,
 )
 
 __all__ = [
@@ -322,7 +323,7 @@ def _read_turns(image: np.ndarray, threshold: float, agreement, min_agreement: f
     ``agreement(reading) >= min_agreement``, or None; and the detector runs."""
     from hew.landmarks.detect import ImageLandmarks, _rotate_back
 
-    scores = np.array([face_confidence(np.rot90(image, k)) for k in range(4)])
+    scores = turn_confidences(image)
     runs = 4
     order = np.argsort(-scores)
     if upright_first:
@@ -448,8 +449,7 @@ def detect_mesh(vertices: np.ndarray, faces: np.ndarray, *, resolution: int = 51
             images, _ = render_shaded(v, f, cams, SWEEP_RESOLUTION)
             for j, im in enumerate(images):
                 row = idx[j % len(idx)] + (len(dirs) if j >= len(idx) else 0)
-                for k in range(4):
-                    scores[row, k] = face_confidence(np.rot90(im, k))
+                scores[row] = turn_confidences(im)
                 view = cams.view[j].double().numpy()
                 sweep_views.append((row, view[0, :3], view[1, :3]))
             tried += 8 * len(idx)
@@ -861,12 +861,12 @@ def front_view_face(vertices: np.ndarray, faces: np.ndarray, resolution: int = 5
     # so the labels' order alone passes it; the face detector's score is what tells the turns
     # apart (the built-in head rolled by 90-180 degrees: 0.51-0.77 as rendered, 0.79-0.94 at
     # the quarter turn that rights it)
-    turn_scores = np.array([[face_confidence(np.rot90(im, k)) for k in range(4)]
-                            for im in images]).sum(0)
+    per_view = np.array([turn_confidences(im) for im in images])  # [views, 4]
+    turn_scores = per_view.sum(0)
     upright = [bool(r.points[LEFT_EYE_OUTER, 0] > r.points[RIGHT_EYE_OUTER, 0]
                     and r.points[FOREHEAD, 1] < r.points[CHIN, 1]) for r in found]
     return {"found": bool(found), "views": len(images), "views_found": len(found),
-            "confidence": round(max(face_confidence(im) for im in images), 4),
+            "confidence": round(float(per_view[:, 0].max()), 4),
             "turn_scores": [round(float(x), 3) for x in turn_scores],
             "upright": bool(found) and all(upright) and int(np.argmax(turn_scores)) == 0}
 

@@ -140,6 +140,20 @@ def test_detect_image_finds_the_face_in_a_front_render_only(head):
 
 
 @needs_mediapipe
+def test_turn_confidences_score_each_quarter_turn_of_the_image(head, rng):
+    """One conversion for the four turns, the same scores as each turn read alone; the turn
+    that rights a face rolled by k quarter turns scores highest."""
+    cams, _ = lm_mesh._head_orbit(head.vertices, (float(rng.uniform(-15, 15)),), 0.0)
+    image = LM.render_shaded(head.vertices, head.faces, cams, 256)[0][0]
+    k = int(rng.integers(1, 4))
+    rolled = np.rot90(image, -k)
+    scores = LM.turn_confidences(rolled)
+    assert scores.shape == (4,)
+    assert np.allclose(scores, [LM.face_confidence(np.rot90(rolled, j)) for j in range(4)])
+    assert int(np.argmax(scores)) == k
+
+
+@needs_mediapipe
 @pytest.mark.parametrize("kind", ["turn", "random"])
 def test_detect_mesh_in_any_pose_and_scale(head, rng, kind):
     """The head turned (24 axis-aligned turns or at random) and scaled from metres to
