@@ -569,11 +569,12 @@ def landmark_spread_weights(spread: np.ndarray, interocular: float) -> np.ndarra
 
 
 # L_lmk leaves out the detected landmarks farther from the aligned template's than this many
-# times the median distance: 3 for a confident reading (2 raised the demo's landmark error from
-# 0.98 to 1.01 % of the head height), 2 for a doubtful one, whose misread landmarks lie far
-# enough off to fold the surface after them (the ogre sculpt, pose 1: two brow landmarks 26 %
-# of the head height off, under 3x its 9.5 % median; at 3x the fit crossed itself over 2.19 %
-# of its faces at the right eye, at 2x over 0.05 %; docs/benchmarks.md)
+# times the median distance: 3 for a confident reading (on `hew demo` 2 gave a landmark error
+# of 0.90 against 0.92 % of the head height, but chamfer 0.265 against 0.229 %), 2 for a
+# doubtful one, whose misread landmarks lie far enough off to fold the surface after them (the
+# ogre sculpt's pose 1: two brow landmarks 26 % of the head height off, under 3x its 9.5 %
+# median; its fits' self-intersection at poses 0-3, 0.12 / 2.19 / 0 / 0.08 % at 3x, 0.12 /
+# 0.86 / 0 / 0 % at 2x; docs/benchmarks.md)
 LANDMARK_RESIDUAL_GATE = 3.0
 DOUBTFUL_LANDMARK_RESIDUAL_GATE = 2.0
 
