@@ -640,11 +640,12 @@ def fit_mesh(
     aligned = alignment.apply(tv)
     lm_aligned = None if lm_target is None else alignment.apply(lm_target)
     weights = None
+    doubtful = doubtful_detection(detection)
     if detection is not None and lm_aligned is not None:
         if symmetrize_detected:
             lm_aligned, info["landmark_symmetry"] = symmetric_landmark_targets(
                 template, rows, lm_aligned, aligned, tf)
-        if calibrate_detected and doubtful_detection(detection):
+        if calibrate_detected and doubtful:
             # The calibration takes the detector's error on the target for its error on the
             # template, true of a face read with confidence; a doubtful reading's error is its
             # own (the ogre sculpt's, in every pose: calibrated, its fit's chamfer 2.19 ->
@@ -655,8 +656,7 @@ def fit_mesh(
             if reading is not None:
                 rows, lm_aligned = calibrated_landmark_targets(template, rows, lm_aligned,
                                                                reading, aligned, tf)
-        gate = (DOUBTFUL_LANDMARK_RESIDUAL_GATE if doubtful_detection(detection)
-                else LANDMARK_RESIDUAL_GATE)
+        gate = DOUBTFUL_LANDMARK_RESIDUAL_GATE if doubtful else LANDMARK_RESIDUAL_GATE
         kept_rows, lm_aligned = detected_landmark_targets(template, rows, lm_aligned, gate)
         info["landmark_targets"] = {"kept": int(len(kept_rows)), "of": int(len(rows)),
                                     "residual_gate": gate}

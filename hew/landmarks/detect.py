@@ -170,8 +170,7 @@ def turn_confidences(image: np.ndarray) -> np.ndarray:
     """The face detector's best score [4] in ``np.rot90(image, k)`` for k = 0..3 (the image
     converted to 8-bit RGB once, not per turn)."""
     img = _as_uint8_rgb(image)
-    return np.array([face_confidence(np.ascontiguousarray(np.rot90(img, k)))
-                     for k in range(4)])
+    return np.array([face_confidence(np.rot90(img, k)) for k in range(4)])
 
 
 def detect_image(image: np.ndarray, min_confidence: float = MIN_CONFIDENCE

@@ -780,10 +780,10 @@ def projected_landmarks(template, vertices: np.ndarray, cameras, rast: torch.Ten
 # detector finds (Nefertiti's fitted head: no face in any view framed whole, confidence
 # 0.76-0.82 framed so). 1.4-1.6 found every view of the built-in head, the demo's result and
 # that bust; 1.75 lost the bust's +45 degree view (confidence 0.59).
-FACE_FRAME_MARGIN = 1.5
+FACE_BOX_MARGIN = 1.5
 
 
-def face_frame(landmarks: np.ndarray, margin: float = FACE_FRAME_MARGIN) -> np.ndarray:
+def face_box(landmarks: np.ndarray, margin: float = FACE_BOX_MARGIN) -> np.ndarray:
     """The box [2, 3] (min, max corners) that the face check frames: the bounding box of
     ``landmarks`` [L, 3] grown ``margin`` times about its centre."""
     p = np.asarray(landmarks, np.float64)
@@ -797,7 +797,7 @@ def face_check(template, vertices: np.ndarray | None = None,
                resolution: int = 512, min_confidence: float = MIN_CONFIDENCE) -> dict:
     """A weight-free check that a mesh with the template's topology is still a face with its
     landmarks in place: MediaPipe on shaded renders (front and +-45 degrees by default, framing
-    the face: :func:`face_frame` of the mesh's landmarks) against the template's own landmarks
+    the face: :func:`face_box` of the mesh's landmarks) against the template's own landmarks
     projected into the same views.
 
     Per view: face found, the detector's confidence, and the pixel distances between detected
@@ -808,8 +808,8 @@ def face_check(template, vertices: np.ndarray | None = None,
     if template.landmarks is None:
         raise LandmarkError(f"template {template.name!r} has no landmarks to check against")
     v = np.asarray(template.vertices if vertices is None else vertices, np.float64)
-    frame = face_frame(template.landmarks.positions(v, template.faces))
-    cams, _ = _head_orbit(frame, azimuths, elevation)
+    cams, _ = _head_orbit(face_box(template.landmarks.positions(v, template.faces)),
+                          azimuths, elevation)
     images, rast = render_shaded(v, template.faces, cams, resolution)
     ids, pixels, visible = projected_landmarks(template, v, cams, rast)
     views = []

@@ -409,7 +409,7 @@ def test_face_check_frames_the_face_of_a_head_with_a_tall_crown(head, rng):
     check = LM.face_check(head, v)
     assert check["face_found"], [e["confidence"] for e in check["views"]]
     assert check["error"] < 0.15
-    box = LM.face_frame(head.landmarks.positions(v, head.faces))
+    box = LM.face_box(head.landmarks.positions(v, head.faces))
     assert box[1, 1] - box[0, 1] < 0.6 * np.ptp(v[:, 1])  # the face, not the crown
 
 
